@@ -1,4 +1,4 @@
-"""``maglev-bench``: list procedures, run one, measure the bench's speed.
+"""``maglev-bench``: list procedures, run one, keep a bench up and command or watch it, measure its speed.
 
 Exit status: 0 PASS, 1 FAIL (or a procedure error), 2 bad usage or configuration.
 """
@@ -9,11 +9,13 @@ import argparse
 import logging
 import sys
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 
-from bench.config import ConfigError, describe_keys
+from bench.config import ConfigError, TelemetryConfig, describe_keys
 
 EXIT_PASS, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
+UP_PORT = 7457          # `maglev-bench up` listens here unless telemetry.listen_port says otherwise
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -29,6 +31,30 @@ def _parser() -> argparse.ArgumentParser:
                      help="override one configuration value (repeatable), e.g. --set controller.kind=pd")
     run.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     run.add_argument("--quiet", action="store_true", help="no progress display")
+    run.add_argument("--viewer", nargs="+", metavar=("MODE", "URL"),
+                     help="live Rerun viewer: spawn (native) | serve (gRPC + web viewer on 127.0.0.1) | connect URL")
+    upp = sub.add_parser("up", help="start a bench and keep it running for interactive work (cmd, watch)")
+    upp.add_argument("--out", type=Path, default=Path("runs/up"), help="run directory (default runs/up, never "
+                                                                        "overwritten)")
+    upp.add_argument("--config", help="TOML file with configuration values")
+    upp.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                     help="override one configuration value (repeatable)")
+    upp.add_argument("--pace", choices=["realtime", "manual"], default="realtime",
+                     help="realtime: bench time follows the wall clock; manual: only `cmd run-until` advances it")
+    upp.add_argument("--viewer", nargs="+", metavar=("MODE", "URL"), help="as for run")
+    for name, text in (("cmd", "send a command to a running bench"), ("watch", "show a running bench's values")):
+        p = sub.add_parser(name, help=text)
+        if name == "cmd":
+            from bench.command_plane import COMMANDS
+
+            p.add_argument("verb", help="status | schema | " + " | ".join(COMMANDS))
+            p.add_argument("args", nargs="*", metavar="KEY=VALUE", help="arguments, e.g. distance_m=0.5 duration_s=6")
+            p.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for the reply")
+        else:
+            p.add_argument("--duration", type=float, help="stop after this many seconds (default: Ctrl-C)")
+        p.add_argument("--endpoint", help="the bench's Zenoh endpoint (default tcp/127.0.0.1:7457, see "
+                                          "DIR/telemetry.json)")
+        p.add_argument("--bench-id", default=None, help="the bench id (default bench1)")
     rp = sub.add_parser("replay", help="feed a recorded run's sensor frames to a fresh controller, compare commands")
     rp.add_argument("log", type=Path, help="DIR/can.log of a sil run (its config.json must be beside it)")
     bl = sub.add_parser("busload", help="bus load of the CAN layout at a rate and bitrate")
@@ -67,6 +93,22 @@ def cmd_list(all_keys: bool) -> int:
     return EXIT_PASS
 
 
+def viewer_overrides(viewer: Sequence[str] | None) -> list[str]:
+    """``--viewer MODE [URL]`` as telemetry overrides (ConfigError on a bad mode or a missing URL)."""
+    if not viewer:
+        return []
+    mode, rest = viewer[0], list(viewer[1:])
+    modes = ("none", "spawn", "serve", "connect")
+    if mode not in modes:
+        raise ConfigError(f"--viewer {mode!r}: expected one of {', '.join(modes)}")
+    if mode == "connect" and len(rest) != 1:
+        raise ConfigError("--viewer connect needs the viewer's URL, e.g. --viewer connect "
+                          "rerun+http://127.0.0.1:9876/proxy")
+    if mode != "connect" and rest:
+        raise ConfigError(f"--viewer {mode} takes no URL, got {' '.join(rest)!r}")
+    return [f"telemetry.viewer={mode}", *(f"telemetry.viewer_url={u}" for u in rest)]
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from bench.runner import format_table, measurement_rows, run_procedure
     from procedures import UnknownProcedureError
@@ -74,7 +116,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     logging.getLogger("openhtf").setLevel(logging.WARNING)
     try:
-        result = run_procedure(args.procedure, args.out, config_path=args.config, overrides=args.overrides,
+        overrides = [*args.overrides, *viewer_overrides(args.viewer)]
+        result = run_procedure(args.procedure, args.out, config_path=args.config, overrides=overrides,
                                progress=not args.quiet, figures=not args.no_figures)
     except (ConfigError, ProcedureError, UnknownProcedureError) as exc:
         print(f"maglev-bench: {exc}", file=sys.stderr)
@@ -108,8 +151,56 @@ def cmd_replay(log: Path) -> int:
     return EXIT_FAIL
 
 
+def cmd_up(args: argparse.Namespace) -> int:
+    from bench.config import load_config
+    from bench.interactive import up
+    from bench.orchestrator import BenchError
+
+    try:
+        cfg = load_config(args.config, [*args.overrides, *viewer_overrides(args.viewer)])
+        if cfg.telemetry.listen_port == 0:     # an interactive bench sits at its documented endpoint
+            cfg = replace(cfg, telemetry=replace(cfg.telemetry, listen_port=UP_PORT))
+        return up(cfg, args.out, pace=args.pace)
+    except (ConfigError, BenchError) as exc:
+        print(f"maglev-bench up: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+
+
+def _plane(args: argparse.Namespace) -> tuple[TelemetryConfig, str] | None:
+    from bench.config import load_config
+    from bench.telemetry import endpoint
+
+    overrides = [f"telemetry.bench_id={args.bench_id}"] if args.bench_id is not None else []
+    try:
+        tcfg: TelemetryConfig = load_config(overrides=overrides).telemetry
+    except ConfigError as exc:
+        print(f"maglev-bench {args.command}: {exc}", file=sys.stderr)
+        return None
+    ep = args.endpoint or endpoint(tcfg.listen_host, tcfg.listen_port or UP_PORT)
+    if not ep.startswith(("tcp/", "udp/", "tls/", "quic/")):
+        print(f"maglev-bench {args.command}: --endpoint {ep!r}: expected a Zenoh endpoint such as "
+              f"tcp/127.0.0.1:7457", file=sys.stderr)
+        return None
+    return tcfg, ep
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    if args.command == "up":
+        return cmd_up(args)
+    if args.command in ("cmd", "watch"):
+        from bench import interactive
+
+        plane = _plane(args)
+        if plane is None:
+            return EXIT_USAGE
+        tcfg, ep = plane
+        if args.command == "cmd":
+            return interactive.cmd(tcfg, ep, args.verb, args.args, args.timeout)
+        if args.duration is not None and not args.duration > 0:
+            print(f"maglev-bench watch: --duration must be > 0, got {args.duration}", file=sys.stderr)
+            return EXIT_USAGE
+        return interactive.watch(tcfg, ep, duration_s=args.duration)
     if args.command == "list":
         return cmd_list(args.all_keys)
     if args.command == "run":

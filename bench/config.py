@@ -11,6 +11,7 @@ import difflib
 import math
 import numbers
 import os
+import re
 import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
@@ -20,6 +21,8 @@ ControllerKind = Literal["pd", "proposed", "pose", "local-integrators"]
 Level = Literal["mil", "sil", "hil"]
 Interface = Literal["remote", "virtual", "socketcan", "udp_multicast"]
 Clock = Literal["lockstep", "realtime"]
+TelemetryMode = Literal["peer", "client"]
+Viewer = Literal["none", "spawn", "serve", "connect"]
 
 
 def _rng(lo: float | None = None, hi: float | None = None, *, lo_open: bool = False,
@@ -139,6 +142,34 @@ class BusSection:
 
 
 @dataclass(frozen=True)
+class TelemetryConfig:
+    """Zenoh telemetry and command plane, and the Rerun recorder (SPEC section 5; README "Telemetry")."""
+
+    enabled: bool = field(default=True, metadata={
+        "doc": "CAN levels: publish telemetry, serve commands over Zenoh, record DIR/telemetry.rrd"})
+    bench_id: str = field(default="bench1", metadata={
+        "doc": "the <bench-id> of the key expressions maglev/<bench-id>/<node>/<topic>",
+        "pattern": r"[A-Za-z0-9_-]{1,32}"})
+    mode: TelemetryMode = field(default="peer", metadata={"doc": "peer (default) | client (of a router)"})
+    listen_host: str = field(default="127.0.0.1", metadata={
+        "doc": "address the bench's Zenoh endpoint listens on (loopback unless a lab network needs it)",
+        "pattern": r"127\.0\.0\.1|::1|localhost|[0-9.]{7,15}|[0-9a-fA-F:]{2,39}"})
+    listen_port: int = field(default=0, metadata=_rng(0, 65535, doc=(
+        "bench endpoint port; 0: any free one for a run (see DIR/telemetry.json), 7457 for `up`")))
+    connect: str = field(default="", metadata={
+        "doc": "router endpoint for multi-machine use, e.g. tcp/10.0.0.5:7447 (empty: none)",
+        "pattern": r"|(tcp|udp|quic|tls)/[A-Za-z0-9.:\[\]-]+:[0-9]{1,5}"})
+    batch_s: float = field(default=0.05, metadata=_rng(0.005, 1.0, doc="high-rate topics: one message per"))
+    record: bool = field(default=True, metadata={"doc": "run the recorder: DIR/telemetry.rrd"})
+    viewer: Viewer = field(default="none", metadata={"doc": "none | spawn (native) | serve (gRPC + web) | connect"})
+    viewer_url: str = field(default="", metadata={
+        "doc": "viewer=connect: the viewer's gRPC URL, e.g. rerun+http://127.0.0.1:9876/proxy"})
+    viewer_port: int = field(default=9876, metadata=_rng(1, 65535, doc="viewer=spawn|serve: the viewer's gRPC port"))
+    web_viewer_port: int = field(default=9090, metadata=_rng(1, 65535, doc="viewer=serve: the web viewer's port"))
+    scene_rate_hz: float = field(default=50.0, metadata=_rng(1.0, 1000.0, doc="3D view update rate"))
+
+
+@dataclass(frozen=True)
 class BenchConfig:
     """The whole bench."""
 
@@ -153,6 +184,7 @@ class BenchConfig:
     travel: TravelConfig = field(default_factory=TravelConfig)
     levitation: LevitationConfig = field(default_factory=LevitationConfig)
     eccentric: EccentricConfig = field(default_factory=EccentricConfig)
+    telemetry: TelemetryConfig = field(default_factory=TelemetryConfig)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -240,6 +272,7 @@ class _Leaf:
     lo_open: bool
     hi_open: bool
     doc: str
+    pattern: str | None = None   # str fields: the value must match this regular expression whole
 
     @property
     def choices(self) -> tuple[Any, ...] | None:
@@ -255,6 +288,8 @@ class _Leaf:
         if choices is not None:
             return "one of " + ", ".join(repr(c) for c in choices)
         text = self.type.__name__
+        if self.pattern is not None:
+            return f"{self.doc or 'a string'} (matching {self.pattern!r})"
         if self.type in (int, float) and (self.lo is not None or self.hi is not None):
             lo = "-inf" if self.lo is None else _fmt_num(self.lo)
             hi = "inf" if self.hi is None else _fmt_num(self.hi)
@@ -294,7 +329,8 @@ def _schema(cls: type = BenchConfig, prefix: str = "") -> dict[str, _Node]:
             raise TypeError(f"{key} has no default")
         md = f.metadata
         node[f.name] = _Leaf(key, tp, default, md.get("lo"), md.get("hi"), bool(md.get("lo_open", False)),
-                             bool(md.get("hi_open", False)), str(md.get("doc", "")))
+                             bool(md.get("hi_open", False)), str(md.get("doc", "")),
+                             md.get("pattern"))
     return node
 
 
@@ -320,7 +356,12 @@ def _check_leaf(leaf: _Leaf, value: Any) -> tuple[Any, str | None]:
     if leaf.type is bool:
         return (value, None) if isinstance(value, bool) else (None, f"expected {expected}")
     if leaf.type is str:
-        return (value, None) if isinstance(value, str) else (None, f"expected {expected}")
+        if not isinstance(value, str):
+            return None, f"expected {expected}"
+        pattern = leaf.pattern
+        if pattern is not None and re.fullmatch(pattern, value) is None:
+            return None, f"expected {expected}"
+        return value, None
     if leaf.type not in (int, float):  # pragma: no cover - schema uses only the types above
         raise TypeError(f"{leaf.key}: unsupported field type {leaf.type!r}")
 

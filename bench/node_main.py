@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import threading
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -12,6 +13,7 @@ from typing import Protocol
 import can
 
 from bench.config import BenchConfig, load_config
+from bench.telemetry import ProcessTelemetry, RowKind, Telemetry, TelemetryError, endpoint
 from drivers.codec import TrayCodec
 from drivers.transport import BusConfig, open_bus
 
@@ -20,20 +22,34 @@ class Servable(Protocol):
     def run(self, stop: threading.Event) -> None: ...
 
 
-def node_main(argv: Sequence[str] | None, *, prog: str, record: str,
-              build: Callable[[BenchConfig, can.BusABC, TrayCodec, Path | None], Servable]) -> int:
-    """Parse ``--config RUN/config.json --out RUN``, open the configured bus, serve until stopped
-    (SIGTERM from the orchestrator ends the process; a STOP request ends the controller's loop)."""
+def node_main(argv: Sequence[str] | None, *, prog: str, record: str, telemetry_kind: RowKind,
+              build: Callable[[BenchConfig, can.BusABC, TrayCodec, Path | None, ProcessTelemetry | None],
+                              Servable]) -> int:
+    """Parse ``--config RUN/config.json --out RUN``, open the configured bus (and, with telemetry on, a
+    Zenoh session to the bench endpoint), serve until stopped (SIGTERM from the orchestrator ends the
+    process; a STOP request ends the controller's loop). The servable closes its telemetry."""
     ap = argparse.ArgumentParser(prog=prog)
     ap.add_argument("--config", required=True, type=Path, help="run configuration (JSON written by the bench)")
     ap.add_argument("--out", type=Path, help=f"run directory for {record}")
     args = ap.parse_args(argv)
     cfg = load_config(base=json.loads(args.config.read_text()))
+    telemetry = None
+    if cfg.telemetry.enabled:
+        tc = cfg.telemetry
+        try:
+            session = Telemetry(tc, "process", endpoint(tc.listen_host, tc.listen_port), telemetry_kind)
+        except TelemetryError as exc:
+            raise SystemExit(f"{prog}: {exc}") from None
+        telemetry = ProcessTelemetry(session, telemetry_kind)
     bus = open_bus(BusConfig(interface=cfg.bus.interface, channel=cfg.bus.channel))
     try:
-        build(cfg, bus, TrayCodec(), args.out).run(threading.Event())
+        stop = threading.Event()
+        signal.signal(signal.SIGTERM, lambda *_: stop.set())   # the orchestrator's stop: finish cleanly
+        build(cfg, bus, TrayCodec(), args.out, telemetry).run(stop)
     except KeyboardInterrupt:
         pass
     finally:
         bus.shutdown()
+        if telemetry is not None:
+            telemetry.close()   # idempotent: normally the servable closed it
     return 0

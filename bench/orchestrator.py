@@ -6,6 +6,11 @@ process and the controller process; ``virtual`` runs both loops as threads of th
 The orchestrator is itself a node (the supervisor): it sends bench requests, watches heartbeats and the
 controller's status, and logs every frame of the bus to ``DIR/can.log`` (candump format).
 Any death of a process it started raises :class:`BenchProcessError` naming the process and its exit code.
+
+With ``telemetry.enabled`` the bench is also the hub of its Zenoh plane (``bench.telemetry``): it listens
+on the bench endpoint, starts the recorder process (``DIR/telemetry.rrd``) before the others, serves the
+command plane (``bench.command_plane``), and publishes node status (heartbeats, measured coil currents)
+and its own events. ``DIR/telemetry.json`` says where the plane is.
 """
 
 from __future__ import annotations
@@ -28,20 +33,28 @@ from typing import IO, Any
 import can
 
 from bench.config import BenchConfig, config_to_dict
-from bench.records import CONTROLLER_ROW, PLANT_ROW, merge_trace, read_rows
+from bench.records import CONTROLLER_ROW, PLANT_ROW, merge_trace, read_last_row, read_rows
+from bench.telemetry import ProcessTelemetry, Telemetry, TelemetryError, endpoint, free_port, port_free
+from bench.telemetry_schema import event as telemetry_event
 from bench.trace import Trace
 from controller.process import ControllerLoop
+from controller.statemachine import State
 from drivers.codec import FrameError, TrayCodec
 from drivers.frames import (
     SYNC_MODULO,
     BenchCommand,
     BenchRequest,
+    CoilStatus,
     ControllerStatus,
     DriveCommand,
+    FaultInjection,
+    FaultKind,
     GapSample,
     Heartbeat,
     LoadCommand,
     NodeId,
+    NodeState,
+    Side,
     Sync,
 )
 from drivers.hub import CanHub, die_with_parent_preexec
@@ -50,6 +63,8 @@ from drivers.transport import BusConfig, open_bus
 from plantsim.process import EmulatorHost
 
 START_TIMEOUT_S = 20.0
+NODE_STATUS_WALL_S = 0.5           # telemetry: node status (heartbeats, measured currents) at 2 Hz
+RECORDER_FINISH_S = 15.0
 REQUEST_TIMEOUT_S = 10.0
 MIN_LOCKSTEP_SPEED = 0.05          # x real time below which run_until is declared stuck
 
@@ -66,16 +81,20 @@ class BenchProcessError(BenchError):
     """A process of the bench died."""
 
 
+class BenchRefused(BenchError):
+    """The controller refused a request (e.g. levitate while already levitating); the message says why."""
+
+
 class _Child:
     """A process this orchestrator started (ended only by its own PID)."""
 
-    def __init__(self, name: str, argv: list[str], log_path: Path) -> None:
+    def __init__(self, name: str, argv: list[str], log_path: Path, env: dict[str, str] | None = None) -> None:
         self.name = name
         self.log_path = log_path
         self._log: IO[bytes] = log_path.open("wb")
         # SIGTERM to the child if the thread that started it dies (a crashed orchestrator leaves nothing).
         self.proc = subprocess.Popen(argv, stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                     preexec_fn=die_with_parent_preexec(os.getpid()))
+                                     preexec_fn=die_with_parent_preexec(os.getpid()), env=env)
 
     def check(self) -> None:
         code = self.proc.poll()
@@ -128,6 +147,14 @@ class CanBench:
         self._local_buses: list[can.BusABC] = []
         self._last_sample_counter: int | None = None
         self.stop_reason: str | None = None
+        self.telemetry: Telemetry | None = None
+        self.commands: Any = None           # bench.command_plane.CommandServer while telemetry is on
+        self.recording: dict[str, Any] = {}  # the recorder's finish reply (samples per entity, ...)
+        self._recorder: _Child | None = None
+        self._beats: dict[NodeId, tuple[NodeState, int, float]] = {}
+        self._coil_current: list[float] = [float("nan")] * 20
+        self._last_node_status = 0.0
+        self._events_offset = 0
 
     # --- lifecycle -------------------------------------------------------------------------------------
     def __enter__(self) -> CanBench:
@@ -154,7 +181,11 @@ class CanBench:
             channel = channel or f"maglev-{uuid.uuid4().hex[:12]}"
         self.cfg = replace(self.cfg, bus=replace(bus_cfg, channel=channel))
         config_path = self.out_dir / "config.json"
+        if self.cfg.telemetry.enabled:
+            self._start_telemetry(config_path)
         config_path.write_text(json.dumps(config_to_dict(self.cfg), indent=1))
+        if self.cfg.telemetry.enabled and self.cfg.telemetry.record:
+            self._start_recorder(config_path)
         self._bus = open_bus(self._bus_config())
         self._logger = can.Logger(str(self.out_dir / "can.log"))
         self._reader = threading.Thread(target=self._read, name="bench-supervisor", daemon=True)
@@ -173,7 +204,68 @@ class CanBench:
         expected |= {NodeId.GAP_LEFT, NodeId.GAP_RIGHT, NodeId.COIL_LEFT, NodeId.COIL_RIGHT, NodeId.TRAVEL_DRIVE}
         # (hil: these are the real nodes; the bench waits for each one's heartbeat before it runs)
         self._wait_heartbeats(expected)
+        if self.telemetry is not None:
+            try:
+                self.telemetry.wait_alive(set(self._publishers()), START_TIMEOUT_S)
+            except TelemetryError as exc:
+                raise BenchStartError(str(exc)) from None
+            from bench.command_plane import CommandServer
+
+            self.commands = CommandServer(self, self.telemetry)
         self.event("bench up: " + ", ".join(n.name for n in sorted(expected)))
+
+    def _publishers(self) -> list[str]:
+        """The bench processes that publish rows (and send an end of stream when they stop)."""
+        return ["plant", "controller"] if self.cfg.level == "sil" else ["controller"]
+
+    def _start_telemetry(self, config_path: Path) -> None:
+        tc = self.cfg.telemetry
+        port = tc.listen_port or free_port(tc.listen_host)
+        if not port_free(tc.listen_host, port):
+            raise BenchStartError(f"telemetry.listen_port = {port}: {tc.listen_host}:{port} is in use (another "
+                                  f"bench?); choose another port, or 0 for any free one")
+        self.cfg = replace(self.cfg, telemetry=replace(tc, listen_port=port))
+        tc = self.cfg.telemetry
+        try:
+            self.telemetry = Telemetry(tc, "bench", endpoint(tc.listen_host, port), "bench")
+        except TelemetryError as exc:
+            raise BenchStartError(str(exc)) from None
+        (self.out_dir / "telemetry.json").write_text(json.dumps({
+            "endpoint": endpoint(tc.listen_host, port), "bench_id": tc.bench_id,
+            "keys": f"maglev/{tc.bench_id}/<node>/<topic>", "recording": "telemetry.rrd" if tc.record else None},
+            indent=1))
+
+    def _start_recorder(self, config_path: Path) -> None:
+        assert self.telemetry is not None
+        from bench.recorder import analytics_off_env
+
+        self._recorder = _Child("recorder", [sys.executable, "-m", "bench.recorder", "--config", str(config_path),
+                                             "--out", str(self.out_dir)], self.out_dir / "recorder.log",
+                                env=analytics_off_env())
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while "recorder" not in self.telemetry.alive("recorder", timeout_s=0.5):
+            self._recorder.check()
+            if time.monotonic() > deadline:
+                raise BenchStartError(f"the recorder did not come up within {START_TIMEOUT_S:.0f} s: "
+                                      f"{self._recorder.tail()}")
+            time.sleep(0.05)
+
+    def _finish_recording(self) -> None:
+        """After the publishers stopped: the recorder takes their ends of stream, closes the .rrd, exits."""
+        from bench.command_plane import CommandRefused
+        from bench.telemetry import NoBench
+        from bench.telemetry_schema import decode_json, encode_json
+
+        if self._recorder is None or self.telemetry is None:
+            return
+        try:
+            reply = self.telemetry.query("recorder/finish", encode_json(
+                {"publishers": self._publishers(), "wait_s": 5.0}), timeout_s=RECORDER_FINISH_S)
+            self.recording = decode_json(reply)
+        except (NoBench, CommandRefused, ValueError) as exc:
+            self.recording = {"ok": False, "error": str(exc)}
+        self._recorder.stop(timeout_s=5.0)
+        self._recorder = None
 
     def _bus_config(self) -> BusConfig:
         return BusConfig(interface=self.cfg.bus.interface, channel=self.cfg.bus.channel)
@@ -191,8 +283,14 @@ class CanBench:
 
         plant_bus, ctrl_bus = open_bus(self._bus_config()), open_bus(self._bus_config())
         self._local_buses += [plant_bus, ctrl_bus]
-        host = EmulatorHost(self.cfg, plant_bus, TrayCodec(), self.out_dir, self.cfg.bus.clock)
-        loop = ControllerLoop(self.cfg, ctrl_bus, TrayCodec(), self.out_dir)
+        plant_tel = ctrl_tel = None
+        if self.cfg.telemetry.enabled:
+            tc = self.cfg.telemetry
+            ep = endpoint(tc.listen_host, tc.listen_port)
+            plant_tel = ProcessTelemetry(Telemetry(tc, "process", ep, "plant"), "plant")
+            ctrl_tel = ProcessTelemetry(Telemetry(tc, "process", ep, "controller"), "controller")
+        host = EmulatorHost(self.cfg, plant_bus, TrayCodec(), self.out_dir, self.cfg.bus.clock, plant_tel)
+        loop = ControllerLoop(self.cfg, ctrl_bus, TrayCodec(), self.out_dir, ctrl_tel)
         spawn("plant-emulator", lambda: host.run(self._stop_threads))
         spawn("controller", lambda: loop.run(self._stop_threads))
 
@@ -214,6 +312,8 @@ class CanBench:
             raise BenchProcessError(f"a bench thread failed: {type(exc).__name__}: {exc}") from exc
         if self._hub is not None and not self._hub.alive():
             raise BenchProcessError("the CAN hub process died")
+        if self._recorder is not None:
+            self._recorder.check()
 
     def stop(self) -> None:
         """Coils de-energised first (STOP to the controller, which sends a disabling command), then the
@@ -229,6 +329,10 @@ class CanBench:
         for child in reversed(self._children):
             child.stop()
         self._children.clear()
+        self._finish_recording()
+        if self.telemetry is not None:
+            self.telemetry.close()
+            self.telemetry = None
         self._reader_stop.set()
         if self._reader is not None:
             self._reader.join(2.0)
@@ -263,11 +367,27 @@ class CanBench:
             except FrameError:
                 continue
             if isinstance(value, Heartbeat):
-                self._seen[value.node] = time.monotonic()
+                now = time.monotonic()
+                self._seen[value.node] = now
+                self._beats[value.node] = (value.state, value.fault_bits, now)
+                if self.telemetry is not None and now - self._last_node_status >= NODE_STATUS_WALL_S:
+                    self._last_node_status = now
+                    self._publish_node_status(now)
             elif isinstance(value, GapSample):
                 self._last_sample_counter = value.counter
             elif isinstance(value, ControllerStatus):
                 self._status.put(value)
+            elif isinstance(value, CoilStatus):
+                first = 0 if value.side is Side.LEFT else 10
+                self._coil_current[first:first + len(value.currents_a)] = value.currents_a
+
+    def _publish_node_status(self, now: float) -> None:
+        assert self.telemetry is not None
+        nodes = {node.name: {"state": state.name, "fault": fault, "age_s": round(now - seen, 3)}
+                 for node, (state, fault, seen) in self._beats.items()}
+        with contextlib.suppress(Exception):   # the plane failing never stops the supervisor
+            self.telemetry.put_json("nodes/status", {"t_s": self.now, "nodes": nodes,
+                                                     "coil_current_a": list(self._coil_current)})
 
     def _send(self, value: Any) -> None:
         assert self._bus is not None
@@ -297,10 +417,62 @@ class CanBench:
             except queue.Empty:
                 continue
             if status.request_id == rid and (until is None or until(status)):
+                refusal = self._refusal(command) if command is not BenchCommand.RUN_UNTIL else None
+                if refusal is not None:
+                    raise BenchRefused(refusal)
                 return status
 
-    def event(self, label: str, t: float | None = None) -> None:
-        self.events.append((round(self.now if t is None else t, 6), label))
+    def event(self, label: str, t: float | None = None, kind: str = "info") -> None:
+        t_s = round(self.now if t is None else t, 6)
+        self.events.append((t_s, label))
+        if self.telemetry is not None:
+            with contextlib.suppress(Exception):
+                self.telemetry.put_json("bench/events", telemetry_event(t_s, "bench", kind, label))
+
+    # --- the bench's state, as the record says ---------------------------------------------------------
+    def status(self) -> dict[str, Any]:
+        """Bench time, the controller's state and fault (from its record), the level and clock."""
+        row = read_last_row(self.out_dir / "controller.bin", CONTROLLER_ROW)
+        state = State(int(row["state"])) if row is not None else State.IDLE
+        return {"t_s": round(self.now, 6), "state": state.name, "fault_reason": self.fault_reason(),
+                "level": self.cfg.level, "clock": self.cfg.bus.clock, "bench_id": self.cfg.telemetry.bench_id}
+
+    def controller_events(self) -> list[tuple[float, str]]:
+        """The controller's events so far (``DIR/controller_events.jsonl``; a torn last line is skipped)."""
+        path = self.out_dir / "controller_events.jsonl"
+        if not path.exists():
+            return []
+        out = []
+        for line in path.read_text().splitlines():
+            try:
+                e = json.loads(line)
+                out.append((float(e["t_s"]), str(e["event"])))
+            except (ValueError, KeyError, TypeError):
+                continue
+        return out
+
+    def fault_reason(self) -> str | None:
+        for _, label in self.controller_events():
+            if label.startswith("state FAULT"):
+                return label.partition(": ")[2] or "fault"
+        return None
+
+    def _refusal(self, command: BenchCommand) -> str | None:
+        """The controller's refusal of the last request of this kind, if it logged one since last asked."""
+        path = self.out_dir / "controller_events.jsonl"
+        if not path.exists():
+            return None
+        with path.open("rb") as f:
+            f.seek(self._events_offset)
+            new = f.read()
+        complete = new[: new.rfind(b"\n") + 1]
+        self._events_offset += len(complete)
+        for line in complete.decode(errors="replace").splitlines():
+            with contextlib.suppress(ValueError, KeyError, TypeError):
+                text = str(json.loads(line)["event"])
+                if text.startswith(f"request {command.name} refused"):
+                    return text
+        return None
 
     # --- bench operations (the plug calls these) -------------------------------------------------------
     @property
@@ -326,24 +498,34 @@ class CanBench:
 
     def levitate(self) -> None:
         self.request(BenchCommand.LEVITATE)
-        self.event("levitate")
+        self.event("levitate", kind="command")
 
     def land(self) -> None:
         self.request(BenchCommand.LAND)
-        self.event("land")
+        self.event("land", kind="command")
 
     def set_pose_control(self, on: bool) -> None:
         self.request(BenchCommand.POSE_ON if on else BenchCommand.POSE_OFF)
-        self.event(f"pose control {'on' if on else 'off'}")
+        self.event(f"pose control {'on' if on else 'off'}", kind="command")
 
     def move(self, distance_m: float, duration_s: float, start_s: float | None = None) -> None:
         start = self.now if start_s is None else start_s
         self._send(DriveCommand(distance_m, duration_s, round(start / self.period_s) % SYNC_MODULO))
-        self.event(f"move {distance_m:+.3f} m")
+        self.event(f"move {distance_m:+.3f} m", kind="command")
 
     def set_load(self, mass_kg: float, x_m: float, y_m: float) -> None:
+        if self.cfg.level != "sil":
+            raise BenchError("the load actuator exists only on the emulator (level 'sil')")
         self._send(LoadCommand(mass_kg, x_m, y_m))
-        self.event(f"load {mass_kg:.2f} kg at ({x_m:+.3f}, {y_m:+.3f}) m")
+        self.event(f"load {mass_kg:.2f} kg at ({x_m:+.3f}, {y_m:+.3f}) m", kind="command")
+
+    def inject_fault(self, fault: str, channel: int = 0) -> None:
+        """Fault insertion in the emulated nodes (``bench.command_plane.FAULT_KINDS``)."""
+        if self.cfg.level != "sil":
+            raise BenchError("fault injection exists only on the emulator (level 'sil')")
+        self._send(FaultInjection(FaultKind[fault.upper().replace("-", "_")], channel))
+        self.event(f"inject {fault}" + (f" on channel {channel}" if fault not in ("encoder-lost", "clear") else ""),
+                   kind="fault")
 
     def controller_alive(self) -> bool:
         return all(c.proc.poll() is None for c in self._children if c.name == "controller") and not any(

@@ -7,6 +7,8 @@ crash) sees every complete row written so far; a torn last row is ignored.
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Callable
 from pathlib import Path
 from typing import BinaryIO
 
@@ -18,6 +20,7 @@ from bench.trace import N_MAGNETS, Trace
 PLANT_ROW = np.dtype([
     ("n", "<i8"), ("t", "<f8"), ("x_cg", "<f8"), ("pose", "<f8", 3), ("gap", "<f8", N_MAGNETS),
     ("current", "<f8", N_MAGNETS), ("setpoint", "<f8", N_MAGNETS), ("force", "<f8", N_MAGNETS),
+    ("gap_sample", "<f8", N_MAGNETS), ("x_sample", "<f8"),   # what the sensor nodes sent at this SYNC (NaN: none)
 ])
 CONTROLLER_ROW = np.dtype([
     ("n", "<i8"), ("t", "<f8"), ("state", "<i1"), ("estimate", "<f8", 3), ("z_ref", "<f8"),
@@ -28,11 +31,14 @@ CONTROLLER_ROW = np.dtype([
 
 
 class RowWriter:
-    """Appends rows of one dtype to a file, flushing every ``batch`` rows (and on close)."""
+    """Appends rows of one dtype to a file, flushing every ``batch`` rows (and on close). ``tap`` gets a
+    copy of every flushed block (the process's telemetry publisher: it only enqueues it)."""
 
-    def __init__(self, path: Path, dtype: np.dtype, batch: int = 50) -> None:
+    def __init__(self, path: Path, dtype: np.dtype, batch: int = 50,
+                 tap: Callable[[npt.NDArray[np.void]], None] | None = None) -> None:
         self.path = path
         self.dtype = dtype
+        self.tap = tap
         self._file: BinaryIO = path.open("ab", buffering=0)
         self._buf = np.zeros(batch, dtype=dtype)
         self._fill = 0
@@ -47,12 +53,39 @@ class RowWriter:
 
     def flush(self) -> None:
         if self._fill:
-            self._file.write(self._buf[: self._fill].tobytes())
+            block = self._buf[: self._fill]
+            self._file.write(block.tobytes())
+            if self.tap is not None:
+                self.tap(block.copy())
             self._fill = 0
 
     def close(self) -> None:
         self.flush()
         self._file.close()
+
+
+def fresh_run_dir(requested: Path) -> Path:
+    """requested if it does not exist or is empty, else the first free requested-2, -3, ... (never overwrite)."""
+    if not requested.exists() or (requested.is_dir() and not any(requested.iterdir())):
+        return requested
+    for n in range(2, 10000):
+        candidate = requested.with_name(f"{requested.name}-{n}")
+        if not candidate.exists():
+            return candidate
+    raise FileExistsError(f"no free run directory next to {requested}")
+
+
+def write_cpu_report(out_dir: Path | None, name: str, periods: int) -> None:
+    """``DIR/<name>_cpu.json``: the CPU time this process (all its threads) used, and its periods, written
+    when it stops (what the telemetry-overhead benchmark compares). In-process (virtual) runs share one
+    process, so there the figure is the whole bench's."""
+    if out_dir is None:
+        return
+    import json
+    import time
+
+    with contextlib.suppress(OSError):
+        (out_dir / f"{name}_cpu.json").write_text(json.dumps({"cpu_s": time.process_time(), "periods": periods}))
 
 
 def read_rows(path: Path, dtype: np.dtype) -> npt.NDArray[np.void]:

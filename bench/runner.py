@@ -1,7 +1,8 @@
 """Run one procedure: build the OpenHTF test, execute it on the configured bench, write the run directory.
 
 ``DIR/record.json`` (OpenHTF's JSON record, written by its output callback), ``DIR/junit.xml``,
-``DIR/trace.npz`` (every per-period signal), ``DIR/events.json`` and ``DIR/figures/*.png``.
+``DIR/trace.npz`` (every per-period signal), ``DIR/events.json``, ``DIR/figures/*.png`` and
+``DIR/telemetry.rrd`` (the Rerun recording: from the live plane at the CAN levels, from the trace at mil).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from openhtf.output.callbacks import json_factory
 
 from bench.config import BenchConfig, config_to_dict, load_config
 from bench.junit import write_junit
+from bench.records import fresh_run_dir
 from bench.trace import Trace
 from procedures import Procedure, get_procedure
 from procedures.common import ProcedureError, make_loop_timing_phase
@@ -41,17 +43,6 @@ class RunResult:
     @property
     def passed(self) -> bool:
         return self.outcome == "PASS"
-
-
-def fresh_run_dir(requested: Path) -> Path:
-    """requested if it does not exist or is empty, else the first free requested-2, -3, ... (never overwrite)."""
-    if not requested.exists() or (requested.is_dir() and not any(requested.iterdir())):
-        return requested
-    for n in range(2, 10000):
-        candidate = requested.with_name(f"{requested.name}-{n}")
-        if not candidate.exists():
-            return candidate
-    raise FileExistsError(f"no free run directory next to {requested}")
 
 
 def resolve_config(procedure: Procedure, config_path: str | None, overrides: Sequence[str]) -> BenchConfig:
@@ -117,6 +108,12 @@ def run_procedure(name: str, out_dir: Path, *, config_path: str | None = None, o
 
     def created(plug: BenchPlug) -> None:
         plugs.append(plug)
+        telemetry = out / "telemetry.json"
+        if progress and telemetry.exists():
+            where = json.loads(telemetry.read_text())
+            print(f"[{name}] live telemetry at {where['endpoint']} (bench id {where['bench_id']}): "
+                  f"maglev-bench watch --endpoint {where['endpoint']} --bench-id {where['bench_id']}",
+                  file=sys.stderr, flush=True)
         if on_plug is not None:
             on_plug(plug)
 
@@ -147,6 +144,13 @@ def run_procedure(name: str, out_dir: Path, *, config_path: str | None = None, o
         write_junit(out / "junit.xml", record, suite=name)
     trace = plugs[0].trace if plugs else None
     events = plugs[0].events if plugs else []
+    if cfg.level == "mil" and cfg.telemetry.enabled and cfg.telemetry.record and trace is not None \
+            and trace.length >= 2:
+        # No processes at mil, so no live plane: the same recording, written from the trace.
+        from bench.recorder import write_trace_recording
+        from bench.telemetry_schema import trace_batches
+
+        write_trace_recording(out / "telemetry.rrd", cfg, trace_batches(trace), events, recording_id=out.name)
     if figures and trace is not None and trace.length >= 2:
         from bench.figures import write_figures
 

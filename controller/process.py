@@ -29,7 +29,8 @@ import can
 from bench.config import BenchConfig
 from bench.node_main import node_main
 from bench.params import controller_params, plant_params
-from bench.records import CONTROLLER_ROW, RowWriter
+from bench.records import CONTROLLER_ROW, RowWriter, write_cpu_report
+from bench.telemetry import ProcessTelemetry
 from controller.node import ControllerNode
 from controller.statemachine import State, TransitionError
 from controller.tray_controller import ControllerError, TrayController
@@ -59,14 +60,19 @@ MAX_SAMPLE_AGE = 2
 class ControllerLoop:
     """SYNC master and control loop; ``run`` serves until a STOP request or the stop event."""
 
-    def __init__(self, cfg: BenchConfig, bus: can.BusABC, codec: TrayCodec, out_dir: Path | None) -> None:
+    def __init__(self, cfg: BenchConfig, bus: can.BusABC, codec: TrayCodec, out_dir: Path | None,
+                 telemetry: ProcessTelemetry | None = None) -> None:
         self.cfg = cfg
         self.bus = bus
         self.codec = codec
         self.clock = cfg.bus.clock
         self.period_s = 1.0 / cfg.control.rate_hz
         self.node = ControllerNode(TrayController(controller_params(cfg, plant_params(cfg))))
-        self.rows = RowWriter(out_dir / "controller.bin", CONTROLLER_ROW) if out_dir is not None else None
+        self.telemetry = telemetry
+        self.out_dir = out_dir
+        self.rows = RowWriter(out_dir / "controller.bin", CONTROLLER_ROW,
+                              tap=telemetry.rows if telemetry else None) if out_dir is not None else None
+        self._last_active: tuple[bool, ...] | None = None
         self._events = (out_dir / "controller_events.jsonl").open("a", buffering=1) if out_dir is not None else None
         self._last_state = State.IDLE
         self.gap_nom_m = plant_params(cfg).gap_nom_m
@@ -118,7 +124,7 @@ class ControllerLoop:
                 self._apply(req)
             except (TransitionError, ControllerError) as exc:
                 self.request_errors.append(f"{req.command.name}: {exc}")
-                self.log_event(f"request {req.command.name} refused: {exc}")
+                self.log_event(f"request {req.command.name} refused: {exc}", "request")
             self._send_status()
 
     def _apply(self, req: BenchRequest) -> None:
@@ -200,11 +206,25 @@ class ControllerLoop:
         if state != self._last_state:
             self._last_state = state
             reason = self.node.controller.supervisor.fault_reason if state is State.FAULT else None
-            self.log_event(f"state {state.name}" + (f": {reason}" if reason else ""))
+            self.log_event(f"state {state.name}" + (f": {reason}" if reason else ""),
+                           "fault" if state is State.FAULT else "state")
 
-    def log_event(self, label: str) -> None:
+    def log_event(self, label: str, kind: str = "info") -> None:
         if self._events is not None:
             self._events.write(json.dumps({"t_s": round(self.now, 6), "event": label}) + "\n")
+        if self.telemetry is not None:
+            self.telemetry.event(self.now, kind, label)
+
+    def _note_switching(self, active: tuple[bool, ...]) -> None:
+        """Telemetry: an event per magnet that enters or leaves the active set (actuator switching)."""
+        last = self._last_active
+        self._last_active = active
+        if last is None or last == active or self.telemetry is None:
+            return
+        for k, (was, now) in enumerate(zip(last, active, strict=True)):
+            if was != now:
+                self.telemetry.event(self.now, "switch", f"{'L' if k < 10 else 'R'}#{k % 10 + 1} "
+                                                         f"{'on' if now else 'off'}")
 
     def _record(self, command_a: tuple[float, ...], missing: int, latency_s: float, period_s: float,
                 cpu_s: tuple[float, float, float]) -> None:
@@ -226,6 +246,8 @@ class ControllerLoop:
         r["latency_s"] = latency_s
         r["period_s"] = period_s
         r["cpu_s"] = cpu_s
+        if self.telemetry is not None:
+            self._note_switching(tuple(bool(a) for a in out.active))
 
     # --- the loop --------------------------------------------------------------------------------------
     def poll(self, timeout: float) -> None:
@@ -286,10 +308,14 @@ class ControllerLoop:
                 self.rows.close()
             if self._events is not None:
                 self._events.close()
+            if self.telemetry is not None:
+                self.telemetry.close()
+            write_cpu_report(self.out_dir, "controller", self.n)
 
 
 def main(argv: list[str] | None = None) -> int:
-    return node_main(argv, prog="python -m controller.process", record="controller.bin", build=ControllerLoop)
+    return node_main(argv, prog="python -m controller.process", record="controller.bin",
+                     telemetry_kind="controller", build=ControllerLoop)
 
 if __name__ == "__main__":
     sys.exit(main())

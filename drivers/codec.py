@@ -49,6 +49,8 @@ from drivers.frames import (
     CoilStatus,
     ControllerStatus,
     DriveCommand,
+    FaultInjection,
+    FaultKind,
     GapSample,
     Heartbeat,
     LoadCommand,
@@ -90,7 +92,7 @@ FAST_PATH_FRAMES = frozenset({"SYNC", "COIL_CMD", "GAP_LEFT", "GAP_RIGHT", "POSI
 
 Frame = (
     Sync | GapSample | PositionSample | CoilCommand | CoilStatus | Heartbeat | BenchRequest | ControllerStatus
-    | DriveCommand | LoadCommand
+    | DriveCommand | LoadCommand | FaultInjection
 )
 
 
@@ -250,6 +252,7 @@ _BENCH_NAMES = ("command", "request_id", "argument")
 _CONTROLLER_STATUS_NAMES = ("state", "fault_code", "counter", "request_id", "deadline_misses")
 _DRIVE_NAMES = ("distance", "duration", "start_counter")
 _LOAD_NAMES = ("mass", "x", "y")
+_FAULT_NAMES = ("kind", "channel")
 _HEARTBEAT_NAMES = ("state", "fault_bits", "sequence")
 
 _GAP_FRAME = {Side.LEFT: "GAP_LEFT", Side.RIGHT: "GAP_RIGHT"}
@@ -302,6 +305,7 @@ class TrayCodec:
         m("CONTROLLER_STATUS", _CONTROLLER_STATUS_NAMES, self._dec_controller_status)
         m("DRIVE_CMD", _DRIVE_NAMES, self._dec_drive)
         m("LOAD_CMD", _LOAD_NAMES, self._dec_load)
+        m("FAULT_CMD", _FAULT_NAMES, self._dec_fault)
         for node in NodeId:
             m(f"HEARTBEAT_{node.name}", _HEARTBEAT_NAMES, self._dec_heartbeat)
             if self._layouts[f"HEARTBEAT_{node.name}"].frame_id != 0x700 + node.value:
@@ -323,6 +327,7 @@ class TrayCodec:
             ControllerStatus: self._enc_controller_status,
             DriveCommand: self._enc_drive,
             LoadCommand: self._enc_load,
+            FaultInjection: self._enc_fault,
             Heartbeat: self._enc_heartbeat,
         }
         known = ", ".join(f"0x{fid:03X} {lay.name}" for fid, (lay, _) in sorted(self._by_id.items()))
@@ -436,6 +441,9 @@ class TrayCodec:
     def _enc_load(self, v: LoadCommand) -> tuple[_Layout, list[Any]]:
         return self._layouts["LOAD_CMD"], [v.mass_kg, v.x_m, v.y_m]
 
+    def _enc_fault(self, v: FaultInjection) -> tuple[_Layout, list[Any]]:
+        return self._layouts["FAULT_CMD"], [int(v.kind), v.channel]
+
     def _enc_heartbeat(self, v: Heartbeat) -> tuple[_Layout, list[Any]]:
         layout = self._layouts[f"HEARTBEAT_{NodeId(v.node).name}"]
         return layout, [int(v.state), v.fault_bits, v.sequence % SEQUENCE_MODULO]
@@ -482,6 +490,10 @@ class TrayCodec:
     @staticmethod
     def _dec_load(layout: _Layout, s: list[Any]) -> LoadCommand:
         return LoadCommand(mass_kg=s[0], x_m=s[1], y_m=s[2])
+
+    @staticmethod
+    def _dec_fault(layout: _Layout, s: list[Any]) -> FaultInjection:
+        return FaultInjection(kind=_enum(FaultKind, s[0], layout.label, "kind"), channel=s[1])
 
     @staticmethod
     def _dec_heartbeat(layout: _Layout, s: list[Any]) -> Heartbeat:

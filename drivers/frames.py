@@ -146,6 +146,24 @@ class LoadCommand:
     y_m: float
 
 
+class FaultKind(IntEnum):
+    """Fault insertion in the emulated nodes (frame FAULT_CMD)."""
+
+    CLEAR = 0             # every injected fault removed; tripped drivers reset
+    SENSOR_LOST = 1       # gap sensor ``channel`` (0-19) reports no reading
+    COIL_TRIP = 2         # coil driver ``channel`` (0 left, 1 right) disables its output (latched)
+    COIL_STUCK = 3        # coil driver ``channel`` holds its present set-points whatever it is told
+    ENCODER_LOST = 4      # the travel drive's position reading is invalid
+
+
+@dataclass(frozen=True)
+class FaultInjection:
+    """Supervisor -> emulated nodes: inject (or clear) one fault."""
+
+    kind: FaultKind
+    channel: int = 0
+
+
 @dataclass(frozen=True)
 class BenchRequest:
     """Supervisor -> controller: a :class:`BenchCommand` with an integer argument and a request id."""

@@ -20,7 +20,10 @@ from drivers.frames import (
     N_PER_SIDE,
     SYNC_MODULO,
     CoilCommand,
+    CoilFault,
     DriveCommand,
+    FaultInjection,
+    FaultKind,
     GapSample,
     Heartbeat,
     LoadCommand,
@@ -211,6 +214,32 @@ class TrayEmulator:
     # --- bench actuators -------------------------------------------------------------------------------
     def on_drive_command(self, cmd: DriveCommand, start_s: float) -> Move:
         return self.profile.add(start_s, cmd.duration_s, cmd.distance_m)
+
+    def on_fault(self, fault: FaultInjection) -> None:
+        """Fault insertion: what a fault-insertion unit would do to the real nodes (see FaultKind)."""
+        kind, ch = fault.kind, fault.channel
+        if kind is FaultKind.SENSOR_LOST:
+            if not 0 <= ch < 2 * N_PER_SIDE:
+                raise ValueError(f"sensor-lost channel {ch}: expected 0-{2 * N_PER_SIDE - 1}")
+            self.gap_nodes[ch // N_PER_SIDE].lost.add(ch % N_PER_SIDE)
+        elif kind in (FaultKind.COIL_TRIP, FaultKind.COIL_STUCK):
+            if ch not in (0, 1):
+                raise ValueError(f"{kind.name} channel {ch}: expected 0 (left) or 1 (right)")
+            coil = self.coils[ch]
+            if kind is FaultKind.COIL_TRIP:
+                coil.trip()
+            else:
+                coil.stick(coil.setpoints(self.t))
+        elif kind is FaultKind.ENCODER_LOST:
+            self.drive.lost = True
+        else:
+            for node in self.gap_nodes:
+                node.lost.clear()
+            self.drive.lost = False
+            for coil in self.coils:
+                coil.stick(None)
+                if coil.fault & CoilFault.TRIPPED:
+                    coil.reset()
 
     def on_load_command(self, cmd: LoadCommand) -> None:
         """Place or remove the point load: the mass matrix and gravity change, the state carries over."""

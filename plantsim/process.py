@@ -10,23 +10,28 @@ Run as ``python -m plantsim.process --config RUN/config.json --out RUN`` (the or
 
 from __future__ import annotations
 
+import math
 import sys
 import threading
 import time
 from pathlib import Path
 
 import can
+import numpy as np
 
 from bench.config import BenchConfig
 from bench.node_main import node_main
 from bench.params import emulator_params
-from bench.records import PLANT_ROW, RowWriter
+from bench.records import PLANT_ROW, RowWriter, write_cpu_report
+from bench.telemetry import ProcessTelemetry
+from bench.trace import N_MAGNETS
 from drivers.codec import FrameError, TrayCodec
 from drivers.frames import (
     SYNC_MODULO,
     CoilCommand,
     CoilStatus,
     DriveCommand,
+    FaultInjection,
     Heartbeat,
     LoadCommand,
     NodeId,
@@ -45,7 +50,7 @@ class EmulatorHost:
     """Receives frames, drives the emulator, sends samples, heartbeats and coil status."""
 
     def __init__(self, cfg: BenchConfig, bus: can.BusABC, codec: TrayCodec, out_dir: Path | None,
-                 clock: str) -> None:
+                 clock: str, telemetry: ProcessTelemetry | None = None) -> None:
         if clock not in ("lockstep", "realtime"):
             raise ValueError(f"clock {clock!r}: expected 'lockstep' or 'realtime'")
         self.cfg = cfg
@@ -54,7 +59,12 @@ class EmulatorHost:
         self.clock = clock
         self.emulator = TrayEmulator(emulator_params(cfg))
         self.period_s = 1.0 / cfg.control.rate_hz
-        self.rows = RowWriter(out_dir / "plant.bin", PLANT_ROW) if out_dir is not None else None
+        self.telemetry = telemetry
+        self.out_dir = out_dir
+        self.rows = RowWriter(out_dir / "plant.bin", PLANT_ROW, tap=telemetry.rows if telemetry else None) \
+            if out_dir is not None else None
+        self._sample_gaps = np.full(N_MAGNETS, np.nan)    # the last SYNC's samples, as sent
+        self._sample_x = math.nan
         self.n = 0                      # absolute period index of the last SYNC
         self._awaiting_command = False
         self._last_beat = 0.0
@@ -78,8 +88,24 @@ class EmulatorHost:
         elif isinstance(value, DriveCommand):
             start_n = self._unwrap(value.start_counter)
             self.emulator.on_drive_command(value, start_n * self.period_s)
+            self._event("command", f"drive: move {value.distance_m:+.3f} m in {value.duration_s:.2f} s "
+                                   f"from {start_n * self.period_s:.3f} s")
+        elif isinstance(value, FaultInjection):
+            try:
+                self.emulator.on_fault(value)
+            except ValueError as exc:
+                self.frame_errors += 1
+                self._event("fault", f"fault injection refused: {exc}")
+            else:
+                self._event("fault", f"injected {value.kind.name} on channel {value.channel}")
         elif isinstance(value, LoadCommand):
             self.emulator.on_load_command(value)
+            self._event("command", f"load actuator: {value.mass_kg:.2f} kg at ({value.x_m:+.3f}, "
+                                   f"{value.y_m:+.3f}) m")
+
+    def _event(self, kind: str, text: str) -> None:
+        if self.telemetry is not None:
+            self.telemetry.event(self.emulator.t, kind, text)
 
     def _on_sync(self, sync: Sync) -> None:
         emu = self.emulator
@@ -93,8 +119,14 @@ class EmulatorHost:
             self._record(emu.advance_period())
             self._awaiting_command = False
         self.n = self._unwrap(sync.counter)
-        for sample in emu.on_sync(sync.counter):
+        left, right, pos = emu.on_sync(sync.counter)
+        for sample in (left, right, pos):
             self.bus.send(self.codec.encode(sample))
+        if self.rows is not None:
+            gaps = self._sample_gaps
+            for k, g in enumerate(left.gaps_m + right.gaps_m):
+                gaps[k] = math.nan if g is None else g
+            self._sample_x = pos.x_m if pos.valid else math.nan
         if self.clock == "realtime":
             self._record(emu.truth())
         elif self.cfg.control.delay_samples >= 1:
@@ -141,6 +173,8 @@ class EmulatorHost:
         r["current"] = truth.currents
         r["setpoint"] = truth.setpoints
         r["force"] = truth.forces
+        r["gap_sample"] = self._sample_gaps
+        r["x_sample"] = self._sample_x
 
     def heartbeats(self, now_wall: float) -> None:
         if now_wall - self._last_beat < HEARTBEAT_WALL_S:
@@ -177,11 +211,14 @@ class EmulatorHost:
         finally:
             if self.rows is not None:
                 self.rows.close()
+            if self.telemetry is not None:
+                self.telemetry.close()
+            write_cpu_report(self.out_dir, "plant", self.n)
 
 
 def main(argv: list[str] | None = None) -> int:
-    return node_main(argv, prog="python -m plantsim.process", record="plant.bin",
-                     build=lambda cfg, bus, codec, out: EmulatorHost(cfg, bus, codec, out, cfg.bus.clock))
+    return node_main(argv, prog="python -m plantsim.process", record="plant.bin", telemetry_kind="plant",
+                     build=lambda cfg, bus, codec, out, tel: EmulatorHost(cfg, bus, codec, out, cfg.bus.clock, tel))
 
 if __name__ == "__main__":
     sys.exit(main())

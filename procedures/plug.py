@@ -7,7 +7,6 @@ Tear-down always de-energises the coils.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -16,10 +15,11 @@ import numpy as np
 from openhtf.core import base_plugs
 from openhtf.plugs import user_input
 
+from bench.command_plane import BenchClient
 from bench.config import BenchConfig
 from bench.mil import MilBench, Move
-from bench.orchestrator import BenchError, CanBench
-from bench.records import CONTROLLER_ROW, read_last_row
+from bench.orchestrator import MIN_LOCKSTEP_SPEED, REQUEST_TIMEOUT_S, BenchError, CanBench
+from bench.telemetry import TelemetryError
 from bench.trace import Trace
 from controller.statemachine import LEVITATED, State
 from procedures.analysis import loop_statistics, switch_events
@@ -142,17 +142,27 @@ class MilBenchPlug(BenchPlug):
 
 
 class CanBenchPlug(BenchPlug):
-    """The CAN levels: the orchestrator's processes (emulator and controller) over the configured bus."""
+    """The CAN levels: the orchestrator's processes (emulator and controller) over the configured bus.
+
+    With telemetry on (the default) every command goes through the bench's Zenoh command plane, exactly
+    as ``maglev-bench cmd`` sends it; the measurements read the run's per-period record files."""
 
     out_dir: Path
     on_create: Callable[[BenchPlug], None] | None = None
+    RUN_STEP_S = 1.0
 
     def __init__(self) -> None:
         super().__init__()
         self.bench = CanBench(self.config, self.out_dir)
+        self.client: BenchClient | None = None
         try:
             self.bench.start()
+            if self.bench.cfg.telemetry.enabled:
+                self.client = BenchClient(self.bench.cfg.telemetry)
+                self.client.wait_ready()
         except BaseException:
+            if self.client is not None:
+                self.client.close()
             self.bench.stop()   # nothing it started may outlive a failed start
             raise
         self._trace: Trace | None = None
@@ -160,37 +170,27 @@ class CanBenchPlug(BenchPlug):
         if type(self).on_create is not None:
             type(self).on_create(self)  # type: ignore[misc]
 
+    def _command(self, verb: str, timeout_s: float = REQUEST_TIMEOUT_S + 5.0, **args: Any) -> None:
+        """Through the plane (a refusal or a dead plane becomes a BenchError naming the command)."""
+        if self.client is None:
+            raise RuntimeError("no command plane")  # pragma: no cover - callers check
+        try:
+            self.client.command(verb, timeout_s=timeout_s, **args)
+        except TelemetryError as exc:
+            self.bench.check_alive()      # a dead process is the better explanation
+            raise BenchError(f"{verb}: {exc}") from None
+
     @property
     def now(self) -> float:
         return self.bench.now
 
-    def _last_row(self) -> Any:
-        return read_last_row(self.out_dir / "controller.bin", CONTROLLER_ROW)
-
     @property
     def state(self) -> State:
-        row = self._last_row()
-        return State(int(row["state"])) if row is not None else State.IDLE
+        return State[self.bench.status()["state"]]
 
     @property
     def fault_reason(self) -> str | None:
-        for _, label in self._controller_events():
-            if label.startswith("state FAULT"):
-                return label.partition(": ")[2] or "fault"
-        return None
-
-    def _controller_events(self) -> list[tuple[float, str]]:
-        path = self.out_dir / "controller_events.jsonl"
-        if not path.exists():
-            return []
-        out = []
-        for line in path.read_text().splitlines():
-            try:
-                e = json.loads(line)
-                out.append((float(e["t_s"]), str(e["event"])))
-            except (ValueError, KeyError, TypeError):
-                continue  # a torn last line after a crash
-        return out
+        return self.bench.fault_reason()
 
     @property
     def trace(self) -> Trace:
@@ -204,28 +204,40 @@ class CanBenchPlug(BenchPlug):
         switching = [(e.t, f"{'L' if e.magnet < 10 else 'R'}#{e.magnet % 10 + 1} {'on' if e.on else 'off'}")
                      for e in switch_events(self.trace) if State(int(self.trace.state[
                          int(np.searchsorted(self.trace.t, e.t))])) in (State.LEVITATING, State.TRAVELLING)]
-        return sorted([*self.bench.events, *self._controller_events(), *switching], key=lambda e: e[0])
+        return sorted([*self.bench.events, *self.bench.controller_events(), *switching], key=lambda e: e[0])
 
     def run_until(self, t: float) -> None:
         progress = self.progress
-        self.bench.run_until(t, None if progress is None else (lambda now: progress(now, self.state.name)))
+        if self.client is None:
+            self.bench.run_until(t, None if progress is None else (lambda now: progress(now, self.state.name)))
+            return
+        # One bench second per query, so progress shows and no query waits long (the bench's own
+        # lockstep budget applies inside; a stuck bench answers with its error).
+        step_timeout = self.RUN_STEP_S / MIN_LOCKSTEP_SPEED + 2 * REQUEST_TIMEOUT_S
+        while self.bench.now < t - 1e-9:
+            self._command("run-until", timeout_s=step_timeout, t_s=min(t, self.bench.now + self.RUN_STEP_S))
+            if progress is not None:
+                progress(self.bench.now, self.state.name)
 
     def levitate(self) -> None:
-        self.bench.levitate()
+        self._command("levitate") if self.client is not None else self.bench.levitate()
 
     def land(self) -> None:
-        self.bench.land()
+        self._command("land") if self.client is not None else self.bench.land()
 
     def move(self, distance_m: float, duration_s: float, start_s: float | None = None) -> Move:
         start = self.now if start_s is None else start_s
-        self.bench.move(distance_m, duration_s, start_s=start)
+        if self.client is not None:
+            self._command("move", distance_m=distance_m, duration_s=duration_s, start_s=start)
+        else:
+            self.bench.move(distance_m, duration_s, start_s=start)
         return Move(start, duration_s, float("nan"), float("nan"))
 
     def set_pose_control(self, on: bool) -> None:
-        self.bench.set_pose_control(on)
+        self._command("pose", on=on) if self.client is not None else self.bench.set_pose_control(on)
 
     def mark(self, label: str) -> None:
-        self.bench.event(label)
+        self._command("mark", label=label) if self.client is not None else self.bench.event(label)
 
     def loop_stats(self) -> dict[str, float]:
         rows = self.bench.controller_rows()
@@ -243,6 +255,8 @@ class CanBenchPlug(BenchPlug):
         except BenchError as exc:
             self.bench.event(f"tear-down: could not land ({exc})")
         finally:
+            if self.client is not None:
+                self.client.close()
             self.bench.stop()
 
 

@@ -45,6 +45,8 @@ from drivers.frames import (
     CoilStatus,
     ControllerStatus,
     DriveCommand,
+    FaultInjection,
+    FaultKind,
     GapSample,
     Heartbeat,
     LoadCommand,
@@ -73,12 +75,13 @@ FD_FRAMES = {"SYNC", "COIL_CMD", "GAP_LEFT", "GAP_RIGHT", "POSITION", "COIL_STAT
 LENGTHS = {
     "SYNC": 4, "COIL_CMD": 48, "GAP_LEFT": 32, "GAP_RIGHT": 32, "POSITION": 8, "COIL_STATUS_LEFT": 24,
     "COIL_STATUS_RIGHT": 24, "BENCH_CMD": 8, "CONTROLLER_STATUS": 8, "DRIVE_CMD": 8, "LOAD_CMD": 6,
-    **{f"HEARTBEAT_{n.name}": 4 for n in NodeId},
+    "FAULT_CMD": 2, **{f"HEARTBEAT_{n.name}": 4 for n in NodeId},
 }
 IDS = {
     "SYNC": 0x010, "COIL_CMD": 0x100, "GAP_LEFT": 0x110, "GAP_RIGHT": 0x111, "POSITION": 0x120,
     "COIL_STATUS_LEFT": 0x180, "COIL_STATUS_RIGHT": 0x181, "BENCH_CMD": 0x300, "CONTROLLER_STATUS": 0x308,
-    "DRIVE_CMD": 0x310, "LOAD_CMD": 0x318, **{f"HEARTBEAT_{n.name}": 0x700 + n.value for n in NodeId},
+    "DRIVE_CMD": 0x310, "LOAD_CMD": 0x318, "FAULT_CMD": 0x320,
+    **{f"HEARTBEAT_{n.name}": 0x700 + n.value for n in NodeId},
 }
 
 # ------------------------------------------------------------------------------------------------------------
@@ -118,6 +121,7 @@ def frames(q: bool = True) -> st.SearchStrategy[Frame]:
         st.builds(ControllerStatus, state=u8, fault_code=u8, counter=u16, request_id=u8, deadline_misses=u16),
         st.builds(DriveCommand, distance_m=x, duration_s=kg_s, start_counter=u16),
         st.builds(LoadCommand, mass_kg=kg_s, x_m=xy, y_m=xy),
+        st.builds(FaultInjection, kind=st.sampled_from(FaultKind), channel=u8),
     )
 
 
@@ -148,6 +152,8 @@ def expected_signals(v: Frame) -> tuple[str, dict[str, Any]]:
                                      "request_id": v.request_id, "deadline_misses": v.deadline_misses}
     if isinstance(v, DriveCommand):
         return "DRIVE_CMD", {"distance": v.distance_m, "duration": v.duration_s, "start_counter": v.start_counter}
+    if isinstance(v, FaultInjection):
+        return "FAULT_CMD", {"kind": int(v.kind), "channel": v.channel}
     assert isinstance(v, LoadCommand)
     return "LOAD_CMD", {"mass": v.mass_kg, "x": v.x_m, "y": v.y_m}
 
@@ -198,6 +204,7 @@ def test_dbc_choices_match_the_enums() -> None:
         return {int(k): str(v) for k, v in c.items()}
 
     assert choices("BENCH_CMD", "command") == {m.value: m.name for m in BenchCommand}
+    assert choices("FAULT_CMD", "kind") == {m.value: m.name for m in FaultKind}
     for node in NodeId:
         assert choices(f"HEARTBEAT_{node.name}", "state") == {m.value: m.name for m in NodeState}
     state = pytest.importorskip("controller.statemachine").State
@@ -433,7 +440,7 @@ def test_arbitrary_bytes_of_the_right_length_decode(codec: TrayCodec, name: str,
     try:
         value = codec.decode_data(IDS[name], payload)
     except FrameValueError:   # only an unknown enumeration value is refused
-        assert name == "BENCH_CMD" or name.startswith("HEARTBEAT_")
+        assert name in ("BENCH_CMD", "FAULT_CMD") or name.startswith("HEARTBEAT_")
         return
     assert type(codec.decode(codec.encode(value))) is type(value)
     wrong = data.draw(st.binary(max_size=64).filter(lambda b: len(b) != LENGTHS[name]))
@@ -465,6 +472,7 @@ def one_of_each() -> list[Frame]:
         ControllerStatus(2, 0, 7, 1, 0),
         DriveCommand(0.5, 6.43, 3090),
         LoadCommand(10.0, 0.25, 0.25),
+        FaultInjection(FaultKind.SENSOR_LOST, 12),
         *(Heartbeat(node, NodeState.OPERATIONAL, 0, 1) for node in NodeId),
     ]
 

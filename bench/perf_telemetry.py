@@ -1,0 +1,103 @@
+"""Benchmark (not a test): what telemetry costs the bench's loops.
+
+Runs the levitation procedure at ``sil`` over the embedded hub (lockstep) in three set-ups, ``repeats``
+times each, and prints medians: no telemetry at all; the Zenoh plane with the recorder writing
+``telemetry.rrd`` (the default); and that plus a live viewer served on 127.0.0.1 (``--viewer serve``).
+Figures per control period: the controller's and the emulator's process CPU (all threads, from
+``DIR/<process>_cpu.json``), the controller loop's own stage time (decode + control + encode/send, p50 and
+p99 from its rows), and the whole run's lockstep speed. Run it as ``python -m bench.perf_telemetry``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from bench.records import CONTROLLER_ROW, read_rows
+from bench.runner import format_table, run_procedure
+from bench.telemetry import free_port
+
+SETUPS = {
+    "off": ["telemetry.enabled=false"],
+    "recorder": ["telemetry.enabled=true", "telemetry.record=true"],
+    "recorder+viewer": ["telemetry.enabled=true", "telemetry.record=true", "telemetry.viewer=serve"],
+}
+
+
+def _cpu_per_period_us(run: Path, name: str) -> float:
+    path = run / f"{name}_cpu.json"
+    if not path.exists():
+        return float("nan")
+    data = json.loads(path.read_text())
+    return 1e6 * float(data["cpu_s"]) / max(1, int(data["periods"]))
+
+
+def measure(setup: str, repeats: int, hold_s: float, clock: str) -> dict[str, float]:
+    figures: dict[str, list[float]] = {}
+    for _ in range(repeats):
+        with tempfile.TemporaryDirectory() as tmp:
+            extra = SETUPS[setup] + (
+                [f"telemetry.viewer_port={free_port()}", f"telemetry.web_viewer_port={free_port()}"]
+                if "viewer" in setup else [])
+            t0 = time.perf_counter()
+            result = run_procedure("levitation", Path(tmp) / "run", progress=False, figures=False, overrides=[
+                "level=sil", "bus.interface=remote", f"bus.clock={clock}", f"levitation.hold_s={hold_s}",
+                "telemetry.listen_port=0", *extra])
+            wall = time.perf_counter() - t0
+            rows = read_rows(result.out_dir / "controller.bin", CONTROLLER_ROW)
+            stage_us = rows["cpu_s"].sum(axis=1) * 1e6
+            values = {
+                "controller CPU us/period": _cpu_per_period_us(result.out_dir, "controller"),
+                "emulator CPU us/period": _cpu_per_period_us(result.out_dir, "plant"),
+                "recorder CPU us/period": _cpu_per_period_us(result.out_dir, "recorder"),
+                "loop stages p50 us": float(np.percentile(stage_us, 50)),
+                "loop stages p99 us": float(np.percentile(stage_us, 99)),
+                "latency p99 ms": float(np.nanpercentile(rows["latency_s"], 99) * 1e3),
+                "speed x": float(rows["t"][-1]) / wall,
+            }
+            if clock == "realtime":
+                values["deadline misses %"] = 100.0 * float(np.mean(rows["missing"] > 0))
+        for k, v in values.items():
+            figures.setdefault(k, []).append(v)
+    return {k: statistics.median(v) for k, v in figures.items()}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bench.perf_telemetry", description=__doc__.split("\n")[0])
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--hold-s", type=float, default=5.0, help="levitation.hold_s of each run")
+    ap.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
+    ap.add_argument("--setup", action="append", choices=list(SETUPS), help="only these set-ups (repeatable)")
+    args = ap.parse_args(argv)
+    if args.repeats < 1:
+        ap.error(f"--repeats must be >= 1, got {args.repeats}")
+    results = {}
+    for setup in args.setup or list(SETUPS):
+        results[setup] = measure(setup, args.repeats, args.hold_s, args.clock)
+        print(f"measured {setup}", flush=True)
+    names = list(next(iter(results.values())))
+    base = results.get("off")
+    rows = []
+    for name in names:
+        cells = []
+        for setup, r in results.items():
+            v = r[name]
+            ratio = f" ({v / base[name]:.2f}x)" if base is not None and setup != "off" and base[name] > 0 else ""
+            cells.append("-" if v != v else f"{v:.3g}{ratio}")
+        rows.append((name, *cells))
+    print(f"\ntelemetry cost, levitation at sil over the hub, {args.clock}, medians of {args.repeats} "
+          f"(ratios against 'off')")
+    print(format_table(rows, ("figure", *results)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

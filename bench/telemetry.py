@@ -1,0 +1,349 @@
+"""The one module that knows Zenoh: sessions, publishers, subscribers, queryables and liveliness.
+
+Topology (README "Telemetry"): the bench (orchestrator) is a Zenoh peer listening on the bench endpoint
+``tcp/<telemetry.listen_host>:<telemetry.listen_port>`` (127.0.0.1:7457 by default); every process of the
+bench is a peer that connects to it and listens on an ephemeral loopback port (so the peers mesh by
+gossip); tools (``maglev-bench cmd|watch``, an independent subscriber) connect to the endpoint in client
+mode. Multicast scouting is always off. A router endpoint (``telemetry.connect``) joins a lab network.
+
+Payload layouts and keys are in :mod:`bench.telemetry_schema` (pure); this module only moves bytes.
+Every session is closed explicitly (``close``/context manager): an open callback subscriber would keep
+the interpreter from exiting.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import queue
+import socket
+import threading
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Any, Literal
+
+import numpy as np
+import numpy.typing as npt
+import zenoh
+
+from bench.config import TelemetryConfig
+from bench.telemetry_schema import (
+    controller_batches,
+    encode_batch,
+    encode_json,
+    event,
+    key,
+    plant_batches,
+    split_key,
+)
+
+Role = Literal["bench", "process", "client"]
+QUERY_TIMEOUT_S = 10.0
+
+
+class TelemetryError(RuntimeError):
+    """The telemetry plane could not do what was asked (the message says what and why)."""
+
+
+class CommandRefused(TelemetryError):
+    """The bench answered a command with an error (bad arguments, or not possible now)."""
+
+
+class NoBench(TelemetryError):
+    """Nobody answered: no bench at that endpoint and id, or it did not reply in time."""
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port that was free a moment ago (for ``telemetry.listen_port = 0``)."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+def endpoint(host: str, port: int) -> str:
+    return f"tcp/[{host}]:{port}" if ":" in host else f"tcp/{host}:{port}"
+
+
+def port_free(host: str, port: int) -> bool:
+    """Whether nobody listens on host:port (SO_REUSEADDR: connections in TIME_WAIT do not count)."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
+def zenoh_config(tcfg: TelemetryConfig, role: Role, bench_endpoint: str) -> zenoh.Config:
+    """The session config for one role; never multicast scouting, never a non-loopback listener unless
+    ``telemetry.listen_host`` says so."""
+    conf = zenoh.Config()
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    if role == "client":
+        conf.insert_json5("mode", '"client"')
+        conf.insert_json5("connect/endpoints", json.dumps([bench_endpoint]))
+        return conf
+    conf.insert_json5("mode", json.dumps(tcfg.mode))
+    if role == "bench":
+        conf.insert_json5("listen/endpoints", json.dumps([bench_endpoint]))
+        conf.insert_json5("connect/endpoints", json.dumps([tcfg.connect] if tcfg.connect else []))
+    else:
+        conf.insert_json5("listen/endpoints", json.dumps([endpoint(tcfg.listen_host, 0)]))
+        conf.insert_json5("connect/endpoints", json.dumps([bench_endpoint]))
+    return conf
+
+
+@dataclass(frozen=True)
+class Sample:
+    """A received message: ``node_topic`` is ``<node>/<topic>`` under the bench id."""
+
+    node_topic: str
+    payload: bytes
+    received_wall_s: float
+
+
+class Telemetry:
+    """One Zenoh session of one bench process (context manager), with its liveliness token."""
+
+    def __init__(self, tcfg: TelemetryConfig, role: Role, bench_endpoint: str, name: str) -> None:
+        self.cfg = tcfg
+        self.bench_id = tcfg.bench_id
+        self.name = name
+        self.endpoint = bench_endpoint
+        try:
+            self.session = zenoh.open(zenoh_config(tcfg, role, bench_endpoint))
+        except zenoh.ZError as exc:
+            if role == "client":
+                raise NoBench(f"no bench listening at {bench_endpoint} (is `maglev-bench up` running? a run's "
+                              f"endpoint is in its DIR/telemetry.json)") from None
+            raise TelemetryError(f"cannot open the Zenoh session ({role}, endpoint {bench_endpoint}): {exc}") \
+                from None
+        self._declared: list[Any] = []
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._lock = threading.Lock()
+        self._closed = False
+        if role != "client":
+            self._declared.append(self.session.liveliness().declare_token(key(self.bench_id, f"alive/{name}")))
+
+    def __enter__(self) -> Telemetry:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Undeclare everything, then close the session (safe to call twice)."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            for entity in reversed([*self._declared, *self._publishers.values()]):
+                with contextlib.suppress(Exception):
+                    entity.undeclare()
+            self._declared.clear()
+            self._publishers.clear()
+        with contextlib.suppress(Exception):
+            self.session.close()
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    # --- publishing --------------------------------------------------------------------------------------
+    def put(self, node_topic: str, payload: bytes, *, reliable_block: bool = True) -> None:
+        """Publish one message; high-rate batches block rather than drop when the network is congested
+        (they are sent from a publisher thread, never from a control loop)."""
+        with self._lock:
+            if self._closed:
+                return
+            pub = self._publishers.get(node_topic)
+            if pub is None:
+                pub = self.session.declare_publisher(
+                    key(self.bench_id, node_topic),
+                    congestion_control=zenoh.CongestionControl.BLOCK if reliable_block
+                    else zenoh.CongestionControl.DROP)
+                self._publishers[node_topic] = pub
+        pub.put(payload)
+
+    def put_json(self, node_topic: str, obj: Mapping[str, Any]) -> None:
+        self.put(node_topic, encode_json(obj))
+
+    # --- receiving ---------------------------------------------------------------------------------------
+    def subscribe(self, pattern: str, on_sample: Callable[[Sample], None]) -> None:
+        """Call ``on_sample`` for every message on ``maglev/<bench-id>/<pattern>`` (a Zenoh thread calls it:
+        keep it short, hand work to a queue)."""
+        def callback(sample: zenoh.Sample) -> None:
+            try:
+                _, node_topic = split_key(str(sample.key_expr))
+            except ValueError:
+                return
+            on_sample(Sample(node_topic, sample.payload.to_bytes(), time.monotonic()))
+
+        self._declared.append(self.session.declare_subscriber(key(self.bench_id, pattern), callback))
+
+    def alive(self, pattern: str = "*", timeout_s: float = 1.0) -> list[str]:
+        """Names of the bench processes whose liveliness tokens match ``alive/<pattern>``."""
+        names = []
+        for reply in self.session.liveliness().get(key(self.bench_id, f"alive/{pattern}"), timeout=timeout_s):
+            if reply.ok is not None:
+                names.append(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+        return sorted(names)
+
+    def wait_alive(self, names: set[str], timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            seen = set(self.alive(timeout_s=0.5))
+            if names <= seen:
+                return
+            if time.monotonic() > deadline:
+                raise TelemetryError(f"no liveliness token within {timeout_s:.0f} s from "
+                                     f"{', '.join(sorted(names - seen))} (bench {self.bench_id!r})")
+            time.sleep(0.05)
+
+    # --- queries -----------------------------------------------------------------------------------------
+    def serve(self, pattern: str, handle: Callable[[str, bytes], tuple[bool, bytes]], *,
+              blocking: bool) -> None:
+        """Answer queries on ``maglev/<bench-id>/<pattern>``: ``handle(node_topic, payload) -> (ok, reply)``.
+
+        ``blocking=False``: answered in Zenoh's callback thread (quick handlers only). ``blocking=True``:
+        queued and answered one at a time by a thread of this session (commands that take time)."""
+        def answer(query: zenoh.Query) -> None:
+            try:
+                _, node_topic = split_key(str(query.key_expr))
+                payload = query.payload.to_bytes() if query.payload is not None else b""
+                ok, reply = handle(node_topic, payload)
+            except Exception as exc:  # a handler bug becomes an error reply, never a dead queryable
+                ok, reply = False, encode_json({"ok": False, "error": f"{type(exc).__name__}: {exc}"})
+            with contextlib.suppress(Exception):
+                if ok:
+                    query.reply(query.key_expr, reply)
+                else:
+                    query.reply_err(reply)
+            with contextlib.suppress(Exception):
+                query.drop()
+
+        if not blocking:
+            self._declared.append(self.session.declare_queryable(key(self.bench_id, pattern), answer))
+            return
+        pending: queue.SimpleQueue[zenoh.Query | None] = queue.SimpleQueue()
+        self._declared.append(self.session.declare_queryable(key(self.bench_id, pattern), pending.put))
+
+        def worker() -> None:
+            while not self._closed:
+                try:
+                    q = pending.get(timeout=0.1)
+                except queue.Empty:
+                    continue
+                if q is not None:
+                    answer(q)
+
+        th = threading.Thread(target=worker, name=f"zenoh-serve-{pattern}", daemon=True)
+        th.start()
+        self._declared.append(_Joiner(th))
+
+    def query(self, node_topic: str, payload: bytes = b"", timeout_s: float = QUERY_TIMEOUT_S) -> bytes:
+        """Ask the bench; the reply's payload, CommandRefused on an error reply, NoBench on none."""
+        for reply in self.session.get(key(self.bench_id, node_topic), payload=payload, timeout=timeout_s):
+            if reply.ok is not None:
+                return bytes(reply.ok.payload.to_bytes())
+            if reply.err is not None:
+                raise CommandRefused(_error_text(reply.err.payload.to_bytes()))
+        raise NoBench(f"no answer to {node_topic!r} from bench {self.bench_id!r} at {self.endpoint} "
+                      f"within {timeout_s:.1f} s")
+
+
+def _error_text(payload: bytes) -> str:
+    try:
+        obj = json.loads(payload.decode())
+        return str(obj.get("error", obj)) if isinstance(obj, dict) else str(obj)
+    except (UnicodeDecodeError, json.JSONDecodeError):
+        return payload.decode(errors="replace")
+
+
+class _Joiner:
+    """Lets a session's worker thread be 'undeclared' with the rest (joined after the session stops)."""
+
+    def __init__(self, thread: threading.Thread) -> None:
+        self.thread = thread
+
+    def undeclare(self) -> None:
+        self.thread.join(1.0)
+
+
+# --- a process's telemetry: row blocks and events, published by a thread off the control loop ----------
+
+RowKind = Literal["plant", "controller"]
+_BATCHERS: Mapping[str, Callable[[npt.NDArray[np.void]], dict[str, npt.NDArray[np.float64]]]] = {
+    "plant": plant_batches, "controller": controller_batches}
+
+
+class ProcessTelemetry:
+    """What a bench process publishes: its per-period rows (as the documented batch topics) and its
+    events. The loop only enqueues (a copied block of rows, an event tuple); a thread converts, batches
+    every ``telemetry.batch_s`` and publishes. ``close`` drains the queue, sends ``<node>/eos`` with the
+    row counts, and closes the session."""
+
+    def __init__(self, telemetry: Telemetry, kind: RowKind) -> None:
+        self.telemetry = telemetry
+        self.kind = kind
+        self._batcher = _BATCHERS[kind]
+        self._queue: queue.SimpleQueue[tuple[str, Any] | None] = queue.SimpleQueue()
+        self.rows_published: dict[str, int] = {}
+        self.errors: list[str] = []
+        self._thread = threading.Thread(target=self._run, name=f"telemetry-{kind}", daemon=True)
+        self._thread.start()
+
+    # called from the loop: cheap
+    def rows(self, block: npt.NDArray[np.void]) -> None:
+        self._queue.put(("rows", block))
+
+    def event(self, t_s: float, kind: str, text: str) -> None:
+        self._queue.put(("event", (t_s, kind, text)))
+
+    def _run(self) -> None:
+        pending: list[npt.NDArray[np.void]] = []
+        last = time.monotonic()
+        done = False
+        while not done:
+            try:
+                item = self._queue.get(timeout=self.telemetry.cfg.batch_s)
+            except queue.Empty:
+                item = ("tick", None)
+            if item is None:
+                done = True
+            elif item[0] == "rows":
+                pending.append(item[1])
+            elif item[0] == "event":
+                t_s, kind, text = item[1]
+                self._safe(lambda: self.telemetry.put_json(f"{self.kind}/events",
+                                                           event(t_s, self.kind, kind, text)))  # noqa: B023
+            now = time.monotonic()
+            if pending and (done or now - last >= self.telemetry.cfg.batch_s):
+                block = np.concatenate(pending)
+                pending.clear()
+                last = now
+                self._safe(lambda: self._publish(block))  # noqa: B023
+        self._safe(lambda: self.telemetry.put_json(f"{self.kind}/eos", {"rows": self.rows_published}))
+
+    def _publish(self, block: npt.NDArray[np.void]) -> None:
+        for topic, matrix in self._batcher(block).items():
+            self.telemetry.put(topic, encode_batch(matrix))
+            self.rows_published[topic] = self.rows_published.get(topic, 0) + matrix.shape[0]
+
+    def _safe(self, fn: Callable[[], None]) -> None:
+        try:
+            fn()
+        except Exception as exc:  # the plane failing must never stop the bench: counted and reported
+            if len(self.errors) < 20:
+                self.errors.append(f"{type(exc).__name__}: {exc}")
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        self._queue.put(None)
+        self._thread.join(timeout_s)
+        self.telemetry.close()
