@@ -20,6 +20,9 @@ ControllerKind = Literal["pd", "proposed", "pose", "local-integrators"]
 Level = Literal["mil", "sil", "hil"]
 Interface = Literal["remote", "virtual", "socketcan", "udp_multicast"]
 Clock = Literal["lockstep", "realtime"]
+Rig = Literal["tray", "ems"]
+EmsDesign = Literal["fl", "linear", "fl-i", "linear-i", "pid"]
+EmsGains = Literal["butterworth", "explicit"]
 
 
 def _rng(lo: float | None = None, hi: float | None = None, *, lo_open: bool = False,
@@ -139,10 +142,48 @@ class BusSection:
 
 
 @dataclass(frozen=True)
+class EmsConfig:
+    """The single EMS magnet rig (SPEC section 3): plant, design and scenario values."""
+
+    design: EmsDesign = field(default="fl", metadata={
+        "doc": "fl (feedback linearization) | linear (same law linearised at z0, I0) | fl-i | linear-i "
+               "(integral variants) | pid (gap-only PID to voltage)"})
+    mass_kg: float = field(default=4.39, metadata=_rng(0.1, 100.0, doc="nominal magnet+load mass"))
+    resistance_ohm: float = field(default=7.0, metadata=_rng(0.0, 1e3, lo_open=True, doc="coil resistance R"))
+    inductance_nom_h: float = field(default=0.1, metadata=_rng(0.0, 10.0, lo_open=True, doc="L0 = L(z0)"))
+    current_nom_a: float = field(default=5.0, metadata=_rng(0.0, 100.0, lo_open=True, doc="I0 at z0"))
+    supply_limited: bool = field(default=False, metadata={"doc": "clip the coil voltage to +-supply_v"})
+    supply_v: float = field(default=42.0, metadata=_rng(0.0, 1e4, lo_open=True, doc="driver supply voltage"))
+    gains: EmsGains = field(default="butterworth", metadata={
+        "doc": "butterworth (poles at pole_radius_rad_per_s) | explicit (explicit_k* below)"})
+    pole_radius_rad_per_s: float = field(default=60.0, metadata=_rng(1.0, 2000.0, doc="Butterworth radius"))
+    explicit_kp: float = field(default=216000.0, metadata=_rng(doc="explicit gains: kP [1/s^3]"))
+    explicit_kv: float = field(default=7200.0, metadata=_rng(doc="explicit gains: kV [1/s^2]"))
+    explicit_ka: float = field(default=120.0, metadata=_rng(doc="explicit gains: kA [1/s]"))
+    explicit_ki: float = field(default=0.0, metadata=_rng(doc="explicit gains: kI [1/s^4] (integral designs)"))
+    observer_rad_per_s: float = field(default=300.0, metadata=_rng(1.0, 5000.0, doc="velocity observer poles"))
+    gap_noise_um: float = field(default=0.0, metadata=_rng(0.0, 100.0, doc="gap sensor noise rms"))
+    current_noise_ma: float = field(default=0.0, metadata=_rng(0.0, 1000.0, doc="current sensor noise rms"))
+    mass_after_kg: float = field(default=6.43, metadata=_rng(0.1, 100.0, doc="ems-mass-step: mass after"))
+    mass_step_s: float = field(default=0.1, metadata=_rng(0.0, 60.0, doc="ems-mass-step: step time"))
+    bump_mm: float = field(default=0.5, metadata=_rng(0.0, 5.0, doc="ems-rail-bump: rail protrusion"))
+    bump_start_s: float = field(default=0.20, metadata=_rng(0.0, 60.0, doc="ems-rail-bump: start"))
+    bump_end_s: float = field(default=0.24, metadata=_rng(0.0, 60.0, doc="ems-rail-bump: end"))
+    run_s: float = field(default=1.0, metadata=_rng(0.05, 60.0, doc="length of each scenario run"))
+    settle_band_um: float = field(default=10.0, metadata=_rng(0.1, 1000.0, doc="settled: |z - z0| band"))
+    roa_min_mm: float = field(default=-24.0, metadata=_rng(-27.0, 0.0, doc="region of attraction: lowest offset"))
+    roa_max_mm: float = field(default=10.0, metadata=_rng(0.0, 10.9, doc="region of attraction: highest offset"))
+    roa_step_mm: float = field(default=1.0, metadata=_rng(0.1, 20.0, doc="region of attraction: grid step"))
+    roa_run_s: float = field(default=0.6, metadata=_rng(0.05, 10.0, doc="region of attraction: run per point"))
+
+
+@dataclass(frozen=True)
 class BenchConfig:
     """The whole bench."""
 
     level: Level = field(default="sil", metadata={"doc": "mil (in-process) | sil (emulator over CAN) | hil"})
+    rig: Rig = field(default="tray", metadata={"doc": "tray (Ahn) | ems (Seo's single magnet; EMS procedures "
+                                                      "select it themselves)"})
     bus: BusSection = field(default_factory=BusSection)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     control: ControlConfig = field(default_factory=ControlConfig)
@@ -153,6 +194,7 @@ class BenchConfig:
     travel: TravelConfig = field(default_factory=TravelConfig)
     levitation: LevitationConfig = field(default_factory=LevitationConfig)
     eccentric: EccentricConfig = field(default_factory=EccentricConfig)
+    ems: EmsConfig = field(default_factory=EmsConfig)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -177,7 +219,7 @@ _UNIT_TOKENS: dict[str, str] = {
     "m": "m", "mm": "mm", "um": "µm", "m2": "m²",
     "s": "s", "ms": "ms", "hz": "Hz",
     "kg": "kg", "n": "N", "a": "A", "a2": "A²", "rad": "rad",
-    "samples": "samples",
+    "samples": "samples", "v": "V", "ohm": "Ω", "h": "H",
 }
 
 

@@ -1,0 +1,467 @@
+"""The EMS rig over CAN (level ``sil``, lockstep): the emulator host, the controller loop, and the session
+that starts them, runs one scenario and collects the trace.
+
+* :class:`EmsPlantHost` hosts the sensor and driver nodes around :class:`~plantsim.ems_emulator.EmsEmulator`
+  and speaks only ``drivers/ems.dbc``: a SYNC makes it sample and send EMS_SAMPLE; the voltage command
+  computed from sample n acts over [t_(n+d), t_(n+d+1)], as in the model-in-the-loop bench.
+* :class:`EmsControllerLoop` is the CAN time master around the pure controller core: per period it sends
+  SYNC, waits for that period's sample (``bus.step_timeout_s``), steps the core, sends EMS_VOLTAGE_CMD. It
+  runs while the supervisor's RUN_UNTIL target is ahead and reports the periods done in its status frame.
+* :class:`EmsCanSession` (context manager) runs both as separate processes over the embedded hub
+  (``bus.interface = "remote"``, one hub per session unless a hub URL is passed in) or as threads over
+  the in-process ``virtual`` bus, logs every frame to ``DIR/can.log`` and merges the per-period rows the two
+  wrote (``DIR/ems_plant.bin``, ``DIR/ems_controller.bin``) into an :class:`~bench.ems_bench.EmsTrace`.
+
+Process entry: ``python -m bench.ems_can {plant,controller} --spec DIR/session.json --out DIR``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import queue
+import signal
+import sys
+import threading
+import time
+import uuid
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, replace
+from pathlib import Path
+from types import FrameType, TracebackType
+from typing import Any
+
+import can
+import numpy as np
+
+from bench.config import BenchConfig, config_to_dict, load_config
+from bench.ems_bench import EmsTrace, ems_controller_params, ems_emulator_params
+from bench.orchestrator import BenchError, BenchProcessError, BenchStartError, _Child
+from bench.records import RowWriter, read_rows
+from controller.ems import DesignKind, EmsController
+from controller.ems_node import EmsControllerNode
+from drivers.codec import FrameError
+from drivers.ems_codec import (
+    EmsBenchCommand,
+    EmsBenchRequest,
+    EmsCodec,
+    EmsNode,
+    EmsSample,
+    EmsStatus,
+    VoltageCommand,
+)
+from drivers.frames import SYNC_MODULO, NodeState, Sync
+from drivers.hub import CanHub
+from drivers.transport import BusConfig, open_bus
+from plantsim.ems import EmsScenario
+from plantsim.ems_emulator import EmsEmulator, EmsTruth
+
+STATUS_WALL_S = 0.1
+START_TIMEOUT_S = 20.0
+MIN_SPEED = 0.02          # x real time below which a run is declared stuck
+
+EMS_PLANT_ROW = np.dtype([("n", "<i8"), ("t", "<f8"), ("gap", "<f8"), ("vel", "<f8"), ("flux", "<f8"),
+                          ("current", "<f8"), ("force", "<f8"), ("voltage", "<f8"), ("mass", "<f8"),
+                          ("rail", "<f8")])
+EMS_CONTROLLER_ROW = np.dtype([("n", "<i8"), ("t", "<f8"), ("gap_meas", "<f8"), ("current_meas", "<f8"),
+                               ("voltage_cmd", "<f8"), ("u", "<f8"), ("y3", "<f8"), ("vel_hat", "<f8"),
+                               ("integral", "<f8"), ("missing", "<f8"), ("latency_s", "<f8")])
+
+
+class EmsPlantHost:
+    """Receives SYNC and voltage commands, drives the emulator, sends samples and node status."""
+
+    def __init__(self, cfg: BenchConfig, scenario: EmsScenario, bus: can.BusABC, codec: EmsCodec,
+                 out_dir: Path | None) -> None:
+        self.cfg = cfg
+        self.bus = bus
+        self.codec = codec
+        self.emulator = EmsEmulator(ems_emulator_params(cfg, scenario))
+        self.rows = RowWriter(out_dir / "ems_plant.bin", EMS_PLANT_ROW) if out_dir is not None else None
+        self._awaiting = False
+        self._last_status = -1e9
+        self.frame_errors = 0
+
+    def handle(self, msg: can.Message) -> None:
+        try:
+            value = self.codec.decode(msg)
+        except FrameError:
+            self.frame_errors += 1
+            return
+        emu = self.emulator
+        if isinstance(value, Sync):
+            if self._awaiting:            # the previous period's command never came: run without it
+                self._record(emu.advance_period())
+                self._awaiting = False
+            self.bus.send(self.codec.encode(emu.on_sync(value.counter)))
+            if self.cfg.control.delay_samples >= 1:
+                self._record(emu.advance_period())   # its command was sent before this SYNC, or never
+            else:
+                self._awaiting = True
+        elif isinstance(value, VoltageCommand):
+            emu.queue_command(value)
+            if self._awaiting and emu.command_ready():
+                self._record(emu.advance_period())
+                self._awaiting = False
+
+    def _record(self, truth: EmsTruth) -> None:
+        if self.rows is None:
+            return
+        r = self.rows.row()
+        r["n"] = self.emulator.n - 1
+        for name, value in (("t", truth.t), ("gap", truth.gap_m), ("vel", truth.vel_m_s), ("flux", truth.flux_wb),
+                            ("current", truth.current_a), ("force", truth.force_n), ("voltage", truth.voltage_v),
+                            ("mass", truth.mass_kg), ("rail", truth.rail_m)):
+            r[name] = value
+
+    def status(self, now_wall: float) -> None:
+        if now_wall - self._last_status < STATUS_WALL_S:
+            return
+        self._last_status = now_wall
+        seq, n = int(now_wall * 10), self.emulator.n
+        self.bus.send(self.codec.encode(EmsStatus(EmsNode.SENSOR, NodeState.OPERATIONAL, 0, seq, n)))
+        self.bus.send(self.codec.encode(EmsStatus(EmsNode.DRIVER, NodeState.OPERATIONAL,
+                                                  int(self.emulator.fault_bits), seq, n)))
+
+    def run(self, stop: threading.Event) -> None:
+        try:
+            while not stop.is_set():
+                msg = self.bus.recv(timeout=0.02)
+                if msg is not None:
+                    self.handle(msg)
+                elif self.rows is not None:
+                    self.rows.flush()
+                self.status(time.monotonic())
+        finally:
+            if self.rows is not None:
+                self.rows.close()
+
+
+class EmsControllerLoop:
+    """SYNC master and control loop (lockstep); ``run`` serves until STOP or the stop event."""
+
+    def __init__(self, cfg: BenchConfig, design: DesignKind, bus: can.BusABC, codec: EmsCodec,
+                 out_dir: Path | None) -> None:
+        self.cfg = cfg
+        self.bus = bus
+        self.codec = codec
+        self.period_s = 1.0 / cfg.control.rate_hz
+        self.node = EmsControllerNode(EmsController(ems_controller_params(cfg, design)))
+        self.rows = RowWriter(out_dir / "ems_controller.bin", EMS_CONTROLLER_ROW) if out_dir is not None else None
+        self.n = 0
+        self.target_n = 0
+        self.deadline_misses = 0
+        self.frame_errors = 0
+        self._stop_requested = False
+        self._last_status = -1e9
+
+    def _take(self, value: object) -> EmsSample | None:
+        if isinstance(value, EmsBenchRequest):
+            if value.command is EmsBenchCommand.RUN_UNTIL:
+                self.target_n = value.argument
+            elif value.command is EmsBenchCommand.STOP:
+                self._stop_requested = True
+        elif isinstance(value, EmsSample):
+            return value
+        return None
+
+    def period(self) -> None:
+        counter = self.n % SYNC_MODULO
+        sync_wall = time.monotonic()
+        self.bus.send(self.codec.encode(Sync(counter=counter, period_us=round(self.period_s * 1e6))))
+        deadline = sync_wall + self.cfg.bus.step_timeout_s
+        sample: EmsSample | None = None
+        while sample is None:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                self.deadline_misses += 1
+                break
+            msg = self.bus.recv(timeout=remaining)
+            if msg is None:
+                continue
+            try:
+                got = self._take(self.codec.decode(msg))
+            except FrameError:
+                self.frame_errors += 1
+                continue
+            if got is not None and got.counter == counter:
+                sample = got
+        cmd = self.node.step(counter, sample)
+        self.bus.send(self.codec.encode(cmd))
+        self._record(cmd, time.monotonic() - sync_wall)
+        self.n += 1
+
+    def _record(self, cmd: VoltageCommand, latency_s: float) -> None:
+        if self.rows is None:
+            return
+        out, s = self.node.last_output, self.node.last_sample
+        assert out is not None
+        r = self.rows.row()
+        r["n"], r["t"] = self.n, self.n * self.period_s
+        r["gap_meas"] = s.gap_m if s is not None else np.nan
+        r["current_meas"] = s.current_a if s is not None else np.nan
+        r["missing"] = 0.0 if s is not None else 1.0
+        r["voltage_cmd"], r["u"], r["y3"] = cmd.voltage_v, out.u, out.y3_m_s2
+        r["vel_hat"], r["integral"], r["latency_s"] = out.y2_m_s, out.integral_m_s, latency_s
+
+    def send_status(self) -> None:
+        self.bus.send(self.codec.encode(EmsStatus(EmsNode.CONTROLLER, NodeState.OPERATIONAL, 0,
+                                                  int(time.monotonic() * 10), self.n)))
+
+    def run(self, stop: threading.Event) -> None:
+        try:
+            while not stop.is_set() and not self._stop_requested:
+                now = time.monotonic()
+                if now - self._last_status >= STATUS_WALL_S:
+                    self._last_status = now
+                    self.send_status()
+                if self.n < self.target_n:
+                    self.period()
+                    if self.n == self.target_n:
+                        if self.rows is not None:
+                            self.rows.flush()
+                        self.send_status()
+                    timeout = 0.0
+                else:
+                    timeout = 0.05
+                msg = self.bus.recv(timeout=timeout)
+                while msg is not None:
+                    with contextlib.suppress(FrameError):
+                        self._take(self.codec.decode(msg))
+                    msg = self.bus.recv(timeout=0)
+        finally:
+            with contextlib.suppress(Exception):   # output off on the way out
+                self.bus.send(self.codec.encode(VoltageCommand(self.n % SYNC_MODULO, 0.0, enable=False)))
+            if self.rows is not None:
+                self.rows.close()
+
+
+def merge_ems_rows(plant: np.ndarray, ctrl: np.ndarray) -> EmsTrace:
+    """The periods both sides recorded, matched on the period index n."""
+    _, ip, ic = np.intersect1d(plant["n"], ctrl["n"], return_indices=True)
+    p, c = plant[ip], ctrl[ic]
+    tr = EmsTrace.allocate(max(2, p.shape[0]))
+    n = p.shape[0]
+    for name in ("t", "gap", "vel", "flux", "current", "force", "voltage", "mass", "rail"):
+        getattr(tr, name)[:n] = p[name]
+    for name in ("gap_meas", "current_meas", "voltage_cmd", "u", "y3", "vel_hat", "integral", "missing"):
+        getattr(tr, name)[:n] = c[name]
+    tr.length = n
+    return tr
+
+
+class EmsCanSession:
+    """One scenario with one design on the CAN bench (lockstep). Use as a context manager, then ``run()``."""
+
+    def __init__(self, cfg: BenchConfig, design: DesignKind, scenario: EmsScenario, out_dir: Path,
+                 hub_url: str | None = None) -> None:
+        if cfg.bus.clock != "lockstep":
+            raise BenchError("the EMS rig's CAN bench runs lockstep only (bus.clock=lockstep)")
+        if cfg.bus.interface not in ("remote", "virtual"):
+            raise BenchError(f"the EMS rig's CAN bench runs over 'remote' (hub) or 'virtual', not "
+                             f"{cfg.bus.interface!r}")
+        self.cfg, self.design, self.scenario, self.out_dir = cfg, design, scenario, out_dir
+        self.codec = EmsCodec()
+        self.period_s = 1.0 / cfg.control.rate_hz
+        self._hub_url = hub_url
+        self._hub: CanHub | None = None
+        self._children: list[_Child] = []
+        self._threads: list[threading.Thread] = []
+        self._thread_errors: list[BaseException] = []
+        self._stop_threads = threading.Event()
+        self._local_buses: list[can.BusABC] = []
+        self._bus: can.BusABC | None = None
+        self._logger: can.Listener | None = None
+        self._reader: threading.Thread | None = None
+        self._reader_stop = threading.Event()
+        self._seen: set[EmsNode] = set()
+        self._periods: queue.Queue[int] = queue.Queue()
+        self.latency_s: np.ndarray = np.zeros(0)
+
+    def __enter__(self) -> EmsCanSession:
+        try:
+            self.start()
+        except BaseException:
+            self.stop()
+            raise
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.stop()
+
+    def start(self) -> None:
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        channel = self.cfg.bus.channel
+        if self.cfg.bus.interface == "remote" and not channel:
+            if self._hub_url is None:
+                self._hub = CanHub(log_path=self.out_dir / "hub.log")
+                self._hub.__enter__()
+                self._hub_url = self._hub.url
+            channel = self._hub_url
+        elif self.cfg.bus.interface == "virtual":
+            channel = channel or f"maglev-ems-{uuid.uuid4().hex[:12]}"
+        self.cfg = replace(self.cfg, bus=replace(self.cfg.bus, channel=channel))
+        spec = self.out_dir / "session.json"
+        spec.write_text(json.dumps({"config": config_to_dict(self.cfg), "design": self.design,
+                                    "scenario": asdict(self.scenario)}, indent=1))
+        self._bus = open_bus(self._bus_config())
+        self._logger = can.Logger(str(self.out_dir / "can.log"))
+        self._reader = threading.Thread(target=self._read, name="ems-supervisor", daemon=True)
+        self._reader.start()
+        if self.cfg.bus.interface == "virtual":
+            self._start_threads()
+        else:
+            py = [sys.executable, "-m", "bench.ems_can"]
+            for role in ("plant", "controller"):
+                self._children.append(_Child(f"ems-{role}", [*py, role, "--spec", str(spec), "--out",
+                                                            str(self.out_dir)], self.out_dir / f"ems_{role}.log"))
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while not {EmsNode.CONTROLLER, EmsNode.SENSOR, EmsNode.DRIVER} <= self._seen:
+            self.check_alive()
+            if time.monotonic() > deadline:
+                raise BenchStartError(f"no status within {START_TIMEOUT_S} s from the EMS nodes "
+                                      f"(seen: {sorted(n.name for n in self._seen)})")
+            time.sleep(0.01)
+
+    def _bus_config(self) -> BusConfig:
+        return BusConfig(interface=self.cfg.bus.interface, channel=self.cfg.bus.channel)
+
+    def _start_threads(self) -> None:
+        def spawn(name: str, target: Callable[[], None]) -> None:
+            def body() -> None:
+                try:
+                    target()
+                except BaseException as exc:  # reported to the session, never silent
+                    self._thread_errors.append(exc)
+            th = threading.Thread(target=body, name=name, daemon=True)
+            th.start()
+            self._threads.append(th)
+
+        plant_bus, ctrl_bus = open_bus(self._bus_config()), open_bus(self._bus_config())
+        self._local_buses += [plant_bus, ctrl_bus]
+        host = EmsPlantHost(self.cfg, self.scenario, plant_bus, EmsCodec(), self.out_dir)
+        loop = EmsControllerLoop(self.cfg, self.design, ctrl_bus, EmsCodec(), self.out_dir)
+        spawn("ems-plant", lambda: host.run(self._stop_threads))
+        spawn("ems-controller", lambda: loop.run(self._stop_threads))
+
+    def check_alive(self) -> None:
+        for child in self._children:
+            child.check()
+        if self._thread_errors:
+            exc = self._thread_errors[0]
+            raise BenchProcessError(f"an EMS bench thread failed: {type(exc).__name__}: {exc}") from exc
+        if self._hub is not None and not self._hub.alive():
+            raise BenchProcessError("the CAN hub process died")
+
+    def _read(self) -> None:
+        assert self._bus is not None and self._logger is not None
+        while not self._reader_stop.is_set():
+            try:
+                msg = self._bus.recv(timeout=0.05)
+            except Exception:
+                return
+            if msg is None:
+                continue
+            self._logger.on_message_received(msg)
+            if msg.arbitration_id < 0x700:
+                continue
+            try:
+                value = self.codec.decode(msg)
+            except FrameError:
+                continue
+            if isinstance(value, EmsStatus):
+                self._seen.add(value.node)
+                if value.node is EmsNode.CONTROLLER:
+                    self._periods.put(value.periods)
+
+    def run(self) -> EmsTrace:
+        """Run the whole scenario in lockstep and return the merged trace."""
+        assert self._bus is not None
+        n_end = round(self.scenario.duration_s / self.period_s)
+        self._bus.send(self.codec.encode(EmsBenchRequest(EmsBenchCommand.RUN_UNTIL, n_end)))
+        t0 = time.monotonic()
+        budget = 5.0 + self.scenario.duration_s / MIN_SPEED
+        done = 0
+        while done < n_end:
+            self.check_alive()
+            if time.monotonic() - t0 > budget:
+                raise BenchError(f"EMS run stuck at period {done} of {n_end} after {budget:.0f} s")
+            with contextlib.suppress(queue.Empty):
+                done = max(done, self._periods.get(timeout=0.05))
+        self._shutdown_nodes()
+        plant = read_rows(self.out_dir / "ems_plant.bin", EMS_PLANT_ROW)
+        ctrl = read_rows(self.out_dir / "ems_controller.bin", EMS_CONTROLLER_ROW)
+        self.latency_s = np.array(ctrl["latency_s"])
+        return merge_ems_rows(plant, ctrl)
+
+    def _shutdown_nodes(self) -> None:
+        """STOP to the controller (output off), then the plant; their rows are complete once they exit."""
+        if self._bus is not None and (self._children or self._threads):
+            with contextlib.suppress(Exception):
+                self._bus.send(self.codec.encode(EmsBenchRequest(EmsBenchCommand.STOP)))
+            time.sleep(0.05)
+        self._stop_threads.set()
+        for th in self._threads:
+            th.join(3.0)
+        self._threads.clear()
+        for child in reversed(self._children):
+            child.stop()
+        self._children.clear()
+
+    def stop(self) -> None:
+        self._shutdown_nodes()
+        self._reader_stop.set()
+        if self._reader is not None:
+            self._reader.join(2.0)
+            self._reader = None
+        for b in self._local_buses:
+            b.shutdown()
+        self._local_buses.clear()
+        if self._bus is not None:
+            self._bus.shutdown()
+            self._bus = None
+        if self._logger is not None:
+            self._logger.stop()
+            self._logger = None
+        if self._hub is not None:
+            self._hub.__exit__(None, None, None)
+            self._hub = None
+
+
+def simulate_sil(cfg: BenchConfig, design: DesignKind, scenario: EmsScenario, out_dir: Path,
+                 hub_url: str | None = None) -> EmsTrace:
+    with EmsCanSession(cfg, design, scenario, out_dir, hub_url) as session:
+        return session.run()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bench.ems_can")
+    ap.add_argument("role", choices=["plant", "controller"])
+    ap.add_argument("--spec", required=True, type=Path, help="session.json written by the session")
+    ap.add_argument("--out", type=Path, help="run directory for the rows")
+    args = ap.parse_args(argv)
+    spec: dict[str, Any] = json.loads(args.spec.read_text())
+    cfg = load_config(base=spec["config"])
+    stop = threading.Event()
+
+    def on_term(signum: int, frame: FrameType | None) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_term)
+    bus = open_bus(BusConfig(interface=cfg.bus.interface, channel=cfg.bus.channel))
+    try:
+        if args.role == "plant":
+            EmsPlantHost(cfg, EmsScenario(**spec["scenario"]), bus, EmsCodec(), args.out).run(stop)
+        else:
+            EmsControllerLoop(cfg, spec["design"], bus, EmsCodec(), args.out).run(stop)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        bus.shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,144 @@
+"""The EMS plant emulator: the magnet's physics plus its emulated sensor and driver nodes, speaking only the
+typed frame values of ``drivers/ems.dbc``.
+
+Lockstep timing, as the tray rig's: ``on_sync(counter)`` samples the gap and current at t_n; the command
+computed from sample n acts over [t_(n+d), t_(n+d+1)] (d = ``delay_samples``); ``advance_period`` applies
+the due command and integrates one period with RK4 substeps. Before the first command is due the driver
+holds the voltage that keeps the initial flux (the magnet was hovering there when the run began). A driver
+whose commands stop coming for ``watchdog_periods`` periods switches its output off (0 V: the flux decays
+through the coil resistance and the magnet drops onto its lower stop).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from drivers.codec import quantize
+from drivers.ems_codec import CURRENT_LSB_A, GAP_LSB_M, DriverFault, EmsSample, VoltageCommand
+from drivers.frames import SYNC_MODULO
+from drivers.nodes import counter_age
+from plantsim.ems import EmsParams, EmsPlant, EmsScenario, EmsState, applied_voltage
+
+GAP_RANGE_M = (0.0, 0.1048575)
+CURRENT_RANGE_A = (-32.768, 32.767)
+
+
+@dataclass(frozen=True)
+class EmsEmulatorParams:
+    plant: EmsParams
+    scenario: EmsScenario
+    period_s: float
+    delay_samples: int = 1
+    substeps: int = 4
+    gap_noise_m: float = 0.0
+    current_noise_a: float = 0.0
+    seed: int = 1
+    watchdog_periods: int = 20
+
+
+@dataclass(frozen=True)
+class EmsTruth:
+    """What only the emulator knows at the start of a period, and the voltage applied over it (SI)."""
+
+    t: float
+    gap_m: float
+    vel_m_s: float
+    flux_wb: float
+    current_a: float
+    force_n: float
+    voltage_v: float
+    mass_kg: float
+    rail_m: float
+
+
+class EmsEmulator:
+    """Physics and nodes. Bench time starts at 0 with the magnet at rest at the scenario's initial gap."""
+
+    def __init__(self, params: EmsEmulatorParams) -> None:
+        self.params = params
+        self.plant = EmsPlant(params.plant)
+        sc = params.scenario
+        self.state: EmsState = self.plant.equilibrium(sc.offset_m)
+        self.t = 0.0
+        self.n = 0
+        self._rng = np.random.default_rng(params.seed)
+        self._pending: dict[int, VoltageCommand] = {}
+        self._sync_counter: int | None = None
+        # the voltage that holds the initial flux at the initial gap
+        self.voltage_out = params.plant.resistance_ohm * self.plant.current(self.state, sc.rail(0.0))
+        self.missing_commands = 0
+        self._silent_periods = 0
+        self.fault_bits = 0
+
+    def gap(self) -> float:
+        return self.state.depth_m - self.params.scenario.rail(self.t)
+
+    def current(self) -> float:
+        return self.plant.current(self.state, self.params.scenario.rail(self.t))
+
+    # --- node-level I/O (typed frames) ---------------------------------------------------------------
+    def on_sync(self, counter: int) -> EmsSample:
+        """Sample gap and current at the current time for SYNC ``counter`` (quantised as on the wire)."""
+        self._sync_counter = counter % SYNC_MODULO
+        p = self.params
+        gap, cur = self.gap(), self.current()
+        if p.gap_noise_m:
+            gap += float(self._rng.standard_normal()) * p.gap_noise_m
+        if p.current_noise_a:
+            cur += float(self._rng.standard_normal()) * p.current_noise_a
+        gap = min(GAP_RANGE_M[1], max(GAP_RANGE_M[0], gap))
+        cur = min(CURRENT_RANGE_A[1], max(CURRENT_RANGE_A[0], cur))
+        return EmsSample(counter % SYNC_MODULO, quantize(gap, GAP_LSB_M), quantize(cur, CURRENT_LSB_A))
+
+    def queue_command(self, cmd: VoltageCommand) -> None:
+        self._pending[cmd.counter % SYNC_MODULO] = cmd
+
+    def _due_counter(self) -> int | None:
+        if self._sync_counter is None or self.n < self.params.delay_samples:
+            return None
+        return (self._sync_counter - self.params.delay_samples) % SYNC_MODULO
+
+    def command_ready(self) -> bool:
+        due = self._due_counter()
+        return due is None or due in self._pending
+
+    def advance_period(self) -> EmsTruth:
+        """Apply the due command (if it came) and integrate one period; the truth at the period's start."""
+        p = self.params
+        due = self._due_counter()
+        if due is not None:
+            cmd = self._pending.pop(due, None)
+            if cmd is None:
+                self.missing_commands += 1
+                self._silent_periods += 1
+                if self._silent_periods >= p.watchdog_periods:
+                    self.voltage_out = 0.0
+                    self.fault_bits |= DriverFault.WATCHDOG
+            else:
+                self._silent_periods = 0
+                self.fault_bits &= ~DriverFault.WATCHDOG
+                self.voltage_out = cmd.voltage_v if cmd.enable else 0.0
+            for stale in [c for c in self._pending if counter_age(due, c) > 0]:
+                del self._pending[stale]
+        v = applied_voltage(p.plant, self.voltage_out)
+        sc, t0 = p.scenario, self.t
+        rail0 = sc.rail(t0)
+        mass0 = sc.mass(p.plant, t0)
+        cur0 = self.plant.current(self.state, rail0)
+        truth = EmsTruth(t0, self.state.depth_m - rail0, self.state.vel_m_s, self.state.flux_wb, cur0,
+                         self.plant.force(self.state), v, mass0, rail0)
+        self.fault_bits = (self.fault_bits & DriverFault.WATCHDOG) | (
+            DriverFault.SATURATED if v != self.voltage_out else 0) | (
+            DriverFault.REVERSE_BLOCKED if cur0 <= 0.0 and v < 0.0 else 0)
+        h = p.period_s / p.substeps
+        state = self.state
+        for k in range(p.substeps):
+            ta = t0 + k * h
+            state = self.plant.step(state, v, h, mass_kg=sc.mass(p.plant, ta), rail0_m=sc.rail(ta),
+                                    rail1_m=sc.rail(ta + h))
+        self.state = state
+        self.n += 1
+        self.t = self.n * p.period_s
+        return truth
