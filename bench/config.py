@@ -174,7 +174,7 @@ class EmsConfig:
     roa_min_mm: float = field(default=-24.0, metadata=_rng(-27.0, 0.0, doc="region of attraction: lowest offset"))
     roa_max_mm: float = field(default=10.0, metadata=_rng(0.0, 10.9, doc="region of attraction: highest offset"))
     roa_step_mm: float = field(default=1.0, metadata=_rng(0.1, 20.0, doc="region of attraction: grid step"))
-    roa_run_s: float = field(default=0.6, metadata=_rng(0.05, 10.0, doc="region of attraction: run per point"))
+    roa_run_s: float = field(default=1.0, metadata=_rng(0.05, 10.0, doc="region of attraction: run per point"))
 
 
 @dataclass(frozen=True)

@@ -99,6 +99,11 @@ def run_procedure(name: str, out_dir: Path, *, config_path: str | None = None, o
     ProcedureError) before anything is written."""
     procedure = get_procedure(name)
     cfg = resolve_config(procedure, config_path, overrides)
+    if cfg.rig != procedure.rig:
+        raise ProcedureError(f"procedure {name!r} runs on rig {procedure.rig!r}, but the configuration selects "
+                             f"rig={cfg.rig!r} (leave rig unset: the procedure selects its own)")
+    if cfg.rig == "ems" and cfg.level not in ("mil", "sil"):
+        raise ProcedureError(f"the EMS rig runs at levels 'mil' and 'sil', not {cfg.level!r}")
     if cfg.level == "hil":
         if cfg.bus.clock != "realtime":
             raise ProcedureError("level 'hil' drives real hardware, which runs in real time: set bus.clock=realtime")
@@ -106,7 +111,7 @@ def run_procedure(name: str, out_dir: Path, *, config_path: str | None = None, o
             raise ProcedureError("level 'hil' needs the real bus in bus.channel (e.g. bus.interface=socketcan "
                                  "bus.channel=can0); the bench starts only the controller on it")
     phases = procedure.phases(cfg)          # validates the schedule before any output exists
-    if cfg.level != "mil":
+    if cfg.level != "mil" and cfg.rig == "tray":
         phases = [*phases, make_loop_timing_phase(cfg)]
     total_s = procedure.duration_s(cfg)
     out = fresh_run_dir(out_dir)
@@ -125,6 +130,10 @@ def run_procedure(name: str, out_dir: Path, *, config_path: str | None = None, o
     @htf.plug(bench=BenchPlug)
     def save_timeline(test: Any, bench: BenchPlug) -> None:
         """Teardown: the run's events and signals go to the run directory even if a phase failed."""
+        rig_saver = getattr(bench, "save_timeline", None)
+        if rig_saver is not None:      # a rig with its own trace layout (EMS)
+            rig_saver(out, test)
+            return
         _save_trace(out / "trace.npz", bench.trace)
         (out / "events.json").write_text(json.dumps([{"t_s": round(t, 6), "event": e} for t, e in bench.events],
                                                     indent=1))
@@ -133,7 +142,7 @@ def run_procedure(name: str, out_dir: Path, *, config_path: str | None = None, o
     group = htf.PhaseGroup(main=phases, teardown=[save_timeline]).with_plugs(bench=plug_cls, operator=operator)
     test = htf.Test(group, test_name=name, test_description=procedure.summary, procedure=name,
                     level=cfg.level, bench_config=config_to_dict(cfg))
-    test.configure(default_dut_id=f"tray-{cfg.level}")
+    test.configure(default_dut_id=f"{cfg.rig}-{cfg.level}")
     records: list[TestRecord] = []
     test.add_output_callbacks(json_factory.OutputToJSON(str(out / "record.json"), indent=2), records.append)
     t0 = time.perf_counter()
@@ -145,6 +154,11 @@ def run_procedure(name: str, out_dir: Path, *, config_path: str | None = None, o
     outcome = record.outcome.name if record is not None and record.outcome is not None else "ERROR"
     if record is not None:
         write_junit(out / "junit.xml", record, suite=name)
+    rig_figures = getattr(plugs[0], "write_figures", None) if plugs else None
+    if rig_figures is not None:        # a rig with its own figures (EMS)
+        if figures:
+            rig_figures(out / "figures", f"{name} ({cfg.level})")
+        return RunResult(outcome=outcome, out_dir=out, record=record, trace=None, events=plugs[0].events, wall_s=wall)
     trace = plugs[0].trace if plugs else None
     events = plugs[0].events if plugs else []
     if figures and trace is not None and trace.length >= 2:

@@ -8,7 +8,7 @@ from types import MappingProxyType
 from typing import Any
 
 from bench.config import BenchConfig
-from procedures import eccentric_load, levitation, travel
+from procedures import eccentric_load, ems_compare, ems_initial_gap, ems_mass_step, ems_rail_bump, levitation, travel
 
 
 @dataclass(frozen=True)
@@ -21,15 +21,18 @@ class Procedure:
     keys: tuple[str, ...]
     phases: Callable[[BenchConfig], list[Any]]
     duration_s: Callable[[BenchConfig], float]
+    rig: str = "tray"
 
 
 def _from_module(module: Any) -> Procedure:
     return Procedure(name=module.NAME, summary=module.SUMMARY, defaults=MappingProxyType(dict(module.DEFAULTS)),
-                     keys=tuple(module.KEYS), phases=module.phases, duration_s=module.duration_s)
+                     keys=tuple(module.KEYS), phases=module.phases, duration_s=module.duration_s,
+                     rig=getattr(module, "RIG", "tray"))
 
 
 PROCEDURES: Mapping[str, Procedure] = MappingProxyType(
-    {p.name: p for p in map(_from_module, (levitation, travel, eccentric_load))})
+    {p.name: p for p in map(_from_module, (levitation, travel, eccentric_load, ems_initial_gap, ems_mass_step,
+                                         ems_rail_bump, ems_compare))})
 
 
 class UnknownProcedureError(KeyError):

@@ -282,7 +282,11 @@ class AutoOperator(OperatorPlug):
 
 def make_plug(cfg: BenchConfig, *, capacity_s: float, out_dir: Path, progress: ProgressFn | None = None,
               on_create: Callable[[Any], None] | None = None) -> type[BenchPlug]:
-    """A concrete plug class for this run's level and configuration (OpenHTF instantiates it)."""
+    """A concrete plug class for this run's rig, level and configuration (OpenHTF instantiates it)."""
+    if cfg.rig == "ems":
+        from procedures.ems_plug import make_ems_plug
+
+        return make_ems_plug(cfg, out_dir=out_dir, progress=progress, on_create=on_create)
     common = {"config": cfg, "progress": staticmethod(progress) if progress else None,
               "on_create": staticmethod(on_create) if on_create else None}
     if cfg.level == "mil":

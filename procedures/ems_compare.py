@@ -1,0 +1,110 @@
+"""EMS compare: every design side by side on the same scenarios (initial offsets, mass step, rail bump, each
+also with a 42 V supply where the paper uses one), and the region of attraction of each design over
+initial offsets (a model-in-the-loop sweep: it is physics, not a bus test), with the paper-style figures.
+
+Per design and scenario the record holds settling time, peak deviation, steady error and peak voltage
+with the physics limits of the single-scenario procedures. The sweep records, per design and supply, the
+contiguous interval of captured offsets around z0; limits: it contains the small offsets (+-0.2 mm), and
+with a limited supply it ends at or before the largest gap the supply can hold (nothing beyond it can be
+pulled in).
+"""
+
+from __future__ import annotations
+
+import io
+from typing import Any
+
+import numpy as np
+import openhtf as htf
+from openhtf.util import units
+
+from bench.config import BenchConfig
+from bench.ems_bench import check_ems_config, ems_plant_params, initial_gap_scenario, with_supply
+from controller.ems import DESIGNS
+from procedures import ems_initial_gap, ems_mass_step, ems_rail_bump
+from procedures.ems_common import roa_captured
+from procedures.ems_plug import EmsBenchPlug
+
+NAME = "ems-compare"
+SUMMARY = "EMS: all designs side by side (offsets, mass step, rail bump, 42 V) + region of attraction"
+RIG = "ems"
+DEFAULTS: dict[str, Any] = {"rig": "ems", "level": "mil"}
+KEYS = ("ems.supply_v", "ems.pole_radius_rad_per_s", "ems.roa_min_mm", "ems.roa_max_mm", "ems.roa_step_mm",
+        "ems.roa_run_s", "ems.run_s")
+SMALL_OFFSET_MM = 0.2
+
+
+def roa_grid_mm(cfg: BenchConfig) -> list[float]:
+    e = cfg.ems
+    grid = np.arange(e.roa_min_mm, e.roa_max_mm + 1e-9, e.roa_step_mm)
+    return sorted({round(float(x), 6) for x in grid} | {-SMALL_OFFSET_MM, SMALL_OFFSET_MM})
+
+
+def supplies(cfg: BenchConfig) -> list[tuple[str, BenchConfig]]:
+    base = "unlimited" if not cfg.ems.supply_limited else f"{cfg.ems.supply_v:g}V"
+    out = [(base, cfg)]
+    if base != "42V":
+        out.append(("42V", with_supply(cfg, True, 42.0)))
+    return out
+
+
+def duration_s(cfg: BenchConfig) -> float:
+    n = len(DESIGNS)
+    return n * (ems_initial_gap.duration_s(cfg) + ems_mass_step.duration_s(cfg) + ems_rail_bump.duration_s(cfg))
+
+
+def captured_interval(offsets: list[float], ok: list[bool]) -> tuple[float, float]:
+    """The contiguous run of captured offsets that contains the smallest |offset| (nan, nan if none)."""
+    i0 = int(np.argmin(np.abs(offsets)))
+    if not ok[i0]:
+        return float("nan"), float("nan")
+    lo = hi = i0
+    while lo > 0 and ok[lo - 1]:
+        lo -= 1
+    while hi < len(ok) - 1 and ok[hi + 1]:
+        hi += 1
+    return offsets[lo], offsets[hi]
+
+
+def make_roa_phase(cfg: BenchConfig) -> Any:
+    plant = ems_plant_params(cfg)
+    ms = []
+    for name, c in supplies(cfg):
+        hold_mm = (ems_plant_params(c).max_hold_gap_m() - plant.gap_nom_m) * 1e3
+        for d in DESIGNS:
+            p = f"roa_{d.replace('-', '_')}_{name}"
+            ms.append(htf.Measurement(f"{p}_lo_mm").with_units(units.MILLIMETRE)
+                      .in_range(maximum=-SMALL_OFFSET_MM).doc("most negative captured offset (contiguous)"))
+            hi = htf.Measurement(f"{p}_hi_mm").with_units(units.MILLIMETRE)
+            hi = hi.in_range(SMALL_OFFSET_MM, round(hold_mm, 4) if np.isfinite(hold_mm) else None)
+            ms.append(hi.doc("most positive captured offset (contiguous)" + (
+                f"; the supply cannot hold beyond +{hold_mm:.2f} mm" if np.isfinite(hold_mm) else "")))
+
+    @htf.measures(*ms)
+    @htf.plug(bench=EmsBenchPlug)
+    def region_of_attraction(test: Any, bench: EmsBenchPlug) -> None:
+        grid = roa_grid_mm(cfg)
+        for name, c in supplies(cfg):
+            for d in DESIGNS:
+                ok = []
+                for off in grid:
+                    tr = bench.simulate_mil(d, initial_gap_scenario(c, off * 1e-3, c.ems.roa_run_s), cfg=c)  # type: ignore[arg-type]
+                    ok.append(roa_captured(c, tr))
+                bench.sweeps[(d, name)] = (grid, ok)
+                lo, hi = captured_interval(grid, ok)
+                p = f"roa_{d.replace('-', '_')}_{name}"
+                setattr(test.measurements, f"{p}_lo_mm", lo)
+                setattr(test.measurements, f"{p}_hi_mm", hi)
+        from bench.ems_figures import write_roa_figure
+
+        buf = io.BytesIO()
+        write_roa_figure(buf, bench.sweeps, list(DESIGNS), [n for n, _ in supplies(cfg)])
+        test.attach("region_of_attraction.png", buf.getvalue(), "image/png")
+
+    return region_of_attraction
+
+
+def phases(cfg: BenchConfig) -> list[Any]:
+    check_ems_config(cfg)
+    return [ems_initial_gap.make_phase(cfg, DESIGNS), ems_mass_step.make_phase(cfg, DESIGNS),
+            ems_rail_bump.make_phase(cfg, DESIGNS), make_roa_phase(cfg)]

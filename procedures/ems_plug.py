@@ -1,0 +1,136 @@
+"""The EMS rig as an OpenHTF plug: run one (design, scenario) at the configured level, keep every run for
+the record (``trace.npz``, figures).
+
+``mil`` steps the cores in-process; ``sil`` runs each scenario as a lockstep CAN session (emulator and
+controller as processes over one embedded hub kept for the whole procedure, or threads over ``virtual``).
+Both give bit-identical traces. The region-of-attraction sweep is physics, not a bus test: it always runs
+at ``mil`` (:meth:`EmsBenchPlug.simulate_mil`).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bench.config import BenchConfig
+from bench.ems_bench import EmsTrace, ems_plant_params, simulate_mil
+from bench.ems_can import simulate_sil
+from controller.ems import DesignKind
+from drivers.hub import CanHub
+from plantsim.ems import EmsScenario
+from procedures.plug import BenchPlug, ProgressFn
+
+
+class EmsBenchPlug(BenchPlug):
+    """What an EMS procedure may ask of the bench (the tray's interface is not available here)."""
+
+    auto_placeholder = True
+    out_dir: Path
+    on_create: Callable[[Any], None] | None = None
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.runs: dict[str, tuple[str, str, EmsTrace]] = {}     # label -> (design, scenario tag, trace)
+        self.sweeps: dict[tuple[str, str], tuple[list[float], list[bool]]] = {}
+        self._events: list[tuple[float, str]] = []
+        self._bench_s = 0.0
+        if type(self).on_create is not None:
+            type(self).on_create(self)  # type: ignore[misc]
+
+    @property
+    def events(self) -> list[tuple[float, str]]:
+        return list(self._events)
+
+    def mark(self, label: str) -> None:
+        self._events.append((round(self._bench_s, 6), label))
+
+    def _simulate(self, cfg: BenchConfig, design: DesignKind, scenario: EmsScenario, label: str) -> EmsTrace:
+        raise NotImplementedError
+
+    def simulate(self, design: DesignKind, scenario: EmsScenario, tag: str, *, cfg: BenchConfig | None = None
+                 ) -> EmsTrace:
+        """Run ``scenario`` with ``design`` at the configured level; kept under ``design/tag``."""
+        label = f"{design}/{tag}"
+        tr = self._simulate(cfg or self.config, design, scenario, label)
+        self.runs[label] = (design, tag, tr)
+        self._bench_s += scenario.duration_s
+        self._events.append((round(self._bench_s, 6), f"ran {label}"))
+        if self.progress is not None:
+            self.progress(self._bench_s, label)
+        return tr
+
+    def simulate_mil(self, design: DesignKind, scenario: EmsScenario, *, cfg: BenchConfig | None = None
+                     ) -> EmsTrace:
+        return simulate_mil(cfg or self.config, design, scenario)
+
+    # --- what the runner writes -------------------------------------------------------------------------
+    def save_timeline(self, out: Path, test: Any) -> None:
+        arrays: dict[str, Any] = {}
+        for label, (_, _, tr) in self.runs.items():
+            for name, arr in tr.arrays().items():
+                arrays[f"{label.replace('/', '__')}__{name}"] = arr
+        np.savez_compressed(out / "trace.npz", **arrays)
+        sweeps = {f"{d}/{s}": {"offsets_mm": o, "captured": c} for (d, s), (o, c) in self.sweeps.items()}
+        (out / "roa.json").write_text(json.dumps(sweeps, indent=1))
+        (out / "events.json").write_text(json.dumps([{"t_s": t, "event": e} for t, e in self._events], indent=1))
+        test.attach("events.json", json.dumps(self._events), "application/json")
+
+    def write_figures(self, fig_dir: Path, title: str) -> list[Path]:
+        from bench.ems_figures import write_roa_figure, write_scenario_figure
+
+        fig_dir.mkdir(parents=True, exist_ok=True)
+        z0 = ems_plant_params(self.config).gap_nom_m
+        by_tag: dict[str, dict[str, EmsTrace]] = {}
+        for design, tag, tr in self.runs.values():
+            by_tag.setdefault(tag, {})[design] = tr
+        paths = []
+        for tag, runs in by_tag.items():
+            path = fig_dir / f"{tag}.png"
+            write_scenario_figure(path, f"{title}: {tag}", runs, z0)
+            paths.append(path)
+        if self.sweeps:
+            designs = list(dict.fromkeys(d for d, _ in self.sweeps))
+            supplies = list(dict.fromkeys(s for _, s in self.sweeps))
+            path = fig_dir / "region_of_attraction.png"
+            write_roa_figure(path, self.sweeps, designs, supplies)
+            paths.append(path)
+        return paths
+
+
+class MilEmsPlug(EmsBenchPlug):
+    def _simulate(self, cfg: BenchConfig, design: DesignKind, scenario: EmsScenario, label: str) -> EmsTrace:
+        return simulate_mil(cfg, design, scenario)
+
+
+class SilEmsPlug(EmsBenchPlug):
+    """Each run is a lockstep CAN session in ``DIR/sessions/<n>-<design>-<tag>/``; one hub for all."""
+
+    def __init__(self) -> None:
+        self._hub: CanHub | None = None
+        if self.config.bus.interface == "remote" and not self.config.bus.channel:
+            self._hub = CanHub(log_path=self.out_dir / "hub.log").start()
+        super().__init__()
+
+    def _simulate(self, cfg: BenchConfig, design: DesignKind, scenario: EmsScenario, label: str) -> EmsTrace:
+        d = self.out_dir / "sessions" / f"{len(self.runs):02d}-{label.replace('/', '-')}"
+        return simulate_sil(cfg, design, scenario, d, hub_url=self._hub.url if self._hub is not None else None)
+
+    def tearDown(self) -> None:
+        if self._hub is not None:
+            self._hub.stop()
+            self._hub = None
+
+
+def make_ems_plug(cfg: BenchConfig, *, out_dir: Path, progress: ProgressFn | None = None,
+                  on_create: Callable[[Any], None] | None = None) -> type[EmsBenchPlug]:
+    common = {"config": cfg, "out_dir": out_dir, "progress": staticmethod(progress) if progress else None,
+              "on_create": staticmethod(on_create) if on_create else None}
+    if cfg.level == "mil":
+        return type("MilEmsPlug", (MilEmsPlug,), common)
+    if cfg.level == "sil":
+        return type("SilEmsPlug", (SilEmsPlug,), common)
+    raise ValueError(f"the EMS rig runs at levels 'mil' and 'sil', not {cfg.level!r}")
