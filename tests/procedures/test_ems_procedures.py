@@ -1,0 +1,103 @@
+"""The EMS procedures end to end (mil and sil), MIL = SIL in lockstep, rig selection, the CLI."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from bench.cli import main
+from bench.config import load_config
+from bench.ems_bench import initial_gap_scenario, simulate_mil
+from bench.ems_can import simulate_sil
+from bench.runner import RunResult, run_procedure
+from procedures.common import ProcedureError
+
+SHORT = ["ems.run_s=0.5"]
+
+
+def _values(result: RunResult) -> dict[str, Any]:
+    record = json.loads((result.out_dir / "record.json").read_text())
+    return {n: m.get("measured_value") for ph in record["phases"] for n, m in ph["measurements"].items()}
+
+
+def test_mil_equals_sil_over_the_hub_processes(tmp_path: Path) -> None:
+    """Lockstep: the emulator and the controller as processes over the embedded hub give the in-process
+    trace bit for bit (the frames carry already-quantised values losslessly)."""
+    cfg = load_config(overrides=["rig=ems", "level=sil", "bus.interface=remote", "ems.design=fl-i"])
+    sc = initial_gap_scenario(cfg, 6e-3, 0.25)
+    mil = simulate_mil(cfg, "fl-i", sc)
+    sil = simulate_sil(cfg, "fl-i", sc, tmp_path / "s")
+    assert sil.length == mil.length == 250
+    for name, arr in mil.arrays().items():
+        np.testing.assert_array_equal(sil.arrays()[name], arr, err_msg=name)
+    assert (tmp_path / "s" / "can.log").stat().st_size > 0
+
+
+def test_initial_gap_mil_and_sil_virtual_identical(tmp_path: Path) -> None:
+    mil = run_procedure("ems-initial-gap", tmp_path / "mil", overrides=[*SHORT, "level=mil"], progress=False)
+    sil = run_procedure("ems-initial-gap", tmp_path / "sil", overrides=[*SHORT, "level=sil",
+                                                                         "bus.interface=virtual"], progress=False)
+    assert mil.outcome == sil.outcome == "PASS"
+    assert _values(mil) == _values(sil)
+    v = _values(mil)
+    assert v["fl_p6mm_42v_captured"] is False and v["fl_p6mm_captured"] is True
+    for out in (mil.out_dir, sil.out_dir):
+        assert {"record.json", "junit.xml", "trace.npz", "events.json"} <= {p.name for p in out.iterdir()}
+        assert (out / "figures" / "p6mm.png").stat().st_size > 0
+    assert "fl__p6mm__gap" in np.load(mil.out_dir / "trace.npz")
+
+
+def test_mass_step_and_rail_bump(tmp_path: Path) -> None:
+    for design in ("linear", "linear-i"):
+        r = run_procedure("ems-mass-step", tmp_path / design, overrides=["level=mil", f"ems.design={design}"],
+                          progress=False, figures=False)
+        assert r.outcome == "PASS", design
+    bump = run_procedure("ems-rail-bump", tmp_path / "bump", overrides=["level=mil"], progress=False)
+    assert bump.outcome == "PASS"
+    assert _values(bump)["fl_bump_peak_deviation_mm"] > 0.5
+
+
+def test_compare_with_coarse_sweep(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code = main(["run", "ems-compare", "--out", str(tmp_path / "x"), "--quiet", "--set", "ems.roa_step_mm=6",
+                 "--set", "ems.roa_run_s=0.6"])
+    assert code == 0, capsys.readouterr().out[-3000:]
+    out = tmp_path / "x"
+    figs = {p.name for p in (out / "figures").iterdir()}
+    assert {"region_of_attraction.png", "mass.png", "bump.png", "p0p2mm.png", "m6mm_42v.png"} <= figs
+    v = _values_from(out)
+    for d in ("fl", "linear", "fl_i", "linear_i", "pid"):
+        for key in ("settle_time_s", "peak_deviation_mm", "steady_error_mm", "peak_voltage_v"):
+            assert f"{d}_mass_{key}" in v
+    roa = json.loads((out / "roa.json").read_text())
+    assert set(roa) >= {"fl/unlimited", "pid/42V"}
+    record = json.loads((out / "record.json").read_text())
+    assert any(a == "region_of_attraction.png" for ph in record["phases"] for a in ph.get("attachments", {}))
+
+
+def _values_from(out: Path) -> dict[str, Any]:
+    record = json.loads((out / "record.json").read_text())
+    return {n: m.get("measured_value") for ph in record["phases"] for n, m in ph["measurements"].items()}
+
+
+def test_forcing_the_tray_rig_is_a_clear_error(tmp_path: Path) -> None:
+    with pytest.raises(ProcedureError, match="runs on rig 'ems', but the configuration selects rig='tray'"):
+        run_procedure("ems-compare", tmp_path / "x", overrides=["rig=tray"], progress=False)
+    assert not (tmp_path / "x").exists()
+
+
+def test_bad_gains_are_a_usage_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code = main(["run", "ems-initial-gap", "--out", str(tmp_path / "x"), "--set", "ems.gains=explicit",
+                 "--set", "ems.explicit_kp=1e7"])
+    assert code == 2
+    assert "kA kV > kP" in capsys.readouterr().err
+
+
+def test_list_shows_the_ems_procedures(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["list"]) == 0
+    text = capsys.readouterr().out
+    for name in ("ems-initial-gap", "ems-mass-step", "ems-rail-bump", "ems-compare"):
+        assert name in text
