@@ -500,7 +500,7 @@ def test_config_to_dict_is_nested_plain_dict() -> None:
     assert {"level", "controller", "control", "tray", "load", "sensors", "estimator", "travel"} <= set(d)
     assert d["controller"]["kind"] == "pose"
     assert d["control"]["delay_samples"] == 3
-    assert all(isinstance(v, dict) for k, v in d.items() if k != "level"), d
+    assert all(isinstance(v, dict) for k, v in d.items() if k not in ("level", "rig")), d
     json.dumps(d)  # plain data only
 
 
