@@ -5,7 +5,14 @@ the active magnets; inputs u_k = i_cmd,k - i_bias,k. About the bias point (gap0,
 contributes a_k = 2 K i_k0^2 / gap0^3 (negative stiffness) and b_k = 2 K i_k0 / gap0^2 with
 W_k = [1, dy_k, -dx_k]; then M [dz, p, q]'' = sum a_k W_k^T W_k ([dz, p, q] - pose0) + sum b_k W_k^T u_k,
 where pose0 = (gap_nom - gap0, 0, 0). The model is discretised exactly (zero-order hold) by a truncated
-series of the augmented matrix exponential; filterpy's KalmanFilter does predict and update.
+series of the augmented matrix exponential.
+
+Two implementations of predict and update, selected per filter: the compiled kernels of
+:mod:`controller.kernels` (default; one call each per period), and the readable reference
+(``reference=True``): :func:`linear_model`, :func:`discretize` and filterpy's ``KalmanFilter``. They agree to
+rounding (tested). The model changes every period (the measured x_cg moves the lever arms by its noise,
+the pose loops and the lift ramp move the bias point), so a cache of discretisations would never hit;
+the kernel rebuilds and discretises it in a few microseconds instead.
 """
 
 from __future__ import annotations
@@ -16,6 +23,8 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 from filterpy.kalman import KalmanFilter
+
+from controller import kernels
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -105,41 +114,56 @@ class TrayKalman:
     """The estimator: one predict and one update per control period, with the model rebuilt each time."""
 
     def __init__(self, *, dt: float, tuning: KalmanTuning, mass_matrix: FloatArray, k_mag: float,
-                 gap_nom_m: float, lever_sums: tuple[float, float, float] = (8.0, 2.0, 0.625)) -> None:
+                 gap_nom_m: float, lever_sums: tuple[float, float, float] = (8.0, 2.0, 0.625),
+                 reference: bool = False) -> None:
         """``lever_sums`` are sum(1), sum(dy^2), sum(dx^2) over a typical active set: they scale the
-        white-acceleration noise so that heave, roll and pitch all get about ``observer_hz``."""
+        white-acceleration noise so that heave, roll and pitch all get about ``observer_hz``.
+        ``reference`` selects the numpy/filterpy implementation instead of the compiled kernels."""
         self.dt = dt
         self.k_mag = k_mag
         self.gap_nom_m = gap_nom_m
         self.mass_matrix = mass_matrix
-        self.mass_matrix_inv: FloatArray = np.asarray(np.linalg.inv(mass_matrix), dtype=np.float64)
+        self.mass_matrix_inv: FloatArray = np.ascontiguousarray(np.linalg.inv(mass_matrix), dtype=np.float64)
         self._r_var = tuning.meas_std_m**2
         omega = 2 * math.pi * tuning.observer_hz
         psd = np.array([omega**4 * self._r_var * dt / s for s in lever_sums])
-        self._q = white_acceleration_q(dt, psd)
-        self.kf = KalmanFilter(dim_x=N_STATE, dim_z=8)
-        self.kf.Q = self._q
+        self._q = np.ascontiguousarray(white_acceleration_q(dt, psd))
+        self.reference = reference
+        self.x: FloatArray = np.zeros(N_STATE)
+        """Estimate [dz, dz', p, p', q, q'] (SI), updated in place."""
+        self.P: FloatArray = np.zeros((N_STATE, N_STATE))
+        """Its covariance, updated in place."""
         self.initialized = False
 
     @property
     def state(self) -> FloatArray:
-        """Current estimate [dz, dz', p, p', q, q'] (SI)."""
-        out: FloatArray = self.kf.x[:, 0].copy()
-        return out
+        """Current estimate [dz, dz', p, p', q, q'] (SI), a copy."""
+        return self.x.copy()
 
     def reset(self, dz_meas: FloatArray, dx: FloatArray, dy: FloatArray) -> None:
         """Start from the least-squares pose of the measurements, at rest."""
         h = measurement_matrix(dx, dy)[:, list(POSE_ROWS)]
         pose, *_ = np.linalg.lstsq(h, dz_meas, rcond=None)
-        x = np.zeros((N_STATE, 1))
-        x[list(POSE_ROWS), 0] = pose
-        self.kf.x = x
-        p0 = np.diag([1e-8, 1e-4, 1e-7, 1e-3, 1e-7, 1e-3])
-        self.kf.P = p0
+        self.x[:] = 0.0
+        self.x[list(POSE_ROWS)] = pose
+        self.P[:] = np.diag([1e-8, 1e-4, 1e-7, 1e-3, 1e-7, 1e-3])
         self.initialized = True
 
+    def predict_about(self, *, dx: FloatArray, dy: FloatArray, bias_currents_a: FloatArray,
+                      command_a: FloatArray, gap0_m: float) -> None:
+        """Propagate one period with the command [A] that acts over it, linearised about the bias point
+        (gap0, bias currents) of the active magnets at offsets (dx, dy) [m]."""
+        if self.reference:
+            model = linear_model(dx=dx, dy=dy, bias_currents_a=bias_currents_a, gap0_m=gap0_m,
+                                 gap_nom_m=self.gap_nom_m, k_mag=self.k_mag, mass_matrix_inv=self.mass_matrix_inv)
+            self.predict(model, command_a - bias_currents_a)
+            return
+        kernels.kf_predict(self.x, self.P, _c(dx), _c(dy), _c(bias_currents_a), _c(command_a - bias_currents_a),
+                           float(gap0_m), self.gap_nom_m, self.k_mag, self.mass_matrix_inv, self.dt, self._q)
+
     def predict(self, model: LinearModel, u: FloatArray) -> None:
-        """Propagate one period with the input u [A] that acts over it (offset c folded into B)."""
+        """Propagate one period with the input u [A] that acts over it (offset c folded into B): the
+        reference implementation (:func:`discretize`, filterpy's ``predict``)."""
         n_in = model.b.shape[1]
         b_aug = np.empty((N_STATE, n_in + 1))
         b_aug[:, :n_in] = model.b
@@ -148,10 +172,33 @@ class TrayKalman:
         u_aug = np.empty((n_in + 1, 1))
         u_aug[:n_in, 0] = u
         u_aug[n_in, 0] = 1.0
-        self.kf.predict(u=u_aug, B=bd, F=ad, Q=self._q)
+        kf = self._filterpy(n_in)
+        kf.predict(u=u_aug, B=bd, F=ad, Q=self._q)
+        self._take(kf)
 
     def update(self, dz_meas: FloatArray, dx: FloatArray, dy: FloatArray) -> None:
         """Correct with the measured dz_k [m] of the active magnets at offsets (dx, dy)."""
+        if not self.reference:
+            kernels.kf_update(self.x, self.P, _c(dz_meas), _c(dx), _c(dy), self._r_var)
+            return
         h = measurement_matrix(dx, dy)
         r = np.eye(dz_meas.shape[0]) * self._r_var
-        self.kf.update(dz_meas[:, None], R=r, H=h)
+        kf = self._filterpy(dz_meas.shape[0])
+        kf.update(dz_meas[:, None], R=r, H=h)
+        self._take(kf)
+
+    def _filterpy(self, dim_z: int) -> KalmanFilter:
+        kf = KalmanFilter(dim_x=N_STATE, dim_z=dim_z)
+        kf.x = self.x[:, None].copy()
+        kf.P = self.P.copy()
+        kf.Q = self._q
+        return kf
+
+    def _take(self, kf: KalmanFilter) -> None:
+        self.x[:] = kf.x[:, 0]
+        self.P[:] = kf.P
+
+
+def _c(a: FloatArray) -> FloatArray:
+    """A C-contiguous float64 array (the kernels' layout), without a copy when it already is one."""
+    return np.ascontiguousarray(a, dtype=np.float64)

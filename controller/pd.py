@@ -8,6 +8,8 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from controller import kernels
+
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
 
@@ -39,14 +41,25 @@ class GapPd:
         self._was_active = np.zeros(n, dtype=bool)
 
     def step(self, error_m: FloatArray, active: BoolArray) -> FloatArray:
-        """PD current [A] for each magnet (0 where inactive). error_m may hold NaN where inactive."""
+        """PD current [A] for each magnet (0 where inactive). error_m may hold NaN where inactive.
+
+        The compiled kernel :func:`controller.kernels.pd_step`; :meth:`step_reference` is the same step in
+        numpy (the readable definition it is tested against)."""
+        out = np.empty(self._d.shape[0])
+        kernels.pd_step(np.ascontiguousarray(error_m, dtype=float), np.ascontiguousarray(active, dtype=bool),
+                        self._e_prev, self._d, self._was_active, self._beta, self.dt, self.gains.kp_a_per_m,
+                        self.gains.kd_a_s_per_m, out)
+        return out
+
+    def step_reference(self, error_m: FloatArray, active: BoolArray) -> FloatArray:
+        """:meth:`step` in numpy."""
         e = np.where(active, error_m, 0.0)
         fresh = active & ~self._was_active
         e_prev = np.where(fresh, e, self._e_prev)   # no derivative kick at activation (d is 0 while inactive)
         d = self._d + self._beta * ((e - e_prev) / self.dt - self._d)
-        self._e_prev = e
-        self._d = np.where(active, d, 0.0)
-        self._was_active = active.copy()
+        self._e_prev[:] = e
+        self._d[:] = np.where(active, d, 0.0)
+        self._was_active[:] = active
         out: FloatArray = np.where(active, self.gains.kp_a_per_m * e + self.gains.kd_a_s_per_m * self._d, 0.0)
         return out
 

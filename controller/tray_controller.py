@@ -2,6 +2,10 @@
 
 Pure: :meth:`TrayController.step` takes one sensor frame with its bench time and returns the coil
 commands; commands from the operator arrive as method calls with an explicit time. No clock, no I/O.
+
+The per-magnet arithmetic (allocation and bias currents, PD, the Kalman filter) runs in the compiled
+kernels of :mod:`controller.kernels`; ``TrayController(params, reference=True)`` runs the numpy/filterpy
+reference implementations instead (tested to give the same commands to rounding).
 """
 
 from __future__ import annotations
@@ -11,9 +15,10 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
+from controller import kernels
 from controller.active_set import EdgeRule, initial_active, update_active
 from controller.allocation import bias_currents, nominal_forces, uniform_bias_current
-from controller.kalman import KalmanTuning, TrayKalman, linear_model
+from controller.kalman import KalmanTuning, TrayKalman
 from controller.pd import GapPd, PdGains
 from controller.pose import LocalIntegrators, PoseGains, PoseIntegrators, VirtualInputs
 from controller.statemachine import LEVITATED, State, Supervisor, SupervisorParams
@@ -108,12 +113,14 @@ class _Applied:
 class TrayController:
     """Runs one control period per :meth:`step`."""
 
-    def __init__(self, params: ControllerParams) -> None:
+    def __init__(self, params: ControllerParams, *, reference: bool = False) -> None:
+        """``reference``: the numpy/filterpy implementations instead of the compiled kernels."""
         self.params = params
+        self.reference = reference
         m = params.model
         self._mx = np.asarray(m.magnet_x_m, dtype=float)
         self._my = np.asarray(m.magnet_y_m, dtype=float)
-        self._side = np.sign(self._my)
+        self._side = np.ascontiguousarray(np.sign(self._my))
         n = self._mx.shape[0]
         self._n = n
         self._weight_n = m.mass_kg * GRAVITY_M_S2
@@ -122,7 +129,7 @@ class TrayController:
         self.pose = PoseIntegrators(params.pose, self._weight_n / 4)
         self.local = LocalIntegrators(params.ki_local_a_per_m_s, n, m.current_max_a)
         self.kalman = TrayKalman(dt=params.dt, tuning=params.kalman, mass_matrix=m.mass_matrix(),
-                                 k_mag=m.k_mag, gap_nom_m=m.gap_nom_m)
+                                 k_mag=m.k_mag, gap_nom_m=m.gap_nom_m, reference=reference)
         self.pose_enabled = params.kind == "pose"
         self._active: BoolArray | None = None
         zero = _Applied(np.zeros(n), np.zeros(n), np.zeros(n, dtype=bool))
@@ -165,16 +172,18 @@ class TrayController:
         geometric = (initial_active(p.edge, self._mx, x_cg) if self._active is None
                      else update_active(p.edge, self._active, self._mx, x_cg))
         self._active = geometric
-        active = geometric & np.isfinite(frame.gap_m)
-        dx = self._mx - x_cg
         gap = frame.gap_m
-        if active.any():
-            self._last_gap_m = float(np.nanmean(gap[active]))
+        active = geometric & np.isfinite(gap)
+        dx = self._mx - x_cg
+        n_active = int(np.count_nonzero(active))
+        gap_on = gap[active]
+        if n_active:
+            self._last_gap_m = float(gap_on.mean())   # the active readings are finite
 
         levitated = sup.state in LEVITATED
         # Estimator: correct with this period's samples.
-        dz_meas = m.gap_nom_m - gap[active]
-        if levitated and active.sum() >= 3:
+        if levitated and n_active >= 3:
+            dz_meas = m.gap_nom_m - gap_on
             if not self.kalman.initialized:
                 self.kalman.reset(dz_meas, dx[active], self._my[active])
             else:
@@ -184,7 +193,7 @@ class TrayController:
         gap_ref = sup.gap_reference(t)
         error = gap - gap_ref
         if levitated:
-            self._check_faults(t, error, active)
+            self._check_faults(t, error, active, n_active)
             levitated = sup.state in LEVITATED
 
         virtual = VirtualInputs(self._weight_n / 4)
@@ -196,20 +205,25 @@ class TrayController:
             elif sup.state is State.LANDING:
                 virtual = self.pose.value  # held, not integrated, while the reference ramps down
         if p.kind == "pd":
-            bias = np.where(active, uniform_bias_current(self._weight_n, int(active.sum()), gap_ref, m.k_mag), 0.0)
-        else:
+            bias = np.where(active, uniform_bias_current(self._weight_n, n_active, gap_ref, m.k_mag), 0.0)
+        elif self.reference:
             fn = nominal_forces(dx, self._side, force_n=virtual.force_n, pitch_force_n=virtual.pitch_force_n,
                                 roll_split=virtual.roll_split, length_m=m.length_m)
             bias = np.where(active, bias_currents(fn, gap_ref, m.k_mag), 0.0)
+        else:
+            bias = np.empty(self._n)
+            kernels.triangular_bias(dx, self._side, active, virtual.force_n, virtual.pitch_force_n,
+                                    virtual.roll_split, m.length_m, gap_ref, m.k_mag, bias)
 
+        pd_step = self.pd.step_reference if self.reference else self.pd.step
         if levitated:
-            feedback = self.pd.step(error, active)
+            feedback = pd_step(error, active)
             if p.kind == "local-integrators" and sup.state in (State.LEVITATING, State.TRAVELLING):
                 feedback = feedback + self.local.step(error, active, p.dt)
             raw = (bias + feedback) * sup.coil_scale(t)
             command = np.where(active, np.clip(raw, 0.0, m.current_max_a), 0.0)
         else:
-            self.pd.step(error, np.zeros(self._n, dtype=bool))
+            pd_step(error, np.zeros(self._n, dtype=bool))
             command = np.zeros(self._n)
             if self.kalman.initialized and sup.state is State.IDLE:
                 self.kalman.initialized = False
@@ -225,17 +239,14 @@ class TrayController:
                              fault_reason=sup.fault_reason)
 
     def _predict(self, applied: _Applied, dx: FloatArray, gap_ref: float) -> None:
-        m = self.params.model
         on = applied.active
         if not on.any():
             return
-        model = linear_model(dx=dx[on], dy=self._my[on], bias_currents_a=applied.bias[on], gap0_m=gap_ref,
-                             gap_nom_m=m.gap_nom_m, k_mag=m.k_mag, mass_matrix_inv=self.kalman.mass_matrix_inv)
-        self.kalman.predict(model, applied.command[on] - applied.bias[on])
+        self.kalman.predict_about(dx=dx[on], dy=self._my[on], bias_currents_a=applied.bias[on],
+                                  command_a=applied.command[on], gap0_m=gap_ref)
 
-    def _check_faults(self, t: float, error: FloatArray, active: BoolArray) -> None:
+    def _check_faults(self, t: float, error: FloatArray, active: BoolArray, n_valid: int) -> None:
         p = self.params
-        n_valid = int(active.sum())
         if n_valid < p.min_valid_sensors:
             self.supervisor.fault(t, f"only {n_valid} valid gap sensors under the tray, "
                                      f"need at least {p.min_valid_sensors}")

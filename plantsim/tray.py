@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
+from plantsim import kernels
+
 FloatArray = npt.NDArray[np.float64]
 
 GRAVITY_M_S2 = 9.81
@@ -153,6 +155,17 @@ class TrayPlant:
         self._pad_floor = -(params.gap_landed_m - params.gap_nom_m)
         self._contact_height = params.gap_nom_m - params.min_force_gap_m
         self._tau = params.coil_time_constant_s
+        # Contiguous copies and a constants vector for the compiled step (plantsim/kernels.py).
+        c = np.empty(kernels.N_CONST)
+        c[kernels.C_HALF_L], c[kernels.C_HALF_W], c[kernels.C_K_MAG] = half_l, half_w, params.k_mag
+        c[kernels.C_GAP_NOM], c[kernels.C_MIN_GAP] = params.gap_nom_m, params.min_force_gap_m
+        c[kernels.C_PAD_FLOOR], c[kernels.C_CONTACT] = self._pad_floor, self._contact_height
+        c[kernels.C_PAD_K], c[kernels.C_PAD_C] = params.pad_stiffness_n_per_m, params.pad_damping_n_s_per_m
+        c[kernels.C_TAU], c[kernels.C_I_MAX] = self._tau, params.current_max_a
+        self._consts = c
+        self._pad_xy = np.ascontiguousarray(np.stack([self._pad_x, self._pad_y], axis=1).ravel())
+        self._m_inv_c = np.ascontiguousarray(self._m_inv)
+        self._gravity_c = np.ascontiguousarray(self._gravity, dtype=float)
 
     def landed_state(self) -> TrayState:
         """Resting on the pads with the coils off: the static equilibrium of the four pad springs under
@@ -226,7 +239,21 @@ class TrayPlant:
 
         The lever arms use x_cg at the middle of the step for all four stages (x_cg moves at most tens of
         micrometres within a step, which changes no gap measurably), also for the forces returned.
+        Computed by the compiled kernel :func:`plantsim.kernels.rk4_step`; :meth:`step_reference` is the
+        same step in numpy (the readable definition the kernel is tested against).
         """
+        n = self._mx.shape[0]
+        pose, rate, cur, forces = np.empty(3), np.empty(3), np.empty(n), np.empty(n)
+        kernels.rk4_step(np.ascontiguousarray(state.pose, dtype=float), np.ascontiguousarray(state.rate, dtype=float),
+                         np.ascontiguousarray(state.currents, dtype=float),
+                         np.ascontiguousarray(command, dtype=float), float(dt), 0.5 * (x_start + x_end),
+                         self._mx, self._my, self._gravity_c, self._m_inv_c, self._consts, self._pad_xy,
+                         pose, rate, cur, forces)
+        return TrayState(pose, rate, cur), forces
+
+    def step_reference(self, state: TrayState, command: FloatArray, dt: float, x_start: float,
+                       x_end: float) -> tuple[TrayState, FloatArray]:
+        """:meth:`step_with_forces` in numpy: the readable definition of the step."""
         target = np.clip(command, 0.0, self.params.current_max_a)
         i0 = state.currents
         decay_half = math.exp(-0.5 * dt / self._tau)

@@ -340,7 +340,7 @@ def test_kalman_hover_rates_near_zero(hover: dict[str, object]) -> None:
     np.testing.assert_array_less(np.abs(truth[:, 1::2].mean(axis=0)), 2e-5)
     # Scatter: the filter's own posterior/prior std sqrt(P) is conservative here (it assumes R = (5 um)^2,
     # the sensors have 2 um): rms error < sqrt(P_rate).
-    p_rate = np.sqrt(np.diag(kf.kf.P)[1::2])
+    p_rate = np.sqrt(np.diag(kf.P)[1::2])
     np.testing.assert_array_less(np.sqrt(np.mean(rate_err**2, axis=0)), p_rate)
     # Mean rate offset: the bias-induced pose error e makes the model predict a spurious acceleration
     # C_ii e that the ~60 Hz observer (l1 ~ sqrt(2) w, l2 ~ w^2) balances with a rate offset
@@ -373,7 +373,7 @@ def test_kalman_recovers_from_a_wrong_estimate(hover: dict[str, object], axis: i
     assert isinstance(base, MilBench)
     ref = copy.deepcopy(base)
     pert = copy.deepcopy(base)
-    pert.controller.kalman.kf.x[axis, 0] += offset
+    pert.controller.kalman.x[axis] += offset
     lever = [1.0, 1.0, 0.5, 1.0, 0.375, 1.0][axis]
     diff, abs_err = [], []
     for _ in range(60):

@@ -1,0 +1,139 @@
+"""Compiled (numba) kernels of the tray plant's hot path: one RK4 step of the rigid body with its magnets,
+landing pads, magnet-face stop and first-order current loops.
+
+The readable definition is the numpy code of :class:`plantsim.tray.TrayPlant` (``_wrench`` and
+``step_reference``); these kernels compute the same expressions magnet by magnet, in scalar loops, so a
+period costs two kernel calls instead of about a hundred numpy calls on 3- to 20-element arrays (which
+is where the time went: call overhead, not arithmetic). ``tests/plantsim/test_kernels.py`` holds the
+kernel to the numpy reference to rounding (1e-12 relative).
+
+Pure functions of explicit arrays; the outputs are written into arrays the caller passes. Compiled
+eagerly at import for the signatures below and cached on disk (``cache=True``): the first import on a
+machine compiles (a few seconds, once), later imports load the cache.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+# Layout of the float64 constants vector ``c`` (built once by TrayPlant).
+C_HALF_L, C_HALF_W, C_K_MAG, C_GAP_NOM, C_MIN_GAP, C_PAD_FLOOR, C_CONTACT, C_PAD_K, C_PAD_C, C_TAU, C_I_MAX = range(11)
+N_CONST = 11
+
+
+@njit("UniTuple(float64, 3)(float64, float64, float64, float64, float64, float64, float64[::1], float64[::1], "
+      "float64[::1], float64[::1], float64[::1], float64[::1], boolean, float64[::1])",
+      cache=True, nogil=True)
+def wrench(z: float, p: float, q: float, vz: float, vp: float, vq: float, cur: np.ndarray, dx: np.ndarray,
+           my: np.ndarray, gravity: np.ndarray, c: np.ndarray, pad_xy: np.ndarray,
+           want_forces: bool, forces: np.ndarray) -> tuple[float, float, float]:
+    """Generalised force (z, p, q) on the tray; the magnet forces go to ``forces`` if ``want_forces``.
+
+    ``dx`` are the offsets x_k - x_cg; ``pad_xy`` is (x, y) of the four pads, flattened.
+    """
+    half_l, half_w = c[C_HALF_L], c[C_HALF_W]
+    k_mag, gap_nom, min_gap = c[C_K_MAG], c[C_GAP_NOM], c[C_MIN_GAP]
+    contact = c[C_CONTACT]
+    tilt = abs(p) * half_w + abs(q) * half_l
+    stop = z + tilt > contact
+    qz, qp, qq = gravity[0], gravity[1], gravity[2]
+    for k in range(dx.shape[0]):
+        d = dx[k]
+        covered = abs(d) < half_l
+        f = 0.0
+        dz = z + p * my[k] + q * (-d)
+        if covered:
+            g = gap_nom - dz
+            if g < min_gap:
+                g = min_gap
+            r = cur[k] / g
+            f = k_mag * (r * r)
+            if stop and dz > contact:
+                f_stop = -c[C_PAD_K] * (dz - contact)
+                qz += f_stop
+                qp += f_stop * my[k]
+                qq += f_stop * (-d)
+        if want_forces:
+            forces[k] = f
+        qz += f
+        qp += f * my[k]
+        qq += f * (-d)
+    if z - tilt < c[C_PAD_FLOOR]:
+        for j in range(4):
+            px, py = pad_xy[2 * j], pad_xy[2 * j + 1]
+            corner = z + p * py + q * (-px)
+            corner_rate = vz + vp * py + vq * (-px)
+            pen = c[C_PAD_FLOOR] - corner
+            if pen > 0:
+                fp = c[C_PAD_K] * pen - c[C_PAD_C] * corner_rate
+                if fp > 0:
+                    qz += fp
+                    qp += fp * py
+                    qq += fp * (-px)
+    return qz, qp, qq
+
+
+@njit("void(float64[::1], float64[::1], float64[::1], float64[::1], float64, float64, float64[::1], "
+      "float64[::1], float64[::1], float64[:, ::1], float64[::1], float64[::1], "
+      "float64[::1], float64[::1], float64[::1], float64[::1])", cache=True, nogil=True)
+def rk4_step(pose: np.ndarray, rate: np.ndarray, i0: np.ndarray, command: np.ndarray, dt: float, x_cg: float,
+             mx: np.ndarray, my: np.ndarray, gravity: np.ndarray, m_inv: np.ndarray, c: np.ndarray,
+             pad_xy: np.ndarray, pose_out: np.ndarray, rate_out: np.ndarray, cur_out: np.ndarray,
+             forces_out: np.ndarray) -> None:
+    """One classical RK4 step of (pose, rate) over dt with the exact current-loop solution; x_cg fixed over
+    the step (the caller passes its mid-step value). Writes the new pose, rate and currents, and the magnet
+    forces at the start of the step. Mirrors :meth:`plantsim.tray.TrayPlant.step_reference`."""
+    n = mx.shape[0]
+    i_max = c[C_I_MAX]
+    decay_half = math.exp(-0.5 * dt / c[C_TAU])
+    decay_full = decay_half * decay_half
+    dx = np.empty(n)
+    i_half = np.empty(n)
+    for k in range(n):
+        dx[k] = mx[k] - x_cg
+        t = command[k]
+        if t < 0.0:
+            t = 0.0
+        elif t > i_max:
+            t = i_max
+        i_half[k] = t + (i0[k] - t) * decay_half
+        cur_out[k] = t + (i0[k] - t) * decay_full
+    z0, p0, q0 = pose[0], pose[1], pose[2]
+    vz0, vp0, vq0 = rate[0], rate[1], rate[2]
+    h = 0.5 * dt
+    # stage 1 (also the forces returned)
+    g0, g1, g2 = wrench(z0, p0, q0, vz0, vp0, vq0, i0, dx, my, gravity, c, pad_xy, True, forces_out)
+    a1z = m_inv[0, 0] * g0 + m_inv[0, 1] * g1 + m_inv[0, 2] * g2
+    a1p = m_inv[1, 0] * g0 + m_inv[1, 1] * g1 + m_inv[1, 2] * g2
+    a1q = m_inv[2, 0] * g0 + m_inv[2, 1] * g1 + m_inv[2, 2] * g2
+    # stage 2
+    z2, p2, q2 = z0 + h * vz0, p0 + h * vp0, q0 + h * vq0
+    vz2, vp2, vq2 = vz0 + h * a1z, vp0 + h * a1p, vq0 + h * a1q
+    g0, g1, g2 = wrench(z2, p2, q2, vz2, vp2, vq2, i_half, dx, my, gravity, c, pad_xy, False, forces_out)
+    a2z = m_inv[0, 0] * g0 + m_inv[0, 1] * g1 + m_inv[0, 2] * g2
+    a2p = m_inv[1, 0] * g0 + m_inv[1, 1] * g1 + m_inv[1, 2] * g2
+    a2q = m_inv[2, 0] * g0 + m_inv[2, 1] * g1 + m_inv[2, 2] * g2
+    # stage 3
+    z3, p3, q3 = z0 + h * vz2, p0 + h * vp2, q0 + h * vq2
+    vz3, vp3, vq3 = vz0 + h * a2z, vp0 + h * a2p, vq0 + h * a2q
+    g0, g1, g2 = wrench(z3, p3, q3, vz3, vp3, vq3, i_half, dx, my, gravity, c, pad_xy, False, forces_out)
+    a3z = m_inv[0, 0] * g0 + m_inv[0, 1] * g1 + m_inv[0, 2] * g2
+    a3p = m_inv[1, 0] * g0 + m_inv[1, 1] * g1 + m_inv[1, 2] * g2
+    a3q = m_inv[2, 0] * g0 + m_inv[2, 1] * g1 + m_inv[2, 2] * g2
+    # stage 4
+    z4, p4, q4 = z0 + dt * vz3, p0 + dt * vp3, q0 + dt * vq3
+    vz4, vp4, vq4 = vz0 + dt * a3z, vp0 + dt * a3p, vq0 + dt * a3q
+    g0, g1, g2 = wrench(z4, p4, q4, vz4, vp4, vq4, cur_out, dx, my, gravity, c, pad_xy, False, forces_out)
+    a4z = m_inv[0, 0] * g0 + m_inv[0, 1] * g1 + m_inv[0, 2] * g2
+    a4p = m_inv[1, 0] * g0 + m_inv[1, 1] * g1 + m_inv[1, 2] * g2
+    a4q = m_inv[2, 0] * g0 + m_inv[2, 1] * g1 + m_inv[2, 2] * g2
+    w = dt / 6
+    pose_out[0] = z0 + w * (vz0 + 2 * vz2 + 2 * vz3 + vz4)
+    pose_out[1] = p0 + w * (vp0 + 2 * vp2 + 2 * vp3 + vp4)
+    pose_out[2] = q0 + w * (vq0 + 2 * vq2 + 2 * vq3 + vq4)
+    rate_out[0] = vz0 + w * (a1z + 2 * a2z + 2 * a3z + a4z)
+    rate_out[1] = vp0 + w * (a1p + 2 * a2p + 2 * a3p + a4p)
+    rate_out[2] = vq0 + w * (a1q + 2 * a2q + 2 * a3q + a4q)
