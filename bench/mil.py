@@ -21,7 +21,6 @@ from controller.node import ControllerNode
 from controller.statemachine import State
 from controller.tray_controller import ControlOutput, TrayController
 from drivers.frames import SYNC_MODULO, CoilCommand
-from drivers.nodes import gaps_from_samples
 from plantsim.emulator import Move, TrayEmulator, Truth
 
 
@@ -90,7 +89,7 @@ class MilBench:
         assert out is not None
         emu.queue_command(cmd)
         truth = emu.advance_period()
-        self._record(n, truth, gaps_from_samples(left, right), cmd, out)
+        self._record(n, truth, self.node.last_gaps, cmd, out)   # the readings the controller saw
         self._note_changes(t, out.active, out.state, out.fault_reason)
         self.step_index = n + 1
         for observer in self.observers:

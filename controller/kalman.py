@@ -27,6 +27,7 @@ from filterpy.kalman import KalmanFilter
 from controller import kernels
 
 FloatArray = npt.NDArray[np.float64]
+BoolArray = npt.NDArray[np.bool_]
 
 N_STATE = 6
 POSE_ROWS = (0, 2, 4)
@@ -150,15 +151,17 @@ class TrayKalman:
         self.initialized = True
 
     def predict_about(self, *, dx: FloatArray, dy: FloatArray, bias_currents_a: FloatArray,
-                      command_a: FloatArray, gap0_m: float) -> None:
+                      command_a: FloatArray, gap0_m: float, active: BoolArray | None = None) -> None:
         """Propagate one period with the command [A] that acts over it, linearised about the bias point
-        (gap0, bias currents) of the active magnets at offsets (dx, dy) [m]."""
+        (gap0, bias currents) of the active magnets at offsets (dx, dy) [m]. With ``active`` the arrays
+        are of every magnet and only the active ones count; without it, they are the active ones'."""
+        on = np.ones(dx.shape[0], dtype=bool) if active is None else active
         if self.reference:
-            model = linear_model(dx=dx, dy=dy, bias_currents_a=bias_currents_a, gap0_m=gap0_m,
+            model = linear_model(dx=dx[on], dy=dy[on], bias_currents_a=bias_currents_a[on], gap0_m=gap0_m,
                                  gap_nom_m=self.gap_nom_m, k_mag=self.k_mag, mass_matrix_inv=self.mass_matrix_inv)
-            self.predict(model, command_a - bias_currents_a)
+            self.predict(model, command_a[on] - bias_currents_a[on])
             return
-        kernels.kf_predict(self.x, self.P, _c(dx), _c(dy), _c(bias_currents_a), _c(command_a - bias_currents_a),
+        kernels.kf_predict(self.x, self.P, _c(dx), _c(dy), _c(bias_currents_a), _c(command_a), _b(on),
                            float(gap0_m), self.gap_nom_m, self.k_mag, self.mass_matrix_inv, self.dt, self._q)
 
     def predict(self, model: LinearModel, u: FloatArray) -> None:
@@ -176,15 +179,18 @@ class TrayKalman:
         kf.predict(u=u_aug, B=bd, F=ad, Q=self._q)
         self._take(kf)
 
-    def update(self, dz_meas: FloatArray, dx: FloatArray, dy: FloatArray) -> None:
-        """Correct with the measured dz_k [m] of the active magnets at offsets (dx, dy)."""
+    def update(self, dz_meas: FloatArray, dx: FloatArray, dy: FloatArray, active: BoolArray | None = None) -> None:
+        """Correct with the measured dz_k [m] of the active magnets at offsets (dx, dy) [m] (with
+        ``active``: arrays of every magnet, of which only the active ones count)."""
+        on = np.ones(dz_meas.shape[0], dtype=bool) if active is None else active
         if not self.reference:
-            kernels.kf_update(self.x, self.P, _c(dz_meas), _c(dx), _c(dy), self._r_var)
+            kernels.kf_update(self.x, self.P, _c(dz_meas), _c(dx), _c(dy), _b(on), self._r_var)
             return
-        h = measurement_matrix(dx, dy)
-        r = np.eye(dz_meas.shape[0]) * self._r_var
-        kf = self._filterpy(dz_meas.shape[0])
-        kf.update(dz_meas[:, None], R=r, H=h)
+        z = dz_meas[on]
+        h = measurement_matrix(dx[on], dy[on])
+        r = np.eye(z.shape[0]) * self._r_var
+        kf = self._filterpy(z.shape[0])
+        kf.update(z[:, None], R=r, H=h)
         self._take(kf)
 
     def _filterpy(self, dim_z: int) -> KalmanFilter:
@@ -197,6 +203,10 @@ class TrayKalman:
     def _take(self, kf: KalmanFilter) -> None:
         self.x[:] = kf.x[:, 0]
         self.P[:] = kf.P
+
+
+def _b(a: BoolArray) -> BoolArray:
+    return np.ascontiguousarray(a, dtype=np.bool_)
 
 
 def _c(a: FloatArray) -> FloatArray:

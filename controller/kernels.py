@@ -27,13 +27,27 @@ N_STATE = 6
 DISCRETIZE_ORDER = 8
 
 
-@njit("void(float64[::1], float64[:, ::1], float64[::1], float64[::1], float64[::1], float64)",
+@njit("int64(boolean[::1], float64[::1], float64[::1], float64[::1], float64[::1], float64[::1], float64[::1])",
       cache=True, nogil=True)
-def kf_update(x: np.ndarray, P: np.ndarray, z: np.ndarray, dx: np.ndarray, dy: np.ndarray,
-              r_var: float) -> None:
-    """Kalman update in place with measurements z_k = dz_k of magnets at (dx_k, dy_k), rows
-    H_k = [1, 0, dy_k, 0, -dx_k, 0], R = r_var I; Joseph-form covariance, as filterpy's ``update``."""
-    n = z.shape[0]
+def _compact(on: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray, a_out: np.ndarray, b_out: np.ndarray,
+             c_out: np.ndarray) -> int:
+    n = 0
+    for k in range(on.shape[0]):
+        if on[k]:
+            a_out[n], b_out[n], c_out[n] = a[k], b[k], c[k]
+            n += 1
+    return n
+
+
+@njit("void(float64[::1], float64[:, ::1], float64[::1], float64[::1], float64[::1], boolean[::1], float64)",
+      cache=True, nogil=True)
+def kf_update(x: np.ndarray, P: np.ndarray, z_all: np.ndarray, dx_all: np.ndarray, dy_all: np.ndarray,
+              on: np.ndarray, r_var: float) -> None:
+    """Kalman update in place with measurements z_k = dz_k of the magnets where ``on``, at (dx_k, dy_k),
+    rows H_k = [1, 0, dy_k, 0, -dx_k, 0], R = r_var I; Joseph-form covariance, as filterpy's ``update``."""
+    m_all = on.shape[0]
+    z, dx, dy = np.empty(m_all), np.empty(m_all), np.empty(m_all)
+    n = _compact(on, z_all, dx_all, dy_all, z, dx, dy)
     # PHt = P H^T (6 x n); S = H P H^T + R (n x n)
     pht = np.empty((N_STATE, n))
     for i in range(N_STATE):
@@ -110,16 +124,24 @@ def kf_update(x: np.ndarray, P: np.ndarray, z: np.ndarray, dx: np.ndarray, dy: n
             P[i, j] = acc + r_var * kk
 
 
-@njit("void(float64[::1], float64[:, ::1], float64[::1], float64[::1], float64[::1], float64[::1], float64, "
-      "float64, float64, float64[:, ::1], float64, float64[:, ::1])", cache=True, nogil=True)
-def kf_predict(x: np.ndarray, P: np.ndarray, dx: np.ndarray, dy: np.ndarray, bias: np.ndarray,
-               u: np.ndarray, gap0: float, gap_nom: float, k_mag: float, m_inv: np.ndarray, dt: float,
-               Q: np.ndarray) -> None:
-    """Kalman predict in place over dt about the bias point (gap0, bias currents) of the active magnets
-    at (dx_k, dy_k) with inputs u_k = i_cmd,k - i_bias,k: the model of
+@njit("void(float64[::1], float64[:, ::1], float64[::1], float64[::1], float64[::1], float64[::1], boolean[::1], "
+      "float64, float64, float64, float64[:, ::1], float64, float64[:, ::1])", cache=True, nogil=True)
+def kf_predict(x: np.ndarray, P: np.ndarray, dx_all: np.ndarray, dy_all: np.ndarray, bias_all: np.ndarray,
+               cmd_all: np.ndarray, on: np.ndarray, gap0: float, gap_nom: float, k_mag: float, m_inv: np.ndarray,
+               dt: float, Q: np.ndarray) -> None:
+    """Kalman predict in place over dt about the bias point (gap0, bias currents) of the magnets where
+    ``on``, at (dx_k, dy_k), with inputs u_k = i_cmd,k - i_bias,k: the model of
     :func:`controller.kalman.linear_model`, discretised by :func:`controller.kalman.discretize`'s series
     (order 8), then x = A_d x + B_d [u, 1], P = A_d P A_d^T + Q."""
-    n = dx.shape[0]
+    m_all = on.shape[0]
+    dx, dy, bias = np.empty(m_all), np.empty(m_all), np.empty(m_all)
+    n = _compact(on, dx_all, dy_all, bias_all, dx, dy, bias)
+    u = np.empty(m_all)
+    j = 0
+    for k in range(m_all):
+        if on[k]:
+            u[j] = cmd_all[k] - bias_all[k]
+            j += 1
     # linear model: stiffness C = M^-1 sum a_k W_k^T W_k, input gains M^-1 b_k W_k^T, W_k = [1, dy, -dx]
     ww = np.zeros((3, 3))
     wb_u = np.zeros(3)       # sum_k b_k W_k^T u_k
@@ -245,3 +267,51 @@ def pd_step(error: np.ndarray, active: np.ndarray, e_prev: np.ndarray, d: np.nda
         d[k] = dk if on else 0.0
         was_active[k] = on
         out[k] = kp * e + kd * d[k] if on else 0.0
+
+
+@njit("Tuple((int64, float64))(float64[::1], float64[::1], float64, float64, float64, boolean, boolean[::1], "
+      "float64[::1], boolean[::1])", cache=True, nogil=True)
+def active_set(gap: np.ndarray, mx: np.ndarray, x_cg: float, off_m: float, on_m: float, has_prev: bool,
+               geometric: np.ndarray, dx_out: np.ndarray, active_out: np.ndarray) -> tuple[int, float]:
+    """The geometric active set with edge hysteresis, updated in place (as
+    :func:`controller.active_set.initial_active` without history, else
+    :func:`controller.active_set.update_active`), dx_k = x_k - x_cg, and the magnets both geometric and
+    with a finite reading; returns their count and the sum of their readings."""
+    n = 0
+    total = 0.0
+    for k in range(mx.shape[0]):
+        d = mx[k] - x_cg
+        dx_out[k] = d
+        ad = abs(d)
+        g = ad < off_m if (not has_prev or geometric[k]) else ad < on_m
+        geometric[k] = g
+        a = g and math.isfinite(gap[k])
+        active_out[k] = a
+        if a:
+            n += 1
+            total += gap[k]
+    return n, total
+
+
+@njit("void(float64[::1], float64[::1], float64, boolean[::1], float64, float64[::1])", cache=True, nogil=True)
+def command_currents(bias: np.ndarray, feedback: np.ndarray, scale: float, active: np.ndarray, i_max: float,
+                     out: np.ndarray) -> None:
+    """Coil commands: clip((bias + feedback) scale, 0, i_max) on the active magnets, 0 elsewhere."""
+    for k in range(bias.shape[0]):
+        if active[k]:
+            v = (bias[k] + feedback[k]) * scale
+            out[k] = 0.0 if v < 0.0 else (i_max if v > i_max else v)
+        else:
+            out[k] = 0.0
+
+
+@njit("int64(float64[::1], boolean[::1])", cache=True, nogil=True)
+def worst_error(error: np.ndarray, active: np.ndarray) -> int:
+    """Index of the largest |error| among the active magnets (0 if none), as
+    argmax(where(active, |error|, -1))."""
+    best, worst = -1.0, 0
+    for k in range(error.shape[0]):
+        v = abs(error[k]) if active[k] else -1.0
+        if v > best:
+            best, worst = v, k
+    return worst

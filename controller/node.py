@@ -51,6 +51,5 @@ class ControllerNode:
         frame = SensorFrame(t=t, gap_m=self.last_gaps, x_m=self._last_x_m)
         out = self.controller.step(frame)
         self.last_output = out
-        currents = quantize(out.current_cmd_a, CURRENT_LSB_A)
-        return CoilCommand(counter=counter, currents_a=tuple(float(c) for c in currents),
-                           enable=bool(np.any(currents > 0)))
+        currents = quantize(out.current_cmd_a, CURRENT_LSB_A).tolist()
+        return CoilCommand(counter=counter, currents_a=tuple(currents), enable=max(currents) > 0)

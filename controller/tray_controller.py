@@ -169,25 +169,34 @@ class TrayController:
         x_cg = frame.x_m
         # The geometric set (with edge hysteresis) is kept apart from sensor validity, so a magnet whose
         # reading drops out for a sample comes back as soon as it reads again.
-        geometric = (initial_active(p.edge, self._mx, x_cg) if self._active is None
-                     else update_active(p.edge, self._active, self._mx, x_cg))
-        self._active = geometric
-        gap = frame.gap_m
-        active = geometric & np.isfinite(gap)
-        dx = self._mx - x_cg
-        n_active = int(np.count_nonzero(active))
-        gap_on = gap[active]
-        if n_active:
-            self._last_gap_m = float(gap_on.mean())   # the active readings are finite
+        gap = np.ascontiguousarray(frame.gap_m, dtype=float)
+        if self.reference:
+            geometric = (initial_active(p.edge, self._mx, x_cg) if self._active is None
+                         else update_active(p.edge, self._active, self._mx, x_cg))
+            self._active = geometric
+            active = geometric & np.isfinite(gap)
+            dx = self._mx - x_cg
+            n_active = int(np.count_nonzero(active))
+            if n_active:
+                self._last_gap_m = float(gap[active].mean())   # the active readings are finite
+        else:
+            has_prev = self._active is not None
+            if self._active is None:
+                self._active = np.zeros(self._n, dtype=bool)
+            dx, active = np.empty(self._n), np.empty(self._n, dtype=bool)
+            n_active, gap_sum = kernels.active_set(gap, self._mx, x_cg, p.edge.off_threshold_m,
+                                                   p.edge.on_threshold_m, has_prev, self._active, dx, active)
+            if n_active:
+                self._last_gap_m = gap_sum / n_active
 
         levitated = sup.state in LEVITATED
         # Estimator: correct with this period's samples.
         if levitated and n_active >= 3:
-            dz_meas = m.gap_nom_m - gap_on
+            dz_meas = m.gap_nom_m - gap
             if not self.kalman.initialized:
-                self.kalman.reset(dz_meas, dx[active], self._my[active])
+                self.kalman.reset(dz_meas[active], dx[active], self._my[active])
             else:
-                self.kalman.update(dz_meas, dx[active], self._my[active])
+                self.kalman.update(dz_meas, dx, self._my, active)
         estimate = self.kalman.state if self.kalman.initialized else np.full(6, np.nan)
 
         gap_ref = sup.gap_reference(t)
@@ -220,8 +229,12 @@ class TrayController:
             feedback = pd_step(error, active)
             if p.kind == "local-integrators" and sup.state in (State.LEVITATING, State.TRAVELLING):
                 feedback = feedback + self.local.step(error, active, p.dt)
-            raw = (bias + feedback) * sup.coil_scale(t)
-            command = np.where(active, np.clip(raw, 0.0, m.current_max_a), 0.0)
+            if self.reference:
+                raw = (bias + feedback) * sup.coil_scale(t)
+                command = np.where(active, np.clip(raw, 0.0, m.current_max_a), 0.0)
+            else:
+                command = np.empty(self._n)
+                kernels.command_currents(bias, feedback, sup.coil_scale(t), active, m.current_max_a, command)
         else:
             pd_step(error, np.zeros(self._n, dtype=bool))
             command = np.zeros(self._n)
@@ -229,7 +242,7 @@ class TrayController:
                 self.kalman.initialized = False
 
         # Estimator: predict to the next sample with the command that will act over that period.
-        self._pending.append(_Applied(command, bias, active.copy()))
+        self._pending.append(_Applied(command, bias, active))   # (active is this period's own array)
         applied = self._pending.pop(0)
         if self.kalman.initialized:
             self._predict(applied, dx, gap_ref)
@@ -239,11 +252,10 @@ class TrayController:
                              fault_reason=sup.fault_reason)
 
     def _predict(self, applied: _Applied, dx: FloatArray, gap_ref: float) -> None:
-        on = applied.active
-        if not on.any():
+        if not applied.active.any():
             return
-        self.kalman.predict_about(dx=dx[on], dy=self._my[on], bias_currents_a=applied.bias[on],
-                                  command_a=applied.command[on], gap0_m=gap_ref)
+        self.kalman.predict_about(dx=dx, dy=self._my, bias_currents_a=applied.bias, command_a=applied.command,
+                                  gap0_m=gap_ref, active=applied.active)
 
     def _check_faults(self, t: float, error: FloatArray, active: BoolArray, n_valid: int) -> None:
         p = self.params
@@ -251,7 +263,8 @@ class TrayController:
             self.supervisor.fault(t, f"only {n_valid} valid gap sensors under the tray, "
                                      f"need at least {p.min_valid_sensors}")
             return
-        worst = int(np.argmax(np.where(active, np.abs(error), -1.0)))
+        worst = (int(np.argmax(np.where(active, np.abs(error), -1.0))) if self.reference
+                 else kernels.worst_error(error, active))
         if abs(error[worst]) > p.fault_gap_error_m:
             side = "left" if worst < self._n // 2 else "right"
             self.supervisor.fault(

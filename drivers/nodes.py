@@ -7,12 +7,14 @@ typed values of :mod:`drivers.frames`, which the codec turns into frames.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
 
 from drivers.codec import CURRENT_LSB_A, GAP_LSB_M, X_LSB_M
+from drivers.codec import quantize as quantize_scalar
 from drivers.frames import (
     N_PER_SIDE,
     SYNC_MODULO,
@@ -31,11 +33,12 @@ from drivers.frames import (
 FloatArray = npt.NDArray[np.float64]
 
 HEARTBEAT_PERIOD_S = 0.1
+_NOT_WATCHDOG = ~CoilFault.WATCHDOG
 
 
 def quantize(value: float | FloatArray, lsb: float) -> FloatArray:
     """Nearest multiple of lsb for arrays, bit-identical to :func:`drivers.codec.quantize` (tested)."""
-    out: FloatArray = np.round(np.asarray(value, dtype=float) / lsb) * lsb
+    out: FloatArray = np.rint(np.asarray(value, dtype=float) / lsb) * lsb   # rint: np.round with 0 decimals
     return out
 
 
@@ -104,14 +107,17 @@ class CoilDriverNode:
             self.fault |= CoilFault.STALE_COMMAND
             self.rejected_stale += 1
             return
-        want = np.asarray(cmd.currents_a[self.channels], dtype=float)
-        if np.any(want > self.params.current_limit_a):
+        want = cmd.currents_a[self.channels]
+        limit = self.params.current_limit_a
+        if max(want) > limit:
             self.fault |= CoilFault.OVERCURRENT
-        self._setpoints = np.clip(want, 0.0, self.params.current_limit_a) if cmd.enable else np.zeros(N_PER_SIDE)
+        # (np.minimum(np.maximum()) is np.clip for these finite values, at half the call overhead)
+        self._setpoints = np.minimum(np.maximum(np.array(want), 0.0), limit) if cmd.enable else np.zeros(N_PER_SIDE)
         self._last_counter = cmd.counter
         self._last_command_s = t
         self._armed = True
-        self.fault &= ~CoilFault.WATCHDOG
+        if self.fault:
+            self.fault &= _NOT_WATCHDOG
         self.accepted += 1
 
     def trip(self) -> None:
@@ -162,7 +168,10 @@ class GapSensorNode:
     def sample(self, counter: int, readings_m: FloatArray) -> GapSample:
         """Package the side's readings (NaN = no target) taken at SYNC ``counter``."""
         values = quantize(readings_m, GAP_LSB_M).tolist()
-        gaps = tuple(None if (v != v or k in self.lost) else v for k, v in enumerate(values))  # v != v: NaN
+        if self.lost:
+            gaps = tuple(None if (v != v or k in self.lost) else v for k, v in enumerate(values))  # v != v: NaN
+        else:
+            gaps = tuple([None if v != v else v for v in values])
         fault = SensorFault.SENSOR_LOST if self.lost else SensorFault.NONE
         return GapSample(self.side, counter % SYNC_MODULO, gaps, fault)
 
@@ -179,7 +188,7 @@ class TravelDriveNode:
         self._heartbeat = HeartbeatClock(NodeId.TRAVEL_DRIVE)
 
     def sample(self, counter: int, x_reading_m: float, moving: bool) -> PositionSample:
-        return PositionSample(counter % SYNC_MODULO, float(quantize(x_reading_m, X_LSB_M)), moving,
+        return PositionSample(counter % SYNC_MODULO, quantize_scalar(x_reading_m, X_LSB_M), moving,
                               valid=not self.lost)
 
     def heartbeat(self, t: float) -> Heartbeat | None:
@@ -189,11 +198,10 @@ class TravelDriveNode:
 def gaps_from_samples(left: GapSample | None, right: GapSample | None) -> FloatArray:
     """The 20 readings [m] a controller sees (NaN where invalid or the frame is missing)."""
     out = np.full(2 * N_PER_SIDE, np.nan)
+    nan = math.nan
     for sample in (left, right):
         if sample is None:
             continue
         base = 0 if sample.side is Side.LEFT else N_PER_SIDE
-        for k, g in enumerate(sample.gaps_m):
-            if g is not None:
-                out[base + k] = g
+        out[base:base + len(sample.gaps_m)] = [nan if g is None else g for g in sample.gaps_m]
     return out

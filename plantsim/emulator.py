@@ -28,6 +28,7 @@ from drivers.frames import (
     Side,
 )
 from drivers.nodes import CoilDriverNode, CoilDriverParams, GapSensorNode, TravelDriveNode, counter_age
+from plantsim import kernels
 from plantsim.sensors import SensorBank, SensorParams
 from plantsim.tray import TrayParams, TrayPlant, TrayState, min_jerk
 
@@ -120,16 +121,21 @@ class TrayEmulator:
         """Sample every sensor at the current time for SYNC ``counter``."""
         self._sync_counter = counter
         x = self.profile.position(self.t)
-        pp = self.params.plant
-        dx = self._mx - x
-        covered = np.abs(dx) < pp.length_m / 2
-        gap = pp.gap_nom_m - (self.state.pose[0] + self.state.pose[1] * self._my - self.state.pose[2] * dx)
+        gap, covered = self._gaps(x)
         readings = self.sensors.sample_gaps(gap, covered)
         x_reading = self.sensors.sample_x(x)
         left = self.gap_nodes[0].sample(counter, readings[:N_PER_SIDE])
         right = self.gap_nodes[1].sample(counter, readings[N_PER_SIDE:])
         pos = self.drive.sample(counter, x_reading, self.profile.moving(self.t))
         return left, right, pos
+
+    def _gaps(self, x_cg: float) -> tuple[FloatArray, npt.NDArray[np.bool_]]:
+        """True gaps under the magnets and which are covered, at the current state and x_cg."""
+        gap, covered = np.empty(self._mx.shape[0]), np.empty(self._mx.shape[0], dtype=bool)
+        pp = self.params.plant
+        kernels.surface_gaps(np.ascontiguousarray(self.state.pose, dtype=float), self._mx, self._my, x_cg,
+                             pp.gap_nom_m, pp.length_m / 2, gap, covered)
+        return gap, covered
 
     def heartbeats(self) -> list[Heartbeat]:
         beats = [n.heartbeat(self.t) for n in (*self.coils, *self.gap_nodes, self.drive)]
@@ -169,24 +175,29 @@ class TrayEmulator:
                 self.apply_now(cmd)
             for stale in [c for c in self._pending if counter_age(due, c) > 0]:
                 del self._pending[stale]
-        start = self._snapshot()
-        self.advance_to(self.t + self.params.period_s)
-        return replace(start, forces=self.last_forces)
+        setpoints = self.setpoints()   # (once: they hold over the period)
+        start = self._snapshot(setpoints)
+        self._integrate(self.t + self.params.period_s, setpoints)
+        return Truth(start.t, start.x_cg, start.pose, start.gap, start.currents, setpoints, self.last_forces)
 
     # --- physics ---------------------------------------------------------------------------------------
     def advance_to(self, t_end: float) -> None:
         """Integrate from the current time to t_end [s] with the coil drivers' set-points."""
+        if t_end > self.t:
+            self._integrate(t_end, self.setpoints())
+
+    def _integrate(self, t_end: float, command: FloatArray) -> None:
         span = t_end - self.t
         if span <= 0:
             return
         n_sub = max(1, math.ceil(span / MAX_PLANT_STEP_S - 1e-9))
         h = span / n_sub
-        command = self.setpoints()
         state = self.state
+        x0 = self.profile.position(self.t)
         for k in range(n_sub):
-            t0 = self.t + k * h
-            state, forces = self.plant.step_with_forces(state, command, h, self.profile.position(t0),
-                                                        self.profile.position(t0 + h))
+            x1 = self.profile.position(self.t + (k + 1) * h)
+            state, forces = self.plant.step_with_forces(state, command, h, x0, x1)
+            x0 = x1
             if k == 0:
                 self.last_forces = forces
         self.state = state
@@ -197,16 +208,15 @@ class TrayEmulator:
 
     def truth(self) -> Truth:
         """What only the emulator knows, now (forces evaluated afresh)."""
-        return replace(self._snapshot(), forces=self.plant.forces(self.state, self.profile.position(self.t)))
+        return replace(self._snapshot(self.setpoints()),
+                       forces=self.plant.forces(self.state, self.profile.position(self.t)))
 
-    def _snapshot(self) -> Truth:
-        pp = self.params.plant
+    def _snapshot(self, setpoints: FloatArray) -> Truth:
         x = self.profile.position(self.t)
-        dx = self._mx - x
-        pose = self.state.pose
-        gap = pp.gap_nom_m - (pose[0] + pose[1] * self._my - pose[2] * dx)
-        return Truth(self.t, x, pose.copy(), np.where(np.abs(dx) < pp.length_m / 2, gap, np.nan),
-                     self.state.currents.copy(), self.setpoints(), self.last_forces)
+        gap, covered = self._gaps(x)
+        gap[~covered] = np.nan
+        return Truth(self.t, x, self.state.pose.copy(), gap, self.state.currents.copy(), setpoints,
+                     self.last_forces)
 
     # --- bench actuators -------------------------------------------------------------------------------
     def on_drive_command(self, cmd: DriveCommand, start_s: float) -> Move:

@@ -137,3 +137,16 @@ def rk4_step(pose: np.ndarray, rate: np.ndarray, i0: np.ndarray, command: np.nda
     rate_out[0] = vz0 + w * (a1z + 2 * a2z + 2 * a3z + a4z)
     rate_out[1] = vp0 + w * (a1p + 2 * a2p + 2 * a3p + a4p)
     rate_out[2] = vq0 + w * (a1q + 2 * a2q + 2 * a3q + a4q)
+
+
+@njit("void(float64[::1], float64[::1], float64[::1], float64, float64, float64, float64[::1], boolean[::1])",
+      cache=True, nogil=True)
+def surface_gaps(pose: np.ndarray, mx: np.ndarray, my: np.ndarray, x_cg: float, gap_nom: float, half_l: float,
+                 gap_out: np.ndarray, covered_out: np.ndarray) -> None:
+    """True gap under every magnet, gap_nom - (z + p y_k - q dx_k), and whether the plate covers it
+    (|dx_k| < L/2), as :func:`plantsim.tray.gaps` and :func:`plantsim.tray.covered`."""
+    z, p, q = pose[0], pose[1], pose[2]
+    for k in range(mx.shape[0]):
+        d = mx[k] - x_cg
+        covered_out[k] = abs(d) < half_l
+        gap_out[k] = gap_nom - (z + p * my[k] - q * d)

@@ -54,7 +54,7 @@ def test_kf_update_equals_filterpy(seed: int) -> None:
     kf.x, kf.P = x[:, None].copy(), p.copy()
     kf.update(z[:, None], R=np.eye(n) * r_var, H=measurement_matrix(dx, dy))
     xf, pf = x.copy(), p.copy()
-    kernels.kf_update(xf, pf, z, np.ascontiguousarray(dx), np.ascontiguousarray(dy), r_var)
+    kernels.kf_update(xf, pf, z, np.ascontiguousarray(dx), np.ascontiguousarray(dy), np.ones(n, dtype=bool), r_var)
     _close(xf, kf.x[:, 0])
     _close(pf, kf.P)
 
@@ -76,7 +76,7 @@ def test_kf_predict_equals_linear_model_discretize_and_filterpy(seed: int) -> No
     kf.x, kf.P = x[:, None].copy(), p.copy()
     kf.predict(u=np.append(u, 1.0)[:, None], B=bd, F=ad, Q=q)
     xf, pf = x.copy(), p.copy()
-    kernels.kf_predict(xf, pf, dx, DY8, bias, u, gap0, GAP_NOM, K_MAG, M_INV, dt, q)
+    kernels.kf_predict(xf, pf, dx, DY8, bias, bias + u, np.ones(8, dtype=bool), gap0, GAP_NOM, K_MAG, M_INV, dt, q)
     _close(xf[0::2], kf.x[0::2, 0])     # poses and rates separately: they differ by ~100x in scale
     _close(xf[1::2], kf.x[1::2, 0])
     _close(pf, kf.P)
