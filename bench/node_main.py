@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import threading
 from collections.abc import Callable, Sequence
@@ -31,7 +32,14 @@ def node_main(argv: Sequence[str] | None, *, prog: str, record: str,
     cfg = load_config(base=json.loads(args.config.read_text()))
     bus = open_bus(BusConfig(interface=cfg.bus.interface, channel=cfg.bus.channel))
     try:
-        build(cfg, bus, TrayCodec(), args.out).run(threading.Event())
+        node = build(cfg, bus, TrayCodec(), args.out)
+        # No collector pauses in the loop: what start-up built is frozen out of the collector's view and
+        # automatic collection is off (the loops allocate no reference cycles per period; they collect
+        # the young generation themselves while idle).
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+        node.run(threading.Event())
     except KeyboardInterrupt:
         pass
     finally:

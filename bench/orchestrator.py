@@ -128,6 +128,7 @@ class CanBench:
         self._local_buses: list[can.BusABC] = []
         self._last_sample_counter: int | None = None
         self.stop_reason: str | None = None
+        self._no_decode_ids = frozenset(self.codec.frame_ids[name] for name in ("SYNC", "COIL_CMD", "POSITION"))
 
     # --- lifecycle -------------------------------------------------------------------------------------
     def __enter__(self) -> CanBench:
@@ -258,6 +259,8 @@ class CanBench:
             if msg is None:
                 continue
             logger.on_message_received(msg)
+            if msg.arbitration_id in self._no_decode_ids:
+                continue   # per-period frames the supervisor only logs: no Python decode per frame
             try:
                 value = self.codec.decode(msg)
             except FrameError:

@@ -17,6 +17,7 @@ Run as ``python -m controller.process --config RUN/config.json --out RUN`` (the 
 from __future__ import annotations
 
 import contextlib
+import gc
 import json
 import sys
 import threading
@@ -241,6 +242,8 @@ class ControllerLoop:
 
     def run(self, stop: threading.Event) -> None:
         next_wall = time.monotonic()
+        # (A bench process runs this with automatic garbage collection off, see bench/node_main.py; the
+        # loop collects the young generation itself while idle.)
         try:
             while not stop.is_set() and not self._stop_requested:
                 self._heartbeat(time.monotonic())
@@ -253,11 +256,13 @@ class ControllerLoop:
                                 self.rows.flush()
                             self._send_status()
                     else:
+                        gc.collect(0)
                         self.poll(0.05)
                     continue
                 # Real-time: pacing starts with the first RUN_UNTIL and never pauses (the plant does not);
                 # SYNC on absolute deadlines, a short busy-wait tail for the last 0.2 ms.
                 if self.target_n == 0:
+                    gc.collect(0)
                     self.poll(0.05)
                     next_wall = time.monotonic()
                     continue

@@ -10,6 +10,7 @@ Run as ``python -m plantsim.process --config RUN/config.json --out RUN`` (the or
 
 from __future__ import annotations
 
+import gc
 import sys
 import threading
 import time
@@ -156,7 +157,9 @@ class EmulatorHost:
             self.bus.send(self.codec.encode(Heartbeat(node, state, fault, seq)))
 
     def run(self, stop: threading.Event) -> None:
-        """Serve until ``stop`` is set; flushes the record on the way out."""
+        """Serve until ``stop`` is set; flushes the record on the way out. (A bench process runs this with
+        automatic garbage collection off, see bench/node_main.py; the young generation is collected when
+        idle.)"""
         try:
             while not stop.is_set():
                 # Idle (no frame for 2 ms after some): flush, so a reader sees every period so far.
@@ -173,6 +176,7 @@ class EmulatorHost:
                 elif self._dirty and self.rows is not None:
                     self.rows.flush()
                     self._dirty = False
+                    gc.collect(0)
                 self.heartbeats(time.monotonic())
         finally:
             if self.rows is not None:
