@@ -39,6 +39,8 @@ def _parser() -> argparse.ArgumentParser:
     perf.add_argument("--repeats", type=int, default=3, help="runs per procedure (median reported)")
     perf.add_argument("--procedure", action="append", help="only these procedures (repeatable)")
     perf.add_argument("--profile", action="store_true", help="also print where the time goes (cProfile)")
+    perf.add_argument("--transports", action="store_true",
+                      help="also the bare transports' periods/s (python -m drivers.transport_bench --quick)")
     perf.add_argument("--level", action="append", choices=["mil", "sil-virtual", "sil-hub"],
                       help="only these levels (repeatable; default all)")
     return ap
@@ -127,7 +129,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.repeats < 1:
             print(f"maglev-bench: --repeats must be >= 1, got {args.repeats}", file=sys.stderr)
             return EXIT_USAGE
-        return perf_main(repeats=args.repeats, only=args.procedure, profile=args.profile,
+        return perf_main(repeats=args.repeats, only=args.procedure, profile=args.profile, transports=args.transports,
                          levels=args.level or ("mil", "sil-virtual", "sil-hub"))
     return EXIT_USAGE
 

@@ -26,13 +26,16 @@ from bench.runner import format_table, run_procedure
 from procedures import PROCEDURES, get_procedure
 
 COMPONENTS = {
-    "plant (RK4, 2 substeps/period)": ("plantsim/tray.py", "step_with_forces"),
-    "controller step (all)": ("controller/tray_controller.py", "step"),
-    "  estimator predict (model + expm series + filterpy)": ("controller/tray_controller.py", "_predict"),
-    "  estimator update (filterpy)": ("controller/kalman.py", "update"),
-    "  PD": ("controller/pd.py", "step"),
-    "  allocation": ("controller/allocation.py", "nominal_forces"),
-    "sensors": ("plantsim/sensors.py", "sample_gaps"),
+    "emulator: sample the sensors (on_sync)": ("plantsim/emulator.py", "on_sync"),
+    "emulator: apply command, integrate (advance_period)": ("plantsim/emulator.py", "advance_period"),
+    "  plant (RK4 kernel, 2 substeps/period)": ("plantsim/tray.py", "step_with_forces"),
+    "controller node (frames <-> core, quantisation)": ("controller/node.py", "step"),
+    "  controller step (all)": ("controller/tray_controller.py", "step"),
+    "    estimator predict (kernel)": ("controller/tray_controller.py", "_predict"),
+    "    estimator update (kernel)": ("controller/kalman.py", "update"),
+    "    PD (kernel)": ("controller/pd.py", "step"),
+    "    allocation and bias (kernel)": ("controller/kernels.py", "triangular_bias"),
+    "trace row": ("bench/mil.py", "_record"),
     "MIL loop (all, incl. trace)": ("bench/mil.py", "step"),
 }
 
@@ -93,7 +96,7 @@ def profile_components(bench_s: float = 12.0) -> list[tuple[str, str, str]]:
 
 
 def main(*, repeats: int = 3, only: Sequence[str] | None = None, profile: bool = False,
-         levels: Sequence[str] = tuple(LEVELS)) -> int:
+         levels: Sequence[str] = tuple(LEVELS), transports: bool = False) -> int:
     names = list(only) if only else list(PROCEDURES)
     rows, cpu_rows = [], []
     for level in levels:
@@ -117,4 +120,9 @@ def main(*, repeats: int = 3, only: Sequence[str] | None = None, profile: bool =
         print("\nwhere the time goes (cProfile cumulative over 11 s of pose-controlled hover; profiling"
               " inflates the absolute figures, the shares are what matter)")
         print(format_table(profile_components(), ("component", "s", "of MIL loop")))
+    if transports:
+        from drivers.transport_bench import main as transport_main
+
+        print("\nbare transports (SYNC, samples, command per period; no computation)", flush=True)
+        transport_main(["--quick"])
     return 0
