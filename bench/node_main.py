@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import signal
 import threading
@@ -45,7 +46,14 @@ def node_main(argv: Sequence[str] | None, *, prog: str, record: str, telemetry_k
     try:
         stop = threading.Event()
         signal.signal(signal.SIGTERM, lambda *_: stop.set())   # the orchestrator's stop: finish cleanly
-        build(cfg, bus, TrayCodec(), args.out, telemetry).run(stop)
+        node = build(cfg, bus, TrayCodec(), args.out, telemetry)
+        # No collector pauses in the loop: what start-up built is frozen out of the collector's view and
+        # automatic collection is off (the loops allocate no reference cycles per period; they collect
+        # the young generation themselves while idle).
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+        node.run(stop)
     except KeyboardInterrupt:
         pass
     finally:

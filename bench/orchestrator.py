@@ -155,6 +155,7 @@ class CanBench:
         self._coil_current: list[float] = [float("nan")] * 20
         self._last_node_status = 0.0
         self._events_offset = 0
+        self._no_decode_ids = frozenset(self.codec.frame_ids[name] for name in ("SYNC", "COIL_CMD", "POSITION"))
 
     # --- lifecycle -------------------------------------------------------------------------------------
     def __enter__(self) -> CanBench:
@@ -362,6 +363,8 @@ class CanBench:
             if msg is None:
                 continue
             logger.on_message_received(msg)
+            if msg.arbitration_id in self._no_decode_ids:
+                continue   # per-period frames the supervisor only logs: no Python decode per frame
             try:
                 value = self.codec.decode(msg)
             except FrameError:
