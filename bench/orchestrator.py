@@ -231,10 +231,17 @@ class CanBench:
             self.telemetry = Telemetry(tc, "bench", endpoint(tc.listen_host, port), "bench")
         except TelemetryError as exc:
             raise BenchStartError(str(exc)) from None
+        viewer = None
+        if tc.record and tc.viewer in ("spawn", "serve"):
+            viewer = f"rerun+http://127.0.0.1:{tc.viewer_port}/proxy"
+        elif tc.record and tc.viewer == "connect":
+            viewer = tc.viewer_url
+        web = (f"http://127.0.0.1:{tc.web_viewer_port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{tc.viewer_port}"
+               f"%2Fproxy") if tc.record and tc.viewer == "serve" else None
         (self.out_dir / "telemetry.json").write_text(json.dumps({
             "endpoint": endpoint(tc.listen_host, port), "bench_id": tc.bench_id,
-            "keys": f"maglev/{tc.bench_id}/<node>/<topic>", "recording": "telemetry.rrd" if tc.record else None},
-            indent=1))
+            "keys": f"maglev/{tc.bench_id}/<node>/<topic>", "recording": "telemetry.rrd" if tc.record else None,
+            "viewer": viewer, "web_viewer": web}, indent=1))
 
     def _start_recorder(self, config_path: Path) -> None:
         assert self.telemetry is not None

@@ -40,34 +40,42 @@ def _cpu_per_period_us(run: Path, name: str) -> float:
     return 1e6 * float(data["cpu_s"]) / max(1, int(data["periods"]))
 
 
-def measure(setup: str, repeats: int, hold_s: float, clock: str) -> dict[str, float]:
-    figures: dict[str, list[float]] = {}
-    for _ in range(repeats):
-        with tempfile.TemporaryDirectory() as tmp:
-            extra = SETUPS[setup] + (
-                [f"telemetry.viewer_port={free_port()}", f"telemetry.web_viewer_port={free_port()}"]
-                if "viewer" in setup else [])
-            t0 = time.perf_counter()
-            result = run_procedure("levitation", Path(tmp) / "run", progress=False, figures=False, overrides=[
-                "level=sil", "bus.interface=remote", f"bus.clock={clock}", f"levitation.hold_s={hold_s}",
-                "telemetry.listen_port=0", *extra])
-            wall = time.perf_counter() - t0
-            rows = read_rows(result.out_dir / "controller.bin", CONTROLLER_ROW)
-            stage_us = rows["cpu_s"].sum(axis=1) * 1e6
-            values = {
-                "controller CPU us/period": _cpu_per_period_us(result.out_dir, "controller"),
-                "emulator CPU us/period": _cpu_per_period_us(result.out_dir, "plant"),
-                "recorder CPU us/period": _cpu_per_period_us(result.out_dir, "recorder"),
-                "loop stages p50 us": float(np.percentile(stage_us, 50)),
-                "loop stages p99 us": float(np.percentile(stage_us, 99)),
-                "latency p99 ms": float(np.nanpercentile(rows["latency_s"], 99) * 1e3),
-                "speed x": float(rows["t"][-1]) / wall,
-            }
-            if clock == "realtime":
-                values["deadline misses %"] = 100.0 * float(np.mean(rows["missing"] > 0))
-        for k, v in values.items():
-            figures.setdefault(k, []).append(v)
-    return {k: statistics.median(v) for k, v in figures.items()}
+def measure_once(setup: str, hold_s: float, clock: str) -> dict[str, float]:
+    """One run of one set-up: its figures."""
+    with tempfile.TemporaryDirectory() as tmp:
+        extra = SETUPS[setup] + (
+            [f"telemetry.viewer_port={free_port()}", f"telemetry.web_viewer_port={free_port()}"]
+            if "viewer" in setup else [])
+        t0 = time.perf_counter()
+        result = run_procedure("levitation", Path(tmp) / "run", progress=False, figures=False, overrides=[
+            "level=sil", "bus.interface=remote", f"bus.clock={clock}", f"levitation.hold_s={hold_s}",
+            "telemetry.listen_port=0", *extra])
+        wall = time.perf_counter() - t0
+        rows = read_rows(result.out_dir / "controller.bin", CONTROLLER_ROW)
+        stage_us = rows["cpu_s"].sum(axis=1) * 1e6
+        values = {
+            "controller CPU us/period": _cpu_per_period_us(result.out_dir, "controller"),
+            "emulator CPU us/period": _cpu_per_period_us(result.out_dir, "plant"),
+            "recorder CPU us/period": _cpu_per_period_us(result.out_dir, "recorder"),
+            "loop stages p50 us": float(np.percentile(stage_us, 50)),
+            "loop stages p99 us": float(np.percentile(stage_us, 99)),
+            "latency p99 ms": float(np.nanpercentile(rows["latency_s"], 99) * 1e3),
+            "speed x": float(rows["t"][-1]) / wall,
+        }
+        if clock == "realtime":
+            values["deadline misses %"] = 100.0 * float(np.mean(rows["missing"] > 0))
+    return values
+
+
+def measure(setups: Sequence[str], repeats: int, hold_s: float, clock: str) -> dict[str, dict[str, float]]:
+    """Medians per set-up; the set-ups take turns (round robin), so a neighbour's load hits them alike."""
+    figures: dict[str, dict[str, list[float]]] = {s: {} for s in setups}
+    for k in range(repeats):
+        for setup in setups:
+            for name, v in measure_once(setup, hold_s, clock).items():
+                figures[setup].setdefault(name, []).append(v)
+            print(f"run {k + 1}/{repeats} {setup}", flush=True)
+    return {s: {n: statistics.median(v) for n, v in f.items()} for s, f in figures.items()}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -79,10 +87,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.repeats < 1:
         ap.error(f"--repeats must be >= 1, got {args.repeats}")
-    results = {}
-    for setup in args.setup or list(SETUPS):
-        results[setup] = measure(setup, args.repeats, args.hold_s, args.clock)
-        print(f"measured {setup}", flush=True)
+    results = measure(args.setup or list(SETUPS), args.repeats, args.hold_s, args.clock)
     names = list(next(iter(results.values())))
     base = results.get("off")
     rows = []

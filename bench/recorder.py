@@ -293,8 +293,16 @@ class RerunRecording:
 
 
 def _rerun_cli() -> str:
-    exe = Path(sys.executable).with_name("rerun")
-    return str(exe) if exe.exists() else "rerun"
+    """The viewer binary itself (not the ``rerun`` wrapper script, whose child would outlive a terminate)."""
+    try:
+        import rerun_cli
+
+        exe = Path(rerun_cli.__file__).with_name("rerun")
+        if exe.exists():
+            return str(exe)
+    except ImportError:
+        pass
+    return "rerun"
 
 
 def _wait_port(host: str, port: int, timeout_s: float) -> None:

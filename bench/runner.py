@@ -119,6 +119,8 @@ def run_procedure(name: str, out_dir: Path, *, config_path: str | None = None, o
             print(f"[{name}] live telemetry at {where['endpoint']} (bench id {where['bench_id']}): "
                   f"maglev-bench watch --endpoint {where['endpoint']} --bench-id {where['bench_id']}",
                   file=sys.stderr, flush=True)
+            if where.get("web_viewer"):
+                print(f"[{name}] live viewer: {where['web_viewer']}", file=sys.stderr, flush=True)
         if on_plug is not None:
             on_plug(plug)
 

@@ -1,17 +1,19 @@
-"""Suite-wide leak check: a test must not leave a child process or a non-daemon thread running.
+"""Suite-wide leak check: a test must not leave a child process, a non-daemon thread or a listening socket.
 
 Before each test the fixture records this process's direct children (from /proc/self/task/*/children, or
 the ppid field of /proc/*/stat where the kernel lacks that file) and the live threads. After the test (and
 after its own fixtures are torn down) any new child still running, or new non-daemon thread still alive,
 gets up to ``LEAK_GRACE_S`` to end; one that does not makes the test error at teardown, naming it.
-Zombies (exited, not yet reaped) count as ended. Nothing is killed. The check costs a few /proc reads per
-test and sleeps only when something new is still running.
+Zombies (exited, not yet reaped) count as ended. Listening TCP sockets this process owns (a Zenoh
+session not closed, a server left open) are compared the same way. Nothing is killed. The check costs a
+few /proc reads per test and sleeps only when something new is still running.
 
 A test that hands a process or thread on deliberately (to a later test) is marked ``@pytest.mark.leaks_ok``.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import subprocess
@@ -80,9 +82,35 @@ def _cmdline(pid: int) -> str:
     return raw.replace(b"\0", b" ").decode(errors="replace").strip()[:200] or "?"
 
 
-def _describe(pids: set[int], threads: list[threading.Thread]) -> str:
+def _listening() -> set[str]:
+    """``host:port`` of every TCP socket in LISTEN state that this process owns (/proc/self/fd -> inode,
+    matched against /proc/self/net/tcp{,6})."""
+    inodes = set()
+    try:
+        for fd in os.listdir("/proc/self/fd"):
+            with contextlib.suppress(OSError):
+                target = os.readlink(f"/proc/self/fd/{fd}")
+                if target.startswith("socket:["):
+                    inodes.add(target[8:-1])
+    except OSError:
+        return set()
+    out = set()
+    for table in ("tcp", "tcp6"):
+        try:
+            lines = Path(f"/proc/self/net/{table}").read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for line in lines:
+            f = line.split()
+            if len(f) > 9 and f[3] == "0A" and f[9] in inodes:   # 0A = LISTEN
+                out.add(f"{table}:{f[1]}")
+    return out
+
+
+def _describe(pids: set[int], threads: list[threading.Thread], sockets: set[str] = frozenset()) -> str:
     parts = [f"child process {pid}: {_cmdline(pid)}" for pid in sorted(pids)]
     parts += [f"non-daemon thread {t.name!r} (ident {t.ident})" for t in threads]
+    parts += [f"listening socket {s} (hex address:port)" for s in sorted(sockets)]
     return "; ".join(parts)
 
 
@@ -94,23 +122,25 @@ def _no_leaked_processes_or_threads(request: pytest.FixtureRequest) -> Iterator[
     me = os.getpid()
     kids_before = _children(me)
     threads_before = set(threading.enumerate())
+    sockets_before = _listening()
     yield
     if kids_before is None:
         kids_before = set()
 
-    def leaks() -> tuple[set[int], list[threading.Thread]]:
+    def leaks() -> tuple[set[int], list[threading.Thread], set[str]]:
         kids = _children(me) or set()
         new_kids = {pid for pid in kids - kids_before if _running(pid, me)}
         new_threads = [t for t in threading.enumerate() if t not in threads_before and not t.daemon and t.is_alive()]
-        return new_kids, new_threads
+        return new_kids, new_threads, _listening() - sockets_before
 
-    kids, threads = leaks()
+    kids, threads, sockets = leaks()
     deadline = time.monotonic() + LEAK_GRACE_S
-    while (kids or threads) and time.monotonic() < deadline:
+    while (kids or threads or sockets) and time.monotonic() < deadline:
         time.sleep(_POLL_S)
-        kids, threads = leaks()
-    if kids or threads:
-        pytest.fail(f"test left running after {LEAK_GRACE_S:.0f} s: {_describe(kids, threads)}", pytrace=False)
+        kids, threads, sockets = leaks()
+    if kids or threads or sockets:
+        pytest.fail(f"test left running after {LEAK_GRACE_S:.0f} s: {_describe(kids, threads, sockets)}",
+                    pytrace=False)
 
 
 def _ip(*args: str, timeout: float = 10.0) -> subprocess.CompletedProcess[str]:

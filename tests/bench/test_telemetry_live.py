@@ -166,3 +166,10 @@ def test_a_session_with_callbacks_closes_and_the_interpreter_exits() -> None:
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=30)
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == "closed"
+
+
+def test_a_run_without_the_plane_commands_the_bench_directly(tmp_path: Path) -> None:
+    result = run_procedure("levitation", tmp_path / "off", progress=False, figures=False, overrides=[
+        "level=sil", "bus.interface=virtual", "levitation.hold_s=0.5", "telemetry.enabled=false"])
+    assert result.outcome == "PASS"
+    assert not (result.out_dir / "telemetry.json").exists() and not (result.out_dir / "telemetry.rrd").exists()

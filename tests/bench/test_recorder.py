@@ -1,0 +1,95 @@
+"""The Rerun side: recordings read back with Rerun's reader, the served viewer on loopback, analytics off."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bench.config import load_config
+from bench.recorder import (
+    ENTITIES,
+    RerunRecording,
+    _decimate,
+    _quaternions,
+    _rerun_cli,
+    analytics_off_env,
+    read_recording_counts,
+)
+from bench.telemetry import free_port
+from bench.telemetry_schema import BATCH_TOPICS
+
+
+def _tcp_listeners() -> set[tuple[str, int]]:
+    """(address hex, port) of every listening TCP socket on this host's namespace."""
+    out = set()
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        for line in Path(table).read_text().splitlines()[1:]:
+            f = line.split()
+            if f[3] == "0A":
+                addr, port = f[1].split(":")
+                out.add((addr, int(port, 16)))
+    return out
+
+
+def test_batches_become_entities_with_every_sample(tmp_path: Path) -> None:
+    cfg = load_config()
+    path = tmp_path / "t.rrd"
+    rec = RerunRecording(path, cfg, recording_id="test")
+    n = 250
+    t = np.arange(n) * 1e-3
+    for topic, cols in BATCH_TOPICS.items():
+        m = np.column_stack([t, np.random.default_rng(0).normal(size=(n, len(cols) - 1))])
+        for chunk in np.array_split(m, 7):          # as it arrives: in batches
+            rec.batch(topic, chunk)
+    rec.events("bench", [{"t_s": 0.1, "kind": "command", "text": "levitate"}])
+    rec.close()
+    counts = read_recording_counts(path)
+    for ents in ENTITIES.values():
+        for entity, *_ in ents:
+            assert counts[entity] == n, entity
+    assert counts["events/bench"] == 1
+    assert counts["world/tray"] == counts["world/magnets"] == 13      # 0.25 s at 50 Hz, from t = 0
+    assert rec.samples["plant/gap_mm"] == n
+
+
+def test_decimation_and_attitude_helpers() -> None:
+    t = np.arange(100) * 1e-3
+    picks = _decimate(t, 0.0, 0.02)
+    np.testing.assert_array_equal(picks, np.arange(0, 100, 20))
+    q = _quaternions(np.array([0.0, np.pi]), np.array([0.0, 0.0]))
+    np.testing.assert_allclose(q, [[0, 0, 0, 1], [1, 0, 0, 0]], atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(_quaternions(np.array([0.3]), np.array([-0.2])), axis=1), 1.0)
+
+
+def test_the_served_viewer_listens_on_loopback_only_and_ends_with_the_recording(tmp_path: Path) -> None:
+    grpc, web = free_port(), free_port()
+    rec = RerunRecording(tmp_path / "t.rrd", load_config(), recording_id="serve", viewer="serve",
+                         viewer_port=grpc, web_viewer_port=web)
+    try:
+        listeners = {(a, p) for a, p in _tcp_listeners() if p in (grpc, web)}
+        assert {p for _, p in listeners} == {grpc, web}
+        assert {a for a, _ in listeners} == {"0100007F"}, listeners       # 127.0.0.1, nothing else
+        assert rec.viewer_url == f"rerun+http://127.0.0.1:{grpc}/proxy"
+    finally:
+        rec.close()
+    assert not {p for _, p in _tcp_listeners()} & {grpc, web}
+
+
+def test_connect_needs_a_url(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match=r"viewer 'connect' needs telemetry\.viewer_url"):
+        RerunRecording(tmp_path / "t.rrd", load_config(), recording_id="c", viewer="connect")
+
+
+def test_rerun_runs_with_analytics_disabled() -> None:
+    env = analytics_off_env()
+    config = Path(env["XDG_CONFIG_HOME"]) / "rerun" / "analytics.json"
+    assert json.loads(config.read_text())["analytics_enabled"] is False
+    shown = subprocess.run([_rerun_cli(), "analytics", "config"], env=env, capture_output=True, text=True,
+                           timeout=60)
+    assert shown.returncode == 0, shown.stderr
+    assert '"analytics_enabled": false' in shown.stdout.replace("\n", "").replace("  ", " ") or \
+        json.loads(shown.stdout[shown.stdout.index("{"):])["analytics_enabled"] is False
