@@ -58,7 +58,7 @@ from plantsim.ems import EmsScenario
 from plantsim.ems_emulator import EmsEmulator, EmsTruth
 
 STATUS_WALL_S = 0.1
-START_TIMEOUT_S = 20.0
+START_TIMEOUT_S = 60.0             # a cold start compiles numba kernels; a loaded machine is slow
 MIN_SPEED = 0.02          # x real time below which a run is declared stuck
 
 EMS_PLANT_ROW = np.dtype([("n", "<i8"), ("t", "<f8"), ("gap", "<f8"), ("vel", "<f8"), ("flux", "<f8"),

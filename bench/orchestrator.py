@@ -62,7 +62,7 @@ from drivers.nodes import counter_age
 from drivers.transport import BusConfig, open_bus
 from plantsim.process import EmulatorHost
 
-START_TIMEOUT_S = 20.0
+START_TIMEOUT_S = 60.0             # a cold start compiles the numba kernels; a loaded machine is slow
 NODE_STATUS_WALL_S = 0.5           # telemetry: node status (heartbeats, measured currents) at 2 Hz
 RECORDER_FINISH_S = 15.0
 REQUEST_TIMEOUT_S = 10.0
@@ -310,7 +310,9 @@ class CanBench:
                 return
             time.sleep(0.02)
         missing = sorted(n.name for n in expected - set(self._seen))
-        raise BenchStartError(f"no heartbeat within {START_TIMEOUT_S} s from {', '.join(missing)}")
+        logs = "; ".join(f"{c.name} log: {c.tail(300)}" for c in self._children)
+        raise BenchStartError(f"no heartbeat within {START_TIMEOUT_S:.0f} s from {', '.join(missing)}"
+                              + (f" ({logs})" if logs else ""))
 
     def check_alive(self) -> None:
         for child in self._children:
