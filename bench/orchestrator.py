@@ -274,6 +274,8 @@ class CanBench:
             self.recording = {"ok": False, "error": str(exc)}
         self._recorder.stop(timeout_s=5.0)
         self._recorder = None
+        with contextlib.suppress(OSError):   # what the recording holds, and whose end of stream was missing
+            (self.out_dir / "recording.json").write_text(json.dumps(self.recording, indent=1))
 
     def _bus_config(self) -> BusConfig:
         return BusConfig(interface=self.cfg.bus.interface, channel=self.cfg.bus.channel)

@@ -3,9 +3,10 @@
 Runs the levitation procedure at ``sil`` over the embedded hub (lockstep) in three set-ups, ``repeats``
 times each, and prints medians: no telemetry at all; the Zenoh plane with the recorder writing
 ``telemetry.rrd`` (the default); and that plus a live viewer served on 127.0.0.1 (``--viewer serve``).
-Figures per control period: the controller's and the emulator's process CPU (all threads, from
-``DIR/<process>_cpu.json``), the controller loop's own stage time (decode + control + encode/send, p50 and
-p99 from its rows), and the whole run's lockstep speed. Run it as ``python -m bench.perf_telemetry``.
+Figures per control period: the controller's, the emulator's and the recorder's process CPU (all
+threads, from their first period on; ``DIR/<process>_cpu.json``), their start-up CPU, the controller
+loop's own stage time (decode + control + encode/send, p50 and p99 from its rows), SYNC-to-command
+latency p99, and the whole run's lockstep speed. Run it as ``python -m bench.perf_telemetry``.
 """
 
 from __future__ import annotations
@@ -32,12 +33,22 @@ SETUPS = {
 }
 
 
-def _cpu_per_period_us(run: Path, name: str) -> float:
+def _cpu_per_period_us(run: Path, name: str, key: str = "cpu_running_s") -> float:
+    """CPU per period [us]: ``cpu_running_s`` from the first period on, ``cpu_s`` with start-up."""
     path = run / f"{name}_cpu.json"
     if not path.exists():
         return float("nan")
     data = json.loads(path.read_text())
-    return 1e6 * float(data["cpu_s"]) / max(1, int(data["periods"]))
+    cpu = data.get(key)
+    return float("nan") if cpu is None else 1e6 * float(cpu) / max(1, int(data["periods"]))
+
+
+def _startup_s(run: Path, name: str) -> float:
+    path = run / f"{name}_cpu.json"
+    if not path.exists():
+        return float("nan")
+    data = json.loads(path.read_text())
+    return float("nan") if data.get("cpu_running_s") is None else float(data["cpu_s"]) - float(data["cpu_running_s"])
 
 
 def measure_once(setup: str, hold_s: float, clock: str) -> dict[str, float]:
@@ -57,6 +68,8 @@ def measure_once(setup: str, hold_s: float, clock: str) -> dict[str, float]:
             "controller CPU us/period": _cpu_per_period_us(result.out_dir, "controller"),
             "emulator CPU us/period": _cpu_per_period_us(result.out_dir, "plant"),
             "recorder CPU us/period": _cpu_per_period_us(result.out_dir, "recorder"),
+            "controller start-up CPU s": _startup_s(result.out_dir, "controller"),
+            "recorder start-up CPU s": _startup_s(result.out_dir, "recorder"),
             "loop stages p50 us": float(np.percentile(stage_us, 50)),
             "loop stages p99 us": float(np.percentile(stage_us, 99)),
             "latency p99 ms": float(np.nanpercentile(rows["latency_s"], 99) * 1e3),

@@ -390,6 +390,7 @@ class Recorder:
         self.received: dict[str, int] = {}
         self.bad_payloads = 0
         self.periods_recorded = 0
+        self.cpu_at_first_batch: float | None = None
         self._finish = threading.Event()
         self._finished = threading.Event()
         self.telemetry = Telemetry(tc, "process", bench_endpoint, "recorder")
@@ -447,6 +448,8 @@ class Recorder:
             m = np.concatenate(ms)
             self.recording.batch(topic, m)
             if topic == "controller/command":
+                if self.cpu_at_first_batch is None:
+                    self.cpu_at_first_batch = time.process_time()
                 self.periods_recorded += m.shape[0]
         for source, items in events.items():
             self.recording.events(source, items)
@@ -468,7 +471,7 @@ def main(argv: list[str] | None = None) -> int:
     recorder = Recorder(cfg, args.out, endpoint(tc.listen_host, tc.listen_port))
     with contextlib.suppress(KeyboardInterrupt):
         recorder.run(stop)
-    write_cpu_report(args.out, "recorder", recorder.periods_recorded)
+    write_cpu_report(args.out, "recorder", recorder.periods_recorded, recorder.cpu_at_first_batch)
     return 0
 
 

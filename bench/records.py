@@ -75,17 +75,21 @@ def fresh_run_dir(requested: Path) -> Path:
     raise FileExistsError(f"no free run directory next to {requested}")
 
 
-def write_cpu_report(out_dir: Path | None, name: str, periods: int) -> None:
-    """``DIR/<name>_cpu.json``: the CPU time this process (all its threads) used, and its periods, written
-    when it stops (what the telemetry-overhead benchmark compares). In-process (virtual) runs share one
-    process, so there the figure is the whole bench's."""
+def write_cpu_report(out_dir: Path | None, name: str, periods: int, cpu_at_first_period_s: float | None) -> None:
+    """``DIR/<name>_cpu.json``: the CPU time this process (all its threads) used in all and from its first
+    control period on, and its periods, written when it stops (what the telemetry-overhead benchmark
+    compares; the difference is start-up: imports, the numba cache, connecting). In-process (virtual) runs
+    share one process, so there the figure is the whole bench's."""
     if out_dir is None:
         return
     import json
     import time
 
+    total = time.process_time()
+    running = total - cpu_at_first_period_s if cpu_at_first_period_s is not None else None
     with contextlib.suppress(OSError):
-        (out_dir / f"{name}_cpu.json").write_text(json.dumps({"cpu_s": time.process_time(), "periods": periods}))
+        (out_dir / f"{name}_cpu.json").write_text(json.dumps({"cpu_s": total, "cpu_running_s": running,
+                                                              "periods": periods}))
 
 
 def read_rows(path: Path, dtype: np.dtype) -> npt.NDArray[np.void]:

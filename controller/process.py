@@ -74,6 +74,7 @@ class ControllerLoop:
         self.rows = RowWriter(out_dir / "controller.bin", CONTROLLER_ROW,
                               tap=telemetry.rows if telemetry else None) if out_dir is not None else None
         self._last_active: tuple[bool, ...] | None = None
+        self._cpu_at_first_period: float | None = None
         self._events = (out_dir / "controller_events.jsonl").open("a", buffering=1) if out_dir is not None else None
         self._last_state = State.IDLE
         self.gap_nom_m = plant_params(cfg).gap_nom_m
@@ -154,6 +155,8 @@ class ControllerLoop:
         """One control period; the CPU it spends is split into decode, control (estimator and control
         law), and encode+send, and recorded with the period's latency."""
         clock = time.perf_counter
+        if self._cpu_at_first_period is None:
+            self._cpu_at_first_period = time.process_time()
         counter = self.n % SYNC_MODULO
         c0 = clock()
         self.bus.send(self.codec.encode(Sync(counter=counter, period_us=round(self.period_s * 1e6))))
@@ -315,7 +318,7 @@ class ControllerLoop:
                 self._events.close()
             if self.telemetry is not None:
                 self.telemetry.close()
-            write_cpu_report(self.out_dir, "controller", self.n)
+            write_cpu_report(self.out_dir, "controller", self.n, self._cpu_at_first_period)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -66,6 +66,7 @@ class EmulatorHost:
             if out_dir is not None else None
         self._sample_gaps = np.full(N_MAGNETS, np.nan)    # the last SYNC's samples, as sent
         self._sample_x = math.nan
+        self._cpu_at_first_sync: float | None = None
         self.n = 0                      # absolute period index of the last SYNC
         self._awaiting_command = False
         self._last_beat = 0.0
@@ -109,6 +110,8 @@ class EmulatorHost:
             self.telemetry.event(self.emulator.t, kind, text)
 
     def _on_sync(self, sync: Sync) -> None:
+        if self._cpu_at_first_sync is None:
+            self._cpu_at_first_sync = time.process_time()
         emu = self.emulator
         if self.clock == "realtime":
             if self._t0_wall is None:
@@ -217,7 +220,7 @@ class EmulatorHost:
                 self.rows.close()
             if self.telemetry is not None:
                 self.telemetry.close()
-            write_cpu_report(self.out_dir, "plant", self.n)
+            write_cpu_report(self.out_dir, "plant", self.n, self._cpu_at_first_sync)
 
 
 def main(argv: list[str] | None = None) -> int:

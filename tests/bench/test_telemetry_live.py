@@ -134,8 +134,11 @@ def test_the_recording_holds_every_entity_with_every_sample(live: tuple[RunResul
     scene = round(duration_s * 50.0)                  # world/* decimated to telemetry.scene_rate_hz = 50
     assert abs(counts["world/tray"] - scene) <= 1 and abs(counts["world/magnets"] - scene) <= 1
     assert read_recording_counts(rrd, static=True)["world/track"] == 1
-    reply = json.loads((result.out_dir / "telemetry.json").read_text())
-    assert reply["recording"] == "telemetry.rrd"
+    where = json.loads((result.out_dir / "telemetry.json").read_text())
+    assert where["recording"] == "telemetry.rrd"
+    summary = json.loads((result.out_dir / "recording.json").read_text())
+    assert summary["ok"] and summary["missing_eos"] == [] and summary["bad_payloads"] == 0
+    assert summary["samples"]["plant/gap_mm"] == n
 
 
 def test_a_mil_run_records_the_same_entities_from_its_trace(tmp_path: Path) -> None:
