@@ -393,9 +393,10 @@ class Recorder:
         self.cpu_at_first_batch: float | None = None
         self._finish = threading.Event()
         self._finished = threading.Event()
-        self.telemetry = Telemetry(tc, "process", bench_endpoint, "recorder")
+        self.telemetry = Telemetry(tc, "process", bench_endpoint, "recorder", announce=False)
         self.telemetry.subscribe("**", lambda s: self._inbox.put((s.node_topic, s.payload)))
         self.telemetry.serve("recorder/finish", self._on_finish, blocking=True)
+        self.telemetry.announce()     # alive only once it listens: the bench starts the others after this
 
     def _on_finish(self, _topic: str, payload: bytes) -> tuple[bool, bytes]:
         """Finish the recording once every named publisher's end of stream is in (or ``wait_s`` passed);

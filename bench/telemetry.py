@@ -41,6 +41,7 @@ from bench.telemetry_schema import (
 
 Role = Literal["bench", "process", "client"]
 QUERY_TIMEOUT_S = 10.0
+SUBSCRIBER_WAIT_S = 5.0     # a recorded run: a topic's first batch waits this long for the recorder at most
 
 
 class TelemetryError(RuntimeError):
@@ -110,7 +111,8 @@ class Sample:
 class Telemetry:
     """One Zenoh session of one bench process (context manager), with its liveliness token."""
 
-    def __init__(self, tcfg: TelemetryConfig, role: Role, bench_endpoint: str, name: str) -> None:
+    def __init__(self, tcfg: TelemetryConfig, role: Role, bench_endpoint: str, name: str, *,
+                 announce: bool = True) -> None:
         self.cfg = tcfg
         self.bench_id = tcfg.bench_id
         self.name = name
@@ -127,8 +129,14 @@ class Telemetry:
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._lock = threading.Lock()
         self._closed = False
-        if role != "client":
-            self._declared.append(self.session.liveliness().declare_token(key(self.bench_id, f"alive/{name}")))
+        self._role = role
+        if announce:
+            self.announce()
+
+    def announce(self) -> None:
+        """Declare this process's liveliness token ``alive/<name>`` (clients have none)."""
+        if self._role != "client":
+            self._declared.append(self.session.liveliness().declare_token(key(self.bench_id, f"alive/{self.name}")))
 
     def __enter__(self) -> Telemetry:
         return self
@@ -156,19 +164,27 @@ class Telemetry:
         return self._closed
 
     # --- publishing --------------------------------------------------------------------------------------
-    def put(self, node_topic: str, payload: bytes, *, reliable_block: bool = True) -> None:
+    def put(self, node_topic: str, payload: bytes, *, reliable_block: bool = True,
+            await_subscriber_s: float = 0.0) -> None:
         """Publish one message; high-rate batches block rather than drop when the network is congested
-        (they are sent from a publisher thread, never from a control loop)."""
+        (they are sent from a publisher thread, never from a control loop). ``await_subscriber_s``: on a
+        topic's first message, wait up to this long for a matching subscriber (the recorder), so the first
+        batches are not published into the void while the peers are still meshing."""
         with self._lock:
             if self._closed:
                 return
             pub = self._publishers.get(node_topic)
+            fresh = pub is None
             if pub is None:
                 pub = self.session.declare_publisher(
                     key(self.bench_id, node_topic),
                     congestion_control=zenoh.CongestionControl.BLOCK if reliable_block
                     else zenoh.CongestionControl.DROP)
                 self._publishers[node_topic] = pub
+        if fresh and await_subscriber_s > 0:
+            deadline = time.monotonic() + await_subscriber_s
+            while not _matching(pub) and time.monotonic() < deadline:
+                time.sleep(0.002)
         pub.put(payload)
 
     def put_json(self, node_topic: str, obj: Mapping[str, Any]) -> None:
@@ -258,6 +274,12 @@ class Telemetry:
                       f"within {timeout_s:.1f} s")
 
 
+def _matching(pub: zenoh.Publisher) -> bool:
+    """Whether a subscriber matches (zenoh-python returns a MatchingStatus; its stub says bool)."""
+    status: object = pub.matching_status
+    return bool(getattr(status, "matching", status))
+
+
 def _error_text(payload: bytes) -> str:
     try:
         obj = json.loads(payload.decode())
@@ -332,8 +354,9 @@ class ProcessTelemetry:
         self._safe(lambda: self.telemetry.put_json(f"{self.kind}/eos", {"rows": self.rows_published}))
 
     def _publish(self, block: npt.NDArray[np.void]) -> None:
+        wait = SUBSCRIBER_WAIT_S if self.telemetry.cfg.record else 0.0
         for topic, matrix in self._batcher(block).items():
-            self.telemetry.put(topic, encode_batch(matrix))
+            self.telemetry.put(topic, encode_batch(matrix), await_subscriber_s=wait)
             self.rows_published[topic] = self.rows_published.get(topic, 0) + matrix.shape[0]
 
     def _safe(self, fn: Callable[[], None]) -> None:
