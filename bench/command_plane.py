@@ -27,7 +27,14 @@ from bench.telemetry_schema import PayloadError, decode_json, encode_json, schem
 if TYPE_CHECKING:
     from bench.orchestrator import CanBench
 
-FAULT_KINDS = ("sensor-lost", "coil-trip", "coil-stuck", "encoder-lost", "clear")
+FAULT_KINDS = ("sensor-lost", "sensor-stuck", "sensor-noisy", "sensor-bias", "coil-trip", "coil-stuck", "encoder-lost",
+               "frame-drop", "frame-delay", "frame-corrupt", "bus-silent", "clear")
+SENSOR_FAULT_KINDS = ("sensor-lost", "sensor-stuck", "sensor-noisy", "sensor-bias")
+FRAME_FAULT_KINDS = ("frame-drop", "frame-delay", "frame-corrupt")
+# fault -> (lowest, highest value, unit); kinds not listed take no value
+FAULT_VALUES: Mapping[str, tuple[int, int, str]] = {
+    "sensor-noisy": (1, 5000, "um rms"), "sensor-bias": (-5000, 5000, "um"), "frame-drop": (1, 10000, "frames"),
+    "frame-delay": (1, 100, "periods"), "frame-corrupt": (1, 10000, "frames"), "bus-silent": (1, 30000, "ms")}
 MAX_RUN_S = 86_400.0
 
 
@@ -104,7 +111,11 @@ COMMANDS: Mapping[str, CommandSpec] = {c.verb: c for c in (
     CommandSpec("inject", "inject a fault in the emulated nodes (emulator only)", (
         Arg("fault", str, choices=FAULT_KINDS),
         Arg("channel", int, 0, 19, required=False,
-            doc="sensor-lost: gap sensor 0-19; coil-trip/coil-stuck: coil-driver side 0 (left) or 1 (right)"))),
+            doc="sensor-*: gap sensor 0-19; coil-trip/coil-stuck: coil-driver side 0 (left) or 1 (right); "
+                "frame-*: 0 GAP_LEFT, 1 GAP_RIGHT, 2 POSITION, 3 all sample frames"),
+        Arg("value", int, -5000, 30000, required=False,
+            doc="sensor-noisy: rms um 1-5000; sensor-bias: um -5000..5000; frame-drop/frame-corrupt: frames "
+                "1-10000; frame-delay: periods 1-100; bus-silent: ms 1-30000"))),
     CommandSpec("run-until", "lockstep: advance bench time to t_s (real time: wait for it)", (
         Arg("t_s", float, 0.0, MAX_RUN_S, "s"),)),
     CommandSpec("mark", "put a labelled event on the run's timeline", (Arg("label", str, max_len=120),)),
@@ -143,11 +154,33 @@ def parse_command(verb: str, payload: bytes | Mapping[str, Any]) -> Command:
                 raise CommandError(f"{verb}: missing argument {a.name!r} ({a.expected()})")
             continue
         args[a.name] = a.check(verb, raw[a.name])
-    if verb == "inject" and args["fault"] in ("sensor-lost", "coil-trip", "coil-stuck") and "channel" not in args:
-        raise CommandError(f"inject: fault {args['fault']!r} needs a channel")
-    if verb == "inject" and args["fault"] in ("coil-trip", "coil-stuck") and args["channel"] not in (0, 1):
-        raise CommandError(f"inject: channel = {args['channel']}: expected 0 (left) or 1 (right) for a coil driver")
+    if verb == "inject":
+        _check_inject(args)
     return Command(verb, args)
+
+
+def _check_inject(args: Mapping[str, Any]) -> None:
+    fault = args["fault"]
+    needs_channel = (*SENSOR_FAULT_KINDS, "coil-trip", "coil-stuck", *FRAME_FAULT_KINDS)
+    if fault in needs_channel and "channel" not in args:
+        raise CommandError(f"inject: fault {fault!r} needs a channel")
+    if fault not in needs_channel and "channel" in args:
+        raise CommandError(f"inject: fault {fault!r} takes no channel")
+    if fault in ("coil-trip", "coil-stuck") and args["channel"] not in (0, 1):
+        raise CommandError(f"inject: channel = {args['channel']}: expected 0 (left) or 1 (right) for a coil driver")
+    if fault in FRAME_FAULT_KINDS and args["channel"] not in (0, 1, 2, 3):
+        raise CommandError(f"inject: channel = {args['channel']}: expected 0 (GAP_LEFT), 1 (GAP_RIGHT), 2 (POSITION) "
+                           f"or 3 (all sample frames) for {fault}")
+    limits = FAULT_VALUES.get(fault)
+    if limits is None:
+        if "value" in args:
+            raise CommandError(f"inject: fault {fault!r} takes no value")
+        return
+    lo, hi, unit = limits
+    if "value" not in args:
+        raise CommandError(f"inject: fault {fault!r} needs a value (an integer in [{lo}, {hi}] {unit})")
+    if not lo <= args["value"] <= hi:
+        raise CommandError(f"inject: value = {args['value']}: expected an integer in [{lo}, {hi}] {unit} for {fault}")
 
 
 class CommandServer:
@@ -200,7 +233,7 @@ class CommandServer:
         elif cmd.verb == "load":
             b.set_load(a["mass_kg"], a["x_m"], a["y_m"])
         elif cmd.verb == "inject":
-            b.inject_fault(a["fault"], a.get("channel", 0))
+            b.inject_fault(a["fault"], a.get("channel", 0), a.get("value", 0))
         elif cmd.verb == "run-until":
             b.run_until(a["t_s"])
         elif cmd.verb == "mark":

@@ -17,10 +17,11 @@ import numpy as np
 from bench.config import BenchConfig
 from bench.params import controller_params, emulator_params, plant_params
 from bench.trace import Trace
-from controller.node import ControllerNode
+from controller.node import MAX_HOLD_PERIODS, ControllerNode
 from controller.statemachine import State
 from controller.tray_controller import ControlOutput, TrayController
-from drivers.frames import SYNC_MODULO, CoilCommand
+from drivers.frames import SYNC_MODULO, CoilCommand, GapSample, PositionSample, Side
+from drivers.nodes import counter_age
 from plantsim.emulator import Move, TrayEmulator, Truth
 
 
@@ -40,6 +41,8 @@ class MilBench:
         self._prev_active: np.ndarray | None = None
         self._prev_state = State.IDLE
         self.observers: list[Callable[[int], None]] = []
+        self.frame_errors = 0
+        self.stale_frames = 0
 
     @property
     def now(self) -> float:
@@ -83,17 +86,38 @@ class MilBench:
         """One control period: SYNC, samples, control, command, one period of physics."""
         n, t, emu = self.step_index, self.now, self.emulator
         counter = n % SYNC_MODULO
-        left, right, pos = emu.on_sync(counter)
-        cmd = self.node.step(counter, t, left, right, pos)
+        sent = emu.on_sync(counter)
+        got: tuple[GapSample | None, GapSample | None, PositionSample | None] = sent
+        if emu.faults.active:   # the fault-insertion unit on the nodes' transmit path (see FaultKind)
+            got = self._through_faults(n, counter, *sent)
+        cmd = self.node.step(counter, t, *got)
         out = self.node.last_output
         assert out is not None
-        emu.queue_command(cmd)
+        if emu.hears():
+            emu.queue_command(cmd)
         truth = emu.advance_period()
         self._record(n, truth, self.node.last_gaps, cmd, out)   # the readings the controller saw
         self._note_changes(t, out.active, out.state, out.fault_reason)
         self.step_index = n + 1
         for observer in self.observers:
             observer(n)
+
+    def _through_faults(self, n: int, counter: int, left: GapSample, right: GapSample,
+                        pos: PositionSample) -> tuple[GapSample | None, GapSample | None, PositionSample | None]:
+        """What the controller receives this period: corrupted frames fail its decode, late ones carry an
+        old counter (both counted and ignored, as the controller process does)."""
+        got: dict[str, GapSample | PositionSample] = {}
+        for value, corrupt in self.emulator.transmit(n, left, right, pos):
+            if corrupt:
+                self.frame_errors += 1
+                continue
+            if value.counter != counter:
+                self.stale_frames += 1   # late: it stands in if no fresher one comes (as in the process)
+                if not 0 < counter_age(counter, value.counter) <= MAX_HOLD_PERIODS:
+                    continue
+            got["pos" if isinstance(value, PositionSample) else
+                ("left" if value.side is Side.LEFT else "right")] = value
+        return (got.get("left"), got.get("right"), got.get("pos"))  # type: ignore[return-value]
 
     def _record(self, n: int, truth: Truth, gap_meas: np.ndarray, cmd: CoilCommand, out: ControlOutput) -> None:
         if n >= self.trace.capacity:
@@ -123,7 +147,8 @@ class MilBench:
                 self.event(f"{side}#{k % 10 + 1} {'on' if active[k] else 'off'}", t)
         self._prev_active = active
         if state != self._prev_state:
-            self.event(f"state {state.name}" + (f": {fault}" if state is State.FAULT and fault else ""), t)
+            self.event(f"state {state.name}" + (f": {fault}" if state in (State.FAULT, State.LANDING) and fault
+                                                else ""), t)
             self._prev_state = state
 
     def _grow(self) -> None:

@@ -19,13 +19,14 @@ import contextlib
 import json
 import os
 import queue
+import signal
 import subprocess
 import sys
 import threading
 import time
 import uuid
 from collections.abc import Callable
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from types import TracebackType
 from typing import IO, Any
@@ -67,6 +68,7 @@ NODE_STATUS_WALL_S = 0.5           # telemetry: node status (heartbeats, measure
 RECORDER_FINISH_S = 15.0
 REQUEST_TIMEOUT_S = 10.0
 MIN_LOCKSTEP_SPEED = 0.05          # x real time below which run_until is declared stuck
+WATCH_PERIOD_S = 0.02              # the supervisor polls every process it started this often
 
 
 class BenchError(RuntimeError):
@@ -83,6 +85,17 @@ class BenchProcessError(BenchError):
 
 class BenchRefused(BenchError):
     """The controller refused a request (e.g. levitate while already levitating); the message says why."""
+
+
+@dataclass(frozen=True)
+class Death:
+    """A process of the bench that died: which, how, and when the supervisor noticed."""
+
+    name: str
+    detail: str
+    t_s: float            # bench time when noticed
+    wall_s: float         # time.monotonic() when noticed
+    expected: bool = False  # provoked on purpose (a crash test)
 
 
 class _Child:
@@ -156,6 +169,12 @@ class CanBench:
         self._last_node_status = 0.0
         self._events_offset = 0
         self._no_decode_ids = frozenset(self.codec.frame_ids[name] for name in ("SYNC", "COIL_CMD", "POSITION"))
+        self.deaths: dict[str, Death] = {}       # every death noticed, by process name (the first of each)
+        self.recorder_lost: str | None = None    # the recorder died: the rows files remain the record
+        self._expect_death: set[str] = set()
+        self._watcher: threading.Thread | None = None
+        self._watch_stop = threading.Event()
+        self._deaths_lock = threading.Lock()
 
     # --- lifecycle -------------------------------------------------------------------------------------
     def __enter__(self) -> CanBench:
@@ -203,6 +222,8 @@ class CanBench:
             self._children.append(_Child("controller", [*py, "controller.process", "--config", str(config_path),
                                                         "--out", str(self.out_dir)], self.out_dir / "controller.log"))
         expected |= {NodeId.GAP_LEFT, NodeId.GAP_RIGHT, NodeId.COIL_LEFT, NodeId.COIL_RIGHT, NodeId.TRAVEL_DRIVE}
+        self._watcher = threading.Thread(target=self._watch, name="bench-watch", daemon=True)
+        self._watcher.start()
         # (hil: these are the real nodes; the bench waits for each one's heartbeat before it runs)
         self._wait_heartbeats(expected)
         if self.telemetry is not None:
@@ -258,6 +279,13 @@ class CanBench:
         from bench.telemetry_schema import decode_json, encode_json
 
         if self._recorder is None or self.telemetry is None:
+            if self.recorder_lost is not None:
+                self.recording = {"ok": False, "error": self.recorder_lost}
+            return
+        if self._recorder.proc.poll() is not None:
+            self._note_death("recorder", f"recorder process (pid {self._recorder.proc.pid}) exited with code "
+                                         f"{self._recorder.proc.poll()}")
+            self.recording = {"ok": False, "error": self.recorder_lost}
             return
         try:
             reply = self.telemetry.query("recorder/finish", encode_json(
@@ -305,16 +333,85 @@ class CanBench:
         missing = sorted(n.name for n in expected - set(self._seen))
         raise BenchStartError(f"no heartbeat within {START_TIMEOUT_S} s from {', '.join(missing)}")
 
+    # --- supervision: every process polled continuously, not only when a request is made --------------
+    def _watch(self) -> None:
+        """Polls each process this bench started every WATCH_PERIOD_S and records the first death of each
+        (the plug's next call then raises, see check_alive); a dead recorder is recorded as a loss of the
+        telemetry recording only (the rows files are the record of truth, the run goes on)."""
+        while not self._watch_stop.wait(WATCH_PERIOD_S):
+            for name, detail in self._poll_deaths():
+                self._note_death(name, detail)
+
+    def _poll_deaths(self) -> list[tuple[str, str]]:
+        dead = []
+        for child in list(self._children):
+            code = child.proc.poll()
+            if code is not None:
+                dead.append((child.name, f"{child.name} process (pid {child.proc.pid}) exited with code {code}"))
+        if self._hub is not None and not self._hub.alive():
+            dead.append(("hub", "the CAN hub process died"))
+        rec = self._recorder
+        if rec is not None and rec.proc.poll() is not None:
+            dead.append(("recorder", f"recorder process (pid {rec.proc.pid}) exited with code {rec.proc.poll()}"))
+        for th in self._threads:
+            if not th.is_alive() and not self._stop_threads.is_set():
+                dead.append((th.name, f"bench thread {th.name} ended"))
+        return dead
+
+    def _note_death(self, name: str, detail: str) -> None:
+        with self._deaths_lock:
+            if name in self.deaths:
+                return
+            death = Death(name, detail, self.now, time.monotonic(), expected=name in self._expect_death)
+            self.deaths[name] = death
+        if name == "recorder":
+            self.recorder_lost = f"{detail} at bench time {self.now:.3f} s: telemetry.rrd ends there, the rows " \
+                                 f"files (plant.bin, controller.bin) hold the whole run"
+            self._recorder = None
+        self.event(f"process death: {detail}" + (" (provoked)" if death.expected else ""), kind="fault")
+
+    def first_death(self) -> Death | None:
+        """The first unexpected death of a process the procedure needs (the recorder is not one)."""
+        deaths = [d for d in self.deaths.values() if not d.expected and d.name != "recorder"]
+        return min(deaths, key=lambda d: d.wall_s) if deaths else None
+
+    def kill(self, name: str, sig: int = signal.SIGKILL, timeout_s: float = 5.0) -> float:
+        """Kill one process this bench started (by its PID; ``plant-emulator``, ``controller``,
+        ``recorder`` or ``hub``), on purpose; returns the seconds until the supervisor noticed."""
+        self._expect_death.add(name)
+        if name == "hub":
+            if self._hub is None:
+                raise BenchError("this bench has no hub process")
+            pid = self._hub.pid
+        else:
+            procs = [c for c in [*self._children, self._recorder] if c is not None and c.name == name]
+            if not procs:
+                raise BenchError(f"no process {name!r} to kill: expected one of plant-emulator, controller, "
+                                 f"recorder, hub")
+            pid = procs[0].proc.pid
+        t0 = time.monotonic()
+        os.kill(pid, sig)
+        while name not in self.deaths:
+            if time.monotonic() - t0 > timeout_s:
+                raise BenchError(f"the supervisor did not notice the death of {name} within {timeout_s:.0f} s")
+            time.sleep(0.001)
+        return self.deaths[name].wall_s - t0
+
     def check_alive(self) -> None:
-        for child in self._children:
-            child.check()
+        for name, detail in self._poll_deaths():
+            self._note_death(name, detail)
+        death = self.first_death()
+        if death is not None:
+            raise BenchProcessError(death.detail + self._tail_of(death.name))
         if self._thread_errors:
             exc = self._thread_errors[0]
             raise BenchProcessError(f"a bench thread failed: {type(exc).__name__}: {exc}") from exc
-        if self._hub is not None and not self._hub.alive():
-            raise BenchProcessError("the CAN hub process died")
-        if self._recorder is not None:
-            self._recorder.check()
+
+    def _tail_of(self, name: str) -> str:
+        for child in self._children:
+            if child.name == name:
+                return f": {child.tail()}"
+        return ""
 
     def stop(self) -> None:
         """Coils de-energised first (STOP to the controller, which sends a disabling command), then the
@@ -324,6 +421,10 @@ class CanBench:
                 self._send(BenchRequest(BenchCommand.STOP, 0, self._next_request_id()))
             time.sleep(0.1)
         self._stop_threads.set()
+        self._watch_stop.set()
+        if self._watcher is not None:
+            self._watcher.join(1.0)
+            self._watcher = None
         for th in self._threads:
             th.join(3.0)
         self._threads.clear()
@@ -455,10 +556,13 @@ class CanBench:
         return out
 
     def fault_reason(self) -> str | None:
+        """The controller's latched fault (a drop, ``state FAULT``, or a controlled fault landing, ``state
+        LANDING: <reason>``), else the first process death."""
         for _, label in self.controller_events():
-            if label.startswith("state FAULT"):
+            if label.startswith("state FAULT") or label.startswith("state LANDING: "):
                 return label.partition(": ")[2] or "fault"
-        return None
+        death = self.first_death() or next(iter(d for d in self.deaths.values() if d.name != "recorder"), None)
+        return death.detail if death is not None else None
 
     def _refusal(self, command: BenchCommand) -> str | None:
         """The controller's refusal of the last request of this kind, if it logged one since last asked."""
@@ -522,13 +626,13 @@ class CanBench:
         self._send(LoadCommand(mass_kg, x_m, y_m))
         self.event(f"load {mass_kg:.2f} kg at ({x_m:+.3f}, {y_m:+.3f}) m", kind="command")
 
-    def inject_fault(self, fault: str, channel: int = 0) -> None:
+    def inject_fault(self, fault: str, channel: int = 0, value: int = 0) -> None:
         """Fault insertion in the emulated nodes (``bench.command_plane.FAULT_KINDS``)."""
         if self.cfg.level != "sil":
             raise BenchError("fault injection exists only on the emulator (level 'sil')")
-        self._send(FaultInjection(FaultKind[fault.upper().replace("-", "_")], channel))
-        self.event(f"inject {fault}" + (f" on channel {channel}" if fault not in ("encoder-lost", "clear") else ""),
-                   kind="fault")
+        self._send(FaultInjection(FaultKind[fault.upper().replace("-", "_")], channel, value))
+        self.event(f"inject {fault}" + (f" on channel {channel}" if fault not in ("encoder-lost", "clear", "bus-silent")
+                                        else "") + (f" value {value}" if value else ""), kind="fault")
 
     def controller_alive(self) -> bool:
         return all(c.proc.poll() is None for c in self._children if c.name == "controller") and not any(
@@ -560,13 +664,15 @@ class CanBench:
         """The run so far: the periods both processes have recorded (waits briefly for the emulator's
         last rows, which it flushes when the bus goes idle)."""
         deadline = time.monotonic() + wait_s
+        ctrl_gone = not self.controller_alive()
         while True:
             plant = read_rows(self.out_dir / "plant.bin", PLANT_ROW)
             ctrl = read_rows(self.out_dir / "controller.bin", CONTROLLER_ROW)
             plant_done = self.cfg.level == "hil" or plant.shape[0] >= self.n
-            complete = plant_done and ctrl.shape[0] >= self.n
+            complete = plant_done and (ctrl_gone or ctrl.shape[0] >= self.n)
             if complete or time.monotonic() > deadline:
-                return merge_trace(plant, ctrl)
+                # (after the controller died the plant's rows go on: the watchdog landing is in the trace)
+                return merge_trace(plant, ctrl, keep_plant_tail=ctrl_gone)
             time.sleep(0.005)
 
     def controller_rows(self) -> Any:

@@ -88,6 +88,17 @@ def write_cpu_report(out_dir: Path | None, name: str, periods: int) -> None:
         (out_dir / f"{name}_cpu.json").write_text(json.dumps({"cpu_s": time.process_time(), "periods": periods}))
 
 
+def write_counts(out_dir: Path | None, name: str, counts: dict[str, int]) -> None:
+    """``DIR/<name>_frames.json``: what a process counted and ignored (undecodable, stale, held frames,
+    injected frame faults), written when it stops."""
+    if out_dir is None:
+        return
+    import json
+
+    with contextlib.suppress(OSError):
+        (out_dir / f"{name}_frames.json").write_text(json.dumps(counts))
+
+
 def read_rows(path: Path, dtype: np.dtype) -> npt.NDArray[np.void]:
     """Every complete row in the file (an empty array if it does not exist yet)."""
     if not path.exists():
@@ -112,14 +123,24 @@ def read_last_row(path: Path, dtype: np.dtype) -> np.void | None:
     return row
 
 
-def merge_trace(plant: npt.NDArray[np.void], ctrl: npt.NDArray[np.void]) -> Trace:
+def merge_trace(plant: npt.NDArray[np.void], ctrl: npt.NDArray[np.void], *, keep_plant_tail: bool = False) -> Trace:
     """A Trace of the periods both processes recorded, matched on the period index n.
 
     Without plant rows (``hil``: real hardware has no emulator to ask) the controller's view stands in:
     pose from the estimator, gaps as measured, currents as commanded, forces unknown (NaN).
+    ``keep_plant_tail``: the plant's periods after the controller's last row follow (the controller died;
+    its columns there are NaN, no command, state IDLE).
     """
     if plant.shape[0] == 0:
         return _from_controller(ctrl)
+    if keep_plant_tail and ctrl.shape[0] and plant["n"][-1] > ctrl["n"][-1]:
+        tail = plant[plant["n"] > ctrl["n"][-1]]
+        filler = np.zeros(tail.shape[0], dtype=ctrl.dtype)
+        filler["n"] = tail["n"]
+        filler["t"] = tail["t"]
+        for name in ("estimate", "z_ref", "gap_meas", "virtual", "latency_s", "period_s", "cpu_s"):
+            filler[name] = np.nan
+        ctrl = np.concatenate([ctrl, filler])
     _, ip, ic = np.intersect1d(plant["n"], ctrl["n"], return_indices=True)
     tr = _from_controller(ctrl[ic])
     p = plant[ip]

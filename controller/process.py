@@ -30,7 +30,7 @@ import can
 from bench.config import BenchConfig
 from bench.node_main import node_main
 from bench.params import controller_params, plant_params
-from bench.records import CONTROLLER_ROW, RowWriter, write_cpu_report
+from bench.records import CONTROLLER_ROW, RowWriter, write_counts, write_cpu_report
 from bench.telemetry import ProcessTelemetry
 from controller.node import ControllerNode
 from controller.statemachine import State, TransitionError
@@ -90,6 +90,7 @@ class ControllerLoop:
         self._last_sync_wall: float | None = None
         self._stop_requested = False
         self.request_errors: list[str] = []
+        self._masked = 0
 
     @property
     def now(self) -> float:
@@ -174,8 +175,8 @@ class ControllerLoop:
             c0 = clock()
             try:
                 value = self.codec.decode(msg)
-            except FrameError:
-                self.frame_errors += 1
+            except FrameError as exc:
+                self._frame_error(exc)
                 continue
             finally:
                 decode_s += clock() - c0
@@ -183,12 +184,11 @@ class ControllerLoop:
         missing = 3 - len(samples)
         if missing:
             self.deadline_misses += 1
-            if self.clock == "realtime":
-                # Late frames: use the freshest earlier sample of that node if it is at most
-                # MAX_SAMPLE_AGE periods old (a longer delay, recorded), rather than none.
-                for key, value in self._latest.items():
-                    if key not in samples and 0 < counter_age(counter, value.counter) <= MAX_SAMPLE_AGE:
-                        samples[key] = value
+            # Late frames (real time, or a delay fault in lockstep): use the freshest earlier sample of
+            # that node if it is at most MAX_SAMPLE_AGE periods old (a longer delay, recorded), rather than none.
+            for key, value in self._latest.items():
+                if key not in samples and 0 < counter_age(counter, value.counter) <= MAX_SAMPLE_AGE:
+                    samples[key] = value
         c0 = clock()
         cmd = self.node.step(counter, self.now, samples.get("left"), samples.get("right"),  # type: ignore[arg-type]
                              samples.get("pos"))  # type: ignore[arg-type]
@@ -202,13 +202,24 @@ class ControllerLoop:
         self._note_state()
         self.n += 1
 
+    def _frame_error(self, exc: FrameError) -> None:
+        """An undecodable frame (unknown id, wrong length, value out of range): counted and ignored; the
+        first few are named in the events."""
+        self.frame_errors += 1
+        if self.frame_errors <= 3:
+            self.log_event(f"frame ignored: {exc}", "info")
+
     def _note_state(self) -> None:
-        state = self.node.controller.state
+        ctrl = self.node.controller
+        state = ctrl.state
         if state != self._last_state:
             self._last_state = state
-            reason = self.node.controller.supervisor.fault_reason if state is State.FAULT else None
+            reason = ctrl.supervisor.fault_reason if state in (State.FAULT, State.LANDING) else None
             self.log_event(f"state {state.name}" + (f": {reason}" if reason else ""),
-                           "fault" if state is State.FAULT else "state")
+                           "fault" if state is State.FAULT or reason else "state")
+        if len(ctrl.masked) != self._masked:
+            self._masked = len(ctrl.masked)
+            self.log_event(f"gap sensors masked as implausible: {sorted(ctrl.masked)}", "fault")
 
     def log_event(self, label: str, kind: str = "info") -> None:
         if self._events is not None:
@@ -257,8 +268,8 @@ class ControllerLoop:
         while msg is not None:
             try:
                 self._dispatch(self.codec.decode(msg), -1, {})
-            except FrameError:
-                self.frame_errors += 1
+            except FrameError as exc:
+                self._frame_error(exc)
             msg = self.bus.recv(timeout=0)
         self._apply_requests()
 
@@ -316,6 +327,9 @@ class ControllerLoop:
             if self.telemetry is not None:
                 self.telemetry.close()
             write_cpu_report(self.out_dir, "controller", self.n)
+            write_counts(self.out_dir, "controller", {
+                "frame_errors": self.frame_errors, "stale_frames": self.stale_frames,
+                "held_frames": self.node.held_frames, "deadline_misses": self.deadline_misses})
 
 
 def main(argv: list[str] | None = None) -> int:

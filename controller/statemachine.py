@@ -2,6 +2,9 @@
 
 Any state may go to ``FAULT``, which de-energises the coils (the tray drops onto its pads, which is the
 only safe action for a loop that has gone unstable) and then settles to ``IDLE`` with the fault latched.
+A fault the loop can still ride out (too few gap sensors for the pose loops but enough for the estimator,
+the position encoder lost) takes the *controlled* path instead: :meth:`Supervisor.fault_land` latches
+the reason and lands on the normal cosine ramp (SPEC: ``fault -> landing``).
 The supervisor also generates the gap reference: cosine ramps for lift and landing.
 """
 
@@ -88,6 +91,17 @@ class Supervisor:
             return
         self.fault_reason = reason
         self._enter(State.FAULT, t)
+
+    def fault_land(self, t: float, reason: str) -> None:
+        """A fault that still lets the loop hold the tray: latch the reason and land on the ramp."""
+        if self.state in (State.FAULT, State.IDLE):
+            return
+        if self.fault_reason is None:
+            self.fault_reason = reason
+        if self.state is State.LANDING:
+            return
+        self._ramp_from_m = self.gap_reference(t)
+        self._enter(State.LANDING, t)
 
     def gap_reference(self, t: float) -> float:
         """Gap reference [m] for the state at time t."""

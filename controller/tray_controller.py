@@ -27,6 +27,7 @@ FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
 
 GRAVITY_M_S2 = 9.81
+VIRTUAL_SENSOR_MARGIN_M = 0.05   # only magnets this far inside the plate edge run on a predicted gap
 CONTROLLER_KINDS = ("pd", "proposed", "pose", "local-integrators")
 
 
@@ -68,6 +69,12 @@ class ControllerParams:
     supervisor: SupervisorParams = field(default_factory=SupervisorParams)
     fault_gap_error_m: float = 1.5e-3
     min_valid_sensors: int = 6
+    min_estimator_sensors: int = 3     # below min_valid_sensors but at least this many: controlled landing
+    sensor_gate_m: float = 0.1e-3      # |reading - estimator's prediction| beyond this counts against a sensor
+    sensor_gate_count: int = 10        # ... and a sensor whose leaky count reaches this is masked (latched)
+    sensor_gate_decay: float = 0.25    # the count falls by this per plausible reading
+    encoder_timeout_s: float = 0.1     # position invalid this long: controlled landing
+    sensor_grace_s: float = 0.02       # too few sensors this long before the controller acts on it
 
     def __post_init__(self) -> None:
         if self.kind not in CONTROLLER_KINDS:
@@ -87,6 +94,7 @@ class SensorFrame:
     t: float
     gap_m: FloatArray
     x_m: float
+    x_valid: bool = True
 
 
 @dataclass(frozen=True)
@@ -136,10 +144,16 @@ class TrayController:
         self._pending: list[_Applied] = [zero] * params.delay_samples
         self._last_gap_m = m.gap_landed_m
         self._move_request: tuple[float, float] | None = None
+        self.masked: set[int] = set()         # sensors the plausibility gate took out (until next levitate)
+        self._gate = np.zeros(n)
+        self._x_invalid_since: float | None = None
+        self._few_since: float | None = None
 
     # --- operator commands (explicit time) -------------------------------------------------------------
     def levitate(self, t: float) -> None:
         self.supervisor.levitate(t, self._last_gap_m)
+        self.masked.clear()
+        self._gate[:] = 0.0
         self.pose.reset()
         self.local.reset()
 
@@ -170,6 +184,12 @@ class TrayController:
         # The geometric set (with edge hysteresis) is kept apart from sensor validity, so a magnet whose
         # reading drops out for a sample comes back as soon as it reads again.
         gap = np.ascontiguousarray(frame.gap_m, dtype=float)
+        if self.masked:
+            gap = gap.copy()
+            gap[list(self.masked)] = np.nan
+        virtual_gap: BoolArray | None = None
+        if self.kalman.initialized and sup.state in LEVITATED:
+            gap, virtual_gap = self._virtual_sensors(gap, x_cg)
         if self.reference:
             geometric = (initial_active(p.edge, self._mx, x_cg) if self._active is None
                          else update_active(p.edge, self._active, self._mx, x_cg))
@@ -190,19 +210,34 @@ class TrayController:
                 self._last_gap_m = gap_sum / n_active
 
         levitated = sup.state in LEVITATED
-        # Estimator: correct with this period's samples.
-        if levitated and n_active >= 3:
+        measured, n_measured = active, n_active
+        if virtual_gap is not None:
+            measured = active & ~virtual_gap
+            n_measured = int(np.count_nonzero(measured))
+        if sup.state in (State.LEVITATING, State.TRAVELLING) and self.kalman.initialized and n_measured:
+            newly = self._gate_sensors(gap, dx, measured)
+            if newly.shape[0]:
+                gap = gap.copy()
+                gap[newly] = np.nan
+                active = active.copy()
+                active[newly] = False
+                measured = active if virtual_gap is None else active & ~virtual_gap
+                n_active -= int(newly.shape[0])
+                n_measured -= int(newly.shape[0])
+        # Estimator: correct with this period's samples (measured sensors only).
+        if levitated and n_measured >= 3:
             dz_meas = m.gap_nom_m - gap
             if not self.kalman.initialized:
                 self.kalman.reset(dz_meas[active], dx[active], self._my[active])
             else:
-                self.kalman.update(dz_meas, dx, self._my, active)
+                self.kalman.update(dz_meas, dx, self._my, measured)
         estimate = self.kalman.state if self.kalman.initialized else np.full(6, np.nan)
 
         gap_ref = sup.gap_reference(t)
         error = gap - gap_ref
         if levitated:
-            self._check_faults(t, error, active, n_active)
+            self._check_position(t, frame.x_valid)
+            self._check_faults(t, error, active, n_measured, measured, dx)
             levitated = sup.state in LEVITATED
 
         virtual = VirtualInputs(self._weight_n / 4)
@@ -257,12 +292,76 @@ class TrayController:
         self.kalman.predict_about(dx=dx, dy=self._my, bias_currents_a=applied.bias, command_a=applied.command,
                                   gap0_m=gap_ref, active=applied.active)
 
-    def _check_faults(self, t: float, error: FloatArray, active: BoolArray, n_valid: int) -> None:
+    def _virtual_sensors(self, gap: FloatArray, x_cg: float) -> tuple[FloatArray, BoolArray | None]:
+        """A magnet well under the tray whose sensor reads nothing (lost, masked, its frame missing) keeps
+        working on the gap the estimator predicts there (the prior of this period), so its share of the
+        force stays and the pose holds; the estimator itself is corrected only by measured sensors."""
+        missing = ~np.isfinite(gap)
+        if not missing.any():
+            return gap, None
+        m = self.params.model
+        dx = self._mx - x_cg
+        fill = missing & (np.abs(dx) < m.length_m / 2 - VIRTUAL_SENSOR_MARGIN_M)
+        if not fill.any():
+            return gap, None
+        x = self.kalman.state
+        predicted = m.gap_nom_m - (x[0] + x[2] * self._my - x[4] * dx)
+        out = gap.copy()
+        out[fill] = predicted[fill]
+        return out, fill
+
+    def _gate_sensors(self, gap: FloatArray, dx: FloatArray, active: BoolArray) -> npt.NDArray[np.intp]:
+        """Plausibility: the measured gaps of a rigid tray lie on one plane (heave, roll, pitch). Each
+        reading is compared with the least-squares plane through all of them; the sensor that keeps
+        disagreeing by more than ``sensor_gate_m`` (biased, noisy, stuck while the tray moves) is masked out
+        of the estimator and runs on the predicted gap (see _virtual_sensors), latched until the next
+        levitation. Geometry only (no dynamic model), so a mis-modelled command cannot trip it; it needs
+        redundancy (at least 5 readings for 3 unknowns). Returns the sensors masked now."""
         p = self.params
-        if n_valid < p.min_valid_sensors:
-            self.supervisor.fault(t, f"only {n_valid} valid gap sensors under the tray, "
-                                     f"need at least {p.min_valid_sensors}")
+        idx = np.flatnonzero(active)
+        if idx.shape[0] < 5:
+            return idx[:0]
+        rows = np.column_stack([np.ones(idx.shape[0]), self._my[idx], -dx[idx]])
+        dz = p.model.gap_nom_m - gap[idx]
+        coef = np.linalg.solve(rows.T @ rows, rows.T @ dz)
+        residual = np.abs(dz - rows @ coef)
+        worst = int(np.argmax(residual))   # one bad reading drags the plane: blame only the worst one
+        off = np.zeros(idx.shape[0], dtype=bool)
+        off[worst] = residual[worst] > p.sensor_gate_m
+        g = self._gate[idx] + np.where(off, 1.0, -p.sensor_gate_decay)
+        self._gate[idx] = np.maximum(g, 0.0)
+        newly = idx[self._gate[idx] >= p.sensor_gate_count]
+        self.masked.update(int(k) for k in newly)
+        return newly
+
+    def _check_position(self, t: float, x_valid: bool) -> None:
+        if x_valid:
+            self._x_invalid_since = None
             return
+        if self._x_invalid_since is None:
+            self._x_invalid_since = t
+        elif t - self._x_invalid_since >= self.params.encoder_timeout_s:
+            self.supervisor.fault_land(t, f"position encoder invalid for {t - self._x_invalid_since:.3f} s: "
+                                          "landing on the ramp (x held at its last reading)")
+
+    def _check_faults(self, t: float, error: FloatArray, active: BoolArray, n_valid: int, measured: BoolArray,
+                      dx: FloatArray) -> None:
+        p = self.params
+        if n_valid >= p.min_valid_sensors:
+            self._few_since = None
+        elif self._few_since is None or t - self._few_since < p.sensor_grace_s:
+            # (a few missing frames: the magnets run on predicted gaps meanwhile, see _virtual_sensors)
+            self._few_since = t if self._few_since is None else self._few_since
+        else:
+            reason = (f"only {n_valid} valid gap sensors under the tray, need at least {p.min_valid_sensors}")
+            # The estimator still sees heave, roll and pitch if the measured rows [1, dy, -dx] span 3 dims.
+            rows = np.column_stack([np.ones(n_valid), self._my[measured], -dx[measured]])
+            observable = n_valid >= p.min_estimator_sensors and int(np.linalg.matrix_rank(rows, tol=1e-6)) == 3
+            if observable and self.kalman.initialized:
+                self.supervisor.fault_land(t, reason + f" (>= {p.min_estimator_sensors} left: landing on the ramp)")
+            else:
+                self.supervisor.fault(t, reason)
+                return
         worst = (int(np.argmax(np.where(active, np.abs(error), -1.0))) if self.reference
                  else kernels.worst_error(error, active))
         if abs(error[worst]) > p.fault_gap_error_m:

@@ -252,7 +252,7 @@ _BENCH_NAMES = ("command", "request_id", "argument")
 _CONTROLLER_STATUS_NAMES = ("state", "fault_code", "counter", "request_id", "deadline_misses")
 _DRIVE_NAMES = ("distance", "duration", "start_counter")
 _LOAD_NAMES = ("mass", "x", "y")
-_FAULT_NAMES = ("kind", "channel")
+_FAULT_NAMES = ("kind", "channel", "value")
 _HEARTBEAT_NAMES = ("state", "fault_bits", "sequence")
 
 _GAP_FRAME = {Side.LEFT: "GAP_LEFT", Side.RIGHT: "GAP_RIGHT"}
@@ -442,7 +442,7 @@ class TrayCodec:
         return self._layouts["LOAD_CMD"], [v.mass_kg, v.x_m, v.y_m]
 
     def _enc_fault(self, v: FaultInjection) -> tuple[_Layout, list[Any]]:
-        return self._layouts["FAULT_CMD"], [int(v.kind), v.channel]
+        return self._layouts["FAULT_CMD"], [int(v.kind), v.channel, v.value]
 
     def _enc_heartbeat(self, v: Heartbeat) -> tuple[_Layout, list[Any]]:
         layout = self._layouts[f"HEARTBEAT_{NodeId(v.node).name}"]
@@ -493,7 +493,7 @@ class TrayCodec:
 
     @staticmethod
     def _dec_fault(layout: _Layout, s: list[Any]) -> FaultInjection:
-        return FaultInjection(kind=_enum(FaultKind, s[0], layout.label, "kind"), channel=s[1])
+        return FaultInjection(kind=_enum(FaultKind, s[0], layout.label, "kind"), channel=s[1], value=s[2])
 
     @staticmethod
     def _dec_heartbeat(layout: _Layout, s: list[Any]) -> Heartbeat:

@@ -154,14 +154,38 @@ class FaultKind(IntEnum):
     COIL_TRIP = 2         # coil driver ``channel`` (0 left, 1 right) disables its output (latched)
     COIL_STUCK = 3        # coil driver ``channel`` holds its present set-points whatever it is told
     ENCODER_LOST = 4      # the travel drive's position reading is invalid
+    SENSOR_STUCK = 5      # gap sensor ``channel`` freezes at its present reading
+    SENSOR_NOISY = 6      # gap sensor ``channel`` gets ``value`` um rms of extra noise
+    SENSOR_BIAS = 7       # gap sensor ``channel`` reads ``value`` um (signed) too far
+    FRAME_DROP = 8        # the next ``value`` sample frames of ``channel`` (FrameChannel) are not sent
+    FRAME_DELAY = 9       # sample frames of ``channel`` go out ``value`` periods late (until CLEAR)
+    FRAME_CORRUPT = 10    # the next ``value`` sample frames of ``channel`` go out with a wrong length
+    BUS_SILENT = 11       # the emulated nodes neither send nor receive for ``value`` ms of bench time
+
+
+class FrameChannel(IntEnum):
+    """Which sample frames a frame-level fault acts on (FAULT_CMD ``channel`` for FRAME_* kinds)."""
+
+    GAP_LEFT = 0
+    GAP_RIGHT = 1
+    POSITION = 2
+    ALL = 3
+
+
+SENSOR_FAULTS = frozenset({FaultKind.SENSOR_LOST, FaultKind.SENSOR_STUCK, FaultKind.SENSOR_NOISY,
+                           FaultKind.SENSOR_BIAS})
+FRAME_FAULTS = frozenset({FaultKind.FRAME_DROP, FaultKind.FRAME_DELAY, FaultKind.FRAME_CORRUPT})
+FAULT_VALUE_MAX = 32767
 
 
 @dataclass(frozen=True)
 class FaultInjection:
-    """Supervisor -> emulated nodes: inject (or clear) one fault."""
+    """Supervisor -> emulated nodes: inject (or clear) one fault; ``value`` is the fault's argument in
+    the unit of its kind (um, periods or ms, see FaultKind; 0 where it takes none)."""
 
     kind: FaultKind
     channel: int = 0
+    value: int = 0
 
 
 @dataclass(frozen=True)

@@ -21,6 +21,7 @@ from drivers.frames import (
     CoilCommand,
     CoilFault,
     CoilStatus,
+    FrameChannel,
     GapSample,
     Heartbeat,
     NodeId,
@@ -157,16 +158,44 @@ class CoilDriverNode:
 
 
 class GapSensorNode:
-    """One side's ten gap sensors, answering each SYNC with readings quantised to the sensor LSB."""
+    """One side's ten gap sensors, answering each SYNC with readings quantised to the sensor LSB.
 
-    def __init__(self, side: Side) -> None:
+    Injected sensor faults (per channel 0-9 of the side): ``lost`` (no reading), ``stuck`` (frozen at a
+    reading [m]), ``noise`` (extra rms [m], from the node's own seeded generator), ``bias`` (offset [m])."""
+
+    def __init__(self, side: Side, seed: int = 0) -> None:
         self.side = side
         self.lost: set[int] = set()
+        self.stuck: dict[int, float] = {}
+        self.noise: dict[int, float] = {}
+        self.bias: dict[int, float] = {}
         self.state = NodeState.OPERATIONAL
+        self._rng = np.random.default_rng([seed, int(side), 0xFA])
+        self._last: FloatArray = np.full(N_PER_SIDE, np.nan)
         self._heartbeat = HeartbeatClock(NodeId.GAP_LEFT if side is Side.LEFT else NodeId.GAP_RIGHT)
+
+    def clear_faults(self) -> None:
+        self.lost.clear()
+        self.stuck.clear()
+        self.noise.clear()
+        self.bias.clear()
+
+    def last_reading(self, k: int) -> float:
+        """Channel k's last reading [m] (NaN before the first sample or with no target)."""
+        return float(self._last[k])
 
     def sample(self, counter: int, readings_m: FloatArray) -> GapSample:
         """Package the side's readings (NaN = no target) taken at SYNC ``counter``."""
+        if self.stuck or self.noise or self.bias:
+            readings_m = np.array(readings_m, dtype=float)
+            for k, rms in self.noise.items():
+                readings_m[k] += rms * self._rng.standard_normal()
+            for k, b in self.bias.items():
+                readings_m[k] += b
+            for k, v in self.stuck.items():
+                readings_m[k] = v
+            readings_m = np.clip(readings_m, 0.0, 0.1)   # what the sensor's range can report
+        self._last = readings_m
         values = quantize(readings_m, GAP_LSB_M).tolist()
         if self.lost:
             gaps = tuple(None if (v != v or k in self.lost) else v for k, v in enumerate(values))  # v != v: NaN
@@ -205,3 +234,74 @@ def gaps_from_samples(left: GapSample | None, right: GapSample | None) -> FloatA
         base = 0 if sample.side is Side.LEFT else N_PER_SIDE
         out[base:base + len(sample.gaps_m)] = [nan if g is None else g for g in sample.gaps_m]
     return out
+
+
+class FaultInsertion:
+    """The fault-insertion unit on the emulated nodes' transmit path: drops, delays or corrupts sample
+    frames and silences the nodes (pure: stepped with the period index n and bench time t [s]).
+
+    ``outgoing`` takes the period's sample frames tagged with their :class:`FrameChannel` and returns what
+    goes on the wire now, each with a ``corrupt`` flag (the host sends it with a wrong length). Counts of
+    what it did are kept for the record."""
+
+    def __init__(self) -> None:
+        self.drop: dict[FrameChannel, int] = {}
+        self.corrupt: dict[FrameChannel, int] = {}
+        self.delay: dict[FrameChannel, int] = {}
+        self.silent_until_s = -1.0
+        self._held: list[tuple[int, object]] = []
+        self.dropped = 0
+        self.delayed = 0
+        self.corrupted = 0
+        self.silenced = 0
+
+    def clear(self) -> None:
+        self.drop.clear()
+        self.corrupt.clear()
+        self.delay.clear()
+        self.silent_until_s = -1.0
+        self._held.clear()
+
+    def silent(self, t: float) -> bool:
+        return t < self.silent_until_s
+
+    @property
+    def active(self) -> bool:
+        return bool(self.drop or self.corrupt or self.delay or self._held) or self.silent_until_s >= 0
+
+    @staticmethod
+    def _take(counts: dict[FrameChannel, int], ch: FrameChannel) -> bool:
+        for key in (ch, FrameChannel.ALL):
+            left = counts.get(key, 0)
+            if left > 0:
+                if left == 1:
+                    del counts[key]
+                else:
+                    counts[key] = left - 1
+                return True
+        return False
+
+    def outgoing(self, n: int, t: float, frames: list[tuple[FrameChannel, object]]) -> list[tuple[object, bool]]:
+        if not self.active:
+            return [(v, False) for _, v in frames]
+        if self.silent(t):
+            self.silenced += len(frames)
+            return []
+        out: list[tuple[object, bool]] = [(v, False) for due, v in self._held if due <= n]
+        self._held = [(due, v) for due, v in self._held if due > n]
+        for ch, v in frames:
+            if self._take(self.drop, ch):
+                self.dropped += 1
+            elif self._take(self.corrupt, ch):
+                self.corrupted += 1
+                out.append((v, True))
+            elif (d := self.delay.get(ch, self.delay.get(FrameChannel.ALL, 0))) > 0:
+                self.delayed += 1
+                self._held.append((n + d, v))
+            else:
+                out.append((v, False))
+        return out
+
+    def counts(self) -> dict[str, int]:
+        return {"dropped": self.dropped, "delayed": self.delayed, "corrupted": self.corrupted,
+                "silenced": self.silenced}

@@ -24,13 +24,21 @@ from drivers.frames import (
     DriveCommand,
     FaultInjection,
     FaultKind,
+    FrameChannel,
     GapSample,
     Heartbeat,
     LoadCommand,
     PositionSample,
     Side,
 )
-from drivers.nodes import CoilDriverNode, CoilDriverParams, GapSensorNode, TravelDriveNode, counter_age
+from drivers.nodes import (
+    CoilDriverNode,
+    CoilDriverParams,
+    FaultInsertion,
+    GapSensorNode,
+    TravelDriveNode,
+    counter_age,
+)
 from plantsim import kernels
 from plantsim.sensors import SensorBank, SensorParams
 from plantsim.tray import TrayParams, TrayPlant, TrayState, min_jerk
@@ -107,7 +115,9 @@ class TrayEmulator:
         self.plant = TrayPlant(params.plant)
         self.sensors = SensorBank(params.sensors)
         self.coils = (CoilDriverNode(Side.LEFT, params.coil), CoilDriverNode(Side.RIGHT, params.coil))
-        self.gap_nodes = (GapSensorNode(Side.LEFT), GapSensorNode(Side.RIGHT))
+        seed = params.sensors.seed
+        self.gap_nodes = (GapSensorNode(Side.LEFT, seed), GapSensorNode(Side.RIGHT, seed))
+        self.faults = FaultInsertion()
         self.drive = TravelDriveNode()
         self.profile = TravelProfile()
         self.state: TrayState = self.plant.landed_state()
@@ -226,12 +236,23 @@ class TrayEmulator:
         return self.profile.add(start_s, cmd.duration_s, cmd.distance_m)
 
     def on_fault(self, fault: FaultInjection) -> None:
-        """Fault insertion: what a fault-insertion unit would do to the real nodes (see FaultKind)."""
-        kind, ch = fault.kind, fault.channel
-        if kind is FaultKind.SENSOR_LOST:
+        """Fault insertion: what a fault-insertion unit would do to the real nodes (see FaultKind). Raises
+        ValueError (naming the value and what was expected) for a channel or value out of range."""
+        kind, ch, value = fault.kind, fault.channel, fault.value
+        if kind in (FaultKind.SENSOR_LOST, FaultKind.SENSOR_STUCK, FaultKind.SENSOR_NOISY, FaultKind.SENSOR_BIAS):
             if not 0 <= ch < 2 * N_PER_SIDE:
-                raise ValueError(f"sensor-lost channel {ch}: expected 0-{2 * N_PER_SIDE - 1}")
-            self.gap_nodes[ch // N_PER_SIDE].lost.add(ch % N_PER_SIDE)
+                raise ValueError(f"{kind.name} channel {ch}: expected a gap sensor 0-{2 * N_PER_SIDE - 1}")
+            node, k = self.gap_nodes[ch // N_PER_SIDE], ch % N_PER_SIDE
+            if kind is FaultKind.SENSOR_LOST:
+                node.lost.add(k)
+            elif kind is FaultKind.SENSOR_STUCK:
+                node.stuck[k] = node.last_reading(k)
+            elif kind is FaultKind.SENSOR_NOISY:
+                if value <= 0:
+                    raise ValueError(f"SENSOR_NOISY value {value}: expected a noise rms of 1-32767 um")
+                node.noise[k] = value * 1e-6
+            else:
+                node.bias[k] = value * 1e-6
         elif kind in (FaultKind.COIL_TRIP, FaultKind.COIL_STUCK):
             if ch not in (0, 1):
                 raise ValueError(f"{kind.name} channel {ch}: expected 0 (left) or 1 (right)")
@@ -242,14 +263,41 @@ class TrayEmulator:
                 coil.stick(coil.setpoints(self.t))
         elif kind is FaultKind.ENCODER_LOST:
             self.drive.lost = True
+        elif kind in (FaultKind.FRAME_DROP, FaultKind.FRAME_DELAY, FaultKind.FRAME_CORRUPT):
+            if ch not in tuple(FrameChannel):
+                raise ValueError(f"{kind.name} channel {ch}: expected 0 (GAP_LEFT), 1 (GAP_RIGHT), 2 (POSITION) "
+                                 f"or 3 (all sample frames)")
+            if value <= 0:
+                raise ValueError(f"{kind.name} value {value}: expected 1-32767 "
+                                 f"{'periods' if kind is FaultKind.FRAME_DELAY else 'frames'}")
+            table = {FaultKind.FRAME_DROP: self.faults.drop, FaultKind.FRAME_DELAY: self.faults.delay,
+                     FaultKind.FRAME_CORRUPT: self.faults.corrupt}[kind]
+            table[FrameChannel(ch)] = value
+        elif kind is FaultKind.BUS_SILENT:
+            if value <= 0:
+                raise ValueError(f"BUS_SILENT value {value}: expected a duration of 1-32767 ms")
+            self.faults.silent_until_s = self.t + value * 1e-3
         else:
             for node in self.gap_nodes:
-                node.lost.clear()
+                node.clear_faults()
             self.drive.lost = False
+            self.faults.clear()
             for coil in self.coils:
                 coil.stick(None)
                 if coil.fault & CoilFault.TRIPPED:
                     coil.reset()
+
+    def transmit(self, n: int, left: GapSample, right: GapSample,
+                 pos: PositionSample) -> list[tuple[GapSample | PositionSample, bool]]:
+        """The period's sample frames through the fault-insertion unit: what goes on the wire now, each
+        with its ``corrupt`` flag."""
+        out = self.faults.outgoing(n, self.t, [(FrameChannel.GAP_LEFT, left), (FrameChannel.GAP_RIGHT, right),
+                                               (FrameChannel.POSITION, pos)])
+        return out  # type: ignore[return-value]
+
+    def hears(self) -> bool:
+        """Whether the emulated nodes receive frames now (not during a bus-silent fault)."""
+        return not self.faults.silent(self.t)
 
     def on_load_command(self, cmd: LoadCommand) -> None:
         """Place or remove the point load: the mass matrix and gravity change, the state carries over."""

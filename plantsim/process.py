@@ -23,7 +23,7 @@ import numpy as np
 from bench.config import BenchConfig
 from bench.node_main import node_main
 from bench.params import emulator_params
-from bench.records import PLANT_ROW, RowWriter, write_cpu_report
+from bench.records import PLANT_ROW, RowWriter, write_counts, write_cpu_report
 from bench.telemetry import ProcessTelemetry
 from bench.trace import N_MAGNETS
 from drivers.codec import FrameError, TrayCodec
@@ -72,6 +72,7 @@ class EmulatorHost:
         self._next_status_s = 0.0
         self._t0_wall: float | None = None
         self.frame_errors = 0
+        self.silenced_rx = 0
         self.stopped = False
         self._dirty = False
 
@@ -79,8 +80,13 @@ class EmulatorHost:
     def handle(self, msg: can.Message) -> None:
         try:
             value = self.codec.decode(msg)
-        except FrameError:
-            self.frame_errors += 1
+        except FrameError as exc:
+            self.frame_errors += 1     # counted and ignored; the first few are named in the events
+            if self.frame_errors <= 3:
+                self._event("info", f"frame ignored: {exc}")
+            return
+        if not self.emulator.hears() and not isinstance(value, Sync | FaultInjection):
+            self.silenced_rx += 1      # bus-silent fault: the nodes hear nothing (SYNC still clocks the physics)
             return
         if isinstance(value, Sync):
             self._on_sync(value)
@@ -121,8 +127,16 @@ class EmulatorHost:
             self._awaiting_command = False
         self.n = self._unwrap(sync.counter)
         left, right, pos = emu.on_sync(sync.counter)
-        for sample in (left, right, pos):
-            self.bus.send(self.codec.encode(sample))
+        if emu.faults.active:      # the fault-insertion unit on the nodes' transmit path (FaultKind)
+            for sample, corrupt in emu.transmit(self.n, left, right, pos):
+                msg = self.codec.encode(sample)
+                if corrupt:        # a wrong length: the receiver's decode must refuse it
+                    msg.data = msg.data[:24] if msg.dlc > 8 else msg.data[:-1]
+                    msg.dlc = len(msg.data)
+                self.bus.send(msg)
+        else:
+            for sample in (left, right, pos):
+                self.bus.send(self.codec.encode(sample))
         if self.rows is not None:
             gaps = self._sample_gaps
             for k, g in enumerate(left.gaps_m + right.gaps_m):
@@ -137,7 +151,7 @@ class EmulatorHost:
         else:
             self._awaiting_command = True
             self._advance_if_ready()
-        if emu.t >= self._next_status_s:
+        if emu.t >= self._next_status_s and emu.hears():
             self._next_status_s = emu.t + STATUS_PERIOD_S
             measured = emu.state.currents
             for coil in emu.coils:
@@ -178,7 +192,7 @@ class EmulatorHost:
         r["x_sample"] = self._sample_x
 
     def heartbeats(self, now_wall: float) -> None:
-        if now_wall - self._last_beat < HEARTBEAT_WALL_S:
+        if now_wall - self._last_beat < HEARTBEAT_WALL_S or not self.emulator.hears():
             return
         self._last_beat = now_wall
         emu = self.emulator
@@ -218,6 +232,8 @@ class EmulatorHost:
             if self.telemetry is not None:
                 self.telemetry.close()
             write_cpu_report(self.out_dir, "plant", self.n)
+            write_counts(self.out_dir, "plant", {"frame_errors": self.frame_errors, "silenced_rx": self.silenced_rx,
+                                                 **self.emulator.faults.counts()})
 
 
 def main(argv: list[str] | None = None) -> int:

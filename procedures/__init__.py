@@ -8,7 +8,19 @@ from types import MappingProxyType
 from typing import Any
 
 from bench.config import BenchConfig
-from procedures import eccentric_load, ems_compare, ems_initial_gap, ems_mass_step, ems_rail_bump, levitation, travel
+from procedures import (
+    eccentric_load,
+    ems_compare,
+    ems_initial_gap,
+    ems_mass_step,
+    ems_rail_bump,
+    fault_bus_silent,
+    fault_coil_trip,
+    fault_controller_crash,
+    fault_sensor_loss,
+    levitation,
+    travel,
+)
 
 
 @dataclass(frozen=True)
@@ -32,7 +44,8 @@ def _from_module(module: Any) -> Procedure:
 
 PROCEDURES: Mapping[str, Procedure] = MappingProxyType(
     {p.name: p for p in map(_from_module, (levitation, travel, eccentric_load, ems_initial_gap, ems_mass_step,
-                                         ems_rail_bump, ems_compare))})
+                                         ems_rail_bump, ems_compare, fault_sensor_loss, fault_coil_trip,
+                                         fault_controller_crash, fault_bus_silent))})
 
 
 class UnknownProcedureError(KeyError):

@@ -79,6 +79,18 @@ class BenchPlug(base_plugs.BasePlug):
         """CAN levels: the controller loop's period and latency statistics (see procedures.common)."""
         raise NotImplementedError
 
+    def inject(self, fault: str, channel: int = 0, value: int = 0) -> None:
+        """Fault insertion in the emulated nodes (``bench.command_plane.FAULT_KINDS``)."""
+        raise NotImplementedError
+
+    def kill(self, process: str) -> float:
+        """CAN levels: SIGKILL one bench process; the seconds until the supervisor noticed."""
+        raise BenchError(f"kill {process}: there are no bench processes at level {self.config.level!r}")
+
+    def record_complete(self) -> bool:
+        """Every period so far is in the record (readable), and so is the injected fault."""
+        raise NotImplementedError
+
 
 class MilBenchPlug(BenchPlug):
     """Model-in-the-loop: the cores stepped in-process; bench time runs as fast as the CPU allows."""
@@ -134,6 +146,17 @@ class MilBenchPlug(BenchPlug):
     def mark(self, label: str) -> None:
         self.bench.event(label)
 
+    def inject(self, fault: str, channel: int = 0, value: int = 0) -> None:
+        from drivers.frames import FaultInjection, FaultKind
+
+        self.bench.emulator.on_fault(FaultInjection(FaultKind[fault.upper().replace("-", "_")], channel, value))
+        self.bench.event(f"inject {fault} channel {channel} value {value}")
+
+    def record_complete(self) -> bool:
+        tr = self.bench.trace
+        return bool(tr.length == self.bench.step_index and np.all(np.diff(tr.t[: tr.length]) > 0)
+                    and any(label.startswith("inject ") for _, label in self.bench.events))
+
     def tearDown(self) -> None:
         """Coils off if a phase left the tray up (an aborted procedure): the controller drops to FAULT."""
         if self.state in LEVITATED:
@@ -167,6 +190,7 @@ class CanBenchPlug(BenchPlug):
             raise
         self._trace: Trace | None = None
         self._trace_n = -1
+        self._watchdog_landed = False
         if type(self).on_create is not None:
             type(self).on_create(self)  # type: ignore[misc]
 
@@ -208,6 +232,13 @@ class CanBenchPlug(BenchPlug):
 
     def run_until(self, t: float) -> None:
         progress = self.progress
+        if not self.bench.controller_alive():
+            # (its death was provoked, see kill; any other death raises in the command below)
+            self.bench.check_alive()
+            self.bench.run_plant_without_controller(max(0.0, t - self.bench.now))
+            self._watchdog_landed = True
+            self._trace = None
+            return
         if self.client is None:
             self.bench.run_until(t, None if progress is None else (lambda now: progress(now, self.state.name)))
             return
@@ -239,6 +270,35 @@ class CanBenchPlug(BenchPlug):
     def mark(self, label: str) -> None:
         self._command("mark", label=label) if self.client is not None else self.bench.event(label)
 
+    def inject(self, fault: str, channel: int = 0, value: int = 0) -> None:
+        from bench.command_plane import FAULT_VALUES, SENSOR_FAULT_KINDS
+
+        args: dict[str, Any] = {"fault": fault}
+        if fault in (*SENSOR_FAULT_KINDS, "coil-trip", "coil-stuck", "frame-drop", "frame-delay", "frame-corrupt"):
+            args["channel"] = channel
+        if fault in FAULT_VALUES:
+            args["value"] = value
+        if self.client is not None:
+            self._command("inject", **args)
+        else:
+            self.bench.inject_fault(fault, channel, value)
+
+    def kill(self, process: str) -> float:
+        return self.bench.kill(process)
+
+    def record_complete(self) -> bool:
+        from bench.records import CONTROLLER_ROW, PLANT_ROW, read_rows
+
+        try:
+            plant = read_rows(self.bench.out_dir / "plant.bin", PLANT_ROW)
+            ctrl = read_rows(self.bench.out_dir / "controller.bin", CONTROLLER_ROW)
+        except (OSError, ValueError):
+            return False
+        rows_ok = (plant.shape[0] >= self.bench.n - 1 and ctrl.shape[0] > 0 and bool(np.all(np.diff(plant["n"]) == 1))
+                   and bool(np.all(np.diff(ctrl["n"]) == 1)))
+        return rows_ok and any(label.startswith("inject ") or label.startswith("process death")
+                               for _, label in self.bench.events)
+
     def loop_stats(self) -> dict[str, float]:
         rows = self.bench.controller_rows()
         return loop_statistics(rows["period_s"], rows["latency_s"], rows["missing"])
@@ -246,7 +306,9 @@ class CanBenchPlug(BenchPlug):
     def tearDown(self) -> None:
         """Land if a phase left the tray up and the bench still answers, then stop every process."""
         try:
-            if not self.bench.controller_alive():
+            if not self.bench.controller_alive() and self._watchdog_landed:
+                self.bench.event("tear-down: the controller is gone; the tray landed on the watchdogs already")
+            elif not self.bench.controller_alive():
                 self.bench.event("tear-down: the controller is gone; landing on the coil drivers' watchdogs")
                 self.bench.run_plant_without_controller(WATCHDOG_LANDING_S)
             elif self.state in (State.LEVITATING, State.TRAVELLING):

@@ -274,29 +274,46 @@ def test_gap_error_within_limit_does_not_fault() -> None:
 
 
 @pytest.mark.parametrize("n_lost", [3, 5])
-def test_too_few_valid_sensors_faults(n_lost: int) -> None:
+def test_too_few_valid_sensors_land_on_the_ramp_while_the_estimator_sees_the_pose(n_lost: int) -> None:
+    """Fewer than min_valid_sensors but enough for heave, roll and pitch: after the grace time a
+    controlled landing (LANDING with the reason latched), the magnets still energised."""
     ctrl, k = _levitated("pd")
     gaps = _gaps(0.0, GAP_NOM)
     gaps[[0, 11, 3, 13, 2][:n_lost]] = np.nan
-    out = _step(ctrl, k, gaps)
+    grace = round(ctrl.params.sensor_grace_s / DT)
+    for j in range(grace):
+        out = _step(ctrl, k + j, gaps)
+        assert out.state is State.LEVITATING
+    out = _step(ctrl, k + grace + 1, gaps)
+    assert out.state is State.LANDING
+    assert out.fault_reason is not None and f"only {8 - n_lost} valid" in out.fault_reason
+    assert str(ctrl.params.min_valid_sensors) in out.fault_reason and "landing on the ramp" in out.fault_reason
+    assert out.current_cmd_a.max() > 1.0
+
+
+def test_sensors_of_one_side_only_drop_the_tray() -> None:
+    """Four sensors of one side: roll is unobservable, so the loop cannot hold: FAULT, coils off."""
+    ctrl, k = _levitated("pd")
+    gaps = _gaps(0.0, GAP_NOM)
+    gaps[:10] = np.nan
+    for j in range(round(ctrl.params.sensor_grace_s / DT) + 2):
+        out = _step(ctrl, k + j, gaps)
     assert out.state is State.FAULT
-    assert out.fault_reason is not None
-    assert f"only {8 - n_lost} valid" in out.fault_reason
-    assert str(ctrl.params.min_valid_sensors) in out.fault_reason
+    assert out.fault_reason is not None and "only 4 valid" in out.fault_reason
     np.testing.assert_array_equal(out.current_cmd_a, np.zeros(20))
 
 
-def test_min_valid_sensors_is_enough() -> None:
+def test_min_valid_sensors_is_enough_and_the_lost_magnets_run_on_the_estimate() -> None:
     ctrl, k = _levitated("pd")
     gaps = _gaps(0.0, GAP_NOM)
     gaps[[0, 13]] = np.nan  # 6 left = min_valid_sensors
     out = _step(ctrl, k, gaps)
     assert out.state is State.LEVITATING
-    assert not out.active[0] and not out.active[13]
-    assert out.current_cmd_a[0] == 0.0 and out.current_cmd_a[13] == 0.0
-    # The uniform bias now shares the weight over the 6 remaining magnets.
-    i0 = GAP_NOM * math.sqrt(WEIGHT / (6 * MODEL.k_mag))
-    np.testing.assert_allclose(out.current_cmd_a[out.active], i0, rtol=1e-12)
+    # The magnets without a reading keep their share on the gap the estimator predicts there.
+    assert out.active[0] and out.active[13]
+    assert out.current_cmd_a[0] > 0.0 and out.current_cmd_a[13] > 0.0
+    i0 = GAP_NOM * math.sqrt(WEIGHT / (8 * MODEL.k_mag))
+    np.testing.assert_allclose(out.bias_current_a[out.active], i0, rtol=1e-12)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -307,8 +324,9 @@ def test_min_valid_sensors_is_enough() -> None:
 @pytest.mark.parametrize("kind", CONTROLLER_KINDS)
 def test_commands_stay_within_limits(kind: str) -> None:
     """Random gap errors up to +-1.4 mm (just inside the fault limit) every period: the PD then asks for far
-    more than 8 A and far less than 0 A; every command must stay in [0, current_max]."""
-    ctrl, k = _levitated(kind)
+    more than 8 A and far less than 0 A; every command must stay in [0, current_max]. (Readings this wild
+    are implausible, so the plausibility gate is opened wide here: it would mask them.)"""
+    ctrl, k = _levitated(kind, sensor_gate_m=1.0)
     rng = np.random.default_rng(7)
     i_max = MODEL.current_max_a
     hit_lo = hit_hi = False

@@ -75,7 +75,7 @@ FD_FRAMES = {"SYNC", "COIL_CMD", "GAP_LEFT", "GAP_RIGHT", "POSITION", "COIL_STAT
 LENGTHS = {
     "SYNC": 4, "COIL_CMD": 48, "GAP_LEFT": 32, "GAP_RIGHT": 32, "POSITION": 8, "COIL_STATUS_LEFT": 24,
     "COIL_STATUS_RIGHT": 24, "BENCH_CMD": 8, "CONTROLLER_STATUS": 8, "DRIVE_CMD": 8, "LOAD_CMD": 6,
-    "FAULT_CMD": 2, **{f"HEARTBEAT_{n.name}": 4 for n in NodeId},
+    "FAULT_CMD": 4, **{f"HEARTBEAT_{n.name}": 4 for n in NodeId},
 }
 IDS = {
     "SYNC": 0x010, "COIL_CMD": 0x100, "GAP_LEFT": 0x110, "GAP_RIGHT": 0x111, "POSITION": 0x120,
@@ -121,7 +121,7 @@ def frames(q: bool = True) -> st.SearchStrategy[Frame]:
         st.builds(ControllerStatus, state=u8, fault_code=u8, counter=u16, request_id=u8, deadline_misses=u16),
         st.builds(DriveCommand, distance_m=x, duration_s=kg_s, start_counter=u16),
         st.builds(LoadCommand, mass_kg=kg_s, x_m=xy, y_m=xy),
-        st.builds(FaultInjection, kind=st.sampled_from(FaultKind), channel=u8),
+        st.builds(FaultInjection, kind=st.sampled_from(FaultKind), channel=u8, value=st.integers(-32768, 32767)),
     )
 
 
@@ -153,7 +153,7 @@ def expected_signals(v: Frame) -> tuple[str, dict[str, Any]]:
     if isinstance(v, DriveCommand):
         return "DRIVE_CMD", {"distance": v.distance_m, "duration": v.duration_s, "start_counter": v.start_counter}
     if isinstance(v, FaultInjection):
-        return "FAULT_CMD", {"kind": int(v.kind), "channel": v.channel}
+        return "FAULT_CMD", {"kind": int(v.kind), "channel": v.channel, "value": v.value}
     assert isinstance(v, LoadCommand)
     return "LOAD_CMD", {"mass": v.mass_kg, "x": v.x_m, "y": v.y_m}
 
