@@ -170,6 +170,18 @@ class TelemetryConfig:
     viewer_port: int = field(default=9876, metadata=_rng(1, 65535, doc="viewer=spawn|serve: the viewer's gRPC port"))
     web_viewer_port: int = field(default=9090, metadata=_rng(1, 65535, doc="viewer=serve: the web viewer's port"))
     scene_rate_hz: float = field(default=50.0, metadata=_rng(1.0, 1000.0, doc="3D view update rate"))
+    auth_user: str = field(default="", metadata={
+        "doc": "Zenoh user/password authentication: this bench's user name (empty: authentication off)",
+        "pattern": r"|[A-Za-z0-9_.-]{1,64}"})
+    auth_password_file: str = field(default="", metadata={
+        "doc": "file holding this bench's Zenoh password (one line; keep it out of the config and the record)"})
+    auth_dictionary_file: str = field(default="", metadata={
+        "doc": "Zenoh credentials the bench accepts, one user:password per line (the bench endpoint refuses "
+               "any peer or client without a matching pair)"})
+    acl_readonly_users: str = field(default="", metadata={
+        "doc": "Zenoh access control: comma-separated users that may only watch (their queries to "
+               "bench/cmd/** are denied); empty: access control off",
+        "pattern": r"|[A-Za-z0-9_.,-]{1,512}"})
 
 
 @dataclass(frozen=True)

@@ -21,6 +21,7 @@ import threading
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from pathlib import Path
 from types import TracebackType
 from typing import Any, Literal
 
@@ -79,11 +80,40 @@ def port_free(host: str, port: int) -> bool:
     return True
 
 
+def _auth(conf: zenoh.Config, tcfg: TelemetryConfig, role: Role) -> None:
+    """Zenoh 1.x user/password authentication (``transport/auth/usrpwd``: ``user``, ``password``,
+    ``dictionary_file``) and access control (``access_control``: rules, subjects by username, policies),
+    from the telemetry config. The password is read from its file, never from the config itself."""
+    if tcfg.auth_user:
+        try:
+            password = Path(tcfg.auth_password_file).read_text().strip() if tcfg.auth_password_file else ""
+        except OSError as exc:
+            raise TelemetryError(f"telemetry.auth_password_file = {tcfg.auth_password_file!r}: cannot read it "
+                                 f"({exc.strerror})") from None
+        conf.insert_json5("transport/auth/usrpwd/user", json.dumps(tcfg.auth_user))
+        conf.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
+    if role == "client":
+        return
+    if tcfg.auth_dictionary_file:
+        if not Path(tcfg.auth_dictionary_file).is_file():
+            raise TelemetryError(f"telemetry.auth_dictionary_file = {tcfg.auth_dictionary_file!r}: no such file")
+        conf.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(tcfg.auth_dictionary_file))
+    readonly = [u.strip() for u in tcfg.acl_readonly_users.split(",") if u.strip()]
+    if readonly and role == "bench":
+        conf.insert_json5("access_control", json.dumps({
+            "enabled": True, "default_permission": "allow",
+            "rules": [{"id": "no-commands", "permission": "deny", "flows": ["ingress"], "messages": ["query"],
+                       "key_exprs": [f"maglev/{tcfg.bench_id}/bench/cmd/**"]}],
+            "subjects": [{"id": "watchers", "usernames": readonly}],
+            "policies": [{"rules": ["no-commands"], "subjects": ["watchers"]}]}))
+
+
 def zenoh_config(tcfg: TelemetryConfig, role: Role, bench_endpoint: str) -> zenoh.Config:
     """The session config for one role; never multicast scouting, never a non-loopback listener unless
     ``telemetry.listen_host`` says so."""
     conf = zenoh.Config()
     conf.insert_json5("scouting/multicast/enabled", "false")
+    _auth(conf, tcfg, role)
     if role == "client":
         conf.insert_json5("mode", '"client"')
         conf.insert_json5("connect/endpoints", json.dumps([bench_endpoint]))

@@ -214,6 +214,13 @@ class TrayController:
         if virtual_gap is not None:
             measured = active & ~virtual_gap
             n_measured = int(np.count_nonzero(measured))
+            if n_measured < p.min_valid_sensors or sup.state not in (State.LEVITATING, State.TRAVELLING):
+                # Predicted gaps only while enough real ones pin the estimate, and never on a ramp (the
+                # feed-forward at a moving reference would pull a tray that is not following it).
+                n_active -= int(np.count_nonzero(active & virtual_gap))
+                active = measured
+                gap = np.where(virtual_gap, np.nan, gap)
+                virtual_gap = None
         if sup.state in (State.LEVITATING, State.TRAVELLING) and self.kalman.initialized and n_measured:
             newly = self._gate_sensors(gap, dx, measured)
             if newly.shape[0]:
@@ -270,6 +277,11 @@ class TrayController:
             else:
                 command = np.empty(self._n)
                 kernels.command_currents(bias, feedback, sup.coil_scale(t), active, m.current_max_a, command)
+            if virtual_gap is not None:
+                # A magnet on a predicted gap gets its feed-forward share only: no feedback on an estimate,
+                # so an estimator that drifts (a stuck or wrong reading it trusts) cannot pull the tray up.
+                on_estimate = active & virtual_gap
+                command[on_estimate] = np.minimum(bias[on_estimate] * sup.coil_scale(t), m.current_max_a)
         else:
             pd_step(error, np.zeros(self._n, dtype=bool))
             command = np.zeros(self._n)
@@ -316,10 +328,10 @@ class TrayController:
         disagreeing by more than ``sensor_gate_m`` (biased, noisy, stuck while the tray moves) is masked out
         of the estimator and runs on the predicted gap (see _virtual_sensors), latched until the next
         levitation. Geometry only (no dynamic model), so a mis-modelled command cannot trip it; it needs
-        redundancy (at least 5 readings for 3 unknowns). Returns the sensors masked now."""
+        redundancy (at least min_valid_sensors readings for 3 unknowns). Returns the sensors masked now."""
         p = self.params
         idx = np.flatnonzero(active)
-        if idx.shape[0] < 5:
+        if idx.shape[0] < p.min_valid_sensors:   # too little redundancy to tell which one is wrong
             return idx[:0]
         rows = np.column_stack([np.ones(idx.shape[0]), self._my[idx], -dx[idx]])
         dz = p.model.gap_nom_m - gap[idx]
@@ -362,8 +374,9 @@ class TrayController:
             else:
                 self.supervisor.fault(t, reason)
                 return
-        worst = (int(np.argmax(np.where(active, np.abs(error), -1.0))) if self.reference
-                 else kernels.worst_error(error, active))
+        # (over the measured gaps only: a predicted gap must never hide a real one closing)
+        worst = (int(np.argmax(np.where(measured, np.abs(error), -1.0))) if self.reference
+                 else kernels.worst_error(error, measured))
         if abs(error[worst]) > p.fault_gap_error_m:
             side = "left" if worst < self._n // 2 else "right"
             self.supervisor.fault(

@@ -71,8 +71,13 @@ class CoilDriverParams:
     """Limits and watchdog of one side's coil driver."""
 
     current_limit_a: float = 8.0
-    watchdog_timeout_s: float = 0.02
-    watchdog_ramp_a_per_s: float = 20.0
+    # Fast on purpose: at 5 mm the tray with frozen currents is unstable with a time constant of ~11 ms
+    # (magnet stiffness 8 x 2 K i^2 / g^3 = 0.47 MN/m on 60 kg); a slow ramp (the former 20 A/s) let a
+    # tray that was moving up at the moment of silence run into the magnets (found by the soak).
+    watchdog_timeout_s: float = 0.01
+    watchdog_ramp_a_per_s: float = 400.0
+    contactor_deviation_a: float = 0.5   # output this far from the set-point ...
+    contactor_delay_s: float = 0.01      # ... this long: the supply contactor opens (latched TRIPPED)
 
 
 class CoilDriverNode:
@@ -81,7 +86,9 @@ class CoilDriverNode:
     A command is accepted when its counter is newer than the last accepted one; it is clipped to
     [0, limit] (OVERCURRENT if it asked for more). Without a valid command for ``watchdog_timeout_s`` the
     set-points ramp to zero at ``watchdog_ramp_a_per_s`` (WATCHDOG), which lands the tray on its pads.
-    A tripped driver outputs zero until reset.
+    A tripped driver outputs zero until reset. An output that does not follow its set-point (a stuck
+    stage) cannot be switched off by the stage itself: the driver's independent supply contactor opens
+    when the output deviates by more than ``contactor_deviation_a`` for ``contactor_delay_s`` (TRIPPED).
     """
 
     def __init__(self, side: Side, params: CoilDriverParams | None = None) -> None:
@@ -96,6 +103,7 @@ class CoilDriverNode:
         self.accepted = 0
         self.rejected_stale = 0
         self._stuck: FloatArray | None = None
+        self._deviating_since: float | None = None
         self._heartbeat = HeartbeatClock(NodeId.COIL_LEFT if side is Side.LEFT else NodeId.COIL_RIGHT)
 
     @property
@@ -129,6 +137,7 @@ class CoilDriverNode:
     def stick(self, currents_a: FloatArray | None) -> None:
         """Inject a stuck output (None releases it)."""
         self._stuck = None if currents_a is None else np.asarray(currents_a, dtype=float)
+        self._deviating_since = None
         self.fault = self.fault | CoilFault.STUCK if currents_a is not None else self.fault & ~CoilFault.STUCK
 
     def reset(self) -> None:
@@ -141,9 +150,18 @@ class CoilDriverNode:
         """Current set-points [A] the driver applies at bench time t (watchdog and trips included)."""
         if self.fault & CoilFault.TRIPPED:
             return np.zeros(N_PER_SIDE)
-        if self._stuck is not None:
-            return self._stuck.copy()
         late = t - self._last_command_s - self.params.watchdog_timeout_s
+        if self._stuck is not None:
+            wanted = self._setpoints if not (self._armed and late > 0) else np.zeros(N_PER_SIDE)
+            if float(np.max(np.abs(self._stuck - wanted))) > self.params.contactor_deviation_a:
+                if self._deviating_since is None:
+                    self._deviating_since = t
+                elif t - self._deviating_since >= self.params.contactor_delay_s:
+                    self.trip()
+                    return np.zeros(N_PER_SIDE)
+            else:
+                self._deviating_since = None
+            return self._stuck.copy()
         if self._armed and late > 0:
             self.fault |= CoilFault.WATCHDOG
             return np.maximum(self._setpoints - self.params.watchdog_ramp_a_per_s * late, 0.0)

@@ -1,8 +1,11 @@
-"""fault-sensor-loss: three of the left side's four gap sensors under the tray are lost while hovering.
+"""fault-sensor-loss: three of the eight gap sensors under the tray are lost while hovering (the two at
+the left ends and one at the right, paper magnets L#1, L#4, R#1).
 
-Five valid readings remain (below the six the controller wants, but heave, roll and pitch stay
-observable): the lost magnets keep working on the gaps the estimator predicts, and after the 20 ms
-grace the controller lands on the normal ramp with the reason latched (a controlled landing)."""
+Five valid readings remain: below the six the controller wants, but heave, roll and pitch stay observable,
+so after the 20 ms grace it lands on the normal ramp with the reason latched (a controlled landing). The
+physics of the choice: the end magnets (|dx| = 0.375 m) carry a quarter of the triangular share of the
+inner ones, so the inner magnets can still hold the tray on the way down; losing three inner sensors
+instead lets the gap error pass the 1.5 mm limit and the tray is dropped (the soak has both)."""
 
 from __future__ import annotations
 
@@ -13,10 +16,10 @@ from procedures import faults
 from procedures.plug import BenchPlug
 
 NAME = "fault-sensor-loss"
-SUMMARY = "loss test: 3 of the 4 left gap sensors under the tray lost at 3 s -> controlled landing"
+SUMMARY = "loss test: 3 of the 8 gap sensors under the tray lost at 3 s -> controlled landing"
 DEFAULTS: dict[str, Any] = {}
 KEYS = ("controller.kind",)
-LOST = (1, 2, 3)
+LOST = (0, 3, 10)
 duration_s = faults.duration_s
 
 

@@ -25,7 +25,7 @@ from controller.statemachine import LEVITATED, State
 from procedures.analysis import loop_statistics, switch_events
 
 ProgressFn = Callable[[float, str], None]
-WATCHDOG_LANDING_S = 1.5   # 20 ms watchdog + a ramp from 8 A at 20 A/s + the fall, with margin
+WATCHDOG_LANDING_S = 1.0   # 10 ms watchdog + a ramp from 8 A at 400 A/s + the fall and bounce, with margin
 
 
 class BenchPlug(base_plugs.BasePlug):

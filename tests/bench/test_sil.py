@@ -112,7 +112,7 @@ def test_a_killed_controller_is_noticed_and_named(tmp_path: Path) -> None:
         assert levitated.length >= 2000 and abs(levitated.z[-1]) < 50e-6   # the record so far is readable, lifted
         bench.run_plant_without_controller(1.5)
     plant = read_rows(tmp_path / "run" / "plant.bin", PLANT_ROW)
-    # The coil drivers' watchdogs (20 ms, then 20 A/s) brought the currents to zero: the tray is on its pads.
+    # The coil drivers' watchdogs (10 ms, then 400 A/s) brought the currents to zero: the tray is on its pads.
     assert np.all(plant["current"][-1] < 1e-3)
     assert plant["pose"][-1, 0] == pytest.approx(-5.07e-3, abs=0.2e-3)
     assert np.nanmin(plant["gap"]) > 1e-3                     # never touched a magnet on the way
