@@ -188,6 +188,9 @@ def _plane(args: argparse.Namespace) -> tuple[TelemetryConfig, str] | None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    # OpenHTF parses sys.argv itself when it is imported (its --config-file/--config-value flags), and
+    # argparse's abbreviations would take our --config for one of them and exit: hide our arguments.
+    sys.argv = sys.argv[:1]
     if args.command == "up":
         return cmd_up(args)
     if args.command in ("cmd", "watch"):

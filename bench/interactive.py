@@ -20,7 +20,7 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from bench.command_plane import BenchClient, CommandError
+from bench.command_plane import BenchClient, CommandError, parse_command
 from bench.config import BenchConfig, TelemetryConfig
 from bench.orchestrator import BenchError, CanBench
 from bench.records import fresh_run_dir
@@ -120,6 +120,8 @@ def cmd(tcfg: TelemetryConfig, bench_endpoint: str, verb: str, pairs: Sequence[s
     out = stream if stream is not None else sys.stdout
     try:
         args = parse_cli_args(pairs)
+        if verb not in ("status", "schema"):
+            parse_command(verb, args)       # bad input is refused before any connection is tried
         with BenchClient(tcfg, bench_endpoint) as client:
             if verb == "status":
                 reply = client.status(timeout_s)

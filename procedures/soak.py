@@ -226,8 +226,8 @@ def soak_mil(runs: int, events_per_run: int, seed: int) -> SoakResult:
 
 def soak_sil(runs: int, events_per_run: int, seed: int, out_dir: Path) -> SoakResult:
     """At the CAN level over the hub, each run ending with a SIGKILL of one process."""
-    from bench.records import CONTROLLER_ROW, PLANT_ROW, read_rows
     from bench.recorder import read_recording_counts
+    from bench.records import CONTROLLER_ROW, PLANT_ROW, read_rows
 
     res = SoakResult()
     t0 = time.monotonic()
