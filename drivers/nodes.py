@@ -21,6 +21,7 @@ from drivers.frames import (
     CoilCommand,
     CoilFault,
     CoilStatus,
+    FrameChannel,
     GapSample,
     Heartbeat,
     NodeId,
@@ -70,8 +71,13 @@ class CoilDriverParams:
     """Limits and watchdog of one side's coil driver."""
 
     current_limit_a: float = 8.0
-    watchdog_timeout_s: float = 0.02
-    watchdog_ramp_a_per_s: float = 20.0
+    # Fast on purpose: at 5 mm the tray with frozen currents is unstable with a time constant of ~11 ms
+    # (magnet stiffness 8 x 2 K i^2 / g^3 = 0.47 MN/m on 60 kg); a slow ramp (the former 20 A/s) let a
+    # tray that was moving up at the moment of silence run into the magnets (found by the soak).
+    watchdog_timeout_s: float = 0.01
+    watchdog_ramp_a_per_s: float = 400.0
+    contactor_deviation_a: float = 0.5   # output this far from the set-point ...
+    contactor_delay_s: float = 0.01      # ... this long: the supply contactor opens (latched TRIPPED)
 
 
 class CoilDriverNode:
@@ -80,7 +86,9 @@ class CoilDriverNode:
     A command is accepted when its counter is newer than the last accepted one; it is clipped to
     [0, limit] (OVERCURRENT if it asked for more). Without a valid command for ``watchdog_timeout_s`` the
     set-points ramp to zero at ``watchdog_ramp_a_per_s`` (WATCHDOG), which lands the tray on its pads.
-    A tripped driver outputs zero until reset.
+    A tripped driver outputs zero until reset. An output that does not follow its set-point (a stuck
+    stage) cannot be switched off by the stage itself: the driver's independent supply contactor opens
+    when the output deviates by more than ``contactor_deviation_a`` for ``contactor_delay_s`` (TRIPPED).
     """
 
     def __init__(self, side: Side, params: CoilDriverParams | None = None) -> None:
@@ -95,6 +103,7 @@ class CoilDriverNode:
         self.accepted = 0
         self.rejected_stale = 0
         self._stuck: FloatArray | None = None
+        self._deviating_since: float | None = None
         self._heartbeat = HeartbeatClock(NodeId.COIL_LEFT if side is Side.LEFT else NodeId.COIL_RIGHT)
 
     @property
@@ -128,6 +137,7 @@ class CoilDriverNode:
     def stick(self, currents_a: FloatArray | None) -> None:
         """Inject a stuck output (None releases it)."""
         self._stuck = None if currents_a is None else np.asarray(currents_a, dtype=float)
+        self._deviating_since = None
         self.fault = self.fault | CoilFault.STUCK if currents_a is not None else self.fault & ~CoilFault.STUCK
 
     def reset(self) -> None:
@@ -140,9 +150,18 @@ class CoilDriverNode:
         """Current set-points [A] the driver applies at bench time t (watchdog and trips included)."""
         if self.fault & CoilFault.TRIPPED:
             return np.zeros(N_PER_SIDE)
-        if self._stuck is not None:
-            return self._stuck.copy()
         late = t - self._last_command_s - self.params.watchdog_timeout_s
+        if self._stuck is not None:
+            wanted = self._setpoints if not (self._armed and late > 0) else np.zeros(N_PER_SIDE)
+            if float(np.max(np.abs(self._stuck - wanted))) > self.params.contactor_deviation_a:
+                if self._deviating_since is None:
+                    self._deviating_since = t
+                elif t - self._deviating_since >= self.params.contactor_delay_s:
+                    self.trip()
+                    return np.zeros(N_PER_SIDE)
+            else:
+                self._deviating_since = None
+            return self._stuck.copy()
         if self._armed and late > 0:
             self.fault |= CoilFault.WATCHDOG
             return np.maximum(self._setpoints - self.params.watchdog_ramp_a_per_s * late, 0.0)
@@ -157,16 +176,44 @@ class CoilDriverNode:
 
 
 class GapSensorNode:
-    """One side's ten gap sensors, answering each SYNC with readings quantised to the sensor LSB."""
+    """One side's ten gap sensors, answering each SYNC with readings quantised to the sensor LSB.
 
-    def __init__(self, side: Side) -> None:
+    Injected sensor faults (per channel 0-9 of the side): ``lost`` (no reading), ``stuck`` (frozen at a
+    reading [m]), ``noise`` (extra rms [m], from the node's own seeded generator), ``bias`` (offset [m])."""
+
+    def __init__(self, side: Side, seed: int = 0) -> None:
         self.side = side
         self.lost: set[int] = set()
+        self.stuck: dict[int, float] = {}
+        self.noise: dict[int, float] = {}
+        self.bias: dict[int, float] = {}
         self.state = NodeState.OPERATIONAL
+        self._rng = np.random.default_rng([seed, int(side), 0xFA])
+        self._last: FloatArray = np.full(N_PER_SIDE, np.nan)
         self._heartbeat = HeartbeatClock(NodeId.GAP_LEFT if side is Side.LEFT else NodeId.GAP_RIGHT)
+
+    def clear_faults(self) -> None:
+        self.lost.clear()
+        self.stuck.clear()
+        self.noise.clear()
+        self.bias.clear()
+
+    def last_reading(self, k: int) -> float:
+        """Channel k's last reading [m] (NaN before the first sample or with no target)."""
+        return float(self._last[k])
 
     def sample(self, counter: int, readings_m: FloatArray) -> GapSample:
         """Package the side's readings (NaN = no target) taken at SYNC ``counter``."""
+        if self.stuck or self.noise or self.bias:
+            readings_m = np.array(readings_m, dtype=float)
+            for k, rms in self.noise.items():
+                readings_m[k] += rms * self._rng.standard_normal()
+            for k, b in self.bias.items():
+                readings_m[k] += b
+            for k, v in self.stuck.items():
+                readings_m[k] = v
+            readings_m = np.clip(readings_m, 0.0, 0.1)   # what the sensor's range can report
+        self._last = readings_m
         values = quantize(readings_m, GAP_LSB_M).tolist()
         if self.lost:
             gaps = tuple(None if (v != v or k in self.lost) else v for k, v in enumerate(values))  # v != v: NaN
@@ -205,3 +252,74 @@ def gaps_from_samples(left: GapSample | None, right: GapSample | None) -> FloatA
         base = 0 if sample.side is Side.LEFT else N_PER_SIDE
         out[base:base + len(sample.gaps_m)] = [nan if g is None else g for g in sample.gaps_m]
     return out
+
+
+class FaultInsertion:
+    """The fault-insertion unit on the emulated nodes' transmit path: drops, delays or corrupts sample
+    frames and silences the nodes (pure: stepped with the period index n and bench time t [s]).
+
+    ``outgoing`` takes the period's sample frames tagged with their :class:`FrameChannel` and returns what
+    goes on the wire now, each with a ``corrupt`` flag (the host sends it with a wrong length). Counts of
+    what it did are kept for the record."""
+
+    def __init__(self) -> None:
+        self.drop: dict[FrameChannel, int] = {}
+        self.corrupt: dict[FrameChannel, int] = {}
+        self.delay: dict[FrameChannel, int] = {}
+        self.silent_until_s = -1.0
+        self._held: list[tuple[int, object]] = []
+        self.dropped = 0
+        self.delayed = 0
+        self.corrupted = 0
+        self.silenced = 0
+
+    def clear(self) -> None:
+        self.drop.clear()
+        self.corrupt.clear()
+        self.delay.clear()
+        self.silent_until_s = -1.0
+        self._held.clear()
+
+    def silent(self, t: float) -> bool:
+        return t < self.silent_until_s
+
+    @property
+    def active(self) -> bool:
+        return bool(self.drop or self.corrupt or self.delay or self._held) or self.silent_until_s >= 0
+
+    @staticmethod
+    def _take(counts: dict[FrameChannel, int], ch: FrameChannel) -> bool:
+        for key in (ch, FrameChannel.ALL):
+            left = counts.get(key, 0)
+            if left > 0:
+                if left == 1:
+                    del counts[key]
+                else:
+                    counts[key] = left - 1
+                return True
+        return False
+
+    def outgoing(self, n: int, t: float, frames: list[tuple[FrameChannel, object]]) -> list[tuple[object, bool]]:
+        if not self.active:
+            return [(v, False) for _, v in frames]
+        if self.silent(t):
+            self.silenced += len(frames)
+            return []
+        out: list[tuple[object, bool]] = [(v, False) for due, v in self._held if due <= n]
+        self._held = [(due, v) for due, v in self._held if due > n]
+        for ch, v in frames:
+            if self._take(self.drop, ch):
+                self.dropped += 1
+            elif self._take(self.corrupt, ch):
+                self.corrupted += 1
+                out.append((v, True))
+            elif (d := self.delay.get(ch, self.delay.get(FrameChannel.ALL, 0))) > 0:
+                self.delayed += 1
+                self._held.append((n + d, v))
+            else:
+                out.append((v, False))
+        return out
+
+    def counts(self) -> dict[str, int]:
+        return {"dropped": self.dropped, "delayed": self.delayed, "corrupted": self.corrupted,
+                "silenced": self.silenced}
