@@ -164,6 +164,7 @@ class CanBench:
         self.commands: Any = None           # bench.command_plane.CommandServer while telemetry is on
         self.recording: dict[str, Any] = {}  # the recorder's finish reply (samples per entity, ...)
         self._recorder: _Child | None = None
+        self._exit_codes: dict[str, int | None] = {}
         self._beats: dict[NodeId, tuple[NodeState, int, float]] = {}
         self._coil_current: list[float] = [float("nan")] * 20
         self._last_node_status = 0.0
@@ -294,10 +295,15 @@ class CanBench:
                                          f"{self._recorder.proc.poll()}")
             self.recording = {"ok": False, "error": self.recorder_lost}
             return
+        # Only a process that ended cleanly sent its end of stream: a killed one is not waited for.
+        process_of = {"plant": "plant-emulator", "controller": "controller"}
+        clean = [p for p in self._publishers() if self._exit_codes.get(process_of[p], 0) == 0]
         try:
             reply = self.telemetry.query("recorder/finish", encode_json(
-                {"publishers": self._publishers(), "wait_s": 5.0}), timeout_s=RECORDER_FINISH_S)
+                {"publishers": clean, "wait_s": 5.0}), timeout_s=RECORDER_FINISH_S)
             self.recording = decode_json(reply)
+            self.recording["missing_eos"] = [*self.recording.get("missing_eos", []),
+                                             *(p for p in self._publishers() if p not in clean)]
         except (NoBench, CommandRefused, ValueError) as exc:
             self.recording = {"ok": False, "error": str(exc)}
         self._recorder.stop(timeout_s=5.0)
@@ -440,7 +446,7 @@ class CanBench:
             th.join(3.0)
         self._threads.clear()
         for child in reversed(self._children):
-            child.stop()
+            self._exit_codes[child.name] = child.stop()
         self._children.clear()
         self._finish_recording()
         if self.telemetry is not None:
