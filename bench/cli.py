@@ -69,6 +69,12 @@ def _parser() -> argparse.ArgumentParser:
                       help="also the bare transports' periods/s (python -m drivers.transport_bench --quick)")
     perf.add_argument("--level", action="append", choices=["mil", "sil-virtual", "sil-hub"],
                       help="only these levels (repeatable; default all)")
+    perf.add_argument("--realtime", action="store_true",
+                      help="also (or, without --level, only) the real-time hover over the hub at 1 and 2 kHz, "
+                           "with and without the recorder")
+    perf.add_argument("--hold-s", type=float, default=60.0, help="--realtime: hover time (default 60 s)")
+    perf.add_argument("--set", dest="extra", action="append", default=[], metavar="KEY=VALUE",
+                      help="--realtime: extra configuration overrides for those runs")
     return ap
 
 
@@ -221,7 +227,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"maglev-bench: --repeats must be >= 1, got {args.repeats}", file=sys.stderr)
             return EXIT_USAGE
         return perf_main(repeats=args.repeats, only=args.procedure, profile=args.profile, transports=args.transports,
-                         levels=args.level or ("mil", "sil-virtual", "sil-hub"))
+                         levels=args.level or (() if args.realtime else ("mil", "sil-virtual", "sil-hub")),
+                         realtime=args.realtime, hold_s=args.hold_s, extra=args.extra)
     return EXIT_USAGE
 
 

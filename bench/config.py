@@ -145,6 +145,19 @@ class BusSection:
 
 
 @dataclass(frozen=True)
+class RealtimeSection:
+    """Scheduling of the bench's processes in ``bus.clock = "realtime"`` (``bench/rt.py``): SCHED_FIFO and
+    CPU affinity where the kernel permits them (refused: a note in the process's log, the run goes on)."""
+
+    sched_fifo: bool = field(default=True, metadata={
+        "doc": "realtime clock: controller, emulator and hub under SCHED_FIFO (needs CAP_SYS_NICE or root)"})
+    priority: int = field(default=50, metadata=_rng(1, 98, doc="SCHED_FIFO priority of the loops (hub: one less)"))
+    controller_cpu: int = field(default=0, metadata=_rng(-1, 1023, doc="CPU for the controller (-1: any)"))
+    plant_cpu: int = field(default=1, metadata=_rng(-1, 1023, doc="CPU for the plant emulator (-1: any)"))
+    hub_cpu: int = field(default=-1, metadata=_rng(-1, 1023, doc="CPU for the embedded hub (-1: any)"))
+
+
+@dataclass(frozen=True)
 class TelemetryConfig:
     """Zenoh telemetry and command plane, and the Rerun recorder (SPEC section 5; README "Telemetry")."""
 
@@ -226,6 +239,7 @@ class BenchConfig:
     levitation: LevitationConfig = field(default_factory=LevitationConfig)
     eccentric: EccentricConfig = field(default_factory=EccentricConfig)
     telemetry: TelemetryConfig = field(default_factory=TelemetryConfig)
+    rt: RealtimeSection = field(default_factory=RealtimeSection)
     ems: EmsConfig = field(default_factory=EmsConfig)
 
 

@@ -14,6 +14,7 @@ from typing import Protocol
 import can
 
 from bench.config import BenchConfig, load_config
+from bench.rt import apply_policy
 from bench.telemetry import ProcessTelemetry, RowKind, Telemetry, TelemetryError, endpoint
 from drivers.codec import TrayCodec
 from drivers.transport import BusConfig, open_bus
@@ -47,6 +48,12 @@ def node_main(argv: Sequence[str] | None, *, prog: str, record: str, telemetry_k
         stop = threading.Event()
         signal.signal(signal.SIGTERM, lambda *_: stop.set())   # the orchestrator's stop: finish cleanly
         node = build(cfg, bus, TrayCodec(), args.out, telemetry)
+        policy = apply_policy(cfg, "controller" if telemetry_kind == "controller" else "plant")
+        if policy is not None:
+            print(f"{prog}: real-time scheduling: {policy.note}", flush=True)
+            log_event = getattr(node, "log_event", None)
+            if log_event is not None:
+                log_event(f"real-time scheduling: {policy.note}")
         # No collector pauses in the loop: what start-up built is frozen out of the collector's view and
         # automatic collection is off (the loops allocate no reference cycles per period; they collect
         # the young generation themselves while idle).

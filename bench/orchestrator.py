@@ -33,11 +33,13 @@ from typing import IO, Any
 import can
 
 from bench.config import BenchConfig, config_to_dict
+from bench.framelog import merge_into_candump
 from bench.records import CONTROLLER_ROW, PLANT_ROW, merge_trace, read_last_row, read_rows
+from bench.rt import apply_policy
 from bench.telemetry import ProcessTelemetry, Telemetry, TelemetryError, endpoint, free_port, port_free
 from bench.telemetry_schema import event as telemetry_event
 from bench.trace import Trace
-from controller.process import ControllerLoop
+from controller.process import PERIODIC_FRAMES, ControllerLoop
 from controller.statemachine import State
 from drivers.codec import FrameError, TrayCodec
 from drivers.frames import (
@@ -145,7 +147,6 @@ class CanBench:
         self._seen: dict[int, float] = {}
         self._request_id = 0
         self._local_buses: list[can.BusABC] = []
-        self._last_sample_counter: int | None = None
         self.stop_reason: str | None = None
         self.telemetry: Telemetry | None = None
         self.commands: Any = None           # bench.command_plane.CommandServer while telemetry is on
@@ -155,7 +156,8 @@ class CanBench:
         self._coil_current: list[float] = [float("nan")] * 20
         self._last_node_status = 0.0
         self._events_offset = 0
-        self._no_decode_ids = frozenset(self.codec.frame_ids[name] for name in ("SYNC", "COIL_CMD", "POSITION"))
+        self._periodic_ids = frozenset(self.codec.frame_ids[name] for name in PERIODIC_FRAMES)
+        self._supervised_ids = tuple(sorted(set(self.codec.frame_ids.values()) - self._periodic_ids))
 
     # --- lifecycle -------------------------------------------------------------------------------------
     def __enter__(self) -> CanBench:
@@ -178,6 +180,9 @@ class CanBench:
             self._hub = CanHub(log_path=self.out_dir / "hub.log")
             self._hub.__enter__()
             channel = self._hub.url
+            policy = apply_policy(self.cfg, "hub", pid=self._hub.pid)
+            if policy is not None:
+                self.event(f"real-time scheduling: {policy.note}")
         elif bus_cfg.interface == "virtual":
             channel = channel or f"maglev-{uuid.uuid4().hex[:12]}"
         self.cfg = replace(self.cfg, bus=replace(bus_cfg, channel=channel))
@@ -187,7 +192,9 @@ class CanBench:
         config_path.write_text(json.dumps(config_to_dict(self.cfg), indent=1))
         if self.cfg.telemetry.enabled and self.cfg.telemetry.record:
             self._start_recorder(config_path)
-        self._bus = open_bus(self._bus_config())
+        # The supervisor takes every frame but the per-period ones (the controller logs those, merged into
+        # can.log at the end): the hub then copies nothing per period to this process.
+        self._bus = open_bus(replace(self._bus_config(), accept_ids=self._supervised_ids))
         self._logger = can.Logger(str(self.out_dir / "can.log"))
         self._reader = threading.Thread(target=self._read, name="bench-supervisor", daemon=True)
         self._reader.start()
@@ -347,6 +354,7 @@ class CanBench:
         if self._logger is not None:
             self._logger.stop()
             self._logger = None
+            merge_into_candump(self.out_dir / "can.log", self.out_dir / "frames.bin")
         if self._hub is not None:
             self._hub.__exit__(None, None, None)
             self._hub = None
@@ -363,8 +371,6 @@ class CanBench:
             if msg is None:
                 continue
             logger.on_message_received(msg)
-            if msg.arbitration_id in self._no_decode_ids:
-                continue   # per-period frames the supervisor only logs: no Python decode per frame
             try:
                 value = self.codec.decode(msg)
             except FrameError:
@@ -376,8 +382,6 @@ class CanBench:
                 if self.telemetry is not None and now - self._last_node_status >= NODE_STATUS_WALL_S:
                     self._last_node_status = now
                     self._publish_node_status(now)
-            elif isinstance(value, GapSample):
-                self._last_sample_counter = value.counter
             elif isinstance(value, ControllerStatus):
                 self._status.put(value)
             elif isinstance(value, CoilStatus):
@@ -542,18 +546,35 @@ class CanBench:
         if self.cfg.bus.clock == "realtime":
             time.sleep(duration_s)
             return
-        for _ in range(round(duration_s / self.period_s)):
-            for child in self._children:
-                if child.name == "plant-emulator":
-                    child.check()
-            counter = self.n % SYNC_MODULO
-            self._send(Sync(counter=counter, period_us=round(self.period_s * 1e6)))
-            deadline = time.monotonic() + self.cfg.bus.step_timeout_s
-            while self._last_sample_counter != counter:
-                if time.monotonic() > deadline:
-                    raise BenchError(f"the emulator did not answer SYNC {counter} without the controller")
-                time.sleep(0.0002)
-            self.n += 1
+        # The supervisor's bus does not take the per-period frames: a connection of its own that does.
+        bus = open_bus(self._bus_config())
+        assert self._logger is not None
+        try:
+            for _ in range(round(duration_s / self.period_s)):
+                for child in self._children:
+                    if child.name == "plant-emulator":
+                        child.check()
+                counter = self.n % SYNC_MODULO
+                msg = self.codec.encode(Sync(counter=counter, period_us=round(self.period_s * 1e6)))
+                msg.timestamp = time.time()
+                bus.send(msg)
+                self._logger.on_message_received(msg)
+                deadline = time.monotonic() + self.cfg.bus.step_timeout_s
+                while True:
+                    remaining = deadline - time.monotonic()
+                    if remaining <= 0:
+                        raise BenchError(f"the emulator did not answer SYNC {counter} without the controller")
+                    got = bus.recv(timeout=remaining)
+                    if got is None or got.arbitration_id not in self._periodic_ids:
+                        continue        # (the supervisor's own bus logs the rest)
+                    self._logger.on_message_received(got)
+                    with contextlib.suppress(FrameError):
+                        value = self.codec.decode(got)
+                        if isinstance(value, GapSample) and value.counter == counter:
+                            break
+                self.n += 1
+        finally:
+            bus.shutdown()
         self.event(f"controller gone: the supervisor ran the plant for {duration_s:.1f} s (coil watchdogs)")
 
     def trace(self, wait_s: float = 2.0) -> Trace:

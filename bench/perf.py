@@ -9,6 +9,7 @@ MIL loop spends its time, by component.
 from __future__ import annotations
 
 import cProfile
+import math
 import pstats
 import statistics
 import tempfile
@@ -75,6 +76,101 @@ def measure(name: str, repeats: int, level: str = "mil") -> Measured:
     return Measured(bench_s, speeds, cpu, latency)  # type: ignore[arg-type]
 
 
+REALTIME_RATES_HZ = (1000.0, 2000.0)
+HELD_BAND_M = 0.5e-3
+
+
+@dataclass
+class RealtimeRun:
+    period_ms: tuple[float, float, float, float]     # p50, p99, p99.9, max over the hover
+    latency_ms: tuple[float, float, float, float]
+    miss_frac: float                                 # periods with a sample missing at its deadline
+    cpu_us: tuple[float, float, float]               # controller: decode, estimate+control, encode+send
+    held: bool
+    outcome: str
+    process_cpu: dict[str, float]                    # CPU per period [us] of each process (whole run)
+
+
+def _percentiles(v: np.ndarray) -> tuple[float, float, float, float]:
+    v = v[np.isfinite(v)] * 1e3
+    if not v.size:
+        return (math.nan, math.nan, math.nan, math.nan)
+    p50, p99, p999, pmax = (float(np.percentile(v, q)) for q in (50.0, 99.0, 99.9, 100.0))
+    return (p50, p99, p999, pmax)
+
+
+def measure_realtime_once(rate_hz: float, telemetry: bool, hold_s: float, extra: Sequence[str] = ()) -> RealtimeRun:
+    """One realtime levitation over the hub; statistics over the hover (lift ramp done to end of hold)."""
+    import json
+
+    from bench.config import load_config as _load
+    from controller.statemachine import State
+
+    overrides = ["level=sil", "bus.interface=remote", "bus.clock=realtime", f"control.rate_hz={rate_hz:g}",
+                 f"levitation.hold_s={hold_s:g}", f"telemetry.enabled={'true' if telemetry else 'false'}", *extra]
+    cfg = _load(overrides=overrides, base=dict(get_procedure("levitation").defaults))
+    t_hover = cfg.levitation.lift_s + cfg.controller.lift_duration_s
+    t_end = t_hover + cfg.levitation.hold_s
+    with tempfile.TemporaryDirectory() as tmp:
+        result = run_procedure("levitation", Path(tmp) / "run", overrides=overrides, progress=False, figures=False)
+        rows = read_rows(result.out_dir / "controller.bin", CONTROLLER_ROW)
+        cpu_files = {name: json.loads(p.read_text()) for name in ("controller", "plant")
+                     if (p := result.out_dir / f"{name}_cpu.json").exists()}
+    hover = (rows["t"] >= t_hover) & (rows["t"] < t_end)
+    h = rows[hover]
+    tr = result.trace
+    held = False
+    if tr is not None and tr.length:
+        w = tr.between(t_hover, t_end)
+        z = tr.z[w]
+        held = bool(z.size and np.all(np.abs(z - tr.z_ref[w]) < HELD_BAND_M)
+                    and np.all(tr.state[w] == int(State.LEVITATING)))
+    process_cpu = {name: 1e6 * c["cpu_s"] / max(1, c["periods"]) for name, c in cpu_files.items()}
+    return RealtimeRun(
+        period_ms=_percentiles(h["period_s"]), latency_ms=_percentiles(h["latency_s"]),
+        miss_frac=float(np.count_nonzero(h["missing"])) / max(1, h.shape[0]),
+        cpu_us=(_median_us(h["cpu_s"][:, 0]), _median_us(h["cpu_s"][:, 1]), _median_us(h["cpu_s"][:, 2])),
+        held=held, outcome=result.outcome, process_cpu=process_cpu)
+
+
+def _median_us(v: np.ndarray) -> float:
+    return float(np.median(v)) * 1e6 if v.size else math.nan
+
+
+def realtime_table(repeats: int, hold_s: float, rates: Sequence[float] = REALTIME_RATES_HZ,
+                   extra: Sequence[str] = ()) -> str:
+    rows = []
+    for rate in rates:
+        for telemetry in (False, True):
+            runs = []
+            for _ in range(repeats):
+                runs.append(measure_realtime_once(rate, telemetry, hold_s, extra))
+                r = runs[-1]
+                print(f"measured realtime {rate:g} Hz telemetry {'on' if telemetry else 'off'}: latency p99 "
+                      f"{r.latency_ms[1]:.3f} ms, misses {100 * r.miss_frac:.1f} %, held {r.held}, {r.outcome}",
+                      flush=True)
+
+            def med(values: Sequence[float]) -> float:
+                return float(statistics.median(values))
+
+            def meds(vectors: Sequence[Sequence[float]], fmt: str) -> str:
+                return "/".join(format(med([v[k] for v in vectors]), fmt) for k in range(len(vectors[0])))
+
+            procs = ("controller", "plant")
+            rows.append((
+                f"{rate:g}", "on" if telemetry else "off",
+                meds([r.period_ms for r in runs], ".3f"), meds([r.latency_ms for r in runs], ".3f"),
+                f"{100 * med([r.miss_frac for r in runs]):.2f} %", meds([r.cpu_us for r in runs], ".0f"),
+                meds([[r.process_cpu.get(n, float("nan")) for n in procs] for r in runs], ".0f"),
+                f"{sum(r.held for r in runs)}/{len(runs)}",
+                ",".join(r.outcome for r in runs)))
+    table = format_table(rows, ("rate Hz", "recorder", "period p50/p99/p99.9/max ms",
+                                "latency p50/p99/p99.9/max ms", "missed", "ctrl cpu us dec/ctl/send",
+                                "proc cpu us/period ctrl/plant", "held", "outcomes"))
+    return (f"real time over the hub, levitation with a {hold_s:g} s hover, medians of {repeats} runs (statistics "
+            f"over the hover)\n{table}")
+
+
 def profile_components(bench_s: float = 12.0) -> list[tuple[str, str, str]]:
     """cProfile of the MIL loop alone (OpenHTF runs phases in a thread cProfile cannot see): the
     eccentric-load configuration lifted at 1 s with pose control on, for bench_s seconds."""
@@ -96,7 +192,12 @@ def profile_components(bench_s: float = 12.0) -> list[tuple[str, str, str]]:
 
 
 def main(*, repeats: int = 3, only: Sequence[str] | None = None, profile: bool = False,
-         levels: Sequence[str] = tuple(LEVELS), transports: bool = False) -> int:
+         levels: Sequence[str] = tuple(LEVELS), transports: bool = False, realtime: bool = False,
+         hold_s: float = 60.0, extra: Sequence[str] = ()) -> int:
+    if realtime:
+        print(realtime_table(repeats, hold_s, extra=extra))
+        if not levels:
+            return 0
     names = list(only) if only else list(PROCEDURES)
     rows, cpu_rows = [], []
     for level in levels:

@@ -28,6 +28,7 @@ from pathlib import Path
 import can
 
 from bench.config import BenchConfig
+from bench.framelog import FrameLog
 from bench.node_main import node_main
 from bench.params import controller_params, plant_params
 from bench.records import CONTROLLER_ROW, RowWriter, write_cpu_report
@@ -56,6 +57,8 @@ from drivers.nodes import counter_age
 HEARTBEAT_WALL_S = 0.1
 REALTIME_SAMPLE_WINDOW = 0.8
 MAX_SAMPLE_AGE = 2
+#: The frames of every control period, logged by the controller (DIR/frames.bin), not by the supervisor.
+PERIODIC_FRAMES = ("SYNC", "GAP_LEFT", "GAP_RIGHT", "POSITION", "COIL_CMD")
 
 
 class ControllerLoop:
@@ -75,6 +78,10 @@ class ControllerLoop:
                               tap=telemetry.rows if telemetry else None) if out_dir is not None else None
         self._last_active: tuple[bool, ...] | None = None
         self._events = (out_dir / "controller_events.jsonl").open("a", buffering=1) if out_dir is not None else None
+        # The per-period frames it sends and receives go to DIR/frames.bin (the supervisor does not get them
+        # from the bus; it merges them into DIR/can.log at the end, see bench/framelog.py).
+        self.frames = FrameLog(out_dir / "frames.bin") if out_dir is not None else None
+        self._periodic_ids = frozenset(codec.frame_ids[name] for name in PERIODIC_FRAMES)
         self._last_state = State.IDLE
         self.gap_nom_m = plant_params(cfg).gap_nom_m
         self.n = 0                       # absolute index of the next period
@@ -94,6 +101,19 @@ class ControllerLoop:
     @property
     def now(self) -> float:
         return self.n * self.period_s
+
+    def _send(self, msg: can.Message) -> None:
+        """Send a per-period frame (SYNC, command) and log it."""
+        msg.timestamp = time.time()
+        self.bus.send(msg)
+        if self.frames is not None:
+            self.frames.add(msg, rx=False)
+
+    def _recv(self, timeout: float) -> can.Message | None:
+        msg = self.bus.recv(timeout=timeout)
+        if msg is not None and self.frames is not None and msg.arbitration_id in self._periodic_ids:
+            self.frames.add(msg, rx=True)
+        return msg
 
     # --- between periods -------------------------------------------------------------------------------
     def _dispatch(self, value: object, counter: int, samples: dict[str, object]) -> None:
@@ -156,7 +176,7 @@ class ControllerLoop:
         clock = time.perf_counter
         counter = self.n % SYNC_MODULO
         c0 = clock()
-        self.bus.send(self.codec.encode(Sync(counter=counter, period_us=round(self.period_s * 1e6))))
+        self._send(self.codec.encode(Sync(counter=counter, period_us=round(self.period_s * 1e6))))
         send_s = clock() - c0
         if self.clock == "lockstep":
             deadline = time.monotonic() + self.cfg.bus.step_timeout_s
@@ -168,7 +188,7 @@ class ControllerLoop:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 break
-            msg = self.bus.recv(timeout=remaining)
+            msg = self._recv(remaining)
             if msg is None:
                 continue
             c0 = clock()
@@ -193,7 +213,7 @@ class ControllerLoop:
         cmd = self.node.step(counter, self.now, samples.get("left"), samples.get("right"),  # type: ignore[arg-type]
                              samples.get("pos"))  # type: ignore[arg-type]
         c1 = clock()
-        self.bus.send(self.codec.encode(cmd))
+        self._send(self.codec.encode(cmd))
         c2 = clock()
         sent = time.monotonic()
         period = sync_wall - self._last_sync_wall if self._last_sync_wall is not None else float("nan")
@@ -201,6 +221,12 @@ class ControllerLoop:
         self._record(cmd.currents_a, missing, sent - sync_wall, period, (decode_s, c1 - c0, send_s + c2 - c1))
         self._note_state()
         self.n += 1
+
+    def _flush(self) -> None:
+        if self.rows is not None:
+            self.rows.flush()
+        if self.frames is not None:
+            self.frames.flush()
 
     def _note_state(self) -> None:
         state = self.node.controller.state
@@ -253,13 +279,13 @@ class ControllerLoop:
     # --- the loop --------------------------------------------------------------------------------------
     def poll(self, timeout: float) -> None:
         """Take frames that arrive between periods (requests, moves)."""
-        msg = self.bus.recv(timeout=timeout)
+        msg = self._recv(timeout)
         while msg is not None:
             try:
                 self._dispatch(self.codec.decode(msg), -1, {})
             except FrameError:
                 self.frame_errors += 1
-            msg = self.bus.recv(timeout=0)
+            msg = self._recv(0)
         self._apply_requests()
 
     def run(self, stop: threading.Event) -> None:
@@ -274,8 +300,7 @@ class ControllerLoop:
                         self.period(time.monotonic())
                         self.poll(0)
                         if self.n == self.target_n:
-                            if self.rows is not None:
-                                self.rows.flush()
+                            self._flush()
                             self._send_status()
                     else:
                         gc.collect(0)
@@ -299,18 +324,19 @@ class ControllerLoop:
                     self.deadline_misses += 1
                     next_wall = time.monotonic() + self.period_s
                 if self.n == self.target_n or self.n % max(1, round(0.1 / self.period_s)) == 0:
-                    if self.rows is not None:
-                        self.rows.flush()
+                    self._flush()
                     self._send_status()
                 self.poll(0)
         finally:
             # Coils de-energised first: a disabling command for the next period, then the record.
             with contextlib.suppress(Exception):
-                self.bus.send(self.codec.encode(CoilCommand(self.n % SYNC_MODULO, (0.0,) * 20, enable=False)))
+                self._send(self.codec.encode(CoilCommand(self.n % SYNC_MODULO, (0.0,) * 20, enable=False)))
             if self.node.controller.state is not State.IDLE:
                 self.log_event("controller stopped with the tray levitated: coils de-energised")
             if self.rows is not None:
                 self.rows.close()
+            if self.frames is not None:
+                self.frames.close()
             if self._events is not None:
                 self._events.close()
             if self.telemetry is not None:

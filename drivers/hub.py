@@ -5,8 +5,9 @@
         ...
                                                 # exit: SIGTERM, SIGKILL after a timeout, reaped
 
-The server runs ``python -m can_remote --interface virtual --channel <unique> -H 127.0.0.1 -p <port>``:
-one virtual bus inside the server process, every client connection a node on it. Facts about
+The server runs ``python -m drivers.can_remote_hub --interface virtual --channel <unique> -H 127.0.0.1 -p <port>``:
+one virtual bus inside the server process, every client connection a node on it (``drivers.can_remote_hub``
+is python-can-remote's own ``python -m can_remote`` with faster WebSocket framing). Facts about
 python-can-remote 0.3.0 that this relies on:
 
 - It carries CAN FD frames (64 bytes, is_fd, bitrate_switch, error_state_indicator) without ``--fd``: the
@@ -135,7 +136,7 @@ class CanHub:
 
     def command(self, port: int) -> list[str]:
         return [
-            sys.executable, "-m", "can_remote",
+            sys.executable, "-m", "drivers.can_remote_hub",
             "--interface", "virtual", "--channel", self.channel,
             "-H", HOST, "-p", str(port),
         ]  # fmt: skip

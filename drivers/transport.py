@@ -4,10 +4,11 @@ Registered transports (see ``TRANSPORTS``; ``register_transport`` adds one):
 
 - ``remote``: a client of python-can-remote's server, the embedded CAN hub for several processes where the
   kernel has no CAN (``drivers.hub.CanHub`` starts one on 127.0.0.1). ``channel`` is the hub's URL,
-  ``ws://127.0.0.1:PORT/``. The client is python-can-remote's ``RemoteBus`` with three changes (see
-  ``RemoteClientBus``): TCP_NODELAY asserted on its socket (the stock client gets it only from
-  http.client's connect; with Nagle on, a lockstep period stalls ~40 ms per frame burst), ``recv`` that
-  honours ``set_filters``, and a ``shutdown`` bounded in time.
+  ``ws://127.0.0.1:PORT/``. The client is python-can-remote's ``RemoteBus`` with four changes (see
+  ``RemoteClientBus``): WebSocket framing without per-byte Python loops (``drivers.fast_websocket``),
+  TCP_NODELAY asserted on its socket (the stock client gets it only from http.client's connect; with Nagle
+  on, a lockstep period stalls ~40 ms per frame burst), ``recv`` that honours ``set_filters``, and a
+  ``shutdown`` bounded in time.
 - ``virtual``: python-can's in-process virtual bus (every node in one process; the fastest lockstep).
   ``channel`` names the bus (default ``maglev-bench``).
 - ``socketcan``: a Linux CAN interface, ``vcan0`` or a real ``can0``. It must exist and be up; the error
@@ -36,6 +37,7 @@ from typing import Any
 
 import can
 from can.bus import CanProtocol
+from can.typechecking import CanFilter
 
 __all__ = [
     "TRANSPORTS",
@@ -69,6 +71,12 @@ class BusConfig:
     bitrate: int = 1_000_000
     data_bitrate: int = 5_000_000
     receive_own_messages: bool = False
+    #: Accept only these 11-bit identifiers (empty: every frame). A hub applies them on its side, so the
+    #: frames filtered out never cross the hub's connection to this client.
+    accept_ids: tuple[int, ...] = ()
+
+    def can_filters(self) -> list[CanFilter] | None:
+        return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in self.accept_ids] or None
 
 
 Opener = Callable[[BusConfig], can.BusABC]
@@ -99,7 +107,10 @@ def open_bus(cfg: BusConfig) -> can.BusABC:
             f"unknown CAN transport {cfg.interface!r}; known transports: {', '.join(known_transports())}"
         )
     try:
-        return opener(cfg)
+        bus = opener(cfg)
+        if cfg.accept_ids:
+            bus.set_filters(cfg.can_filters())
+        return bus
     except Exception as exc:
         raise TransportError(
             f"cannot open CAN transport {cfg.interface!r} on channel {cfg.channel!r}: {type(exc).__name__}: {exc}"
@@ -143,6 +154,8 @@ def _remote_bus_class() -> type[can.BusABC]:
     from can_remote.protocol import RemoteError
     from can_remote.websocket import WebsocketClosed
 
+    from drivers.fast_websocket import FastWebSocket
+
     class RemoteClientBus(RemoteBus):
         """python-can-remote's client with TCP_NODELAY asserted, filters and a bounded shutdown.
 
@@ -151,6 +164,8 @@ def _remote_bus_class() -> type[can.BusABC]:
 
         def __init__(self, channel: str, fd: bool = True, **config: Any) -> None:
             super().__init__(channel, fd=fd, **config)
+            # The same frames on the wire with the per-byte Python loops taken out (drivers.fast_websocket).
+            FastWebSocket.adopt(self.remote_protocol._ws)
             # http.client's connect() already sets TCP_NODELAY; assert it, since with Nagle on (and delayed
             # ACKs) a burst of small frames stalls ~40 ms (measured: 11 lockstep periods/s instead of ~3,000).
             self.socket.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
@@ -218,6 +233,7 @@ def _open_remote(cfg: BusConfig) -> can.BusABC:
         bitrate=cfg.bitrate,
         data_bitrate=cfg.data_bitrate,
         receive_own_messages=cfg.receive_own_messages,
+        **({"can_filters": cfg.can_filters()} if cfg.accept_ids else {}),
     )
 
 

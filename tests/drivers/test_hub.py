@@ -90,7 +90,7 @@ def test_hub_is_a_separate_process_on_loopback(hub: CanHub) -> None:
     assert hub.pid != os.getpid()
     assert hub.url == f"ws://127.0.0.1:{hub.port}/"
     cmdline = Path(f"/proc/{hub.pid}/cmdline").read_bytes().split(b"\0")
-    assert b"can_remote" in cmdline and b"127.0.0.1" in cmdline
+    assert b"drivers.can_remote_hub" in cmdline and b"127.0.0.1" in cmdline
     assert hub.bus_config() == BusConfig(interface="remote", channel=hub.url)
 
 
@@ -261,3 +261,35 @@ def test_remote_client_has_nagle_off(pair: tuple[can.BusABC, can.BusABC]) -> Non
     # With Nagle on, a lockstep period stalls ~40 ms per burst of small frames (delayed ACKs).
     for bus in pair:
         assert bus.socket.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY) != 0  # type: ignore[attr-defined]
+
+
+def test_fast_websocket_framing_is_the_stock_protocol() -> None:
+    """FastWebSocket's frames read back with the stock reader and the other way round (masked client
+    frames, unmasked server frames, the three length encodings), several frames per recv."""
+    import socket as _socket
+
+    from can_remote.websocket import WebSocket
+
+    from drivers.fast_websocket import FastWebSocket, xor_mask
+
+    assert xor_mask(xor_mask(b"abcdefg", b"\x01\x02\x03\x04"), b"\x01\x02\x03\x04") == b"abcdefg"
+    payloads = [bytearray(b"x" * n) for n in (0, 1, 80, 125, 126, 300, 70000)]
+    for fast_client in (True, False):
+        s1, s2 = _socket.socketpair()
+        try:
+            client: WebSocket = (FastWebSocket if fast_client else WebSocket)(None, "p", sock=s1)
+            server: WebSocket = (WebSocket if fast_client else FastWebSocket)(None, "p", sock=s2)
+            client.mask = True                 # a client masks its frames, a server does not
+            for p in payloads:
+                client.send_frame(2, p)
+            for p in payloads:
+                assert server.wait(5.0)
+                assert server.read_frame() == (2, p)
+            for p in payloads:
+                server.send_frame(2, p)
+            for p in payloads:
+                assert client.wait(5.0)
+                assert client.read_frame() == (2, p)
+        finally:
+            s1.close()
+            s2.close()

@@ -1,0 +1,83 @@
+"""The controller's log of the per-period frames, merged into the supervisor's ``DIR/can.log`` at the end.
+
+The supervisor does not receive the per-period frames (SYNC, samples, command: the hub would copy each to
+it and its Python would log each); the controller, which sends or receives every one of them anyway,
+appends each to ``DIR/frames.bin`` as a fixed 80-byte record (``FRAME_RECORD``: timestamp, identifier,
+length, flags, 64 data bytes) in a preallocated buffer written out with its rows. When the bench stops,
+:func:`merge_into_candump` turns the records into candump lines and merges them by timestamp with the
+supervisor's own log (heartbeats, status, requests), so ``DIR/can.log`` holds every frame of the bus as
+before (``cantools decode`` and ``maglev-bench replay`` read it).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import struct
+from pathlib import Path
+
+import can
+
+FRAME_RECORD = struct.Struct("<dIBB64s2x")   # timestamp [s, time.time()], id, length, flags, data
+FLAG_FD, FLAG_BRS, FLAG_RX = 0x1, 0x2, 0x4
+CANDUMP_CHANNEL = "vcan0"                     # what can.Logger writes for a bus without a channel name
+
+
+class FrameLog:
+    """Appends frames to ``path`` (``buffered`` records per write; ``flush``/``close`` write the rest)."""
+
+    def __init__(self, path: Path, buffered: int = 512) -> None:
+        self._file = path.open("ab", buffering=0)
+        self._buf = bytearray(buffered * FRAME_RECORD.size)
+        self._capacity = buffered
+        self._n = 0
+
+    def add(self, msg: can.Message, rx: bool) -> None:
+        flags = (FLAG_FD if msg.is_fd else 0) | (FLAG_BRS if msg.bitrate_switch else 0) | (FLAG_RX if rx else 0)
+        FRAME_RECORD.pack_into(self._buf, self._n * FRAME_RECORD.size, msg.timestamp, msg.arbitration_id,
+                               len(msg.data), flags, bytes(msg.data))
+        self._n += 1
+        if self._n == self._capacity:
+            self.flush()
+
+    def flush(self) -> None:
+        if self._n:
+            self._file.write(memoryview(self._buf)[: self._n * FRAME_RECORD.size])
+            self._n = 0
+
+    def close(self) -> None:
+        if not self._file.closed:
+            self.flush()
+            self._file.close()
+
+
+def _candump_lines(path: Path) -> list[tuple[float, str]]:
+    raw = path.read_bytes()
+    size = FRAME_RECORD.size
+    out = []
+    for ts, arb_id, length, flags, data in FRAME_RECORD.iter_unpack(raw[: len(raw) // size * size]):
+        ident = f"{arb_id:08X}" if arb_id > 0x7FF else f"{arb_id:03X}"
+        body = ("#1" if flags & FLAG_BRS else "#0") if flags & FLAG_FD else ""   # candump's FD flags: BRS = 1
+        out.append((ts, f"({ts:f}) {CANDUMP_CHANNEL} {ident}#{body}{data[:length].hex().upper()} "
+                        f"{'R' if flags & FLAG_RX else 'T'}\n"))
+    return out
+
+
+def merge_into_candump(log_path: Path, frames_path: Path) -> int:
+    """Merge the records of ``frames_path`` into the candump file ``log_path`` by timestamp (stable: equal
+    times keep the supervisor's line first), then remove ``frames_path``. Returns the records merged."""
+    if not frames_path.exists():
+        return 0
+    frames = _candump_lines(frames_path)
+    lines: list[tuple[float, str]] = []
+    if log_path.exists():
+        for line in log_path.read_text().splitlines(keepends=True):
+            with contextlib.suppress(ValueError):
+                lines.append((float(line[1:line.index(")")]), line))
+    merged = sorted(lines + frames, key=lambda item: item[0])
+    tmp = log_path.with_suffix(".log.tmp")
+    with tmp.open("w") as f:
+        f.writelines(text for _, text in merged)
+    os.replace(tmp, log_path)
+    frames_path.unlink()
+    return len(frames)
