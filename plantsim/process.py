@@ -44,7 +44,7 @@ from plantsim.emulator import TrayEmulator, Truth
 
 HEARTBEAT_WALL_S = 0.1
 STATUS_PERIOD_S = 0.1
-REALTIME_TICK_S = 0.25e-3   # real time: the physics catches up at least this often, so a SYNC finds it current
+REALTIME_TICK_PERIODS = 1.0   # real time, no frame: the physics catches up at least once a control period
 
 
 class EmulatorHost:
@@ -199,9 +199,12 @@ class EmulatorHost:
                 # Idle (no frame for 2 ms after some): flush, so a reader sees every period so far.
                 # Real-time: the physics follows the wall clock even when no frame comes (a dead
                 # controller leaves the coil drivers' watchdogs to land the tray).
+                # (A SYNC or a command brings the physics up to date itself, at its arrival; waking more
+                # often than that only costs CPU in the period the controller needs it most.)
                 realtime_running = self.clock == "realtime" and self._t0_wall is not None
-                msg = self.bus.recv(timeout=REALTIME_TICK_S if realtime_running else (0.002 if self._dirty else 0.05))
-                if realtime_running:
+                msg = self.bus.recv(timeout=REALTIME_TICK_PERIODS * self.period_s if realtime_running
+                                    else (0.002 if self._dirty else 0.05))
+                if realtime_running and msg is None:
                     assert self._t0_wall is not None
                     self.emulator.advance_to(time.monotonic() - self._t0_wall)
                 if msg is not None:
