@@ -21,6 +21,7 @@ ControllerKind = Literal["pd", "proposed", "pose", "local-integrators"]
 Level = Literal["mil", "sil", "hil"]
 Interface = Literal["remote", "virtual", "socketcan", "udp_multicast"]
 Clock = Literal["lockstep", "realtime"]
+HubServer = Literal["fast", "can-remote"]
 TelemetryMode = Literal["peer", "client"]
 Viewer = Literal["none", "spawn", "serve", "connect"]
 Rig = Literal["tray", "ems"]
@@ -141,6 +142,8 @@ class BusSection:
         "doc": "remote (embedded hub) | virtual (one process) | socketcan | udp_multicast (tests)"})
     channel: str = field(default="", metadata={"doc": "hub URL (empty: the bench starts one), vcan0, ..."})
     clock: Clock = field(default="lockstep", metadata={"doc": "lockstep (deterministic) | realtime"})
+    hub_server: HubServer = field(default="fast", metadata={
+        "doc": "embedded hub: fast (one-thread server of python-can-remote's protocol) | can-remote (its own)"})
     step_timeout_s: float = field(default=2.0, metadata=_rng(0.01, 60.0, doc="lockstep: max wait for a frame"))
 
 
@@ -155,6 +158,9 @@ class RealtimeSection:
     controller_cpu: int = field(default=0, metadata=_rng(-1, 1023, doc="CPU for the controller (-1: any)"))
     plant_cpu: int = field(default=1, metadata=_rng(-1, 1023, doc="CPU for the plant emulator (-1: any)"))
     hub_cpu: int = field(default=-1, metadata=_rng(-1, 1023, doc="CPU for the embedded hub (-1: any)"))
+    hub_fifo: bool = field(default=True, metadata={"doc": "with sched_fifo: the hub under SCHED_FIFO too"})
+    spin_s: float = field(default=0.2e-3, metadata=_rng(0.0, 1e-3, doc=(
+        "realtime clock: the controller busy-waits this last part before each SYNC (sleeps before it)")))
 
 
 @dataclass(frozen=True)

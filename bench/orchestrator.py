@@ -177,7 +177,7 @@ class CanBench:
         bus_cfg = self.cfg.bus
         channel = bus_cfg.channel
         if bus_cfg.interface == "remote" and not channel:
-            self._hub = CanHub(log_path=self.out_dir / "hub.log")
+            self._hub = CanHub(log_path=self.out_dir / "hub.log", server=self.cfg.bus.hub_server)
             self._hub.__enter__()
             channel = self._hub.url
             policy = apply_policy(self.cfg, "hub", pid=self._hub.pid)

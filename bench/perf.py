@@ -146,9 +146,11 @@ def realtime_table(repeats: int, hold_s: float, rates: Sequence[float] = REALTIM
             for _ in range(repeats):
                 runs.append(measure_realtime_once(rate, telemetry, hold_s, extra))
                 r = runs[-1]
-                print(f"measured realtime {rate:g} Hz telemetry {'on' if telemetry else 'off'}: latency p99 "
-                      f"{r.latency_ms[1]:.3f} ms, misses {100 * r.miss_frac:.1f} %, held {r.held}, {r.outcome}",
-                      flush=True)
+                print(f"measured realtime {rate:g} Hz telemetry {'on' if telemetry else 'off'}: period "
+                      f"{'/'.join(f'{x:.3f}' for x in r.period_ms)} ms, latency "
+                      f"{'/'.join(f'{x:.3f}' for x in r.latency_ms)} ms, misses {100 * r.miss_frac:.1f} %, ctrl cpu "
+                      f"{'/'.join(f'{x:.0f}' for x in r.cpu_us)} us, process cpu {r.process_cpu}, held {r.held}, "
+                      f"{r.outcome}", flush=True)
 
             def med(values: Sequence[float]) -> float:
                 return float(statistics.median(values))

@@ -290,6 +290,7 @@ class ControllerLoop:
 
     def run(self, stop: threading.Event) -> None:
         next_wall = time.monotonic()
+        spin_s = self.cfg.rt.spin_s
         # (A bench process runs this with automatic garbage collection off, see bench/node_main.py; the
         # loop collects the young generation itself while idle.)
         try:
@@ -307,7 +308,7 @@ class ControllerLoop:
                         self.poll(0.05)
                     continue
                 # Real-time: pacing starts with the first RUN_UNTIL and never pauses (the plant does not);
-                # SYNC on absolute deadlines, a short busy-wait tail for the last 0.2 ms.
+                # SYNC on absolute deadlines, a short busy-wait tail (rt.spin_s, 0.2 ms) before each.
                 if self.target_n == 0:
                     gc.collect(0)
                     self.poll(0.05)
@@ -315,8 +316,8 @@ class ControllerLoop:
                     continue
                 now = time.monotonic()
                 if now < next_wall:
-                    if next_wall - now > 0.3e-3:
-                        self.poll(min(0.05, next_wall - now - 0.2e-3))
+                    if next_wall - now > spin_s + 0.1e-3:
+                        self.poll(min(0.05, next_wall - now - spin_s))
                     continue
                 self.period(next_wall)
                 next_wall += self.period_s

@@ -5,9 +5,12 @@
         ...
                                                 # exit: SIGTERM, SIGKILL after a timeout, reaped
 
-The server runs ``python -m drivers.can_remote_hub --interface virtual --channel <unique> -H 127.0.0.1 -p <port>``:
-one virtual bus inside the server process, every client connection a node on it (``drivers.can_remote_hub``
-is python-can-remote's own ``python -m can_remote`` with faster WebSocket framing). Facts about
+The server (``server="fast"``, the default) is ``python -m drivers.fast_hub``: python-can-remote's protocol
+served by one thread and a ``selectors`` loop (see that module: half the per-hop latency of the stock
+server's two threads per client). ``server="can-remote"`` runs ``python -m drivers.can_remote_hub
+--interface virtual --channel <unique> -H 127.0.0.1 -p <port>``, python-can-remote's own server (with
+faster WebSocket framing): one virtual bus inside the server process, every client connection a node on
+it. The clients are python-can-remote's ``RemoteBus`` either way. Facts about
 python-can-remote 0.3.0 that this relies on:
 
 - It carries CAN FD frames (64 bytes, is_fd, bitrate_switch, error_state_indicator) without ``--fd``: the
@@ -44,6 +47,8 @@ from drivers.transport import BusConfig, BusError
 __all__ = ["CanHub", "HubError", "free_port"]
 
 HOST = "127.0.0.1"
+#: The hub's server programs (``bus.hub_server``): both speak python-can-remote's protocol to its clients.
+HUB_SERVERS = {"fast": "drivers.fast_hub", "can-remote": "drivers.can_remote_hub"}
 
 
 class HubError(BusError, RuntimeError):
@@ -93,7 +98,11 @@ class CanHub:
         stop_timeout: float = 3.0,
         log_path: str | os.PathLike[str] | None = None,
         die_with_parent: bool = True,
+        server: str = "fast",
     ) -> None:
+        if server not in HUB_SERVERS:
+            raise HubError(f"hub server {server!r}: expected one of {', '.join(HUB_SERVERS)}")
+        self.server = server
         self.channel = channel or f"maglev-hub-{os.getpid()}-{uuid.uuid4().hex[:8]}"
         self.start_timeout = start_timeout
         self.stop_timeout = stop_timeout
@@ -136,7 +145,7 @@ class CanHub:
 
     def command(self, port: int) -> list[str]:
         return [
-            sys.executable, "-m", "drivers.can_remote_hub",
+            sys.executable, "-m", HUB_SERVERS[self.server],
             "--interface", "virtual", "--channel", self.channel,
             "-H", HOST, "-p", str(port),
         ]  # fmt: skip

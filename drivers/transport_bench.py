@@ -451,10 +451,10 @@ def bench_virtual(sizes: Sizes) -> dict[str, Any]:
     return run_threads(BusConfig("virtual", ch), BusConfig("virtual", ch), sizes)
 
 
-def bench_remote(sizes: Sizes, threads: bool = False) -> dict[str, Any]:
+def bench_remote(sizes: Sizes, threads: bool = False, server: str = "fast") -> dict[str, Any]:
     from drivers.hub import CanHub
 
-    with CanHub() as hub:
+    with CanHub(server=server) as hub:
         if threads:
             return run_threads(hub.bus_config(), hub.bus_config(), sizes)
         return run_processes(hub.bus_config(), sizes)
@@ -498,7 +498,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--only",
         nargs="*",
-        help="runs to do: virtual remote remote-1proc udp_multicast socketcan",
+        help="runs to do: virtual remote remote-can-remote remote-1proc udp_multicast socketcan",
     )
     p.add_argument("--role", choices=["initiator", "responder"], help=argparse.SUPPRESS)
     p.add_argument("--config", help=argparse.SUPPRESS)
@@ -524,6 +524,8 @@ def main(argv: list[str] | None = None) -> int:
     runs: list[tuple[str, str, Callable[[], dict[str, Any]]]] = [
         ("virtual", "virtual (2 threads, 1 process)", lambda: bench_virtual(sizes)),
         ("remote", "remote via CanHub (2 processes)", lambda: bench_remote(sizes)),
+        ("remote-can-remote", "remote, python-can-remote's server",
+         lambda: bench_remote(sizes, server="can-remote")),
         ("remote-1proc", "remote, 2 hub clients in 1 process", lambda: bench_remote(sizes, threads=True)),
         ("udp_multicast", "udp_multicast in a netns", lambda: bench_udp(sizes)),
         ("socketcan", "socketcan vcan0 in a netns", lambda: bench_socketcan(sizes)),

@@ -68,9 +68,10 @@ def port_free(port: int) -> bool:
     return True
 
 
-@pytest.fixture(scope="module")
-def hub() -> Iterator[CanHub]:
-    with CanHub() as h:
+@pytest.fixture(scope="module", params=["fast", "can-remote"])
+def hub(request: pytest.FixtureRequest) -> Iterator[CanHub]:
+    """Every test over both hub servers (drivers.fast_hub and python-can-remote's own)."""
+    with CanHub(server=request.param) as h:
         yield h
 
 
@@ -90,7 +91,7 @@ def test_hub_is_a_separate_process_on_loopback(hub: CanHub) -> None:
     assert hub.pid != os.getpid()
     assert hub.url == f"ws://127.0.0.1:{hub.port}/"
     cmdline = Path(f"/proc/{hub.pid}/cmdline").read_bytes().split(b"\0")
-    assert b"drivers.can_remote_hub" in cmdline and b"127.0.0.1" in cmdline
+    assert {b"drivers.fast_hub", b"drivers.can_remote_hub"} & set(cmdline) and b"127.0.0.1" in cmdline
     assert hub.bus_config() == BusConfig(interface="remote", channel=hub.url)
 
 

@@ -1,0 +1,309 @@
+"""A single-threaded CAN hub that speaks python-can-remote's protocol: ``python -m drivers.fast_hub``.
+
+    python -m drivers.fast_hub --channel NAME -H 127.0.0.1 -p PORT
+
+python-can-remote's server (``python -m can_remote``) gives every client two threads around a virtual
+bus: a frame from one client is read by that client's thread, put on the virtual bus (one queue per other
+client), taken by each other client's sender thread and written to its socket, each step a thread
+hand-off under the GIL. On this 2-core machine that costs about 0.15 ms per hop, twice per control period
+on the critical path. This hub does the same with one thread and a ``selectors`` loop: it reads whatever
+frames have arrived on any connection, stamps each with the hub's receive time (as the virtual bus does),
+and writes it straight to every other connection whose filters accept it, forwarding the binary message
+without building a ``can.Message``.
+
+What it implements of the protocol (what ``can_remote.RemoteBus`` uses): the HTTP upgrade to WebSocket
+(subprotocol ``can.binary+json.v1``), the ``bus_request``/``bus_response`` exchange, binary messages in
+both directions, ping/pong and close. The client's bus config is honoured for ``can_filters`` and
+``receive_own_messages``; other keys (bitrates, fd) are accepted and ignored, as a virtual bus does. A
+plain HTTP request (``HEAD /``) is answered with a ``python-can`` Server header (what ``CanHub`` polls
+for). Periodic-send requests are refused with an error event. A connection that stops reading does not
+stall the others: what it cannot take is kept in its own output buffer.
+"""
+
+from __future__ import annotations
+
+import argparse
+import base64
+import contextlib
+import hashlib
+import json
+import selectors
+import socket
+import struct
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import can
+
+from drivers.fast_websocket import xor_mask
+
+TEXT, BINARY, CLOSE, PING, PONG = 0x1, 0x2, 0x8, 0x9, 0xA
+BINARY_MESSAGE_TYPE = 1
+_TIMESTAMP = struct.Struct(">d")           # at offset 1 of a binary message: timestamp, then id, dlc, flags
+_ARB_ID = struct.Struct(">I")              # at offset 9
+FLAG_EXTENDED = 0x1                        # flags byte at offset 14
+SERVER_HEADER = f"python-can/{can.__version__} maglev-fast-hub"
+_GUID = b"258EAFA5-E914-47DA-95CA-C5AB0DC85B11"
+
+
+def log(text: str) -> None:
+    print(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {text}", flush=True)
+
+
+@dataclass
+class Client:
+    sock: socket.socket
+    address: str
+    rbuf: bytearray = field(default_factory=bytearray)
+    wbuf: bytearray = field(default_factory=bytearray)
+    upgraded: bool = False         # WebSocket after the HTTP handshake
+    bus: bool = False              # bus_request answered: takes part in the fan-out
+    receive_own: bool = False
+    filters: list[tuple[int, int, bool | None]] | None = None   # (can_id, can_mask, extended), None: all
+    closing: bool = False
+
+    def accepts(self, arb_id: int, extended: bool) -> bool:
+        if self.filters is None:
+            return True
+        for can_id, mask, ext in self.filters:
+            if (arb_id & mask) == (can_id & mask) and (ext is None or ext == extended):
+                return True
+        return False
+
+
+def _frame(opcode: int, data: bytes | bytearray) -> bytes:
+    n = len(data)
+    if n <= 125:
+        header = bytes((0x80 | opcode, n))
+    elif n <= 65535:
+        header = struct.pack(">BBH", 0x80 | opcode, 126, n)
+    else:
+        header = struct.pack(">BBQ", 0x80 | opcode, 127, n)
+    return header + bytes(data)
+
+
+def _parse_ws(buf: bytearray) -> tuple[int, bytearray] | None:
+    """One complete frame off the front of ``buf`` (unmasked), or None if not all of it is here yet."""
+    n = len(buf)
+    if n < 2:
+        return None
+    b1, b2 = buf[0], buf[1]
+    length, pos = b2 & 0x7F, 2
+    if length == 126:
+        if n < 4:
+            return None
+        (length,), pos = struct.unpack_from(">H", buf, 2), 4
+    elif length == 127:
+        if n < 10:
+            return None
+        (length,), pos = struct.unpack_from(">Q", buf, 2), 10
+    mask = None
+    if b2 & 0x80:
+        if n < pos + 4:
+            return None
+        mask, pos = bytes(buf[pos:pos + 4]), pos + 4
+    end = pos + length
+    if n < end:
+        return None
+    data = buf[pos:end]
+    del buf[:end]
+    return b1 & 0xF, (xor_mask(data, mask) if mask is not None else data)
+
+
+class FastHub:
+    def __init__(self, host: str, port: int, channel: str) -> None:
+        self.channel = channel
+        self.sel = selectors.DefaultSelector()
+        self.listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        self.listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self.listener.bind((host, port))
+        self.listener.listen(16)
+        self.listener.setblocking(False)
+        self.sel.register(self.listener, selectors.EVENT_READ, None)
+        self.clients: list[Client] = []
+        log(f"fast hub listening on {host}:{port}, channel {channel!r}")
+
+    # --- connections ---------------------------------------------------------------------------------
+    def _accept(self) -> None:
+        sock, addr = self.listener.accept()
+        sock.setblocking(False)
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        client = Client(sock, f"{addr[0]}:{addr[1]}")
+        self.clients.append(client)
+        self.sel.register(sock, selectors.EVENT_READ, client)
+
+    def _drop(self, client: Client, why: str) -> None:
+        if client in self.clients:
+            self.clients.remove(client)
+            with contextlib.suppress(KeyError, ValueError):
+                self.sel.unregister(client.sock)
+            with contextlib.suppress(OSError):
+                client.sock.close()
+            if client.upgraded:
+                log(f"closing connection to {client.address}: {why}")
+
+    def _write(self, client: Client, data: bytes) -> None:
+        if client.wbuf:
+            client.wbuf += data
+            return
+        try:
+            sent = client.sock.send(data)
+        except BlockingIOError:
+            sent = 0
+        except OSError as exc:
+            self._drop(client, f"send failed: {exc}")
+            return
+        if sent < len(data):
+            client.wbuf += data[sent:]
+            self.sel.modify(client.sock, selectors.EVENT_READ | selectors.EVENT_WRITE, client)
+
+    def _flush(self, client: Client) -> None:
+        try:
+            sent = client.sock.send(client.wbuf)
+        except BlockingIOError:
+            return
+        except OSError as exc:
+            self._drop(client, f"send failed: {exc}")
+            return
+        del client.wbuf[:sent]
+        if not client.wbuf:
+            if client.closing:
+                self._drop(client, "closed by the client")
+                return
+            self.sel.modify(client.sock, selectors.EVENT_READ, client)
+
+    # --- HTTP ------------------------------------------------------------------------------------------
+    def _http(self, client: Client) -> None:
+        end = client.rbuf.find(b"\r\n\r\n")
+        if end < 0:
+            if len(client.rbuf) > 65536:
+                self._drop(client, "request too large")
+            return
+        head = bytes(client.rbuf[:end]).decode("latin-1").split("\r\n")
+        del client.rbuf[:end + 4]
+        headers = {}
+        for line in head[1:]:
+            name, _, value = line.partition(":")
+            headers[name.strip().lower()] = value.strip()
+        if headers.get("upgrade", "").lower() != "websocket":
+            self._write(client, (f"HTTP/1.1 200 OK\r\nServer: {SERVER_HEADER}\r\nContent-Length: 0\r\n"
+                                 f"Connection: close\r\n\r\n").encode())
+            client.closing = True
+            if not client.wbuf:
+                self._drop(client, "plain HTTP request answered")
+            return
+        protocols = [p.strip() for p in headers.get("sec-websocket-protocol", "").split(",")]
+        key = headers.get("sec-websocket-key", "").encode("ascii")
+        if "can.binary+json.v1" not in protocols or not key:
+            self._write(client, f"HTTP/1.1 400 Bad Request\r\nServer: {SERVER_HEADER}\r\n"
+                                f"Content-Length: 0\r\n\r\n".encode())
+            client.closing = True
+            if not client.wbuf:
+                self._drop(client, "bad upgrade request")
+            return
+        accept = base64.b64encode(hashlib.sha1(key + _GUID).digest()).decode()
+        self._write(client, (f"HTTP/1.1 101 Switching Protocols\r\nServer: {SERVER_HEADER}\r\n"
+                             f"Upgrade: WebSocket\r\nConnection: Upgrade\r\nSec-WebSocket-Accept: {accept}\r\n"
+                             f"Sec-WebSocket-Protocol: can.binary+json.v1\r\n\r\n").encode())
+        client.upgraded = True
+        log(f"got connection from {client.address}")
+
+    # --- WebSocket -------------------------------------------------------------------------------------
+    def _event(self, client: Client, event_type: str, payload: Any) -> None:
+        self._write(client, _frame(TEXT, json.dumps({"type": event_type, "payload": payload}).encode()))
+
+    def _text(self, client: Client, data: bytearray) -> None:
+        try:
+            event = json.loads(data.decode("utf-8"))
+            kind = event["type"]
+        except (ValueError, KeyError, TypeError):
+            self._event(client, "error", "malformed event")
+            return
+        if kind == "bus_request":
+            config = dict(event.get("payload", {}).get("config", {}))
+            client.receive_own = bool(config.get("receive_own_messages", False))
+            filters = config.get("can_filters")
+            if filters:
+                client.filters = [(int(f["can_id"]), int(f["can_mask"]),
+                                   None if f.get("extended") is None else bool(f["extended"])) for f in filters]
+            client.bus = True
+            log(f"config received from {client.address}: {config!r}")
+            self._event(client, "bus_response", {"channel_info": f"Virtual bus channel {self.channel} (fast hub)"})
+        else:
+            self._event(client, "error", f"the fast hub does not serve {kind!r} events")
+
+    def _message(self, client: Client, data: bytearray) -> None:
+        if len(data) < 15 or data[0] != BINARY_MESSAGE_TYPE:
+            return
+        _TIMESTAMP.pack_into(data, 1, time.time())
+        (arb_id,) = _ARB_ID.unpack_from(data, 9)
+        extended = bool(data[14] & FLAG_EXTENDED)
+        frame = _frame(BINARY, data)
+        for other in self.clients:
+            if other.bus and (other is not client or other.receive_own) and other.accepts(arb_id, extended):
+                self._write(other, frame)
+
+    def _read(self, client: Client) -> None:
+        try:
+            chunk = client.sock.recv(65536)
+        except BlockingIOError:
+            return
+        except OSError as exc:
+            self._drop(client, f"receive failed: {exc}")
+            return
+        if not chunk:
+            self._drop(client, "connection closed")
+            return
+        client.rbuf += chunk
+        if not client.upgraded:
+            self._http(client)
+            if not client.upgraded:
+                return
+        while client in self.clients and not client.closing:
+            frame = _parse_ws(client.rbuf)
+            if frame is None:
+                return
+            opcode, data = frame
+            if opcode == BINARY:
+                self._message(client, data)
+            elif opcode == TEXT:
+                self._text(client, data)
+            elif opcode == PING:
+                self._write(client, _frame(PONG, data))
+            elif opcode == CLOSE:
+                self._write(client, _frame(CLOSE, data[:2]))
+                client.closing = True
+                if not client.wbuf:
+                    self._drop(client, "closed by the client")
+                return
+
+    def serve_forever(self) -> None:
+        while True:
+            for key, events in self.sel.select():
+                client = key.data
+                if client is None:
+                    self._accept()
+                    continue
+                if events & selectors.EVENT_WRITE and client in self.clients:
+                    self._flush(client)
+                if events & selectors.EVENT_READ and client in self.clients:
+                    self._read(client)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m drivers.fast_hub", description=__doc__.splitlines()[0])
+    ap.add_argument("-c", "--channel", default="fast-hub", help="name of the bus (shown to clients)")
+    ap.add_argument("-i", "--interface", default="virtual", choices=["virtual"], help="always a virtual bus")
+    ap.add_argument("-H", "--host", default="127.0.0.1")
+    ap.add_argument("-p", "--port", type=int, required=True)
+    args = ap.parse_args(argv)
+    hub = FastHub(args.host, args.port, args.channel)
+    with contextlib.suppress(KeyboardInterrupt):
+        hub.serve_forever()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
