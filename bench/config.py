@@ -158,6 +158,7 @@ class RealtimeSection:
     controller_cpu: int = field(default=0, metadata=_rng(-1, 1023, doc="CPU for the controller (-1: any)"))
     plant_cpu: int = field(default=1, metadata=_rng(-1, 1023, doc="CPU for the plant emulator (-1: any)"))
     hub_cpu: int = field(default=-1, metadata=_rng(-1, 1023, doc="CPU for the embedded hub (-1: any)"))
+    lockstep: bool = field(default=False, metadata={"doc": "apply the same policy in lockstep runs too"})
     hub_fifo: bool = field(default=True, metadata={"doc": "with sched_fifo: the hub under SCHED_FIFO too"})
     spin_s: float = field(default=0.2e-3, metadata=_rng(0.0, 1e-3, doc=(
         "realtime clock: the controller busy-waits this last part before each SYNC (sleeps before it)")))

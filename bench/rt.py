@@ -35,8 +35,10 @@ def _cpu_for(cfg: BenchConfig, role: Role) -> int:
 
 def apply_policy(cfg: BenchConfig, role: Role, pid: int = 0) -> PolicyResult | None:
     """Set SCHED_FIFO (priority ``rt.priority``, one less for the hub) and the role's CPU on ``pid``
-    (0: this process). None when the configuration asks for nothing (lockstep, or ``rt.sched_fifo`` off)."""
-    if cfg.bus.clock != "realtime" or not cfg.rt.sched_fifo or (role == "hub" and not cfg.rt.hub_fifo):
+    (0: this process). None when the configuration asks for nothing (lockstep without ``rt.lockstep``, or
+    ``rt.sched_fifo`` off)."""
+    if (cfg.bus.clock != "realtime" and not cfg.rt.lockstep) or not cfg.rt.sched_fifo \
+            or (role == "hub" and not cfg.rt.hub_fifo):
         return None
     notes: list[str] = []
     priority = cfg.rt.priority - (1 if role == "hub" else 0)

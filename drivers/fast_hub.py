@@ -16,8 +16,9 @@ What it implements of the protocol (what ``can_remote.RemoteBus`` uses): the HTT
 both directions, ping/pong and close. The client's bus config is honoured for ``can_filters`` and
 ``receive_own_messages``; other keys (bitrates, fd) are accepted and ignored, as a virtual bus does. A
 plain HTTP request (``HEAD /``) is answered with a ``python-can`` Server header (what ``CanHub`` polls
-for). Periodic-send requests are refused with an error event. A connection that stops reading does not
-stall the others: what it cannot take is kept in its own output buffer.
+for). Periodic-send requests are refused with an error event. Frames that arrive together (one
+``recv``) leave together: each connection's frames of a round go out in one ``send``. A connection that
+stops reading does not stall the others: what it cannot take is kept in its own output buffer.
 """
 
 from __future__ import annotations
@@ -62,7 +63,14 @@ class Client:
     bus: bool = False              # bus_request answered: takes part in the fan-out
     receive_own: bool = False
     filters: list[tuple[int, int, bool | None]] | None = None   # (can_id, can_mask, extended), None: all
-    closing: bool = False
+    closing: bool = False          # drop once its queue is out
+    waiting: bool = False          # its socket is full: registered for EVENT_WRITE
+
+    def __hash__(self) -> int:
+        return id(self)
+
+    def __eq__(self, other: object) -> bool:
+        return self is other
 
     def accepts(self, arb_id: int, extended: bool) -> bool:
         if self.filters is None:
@@ -123,6 +131,7 @@ class FastHub:
         self.listener.setblocking(False)
         self.sel.register(self.listener, selectors.EVENT_READ, None)
         self.clients: list[Client] = []
+        self._dirty: set[Client] = set()
         log(f"fast hub listening on {host}:{port}, channel {channel!r}")
 
     # --- connections ---------------------------------------------------------------------------------
@@ -145,34 +154,37 @@ class FastHub:
                 log(f"closing connection to {client.address}: {why}")
 
     def _write(self, client: Client, data: bytes) -> None:
-        if client.wbuf:
-            client.wbuf += data
+        """Queue ``data`` for ``client``; the queues go out after each round of events (``_flush_all``), so
+        frames that arrived together leave together, in one ``send`` per connection."""
+        client.wbuf += data
+        self._dirty.add(client)
+
+    def _flush(self, client: Client) -> None:
+        if client not in self.clients or not client.wbuf:
             return
         try:
-            sent = client.sock.send(data)
+            sent = client.sock.send(client.wbuf)
         except BlockingIOError:
             sent = 0
         except OSError as exc:
             self._drop(client, f"send failed: {exc}")
             return
-        if sent < len(data):
-            client.wbuf += data[sent:]
-            self.sel.modify(client.sock, selectors.EVENT_READ | selectors.EVENT_WRITE, client)
-
-    def _flush(self, client: Client) -> None:
-        try:
-            sent = client.sock.send(client.wbuf)
-        except BlockingIOError:
-            return
-        except OSError as exc:
-            self._drop(client, f"send failed: {exc}")
-            return
         del client.wbuf[:sent]
-        if not client.wbuf:
-            if client.closing:
-                self._drop(client, "closed by the client")
-                return
+        if client.wbuf:
+            if not client.waiting:
+                client.waiting = True
+                self.sel.modify(client.sock, selectors.EVENT_READ | selectors.EVENT_WRITE, client)
+            return
+        if client.waiting:
+            client.waiting = False
             self.sel.modify(client.sock, selectors.EVENT_READ, client)
+        if client.closing:
+            self._drop(client, "closed")
+
+    def _flush_all(self) -> None:
+        dirty, self._dirty = self._dirty, set()
+        for client in dirty:
+            self._flush(client)
 
     # --- HTTP ------------------------------------------------------------------------------------------
     def _http(self, client: Client) -> None:
@@ -191,8 +203,6 @@ class FastHub:
             self._write(client, (f"HTTP/1.1 200 OK\r\nServer: {SERVER_HEADER}\r\nContent-Length: 0\r\n"
                                  f"Connection: close\r\n\r\n").encode())
             client.closing = True
-            if not client.wbuf:
-                self._drop(client, "plain HTTP request answered")
             return
         protocols = [p.strip() for p in headers.get("sec-websocket-protocol", "").split(",")]
         key = headers.get("sec-websocket-key", "").encode("ascii")
@@ -200,8 +210,6 @@ class FastHub:
             self._write(client, f"HTTP/1.1 400 Bad Request\r\nServer: {SERVER_HEADER}\r\n"
                                 f"Content-Length: 0\r\n\r\n".encode())
             client.closing = True
-            if not client.wbuf:
-                self._drop(client, "bad upgrade request")
             return
         accept = base64.b64encode(hashlib.sha1(key + _GUID).digest()).decode()
         self._write(client, (f"HTTP/1.1 101 Switching Protocols\r\nServer: {SERVER_HEADER}\r\n"
@@ -275,8 +283,6 @@ class FastHub:
             elif opcode == CLOSE:
                 self._write(client, _frame(CLOSE, data[:2]))
                 client.closing = True
-                if not client.wbuf:
-                    self._drop(client, "closed by the client")
                 return
 
     def serve_forever(self) -> None:
@@ -290,6 +296,7 @@ class FastHub:
                     self._flush(client)
                 if events & selectors.EVENT_READ and client in self.clients:
                     self._read(client)
+            self._flush_all()
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -100,7 +100,8 @@ class FastWebSocket(WebSocket):
                 raise WebsocketClosed(1006, "Socket closed unexpectedly")
             self._rbuf += chunk
 
-    def send_frame(self, opcode: int, data: bytes | bytearray = b"") -> None:
+    def encode_frame(self, opcode: int, data: bytes | bytearray = b"") -> bytes:
+        """One frame as bytes on the wire (masked with a fresh key if this end is a client)."""
         n = len(data)
         m = 0x80 if self.mask else 0
         if n <= 125:
@@ -111,9 +112,14 @@ class FastWebSocket(WebSocket):
             header = struct.pack(">BBQ", opcode | 0x80, 127 | m, n)
         if self.mask:
             mask = random.getrandbits(32).to_bytes(4, "little")
-            frame = header + mask + xor_mask(data, mask)
-        else:
-            frame = header + bytes(data)
+            return header + mask + xor_mask(data, mask)
+        return header + bytes(data)
+
+    def send_raw(self, frames: bytes) -> None:
+        """Frames built by ``encode_frame``, in one ``sendall``."""
         with self._send_lock:
             if not self.closed:
-                self.socket.sendall(frame)
+                self.socket.sendall(frames)
+
+    def send_frame(self, opcode: int, data: bytes | bytearray = b"") -> None:
+        self.send_raw(self.encode_frame(opcode, data))

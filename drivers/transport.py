@@ -30,7 +30,7 @@ import contextlib
 import functools
 import socket
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -49,6 +49,7 @@ __all__ = [
     "known_transports",
     "open_bus",
     "register_transport",
+    "send_all",
 ]
 
 
@@ -117,6 +118,16 @@ def open_bus(cfg: BusConfig) -> can.BusABC:
         ) from exc
 
 
+def send_all(bus: can.BusABC, msgs: Sequence[can.Message]) -> None:
+    """Send ``msgs`` in order, in one write where the transport can (the hub client's ``send_batch``)."""
+    batch = getattr(bus, "send_batch", None)
+    if batch is not None:
+        batch(msgs)
+        return
+    for msg in msgs:
+        bus.send(msg)
+
+
 def drain(bus: can.BusABC, timeout: float = 0.0, max_frames: int = 1_000_000) -> int:
     """Read and discard frames until none arrives for ``timeout`` seconds (0: only what is already
     queued) or ``max_frames`` were read. Returns how many were discarded."""
@@ -151,10 +162,25 @@ def _open_virtual(cfg: BusConfig) -> can.BusABC:
 def _remote_bus_class() -> type[can.BusABC]:
     """Build ``RemoteClientBus`` on first use, so this module imports without python-can-remote."""
     from can_remote import RemoteBus
-    from can_remote.protocol import RemoteError
-    from can_remote.websocket import WebsocketClosed
+    from can_remote.protocol import (
+        BINARY_MESSAGE_TYPE,
+        BINARY_MSG_STRUCT,
+        IS_BRS,
+        IS_ESI,
+        IS_EXTENDED_ID,
+        IS_FD,
+        RemoteError,
+    )
+    from can_remote.websocket import BINARY, WebsocketClosed
 
     from drivers.fast_websocket import FastWebSocket
+
+    def _binary_message(msg: can.Message) -> bytes:
+        """python-can-remote's binary message (what its ``send_msg`` builds), as bytes."""
+        flags = ((IS_EXTENDED_ID if msg.is_extended_id else 0) | (IS_FD if msg.is_fd else 0)
+                 | (IS_BRS if msg.bitrate_switch else 0) | (IS_ESI if msg.error_state_indicator else 0))
+        return bytes((BINARY_MESSAGE_TYPE,)) + BINARY_MSG_STRUCT.pack(msg.timestamp, msg.arbitration_id, msg.dlc,
+                                                                     flags) + bytes(msg.data)
 
     class RemoteClientBus(RemoteBus):
         """python-can-remote's client with TCP_NODELAY asserted, filters and a bounded shutdown.
@@ -190,6 +216,16 @@ def _remote_bus_class() -> type[can.BusABC]:
                 raise can.CanOperationError(f"CAN hub connection {self.channel} is closed")
             try:
                 self.remote_protocol.send_msg(msg)
+            except OSError as exc:
+                raise can.CanOperationError(f"CAN hub connection {self.channel} failed: {exc}") from exc
+
+        def send_batch(self, msgs: Sequence[can.Message]) -> None:
+            """Several frames in one write (the hub reads them in one go and forwards them together)."""
+            ws = self.remote_protocol._ws
+            if ws.closed:
+                raise can.CanOperationError(f"CAN hub connection {self.channel} is closed")
+            try:
+                ws.send_raw(b"".join(ws.encode_frame(BINARY, _binary_message(m)) for m in msgs))
             except OSError as exc:
                 raise can.CanOperationError(f"CAN hub connection {self.channel} failed: {exc}") from exc
 

@@ -40,6 +40,7 @@ from drivers.frames import (
     Sync,
 )
 from drivers.nodes import counter_age
+from drivers.transport import send_all
 from plantsim.emulator import TrayEmulator, Truth
 
 HEARTBEAT_WALL_S = 0.1
@@ -121,8 +122,7 @@ class EmulatorHost:
             self._awaiting_command = False
         self.n = self._unwrap(sync.counter)
         left, right, pos = emu.on_sync(sync.counter)
-        for sample in (left, right, pos):
-            self.bus.send(self.codec.encode(sample))
+        send_all(self.bus, [self.codec.encode(sample) for sample in (left, right, pos)])   # one write
         if self.rows is not None:
             gaps = self._sample_gaps
             for k, g in enumerate(left.gaps_m + right.gaps_m):

@@ -294,3 +294,14 @@ def test_fast_websocket_framing_is_the_stock_protocol() -> None:
         finally:
             s1.close()
             s2.close()
+
+
+def test_a_batch_arrives_as_its_frames_in_order(pair: tuple[can.BusABC, can.BusABC]) -> None:
+    """send_all: one write on the hub connection, the same frames at the other end (both hub servers)."""
+    from drivers.transport import send_all
+
+    a, b = pair
+    sent = [fd_frame(0x110 + k, seed=k) for k in range(3)] + [classic_frame(0x120, seed=9)]
+    send_all(a, sent)
+    for msg in sent:
+        assert_same_frame(b.recv(5.0), msg)
