@@ -33,6 +33,7 @@ import socket
 import struct
 import sys
 import time
+import traceback
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -290,12 +291,17 @@ class FastHub:
             for key, events in self.sel.select():
                 client = key.data
                 if client is None:
-                    self._accept()
+                    with contextlib.suppress(BlockingIOError, InterruptedError, ConnectionAbortedError):
+                        self._accept()
                     continue
-                if events & selectors.EVENT_WRITE and client in self.clients:
-                    self._flush(client)
-                if events & selectors.EVENT_READ and client in self.clients:
-                    self._read(client)
+                try:
+                    if events & selectors.EVENT_WRITE and client in self.clients:
+                        self._flush(client)
+                    if events & selectors.EVENT_READ and client in self.clients:
+                        self._read(client)
+                except Exception:   # one connection's bad input never stops the hub: that one is dropped
+                    log(f"error on {client.address}:\n{traceback.format_exc()}")
+                    self._drop(client, "error")
             self._flush_all()
 
 
