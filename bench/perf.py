@@ -130,7 +130,9 @@ def measure_realtime_once(rate_hz: float, telemetry: bool, hold_s: float, extra:
         period_ms=_percentiles(h["period_s"]), latency_ms=_percentiles(h["latency_s"]),
         miss_frac=float(np.count_nonzero(h["missing"])) / max(1, h.shape[0]),
         cpu_us=(_median_us(h["cpu_s"][:, 0]), _median_us(h["cpu_s"][:, 1]), _median_us(h["cpu_s"][:, 2])),
-        held=held, outcome=result.outcome, process_cpu=process_cpu)
+        held=held, process_cpu=process_cpu,
+        outcome=result.outcome if result.outcome != "ERROR" or result.record is None else
+        "ERROR (" + "; ".join(d.description[:200] for d in result.record.outcome_details) + ")")
 
 
 def _median_us(v: np.ndarray) -> float:
