@@ -4,10 +4,11 @@ Registered transports (see ``TRANSPORTS``; ``register_transport`` adds one):
 
 - ``remote``: a client of python-can-remote's server, the embedded CAN hub for several processes where the
   kernel has no CAN (``drivers.hub.CanHub`` starts one on 127.0.0.1). ``channel`` is the hub's URL,
-  ``ws://127.0.0.1:PORT/``. The client is python-can-remote's ``RemoteBus`` with three changes (see
-  ``RemoteClientBus``): TCP_NODELAY asserted on its socket (the stock client gets it only from
-  http.client's connect; with Nagle on, a lockstep period stalls ~40 ms per frame burst), ``recv`` that
-  honours ``set_filters``, and a ``shutdown`` bounded in time.
+  ``ws://127.0.0.1:PORT/``. The client is python-can-remote's ``RemoteBus`` with four changes (see
+  ``RemoteClientBus``): WebSocket framing without per-byte Python loops (``drivers.fast_websocket``),
+  TCP_NODELAY asserted on its socket (the stock client gets it only from http.client's connect; with Nagle
+  on, a lockstep period stalls ~40 ms per frame burst), ``recv`` that honours ``set_filters``, and a
+  ``shutdown`` bounded in time.
 - ``virtual``: python-can's in-process virtual bus (every node in one process; the fastest lockstep).
   ``channel`` names the bus (default ``maglev-bench``).
 - ``socketcan``: a Linux CAN interface, ``vcan0`` or a real ``can0``. It must exist and be up; the error
@@ -29,13 +30,14 @@ import contextlib
 import functools
 import socket
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import can
 from can.bus import CanProtocol
+from can.typechecking import CanFilter
 
 __all__ = [
     "TRANSPORTS",
@@ -47,6 +49,7 @@ __all__ = [
     "known_transports",
     "open_bus",
     "register_transport",
+    "send_all",
 ]
 
 
@@ -69,6 +72,12 @@ class BusConfig:
     bitrate: int = 1_000_000
     data_bitrate: int = 5_000_000
     receive_own_messages: bool = False
+    #: Accept only these 11-bit identifiers (empty: every frame). A hub applies them on its side, so the
+    #: frames filtered out never cross the hub's connection to this client.
+    accept_ids: tuple[int, ...] = ()
+
+    def can_filters(self) -> list[CanFilter] | None:
+        return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in self.accept_ids] or None
 
 
 Opener = Callable[[BusConfig], can.BusABC]
@@ -99,11 +108,24 @@ def open_bus(cfg: BusConfig) -> can.BusABC:
             f"unknown CAN transport {cfg.interface!r}; known transports: {', '.join(known_transports())}"
         )
     try:
-        return opener(cfg)
+        bus = opener(cfg)
+        if cfg.accept_ids:
+            bus.set_filters(cfg.can_filters())
+        return bus
     except Exception as exc:
         raise TransportError(
             f"cannot open CAN transport {cfg.interface!r} on channel {cfg.channel!r}: {type(exc).__name__}: {exc}"
         ) from exc
+
+
+def send_all(bus: can.BusABC, msgs: Sequence[can.Message]) -> None:
+    """Send ``msgs`` in order, in one write where the transport can (the hub client's ``send_batch``)."""
+    batch = getattr(bus, "send_batch", None)
+    if batch is not None:
+        batch(msgs)
+        return
+    for msg in msgs:
+        bus.send(msg)
 
 
 def drain(bus: can.BusABC, timeout: float = 0.0, max_frames: int = 1_000_000) -> int:
@@ -140,8 +162,25 @@ def _open_virtual(cfg: BusConfig) -> can.BusABC:
 def _remote_bus_class() -> type[can.BusABC]:
     """Build ``RemoteClientBus`` on first use, so this module imports without python-can-remote."""
     from can_remote import RemoteBus
-    from can_remote.protocol import RemoteError
-    from can_remote.websocket import WebsocketClosed
+    from can_remote.protocol import (
+        BINARY_MESSAGE_TYPE,
+        BINARY_MSG_STRUCT,
+        IS_BRS,
+        IS_ESI,
+        IS_EXTENDED_ID,
+        IS_FD,
+        RemoteError,
+    )
+    from can_remote.websocket import BINARY, WebsocketClosed
+
+    from drivers.fast_websocket import FastWebSocket
+
+    def _binary_message(msg: can.Message) -> bytes:
+        """python-can-remote's binary message (what its ``send_msg`` builds), as bytes."""
+        flags = ((IS_EXTENDED_ID if msg.is_extended_id else 0) | (IS_FD if msg.is_fd else 0)
+                 | (IS_BRS if msg.bitrate_switch else 0) | (IS_ESI if msg.error_state_indicator else 0))
+        return bytes((BINARY_MESSAGE_TYPE,)) + BINARY_MSG_STRUCT.pack(msg.timestamp, msg.arbitration_id, msg.dlc,
+                                                                     flags) + bytes(msg.data)
 
     class RemoteClientBus(RemoteBus):
         """python-can-remote's client with TCP_NODELAY asserted, filters and a bounded shutdown.
@@ -151,6 +190,8 @@ def _remote_bus_class() -> type[can.BusABC]:
 
         def __init__(self, channel: str, fd: bool = True, **config: Any) -> None:
             super().__init__(channel, fd=fd, **config)
+            # The same frames on the wire with the per-byte Python loops taken out (drivers.fast_websocket).
+            FastWebSocket.adopt(self.remote_protocol._ws)
             # http.client's connect() already sets TCP_NODELAY; assert it, since with Nagle on (and delayed
             # ACKs) a burst of small frames stalls ~40 ms (measured: 11 lockstep periods/s instead of ~3,000).
             self.socket.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
@@ -175,6 +216,16 @@ def _remote_bus_class() -> type[can.BusABC]:
                 raise can.CanOperationError(f"CAN hub connection {self.channel} is closed")
             try:
                 self.remote_protocol.send_msg(msg)
+            except OSError as exc:
+                raise can.CanOperationError(f"CAN hub connection {self.channel} failed: {exc}") from exc
+
+        def send_batch(self, msgs: Sequence[can.Message]) -> None:
+            """Several frames in one write (the hub reads them in one go and forwards them together)."""
+            ws = self.remote_protocol._ws
+            if ws.closed:
+                raise can.CanOperationError(f"CAN hub connection {self.channel} is closed")
+            try:
+                ws.send_raw(b"".join(ws.encode_frame(BINARY, _binary_message(m)) for m in msgs))
             except OSError as exc:
                 raise can.CanOperationError(f"CAN hub connection {self.channel} failed: {exc}") from exc
 
@@ -218,6 +269,7 @@ def _open_remote(cfg: BusConfig) -> can.BusABC:
         bitrate=cfg.bitrate,
         data_bitrate=cfg.data_bitrate,
         receive_own_messages=cfg.receive_own_messages,
+        **({"can_filters": cfg.can_filters()} if cfg.accept_ids else {}),
     )
 
 
