@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import cProfile
 import math
+import os
 import pstats
 import statistics
 import tempfile
@@ -132,11 +133,54 @@ def measure_realtime_once(rate_hz: float, telemetry: bool, hold_s: float, extra:
         cpu_us=(_median_us(h["cpu_s"][:, 0]), _median_us(h["cpu_s"][:, 1]), _median_us(h["cpu_s"][:, 2])),
         held=held, process_cpu=process_cpu,
         outcome=result.outcome if result.outcome != "ERROR" or result.record is None else
-        "ERROR (" + "; ".join(d.description[:200] for d in result.record.outcome_details) + ")")
+        "ERROR (" + " ".join("; ".join(d.description for d in result.record.outcome_details).split())[-160:] + ")")
 
 
 def _median_us(v: np.ndarray) -> float:
     return float(np.median(v)) * 1e6 if v.size else math.nan
+
+
+def scheduling_probe(seconds: float = 10.0, period_s: float = 1e-3) -> str:
+    """How late this machine wakes a SCHED_FIFO thread that does nothing but sleep to 1 ms deadlines, one
+    probe process per CPU at once (a small cyclictest): what no bench code can do better than."""
+    import subprocess
+    import sys
+
+    code = f"""
+import os, time, json
+try:
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50)); fifo = True
+except OSError:
+    fifo = False
+late, nxt, end = [], time.monotonic(), time.monotonic() + {seconds}
+while True:
+    nxt += {period_s}
+    d = nxt - time.monotonic()
+    if d > 0:
+        time.sleep(d)
+    now = time.monotonic()
+    late.append(now - nxt)
+    if now > end:
+        break
+    nxt = max(nxt, now - {period_s} / 2)
+print(json.dumps({{"fifo": fifo, "late": late}}))
+"""
+    import json
+
+    procs = []
+    for cpu in sorted(os.sched_getaffinity(0)):
+        procs.append(subprocess.Popen([sys.executable, "-c", f"import os; os.sched_setaffinity(0, {{{cpu}}})\n{code}"],
+                                      stdout=subprocess.PIPE, text=True))
+    lines = []
+    for cpu, proc in zip(sorted(os.sched_getaffinity(0)), procs, strict=True):
+        out, _ = proc.communicate(timeout=seconds + 30)
+        r = json.loads(out)
+        late = np.asarray(r["late"]) * 1e3
+        q = np.percentile(late, [50.0, 99.0, 99.9, 100.0])
+        lines.append(f"CPU {cpu} ({'SCHED_FIFO' if r['fifo'] else 'SCHED_OTHER: FIFO refused'}): wake-up late by "
+                     f"p50/p99/p99.9/max {q[0]:.3f}/{q[1]:.3f}/{q[2]:.3f}/{q[3]:.1f} ms, "
+                     f"{int(np.count_nonzero(late > 10.0))} times over 10 ms in {seconds:g} s")
+    return "scheduling probe (a SCHED_FIFO thread sleeping to 1 ms deadlines, one per CPU)\n" + "\n".join(lines)
 
 
 def realtime_table(repeats: int, hold_s: float, rates: Sequence[float] = REALTIME_RATES_HZ,
@@ -199,6 +243,7 @@ def main(*, repeats: int = 3, only: Sequence[str] | None = None, profile: bool =
          levels: Sequence[str] = tuple(LEVELS), transports: bool = False, realtime: bool = False,
          hold_s: float = 60.0, extra: Sequence[str] = ()) -> int:
     if realtime:
+        print(scheduling_probe(), flush=True)
         print(realtime_table(repeats, hold_s, extra=extra))
         if not levels:
             return 0
