@@ -124,15 +124,18 @@ def measure_realtime_once(rate_hz: float, telemetry: bool, hold_s: float, extra:
     if tr is not None and tr.length:
         w = tr.between(t_hover, t_end)
         z = tr.z[w]
-        held = bool(z.size and np.all(np.abs(z - tr.z_ref[w]) < HELD_BAND_M)
-                    and np.all(tr.state[w] == int(State.LEVITATING)))
+        up = np.isin(tr.state[w], (int(State.LIFTING), int(State.LEVITATING)))  # (the ramp ends a few ms late)
+        held = bool(z.size and np.all(np.abs(z - tr.z_ref[w]) < HELD_BAND_M) and np.all(up))
     process_cpu = {name: 1e6 * c["cpu_s"] / max(1, c["periods"]) for name, c in cpu_files.items()}
+    fault = next((m.measured_value.value for ph in (result.record.phases if result.record else [])
+                  for m in ph.measurements.values() if m.name == "fault" and m.measured_value.is_value_set), None)
     return RealtimeRun(
         period_ms=_percentiles(h["period_s"]), latency_ms=_percentiles(h["latency_s"]),
         miss_frac=float(np.count_nonzero(h["missing"])) / max(1, h.shape[0]),
         cpu_us=(_median_us(h["cpu_s"][:, 0]), _median_us(h["cpu_s"][:, 1]), _median_us(h["cpu_s"][:, 2])),
         held=held, process_cpu=process_cpu,
-        outcome=result.outcome if result.outcome != "ERROR" or result.record is None else
+        outcome=(result.outcome + (f" (fault: {fault})" if fault not in (None, "none") else ""))
+        if result.outcome != "ERROR" or result.record is None else
         "ERROR (" + " ".join("; ".join(d.description for d in result.record.outcome_details).split())[-160:] + ")")
 
 

@@ -26,7 +26,7 @@ from bench.params import emulator_params
 from bench.records import PLANT_ROW, RowWriter, write_cpu_report
 from bench.telemetry import ProcessTelemetry
 from bench.trace import N_MAGNETS
-from drivers.codec import FrameError, TrayCodec
+from drivers.codec import FrameError, FrameValueError, TrayCodec
 from drivers.frames import (
     SYNC_MODULO,
     CoilCommand,
@@ -73,6 +73,7 @@ class EmulatorHost:
         self._next_status_s = 0.0
         self._t0_wall: float | None = None
         self.frame_errors = 0
+        self._out_of_range_logged = False
         self.stopped = False
         self._dirty = False
 
@@ -122,7 +123,20 @@ class EmulatorHost:
             self._awaiting_command = False
         self.n = self._unwrap(sync.counter)
         left, right, pos = emu.on_sync(sync.counter)
-        send_all(self.bus, [self.codec.encode(sample) for sample in (left, right, pos)])   # one write
+        frames = []
+        for sample in (left, right, pos):
+            try:
+                frames.append(self.codec.encode(sample))
+            except FrameValueError as exc:
+                # A reading no frame can carry (the tray against the magnet faces: a negative gap) is not
+                # sent; the controller sees the sample missing, as from a sensor out of range.
+                self.frame_errors += 1
+                self._event("fault", f"sample not sent: {exc}")
+                if not self._out_of_range_logged:
+                    self._out_of_range_logged = True
+                    print(f"plant emulator at t={self.emulator.t:.4f} s: sample not sent (and later ones "
+                          f"like it): {exc}", flush=True)
+        send_all(self.bus, frames)   # one write
         if self.rows is not None:
             gaps = self._sample_gaps
             for k, g in enumerate(left.gaps_m + right.gaps_m):
