@@ -325,7 +325,16 @@ class CanBench:
 
     def stop(self) -> None:
         """Coils de-energised first (STOP to the controller, which sends a disabling command), then the
-        processes, the hub and the supervisor's bus. Safe to call twice."""
+        processes, the hub and the supervisor's bus. Safe to call twice; the hub is stopped even if a step
+        before it fails."""
+        try:
+            self._stop_bench()
+        finally:
+            if self._hub is not None:
+                self._hub.__exit__(None, None, None)
+                self._hub = None
+
+    def _stop_bench(self) -> None:
         if self._bus is not None and self._children + self._threads:
             with contextlib.suppress(Exception):  # best effort: a dead bus must not stop the shutdown
                 self._send(BenchRequest(BenchCommand.STOP, 0, self._next_request_id()))
@@ -355,9 +364,6 @@ class CanBench:
             self._logger.stop()
             self._logger = None
             merge_into_candump(self.out_dir / "can.log", self.out_dir / "frames.bin")
-        if self._hub is not None:
-            self._hub.__exit__(None, None, None)
-            self._hub = None
 
     # --- the supervisor node ---------------------------------------------------------------------------
     def _read(self) -> None:
