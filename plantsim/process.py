@@ -26,7 +26,7 @@ from bench.params import emulator_params
 from bench.records import PLANT_ROW, RowWriter, write_counts, write_cpu_report
 from bench.telemetry import ProcessTelemetry
 from bench.trace import N_MAGNETS
-from drivers.codec import FrameError, TrayCodec
+from drivers.codec import FrameError, FrameValueError, TrayCodec
 from drivers.frames import (
     SYNC_MODULO,
     CoilCommand,
@@ -75,6 +75,7 @@ class EmulatorHost:
         self._t0_wall: float | None = None
         self.frame_errors = 0
         self.silenced_rx = 0
+        self._out_of_range_logged = False
         self.stopped = False
         self._dirty = False
 
@@ -131,17 +132,29 @@ class EmulatorHost:
             self._awaiting_command = False
         self.n = self._unwrap(sync.counter)
         left, right, pos = emu.on_sync(sync.counter)
+        frames = []
         if emu.faults.active:      # the fault-insertion unit on the nodes' transmit path (FaultKind)
-            msgs = []
-            for sample, corrupt in emu.transmit(self.n, left, right, pos):
-                msg = self.codec.encode(sample)
-                if corrupt:        # a wrong length: the receiver's decode must refuse it
-                    msg.data = msg.data[:24] if msg.dlc > 8 else msg.data[:-1]
-                    msg.dlc = len(msg.data)
-                msgs.append(msg)
-            send_all(self.bus, msgs)
+            outgoing = list(emu.transmit(self.n, left, right, pos))
         else:
-            send_all(self.bus, [self.codec.encode(sample) for sample in (left, right, pos)])   # one write
+            outgoing = [(sample, False) for sample in (left, right, pos)]
+        for sample, corrupt in outgoing:
+            try:
+                msg = self.codec.encode(sample)
+            except FrameValueError as exc:
+                # A reading no frame can carry (the tray against the magnet faces: a negative gap) is not
+                # sent; the controller sees the sample missing, as from a sensor out of range.
+                self.frame_errors += 1
+                self._event("fault", f"sample not sent: {exc}")
+                if not self._out_of_range_logged:
+                    self._out_of_range_logged = True
+                    print(f"plant emulator at t={self.emulator.t:.4f} s: sample not sent (and later ones "
+                          f"like it): {exc}", flush=True)
+                continue
+            if corrupt:            # a wrong length: the receiver's decode must refuse it
+                msg.data = msg.data[:24] if msg.dlc > 8 else msg.data[:-1]
+                msg.dlc = len(msg.data)
+            frames.append(msg)
+        send_all(self.bus, frames)   # one write
         if self.rows is not None:
             gaps = self._sample_gaps
             for k, g in enumerate(left.gaps_m + right.gaps_m):
