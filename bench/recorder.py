@@ -180,6 +180,7 @@ class RerunRecording:
 
     def _static(self, cfg: BenchConfig) -> None:
         p = plant_params(cfg)
+        self._gap_nom_m = p.gap_nom_m
         rec = self.rec
         centers = np.column_stack([p.magnet_x_m, p.magnet_y_m, np.zeros(N_MAGNETS)])
         rec.log("world/track", rr.Boxes3D(centers=centers, half_sizes=[[0.06, 0.04, 0.02]] * N_MAGNETS,
@@ -240,7 +241,8 @@ class RerunRecording:
         x, heave, roll, pitch = pose[pick, 1], pose[pick, 2], pose[pick, 3], pose[pick, 4]
         ex = VERTICAL_EXAGGERATION
         # The tray hangs under the magnets: its top at -(gap) below the magnet faces, exaggerated.
-        translation = np.column_stack([np.nan_to_num(x), np.zeros_like(x), -(5e-3 - np.nan_to_num(heave)) * ex])
+        translation = np.column_stack([np.nan_to_num(x), np.zeros_like(x),
+                                       -(self._gap_nom_m - np.nan_to_num(heave)) * ex])
         quats = _quaternions(np.nan_to_num(roll) * ex, np.nan_to_num(pitch) * ex)
         self.rec.send_columns("world/tray", indexes=[t],
                               columns=rr.Transform3D.columns(translation=translation, quaternion=quats))
