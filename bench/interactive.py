@@ -8,6 +8,7 @@ advances only on ``cmd run-until``. Ctrl-C, SIGTERM or ``cmd shutdown`` land the
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import signal
@@ -46,38 +47,51 @@ def up(cfg: BenchConfig, out_dir: Path, *, pace: str = "realtime", stream: TextI
         signal.signal(signal.SIGTERM, lambda *_: stop.set())
     run_dir = fresh_run_dir(out_dir)
     bench = CanBench(cfg, run_dir)
-    with bench:
-        assert bench.commands is not None and bench.telemetry is not None
-        server = bench.commands
-        server.allow_shutdown(stop)
-        tc = bench.cfg.telemetry
-        print(f"bench {tc.bench_id!r} up ({cfg.level}, {cfg.bus.clock}, pace {pace}); record in {run_dir}\n"
-              f"  endpoint {endpoint(tc.listen_host, tc.listen_port)}, keys maglev/{tc.bench_id}/<node>/<topic>\n"
-              f"  try: maglev-bench cmd levitate --endpoint {endpoint(tc.listen_host, tc.listen_port)}"
-              f" --bench-id {tc.bench_id}\n  Ctrl-C (or cmd shutdown) lands the tray and stops the bench.",
-              file=out, flush=True)
-        if ready is not None:
-            ready.set()
-        t0_wall, t0_bench = time.monotonic(), bench.now
-        try:
-            while not stop.is_set():
-                if pace == "manual":
-                    stop.wait(0.1)
-                    bench.check_alive()
-                    continue
-                ahead = (bench.now - t0_bench) - (time.monotonic() - t0_wall)
-                if ahead > 0:
-                    stop.wait(min(ahead, 0.1))
-                    continue
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous_sigint: Any = None
+    try:
+        with bench:
+            assert bench.commands is not None and bench.telemetry is not None
+            server = bench.commands
+            server.allow_shutdown(stop)
+            tc = bench.cfg.telemetry
+            print(f"bench {tc.bench_id!r} up ({cfg.level}, {cfg.bus.clock}, pace {pace}); record in {run_dir}\n"
+                  f"  endpoint {endpoint(tc.listen_host, tc.listen_port)}, keys maglev/{tc.bench_id}/<node>/<topic>\n"
+                  f"  try: maglev-bench cmd levitate --endpoint {endpoint(tc.listen_host, tc.listen_port)}"
+                  f" --bench-id {tc.bench_id}\n  Ctrl-C (or cmd shutdown) lands the tray and stops the bench.",
+                  file=out, flush=True)
+            if ready is not None:
+                ready.set()
+            t0_wall, t0_bench = time.monotonic(), bench.now
+            try:
+                while not stop.is_set():
+                    if pace == "manual":
+                        stop.wait(0.1)
+                        bench.check_alive()
+                        continue
+                    ahead = (bench.now - t0_bench) - (time.monotonic() - t0_wall)
+                    if ahead > 0:
+                        stop.wait(min(ahead, 0.1))
+                        continue
+                    with server.lock:
+                        bench.run_until(bench.now + PACE_STEP_S)
+                    if (time.monotonic() - t0_wall) - (bench.now - t0_bench) > 1.0:
+                        t0_wall, t0_bench = time.monotonic(), bench.now   # slower than real time: no catch-up burst
+            except KeyboardInterrupt:
+                pass
+            finally:
+                # Shutting down: a second Ctrl-C must not interrupt the landing (it ends by itself).
+                if main_thread:
+                    previous_sigint = signal.signal(signal.SIGINT, signal.SIG_IGN)
+                print("landing the tray (if it is up) and stopping the bench...", file=out, flush=True)
                 with server.lock:
-                    bench.run_until(bench.now + PACE_STEP_S)
-                if (time.monotonic() - t0_wall) - (bench.now - t0_bench) > 1.0:
-                    t0_wall, t0_bench = time.monotonic(), bench.now   # slower than real time: no catch-up burst
-        except KeyboardInterrupt:
-            pass
-        finally:
-            with server.lock:
-                _land_if_up(bench)
+                    _land_if_up(bench)
+    finally:
+        if previous_sigint is not None:
+            signal.signal(signal.SIGINT, previous_sigint)
+        events = sorted([*bench.events, *bench.controller_events()], key=lambda e: e[0])
+        with contextlib.suppress(OSError):
+            (run_dir / "events.json").write_text(json.dumps([{"t_s": t, "event": e} for t, e in events], indent=1))
     print(f"bench {cfg.telemetry.bench_id!r} stopped; record in {run_dir}", file=out, flush=True)
     return EXIT_OK
 

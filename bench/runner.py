@@ -7,8 +7,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
+import signal
 import sys
+import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -145,34 +148,73 @@ def run_procedure(name: str, out_dir: Path, *, config_path: str | None = None, o
     records: list[TestRecord] = []
     test.add_output_callbacks(json_factory.OutputToJSON(str(out / "record.json"), indent=2), records.append)
     t0 = time.perf_counter()
-    test.execute()
-    wall = time.perf_counter() - t0
-    if display is not None:
-        display.done()
-    record = records[0] if records else None
-    outcome = record.outcome.name if record is not None and record.outcome is not None else "ERROR"
-    if record is not None:
-        write_junit(out / "junit.xml", record, suite=name)
-    rig_figures = getattr(plugs[0], "write_figures", None) if plugs else None
-    if rig_figures is not None:        # a rig with its own figures (EMS)
-        if figures:
-            rig_figures(out / "figures", f"{name} ({cfg.level})")
-        return RunResult(outcome=outcome, out_dir=out, record=record, trace=None, events=plugs[0].events, wall_s=wall)
-    trace = plugs[0].trace if plugs else None
-    events = plugs[0].events if plugs else []
-    if cfg.level == "mil" and cfg.telemetry.enabled and cfg.telemetry.record and trace is not None \
-            and trace.length >= 2:
-        # No processes at mil, so no live plane: the same recording, written from the trace.
-        from bench.recorder import write_trace_recording
-        from bench.telemetry_schema import trace_batches
+    restore_sigint = _one_ctrl_c(name)
+    try:
+        # On Ctrl-C OpenHTF aborts the phases, runs the tear-down (the plug lands) and writes the record.
+        with contextlib.suppress(KeyboardInterrupt):
+            test.execute()
+        wall = time.perf_counter() - t0
+        if display is not None:
+            display.done()
+        record = records[0] if records else None
+        outcome = record.outcome.name if record is not None and record.outcome is not None else "ERROR"
+        if record is not None:
+            write_junit(out / "junit.xml", record, suite=name)
+        rig_figures = getattr(plugs[0], "write_figures", None) if plugs else None
+        if rig_figures is not None:        # a rig with its own figures (EMS)
+            if figures:
+                rig_figures(out / "figures", f"{name} ({cfg.level})")
+            return RunResult(outcome=outcome, out_dir=out, record=record, trace=None, events=plugs[0].events,
+                             wall_s=wall)
+        trace = plugs[0].trace if plugs else None
+        events = plugs[0].events if plugs else []
+        if cfg.level == "mil" and cfg.telemetry.enabled and cfg.telemetry.record and trace is not None \
+                and trace.length >= 2:
+            # No processes at mil, so no live plane: the same recording, written from the trace.
+            from bench.recorder import write_trace_recording
+            from bench.telemetry_schema import trace_batches
 
-        write_trace_recording(out / "telemetry.rrd", cfg, trace_batches(trace), events, recording_id=out.name)
-    if figures and trace is not None and trace.length >= 2:
-        from bench.figures import write_figures
+            write_trace_recording(out / "telemetry.rrd", cfg, trace_batches(trace), events, recording_id=out.name)
+        if figures and trace is not None and trace.length >= 2:
+            from bench.figures import write_figures
 
-        write_figures(trace, out / "figures", title=f"{name} ({cfg.level}, {cfg.controller.kind})",
-                      events=[e for e in events if not e[1].startswith(("L#", "R#"))])
-    return RunResult(outcome=outcome, out_dir=out, record=record, trace=trace, events=events, wall_s=wall)
+            write_figures(trace, out / "figures", title=f"{name} ({cfg.level}, {cfg.controller.kind})",
+                          events=[e for e in events if not e[1].startswith(("L#", "R#"))])
+        return RunResult(outcome=outcome, out_dir=out, record=record, trace=trace, events=events, wall_s=wall)
+    finally:
+        restore_sigint()
+
+
+def _one_ctrl_c(name: str) -> Callable[[], None]:
+    """Ctrl-C aborts the procedure once: OpenHTF stops the phases, runs the tear-down (which lands the tray
+    and stops the processes) and writes the record; every later Ctrl-C is ignored until the run is written
+    (a second one inside OpenHTF's handler would deadlock it and lose the record). Returns the restorer."""
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+    previous = signal.getsignal(signal.SIGINT)
+
+    def on_sigint(signum: int, frame: Any) -> None:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        print(f"\n[{name}] Ctrl-C: aborting; the tray lands and the record is written (further Ctrl-C are "
+              f"ignored until then)", file=sys.stderr, flush=True)
+        htf.Test.handle_sig_int(signum, frame)
+
+    signal.signal(signal.SIGINT, on_sigint)
+    previous_hook = threading.excepthook
+
+    def quiet_kill(args: Any) -> None:
+        """OpenHTF ends an aborted phase by raising ThreadTerminationError in its thread: no traceback."""
+        if args.exc_type is not None and args.exc_type.__name__ == "ThreadTerminationError":
+            return
+        previous_hook(args)
+
+    threading.excepthook = quiet_kill
+
+    def restore() -> None:
+        signal.signal(signal.SIGINT, previous)
+        threading.excepthook = previous_hook
+
+    return restore
 
 
 def _save_trace(path: Path, trace: Trace) -> None:

@@ -64,17 +64,20 @@ def free_port(host: str = HOST) -> int:
 
 def die_with_parent_preexec(parent_pid: int) -> Any:
     """A preexec_fn that makes the child get SIGTERM when the thread that started it ends (Linux
-    PR_SET_PDEATHSIG), so a crashed test or bench does not leave a hub behind. Only used from the main
-    thread: the signal follows the *thread* that forked, not the process."""
+    PR_SET_PDEATHSIG), so a crashed test or bench does not leave a hub behind, and puts it in a process
+    group of its own, so a Ctrl-C at the terminal reaches only the orchestrator (which lands the tray and
+    then stops its processes in order) and not the controller directly (which would drop the tray).
+    Only used from the main thread: the death signal follows the *thread* that forked, not the process."""
     try:
         libc = ctypes.CDLL(None, use_errno=True)
         prctl = libc.prctl
     except (OSError, AttributeError):
-        return None
+        return os.setpgrp
     pr_set_pdeathsig = 1
     sigterm = int(signal.SIGTERM)
 
     def preexec() -> None:
+        os.setpgrp()
         prctl(pr_set_pdeathsig, sigterm, 0, 0, 0)
         if os.getppid() != parent_pid:  # the parent died before prctl took effect
             os._exit(1)

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import json
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -89,3 +91,28 @@ def test_run_pass_then_fail_exit_codes_and_no_overwrite(tmp_path: Path) -> None:
     second = out.with_name("lev-2")
     assert json.loads((second / "record.json").read_text())["outcome"] == "FAIL"
     assert json.loads((out / "record.json").read_text()) == first  # the earlier run is untouched
+
+
+def test_ctrl_c_aborts_once_writes_the_record_and_exits(tmp_path: Path) -> None:
+    """Two Ctrl-C in a row (a second one inside OpenHTF's handler used to deadlock it): the run ends as
+    ABORTED with its record written, and the process exits by itself."""
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "bench.cli", "run", "levitation", "--out", str(out), "--quiet",
+                             "--no-figures", "--set", "level=mil", "--set", "levitation.hold_s=120"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while not out.exists() and time.monotonic() < deadline:    # made just before the test executes
+            time.sleep(0.1)
+        time.sleep(4.0)                       # inside the 120 s hover (MIL runs it in about 15 s)
+        proc.send_signal(signal.SIGINT)
+        time.sleep(0.3)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 1, err
+    assert "Ctrl-C: aborting" in err and "Traceback" not in err
+    assert json.loads((out / "record.json").read_text())["outcome"] == "ABORTED"
