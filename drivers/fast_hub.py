@@ -39,7 +39,7 @@ from typing import Any
 
 import can
 
-from drivers.fast_websocket import xor_mask
+from drivers.fast_websocket import parse_frame
 
 TEXT, BINARY, CLOSE, PING, PONG = 0x1, 0x2, 0x8, 0x9, 0xA
 BINARY_MESSAGE_TYPE = 1
@@ -91,34 +91,6 @@ def _frame(opcode: int, data: bytes | bytearray) -> bytes:
     else:
         header = struct.pack(">BBQ", 0x80 | opcode, 127, n)
     return header + bytes(data)
-
-
-def _parse_ws(buf: bytearray) -> tuple[int, bytearray] | None:
-    """One complete frame off the front of ``buf`` (unmasked), or None if not all of it is here yet."""
-    n = len(buf)
-    if n < 2:
-        return None
-    b1, b2 = buf[0], buf[1]
-    length, pos = b2 & 0x7F, 2
-    if length == 126:
-        if n < 4:
-            return None
-        (length,), pos = struct.unpack_from(">H", buf, 2), 4
-    elif length == 127:
-        if n < 10:
-            return None
-        (length,), pos = struct.unpack_from(">Q", buf, 2), 10
-    mask = None
-    if b2 & 0x80:
-        if n < pos + 4:
-            return None
-        mask, pos = bytes(buf[pos:pos + 4]), pos + 4
-    end = pos + length
-    if n < end:
-        return None
-    data = buf[pos:end]
-    del buf[:end]
-    return b1 & 0xF, (xor_mask(data, mask) if mask is not None else data)
 
 
 class FastHub:
@@ -271,7 +243,7 @@ class FastHub:
             if not client.upgraded:
                 return
         while client in self.clients and not client.closing:
-            frame = _parse_ws(client.rbuf)
+            frame = parse_frame(client.rbuf)
             if frame is None:
                 return
             opcode, data = frame
