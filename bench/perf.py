@@ -23,7 +23,7 @@ import numpy as np
 
 from bench.config import load_config
 from bench.mil import MilBench
-from bench.records import CONTROLLER_ROW, read_rows
+from bench.records import CONTROLLER_ROW, PLANT_ROW, read_rows
 from bench.runner import format_table, run_procedure
 from procedures import PROCEDURES, get_procedure
 
@@ -90,6 +90,8 @@ class RealtimeRun:
     held: bool
     outcome: str
     process_cpu: dict[str, float]                    # CPU per period [us] of each process (whole run)
+    steal_s: float = math.nan                        # CPU time the hypervisor took from this VM during the run
+    loss: str = ""                                   # where levitation was lost and what preceded it
 
 
 def _percentiles(v: np.ndarray) -> tuple[float, float, float, float]:
@@ -112,20 +114,26 @@ def measure_realtime_once(rate_hz: float, telemetry: bool, hold_s: float, extra:
     cfg = _load(overrides=overrides, base=dict(get_procedure("levitation").defaults))
     t_hover = cfg.levitation.lift_s + cfg.controller.lift_duration_s
     t_end = t_hover + cfg.levitation.hold_s
+    steal0 = steal_seconds()
     with tempfile.TemporaryDirectory() as tmp:
         result = run_procedure("levitation", Path(tmp) / "run", overrides=overrides, progress=False, figures=False)
+        steal = steal_seconds() - steal0
         rows = read_rows(result.out_dir / "controller.bin", CONTROLLER_ROW)
+        plant_rows = read_rows(result.out_dir / "plant.bin", PLANT_ROW)
         cpu_files = {name: json.loads(p.read_text()) for name in ("controller", "plant")
                      if (p := result.out_dir / f"{name}_cpu.json").exists()}
     hover = (rows["t"] >= t_hover) & (rows["t"] < t_end)
     h = rows[hover]
     tr = result.trace
-    held = False
+    held, loss = False, ""
     if tr is not None and tr.length:
         w = tr.between(t_hover, t_end)
         z = tr.z[w]
         up = np.isin(tr.state[w], (int(State.LIFTING), int(State.LEVITATING)))  # (the ramp ends a few ms late)
-        held = bool(z.size and np.all(np.abs(z - tr.z_ref[w]) < HELD_BAND_M) and np.all(up))
+        ok = (np.abs(z - tr.z_ref[w]) < HELD_BAND_M) & up
+        held = bool(z.size and np.all(ok))
+        if z.size and not held:
+            loss = loss_context(float(tr.t[w][int(np.argmin(ok))]), plant_rows, rows, 1.0 / rate_hz)
     process_cpu = {name: 1e6 * c["cpu_s"] / max(1, c["periods"]) for name, c in cpu_files.items()}
     fault = next((m.measured_value.value for ph in (result.record.phases if result.record else [])
                   for m in ph.measurements.values() if m.name == "fault" and m.measured_value.is_value_set), None)
@@ -133,10 +141,40 @@ def measure_realtime_once(rate_hz: float, telemetry: bool, hold_s: float, extra:
         period_ms=_percentiles(h["period_s"]), latency_ms=_percentiles(h["latency_s"]),
         miss_frac=float(np.count_nonzero(h["missing"])) / max(1, h.shape[0]),
         cpu_us=(_median_us(h["cpu_s"][:, 0]), _median_us(h["cpu_s"][:, 1]), _median_us(h["cpu_s"][:, 2])),
-        held=held, process_cpu=process_cpu,
+        held=held, process_cpu=process_cpu, steal_s=steal, loss=loss,
         outcome=(result.outcome + (f" (fault: {fault})" if fault not in (None, "none") else ""))
         if result.outcome != "ERROR" or result.record is None else
         "ERROR (" + " ".join("; ".join(d.description for d in result.record.outcome_details).split())[-160:] + ")")
+
+
+def steal_seconds() -> float:
+    """CPU time [s] the hypervisor has taken from this machine so far (``steal`` of /proc/stat, all CPUs;
+    NaN where there is no such figure)."""
+    try:
+        fields = Path("/proc/stat").read_text().split("\n", 1)[0].split()
+        return int(fields[8]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return math.nan
+
+
+LOSS_LOOKBACK_S = 0.2
+
+
+def loss_context(t_loss: float, plant_rows: np.ndarray, ctrl_rows: np.ndarray, period_s: float) -> str:
+    """What preceded the loss of levitation at plant time t_loss [s]: the longest gap between two of the
+    controller's periods (wall clock) in the LOSS_LOOKBACK_S before it. A gap of tens of ms (the tray's
+    open-loop time constant is about 11 ms) means the controller did not run: a scheduling stall, not
+    the control law."""
+    if not plant_rows.shape[0] or not ctrl_rows.shape[0]:
+        return f"left the band at {t_loss:.3f} s"
+    k = min(int(np.searchsorted(plant_rows["t"], t_loss)), plant_rows.shape[0] - 1)
+    n_loss = int(plant_rows["n"][k])
+    before = ctrl_rows[(ctrl_rows["n"] <= n_loss) & (ctrl_rows["n"] > n_loss - round(LOSS_LOOKBACK_S / period_s))]
+    periods = before["period_s"][np.isfinite(before["period_s"])]
+    if not periods.size:
+        return f"left the band at {t_loss:.3f} s (no controller periods recorded before it)"
+    return (f"left the band at {t_loss:.3f} s; longest controller period in the {LOSS_LOOKBACK_S * 1e3:.0f} ms "
+            f"before: {periods.max() * 1e3:.1f} ms")
 
 
 def _median_us(v: np.ndarray) -> float:
@@ -199,7 +237,7 @@ def realtime_table(repeats: int, hold_s: float, rates: Sequence[float] = REALTIM
                       f"{'/'.join(f'{x:.3f}' for x in r.period_ms)} ms, latency "
                       f"{'/'.join(f'{x:.3f}' for x in r.latency_ms)} ms, misses {100 * r.miss_frac:.1f} %, ctrl cpu "
                       f"{'/'.join(f'{x:.0f}' for x in r.cpu_us)} us, process cpu {r.process_cpu}, held {r.held}, "
-                      f"{r.outcome}", flush=True)
+                      f"steal {r.steal_s:.2f} s, {r.outcome}" + (f"; {r.loss}" if r.loss else ""), flush=True)
 
             def med(values: Sequence[float]) -> float:
                 return float(statistics.median(values))
@@ -213,11 +251,11 @@ def realtime_table(repeats: int, hold_s: float, rates: Sequence[float] = REALTIM
                 meds([r.period_ms for r in runs], ".3f"), meds([r.latency_ms for r in runs], ".3f"),
                 f"{100 * med([r.miss_frac for r in runs]):.2f} %", meds([r.cpu_us for r in runs], ".0f"),
                 meds([[r.process_cpu.get(n, float("nan")) for n in procs] for r in runs], ".0f"),
-                f"{sum(r.held for r in runs)}/{len(runs)}",
+                f"{sum(r.held for r in runs)}/{len(runs)}", f"{med([r.steal_s for r in runs]):.2f}",
                 ",".join(r.outcome for r in runs)))
     table = format_table(rows, ("rate Hz", "recorder", "period p50/p99/p99.9/max ms",
                                 "latency p50/p99/p99.9/max ms", "missed", "ctrl cpu us dec/ctl/send",
-                                "proc cpu us/period ctrl/plant", "held", "outcomes"))
+                                "proc cpu us/period ctrl/plant", "held", "steal s", "outcomes"))
     return (f"real time over the hub, levitation with a {hold_s:g} s hover, medians of {repeats} runs (statistics "
             f"over the hover)\n{table}")
 

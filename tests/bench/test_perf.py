@@ -1,0 +1,39 @@
+"""The benchmark's analysis helpers (the benchmark itself prints figures and is not a test)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from bench.perf import loss_context, steal_seconds
+from bench.records import CONTROLLER_ROW, PLANT_ROW
+
+
+def _rows(n: int, period_s: float) -> tuple[np.ndarray, np.ndarray]:
+    plant = np.zeros(n, dtype=PLANT_ROW)
+    ctrl = np.zeros(n, dtype=CONTROLLER_ROW)
+    plant["n"] = ctrl["n"] = np.arange(n)
+    plant["t"] = ctrl["t"] = np.arange(n) * period_s
+    ctrl["period_s"] = period_s
+    return plant, ctrl
+
+
+def test_loss_context_names_the_stall_before_the_loss() -> None:
+    plant, ctrl = _rows(1000, 1e-3)
+    ctrl["period_s"][480] = 0.0873      # the controller did not run for 87 ms, 20 ms before the loss
+    ctrl["period_s"][100] = 0.5         # long before: outside the look-back
+    text = loss_context(0.5, plant, ctrl, 1e-3)
+    assert "0.500 s" in text and "87.3 ms" in text
+
+
+def test_loss_context_without_a_stall_reports_the_normal_period() -> None:
+    plant, ctrl = _rows(1000, 0.5e-3)
+    ctrl["period_s"][100] = 0.05        # 400 ms before the loss at 2 kHz: outside the 200 ms look-back
+    assert "0.5 ms" in loss_context(0.25, plant, ctrl, 0.5e-3)
+
+
+def test_steal_seconds_is_a_monotonic_counter_or_nan() -> None:
+    a = steal_seconds()
+    b = steal_seconds()
+    assert math.isnan(a) or 0.0 <= a <= b
