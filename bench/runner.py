@@ -218,8 +218,11 @@ def _one_ctrl_c(name: str) -> Callable[[], None]:
 
 
 def _save_trace(path: Path, trace: Trace) -> None:
+    """Every per-period signal, uncompressed (about 1 MB per simulated second at 1 kHz). Deflate took
+    about 0.9 s for a 45 s procedure against 0.03 s (measured), more than a tenth of a MIL run; the
+    other records of a run (plant.bin, controller.bin, can.log) are uncompressed too."""
     arrays: dict[str, Any] = {k: v for k, v in vars(trace).items() if isinstance(v, np.ndarray)}
-    np.savez_compressed(path, **arrays)
+    np.savez(path, **arrays)
 
 
 def measurement_rows(record: TestRecord) -> list[tuple[str, str, str, str, str]]:
