@@ -137,6 +137,16 @@ class TrayKalman:
         self.initialized = False
 
     @property
+    def r_var(self) -> float:
+        """Measurement variance R [m^2] of one gap reading."""
+        return self._r_var
+
+    @property
+    def q(self) -> FloatArray:
+        """Discrete process noise Q (6 x 6, SI), the array itself."""
+        return self._q
+
+    @property
     def state(self) -> FloatArray:
         """Current estimate [dz, dz', p, p', q, q'] (SI), a copy."""
         return self.x.copy()

@@ -315,3 +315,242 @@ def worst_error(error: np.ndarray, active: np.ndarray) -> int:
         if v > best:
             best, worst = v, k
     return worst
+
+
+# --- the fused control period ----------------------------------------------------------------------------
+# The controller's per-magnet state lives in two arrays it owns, one row per quantity (index = magnet):
+# ``fw`` (float64) and ``bw`` (boolean). The rows, and the entries of the parameter vector ``pv``:
+(F_MX, F_MY, F_SIDE, F_GAP, F_DX, F_DZ, F_ERROR, F_BIAS, F_FEEDBACK, F_COMMAND, F_GATE, F_LOCAL, F_PD_E_PREV,
+ F_PD_D) = range(14)
+N_FROWS = 14
+"""fw rows: magnet x [m], magnet y [m], side (+1 left, -1 right), the period's working gap [m] (NaN =
+no reading), dx = x_k - x_cg [m], dz = gap_nom - gap [m], gap error [m], bias current [A], feedback
+current [A], coil command [A], the plausibility gate's leaky count [-], the local integrators' current [A]
+(an input, used only with ``local``), the PD's previous error [m] and filtered derivative [m/s]."""
+B_GEOMETRIC, B_ACTIVE, B_MEASURED, B_VIRTUAL, B_MASKED, B_NEWLY, B_NONE, B_PD_WAS_ACTIVE = range(8)
+N_BROWS = 8
+"""bw rows: under the tray (edge hysteresis), active (geometric with a reading), measured (active on a
+real reading), on a virtual (predicted) gap, masked by the gate (latched), masked this period, all False,
+the PD's was-active."""
+L_COMMAND, L_BIAS = range(2)
+"""Rows of each slot of the delay line's float block: the command [A] and the bias currents [A]."""
+(P_GAP_NOM, P_VIRTUAL_HALF, P_EDGE_OFF, P_EDGE_ON, P_MIN_VALID, P_GATE_M, P_GATE_COUNT, P_GATE_DECAY, P_R_VAR,
+ P_K_MAG, P_I_MAX, P_DT, P_LENGTH, P_WEIGHT, P_PD_BETA, P_PD_DT, P_KP, P_KD) = range(18)
+N_PARAMS = 18
+"""pv entries: gap_nom [m], |dx| limit of a virtual sensor [m], edge off/on thresholds [m], min valid
+sensors, gate threshold [m], gate count, gate decay, measurement variance R [m^2], K_mag [N m^2/A^2],
+current limit [A], control period [s], tray length [m], tray weight [N], PD derivative filter beta,
+PD dt [s], Kp [A/m], Kd [A s/m]."""
+
+
+@njit("void(float64[::1], float64[::1], float64[::1], float64[::1], boolean[::1], boolean[::1], float64[::1], "
+      "float64[::1])", cache=True, nogil=True)
+def gate_sensors(gap: np.ndarray, dx: np.ndarray, dy: np.ndarray, gate: np.ndarray, measured: np.ndarray,
+                 newly: np.ndarray, pv: np.ndarray, fit: np.ndarray) -> None:
+    """The sensor plausibility gate of :meth:`controller.tray_controller.TrayController._gate_sensors`:
+    the least-squares plane dz = c0 + c1 dy - c2 dx through the measured readings (3x3 normal equations,
+    Gaussian elimination with partial pivoting), the leaky count ``gate`` of the worst-fitting one up by
+    1 if it is off by more than pv[P_GATE_M] [m], every other one down by pv[P_GATE_DECAY] (floored at 0);
+    ``newly`` marks the sensors whose count reaches pv[P_GATE_COUNT]. Nothing with fewer than
+    pv[P_MIN_VALID] readings. ``fit`` (length 3) receives the plane's coefficients (scratch)."""
+    n_all = gap.shape[0]
+    gap_nom = pv[P_GAP_NOM]
+    count = 0
+    for k in range(n_all):
+        newly[k] = False
+        if measured[k]:
+            count += 1
+    if count < pv[P_MIN_VALID]:
+        return
+    a = np.zeros((3, 4))     # [A | b] of the normal equations A c = b, A = sum w w^T, b = sum w dz
+    for k in range(n_all):
+        if measured[k]:
+            w0, w1, w2 = 1.0, dy[k], -dx[k]
+            dz = gap_nom - gap[k]
+            a[0, 0] += w0 * w0
+            a[0, 1] += w0 * w1
+            a[0, 2] += w0 * w2
+            a[1, 1] += w1 * w1
+            a[1, 2] += w1 * w2
+            a[2, 2] += w2 * w2
+            a[0, 3] += w0 * dz
+            a[1, 3] += w1 * dz
+            a[2, 3] += w2 * dz
+    a[1, 0], a[2, 0], a[2, 1] = a[0, 1], a[0, 2], a[1, 2]
+    for col in range(3):
+        piv = col
+        for r in range(col + 1, 3):
+            if abs(a[r, col]) > abs(a[piv, col]):
+                piv = r
+        if piv != col:
+            for c in range(4):
+                a[col, c], a[piv, c] = a[piv, c], a[col, c]
+        for r in range(col + 1, 3):
+            f = a[r, col] / a[col, col]
+            for c in range(col, 4):
+                a[r, c] -= f * a[col, c]
+    for r in range(2, -1, -1):
+        acc = a[r, 3]
+        for c in range(r + 1, 3):
+            acc -= a[r, c] * fit[c]
+        fit[r] = acc / a[r, r]
+    worst, worst_res = -1, -1.0
+    for k in range(n_all):
+        if measured[k]:
+            res = abs((gap_nom - gap[k]) - (fit[0] + fit[1] * dy[k] + fit[2] * (-dx[k])))
+            if res > worst_res:       # the first of equal ones, as argmax
+                worst, worst_res = k, res
+    flag = worst_res > pv[P_GATE_M]
+    for k in range(n_all):
+        if measured[k]:
+            g = gate[k] + (1.0 if (flag and k == worst) else -pv[P_GATE_DECAY])
+            gate[k] = g if g > 0.0 else 0.0
+            newly[k] = gate[k] >= pv[P_GATE_COUNT]
+
+
+@njit("Tuple((int64, float64, int64, int64, int64, boolean))(float64[::1], float64, boolean, boolean, boolean, "
+      "boolean, float64, float64[:, ::1], boolean[:, ::1], float64[::1], float64[::1], float64[:, ::1])",
+      cache=True, nogil=True)
+def sense_period(gap_in: np.ndarray, x_cg: float, kf_on: bool, levitated: bool, holding: bool, has_prev: bool,
+                 gap_ref: float, fw: np.ndarray, bw: np.ndarray, pv: np.ndarray, x: np.ndarray,
+                 P: np.ndarray) -> tuple[int, float, int, int, int, bool]:
+    """The sensing half of a control period, in place on the controller's rows ``fw``/``bw`` (see
+    F_*/B_*) and the Kalman state (x, P), as the reference path of
+    :meth:`controller.tray_controller.TrayController.step`:
+
+    readings ``gap_in`` [m] with the masked sensors taken out; with the filter running (``kf_on``) and
+    the tray ``levitated``, a virtual gap (the prior's surface height) for a magnet well under the tray
+    without a reading; the active set at x_cg [m] (edge hysteresis, :func:`active_set`); virtual gaps
+    dropped again unless enough real ones pin the estimate and the tray is ``holding`` (levitating or
+    travelling); the plausibility gate (:func:`gate_sensors`, masks latch in B_MASKED); the Kalman update
+    with the measured ones (:func:`kf_update`, only with ``kf_on``, at least 3 and levitated); the gap
+    errors against gap_ref [m].
+
+    Returns (readings under the tray before the virtual/gate steps and the sum of their gaps [m] (for the
+    last-gap memory), final active count, measured count, sensors masked now, virtual gaps in use)."""
+    n_all = gap_in.shape[0]
+    gap, dx, dz, error = fw[F_GAP], fw[F_DX], fw[F_DZ], fw[F_ERROR]
+    mx, my = fw[F_MX], fw[F_MY]
+    masked, virtual, measured, active = bw[B_MASKED], bw[B_VIRTUAL], bw[B_MEASURED], bw[B_ACTIVE]
+    gap_nom = pv[P_GAP_NOM]
+    n_virtual = 0
+    for k in range(n_all):
+        gap[k] = math.nan if masked[k] else gap_in[k]
+        d = mx[k] - x_cg
+        fill = False
+        if kf_on and levitated and not math.isfinite(gap[k]) and abs(d) < pv[P_VIRTUAL_HALF]:
+            gap[k] = gap_nom - ((x[0] + x[2] * my[k]) - x[4] * d)
+            fill = True
+            n_virtual += 1
+        virtual[k] = fill
+    n_first, gap_sum = active_set(gap, mx, x_cg, pv[P_EDGE_OFF], pv[P_EDGE_ON], has_prev, bw[B_GEOMETRIC], dx,
+                                  active)
+    n_active = n_first
+    n_measured = 0
+    for k in range(n_all):
+        measured[k] = active[k] and not virtual[k]
+        if measured[k]:
+            n_measured += 1
+    if n_virtual and (n_measured < pv[P_MIN_VALID] or not holding):
+        # predicted gaps only while enough real ones pin the estimate, and never on a ramp
+        for k in range(n_all):
+            if virtual[k]:
+                if active[k]:
+                    n_active -= 1
+                    active[k] = False
+                gap[k] = math.nan
+                virtual[k] = False
+        n_virtual = 0
+    n_newly = 0
+    if holding and kf_on and n_measured:
+        newly = bw[B_NEWLY]
+        gate_sensors(gap, dx, my, fw[F_GATE], measured, newly, pv, np.empty(3))
+        for k in range(n_all):
+            if newly[k]:
+                masked[k] = True
+                gap[k] = math.nan
+                active[k] = False
+                measured[k] = False
+                n_newly += 1
+        n_active -= n_newly
+        n_measured -= n_newly
+    for k in range(n_all):
+        dz[k] = gap_nom - gap[k]
+        error[k] = gap[k] - gap_ref
+    if levitated and n_measured >= 3 and kf_on:
+        kf_update(x, P, dz, dx, my, measured, pv[P_R_VAR])
+    return n_first, gap_sum, n_active, n_measured, n_newly, n_virtual > 0
+
+
+@njit("void(boolean, boolean, boolean, boolean, boolean, int64, float64, float64, float64, float64, float64, "
+      "float64[:, ::1], boolean[:, ::1], float64[::1], float64[:, :, ::1], boolean[:, ::1], int64, float64[::1], "
+      "float64[:, ::1], float64[:, ::1], float64[:, ::1])", cache=True, nogil=True)
+def act_period(uniform: bool, levitated: bool, on_virtual: bool, local: bool, kf_on: bool, n_active: int,
+               force_n: float, pitch_force_n: float, roll_split: float, gap_ref: float, scale: float,
+               fw: np.ndarray, bw: np.ndarray, pv: np.ndarray, line: np.ndarray, line_active: np.ndarray,
+               period: int, x: np.ndarray, P: np.ndarray, m_inv: np.ndarray, Q: np.ndarray) -> None:
+    """The acting half of a control period, after :func:`sense_period` (same rows), as the reference path
+    of :meth:`controller.tray_controller.TrayController.step`:
+
+    bias currents on the active magnets (``uniform``: controller (a)'s one current for n_active magnets,
+    else :func:`triangular_bias` for the virtual inputs F [N], F_q [N], alpha); the PD
+    (:func:`pd_step`, state in rows F_PD_*, B_PD_WAS_ACTIVE; with every magnet inactive unless
+    ``levitated``) plus F_LOCAL if ``local``; the clipped commands at coil scale ``scale``
+    (:func:`command_currents`), a magnet on a virtual gap (``on_virtual``) at its scaled bias only; 0 A
+    unless levitated. Then the delay line of applied commands (D = line.shape[0] slots of [command, bias]
+    (rows L_*) and line_active; slot ``period`` mod D holds the oldest, written D periods ago; D = 0: no
+    delay) and, with ``kf_on``, the Kalman predict with the command that acts over the next period
+    (:func:`kf_predict`, about gap_ref [m] and the current dx)."""
+    n_all = fw.shape[1]
+    dx, bias, feedback, command = fw[F_DX], fw[F_BIAS], fw[F_FEEDBACK], fw[F_COMMAND]
+    active = bw[B_ACTIVE]
+    if uniform:
+        share = 0.0
+        if n_active > 0:
+            share = gap_ref * math.sqrt(pv[P_WEIGHT] / (n_active * pv[P_K_MAG]))
+        for k in range(n_all):
+            bias[k] = share if active[k] else 0.0
+    else:
+        triangular_bias(dx, fw[F_SIDE], active, force_n, pitch_force_n, roll_split, pv[P_LENGTH], gap_ref,
+                        pv[P_K_MAG], bias)
+    i_max = pv[P_I_MAX]
+    if levitated:
+        pd_step(fw[F_ERROR], active, fw[F_PD_E_PREV], fw[F_PD_D], bw[B_PD_WAS_ACTIVE], pv[P_PD_BETA], pv[P_PD_DT],
+                pv[P_KP], pv[P_KD], feedback)
+        if local:
+            lc = fw[F_LOCAL]
+            for k in range(n_all):
+                feedback[k] = feedback[k] + lc[k]
+        command_currents(bias, feedback, scale, active, i_max, command)
+        if on_virtual:
+            virtual = bw[B_VIRTUAL]
+            for k in range(n_all):
+                if active[k] and virtual[k]:
+                    v = bias[k] * scale
+                    command[k] = v if v < i_max else i_max
+    else:
+        pd_step(fw[F_ERROR], bw[B_NONE], fw[F_PD_E_PREV], fw[F_PD_D], bw[B_PD_WAS_ACTIVE], pv[P_PD_BETA],
+                pv[P_PD_DT], pv[P_KP], pv[P_KD], feedback)
+        for k in range(n_all):
+            command[k] = 0.0
+    # the one-sample (in general: D-sample) delay of the applied commands
+    depth = line.shape[0]
+    slot = period % depth if depth else 0
+    if depth == 0:
+        a_cmd, a_bias, a_active = command, bias, active
+    else:
+        a_cmd, a_bias, a_active = line[slot, L_COMMAND], line[slot, L_BIAS], line_active[slot]
+    if kf_on:
+        any_on = False
+        for k in range(n_all):
+            if a_active[k]:
+                any_on = True
+                break
+        if any_on:
+            kf_predict(x, P, dx, fw[F_MY], a_bias, a_cmd, a_active, gap_ref, pv[P_GAP_NOM], pv[P_K_MAG], m_inv,
+                       pv[P_DT], Q)
+    if depth:
+        for k in range(n_all):
+            line[slot, L_COMMAND, k] = command[k]
+            line[slot, L_BIAS, k] = bias[k]
+            line_active[slot, k] = active[k]

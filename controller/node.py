@@ -10,9 +10,9 @@ from typing import TypeVar
 
 import numpy as np
 
-from controller.tray_controller import ControlOutput, SensorFrame, TrayController
+from controller.tray_controller import ControlOutput, TrayController
 from drivers.codec import CURRENT_LSB_A
-from drivers.frames import BenchCommand, CoilCommand, GapSample, PositionSample
+from drivers.frames import N_PER_SIDE, BenchCommand, CoilCommand, GapSample, PositionSample, Side
 from drivers.nodes import counter_age, gaps_from_samples, quantize
 
 _S = TypeVar("_S", GapSample, PositionSample)
@@ -67,12 +67,16 @@ class ControllerNode:
             self._last_x_m = position.x_m
         else:
             self.missing_position += 1  # hold the last position (the drive moves smoothly)
-        self.last_gaps = gaps_from_samples(left, right)
-        frame = SensorFrame(t=t, gap_m=self.last_gaps, x_m=self._last_x_m, x_valid=x_valid)
-        out = self.controller.step(frame)
+        if (left is not None and right is not None and left.side is Side.LEFT and right.side is Side.RIGHT
+                and len(left.gaps_m) == N_PER_SIDE and len(right.gaps_m) == N_PER_SIDE):
+            # both frames whole: as gaps_from_samples (None reads as NaN in a float array), in one call
+            self.last_gaps = np.array(left.gaps_m + right.gaps_m, dtype=np.float64)
+        else:
+            self.last_gaps = gaps_from_samples(left, right)
+        out = self.controller.step_values(t, self.last_gaps, self._last_x_m, x_valid)
         self.last_output = out
-        currents = quantize(out.current_cmd_a, CURRENT_LSB_A).tolist()
-        return CoilCommand(counter=counter, currents_a=tuple(currents), enable=max(currents) > 0)
+        currents = tuple(quantize(out.current_cmd_a, CURRENT_LSB_A).tolist())
+        return CoilCommand(counter=counter, currents_a=currents, enable=max(currents) > 0)
 
 
     def _hold(self, counter: int, last: _S | None) -> _S | None:

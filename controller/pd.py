@@ -31,14 +31,22 @@ class GapPd:
     constant is 1/w at any rate (backward Euler, beta = w dt / (1 + w dt), would give ~110 Hz at 1 kHz).
     """
 
-    def __init__(self, gains: PdGains, dt: float, n: int) -> None:
+    def __init__(self, gains: PdGains, dt: float, n: int, *,
+                 state: tuple[FloatArray, FloatArray, BoolArray] | None = None) -> None:
+        """``state``: arrays of length n to keep the filter state in (previous error [m], filtered
+        derivative [m/s], was active; zeroed here, then updated in place), e.g. rows of a caller's state
+        block that a compiled kernel steps (:func:`controller.kernels.act_period`); default: its own."""
         self.gains = gains
         self.dt = dt
         omega = 2 * math.pi * gains.derivative_cutoff_hz
         self._beta = -math.expm1(-omega * dt)
-        self._e_prev = np.zeros(n)
-        self._d = np.zeros(n)
-        self._was_active = np.zeros(n, dtype=bool)
+        if state is None:
+            state = (np.zeros(n), np.zeros(n), np.zeros(n, dtype=bool))
+        self._e_prev, self._d, self._was_active = state
+        for a in state:
+            if a.shape != (n,) or not a.flags.c_contiguous:
+                raise ValueError(f"GapPd state arrays must be contiguous of shape ({n},), got {a.shape}")
+            a[:] = 0
 
     def step(self, error_m: FloatArray, active: BoolArray) -> FloatArray:
         """PD current [A] for each magnet (0 where inactive). error_m may hold NaN where inactive.
@@ -62,6 +70,11 @@ class GapPd:
         self._was_active[:] = active
         out: FloatArray = np.where(active, self.gains.kp_a_per_m * e + self.gains.kd_a_s_per_m * self._d, 0.0)
         return out
+
+    @property
+    def beta(self) -> float:
+        """The derivative filter's factor 1 - exp(-w dt) [-]."""
+        return self._beta
 
     @property
     def derivative(self) -> FloatArray:

@@ -133,7 +133,6 @@ class TrayController:
         self._n = n
         self._weight_n = m.mass_kg * GRAVITY_M_S2
         self.supervisor = Supervisor(params.supervisor)
-        self.pd = GapPd(params.pd, params.dt, n)
         self.pose = PoseIntegrators(params.pose, self._weight_n / 4)
         self.local = LocalIntegrators(params.ki_local_a_per_m_s, n, m.current_max_a)
         self.kalman = TrayKalman(dt=params.dt, tuning=params.kalman, mass_matrix=m.mass_matrix(),
@@ -145,14 +144,39 @@ class TrayController:
         self._last_gap_m = m.gap_landed_m
         self._move_request: tuple[float, float] | None = None
         self.masked: set[int] = set()         # sensors the plausibility gate took out (until next levitate)
-        self._gate = np.zeros(n)
         self._x_invalid_since: float | None = None
         self._few_since: float | None = None
+        # The kernel path's per-magnet state (rows F_*/B_* of controller.kernels, see there): allocated
+        # once, updated in place every period by kernels.sense_period and kernels.act_period.
+        self._fw = np.zeros((kernels.N_FROWS, n))
+        self._bw = np.zeros((kernels.N_BROWS, n), dtype=bool)
+        self._fw[kernels.F_MX], self._fw[kernels.F_MY], self._fw[kernels.F_SIDE] = self._mx, self._my, self._side
+        self._gate = self._fw[kernels.F_GATE]                   # (a view: both paths keep the count there)
+        self.pd = GapPd(params.pd, params.dt, n, state=(self._fw[kernels.F_PD_E_PREV], self._fw[kernels.F_PD_D],
+                                                        self._bw[kernels.B_PD_WAS_ACTIVE]))
+        self._pv = np.zeros(kernels.N_PARAMS)
+        pv = self._pv
+        pv[kernels.P_GAP_NOM], pv[kernels.P_LENGTH], pv[kernels.P_WEIGHT] = m.gap_nom_m, m.length_m, self._weight_n
+        pv[kernels.P_VIRTUAL_HALF] = m.length_m / 2 - VIRTUAL_SENSOR_MARGIN_M
+        pv[kernels.P_EDGE_OFF], pv[kernels.P_EDGE_ON] = params.edge.off_threshold_m, params.edge.on_threshold_m
+        pv[kernels.P_MIN_VALID], pv[kernels.P_GATE_M] = params.min_valid_sensors, params.sensor_gate_m
+        pv[kernels.P_GATE_COUNT], pv[kernels.P_GATE_DECAY] = params.sensor_gate_count, params.sensor_gate_decay
+        pv[kernels.P_R_VAR], pv[kernels.P_K_MAG], pv[kernels.P_I_MAX] = self.kalman.r_var, m.k_mag, m.current_max_a
+        pv[kernels.P_DT] = params.dt
+        pv[kernels.P_PD_BETA], pv[kernels.P_PD_DT] = self.pd.beta, self.pd.dt
+        pv[kernels.P_KP], pv[kernels.P_KD] = params.pd.kp_a_per_m, params.pd.kd_a_s_per_m
+        d = params.delay_samples
+        self._line = np.zeros((d, 2, n))                        # the delay line of _pending: [command, bias]
+        self._line_active = np.zeros((d, n), dtype=bool)        # ... and active of each slot
+        self._periods = 0                                       # kernel periods stepped (slot period % d)
+        self._no_estimate: FloatArray = np.full(6, np.nan)
+        self._base_virtual = VirtualInputs(self._weight_n / 4)  # (immutable: shared by every period)
 
     # --- operator commands (explicit time) -------------------------------------------------------------
     def levitate(self, t: float) -> None:
         self.supervisor.levitate(t, self._last_gap_m)
         self.masked.clear()
+        self._bw[kernels.B_MASKED] = False
         self._gate[:] = 0.0
         self.pose.reset()
         self.local.reset()
@@ -177,37 +201,96 @@ class TrayController:
 
     # --- the control period ----------------------------------------------------------------------------
     def step(self, frame: SensorFrame) -> ControlOutput:
+        """One control period for the sensor frame (bench time [s], gaps [m], x_cg [m]): the commands."""
+        if self.reference:
+            return self._step_reference(frame)
+        return self._step_kernels(frame.t, frame.gap_m, frame.x_m, frame.x_valid)
+
+    def step_values(self, t: float, gap_m: FloatArray, x_m: float, x_valid: bool = True) -> ControlOutput:
+        """:meth:`step` for the fields of a :class:`SensorFrame` (t [s], gap_m [m], x_m [m]), without one."""
+        if self.reference:
+            return self._step_reference(SensorFrame(t=t, gap_m=gap_m, x_m=x_m, x_valid=x_valid))
+        return self._step_kernels(t, gap_m, x_m, x_valid)
+
+    def _step_kernels(self, t: float, gap_m: FloatArray, x_cg: float, x_valid: bool) -> ControlOutput:
+        """The period as :meth:`_step_reference` defines it, with the per-magnet work in two compiled
+        calls on the controller's own state arrays (:func:`controller.kernels.sense_period` and
+        :func:`controller.kernels.act_period`); here only what is scalar or rare."""
+        p, m, sup, kf = self.params, self.params.model, self.supervisor, self.kalman
+        fw, bw = self._fw, self._bw
+        sup.advance(t)
+        state = sup.state
+        levitated = state in LEVITATED
+        holding = state is State.LEVITATING or state is State.TRAVELLING
+        gap_ref = sup.gap_reference(t)
+        has_prev = self._active is not None
+        n_first, gap_sum, n_active, n_measured, n_newly, on_virtual = kernels.sense_period(
+            np.ascontiguousarray(gap_m, dtype=np.float64), x_cg, kf.initialized, levitated, holding, has_prev,
+            gap_ref, fw, bw, self._pv, kf.x, kf.P)
+        if not has_prev:
+            self._active = bw[kernels.B_GEOMETRIC]
+        if n_first:
+            self._last_gap_m = gap_sum / n_first
+        if n_newly:
+            self.masked.update(int(k) for k in np.flatnonzero(bw[kernels.B_NEWLY]))
+        if levitated and n_measured >= 3 and not kf.initialized:
+            active = bw[kernels.B_ACTIVE]
+            kf.reset(fw[kernels.F_DZ][active], fw[kernels.F_DX][active], self._my[active])
+        estimate = kf.x.copy() if kf.initialized else self._no_estimate.copy()
+
+        if levitated:
+            self._check_position(t, x_valid)
+            measured = bw[kernels.B_MEASURED]
+            worst = kernels.worst_error(fw[kernels.F_ERROR], measured)
+            self._check_faults(t, fw[kernels.F_ERROR], n_measured, measured, fw[kernels.F_DX], worst)
+            state = sup.state
+            levitated = state in LEVITATED
+            holding = state is State.LEVITATING or state is State.TRAVELLING
+
+        virtual = self._base_virtual
+        if levitated and self.pose_enabled:
+            if holding:
+                virtual = self.pose.step(heave_error_m=(m.gap_nom_m - gap_ref) - estimate[0],
+                                         roll_error_rad=-estimate[2], pitch_error_rad=-estimate[4], dt=p.dt)
+            elif state is State.LANDING:
+                virtual = self.pose.value  # held, not integrated, while the reference ramps down
+        local = levitated and holding and p.kind == "local-integrators"
+        if local:
+            fw[kernels.F_LOCAL] = self.local.step(fw[kernels.F_ERROR], bw[kernels.B_ACTIVE], p.dt)
+        if not levitated and kf.initialized and state is State.IDLE:
+            kf.initialized = False
+        kernels.act_period(p.kind == "pd", levitated, on_virtual, local, kf.initialized, n_active,
+                           virtual.force_n, virtual.pitch_force_n, virtual.roll_split, gap_ref,
+                           sup.coil_scale(t) if levitated else 0.0, fw, bw, self._pv, self._line,
+                           self._line_active, self._periods, kf.x, kf.P, kf.mass_matrix_inv, kf.q)
+        self._periods += 1
+        return ControlOutput(current_cmd_a=fw[kernels.F_COMMAND].copy(), bias_current_a=fw[kernels.F_BIAS].copy(),
+                             active=bw[kernels.B_ACTIVE].copy(), gap_ref_m=gap_ref, estimate=estimate,
+                             virtual=virtual, state=state, fault_reason=sup.fault_reason)
+
+    def _step_reference(self, frame: SensorFrame) -> ControlOutput:
+        """The control period in numpy/filterpy: the readable definition the kernel path is tested against."""
         p, m, t = self.params, self.params.model, frame.t
         sup = self.supervisor
         sup.advance(t)
         x_cg = frame.x_m
         # The geometric set (with edge hysteresis) is kept apart from sensor validity, so a magnet whose
         # reading drops out for a sample comes back as soon as it reads again.
-        gap = np.ascontiguousarray(frame.gap_m, dtype=float)
+        gap = np.asarray(frame.gap_m, dtype=float)
         if self.masked:
             gap = gap.copy()
             gap[list(self.masked)] = np.nan
         virtual_gap: BoolArray | None = None
         if self.kalman.initialized and sup.state in LEVITATED:
             gap, virtual_gap = self._virtual_sensors(gap, x_cg)
-        if self.reference:
-            geometric = (initial_active(p.edge, self._mx, x_cg) if self._active is None
-                         else update_active(p.edge, self._active, self._mx, x_cg))
-            self._active = geometric
-            active = geometric & np.isfinite(gap)
-            dx = self._mx - x_cg
-            n_active = int(np.count_nonzero(active))
-            if n_active:
-                self._last_gap_m = float(gap[active].mean())   # the active readings are finite
-        else:
-            has_prev = self._active is not None
-            if self._active is None:
-                self._active = np.zeros(self._n, dtype=bool)
-            dx, active = np.empty(self._n), np.empty(self._n, dtype=bool)
-            n_active, gap_sum = kernels.active_set(gap, self._mx, x_cg, p.edge.off_threshold_m,
-                                                   p.edge.on_threshold_m, has_prev, self._active, dx, active)
-            if n_active:
-                self._last_gap_m = gap_sum / n_active
+        geometric = (initial_active(p.edge, self._mx, x_cg) if self._active is None
+                     else update_active(p.edge, self._active, self._mx, x_cg))
+        self._active = geometric
+        active = geometric & np.isfinite(gap)
+        dx = self._mx - x_cg
+        n_active = int(np.count_nonzero(active))
+        if n_active:
+            self._last_gap_m = float(gap[active].mean())   # the active readings are finite
 
         levitated = sup.state in LEVITATED
         measured, n_measured = active, n_active
@@ -244,7 +327,8 @@ class TrayController:
         error = gap - gap_ref
         if levitated:
             self._check_position(t, frame.x_valid)
-            self._check_faults(t, error, active, n_measured, measured, dx)
+            worst = int(np.argmax(np.where(measured, np.abs(error), -1.0)))
+            self._check_faults(t, error, n_measured, measured, dx, worst)
             levitated = sup.state in LEVITATED
 
         virtual = VirtualInputs(self._weight_n / 4)
@@ -257,33 +341,24 @@ class TrayController:
                 virtual = self.pose.value  # held, not integrated, while the reference ramps down
         if p.kind == "pd":
             bias = np.where(active, uniform_bias_current(self._weight_n, n_active, gap_ref, m.k_mag), 0.0)
-        elif self.reference:
+        else:
             fn = nominal_forces(dx, self._side, force_n=virtual.force_n, pitch_force_n=virtual.pitch_force_n,
                                 roll_split=virtual.roll_split, length_m=m.length_m)
             bias = np.where(active, bias_currents(fn, gap_ref, m.k_mag), 0.0)
-        else:
-            bias = np.empty(self._n)
-            kernels.triangular_bias(dx, self._side, active, virtual.force_n, virtual.pitch_force_n,
-                                    virtual.roll_split, m.length_m, gap_ref, m.k_mag, bias)
 
-        pd_step = self.pd.step_reference if self.reference else self.pd.step
         if levitated:
-            feedback = pd_step(error, active)
+            feedback = self.pd.step_reference(error, active)
             if p.kind == "local-integrators" and sup.state in (State.LEVITATING, State.TRAVELLING):
                 feedback = feedback + self.local.step(error, active, p.dt)
-            if self.reference:
-                raw = (bias + feedback) * sup.coil_scale(t)
-                command = np.where(active, np.clip(raw, 0.0, m.current_max_a), 0.0)
-            else:
-                command = np.empty(self._n)
-                kernels.command_currents(bias, feedback, sup.coil_scale(t), active, m.current_max_a, command)
+            raw = (bias + feedback) * sup.coil_scale(t)
+            command = np.where(active, np.clip(raw, 0.0, m.current_max_a), 0.0)
             if virtual_gap is not None:
                 # A magnet on a predicted gap gets its feed-forward share only: no feedback on an estimate,
                 # so an estimator that drifts (a stuck or wrong reading it trusts) cannot pull the tray up.
                 on_estimate = active & virtual_gap
                 command[on_estimate] = np.minimum(bias[on_estimate] * sup.coil_scale(t), m.current_max_a)
         else:
-            pd_step(error, np.zeros(self._n, dtype=bool))
+            self.pd.step_reference(error, np.zeros(self._n, dtype=bool))
             command = np.zeros(self._n)
             if self.kalman.initialized and sup.state is State.IDLE:
                 self.kalman.initialized = False
@@ -356,8 +431,11 @@ class TrayController:
             self.supervisor.fault_land(t, f"position encoder invalid for {t - self._x_invalid_since:.3f} s: "
                                           "landing on the ramp (x held at its last reading)")
 
-    def _check_faults(self, t: float, error: FloatArray, active: BoolArray, n_valid: int, measured: BoolArray,
-                      dx: FloatArray) -> None:
+    def _check_faults(self, t: float, error: FloatArray, n_valid: int, measured: BoolArray, dx: FloatArray,
+                      worst: int) -> None:
+        """Too few valid sensors (after a grace time): a controlled landing while the measured rows still
+        span heave, roll and pitch, else a fault; a measured gap error [m] beyond the instability limit
+        (``worst`` is the index of the largest measured |error|): a fault."""
         p = self.params
         if n_valid >= p.min_valid_sensors:
             self._few_since = None
@@ -375,8 +453,6 @@ class TrayController:
                 self.supervisor.fault(t, reason)
                 return
         # (over the measured gaps only: a predicted gap must never hide a real one closing)
-        worst = (int(np.argmax(np.where(measured, np.abs(error), -1.0))) if self.reference
-                 else kernels.worst_error(error, measured))
         if abs(error[worst]) > p.fault_gap_error_m:
             side = "left" if worst < self._n // 2 else "right"
             self.supervisor.fault(
