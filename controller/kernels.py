@@ -13,6 +13,13 @@ Why compiled: each period's work is a few hundred numpy calls on arrays of 3 to 
 cost was call overhead (about 1 us a call), not arithmetic. Compiled eagerly at import for the
 signatures below and cached on disk (``cache=True``).
 
+:func:`sense_period` and :func:`act_period` compose these (plus the sensor plausibility gate,
+:func:`gate_sensors`) into the two halves of a whole control period, so the controller makes two
+compiled calls a period on state arrays it allocated once (rows F_*, B_*, parameters P_*), instead of
+some forty small numpy and kernel calls. They do the same operations in the same order as the earlier
+composition in Python, except the gate's plane fit (normal equations here, LAPACK there: equal to
+rounding, and only compared with a 0.1 mm threshold).
+
 Pure functions: outputs go into arrays the caller passes (updated in place where the name says so).
 """
 
@@ -408,12 +415,12 @@ def gate_sensors(gap: np.ndarray, dx: np.ndarray, dy: np.ndarray, gate: np.ndarr
             newly[k] = gate[k] >= pv[P_GATE_COUNT]
 
 
-@njit("Tuple((int64, float64, int64, int64, int64, boolean))(float64[::1], float64, boolean, boolean, boolean, "
-      "boolean, float64, float64[:, ::1], boolean[:, ::1], float64[::1], float64[::1], float64[:, ::1])",
+@njit("Tuple((int64, float64, int64, int64, int64, boolean, int64))(float64[::1], float64, boolean, boolean, "
+      "boolean, boolean, float64, float64[:, ::1], boolean[:, ::1], float64[::1], float64[::1], float64[:, ::1])",
       cache=True, nogil=True)
 def sense_period(gap_in: np.ndarray, x_cg: float, kf_on: bool, levitated: bool, holding: bool, has_prev: bool,
                  gap_ref: float, fw: np.ndarray, bw: np.ndarray, pv: np.ndarray, x: np.ndarray,
-                 P: np.ndarray) -> tuple[int, float, int, int, int, bool]:
+                 P: np.ndarray) -> tuple[int, float, int, int, int, bool, int]:
     """The sensing half of a control period, in place on the controller's rows ``fw``/``bw`` (see
     F_*/B_*) and the Kalman state (x, P), as the reference path of
     :meth:`controller.tray_controller.TrayController.step`:
@@ -427,7 +434,8 @@ def sense_period(gap_in: np.ndarray, x_cg: float, kf_on: bool, levitated: bool, 
     errors against gap_ref [m].
 
     Returns (readings under the tray before the virtual/gate steps and the sum of their gaps [m] (for the
-    last-gap memory), final active count, measured count, sensors masked now, virtual gaps in use)."""
+    last-gap memory), final active count, measured count, sensors masked now, virtual gaps in use, index
+    of the largest measured |error| (:func:`worst_error`))."""
     n_all = gap_in.shape[0]
     gap, dx, dz, error = fw[F_GAP], fw[F_DX], fw[F_DZ], fw[F_ERROR]
     mx, my = fw[F_MX], fw[F_MY]
@@ -479,7 +487,7 @@ def sense_period(gap_in: np.ndarray, x_cg: float, kf_on: bool, levitated: bool, 
         error[k] = gap[k] - gap_ref
     if levitated and n_measured >= 3 and kf_on:
         kf_update(x, P, dz, dx, my, measured, pv[P_R_VAR])
-    return n_first, gap_sum, n_active, n_measured, n_newly, n_virtual > 0
+    return n_first, gap_sum, n_active, n_measured, n_newly, n_virtual > 0, worst_error(error, measured)
 
 
 @njit("void(boolean, boolean, boolean, boolean, boolean, int64, float64, float64, float64, float64, float64, "

@@ -3,9 +3,12 @@
 Pure: :meth:`TrayController.step` takes one sensor frame with its bench time and returns the coil
 commands; commands from the operator arrive as method calls with an explicit time. No clock, no I/O.
 
-The per-magnet arithmetic (allocation and bias currents, PD, the Kalman filter) runs in the compiled
-kernels of :mod:`controller.kernels`; ``TrayController(params, reference=True)`` runs the numpy/filterpy
-reference implementations instead (tested to give the same commands to rounding).
+The per-magnet work of a period (virtual sensors, active set, plausibility gate, Kalman update; bias
+currents, PD, command limits, the delay line of applied commands, Kalman predict) runs in two compiled
+calls of :mod:`controller.kernels` (``sense_period``, ``act_period``) on state arrays the controller
+allocates once; what is scalar or rare (supervisor, pose integrators, fault decisions and their messages,
+operator commands) stays here. ``TrayController(params, reference=True)`` runs the readable numpy/filterpy
+definition instead (:meth:`TrayController._step_reference`; tested to give the same commands to rounding).
 """
 
 from __future__ import annotations
@@ -218,15 +221,17 @@ class TrayController:
         :func:`controller.kernels.act_period`); here only what is scalar or rare."""
         p, m, sup, kf = self.params, self.params.model, self.supervisor, self.kalman
         fw, bw = self._fw, self._bw
+        gap_in = np.ascontiguousarray(gap_m, dtype=np.float64)
+        if gap_in.shape != (self._n,):
+            raise ControllerError(f"gap_m must hold {self._n} readings, got shape {gap_in.shape}")
         sup.advance(t)
         state = sup.state
         levitated = state in LEVITATED
         holding = state is State.LEVITATING or state is State.TRAVELLING
         gap_ref = sup.gap_reference(t)
         has_prev = self._active is not None
-        n_first, gap_sum, n_active, n_measured, n_newly, on_virtual = kernels.sense_period(
-            np.ascontiguousarray(gap_m, dtype=np.float64), x_cg, kf.initialized, levitated, holding, has_prev,
-            gap_ref, fw, bw, self._pv, kf.x, kf.P)
+        n_first, gap_sum, n_active, n_measured, n_newly, on_virtual, worst = kernels.sense_period(
+            gap_in, x_cg, kf.initialized, levitated, holding, has_prev, gap_ref, fw, bw, self._pv, kf.x, kf.P)
         if not has_prev:
             self._active = bw[kernels.B_GEOMETRIC]
         if n_first:
@@ -240,9 +245,7 @@ class TrayController:
 
         if levitated:
             self._check_position(t, x_valid)
-            measured = bw[kernels.B_MEASURED]
-            worst = kernels.worst_error(fw[kernels.F_ERROR], measured)
-            self._check_faults(t, fw[kernels.F_ERROR], n_measured, measured, fw[kernels.F_DX], worst)
+            self._check_faults(t, fw[kernels.F_ERROR], n_measured, bw[kernels.B_MEASURED], fw[kernels.F_DX], worst)
             state = sup.state
             levitated = state in LEVITATED
             holding = state is State.LEVITATING or state is State.TRAVELLING

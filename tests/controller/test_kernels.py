@@ -21,7 +21,7 @@ from controller.kalman import KalmanTuning, TrayKalman, discretize, linear_model
 from controller.node import ControllerNode
 from controller.pd import GapPd, PdGains
 from controller.tray_controller import TrayController
-from drivers.frames import LoadCommand
+from drivers.frames import FaultInjection, FaultKind, LoadCommand
 from plantsim.emulator import TrayEmulator
 
 RTOL = 1e-11
@@ -168,3 +168,80 @@ def test_controller_fast_and_reference_give_the_same_commands(kind: str) -> None
         emu.advance_period()
     if kind == "pose":
         assert a.state.name == "LEVITATING"   # (pd with this load and move faults, in both the same way)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_gate_kernel_fits_the_least_squares_plane_and_blames_the_worst(seed: int) -> None:
+    """kernels.gate_sensors against np.linalg.lstsq: the same worst reading and leaky counts."""
+    rng = np.random.default_rng(40 + seed)
+    mx = np.concatenate([-0.375 + 0.25 * np.arange(10)] * 2)
+    my = np.concatenate([np.full(10, 0.5), np.full(10, -0.5)])
+    dx = mx - rng.uniform(-0.1, 0.4)
+    measured = np.abs(dx) < 0.499
+    measured[rng.integers(0, 20)] = False                      # one reading missing
+    idx = np.flatnonzero(measured)
+    pose = rng.normal(0.0, [1e-4, 3e-4, 3e-4])
+    gap = GAP_NOM - (pose[0] + pose[1] * my - pose[2] * dx) + rng.normal(0.0, 2e-6, 20)
+    bad = int(rng.choice(idx))
+    gap[bad] += 0.5e-3 if seed % 2 else 0.05e-3              # beyond / within the 0.1 mm gate
+    gap[~measured] = np.nan
+    pv = np.zeros(kernels.N_PARAMS)
+    pv[kernels.P_GAP_NOM], pv[kernels.P_MIN_VALID], pv[kernels.P_GATE_M] = GAP_NOM, 6, 0.1e-3
+    pv[kernels.P_GATE_COUNT], pv[kernels.P_GATE_DECAY] = 3, 0.25
+    gate = rng.choice([0.0, 0.5, 2.0], 20)
+    expected = gate.copy()
+    rows = np.column_stack([np.ones(idx.shape[0]), my[idx], -dx[idx]])
+    coef = np.linalg.lstsq(rows, GAP_NOM - gap[idx], rcond=None)[0]
+    residual = np.abs(GAP_NOM - gap[idx] - rows @ coef)
+    worst = int(np.argmax(residual))
+    step = np.full(idx.shape[0], -0.25)
+    step[worst] = 1.0 if residual[worst] > 0.1e-3 else -0.25
+    expected[idx] = np.maximum(expected[idx] + step, 0.0)
+    newly, fit = np.zeros(20, dtype=bool), np.empty(3)
+    kernels.gate_sensors(gap, dx, my, gate, measured, newly, pv, fit)
+    _close(fit, coef, 1e-9)
+    np.testing.assert_array_equal(gate, expected)
+    np.testing.assert_array_equal(newly, measured & (expected >= 3))
+    if seed % 2:                                                # the biased one is blamed
+        assert idx[worst] == bad and residual[worst] > 0.1e-3
+
+
+@pytest.mark.parametrize(("fault", "delay"), [(FaultInjection(FaultKind.SENSOR_BIAS, 1, 500), 1),
+                                              (FaultInjection(FaultKind.SENSOR_LOST, 12), 1),
+                                              (FaultInjection(FaultKind.SENSOR_NOISY, 2, 300), 0),
+                                              (None, 2)])
+def test_controller_fast_and_reference_agree_under_sensor_faults(fault: FaultInjection | None, delay: int) -> None:
+    """The fused kernel path against the reference on the same frames with a biased (masked by the gate),
+    lost (virtual sensor) or noisy sensor, and other command delays: same active sets, masks and states,
+    commands to 1e-9 A."""
+    cfg = load_config(overrides=["controller.kind=pose", f"control.delay_samples={delay}"])
+    emu = TrayEmulator(emulator_params(cfg))
+    params = controller_params(cfg, plant_params(cfg))
+    fast, ref = ControllerNode(TrayController(params)), ControllerNode(TrayController(params, reference=True))
+    dt = params.dt
+    for n in range(round(3.0 / dt)):
+        t = n * dt
+        if n == 100:
+            for node in (fast, ref):
+                node.controller.levitate(t)
+        if n == 1700:
+            for node in (fast, ref):
+                node.controller.set_pose_control(True)
+        if n == 1800 and fault is not None:
+            emu.on_fault(fault)
+        left, right, pos = emu.on_sync(n)
+        cmd = fast.step(n, t, left, right, pos)
+        ref.step(n, t, left, right, pos)
+        a, b = fast.last_output, ref.last_output
+        assert a is not None and b is not None
+        assert a.state is b.state and a.fault_reason == b.fault_reason
+        np.testing.assert_array_equal(a.active, b.active)
+        np.testing.assert_allclose(a.current_cmd_a, b.current_cmd_a, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(a.bias_current_a, b.bias_current_a, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(a.estimate, b.estimate, rtol=1e-9, atol=1e-12, equal_nan=True)
+        assert fast.controller.masked == ref.controller.masked
+        emu.queue_command(cmd)
+        emu.advance_period()
+    assert a.state.name == "LEVITATING"
+    if fault is not None and fault.kind is not FaultKind.SENSOR_LOST:
+        assert fast.controller.masked == {fault.channel}
