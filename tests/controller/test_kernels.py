@@ -206,29 +206,35 @@ def test_gate_kernel_fits_the_least_squares_plane_and_blames_the_worst(seed: int
         assert idx[worst] == bad and residual[worst] > 0.1e-3
 
 
-@pytest.mark.parametrize(("fault", "delay"), [(FaultInjection(FaultKind.SENSOR_BIAS, 1, 500), 1),
-                                              (FaultInjection(FaultKind.SENSOR_LOST, 12), 1),
-                                              (FaultInjection(FaultKind.SENSOR_NOISY, 2, 300), 0),
-                                              (None, 2)])
-def test_controller_fast_and_reference_agree_under_sensor_faults(fault: FaultInjection | None, delay: int) -> None:
+@pytest.mark.parametrize(("fault", "delay", "kind"), [(FaultInjection(FaultKind.SENSOR_BIAS, 1, 500), 1, "pose"),
+                                                      (FaultInjection(FaultKind.SENSOR_LOST, 12), 1, "pose"),
+                                                      (FaultInjection(FaultKind.SENSOR_NOISY, 2, 300), 0, "pose"),
+                                                      (None, 2, "pose"),
+                                                      (None, 1, "local-integrators")])
+def test_controller_fast_and_reference_agree_under_sensor_faults(fault: FaultInjection | None, delay: int,
+                                                                 kind: str) -> None:
     """The fused kernel path against the reference on the same frames with a biased (masked by the gate),
-    lost (virtual sensor) or noisy sensor, and other command delays: same active sets, masks and states,
-    commands to 1e-9 A."""
-    cfg = load_config(overrides=["controller.kind=pose", f"control.delay_samples={delay}"])
+    lost (virtual sensor) or noisy sensor, other command delays, the local integrators, and a landing to
+    idle: same active sets, masks and states, commands to 1e-9 A."""
+    cfg = load_config(overrides=[f"controller.kind={kind}", f"control.delay_samples={delay}"])
     emu = TrayEmulator(emulator_params(cfg))
     params = controller_params(cfg, plant_params(cfg))
     fast, ref = ControllerNode(TrayController(params)), ControllerNode(TrayController(params, reference=True))
     dt = params.dt
-    for n in range(round(3.0 / dt)):
+    states = set()
+    for n in range(round(4.4 / dt)):
         t = n * dt
         if n == 100:
             for node in (fast, ref):
                 node.controller.levitate(t)
-        if n == 1700:
+        if n == 1700 and kind == "pose":
             for node in (fast, ref):
                 node.controller.set_pose_control(True)
         if n == 1800 and fault is not None:
             emu.on_fault(fault)
+        if n == 2500:
+            for node in (fast, ref):
+                node.controller.land(t)
         left, right, pos = emu.on_sync(n)
         cmd = fast.step(n, t, left, right, pos)
         ref.step(n, t, left, right, pos)
@@ -240,8 +246,9 @@ def test_controller_fast_and_reference_agree_under_sensor_faults(fault: FaultInj
         np.testing.assert_allclose(a.bias_current_a, b.bias_current_a, rtol=0, atol=1e-9)
         np.testing.assert_allclose(a.estimate, b.estimate, rtol=1e-9, atol=1e-12, equal_nan=True)
         assert fast.controller.masked == ref.controller.masked
+        states.add(a.state.name)
         emu.queue_command(cmd)
         emu.advance_period()
-    assert a.state.name == "LEVITATING"
+    assert states == {"IDLE", "LIFTING", "LEVITATING", "LANDING"} and a.state.name == "IDLE"
     if fault is not None and fault.kind is not FaultKind.SENSOR_LOST:
         assert fast.controller.masked == {fault.channel}
