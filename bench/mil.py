@@ -22,7 +22,7 @@ from controller.statemachine import State
 from controller.tray_controller import ControlOutput, TrayController
 from drivers.frames import SYNC_MODULO, CoilCommand, GapSample, PositionSample, Side
 from drivers.nodes import counter_age
-from plantsim.emulator import Move, TrayEmulator, Truth
+from plantsim.emulator import Move, TrayEmulator
 
 
 class MilBench:
@@ -38,7 +38,8 @@ class MilBench:
         self.trace = Trace.allocate(max(2, int(capacity_s / self.dt) + 2))
         self.events: list[tuple[float, str]] = []
         self.step_index = 0
-        self._prev_active: np.ndarray | None = None
+        self._prev_active: bytes | None = None
+        self._gap_nom_m = self.plant_params.gap_nom_m
         self._prev_state = State.IDLE
         self.observers: list[Callable[[int], None]] = []
         self.frame_errors = 0
@@ -95,8 +96,8 @@ class MilBench:
         assert out is not None
         if emu.hears():
             emu.queue_command(cmd)
-        truth = emu.advance_period()
-        self._record(n, truth, self.node.last_gaps, cmd, out)   # the readings the controller saw
+        emu.advance()   # (the truth at t_n stays in the emulator's buffers until the next period)
+        self._record(n, emu, self.node.last_gaps, cmd, out)   # the readings the controller saw
         self._note_changes(t, out.active, out.state, out.fault_reason)
         self.step_index = n + 1
         for observer in self.observers:
@@ -119,33 +120,39 @@ class MilBench:
                 ("left" if value.side is Side.LEFT else "right")] = value
         return (got.get("left"), got.get("right"), got.get("pos"))  # type: ignore[return-value]
 
-    def _record(self, n: int, truth: Truth, gap_meas: np.ndarray, cmd: CoilCommand, out: ControlOutput) -> None:
+    def _record(self, n: int, emu: TrayEmulator, gap_meas: np.ndarray, cmd: CoilCommand, out: ControlOutput) -> None:
+        """Trace row n: the truth at the start of the period just integrated, and the controller's side."""
         if n >= self.trace.capacity:
             self._grow()
         tr = self.trace
-        tr.t[n] = truth.t
-        tr.x_cg[n] = truth.x_cg
-        tr.z[n], tr.roll[n], tr.pitch[n] = truth.pose
-        tr.z_hat[n], tr.roll_hat[n], tr.pitch_hat[n] = out.estimate[0], out.estimate[2], out.estimate[4]
-        tr.z_ref[n] = self.plant_params.gap_nom_m - out.gap_ref_m
-        tr.gap[n] = truth.gap
+        tr.t[n] = emu.start_t
+        tr.x_cg[n] = emu.start_x_cg
+        pose = emu.start_pose
+        tr.z[n], tr.roll[n], tr.pitch[n] = pose[0], pose[1], pose[2]
+        est = out.estimate
+        tr.z_hat[n], tr.roll_hat[n], tr.pitch_hat[n] = est[0], est[2], est[4]
+        tr.z_ref[n] = self._gap_nom_m - out.gap_ref_m
+        tr.gap[n] = emu.start_gap
         tr.gap_meas[n] = gap_meas
-        tr.current[n] = truth.currents
+        tr.current[n] = emu.start_currents
         tr.current_cmd[n] = cmd.currents_a
-        tr.force[n] = truth.forces
+        tr.force[n] = emu.period_forces()
         tr.active[n] = out.active
-        tr.virt_f[n] = out.virtual.force_n
-        tr.virt_fq[n] = out.virtual.pitch_force_n
-        tr.virt_alpha[n] = out.virtual.roll_split
+        virtual = out.virtual
+        tr.virt_f[n], tr.virt_fq[n], tr.virt_alpha[n] = virtual.force_n, virtual.pitch_force_n, virtual.roll_split
         tr.state[n] = int(out.state)
         tr.length = n + 1
 
     def _note_changes(self, t: float, active: np.ndarray, state: State, fault: str | None) -> None:
-        if self._prev_active is not None and state in (State.LEVITATING, State.TRAVELLING):
-            for k in np.flatnonzero(active != self._prev_active):
+        # (the active set compared as bytes: cheap, and a snapshot, whether or not the controller reuses
+        # its array)
+        now = active.tobytes()
+        prev = self._prev_active
+        if prev is not None and now != prev and state in (State.LEVITATING, State.TRAVELLING):
+            for k in np.flatnonzero(active != np.frombuffer(prev, dtype=active.dtype)):
                 side = "L" if k < 10 else "R"
                 self.event(f"{side}#{k % 10 + 1} {'on' if active[k] else 'off'}", t)
-        self._prev_active = active
+        self._prev_active = now
         if state != self._prev_state:
             self.event(f"state {state.name}" + (f": {fault}" if state in (State.FAULT, State.LANDING) and fault
                                                 else ""), t)

@@ -35,6 +35,7 @@ FloatArray = npt.NDArray[np.float64]
 
 HEARTBEAT_PERIOD_S = 0.1
 _NOT_WATCHDOG = ~CoilFault.WATCHDOG
+_TRIPPED = int(CoilFault.TRIPPED)
 
 
 def quantize(value: float | FloatArray, lsb: float) -> FloatArray:
@@ -94,7 +95,7 @@ class CoilDriverNode:
     def __init__(self, side: Side, params: CoilDriverParams | None = None) -> None:
         self.side = side
         self.params = params or CoilDriverParams()
-        self._setpoints = np.zeros(N_PER_SIDE)
+        self._setpoints = np.zeros(N_PER_SIDE)   # (updated in place: never handed out)
         self._last_counter: int | None = None
         self._last_command_s = 0.0
         self._armed = False
@@ -105,10 +106,11 @@ class CoilDriverNode:
         self._stuck: FloatArray | None = None
         self._deviating_since: float | None = None
         self._heartbeat = HeartbeatClock(NodeId.COIL_LEFT if side is Side.LEFT else NodeId.COIL_RIGHT)
+        self._channels = slice(0, N_PER_SIDE) if side is Side.LEFT else slice(N_PER_SIDE, 2 * N_PER_SIDE)
 
     @property
     def channels(self) -> slice:
-        return slice(0, N_PER_SIDE) if self.side is Side.LEFT else slice(N_PER_SIDE, 2 * N_PER_SIDE)
+        return self._channels
 
     def on_command(self, cmd: CoilCommand, t: float) -> None:
         """Take a command at bench time t [s]."""
@@ -116,12 +118,19 @@ class CoilDriverNode:
             self.fault |= CoilFault.STALE_COMMAND
             self.rejected_stale += 1
             return
-        want = cmd.currents_a[self.channels]
+        want = cmd.currents_a[self._channels]
         limit = self.params.current_limit_a
         if max(want) > limit:
             self.fault |= CoilFault.OVERCURRENT
-        # (np.minimum(np.maximum()) is np.clip for these finite values, at half the call overhead)
-        self._setpoints = np.minimum(np.maximum(np.array(want), 0.0), limit) if cmd.enable else np.zeros(N_PER_SIDE)
+        sp = self._setpoints
+        if cmd.enable:
+            # (in place, np.minimum(np.maximum()): np.clip for these finite values, at a fraction of the
+            # call overhead; the same ufuncs as ever, so the same bits, -0.0 included)
+            sp[:] = want
+            np.maximum(sp, 0.0, out=sp)
+            np.minimum(sp, limit, out=sp)
+        else:
+            sp.fill(0.0)
         self._last_counter = cmd.counter
         self._last_command_s = t
         self._armed = True
@@ -148,8 +157,15 @@ class CoilDriverNode:
 
     def setpoints(self, t: float) -> FloatArray:
         """Current set-points [A] the driver applies at bench time t (watchdog and trips included)."""
-        if self.fault & CoilFault.TRIPPED:
-            return np.zeros(N_PER_SIDE)
+        out = np.empty(N_PER_SIDE)
+        self.setpoints_into(t, out)
+        return out
+
+    def setpoints_into(self, t: float, out: FloatArray) -> None:
+        """:meth:`setpoints` written into ``out`` (N_PER_SIDE floats [A]), allocating nothing."""
+        if self.fault and int(self.fault) & _TRIPPED:
+            out.fill(0.0)
+            return
         late = t - self._last_command_s - self.params.watchdog_timeout_s
         if self._stuck is not None:
             wanted = self._setpoints if not (self._armed and late > 0) else np.zeros(N_PER_SIDE)
@@ -158,14 +174,16 @@ class CoilDriverNode:
                     self._deviating_since = t
                 elif t - self._deviating_since >= self.params.contactor_delay_s:
                     self.trip()
-                    return np.zeros(N_PER_SIDE)
+                    out.fill(0.0)
+                    return
             else:
                 self._deviating_since = None
-            return self._stuck.copy()
-        if self._armed and late > 0:
+            out[:] = self._stuck
+        elif self._armed and late > 0:
             self.fault |= CoilFault.WATCHDOG
-            return np.maximum(self._setpoints - self.params.watchdog_ramp_a_per_s * late, 0.0)
-        return self._setpoints.copy()
+            np.maximum(self._setpoints - self.params.watchdog_ramp_a_per_s * late, 0.0, out=out)
+        else:
+            out[:] = self._setpoints
 
     def status(self, measured_a: FloatArray) -> CoilStatus:
         return CoilStatus(self.side, tuple(float(x) for x in quantize(measured_a, CURRENT_LSB_A)), self.fault,
@@ -202,8 +220,12 @@ class GapSensorNode:
         """Channel k's last reading [m] (NaN before the first sample or with no target)."""
         return float(self._last[k])
 
-    def sample(self, counter: int, readings_m: FloatArray) -> GapSample:
-        """Package the side's readings (NaN = no target) taken at SYNC ``counter``."""
+    def sample(self, counter: int, readings_m: FloatArray, quantized_m: FloatArray | None = None) -> GapSample:
+        """Package the side's readings [m] (NaN = no target) taken at SYNC ``counter``. ``quantized_m``, if
+        given, is ``quantize(readings_m, GAP_LSB_M)`` already computed (the emulator's fused sampling); it
+        is ignored while a stuck, noisy or biased channel changes the readings. The node keeps
+        ``readings_m`` (or its faulted copy) as its last readings: the caller must not change it before the
+        next sample."""
         if self.stuck or self.noise or self.bias:
             readings_m = np.array(readings_m, dtype=float)
             for k, rms in self.noise.items():
@@ -213,14 +235,13 @@ class GapSensorNode:
             for k, v in self.stuck.items():
                 readings_m[k] = v
             readings_m = np.clip(readings_m, 0.0, 0.1)   # what the sensor's range can report
+            quantized_m = None
         self._last = readings_m
-        values = quantize(readings_m, GAP_LSB_M).tolist()
+        values = (quantize(readings_m, GAP_LSB_M) if quantized_m is None else quantized_m).tolist()
         if self.lost:
             gaps = tuple(None if (v != v or k in self.lost) else v for k, v in enumerate(values))  # v != v: NaN
-        else:
-            gaps = tuple([None if v != v else v for v in values])
-        fault = SensorFault.SENSOR_LOST if self.lost else SensorFault.NONE
-        return GapSample(self.side, counter % SYNC_MODULO, gaps, fault)
+            return GapSample(self.side, counter % SYNC_MODULO, gaps, SensorFault.SENSOR_LOST)
+        return GapSample(self.side, counter % SYNC_MODULO, tuple([None if v != v else v for v in values]))
 
     def heartbeat(self, t: float) -> Heartbeat | None:
         return self._heartbeat.due(t, self.state, int(SensorFault.SENSOR_LOST if self.lost else 0))

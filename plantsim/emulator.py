@@ -16,6 +16,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import numpy.typing as npt
 
+from drivers.codec import GAP_LSB_M
 from drivers.frames import (
     N_PER_SIDE,
     SYNC_MODULO,
@@ -65,15 +66,20 @@ class TravelProfile:
         self._x0 = x0
 
     def position(self, t: float) -> float:
-        x = self._x0
+        """x_cg [m] at bench time t [s]: the last move begun by t decides (moves do not overlap)."""
+        last = None
         for mv in self.moves:
             if t < mv.start_s:
                 break
-            x = min_jerk(t, mv.start_s, mv.duration_s, mv.x0, mv.x1)
-        return x
+            last = mv
+        return self._x0 if last is None else min_jerk(t, last.start_s, last.duration_s, last.x0, last.x1)
 
     def moving(self, t: float) -> bool:
-        return any(mv.start_s <= t < mv.start_s + mv.duration_s for mv in self.moves)
+        """Whether a move is in progress at bench time t [s]."""
+        for mv in self.moves:
+            if mv.start_s <= t < mv.start_s + mv.duration_s:
+                return True
+        return False
 
     def add(self, start_s: float, duration_s: float, distance_m: float) -> Move:
         if self.moves and start_s < self.moves[-1].start_s + self.moves[-1].duration_s:
@@ -120,35 +126,78 @@ class TrayEmulator:
         self.faults = FaultInsertion()
         self.drive = TravelDriveNode()
         self.profile = TravelProfile()
-        self.state: TrayState = self.plant.landed_state()
         self.t = 0.0
         self._pending: dict[int, CoilCommand] = {}
         self._sync_counter: int | None = None
-        self.last_forces = np.zeros(2 * N_PER_SIDE)
         self._mx = np.asarray(params.plant.magnet_x_m, dtype=float)
         self._my = np.asarray(params.plant.magnet_y_m, dtype=float)
         self.missing_commands = 0
+        n = self._mx.shape[0]
+        # The physics state lives in one array the fused kernels update in place (plantsim/kernels.py,
+        # layout S_*); :attr:`state` hands out copies.
+        self._st = np.zeros(kernels.S_CUR + n)
+        self._pose = self._st[kernels.S_POSE:kernels.S_POSE + 3]
+        self._rate = self._st[kernels.S_RATE:kernels.S_RATE + 3]
+        self._cur = self._st[kernels.S_CUR:]
+        self.state = self.plant.landed_state()
+        self._forces = np.zeros(n)           # magnet forces [N] at the start of the last integration
+        self._command = np.zeros(n)          # the coil drivers' set-points [A] over the last integration
+        self._command_sides = (self._command[:N_PER_SIDE], self._command[N_PER_SIDE:])
+        self._xs = np.empty(3)               # x_cg [m] at the RK4 step boundaries of a period
+        # The truth at the start of the last period (advance / advance_period): gaps (NaN where
+        # uncovered), pose, currents; and its time and x_cg.
+        self._start = np.full(2 * n + 3, np.nan)
+        self.start_gap: FloatArray = self._start[:n]
+        self.start_pose: FloatArray = self._start[n:n + 3]
+        self.start_currents: FloatArray = self._start[n + 3:]
+        self.start_t = math.nan
+        self.start_x_cg = math.nan
+        # Sensor sampling (fused, kernels.sample_sensors): constants, and readings | quantised readings.
+        sp = params.sensors
+        self._sensor_consts = np.array([sp.gap_noise_m, sp.x_noise_m, GAP_LSB_M])
+        self._samples = np.empty(2 * n)
+        self._readings = (self._samples[:N_PER_SIDE], self._samples[N_PER_SIDE:n])
+        self._quantized = (self._samples[n:n + N_PER_SIDE], self._samples[n + N_PER_SIDE:])
 
     # --- node-level I/O (typed frames) ---------------------------------------------------------------
     def on_sync(self, counter: int) -> tuple[GapSample, GapSample, PositionSample]:
-        """Sample every sensor at the current time for SYNC ``counter``."""
+        """Sample every sensor at the current time for SYNC ``counter`` (one fused kernel for the surface
+        gaps, coverage, noise, bias and quantisation; the nodes add their faults and package the frames)."""
         self._sync_counter = counter
-        x = self.profile.position(self.t)
-        gap, covered = self._gaps(x)
-        readings = self.sensors.sample_gaps(gap, covered)
-        x_reading = self.sensors.sample_x(x)
-        left = self.gap_nodes[0].sample(counter, readings[:N_PER_SIDE])
-        right = self.gap_nodes[1].sample(counter, readings[N_PER_SIDE:])
-        pos = self.drive.sample(counter, x_reading, self.profile.moving(self.t))
+        t = self.t
+        x = self.profile.position(t)
+        block, at = self.sensors.take_normals(self._mx.shape[0] + 1)
+        x_reading = kernels.sample_sensors(self.plant.pack, self._st, x, self.sensors.gap_bias_m,
+                                           self._sensor_consts, block, at, self._samples)
+        readings, quantized = self._readings, self._quantized
+        left = self.gap_nodes[0].sample(counter, readings[0], quantized[0])
+        right = self.gap_nodes[1].sample(counter, readings[1], quantized[1])
+        pos = self.drive.sample(counter, x_reading, self.profile.moving(t))
         return left, right, pos
 
     def _gaps(self, x_cg: float) -> tuple[FloatArray, npt.NDArray[np.bool_]]:
         """True gaps under the magnets and which are covered, at the current state and x_cg."""
         gap, covered = np.empty(self._mx.shape[0]), np.empty(self._mx.shape[0], dtype=bool)
         pp = self.params.plant
-        kernels.surface_gaps(np.ascontiguousarray(self.state.pose, dtype=float), self._mx, self._my, x_cg,
-                             pp.gap_nom_m, pp.length_m / 2, gap, covered)
+        kernels.surface_gaps(self._pose.copy(), self._mx, self._my, x_cg, pp.gap_nom_m, pp.length_m / 2, gap,
+                             covered)
         return gap, covered
+
+    @property
+    def state(self) -> TrayState:
+        """The plant state now (a copy: assign a TrayState to change it)."""
+        return TrayState(self._pose.copy(), self._rate.copy(), self._cur.copy())
+
+    @state.setter
+    def state(self, value: TrayState) -> None:
+        self._pose[:] = value.pose
+        self._rate[:] = value.rate
+        self._cur[:] = value.currents
+
+    @property
+    def last_forces(self) -> FloatArray:
+        """Magnet forces [N] at the start of the last integration (a copy)."""
+        return self._forces.copy()
 
     def heartbeats(self) -> list[Heartbeat]:
         beats = [n.heartbeat(self.t) for n in (*self.coils, *self.gap_nodes, self.drive)]
@@ -179,6 +228,14 @@ class TrayEmulator:
     def advance_period(self) -> Truth:
         """Lockstep: apply the due command (if it came) and integrate one period; returns the truth at the
         start of the period (forces from the integrator's first stage, so they cost nothing extra)."""
+        self.advance()
+        return Truth(self.start_t, self.start_x_cg, self.start_pose.copy(), self.start_gap.copy(),
+                     self.start_currents.copy(), self._command.copy(), self._forces.copy())
+
+    def advance(self) -> None:
+        """:meth:`advance_period` without building the Truth: it is left in ``start_t``, ``start_x_cg``,
+        ``start_pose``, ``start_gap``, ``start_currents`` and :meth:`period_setpoints` /
+        :meth:`period_forces` (arrays overwritten by the next period: copy what you keep)."""
         due = self._due_counter()
         if due is not None:
             cmd = self._pending.pop(due, None)
@@ -186,50 +243,62 @@ class TrayEmulator:
                 self.missing_commands += 1
             else:
                 self.apply_now(cmd)
-            for stale in [c for c in self._pending if counter_age(due, c) > 0]:
-                del self._pending[stale]
-        setpoints = self.setpoints()   # (once: they hold over the period)
-        start = self._snapshot(setpoints)
-        self._integrate(self.t + self.params.period_s, setpoints)
-        return Truth(start.t, start.x_cg, start.pose, start.gap, start.currents, setpoints, self.last_forces)
+            if self._pending:
+                for stale in [c for c in self._pending if counter_age(due, c) > 0]:
+                    del self._pending[stale]
+        self._fill_setpoints()   # (once: they hold over the period)
+        self._integrate(self.t + self.params.period_s, snapshot=True)
+
+    def period_setpoints(self) -> FloatArray:
+        """The set-points [A] of the last integration (the buffer itself: read it, do not keep it)."""
+        return self._command
+
+    def period_forces(self) -> FloatArray:
+        """The magnet forces [N] at the start of the last integration (the buffer itself)."""
+        return self._forces
 
     # --- physics ---------------------------------------------------------------------------------------
     def advance_to(self, t_end: float) -> None:
         """Integrate from the current time to t_end [s] with the coil drivers' set-points."""
         if t_end > self.t:
-            self._integrate(t_end, self.setpoints())
+            self._fill_setpoints()
+            self._integrate(t_end, snapshot=False)
 
-    def _integrate(self, t_end: float, command: FloatArray) -> None:
+    def _integrate(self, t_end: float, snapshot: bool) -> None:
+        """Integrate to t_end [s] with the set-points in ``_command``, in RK4 steps of at most
+        MAX_PLANT_STEP_S (one kernel call); with ``snapshot`` the truth at the start is kept."""
         span = t_end - self.t
         if span <= 0:
             return
         n_sub = max(1, math.ceil(span / MAX_PLANT_STEP_S - 1e-9))
         h = span / n_sub
-        state = self.state
-        x0 = self.profile.position(self.t)
+        xs = self._xs if self._xs.shape[0] == n_sub + 1 else np.empty(n_sub + 1)
+        self._xs = xs
+        position, t = self.profile.position, self.t
+        x0 = xs[0] = position(t)
         for k in range(n_sub):
-            x1 = self.profile.position(self.t + (k + 1) * h)
-            state, forces = self.plant.step_with_forces(state, command, h, x0, x1)
-            x0 = x1
-            if k == 0:
-                self.last_forces = forces
-        self.state = state
+            xs[k + 1] = position(t + (k + 1) * h)
+        kernels.advance_period(self.plant.pack, self._st, self._command, xs, h, self._forces, self._start, snapshot)
+        if snapshot:
+            self.start_t, self.start_x_cg = t, x0
         self.t = t_end
 
+    def _fill_setpoints(self) -> None:
+        left, right = self._command_sides
+        self.coils[0].setpoints_into(self.t, left)
+        self.coils[1].setpoints_into(self.t, right)
+
     def setpoints(self) -> FloatArray:
+        """The coil drivers' set-points [A] now (a new array)."""
         return np.concatenate([c.setpoints(self.t) for c in self.coils])
 
     def truth(self) -> Truth:
         """What only the emulator knows, now (forces evaluated afresh)."""
-        return replace(self._snapshot(self.setpoints()),
-                       forces=self.plant.forces(self.state, self.profile.position(self.t)))
-
-    def _snapshot(self, setpoints: FloatArray) -> Truth:
         x = self.profile.position(self.t)
         gap, covered = self._gaps(x)
         gap[~covered] = np.nan
-        return Truth(self.t, x, self.state.pose.copy(), gap, self.state.currents.copy(), setpoints,
-                     self.last_forces)
+        state = self.state
+        return Truth(self.t, x, state.pose, gap, state.currents, self.setpoints(), self.plant.forces(state, x))
 
     # --- bench actuators -------------------------------------------------------------------------------
     def on_drive_command(self, cmd: DriveCommand, start_s: float) -> Move:

@@ -76,16 +76,12 @@ def wrench(z: float, p: float, q: float, vz: float, vp: float, vq: float, cur: n
     return qz, qp, qq
 
 
-@njit("void(float64[::1], float64[::1], float64[::1], float64[::1], float64, float64, float64[::1], "
-      "float64[::1], float64[::1], float64[:, ::1], float64[::1], float64[::1], "
-      "float64[::1], float64[::1], float64[::1], float64[::1])", cache=True, nogil=True)
-def rk4_step(pose: np.ndarray, rate: np.ndarray, i0: np.ndarray, command: np.ndarray, dt: float, x_cg: float,
-             mx: np.ndarray, my: np.ndarray, gravity: np.ndarray, m_inv: np.ndarray, c: np.ndarray,
-             pad_xy: np.ndarray, pose_out: np.ndarray, rate_out: np.ndarray, cur_out: np.ndarray,
-             forces_out: np.ndarray) -> None:
-    """One classical RK4 step of (pose, rate) over dt with the exact current-loop solution; x_cg fixed over
-    the step (the caller passes its mid-step value). Writes the new pose, rate and currents, and the magnet
-    forces at the start of the step. Mirrors :meth:`plantsim.tray.TrayPlant.step_reference`."""
+@njit(cache=True, nogil=True)
+def _rk4(pose: np.ndarray, rate: np.ndarray, i0: np.ndarray, command: np.ndarray, dt: float, x_cg: float,
+         mx: np.ndarray, my: np.ndarray, gravity: np.ndarray, m_inv: np.ndarray, c: np.ndarray,
+         pad_xy: np.ndarray, pose_out: np.ndarray, rate_out: np.ndarray, cur_out: np.ndarray,
+         forces_out: np.ndarray) -> None:
+    """The body of :func:`rk4_step` (outputs must not alias inputs), shared with :func:`advance_period`."""
     n = mx.shape[0]
     i_max = c[C_I_MAX]
     decay_half = math.exp(-0.5 * dt / c[C_TAU])
@@ -139,6 +135,20 @@ def rk4_step(pose: np.ndarray, rate: np.ndarray, i0: np.ndarray, command: np.nda
     rate_out[2] = vq0 + w * (a1q + 2 * a2q + 2 * a3q + a4q)
 
 
+@njit("void(float64[::1], float64[::1], float64[::1], float64[::1], float64, float64, float64[::1], "
+      "float64[::1], float64[::1], float64[:, ::1], float64[::1], float64[::1], "
+      "float64[::1], float64[::1], float64[::1], float64[::1])", cache=True, nogil=True)
+def rk4_step(pose: np.ndarray, rate: np.ndarray, i0: np.ndarray, command: np.ndarray, dt: float, x_cg: float,
+             mx: np.ndarray, my: np.ndarray, gravity: np.ndarray, m_inv: np.ndarray, c: np.ndarray,
+             pad_xy: np.ndarray, pose_out: np.ndarray, rate_out: np.ndarray, cur_out: np.ndarray,
+             forces_out: np.ndarray) -> None:
+    """One classical RK4 step of (pose, rate) over dt with the exact current-loop solution; x_cg fixed over
+    the step (the caller passes its mid-step value). Writes the new pose, rate and currents, and the magnet
+    forces at the start of the step. Mirrors :meth:`plantsim.tray.TrayPlant.step_reference`."""
+    _rk4(pose, rate, i0, command, dt, x_cg, mx, my, gravity, m_inv, c, pad_xy, pose_out, rate_out, cur_out,
+         forces_out)
+
+
 @njit("void(float64[::1], float64[::1], float64[::1], float64, float64, float64, float64[::1], boolean[::1])",
       cache=True, nogil=True)
 def surface_gaps(pose: np.ndarray, mx: np.ndarray, my: np.ndarray, x_cg: float, gap_nom: float, half_l: float,
@@ -150,3 +160,75 @@ def surface_gaps(pose: np.ndarray, mx: np.ndarray, my: np.ndarray, x_cg: float, 
         d = mx[k] - x_cg
         covered_out[k] = abs(d) < half_l
         gap_out[k] = gap_nom - (z + p * my[k] - q * d)
+
+
+# --- the emulator's period, fused ---------------------------------------------------------------------
+# Layout of the plant pack ``pk`` (built once per TrayPlant, :attr:`plantsim.tray.TrayPlant.pack`): the
+# constants vector c, the generalised gravity force, M^-1 (row-major), the pads' (x, y), then x_k and y_k
+# of the n magnets. Layout of the emulator state ``st``: pose (z, p, q), rate, then the n coil currents.
+P_CONST, P_GRAV, P_MINV, P_PAD, P_MX = 0, N_CONST, N_CONST + 3, N_CONST + 12, N_CONST + 20
+S_POSE, S_RATE, S_CUR = 0, 3, 6
+# Sensor constants ``sc``: gap noise rms [m], x noise rms [m], gap LSB [m].
+SC_GAP_NOISE, SC_X_NOISE, SC_GAP_LSB = 0, 1, 2
+
+
+@njit("float64(float64[::1], float64[::1], float64, float64[::1], float64[::1], float64[::1], int64, "
+      "float64[::1])", cache=True, nogil=True)
+def sample_sensors(pk: np.ndarray, st: np.ndarray, x_cg: float, bias: np.ndarray, sc: np.ndarray,
+                   normals: np.ndarray, at: int, out: np.ndarray) -> float:
+    """Every sensor at one instant: the n gap readings [m] (true gap + bias + noise where covered, NaN
+    elsewhere) to ``out[:n]``, the same quantised to the gap LSB to ``out[n:2n]``; returns the x reading
+    [m]. The standard normal draws are ``normals[at:at + n]`` for the gaps, then ``normals[at + n]`` for
+    x, as :class:`plantsim.sensors.SensorBank` draws them; the expressions are those of
+    :func:`surface_gaps`, :meth:`SensorBank.sample_gaps`, :meth:`SensorBank.sample_x` and
+    :func:`drivers.nodes.quantize`, in the same order (bit-identical, tested)."""
+    n = bias.shape[0]
+    half_l, gap_nom = pk[P_CONST + C_HALF_L], pk[P_CONST + C_GAP_NOM]
+    z, p, q = st[S_POSE], st[S_POSE + 1], st[S_POSE + 2]
+    gap_noise, lsb = sc[SC_GAP_NOISE], sc[SC_GAP_LSB]
+    for k in range(n):
+        d = pk[P_MX + k] - x_cg
+        if abs(d) < half_l:
+            g = gap_nom - (z + p * pk[P_MX + n + k] - q * d)
+            r = g + bias[k] + normals[at + k] * gap_noise
+            out[k] = r
+            out[n + k] = np.rint(r / lsb) * lsb
+        else:
+            out[k] = np.nan
+            out[n + k] = np.nan
+    return x_cg + normals[at + n] * sc[SC_X_NOISE]
+
+
+@njit("void(float64[::1], float64[::1], float64[::1], float64[::1], float64, float64[::1], float64[::1], "
+      "boolean)", cache=True, nogil=True)
+def advance_period(pk: np.ndarray, st: np.ndarray, command: np.ndarray, xs: np.ndarray, h: float,
+                   forces_out: np.ndarray, start_out: np.ndarray, snapshot: bool) -> None:
+    """Integrate the state ``st`` in place over len(xs) - 1 RK4 steps of h [s] with the set-points
+    ``command`` [A] held; ``xs`` is x_cg [m] at the step boundaries (each step uses its mid-point, as
+    :meth:`plantsim.tray.TrayPlant.step_with_forces`). The magnet forces [N] at the start of the first
+    step go to ``forces_out``; with ``snapshot`` the truth at the start goes to ``start_out``: the n gaps
+    [m] (NaN where uncovered), the pose, the n currents [A]."""
+    n = command.shape[0]
+    c = pk[P_CONST:P_CONST + N_CONST]
+    gravity = pk[P_GRAV:P_GRAV + 3]
+    m_inv = pk[P_MINV:P_MINV + 9].reshape(3, 3)
+    pad_xy = pk[P_PAD:P_PAD + 8]
+    mx, my = pk[P_MX:P_MX + n], pk[P_MX + n:P_MX + 2 * n]
+    pose, rate, cur = st[S_POSE:S_POSE + 3], st[S_RATE:S_RATE + 3], st[S_CUR:S_CUR + n]
+    if snapshot:
+        gap_nom, half_l = c[C_GAP_NOM], c[C_HALF_L]
+        z, p, q = pose[0], pose[1], pose[2]
+        x0 = xs[0]
+        for k in range(n):
+            d = mx[k] - x0
+            start_out[k] = gap_nom - (z + p * my[k] - q * d) if abs(d) < half_l else np.nan
+            start_out[n + 3 + k] = cur[k]
+        start_out[n], start_out[n + 1], start_out[n + 2] = z, p, q
+    pose_new, rate_new, cur_new = np.empty(3), np.empty(3), np.empty(n)
+    scratch = np.empty(n)
+    for j in range(xs.shape[0] - 1):
+        _rk4(pose, rate, cur, command, h, 0.5 * (xs[j] + xs[j + 1]), mx, my, gravity, m_inv, c, pad_xy,
+             pose_new, rate_new, cur_new, forces_out if j == 0 else scratch)
+        pose[:] = pose_new
+        rate[:] = rate_new
+        cur[:] = cur_new

@@ -166,6 +166,8 @@ class TrayPlant:
         self._pad_xy = np.ascontiguousarray(np.stack([self._pad_x, self._pad_y], axis=1).ravel())
         self._m_inv_c = np.ascontiguousarray(self._m_inv)
         self._gravity_c = np.ascontiguousarray(self._gravity, dtype=float)
+        self.pack = np.concatenate([c, self._gravity_c, self._m_inv_c.ravel(), self._pad_xy, self._mx, self._my])
+        """Everything the emulator's fused kernels need, in one array (layout: ``plantsim.kernels.P_*``)."""
 
     def landed_state(self) -> TrayState:
         """Resting on the pads with the coils off: the static equilibrium of the four pad springs under
