@@ -15,6 +15,7 @@ import numpy.typing as npt
 
 from drivers.codec import CURRENT_LSB_A, GAP_LSB_M, X_LSB_M
 from drivers.codec import quantize as quantize_scalar
+from drivers.kernels import clip_setpoints
 from drivers.frames import (
     N_PER_SIDE,
     SYNC_MODULO,
@@ -114,24 +115,26 @@ class CoilDriverNode:
 
     def on_command(self, cmd: CoilCommand, t: float) -> None:
         """Take a command at bench time t [s]."""
-        if self._last_counter is not None and counter_age(cmd.counter, self._last_counter) <= 0:
+        self.on_values(cmd.counter, cmd.enable, np.asarray(cmd.currents_a, dtype=float), t)
+
+    def on_values(self, counter: int, enable: bool, currents_a: FloatArray, t: float) -> None:
+        """:meth:`on_command` with the command's twenty set-points [A] already in a float array (so both
+        drivers share one conversion): SYNC ``counter``, ``enable``, bench time t [s]."""
+        if self._last_counter is not None and counter_age(counter, self._last_counter) <= 0:
             self.fault |= CoilFault.STALE_COMMAND
             self.rejected_stale += 1
             return
-        want = cmd.currents_a[self._channels]
+        start = self._channels.start
+        if currents_a.shape[0] < start + N_PER_SIDE:
+            raise ValueError(f"coil command with {currents_a.shape[0]} set-points: expected {2 * N_PER_SIDE}")
         limit = self.params.current_limit_a
-        if max(want) > limit:
-            self.fault |= CoilFault.OVERCURRENT
         sp = self._setpoints
-        if cmd.enable:
-            # (in place, np.minimum(np.maximum()): np.clip for these finite values, at a fraction of the
-            # call overhead; the same ufuncs as ever, so the same bits, -0.0 included)
-            sp[:] = want
-            np.maximum(sp, 0.0, out=sp)
-            np.minimum(sp, limit, out=sp)
-        else:
+        # np.minimum(np.maximum(want, 0.0), limit) into the set-points, and max(want) (drivers/kernels.py)
+        if clip_setpoints(np.ascontiguousarray(currents_a), start, limit, sp) > limit:
+            self.fault |= CoilFault.OVERCURRENT
+        if not enable:
             sp.fill(0.0)
-        self._last_counter = cmd.counter
+        self._last_counter = counter
         self._last_command_s = t
         self._armed = True
         if self.fault:

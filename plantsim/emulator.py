@@ -38,7 +38,6 @@ from drivers.nodes import (
     FaultInsertion,
     GapSensorNode,
     TravelDriveNode,
-    counter_age,
 )
 from plantsim import kernels
 from plantsim.sensors import SensorBank, SensorParams
@@ -73,6 +72,16 @@ class TravelProfile:
                 break
             last = mv
         return self._x0 if last is None else min_jerk(t, last.start_s, last.duration_s, last.x0, last.x1)
+
+    def positions_into(self, t: float, h: float, out: FloatArray) -> None:
+        """x_cg [m] at t, t + h, t + 2 h, ... (len(out) instants; t [s], h [s]), each as :meth:`position`."""
+        if not self.moves:
+            out.fill(self._x0)
+            return
+        position = self.position
+        out[0] = position(t)
+        for k in range(1, out.shape[0]):
+            out[k] = position(t + k * h)
 
     def moving(self, t: float) -> bool:
         """Whether a move is in progress at bench time t [s]."""
@@ -222,8 +231,9 @@ class TrayEmulator:
 
     def apply_now(self, cmd: CoilCommand) -> None:
         """Real-time: hand a command to the coil drivers at the current time."""
+        values = np.asarray(cmd.currents_a, dtype=float)   # (one conversion for both drivers)
         for coil in self.coils:
-            coil.on_command(cmd, self.t)
+            coil.on_values(cmd.counter, cmd.enable, values, self.t)
 
     def advance_period(self) -> Truth:
         """Lockstep: apply the due command (if it came) and integrate one period; returns the truth at the
@@ -243,8 +253,8 @@ class TrayEmulator:
                 self.missing_commands += 1
             else:
                 self.apply_now(cmd)
-            if self._pending:
-                for stale in [c for c in self._pending if counter_age(due, c) > 0]:
+            if self._pending:   # (0 < (due - c) mod 2^16 < 2^15: counter_age(due, c) > 0, inlined)
+                for stale in [c for c in self._pending if 0 < (due - c) % SYNC_MODULO < SYNC_MODULO // 2]:
                     del self._pending[stale]
         self._fill_setpoints()   # (once: they hold over the period)
         self._integrate(self.t + self.params.period_s, snapshot=True)
@@ -274,13 +284,11 @@ class TrayEmulator:
         h = span / n_sub
         xs = self._xs if self._xs.shape[0] == n_sub + 1 else np.empty(n_sub + 1)
         self._xs = xs
-        position, t = self.profile.position, self.t
-        x0 = xs[0] = position(t)
-        for k in range(n_sub):
-            xs[k + 1] = position(t + (k + 1) * h)
+        t = self.t
+        self.profile.positions_into(t, h, xs)
         kernels.advance_period(self.plant.pack, self._st, self._command, xs, h, self._forces, self._start, snapshot)
         if snapshot:
-            self.start_t, self.start_x_cg = t, x0
+            self.start_t, self.start_x_cg = t, float(xs[0])
         self.t = t_end
 
     def _fill_setpoints(self) -> None:
