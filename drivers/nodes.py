@@ -15,7 +15,6 @@ import numpy.typing as npt
 
 from drivers.codec import CURRENT_LSB_A, GAP_LSB_M, X_LSB_M
 from drivers.codec import quantize as quantize_scalar
-from drivers.kernels import clip_setpoints
 from drivers.frames import (
     N_PER_SIDE,
     SYNC_MODULO,
@@ -31,6 +30,7 @@ from drivers.frames import (
     SensorFault,
     Side,
 )
+from drivers.kernels import clip_setpoints
 
 FloatArray = npt.NDArray[np.float64]
 

@@ -38,7 +38,8 @@ HOVER_FROM_S = 3.0
 def _mil_run(seconds: float, timed: bool) -> tuple[MilBench, list[int], list[int]]:
     """A MIL hover to HOVER_FROM_S + seconds; with ``timed`` the hover's MIL periods [ns] and the
     controller node's share of each."""
-    bench = MilBench(load_config(overrides=["level=mil", "controller.kind=pose"]), capacity_s=HOVER_FROM_S + seconds + 1)
+    cfg = load_config(overrides=["level=mil", "controller.kind=pose"])
+    bench = MilBench(cfg, capacity_s=HOVER_FROM_S + seconds + 1)
     bench.run_until(LIFT_S)
     bench.levitate()
     bench.run_until(POSE_ON_S)
@@ -58,7 +59,7 @@ def _mil_run(seconds: float, timed: bool) -> tuple[MilBench, list[int], list[int
         spent[0] = time.perf_counter_ns() - t0
         return out
 
-    bench.node.step = timed_node_step  # type: ignore[method-assign]
+    bench.node.step = timed_node_step  # type: ignore[method-assign, assignment]
     n_end = round((HOVER_FROM_S + seconds) / bench.dt)
     clock = time.perf_counter_ns
     gc.disable()

@@ -85,10 +85,7 @@ class TravelProfile:
 
     def moving(self, t: float) -> bool:
         """Whether a move is in progress at bench time t [s]."""
-        for mv in self.moves:
-            if mv.start_s <= t < mv.start_s + mv.duration_s:
-                return True
-        return False
+        return bool(self.moves) and any(mv.start_s <= t < mv.start_s + mv.duration_s for mv in self.moves)
 
     def add(self, start_s: float, duration_s: float, distance_m: float) -> Move:
         if self.moves and start_s < self.moves[-1].start_s + self.moves[-1].duration_s:
@@ -149,16 +146,18 @@ class TrayEmulator:
         self._rate = self._st[kernels.S_RATE:kernels.S_RATE + 3]
         self._cur = self._st[kernels.S_CUR:]
         self.state = self.plant.landed_state()
-        self._forces = np.zeros(n)           # magnet forces [N] at the start of the last integration
-        self._command = np.zeros(n)          # the coil drivers' set-points [A] over the last integration
+        # The period kernel's work array (kernels.work_size): the coil drivers' set-points [A] over the
+        # last integration, the magnet forces [N] at its start, and the truth at the start of the last
+        # period (advance / advance_period): gaps (NaN where uncovered), pose, currents.
+        self._work = np.zeros(kernels.work_size(n))
+        self._command = self._work[:n]
+        self._forces = self._work[n:2 * n]
         self._command_sides = (self._command[:N_PER_SIDE], self._command[N_PER_SIDE:])
+        self.start_gap: FloatArray = self._work[2 * n:3 * n]
+        self.start_gap.fill(np.nan)
+        self.start_pose: FloatArray = self._work[3 * n:3 * n + 3]
+        self.start_currents: FloatArray = self._work[3 * n + 3:4 * n + 3]
         self._xs = np.empty(3)               # x_cg [m] at the RK4 step boundaries of a period
-        # The truth at the start of the last period (advance / advance_period): gaps (NaN where
-        # uncovered), pose, currents; and its time and x_cg.
-        self._start = np.full(2 * n + 3, np.nan)
-        self.start_gap: FloatArray = self._start[:n]
-        self.start_pose: FloatArray = self._start[n:n + 3]
-        self.start_currents: FloatArray = self._start[n + 3:]
         self.start_t = math.nan
         self.start_x_cg = math.nan
         # Sensor sampling (fused, kernels.sample_sensors): constants, and readings | quantised readings.
@@ -286,7 +285,7 @@ class TrayEmulator:
         self._xs = xs
         t = self.t
         self.profile.positions_into(t, h, xs)
-        kernels.advance_period(self.plant.pack, self._st, self._command, xs, h, self._forces, self._start, snapshot)
+        kernels.advance_period(self.plant.pack, self._st, self._work, xs, h, snapshot)
         if snapshot:
             self.start_t, self.start_x_cg = t, float(xs[0])
         self.t = t_end

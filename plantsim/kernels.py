@@ -199,16 +199,24 @@ def sample_sensors(pk: np.ndarray, st: np.ndarray, x_cg: float, bias: np.ndarray
     return x_cg + normals[at + n] * sc[SC_X_NOISE]
 
 
-@njit("void(float64[::1], float64[::1], float64[::1], float64[::1], float64, float64[::1], float64[::1], "
-      "boolean)", cache=True, nogil=True)
-def advance_period(pk: np.ndarray, st: np.ndarray, command: np.ndarray, xs: np.ndarray, h: float,
-                   forces_out: np.ndarray, start_out: np.ndarray, snapshot: bool) -> None:
+def work_size(n: int) -> int:
+    """Length of the work array of :func:`advance_period` for n magnets: the set-points [A] (n), the
+    magnet forces [N] (n), the truth at the start (2 n + 3: gaps, pose, currents), then scratch (2 n + 6)."""
+    return 6 * n + 9
+
+
+@njit("void(float64[::1], float64[::1], float64[::1], float64[::1], float64, boolean)", cache=True, nogil=True)
+def advance_period(pk: np.ndarray, st: np.ndarray, work: np.ndarray, xs: np.ndarray, h: float,
+                   snapshot: bool) -> None:
     """Integrate the state ``st`` in place over len(xs) - 1 RK4 steps of h [s] with the set-points
-    ``command`` [A] held; ``xs`` is x_cg [m] at the step boundaries (each step uses its mid-point, as
+    ``work[:n]`` [A] held; ``xs`` is x_cg [m] at the step boundaries (each step uses its mid-point, as
     :meth:`plantsim.tray.TrayPlant.step_with_forces`). The magnet forces [N] at the start of the first
-    step go to ``forces_out``; with ``snapshot`` the truth at the start goes to ``start_out``: the n gaps
-    [m] (NaN where uncovered), the pose, the n currents [A]."""
-    n = command.shape[0]
+    step go to ``work[n:2n]``; with ``snapshot`` the truth at the start goes to ``work[2n:4n+3]``: the n
+    gaps [m] (NaN where uncovered), the pose, the n currents [A] (layout: :func:`work_size`)."""
+    n = st.shape[0] - S_CUR
+    command, forces_out, start_out = work[:n], work[n:2 * n], work[2 * n:4 * n + 3]
+    pose_new, rate_new = work[4 * n + 3:4 * n + 6], work[4 * n + 6:4 * n + 9]
+    cur_new, scratch = work[4 * n + 9:5 * n + 9], work[5 * n + 9:6 * n + 9]
     c = pk[P_CONST:P_CONST + N_CONST]
     gravity = pk[P_GRAV:P_GRAV + 3]
     m_inv = pk[P_MINV:P_MINV + 9].reshape(3, 3)
@@ -224,8 +232,6 @@ def advance_period(pk: np.ndarray, st: np.ndarray, command: np.ndarray, xs: np.n
             start_out[k] = gap_nom - (z + p * my[k] - q * d) if abs(d) < half_l else np.nan
             start_out[n + 3 + k] = cur[k]
         start_out[n], start_out[n + 1], start_out[n + 2] = z, p, q
-    pose_new, rate_new, cur_new = np.empty(3), np.empty(3), np.empty(n)
-    scratch = np.empty(n)
     for j in range(xs.shape[0] - 1):
         _rk4(pose, rate, cur, command, h, 0.5 * (xs[j] + xs[j + 1]), mx, my, gravity, m_inv, c, pad_xy,
              pose_new, rate_new, cur_new, forces_out if j == 0 else scratch)

@@ -111,3 +111,20 @@ def test_nan_where_uncovered(x_cg: float) -> None:
     true = gaps(params, pose, x_cg)
     assert np.all(np.abs(reading[cov] - true[cov]) < 20e-6 + 6 * 2e-6)
     assert cov.sum() == (6 if x_cg == 0.125 else 8 if x_cg in (0.0, 0.3) else 4)
+
+
+def test_normals_in_blocks_are_the_stream_drawn_one_call_at_a_time() -> None:
+    """SensorBank fetches its normals NORMAL_BLOCK at a time: every sample still gets exactly the draws it
+    got one generator call per sample (across block refills too)."""
+    from plantsim.sensors import NORMAL_BLOCK
+
+    params = SensorParams(seed=5)
+    bank = SensorBank(params)
+    rng = np.random.default_rng(params.seed)
+    np.testing.assert_array_equal(bank.gap_bias_m, rng.uniform(-params.gap_bias_bound_m, params.gap_bias_bound_m, 20))
+    every = np.ones(20, dtype=bool)
+    truth = np.full(20, 5e-3)
+    for _ in range(3 * NORMAL_BLOCK // 21 + 5):
+        np.testing.assert_array_equal(bank.sample_gaps(truth, every),
+                                      truth + bank.gap_bias_m + rng.standard_normal(20) * params.gap_noise_m)
+        assert bank.sample_x(0.1) == float(0.1 + rng.standard_normal() * params.x_noise_m)
