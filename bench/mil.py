@@ -85,19 +85,22 @@ class MilBench:
 
     def step(self) -> None:
         """One control period: SYNC, samples, control, command, one period of physics."""
-        n, t, emu = self.step_index, self.now, self.emulator
+        n, emu = self.step_index, self.emulator
+        t = n * self.dt
         counter = n % SYNC_MODULO
         sent = emu.on_sync(counter)
         got: tuple[GapSample | None, GapSample | None, PositionSample | None] = sent
-        if emu.faults.active:   # the fault-insertion unit on the nodes' transmit path (see FaultKind)
+        faults = emu.faults.active
+        if faults:   # the fault-insertion unit on the nodes' transmit path (see FaultKind)
             got = self._through_faults(n, counter, *sent)
-        cmd = self.node.step(counter, t, *got)
-        out = self.node.last_output
+        node = self.node
+        cmd = node.step(counter, t, *got)
+        out = node.last_output
         assert out is not None
-        if emu.hears():
+        if not faults or emu.hears():   # (no fault inserted: no bus-silent either)
             emu.queue_command(cmd)
         emu.advance()   # (the truth at t_n stays in the emulator's buffers until the next period)
-        self._record(n, emu, self.node.last_gaps, cmd, out)   # the readings the controller saw
+        self._record(n, emu, node.last_gaps, cmd, out)   # the readings the controller saw
         self._note_changes(t, out.active, out.state, out.fault_reason)
         self.step_index = n + 1
         for observer in self.observers:
@@ -127,8 +130,8 @@ class MilBench:
         tr = self.trace
         tr.t[n] = emu.start_t
         tr.x_cg[n] = emu.start_x_cg
-        pose = emu.start_pose
-        tr.z[n], tr.roll[n], tr.pitch[n] = pose[0], pose[1], pose[2]
+        z, roll, pitch = emu.start_pose.tolist()
+        tr.z[n], tr.roll[n], tr.pitch[n] = z, roll, pitch
         est = out.estimate
         tr.z_hat[n], tr.roll_hat[n], tr.pitch_hat[n] = est[0], est[2], est[4]
         tr.z_ref[n] = self._gap_nom_m - out.gap_ref_m
