@@ -29,8 +29,8 @@ from procedures import PROCEDURES, get_procedure
 
 COMPONENTS = {
     "emulator: sample the sensors (on_sync)": ("plantsim/emulator.py", "on_sync"),
-    "emulator: apply command, integrate (advance_period)": ("plantsim/emulator.py", "advance_period"),
-    "  plant (RK4 kernel, 2 substeps/period)": ("plantsim/tray.py", "step_with_forces"),
+    "emulator: apply command, integrate (advance)": ("plantsim/emulator.py", "advance"),
+    "  integrate (one period kernel, 2 RK4 substeps)": ("plantsim/emulator.py", "_integrate"),
     "controller node (frames <-> core, quantisation)": ("controller/node.py", "step"),
     "  controller step (all)": ("controller/tray_controller.py", "step"),
     "    estimator predict (kernel)": ("controller/tray_controller.py", "_predict"),
