@@ -20,7 +20,7 @@ from bench.trace import Trace
 from controller.node import MAX_HOLD_PERIODS, ControllerNode
 from controller.statemachine import State
 from controller.tray_controller import ControlOutput, TrayController
-from drivers.frames import SYNC_MODULO, CoilCommand, GapSample, PositionSample, Side
+from drivers.frames import SYNC_MODULO, GapSample, PositionSample, Side
 from drivers.nodes import counter_age
 from plantsim.emulator import Move, TrayEmulator
 
@@ -98,9 +98,11 @@ class MilBench:
         out = node.last_output
         assert out is not None
         if not faults or emu.hears():   # (no fault inserted: no bus-silent either)
-            emu.queue_command(cmd)
+            values: np.ndarray | tuple[float, ...] = emu.queue_command(cmd)
+        else:
+            values = cmd.currents_a
         emu.advance()   # (the truth at t_n stays in the emulator's buffers until the next period)
-        self._record(n, emu, node.last_gaps, cmd, out)   # the readings the controller saw
+        self._record(n, emu, node.last_gaps, values, out)   # the readings the controller saw
         self._note_changes(t, out.active, out.state, out.fault_reason)
         self.step_index = n + 1
         for observer in self.observers:
@@ -123,8 +125,10 @@ class MilBench:
                 ("left" if value.side is Side.LEFT else "right")] = value
         return (got.get("left"), got.get("right"), got.get("pos"))  # type: ignore[return-value]
 
-    def _record(self, n: int, emu: TrayEmulator, gap_meas: np.ndarray, cmd: CoilCommand, out: ControlOutput) -> None:
-        """Trace row n: the truth at the start of the period just integrated, and the controller's side."""
+    def _record(self, n: int, emu: TrayEmulator, gap_meas: np.ndarray, command_a: np.ndarray | tuple[float, ...],
+                out: ControlOutput) -> None:
+        """Trace row n: the truth at the start of the period just integrated, and the controller's side
+        (``command_a``: its command's twenty set-points [A])."""
         if n >= self.trace.capacity:
             self._grow()
         tr = self.trace
@@ -138,7 +142,7 @@ class MilBench:
         tr.gap[n] = emu.start_gap
         tr.gap_meas[n] = gap_meas
         tr.current[n] = emu.start_currents
-        tr.current_cmd[n] = cmd.currents_a
+        tr.current_cmd[n] = command_a
         tr.force[n] = emu.period_forces()
         tr.active[n] = out.active
         virtual = out.virtual

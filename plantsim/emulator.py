@@ -133,7 +133,7 @@ class TrayEmulator:
         self.drive = TravelDriveNode()
         self.profile = TravelProfile()
         self.t = 0.0
-        self._pending: dict[int, CoilCommand] = {}
+        self._pending: dict[int, tuple[CoilCommand, FloatArray]] = {}   # (with its set-points as floats)
         self._sync_counter: int | None = None
         self._mx = np.asarray(params.plant.magnet_x_m, dtype=float)
         self._my = np.asarray(params.plant.magnet_y_m, dtype=float)
@@ -211,9 +211,12 @@ class TrayEmulator:
         beats = [n.heartbeat(self.t) for n in (*self.coils, *self.gap_nodes, self.drive)]
         return [b for b in beats if b is not None]
 
-    def queue_command(self, cmd: CoilCommand) -> None:
-        """Lockstep: keep a command until its period comes (see :meth:`advance_period`)."""
-        self._pending[cmd.counter % SYNC_MODULO] = cmd
+    def queue_command(self, cmd: CoilCommand) -> FloatArray:
+        """Lockstep: keep a command until its period comes (see :meth:`advance_period`). Returns its twenty
+        set-points [A] as a float array (the one the drivers will get; do not change it)."""
+        values = np.asarray(cmd.currents_a, dtype=float)
+        self._pending[cmd.counter % SYNC_MODULO] = (cmd, values)
+        return values
 
     def command_ready(self) -> bool:
         """Lockstep: whether the command due in this period has arrived (always true before it exists)."""
@@ -228,9 +231,11 @@ class TrayEmulator:
             return None
         return (self._sync_counter - self.params.delay_samples) % SYNC_MODULO
 
-    def apply_now(self, cmd: CoilCommand) -> None:
-        """Real-time: hand a command to the coil drivers at the current time."""
-        values = np.asarray(cmd.currents_a, dtype=float)   # (one conversion for both drivers)
+    def apply_now(self, cmd: CoilCommand, values: FloatArray | None = None) -> None:
+        """Real-time: hand a command to the coil drivers at the current time (``values``: its set-points
+        [A] as floats, if already converted)."""
+        if values is None:
+            values = np.asarray(cmd.currents_a, dtype=float)   # (one conversion for both drivers)
         for coil in self.coils:
             coil.on_values(cmd.counter, cmd.enable, values, self.t)
 
@@ -247,11 +252,11 @@ class TrayEmulator:
         :meth:`period_forces` (arrays overwritten by the next period: copy what you keep)."""
         due = self._due_counter()
         if due is not None:
-            cmd = self._pending.pop(due, None)
-            if cmd is None:
+            queued = self._pending.pop(due, None)
+            if queued is None:
                 self.missing_commands += 1
             else:
-                self.apply_now(cmd)
+                self.apply_now(*queued)
             if self._pending:   # (0 < (due - c) mod 2^16 < 2^15: counter_age(due, c) > 0, inlined)
                 for stale in [c for c in self._pending if 0 < (due - c) % SYNC_MODULO < SYNC_MODULO // 2]:
                     del self._pending[stale]
