@@ -268,8 +268,12 @@ class TravelDriveNode:
 
 def gaps_from_samples(left: GapSample | None, right: GapSample | None) -> FloatArray:
     """The 20 readings [m] a controller sees (NaN where invalid or the frame is missing)."""
-    out = np.full(2 * N_PER_SIDE, np.nan)
     nan = math.nan
+    if (left is not None and right is not None and left.side is Side.LEFT and right.side is Side.RIGHT
+            and len(left.gaps_m) == N_PER_SIDE and len(right.gaps_m) == N_PER_SIDE):
+        # (the usual case, in one conversion: the same floats)
+        return np.array([nan if g is None else g for g in left.gaps_m + right.gaps_m], dtype=float)
+    out = np.full(2 * N_PER_SIDE, np.nan)
     for sample in (left, right):
         if sample is None:
             continue

@@ -42,3 +42,18 @@ def test_driver_takes_a_command_as_before() -> None:
     np.testing.assert_array_equal(drv.setpoints(0.001), np.zeros(10))
     with pytest.raises(ValueError, match="expected 20"):
         drv.on_command(CoilCommand(7, (1.0,) * 12), 0.002)
+
+
+def test_gaps_from_samples_fast_path_equals_the_general_one() -> None:
+    from drivers.frames import GapSample
+    from drivers.nodes import gaps_from_samples
+
+    left = GapSample(Side.LEFT, 3, (None, 0.005, 0.0051, None, None, 0.0049, None, None, None, 0.005))
+    right = GapSample(Side.RIGHT, 3, tuple(0.005 + 1e-7 * k for k in range(10)))
+    want = np.array([np.nan, 0.005, 0.0051, np.nan, np.nan, 0.0049, np.nan, np.nan, np.nan, 0.005,
+                     *(0.005 + 1e-7 * k for k in range(10))])
+    got = gaps_from_samples(left, right)
+    assert got.dtype == np.float64 and got.tobytes() == want.tobytes()
+    np.testing.assert_array_equal(gaps_from_samples(None, right)[10:], want[10:])
+    assert np.isnan(gaps_from_samples(None, right)[:10]).all()
+    np.testing.assert_array_equal(gaps_from_samples(right, left), want)   # placed by side, not by argument
