@@ -148,7 +148,8 @@ class TrayEmulator:
         self.state = self.plant.landed_state()
         # The period kernel's work array (kernels.work_size): the coil drivers' set-points [A] over the
         # last integration, the magnet forces [N] at its start, and the truth at the start of the last
-        # period (advance / advance_period): gaps (NaN where uncovered), pose, currents.
+        # period (advance / advance_period): gaps [m] (NaN where uncovered), pose (z [m], p, q [rad]),
+        # currents [A]; with start_t [s] and start_x_cg [m].
         self._work = np.zeros(kernels.work_size(n))
         self._command = self._work[:n]
         self._forces = self._work[n:2 * n]
