@@ -29,14 +29,13 @@ from procedures import PROCEDURES, get_procedure
 
 COMPONENTS = {
     "emulator: sample the sensors (on_sync)": ("plantsim/emulator.py", "on_sync"),
-    "emulator: apply command, integrate (advance_period)": ("plantsim/emulator.py", "advance_period"),
-    "  plant (RK4 kernel, 2 substeps/period)": ("plantsim/tray.py", "step_with_forces"),
+    "emulator: apply command, integrate (advance)": ("plantsim/emulator.py", "advance"),
+    "  integrate (one period kernel, 2 RK4 substeps)": ("plantsim/emulator.py", "_integrate"),
     "controller node (frames <-> core, quantisation)": ("controller/node.py", "step"),
-    "  controller step (all)": ("controller/tray_controller.py", "step"),
-    "    estimator predict (kernel)": ("controller/tray_controller.py", "_predict"),
-    "    estimator update (kernel)": ("controller/kalman.py", "update"),
-    "    PD (kernel)": ("controller/pd.py", "step"),
-    "    allocation and bias (kernel)": ("controller/kernels.py", "triangular_bias"),
+    "  controller step (sense_period, act_period kernels and Python)": ("controller/tray_controller.py",
+                                                                       "_step_kernels"),
+    "    pose integrators": ("controller/pose.py", "step"),
+    "    supervisor": ("controller/statemachine.py", "advance"),
     "trace row": ("bench/mil.py", "_record"),
     "MIL loop (all, incl. trace)": ("bench/mil.py", "step"),
 }
