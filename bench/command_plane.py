@@ -185,7 +185,8 @@ def _check_inject(args: Mapping[str, Any]) -> None:
 
 class CommandServer:
     """Serves a running CanBench's commands on its Zenoh session. Every bench operation runs under one
-    lock, so commands and any pacing thread never interleave on the bench."""
+    lock, so commands and any pacing thread never interleave on the bench; :meth:`quiesce` closes the
+    plane to commands and takes the bench (a tear-down that must land the tray)."""
 
     def __init__(self, bench: CanBench, telemetry: Telemetry) -> None:
         self.bench = bench
@@ -193,6 +194,7 @@ class CommandServer:
         self.handled = 0
         self.refused = 0
         self._shutdown: threading.Event | None = None
+        self._closed: str | None = None
         telemetry.serve("bench/cmd/*", self._on_command, blocking=True)
         telemetry.serve("bench/status", lambda *_: (True, encode_json(self.status())), blocking=False)
         telemetry.serve("bench/schema", lambda *_: (True, encode_json(schema_document())), blocking=False)
@@ -204,11 +206,24 @@ class CommandServer:
     def status(self) -> dict[str, Any]:
         return {"ok": True, **self.bench.status()}
 
+    def quiesce(self, reason: str, timeout_s: float) -> bool:
+        """Refuse every command from now on (the reply names ``reason``) and wait up to ``timeout_s`` for
+        the one in progress, if any, to finish. True: the caller now holds :attr:`lock` (release it when
+        done) and nothing else drives the bench; False: a command is still running after the timeout."""
+        self._closed = reason
+        return self.lock.acquire(timeout=timeout_s)
+
+    def _check_open(self, cmd: Command) -> None:
+        if self._closed is not None and cmd.verb != "shutdown":
+            raise CommandError(f"{cmd.verb}: refused, the bench takes no more commands ({self._closed})")
+
     def _on_command(self, node_topic: str, payload: bytes) -> tuple[bool, bytes]:
         verb = node_topic.rsplit("/", 1)[-1]
         try:
             cmd = parse_command(verb, payload)
+            self._check_open(cmd)              # (a tear-down may hold the lock: refuse at once, not after it)
             with self.lock:
+                self._check_open(cmd)
                 extra = self.execute(cmd)
         except Exception as exc:  # every failure is a reply naming it; the bench goes on
             from bench.orchestrator import BenchError

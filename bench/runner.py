@@ -129,6 +129,19 @@ def run_procedure(name: str, out_dir: Path, *, config_path: str | None = None, o
 
     plug_cls = make_plug(cfg, capacity_s=total_s + 1.0, out_dir=out, progress=display, on_create=created)
 
+    saved_rows: list[int] = []      # the trace length save_timeline wrote
+
+    @htf.measures(htf.Measurement("teardown").doc(
+        "what the tear-down found and did: nothing to land, landed under control, or why the coils were "
+        "de-energised (an aborted or failed procedure that left the tray up)"))
+    @htf.plug(bench=BenchPlug)
+    def safe_end(test: Any, bench: BenchPlug) -> None:
+        """Teardown, first: whatever the phases left (an abort, an error), a levitated tray lands under
+        control before anything is saved, so the landing is in the events, the trace and the record."""
+        outcome = bench.safe_end()
+        test.measurements.teardown = outcome
+        test.logger.info("tear-down: %s", outcome)
+
     @htf.plug(bench=BenchPlug)
     def save_timeline(test: Any, bench: BenchPlug) -> None:
         """Teardown: the run's events and signals go to the run directory even if a phase failed."""
@@ -136,12 +149,13 @@ def run_procedure(name: str, out_dir: Path, *, config_path: str | None = None, o
         if rig_saver is not None:      # a rig with its own trace layout (EMS)
             rig_saver(out, test)
             return
+        saved_rows.append(bench.trace.length)
         _save_trace(out / "trace.npz", bench.trace)
-        (out / "events.json").write_text(json.dumps([{"t_s": round(t, 6), "event": e} for t, e in bench.events],
-                                                    indent=1))
+        _save_events(out / "events.json", bench.events)
         test.attach("events.json", json.dumps(bench.events), "application/json")
 
-    group = htf.PhaseGroup(main=phases, teardown=[save_timeline]).with_plugs(bench=plug_cls, operator=operator)
+    teardown = [safe_end, save_timeline] if cfg.rig == "tray" else [save_timeline]
+    group = htf.PhaseGroup(main=phases, teardown=teardown).with_plugs(bench=plug_cls, operator=operator)
     test = htf.Test(group, test_name=name, test_description=procedure.summary, procedure=name,
                     level=cfg.level, bench_config=config_to_dict(cfg))
     test.configure(default_dut_id=f"{cfg.rig}-{cfg.level}")
@@ -168,6 +182,11 @@ def run_procedure(name: str, out_dir: Path, *, config_path: str | None = None, o
                              wall_s=wall)
         trace = plugs[0].trace if plugs else None
         events = plugs[0].events if plugs else []
+        if plugs and saved_rows:
+            # After the plug's tear-down (the processes stopped): whatever came after save_timeline too.
+            _save_events(out / "events.json", events)
+            if trace is not None and trace.length != saved_rows[-1]:
+                _save_trace(out / "trace.npz", trace)
         if cfg.level == "mil" and cfg.telemetry.enabled and cfg.telemetry.record and trace is not None \
                 and trace.length >= 2:
             # No processes at mil, so no live plane: the same recording, written from the trace.
@@ -215,6 +234,10 @@ def _one_ctrl_c(name: str) -> Callable[[], None]:
         threading.excepthook = previous_hook
 
     return restore
+
+
+def _save_events(path: Path, events: Sequence[tuple[float, str]]) -> None:
+    path.write_text(json.dumps([{"t_s": round(t, 6), "event": e} for t, e in events], indent=1))
 
 
 def _save_trace(path: Path, trace: Trace) -> None:

@@ -2,11 +2,17 @@
 
 Phases are written against :class:`BenchPlug` (an automatic placeholder); a run substitutes the concrete
 plug for its level (``mil`` in-process, ``sil`` over CAN through the orchestrator) with ``with_plugs``.
-Tear-down always de-energises the coils.
+Whatever a procedure leaves behind (an aborted or failed run), :meth:`BenchPlug.safe_end` brings the bench to
+a safe state: a levitated tray lands under control on the ramp (LANDING -> IDLE, bounded by
+:func:`landing_timeout_s`); if that cannot complete, the coils are de-energised and the events say why. The
+runner calls it in a tear-down phase (so the landing is in the run's events and record); the plug's
+tear-down calls it again (a no-op by then) before it stops the processes.
 """
 
 from __future__ import annotations
 
+import contextlib
+import threading
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -21,11 +27,23 @@ from bench.mil import MilBench, Move
 from bench.orchestrator import MIN_LOCKSTEP_SPEED, REQUEST_TIMEOUT_S, BenchError, CanBench
 from bench.telemetry import TelemetryError
 from bench.trace import Trace
-from controller.statemachine import LEVITATED, State
+from controller.statemachine import LEVITATED, State, SupervisorParams
 from procedures.analysis import loop_statistics, switch_events
 
 ProgressFn = Callable[[float, str], None]
 WATCHDOG_LANDING_S = 1.0   # 10 ms watchdog + a ramp from 8 A at 400 A/s + the fall and bounce, with margin
+SAFE_END_STEP_S = 0.25     # bench seconds per step while a tear-down landing waits for IDLE
+SAFE_END_WAIT_S = 30.0     # wall seconds a tear-down waits for an aborted phase to let go of the bench
+SAFE_END_MARGIN_S = 1.0    # bench seconds beyond the landing ramp and the coil-off ramp before giving up
+
+
+def landing_timeout_s(cfg: BenchConfig) -> float:
+    """Bench seconds a tear-down landing may take: the cosine ramp, the coil-off ramp, a margin."""
+    return cfg.controller.lift_duration_s + SupervisorParams.coil_off_ramp_s + SAFE_END_MARGIN_S
+
+
+class SafeEndError(RuntimeError):
+    """A tear-down landing that could not complete (the message says why; the coils were de-energised)."""
 
 
 class BenchPlug(base_plugs.BasePlug):
@@ -91,6 +109,44 @@ class BenchPlug(base_plugs.BasePlug):
         """Every period so far is in the record (readable), and so is the injected fault."""
         raise NotImplementedError
 
+    def safe_end(self) -> str:
+        """Bring the bench to a safe state, whatever the procedure left: a levitated tray (LIFTING,
+        LEVITATING, TRAVELLING or LANDING) lands under control, the controller running until IDLE within
+        :func:`landing_timeout_s`; if it cannot, the coils are de-energised. Every step is an event
+        ("tear-down: ..."); returns the outcome in one line. Safe to call again (then nothing to do)."""
+        raise NotImplementedError
+
+    def _note(self, label: str) -> None:
+        """An event on the run's timeline from the tear-down (never through the command plane)."""
+        raise NotImplementedError
+
+    def _land_now(self) -> None:
+        raise NotImplementedError
+
+    def _advance(self, t: float) -> None:
+        raise NotImplementedError
+
+    def _land_under_control(self) -> str:
+        """The landing itself (the caller holds the bench). SafeEndError if it did not reach IDLE."""
+        state = self.state
+        if state not in LEVITATED:
+            return f"nothing to land: the tray is on its pads (state {state.name})"
+        t0 = self.now
+        deadline = t0 + landing_timeout_s(self.config)
+        self._note(f"tear-down: the procedure left the tray {state.name}: landing under control")
+        if state is not State.LANDING:
+            self._land_now()
+        while self.now < deadline - 1e-9:
+            self._advance(min(deadline, self.now + SAFE_END_STEP_S))
+            state = self.state
+            if state is State.IDLE:
+                outcome = f"landed under control (IDLE after {self.now - t0:.2f} s)"
+                self._note(f"tear-down: {outcome}")
+                return outcome
+            if state is State.FAULT:
+                raise SafeEndError(f"the controller dropped the tray during the landing ({self.fault_reason})")
+        raise SafeEndError(f"the landing did not reach IDLE within {deadline - t0:.2f} s (state {state.name})")
+
 
 class MilBenchPlug(BenchPlug):
     """Model-in-the-loop: the cores stepped in-process; bench time runs as fast as the CPU allows."""
@@ -101,6 +157,8 @@ class MilBenchPlug(BenchPlug):
     def __init__(self) -> None:
         super().__init__()
         self.bench = MilBench(self.config, capacity_s=self.capacity_s)
+        # Held by every bench operation: a tear-down waits for an aborted phase's step to end.
+        self._lock = threading.RLock()
         if type(self).on_create is not None:
             type(self).on_create(self)  # type: ignore[misc]
 
@@ -126,42 +184,75 @@ class MilBenchPlug(BenchPlug):
 
     def run_until(self, t: float) -> None:
         progress = self.progress
-        if progress is None:
-            self.bench.run_until(t)
-        else:
-            self.bench.run_until(t, lambda now: progress(now, self.bench.controller.state.name))
+        with self._lock:
+            if progress is None:
+                self.bench.run_until(t)
+            else:
+                self.bench.run_until(t, lambda now: progress(now, self.bench.controller.state.name))
 
     def levitate(self) -> None:
-        self.bench.levitate()
+        with self._lock:
+            self.bench.levitate()
 
     def land(self) -> None:
-        self.bench.land()
+        with self._lock:
+            self.bench.land()
 
     def move(self, distance_m: float, duration_s: float, start_s: float | None = None) -> Move:
-        return self.bench.move(distance_m, duration_s, start_s)
+        with self._lock:
+            return self.bench.move(distance_m, duration_s, start_s)
 
     def set_pose_control(self, on: bool) -> None:
-        self.bench.set_pose_control(on)
+        with self._lock:
+            self.bench.set_pose_control(on)
 
     def mark(self, label: str) -> None:
-        self.bench.event(label)
+        with self._lock:
+            self.bench.event(label)
 
     def inject(self, fault: str, channel: int = 0, value: int = 0) -> None:
         from drivers.frames import FaultInjection, FaultKind
 
-        self.bench.emulator.on_fault(FaultInjection(FaultKind[fault.upper().replace("-", "_")], channel, value))
-        self.bench.event(f"inject {fault} channel {channel} value {value}")
+        with self._lock:
+            self.bench.emulator.on_fault(FaultInjection(FaultKind[fault.upper().replace("-", "_")], channel, value))
+            self.bench.event(f"inject {fault} channel {channel} value {value}")
 
     def record_complete(self) -> bool:
         tr = self.bench.trace
         return bool(tr.length == self.bench.step_index and np.all(np.diff(tr.t[: tr.length]) > 0)
                     and any(label.startswith("inject ") for _, label in self.bench.events))
 
-    def tearDown(self) -> None:
-        """Coils off if a phase left the tray up (an aborted procedure): the controller drops to FAULT."""
+    def _note(self, label: str) -> None:
+        self.bench.event(label)
+
+    def _land_now(self) -> None:
+        self.bench.land()
+
+    def _advance(self, t: float) -> None:
+        self.bench.run_until(t)
+
+    def safe_end(self) -> str:
+        # (An aborted phase's thread gets OpenHTF's termination at its next bytecode: the lock comes soon.)
+        if not self._lock.acquire(timeout=SAFE_END_WAIT_S):
+            return self._de_energise("the aborted phase still holds the bench")
+        try:
+            return self._land_under_control()
+        except SafeEndError as exc:
+            return self._de_energise(str(exc))
+        finally:
+            self._lock.release()
+
+    def _de_energise(self, why: str) -> str:
+        """Coils off (the controller drops to FAULT, the tray falls onto its pads), and why."""
         if self.state in LEVITATED:
-            self.bench.controller.supervisor.fault(self.bench.now, "procedure ended with the tray levitated")
-            self.bench.event("tear-down: coils de-energised")
+            self.bench.controller.supervisor.fault(self.bench.now, f"tear-down: {why}")
+        self.bench.event(f"tear-down: could not land under control ({why}): coils de-energised")
+        return f"coils de-energised: {why}"
+
+    def tearDown(self) -> None:
+        """After the runner's tear-down phase this finds the tray on its pads; otherwise it lands it."""
+        if self.state in LEVITATED:
+            self.safe_end()
 
 
 class CanBenchPlug(BenchPlug):
@@ -191,6 +282,11 @@ class CanBenchPlug(BenchPlug):
         self._trace: Trace | None = None
         self._trace_n = -1
         self._watchdog_landed = False
+        self._safe_end: str | None = None     # what safe_end did, once it has (it is not repeated)
+        # The bench's one lock (the command server's, when there is a plane): held by every operation on
+        # the bench, so a tear-down waits for an aborted phase's command instead of racing it.
+        self._lock: threading.RLock = self.bench.commands.lock if self.bench.commands is not None \
+            else threading.RLock()
         if type(self).on_create is not None:
             type(self).on_create(self)  # type: ignore[misc]
 
@@ -203,6 +299,11 @@ class CanBenchPlug(BenchPlug):
         except TelemetryError as exc:
             self.bench.check_alive()      # a dead process is the better explanation
             raise BenchError(f"{verb}: {exc}") from None
+
+    def _direct(self, op: Callable[[], None]) -> None:
+        """A bench operation without the plane (telemetry off), under the bench's lock."""
+        with self._lock:
+            op()
 
     @property
     def now(self) -> float:
@@ -234,13 +335,15 @@ class CanBenchPlug(BenchPlug):
         progress = self.progress
         if not self.bench.controller_alive():
             # (its death was provoked, see kill; any other death raises in the command below)
-            self.bench.check_alive()
-            self.bench.run_plant_without_controller(max(0.0, t - self.bench.now))
-            self._watchdog_landed = True
-            self._trace = None
+            with self._lock:
+                self.bench.check_alive()
+                self.bench.run_plant_without_controller(max(0.0, t - self.bench.now))
+                self._watchdog_landed = True
+                self._trace = None
             return
         if self.client is None:
-            self.bench.run_until(t, None if progress is None else (lambda now: progress(now, self.state.name)))
+            with self._lock:
+                self.bench.run_until(t, None if progress is None else (lambda now: progress(now, self.state.name)))
             return
         # One bench second per query, so progress shows and no query waits long (the bench's own
         # lockstep budget applies inside; a stuck bench answers with its error).
@@ -251,24 +354,27 @@ class CanBenchPlug(BenchPlug):
                 progress(self.bench.now, self.state.name)
 
     def levitate(self) -> None:
-        self._command("levitate") if self.client is not None else self.bench.levitate()
+        self._command("levitate") if self.client is not None else self._direct(self.bench.levitate)
 
     def land(self) -> None:
-        self._command("land") if self.client is not None else self.bench.land()
+        self._command("land") if self.client is not None else self._direct(self.bench.land)
 
     def move(self, distance_m: float, duration_s: float, start_s: float | None = None) -> Move:
         start = self.now if start_s is None else start_s
         if self.client is not None:
             self._command("move", distance_m=distance_m, duration_s=duration_s, start_s=start)
         else:
-            self.bench.move(distance_m, duration_s, start_s=start)
+            self._direct(lambda: self.bench.move(distance_m, duration_s, start_s=start))
         return Move(start, duration_s, float("nan"), float("nan"))
 
     def set_pose_control(self, on: bool) -> None:
-        self._command("pose", on=on) if self.client is not None else self.bench.set_pose_control(on)
+        if self.client is not None:
+            self._command("pose", on=on)
+        else:
+            self._direct(lambda: self.bench.set_pose_control(on))
 
     def mark(self, label: str) -> None:
-        self._command("mark", label=label) if self.client is not None else self.bench.event(label)
+        self._command("mark", label=label) if self.client is not None else self._direct(lambda: self.bench.event(label))
 
     def inject(self, fault: str, channel: int = 0, value: int = 0) -> None:
         from bench.command_plane import FAULT_VALUES, SENSOR_FAULT_KINDS
@@ -281,7 +387,7 @@ class CanBenchPlug(BenchPlug):
         if self.client is not None:
             self._command("inject", **args)
         else:
-            self.bench.inject_fault(fault, channel, value)
+            self._direct(lambda: self.bench.inject_fault(fault, channel, value))
 
     def kill(self, process: str) -> float:
         return self.bench.kill(process)
@@ -303,22 +409,77 @@ class CanBenchPlug(BenchPlug):
         rows = self.bench.controller_rows()
         return loop_statistics(rows["period_s"], rows["latency_s"], rows["missing"])
 
-    def tearDown(self) -> None:
-        """Land if a phase left the tray up and the bench still answers, then stop every process."""
+    def _note(self, label: str) -> None:
+        self.bench.event(label, kind="teardown")
+
+    def _land_now(self) -> None:
+        self.bench.land()
+
+    def _advance(self, t: float) -> None:
+        self.bench.run_until(t)
+        self._trace = None
+
+    def _step_timeout_s(self) -> float:
+        """Wall seconds one plane step of run_until may take (the bench's lockstep budget)."""
+        return self.RUN_STEP_S / MIN_LOCKSTEP_SPEED + 2 * REQUEST_TIMEOUT_S
+
+    def safe_end(self) -> str:
+        if self._safe_end is None:
+            self._safe_end = self._bring_to_safe_state()
+        return self._safe_end
+
+    def _bring_to_safe_state(self) -> str:
+        # Close the plane first: the aborted phase's thread may still be alive (OpenHTF's termination only
+        # lands when its query returns), its command still running in the plane's worker; talking to the
+        # bench beside it would race for the controller's replies. Wait for that command, then own the bench.
+        if self.bench.commands is not None:
+            owned = self.bench.commands.quiesce("tear-down: the bench lands the tray and stops",
+                                                self._step_timeout_s())
+        else:
+            owned = self._lock.acquire(timeout=self._step_timeout_s())
+        if not owned:
+            return self._de_energise(f"a command of the aborted phase still ran after "
+                                     f"{self._step_timeout_s():.0f} s")
         try:
-            if not self.bench.controller_alive() and self._watchdog_landed:
-                self.bench.event("tear-down: the controller is gone; the tray landed on the watchdogs already")
-            elif not self.bench.controller_alive():
-                self.bench.event("tear-down: the controller is gone; landing on the coil drivers' watchdogs")
-                self.bench.run_plant_without_controller(WATCHDOG_LANDING_S)
-            elif self.state in (State.LEVITATING, State.TRAVELLING):
-                self.bench.land()
-                self.bench.run_until(self.bench.now + self.config.controller.lift_duration_s + 1.0)
-        except BenchError as exc:
-            self.bench.event(f"tear-down: could not land ({exc})")
+            if not self.bench.controller_alive():
+                if self._watchdog_landed:
+                    outcome = "the controller is gone; the tray landed on the watchdogs already"
+                    self._note(f"tear-down: {outcome}")
+                else:
+                    outcome = "the controller is gone; the tray landed on the coil drivers' watchdogs"
+                    self._note("tear-down: the controller is gone; landing on the coil drivers' watchdogs")
+                    self.bench.run_plant_without_controller(WATCHDOG_LANDING_S)
+                    self._watchdog_landed = True
+                    self._trace = None
+                return outcome
+            return self._land_under_control()
+        except (SafeEndError, BenchError) as exc:
+            return self._de_energise(str(exc))
+        finally:
+            self._lock.release()
+
+    def _de_energise(self, why: str) -> str:
+        """The landing cannot complete: say why, then stop the bench (STOP first: the controller sends a
+        disabling command, the tray falls onto its pads)."""
+        self._note(f"tear-down: could not land under control ({why}): coils de-energised")
+        if self.client is not None:
+            self.client.close()
+            self.client = None
+        self.bench.stop()
+        self._trace = None
+        return f"coils de-energised: {why}"
+
+    def tearDown(self) -> None:
+        """Land if the tray is still up (the runner's tear-down phase normally did), then stop every process."""
+        try:
+            self.safe_end()
+        except Exception as exc:  # the processes are stopped whatever happened
+            with contextlib.suppress(Exception):
+                self._note(f"tear-down: {type(exc).__name__}: {exc}")
         finally:
             if self.client is not None:
                 self.client.close()
+                self.client = None
             self.bench.stop()
 
 

@@ -9,9 +9,13 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from bench.cli import main
+from bench.config import load_config
+from controller.statemachine import State
+from procedures.common import CONTROLLED_LANDING_SPEED_MM_S, pad_floor_z
 
 
 def run_cli(*args: str) -> subprocess.CompletedProcess[str]:
@@ -95,7 +99,9 @@ def test_run_pass_then_fail_exit_codes_and_no_overwrite(tmp_path: Path) -> None:
 
 def test_ctrl_c_aborts_once_writes_the_record_and_exits(tmp_path: Path) -> None:
     """Two Ctrl-C in a row (a second one inside OpenHTF's handler used to deadlock it): the run ends as
-    ABORTED with its record written, and the process exits by itself."""
+    ABORTED with its record written, and the process exits by itself. The hovering tray lands under
+    control first (it used to be dropped: coils off at once), and the record says so (``sil``:
+    tests/bench/test_teardown.py)."""
     out = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "-m", "bench.cli", "run", "levitation", "--out", str(out), "--quiet",
                              "--no-figures", "--set", "level=mil", "--set", "levitation.hold_s=120"],
@@ -115,4 +121,20 @@ def test_ctrl_c_aborts_once_writes_the_record_and_exits(tmp_path: Path) -> None:
             proc.wait()
     assert proc.returncode == 1, err
     assert "Ctrl-C: aborting" in err and "Traceback" not in err
-    assert json.loads((out / "record.json").read_text())["outcome"] == "ABORTED"
+    record = json.loads((out / "record.json").read_text())
+    assert record["outcome"] == "ABORTED"
+    teardown = {ph["name"]: ph for ph in record["phases"]}["safe_end"]["measurements"]["teardown"]
+    assert teardown["measured_value"].startswith("landed under control")
+    with np.load(out / "trace.npz") as tr:
+        t, z, state, current = tr["t"], tr["z"], tr["state"], tr["current"]
+    changes = state[np.r_[0, np.flatnonzero(np.diff(state)) + 1]].tolist()
+    assert changes[-3:] == [State.LEVITATING, State.LANDING, State.IDLE], changes
+    t_landing = float(t[np.flatnonzero(state == State.LANDING)[0]])
+    vz = np.gradient(z, t)
+    touchdown = (z < pad_floor_z(load_config()) + 0.5e-3) & (t >= t_landing)
+    assert touchdown.any() and -np.min(vz[touchdown]) * 1e3 <= CONTROLLED_LANDING_SPEED_MM_S   # a drop: 313 mm/s
+    assert float(np.nanmax(current[-1])) < 0.05
+    events = [e["event"] for e in json.loads((out / "events.json").read_text())]
+    assert "tear-down: the procedure left the tray LEVITATING: landing under control" in events
+    assert events.index("state LANDING") < events.index("state IDLE")
+    assert any(e.startswith("tear-down: landed under control") for e in events)

@@ -113,6 +113,14 @@ def test_commands_over_the_plane_drive_the_bench(bench: CanBench) -> None:
         client.command("run-until", t_s=2.5)
         client.command("mark", label="checked")
         assert client.status()["state"] == "LEVITATING"     # one sensor of four under a corner: still held
+        # a tear-down closes the plane: it owns the bench, every later command is refused, status still answers
+        assert bench.commands.quiesce("tear-down test", timeout_s=5.0)
+        try:
+            with pytest.raises(CommandRefused, match=r"takes no more commands \(tear-down test\)"):
+                client.command("run-until", t_s=3.0)
+            assert client.status()["t_s"] == pytest.approx(2.5)
+        finally:
+            bench.commands.lock.release()
     rows = read_rows(bench.out_dir / "controller.bin", CONTROLLER_ROW)
     plant = read_rows(bench.out_dir / "plant.bin", PLANT_ROW)
     late = rows["t"] > 2.1
