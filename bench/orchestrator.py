@@ -449,16 +449,15 @@ class CanBench:
                 self._hub = None
 
     def _stop_bench(self) -> None:
-        # The watcher first: the processes are about to end on purpose, not die.
-        self._watch_stop.set()
-        if self._watcher is not None:
-            self._watcher.join(1.0)
-            self._watcher = None
+        self._watch_stop.set()      # before STOP: the processes are about to end on purpose, not die
         if self._bus is not None and self._children + self._threads:
             with contextlib.suppress(Exception):  # best effort: a dead bus must not stop the shutdown
                 self._send(BenchRequest(BenchCommand.STOP, 0, self._next_request_id()))
             time.sleep(0.1)
         self._stop_threads.set()
+        if self._watcher is not None:
+            self._watcher.join(1.0)
+            self._watcher = None
         for th in self._threads:
             th.join(3.0)
         self._threads.clear()
