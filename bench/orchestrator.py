@@ -449,12 +449,12 @@ class CanBench:
                 self._hub = None
 
     def _stop_bench(self) -> None:
+        self._watch_stop.set()      # before STOP: the processes are about to end on purpose, not die
         if self._bus is not None and self._children + self._threads:
             with contextlib.suppress(Exception):  # best effort: a dead bus must not stop the shutdown
                 self._send(BenchRequest(BenchCommand.STOP, 0, self._next_request_id()))
             time.sleep(0.1)
         self._stop_threads.set()
-        self._watch_stop.set()
         if self._watcher is not None:
             self._watcher.join(1.0)
             self._watcher = None
