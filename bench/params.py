@@ -2,17 +2,17 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 from bench.config import BenchConfig
-from controller.active_set import EdgeRule
-from controller.kalman import KalmanTuning
-from controller.pd import PdGains
-from controller.pose import PoseGains
-from controller.statemachine import SupervisorParams
-from controller.tray_controller import ControllerParams, TrayModel
-from drivers.nodes import CoilDriverParams
-from plantsim.emulator import EmulatorParams
-from plantsim.sensors import SensorParams
 from plantsim.tray import TrayParams
+
+if TYPE_CHECKING:
+    # Imported where used: the plant emulator and the recorder need no controller (its compiled kernels
+    # take a second to load), the controller no emulator.
+    from controller.tray_controller import ControllerParams
+    from plantsim.emulator import EmulatorParams
+    from plantsim.sensors import SensorParams
 
 
 def plant_params(cfg: BenchConfig) -> TrayParams:
@@ -22,6 +22,13 @@ def plant_params(cfg: BenchConfig) -> TrayParams:
 
 
 def controller_params(cfg: BenchConfig, plant: TrayParams) -> ControllerParams:
+    from controller.active_set import EdgeRule
+    from controller.kalman import KalmanTuning
+    from controller.pd import PdGains
+    from controller.pose import PoseGains
+    from controller.statemachine import SupervisorParams
+    from controller.tray_controller import ControllerParams, TrayModel
+
     c = cfg.controller
     model = TrayModel(mass_kg=cfg.tray.mass_kg, length_m=plant.length_m, width_m=plant.width_m,
                       k_mag=cfg.tray.k_mag_n_m2_per_a2, gap_nom_m=plant.gap_nom_m,
@@ -41,12 +48,17 @@ def controller_params(cfg: BenchConfig, plant: TrayParams) -> ControllerParams:
 
 
 def emulator_params(cfg: BenchConfig) -> EmulatorParams:
+    from drivers.nodes import CoilDriverParams
+    from plantsim.emulator import EmulatorParams
+
     return EmulatorParams(plant=plant_params(cfg), sensors=sensor_params(cfg), period_s=1.0 / cfg.control.rate_hz,
                           delay_samples=cfg.control.delay_samples,
                           coil=CoilDriverParams(current_limit_a=cfg.tray.current_max_a))
 
 
 def sensor_params(cfg: BenchConfig) -> SensorParams:
+    from plantsim.sensors import SensorParams
+
     s = cfg.sensors
     return SensorParams(gap_noise_m=s.noise_um * 1e-6, gap_bias_bound_m=s.bias_um * 1e-6,
                         x_noise_m=s.x_noise_mm * 1e-3, seed=s.seed)

@@ -19,12 +19,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
-from filterpy.kalman import KalmanFilter
 
 from controller import kernels
+
+if TYPE_CHECKING:   # filterpy (and the scipy.stats it imports, ~1.5 s) only for the reference path
+    from filterpy.kalman import KalmanFilter
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
@@ -194,6 +197,8 @@ class TrayKalman:
         self._take(kf)
 
     def _filterpy(self, dim_z: int) -> KalmanFilter:
+        from filterpy.kalman import KalmanFilter
+
         kf = KalmanFilter(dim_x=N_STATE, dim_z=dim_z)
         kf.x = self.x[:, None].copy()
         kf.P = self.P.copy()

@@ -17,8 +17,6 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
-from plantsim import kernels
-
 FloatArray = npt.NDArray[np.float64]
 
 GRAVITY_M_S2 = 9.81
@@ -142,6 +140,10 @@ class TrayPlant:
     """
 
     def __init__(self, params: TrayParams) -> None:
+        # (the compiled kernels are imported where used: TrayParams alone, e.g. the recorder's geometry,
+        # needs no numba)
+        from plantsim import kernels
+
         self.params = params
         self._mx = np.asarray(params.magnet_x_m, dtype=float)
         self._my = np.asarray(params.magnet_y_m, dtype=float)
@@ -242,6 +244,8 @@ class TrayPlant:
         Computed by the compiled kernel :func:`plantsim.kernels.rk4_step`; :meth:`step_reference` is the
         same step in numpy (the readable definition the kernel is tested against).
         """
+        from plantsim import kernels
+
         n = self._mx.shape[0]
         pose, rate, cur, forces = np.empty(3), np.empty(3), np.empty(n), np.empty(n)
         kernels.rk4_step(np.ascontiguousarray(state.pose, dtype=float), np.ascontiguousarray(state.rate, dtype=float),
