@@ -15,6 +15,7 @@ import can
 
 from bench.config import BenchConfig, load_config
 from bench.rt import apply_policy
+from bench.startup import add_wait_go, wait_for_go
 from bench.telemetry import ProcessTelemetry, RowKind, Telemetry, TelemetryError, endpoint
 from drivers.codec import TrayCodec
 from drivers.transport import BusConfig, open_bus
@@ -27,13 +28,20 @@ class Servable(Protocol):
 def node_main(argv: Sequence[str] | None, *, prog: str, record: str, telemetry_kind: RowKind,
               build: Callable[[BenchConfig, can.BusABC, TrayCodec, Path | None, ProcessTelemetry | None],
                               Servable]) -> int:
-    """Parse ``--config RUN/config.json --out RUN``, open the configured bus (and, with telemetry on, a
-    Zenoh session to the bench endpoint), serve until stopped (SIGTERM from the orchestrator ends the
-    process; a STOP request ends the controller's loop). The servable closes its telemetry."""
+    """Parse ``--config RUN/config.json --out RUN [--wait-go]``, open the configured bus (and, with
+    telemetry on, a Zenoh session to the bench endpoint), serve until stopped (SIGTERM from the
+    orchestrator ends the process; a STOP request ends the controller's loop). The servable closes its
+    telemetry. ``--wait-go``: the process is started before its configuration exists (the heavy imports,
+    numba's cached kernels and the DBC parse then overlap the hub's and the recorder's start) and goes on
+    at a line on stdin."""
     ap = argparse.ArgumentParser(prog=prog)
     ap.add_argument("--config", required=True, type=Path, help="run configuration (JSON written by the bench)")
     ap.add_argument("--out", type=Path, help=f"run directory for {record}")
+    add_wait_go(ap)
     args = ap.parse_args(argv)
+    codec = TrayCodec()          # (the DBC parse, before the go as well)
+    if not wait_for_go(args):
+        return 1                 # the orchestrator gave up before the bench was up
     cfg = load_config(base=json.loads(args.config.read_text()))
     telemetry = None
     if cfg.telemetry.enabled:
@@ -47,7 +55,7 @@ def node_main(argv: Sequence[str] | None, *, prog: str, record: str, telemetry_k
     try:
         stop = threading.Event()
         signal.signal(signal.SIGTERM, lambda *_: stop.set())   # the orchestrator's stop: finish cleanly
-        node = build(cfg, bus, TrayCodec(), args.out, telemetry)
+        node = build(cfg, bus, codec, args.out, telemetry)
         policy = apply_policy(cfg, "controller" if telemetry_kind == "controller" else "plant")
         if policy is not None:
             print(f"{prog}: real-time scheduling: {policy.note}", flush=True)

@@ -6,9 +6,12 @@ process and the controller process; ``virtual`` runs both loops as threads of th
 The orchestrator is itself a node (the supervisor): it sends bench requests, watches heartbeats and the
 controller's status, and logs every frame of the bus to ``DIR/can.log`` (candump format).
 Any death of a process it started raises :class:`BenchProcessError` naming the process and its exit code.
+Start-up: every process is started at once and imports while the hub and the telemetry plane come up
+(``--wait-go``, :mod:`bench.startup`); the recorder goes on once ``DIR/config.json`` is written, the nodes
+once the recorder listens, and the bench is up at the last node's first heartbeat.
 
 With ``telemetry.enabled`` the bench is also the hub of its Zenoh plane (``bench.telemetry``): it listens
-on the bench endpoint, starts the recorder process (``DIR/telemetry.rrd``) before the others, serves the
+on the bench endpoint, has the recorder process (``DIR/telemetry.rrd``) listen before the others go, serves the
 command plane (``bench.command_plane``), and publishes node status (heartbeats, measured coil currents)
 and its own events. ``DIR/telemetry.json`` says where the plane is.
 """
@@ -71,6 +74,8 @@ RECORDER_FINISH_S = 15.0
 REQUEST_TIMEOUT_S = 10.0
 MIN_LOCKSTEP_SPEED = 0.05          # x real time below which run_until is declared stuck
 WATCH_PERIOD_S = 0.02              # the supervisor polls every process it started this often
+STOP_GRACE_S = 0.1                 # after STOP: the controller's own exit, at most this long, before SIGTERM
+READER_WAKE_S = 0.02               # the supervisor's reader checks for the stop this often (when no frame comes)
 
 
 class BenchError(RuntimeError):
@@ -103,13 +108,28 @@ class Death:
 class _Child:
     """A process this orchestrator started (ended only by its own PID)."""
 
-    def __init__(self, name: str, argv: list[str], log_path: Path, env: dict[str, str] | None = None) -> None:
+    def __init__(self, name: str, argv: list[str], log_path: Path, env: dict[str, str] | None = None,
+                 *, wait_go: bool = False) -> None:
         self.name = name
         self.log_path = log_path
         self._log: IO[bytes] = log_path.open("wb")
         # SIGTERM to the child if the thread that started it dies (a crashed orchestrator leaves nothing).
-        self.proc = subprocess.Popen(argv, stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+        # wait_go: started before its configuration exists, it imports and then waits for go() on stdin.
+        self.proc = subprocess.Popen([*argv, "--wait-go"] if wait_go else argv, stdout=self._log,
+                                     stderr=subprocess.STDOUT, stdin=subprocess.PIPE if wait_go else subprocess.DEVNULL,
                                      preexec_fn=die_with_parent_preexec(os.getpid()), env=env)
+        self.went = not wait_go
+
+    def go(self) -> None:
+        """The configuration is written: go on (a child that already died is reported by check_alive)."""
+        stdin = self.proc.stdin
+        if stdin is None:
+            return
+        self.proc.stdin = None
+        self.went = True
+        with contextlib.suppress(OSError):    # (BrokenPipeError: it died; the supervisor names it)
+            stdin.write(b"go\n")
+            stdin.close()
 
     def check(self) -> None:
         code = self.proc.poll()
@@ -123,9 +143,19 @@ class _Child:
         except OSError:
             return "(no log)"
 
-    def stop(self, timeout_s: float = 3.0) -> int | None:
+    def terminate(self) -> None:
+        """SIGTERM (it finishes cleanly); one that never went gets end of input and ends at once."""
+        if self.proc.stdin is not None:
+            with contextlib.suppress(OSError):
+                self.proc.stdin.close()
+            self.proc.stdin = None
         if self.proc.poll() is None:
             self.proc.terminate()
+
+    def stop(self, timeout_s: float = 3.0) -> int | None:
+        """terminate, reap (SIGKILL after ``timeout_s``), close the log; returns the exit code."""
+        self.terminate()
+        if self.proc.poll() is None:
             try:
                 self.proc.wait(timeout_s)
             except subprocess.TimeoutExpired:
@@ -158,6 +188,7 @@ class CanBench:
         self._reader_stop = threading.Event()
         self._status: queue.Queue[ControllerStatus] = queue.Queue()
         self._seen: dict[int, float] = {}
+        self._beat = threading.Event()       # set by the supervisor's reader at every heartbeat
         self._request_id = 0
         self._local_buses: list[can.BusABC] = []
         self.stop_reason: str | None = None
@@ -196,6 +227,21 @@ class CanBench:
         self.out_dir.mkdir(parents=True, exist_ok=True)
         bus_cfg = self.cfg.bus
         channel = bus_cfg.channel
+        config_path = self.out_dir / "config.json"
+        # The processes first, all at once: their imports (numpy, numba's cached kernels, cantools, Zenoh,
+        # Rerun) overlap each other and the hub's start; each waits for its go to read the configuration
+        # (the recorder's once config.json is written, the nodes' once the recorder listens).
+        if self.cfg.telemetry.enabled and self.cfg.telemetry.record:
+            self._spawn_recorder(config_path)
+        if bus_cfg.interface != "virtual":
+            py = [sys.executable, "-m"]
+            if self.cfg.level == "sil":
+                self._children.append(_Child("plant-emulator", [*py, "plantsim.process", "--config",
+                                                                 str(config_path), "--out", str(self.out_dir)],
+                                             self.out_dir / "plant.log", wait_go=True))
+            self._children.append(_Child("controller", [*py, "controller.process", "--config", str(config_path),
+                                                        "--out", str(self.out_dir)], self.out_dir / "controller.log",
+                                         wait_go=True))
         if bus_cfg.interface == "remote" and not channel:
             self._hub = CanHub(log_path=self.out_dir / "hub.log", server=self.cfg.bus.hub_server)
             self._hub.__enter__()
@@ -206,12 +252,11 @@ class CanBench:
         elif bus_cfg.interface == "virtual":
             channel = channel or f"maglev-{uuid.uuid4().hex[:12]}"
         self.cfg = replace(self.cfg, bus=replace(bus_cfg, channel=channel))
-        config_path = self.out_dir / "config.json"
         if self.cfg.telemetry.enabled:
             self._start_telemetry(config_path)
         config_path.write_text(json.dumps(config_to_dict(self.cfg), indent=1))
-        if self.cfg.telemetry.enabled and self.cfg.telemetry.record:
-            self._start_recorder(config_path)
+        if self._recorder is not None:
+            self._wait_recorder()
         # The supervisor takes every frame but the per-period ones (the controller logs those, merged into
         # can.log at the end): the hub then copies nothing per period to this process.
         self._bus = open_bus(replace(self._bus_config(), accept_ids=self._supervised_ids))
@@ -222,13 +267,8 @@ class CanBench:
         if bus_cfg.interface == "virtual":
             self._start_threads()
         else:
-            py = [sys.executable, "-m"]
-            if self.cfg.level == "sil":
-                self._children.append(_Child("plant-emulator", [*py, "plantsim.process", "--config",
-                                                                 str(config_path), "--out", str(self.out_dir)],
-                                             self.out_dir / "plant.log"))
-            self._children.append(_Child("controller", [*py, "controller.process", "--config", str(config_path),
-                                                        "--out", str(self.out_dir)], self.out_dir / "controller.log"))
+            for child in self._children:
+                child.go()      # (after the recorder listens: their first events and rows are recorded)
         expected |= {NodeId.GAP_LEFT, NodeId.GAP_RIGHT, NodeId.COIL_LEFT, NodeId.COIL_RIGHT, NodeId.TRAVEL_DRIVE}
         self._watcher = threading.Thread(target=self._watch, name="bench-watch", daemon=True)
         self._watcher.start()
@@ -272,20 +312,24 @@ class CanBench:
             "keys": f"maglev/{tc.bench_id}/<node>/<topic>", "recording": "telemetry.rrd" if tc.record else None,
             "viewer": viewer, "web_viewer": web}, indent=1))
 
-    def _start_recorder(self, config_path: Path) -> None:
-        assert self.telemetry is not None
+    def _spawn_recorder(self, config_path: Path) -> None:
         from bench.recorder import analytics_off_env
 
         self._recorder = _Child("recorder", [sys.executable, "-m", "bench.recorder", "--config", str(config_path),
                                              "--out", str(self.out_dir)], self.out_dir / "recorder.log",
-                                env=analytics_off_env())
+                                env=analytics_off_env(), wait_go=True)
+
+    def _wait_recorder(self) -> None:
+        """The recorder reads config.json (written now) and comes up: wait until it listens."""
+        assert self.telemetry is not None and self._recorder is not None
+        self._recorder.go()
         deadline = time.monotonic() + START_TIMEOUT_S
         while "recorder" not in self.telemetry.alive("recorder", timeout_s=0.5):
             self._recorder.check()
             if time.monotonic() > deadline:
                 raise BenchStartError(f"the recorder did not come up within {START_TIMEOUT_S:.0f} s: "
                                       f"{self._recorder.tail()}")
-            time.sleep(0.05)
+            time.sleep(0.005)       # (a liveliness query without the token answers in microseconds)
 
     def _finish_recording(self) -> None:
         """After the publishers stopped: the recorder takes their ends of stream, closes the .rrd, exits."""
@@ -293,6 +337,9 @@ class CanBench:
         from bench.telemetry import NoBench
         from bench.telemetry_schema import decode_json, encode_json
 
+        if self._recorder is not None and (not self._recorder.went or self.telemetry is None):
+            self._recorder.stop()      # the bench never came up: nothing was recorded
+            self._recorder = None
         if self._recorder is None or self.telemetry is None:
             if self.recorder_lost is not None:
                 self.recording = {"ok": False, "error": self.recorder_lost}
@@ -313,10 +360,16 @@ class CanBench:
                                              *(p for p in self._publishers() if p not in clean)]
         except (NoBench, CommandRefused, ValueError) as exc:
             self.recording = {"ok": False, "error": str(exc)}
-        self._recorder.stop(timeout_s=5.0)
-        self._recorder = None
+        # The .rrd is closed (the reply says so): the recorder exits while the rest of the bench stops
+        # (_reap_recorder waits for it at the end).
+        self._recorder.terminate()
         with contextlib.suppress(OSError):   # what the recording holds, and whose end of stream was missing
             (self.out_dir / "recording.json").write_text(json.dumps(self.recording, indent=1))
+
+    def _reap_recorder(self) -> None:
+        if self._recorder is not None:
+            self._recorder.stop(timeout_s=5.0)
+            self._recorder = None
 
     def _bus_config(self) -> BusConfig:
         return BusConfig(interface=self.cfg.bus.interface, channel=self.cfg.bus.channel)
@@ -349,9 +402,10 @@ class CanBench:
         deadline = time.monotonic() + START_TIMEOUT_S
         while time.monotonic() < deadline:
             self.check_alive()
+            self._beat.clear()
             if expected <= set(self._seen):
                 return
-            time.sleep(0.02)
+            self._beat.wait(WATCH_PERIOD_S)     # woken by the next heartbeat (or to check the processes)
         missing = sorted(n.name for n in expected - set(self._seen))
         logs = "; ".join(f"{c.name} log: {c.tail(300)}" for c in self._children)
         raise BenchStartError(f"no heartbeat within {START_TIMEOUT_S:.0f} s from {', '.join(missing)}"
@@ -449,10 +503,23 @@ class CanBench:
                 self._hub = None
 
     def _stop_bench(self) -> None:
+        try:
+            self._stop_processes()
+        finally:
+            self._reap_recorder()
+
+    def _stop_processes(self) -> None:
         if self._bus is not None and self._children + self._threads:
             with contextlib.suppress(Exception):  # best effort: a dead bus must not stop the shutdown
                 self._send(BenchRequest(BenchCommand.STOP, 0, self._next_request_id()))
-            time.sleep(0.1)
+            # STOP ends the controller's loop, which sends its disabling command and exits; SIGTERM (below)
+            # does the same to one that takes longer than this.
+            controller = [c for c in self._children if c.name == "controller" and c.went]
+            if controller:
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    controller[0].proc.wait(STOP_GRACE_S)
+            else:
+                time.sleep(STOP_GRACE_S)
         self._stop_threads.set()
         self._watch_stop.set()
         if self._watcher is not None:
@@ -489,7 +556,7 @@ class CanBench:
         bus, logger = self._bus, self._logger
         while not self._reader_stop.is_set():
             try:
-                msg = bus.recv(timeout=0.1)
+                msg = bus.recv(timeout=READER_WAKE_S)
             except Exception:
                 return
             if msg is None:
@@ -502,6 +569,7 @@ class CanBench:
             if isinstance(value, Heartbeat):
                 now = time.monotonic()
                 self._seen[value.node] = now
+                self._beat.set()
                 self._beats[value.node] = (value.state, value.fault_bits, now)
                 if self.telemetry is not None and now - self._last_node_status >= NODE_STATUS_WALL_S:
                     self._last_node_status = now

@@ -40,6 +40,7 @@ import rerun.blueprint as rrb
 from bench.config import BenchConfig, TelemetryConfig, load_config
 from bench.params import plant_params
 from bench.records import write_cpu_report
+from bench.startup import add_wait_go, wait_for_go
 from bench.telemetry_schema import BATCH_TOPICS, PayloadError, decode_batch, decode_json, encode_json
 from bench.trace import N_MAGNETS
 from controller.statemachine import State
@@ -417,7 +418,7 @@ class Recorder:
     def run(self, stop: threading.Event) -> None:
         try:
             while not (stop.is_set() or self._finish.is_set()):
-                time.sleep(FLUSH_S)
+                self._finish.wait(FLUSH_S)      # (a finish request ends the wait at once)
                 self._drain()
             self._drain()
         finally:
@@ -464,9 +465,12 @@ def main(argv: list[str] | None = None) -> int:
                                  description="Record a running bench's telemetry to DIR/telemetry.rrd")
     ap.add_argument("--config", required=True, type=Path, help="run configuration (JSON written by the bench)")
     ap.add_argument("--out", required=True, type=Path, help="run directory")
+    add_wait_go(ap)
     args = ap.parse_args(argv)
     from bench.telemetry import endpoint
 
+    if not wait_for_go(args):
+        return 1
     cfg = load_config(base=json.loads(args.config.read_text()))
     tc = cfg.telemetry
     stop = threading.Event()

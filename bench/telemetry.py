@@ -250,7 +250,7 @@ class Telemetry:
             if time.monotonic() > deadline:
                 raise TelemetryError(f"no liveliness token within {timeout_s:.0f} s from "
                                      f"{', '.join(sorted(names - seen))} (bench {self.bench_id!r})")
-            time.sleep(0.05)
+            time.sleep(0.005)       # (a liveliness query answers in microseconds)
 
     # --- queries -----------------------------------------------------------------------------------------
     def serve(self, pattern: str, handle: Callable[[str, bytes], tuple[bool, bytes]], *,
