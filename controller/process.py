@@ -6,8 +6,10 @@ to a deadline, marks late or missing ones, runs the core, and sends the coil com
 moves are seen on the bus as DRIVE_CMD frames. It counts deadline misses and measures the loop period
 and the sensor-to-command latency (from SYNC, the sampling instant, to the command on the bus).
 
-Lockstep: SYNC goes out as soon as the previous period is done, only while the run-until target is
-ahead; the deadline is ``bus.step_timeout_s`` (a missing frame there means a dead node, not a slow one).
+Lockstep: SYNC goes out as soon as the previous period's command is computed, in the same write as that
+command, only while the run-until target is ahead (the period's bookkeeping then overlaps the emulator's
+sampling); the deadline is ``bus.step_timeout_s`` (a missing frame there means a dead node, not a slow
+one).
 Real-time: SYNC is paced on absolute wall-clock deadlines; samples must arrive within 80 % of a period,
 else the freshest earlier sample of that node (at most two periods old) stands in and the miss is counted.
 
@@ -53,6 +55,7 @@ from drivers.frames import (
     Sync,
 )
 from drivers.nodes import counter_age
+from drivers.transport import send_all
 
 HEARTBEAT_WALL_S = 0.1
 REALTIME_SAMPLE_WINDOW = 0.8
@@ -96,6 +99,7 @@ class ControllerLoop:
         self._last_request_id = 0
         self._last_beat = 0.0
         self._last_sync_wall: float | None = None
+        self._sync_sent_wall: float | None = None   # lockstep: period n's SYNC went out with n-1's command
         self._stop_requested = False
         self.request_errors: list[str] = []
         self._masked = 0
@@ -110,6 +114,17 @@ class ControllerLoop:
         self.bus.send(msg)
         if self.frames is not None:
             self.frames.add(msg, rx=False)
+
+    def _send_both(self, cmd: can.Message, sync: can.Message) -> None:
+        """A period's command and the next period's SYNC in one write (lockstep; see ``period``)."""
+        cmd.timestamp = sync.timestamp = time.time()
+        send_all(self.bus, (cmd, sync))
+        if self.frames is not None:
+            self.frames.add(cmd, rx=False)
+            self.frames.add(sync, rx=False)
+
+    def _sync(self, counter: int) -> can.Message:
+        return self.codec.encode(Sync(counter=counter, period_us=round(self.period_s * 1e6)))
 
     def _recv(self, timeout: float) -> can.Message | None:
         msg = self.bus.recv(timeout=timeout)
@@ -174,13 +189,22 @@ class ControllerLoop:
     # --- one period --------------------------------------------------------------------------------------
     def period(self, sync_wall: float) -> None:
         """One control period; the CPU it spends is split into decode, control (estimator and control
-        law), and encode+send, and recorded with the period's latency."""
+        law), and encode+send, and recorded with the period's latency.
+
+        Lockstep: while the run-until target is ahead, the command goes out together with the next
+        period's SYNC, in one write, before this period's bookkeeping (record, events, requests): the
+        emulator, which applies the command only from a later period (``control.delay_samples``) or just
+        before it answers that SYNC, then samples while this process records, and the hub and the emulator
+        wake once per period for the two frames (the emulator reads them in order, command first)."""
         clock = time.perf_counter
         if self._cpu_at_first_period is None:
             self._cpu_at_first_period = time.process_time()
         counter = self.n % SYNC_MODULO
         c0 = clock()
-        self._send(self.codec.encode(Sync(counter=counter, period_us=round(self.period_s * 1e6))))
+        if self._sync_sent_wall is not None:
+            sync_wall, self._sync_sent_wall = self._sync_sent_wall, None
+        else:
+            self._send(self._sync(counter))
         send_s = clock() - c0
         if self.clock == "lockstep":
             deadline = time.monotonic() + self.cfg.bus.step_timeout_s
@@ -216,7 +240,11 @@ class ControllerLoop:
         cmd = self.node.step(counter, self.now, samples.get("left"), samples.get("right"),  # type: ignore[arg-type]
                              samples.get("pos"))  # type: ignore[arg-type]
         c1 = clock()
-        self._send(self.codec.encode(cmd))
+        if self.clock == "lockstep" and self.n + 1 < self.target_n and not self._stop_requested:
+            self._send_both(self.codec.encode(cmd), self._sync((self.n + 1) % SYNC_MODULO))
+            self._sync_sent_wall = time.monotonic()
+        else:
+            self._send(self.codec.encode(cmd))
         c2 = clock()
         sent = time.monotonic()
         period = sync_wall - self._last_sync_wall if self._last_sync_wall is not None else float("nan")
@@ -313,7 +341,12 @@ class ControllerLoop:
                 if self.clock == "lockstep":
                     if self.n < self.target_n:
                         self.period(time.monotonic())
-                        self.poll(0)
+                        if self._sync_sent_wall is None:
+                            self.poll(0)
+                        else:
+                            # (the next period's samples are on their way: its wait takes every frame in
+                            # order; requests that came with them are applied here, between periods)
+                            self._apply_requests()
                         if self.n == self.target_n:
                             self._flush()
                             self._send_status()
