@@ -37,16 +37,14 @@ import traceback
 from dataclasses import dataclass, field
 from typing import Any
 
-import can
-
-from drivers.fast_websocket import parse_frame
+from drivers.ws_frames import parse_frame
 
 TEXT, BINARY, CLOSE, PING, PONG = 0x1, 0x2, 0x8, 0x9, 0xA
 BINARY_MESSAGE_TYPE = 1
 _TIMESTAMP = struct.Struct(">d")           # at offset 1 of a binary message: timestamp, then id, dlc, flags
 _ARB_ID = struct.Struct(">I")              # at offset 9
 FLAG_EXTENDED = 0x1                        # flags byte at offset 14
-SERVER_HEADER = f"python-can/{can.__version__} maglev-fast-hub"
+SERVER_HEADER = "python-can maglev-fast-hub"   # (what CanHub polls for; no python-can import: a faster start)
 _GUID = b"258EAFA5-E914-47DA-95CA-C5AB0DC85B11"
 
 
@@ -66,6 +64,7 @@ class Client:
     filters: list[tuple[int, int, bool | None]] | None = None   # (can_id, can_mask, extended), None: all
     closing: bool = False          # drop once its queue is out
     waiting: bool = False          # its socket is full: registered for EVENT_WRITE
+    verdicts: dict[tuple[int, bool], bool] = field(default_factory=dict)   # accepts(), per identifier
 
     def __hash__(self) -> int:
         return id(self)
@@ -76,10 +75,14 @@ class Client:
     def accepts(self, arb_id: int, extended: bool) -> bool:
         if self.filters is None:
             return True
-        for can_id, mask, ext in self.filters:
-            if (arb_id & mask) == (can_id & mask) and (ext is None or ext == extended):
-                return True
-        return False
+        verdict = self.verdicts.get((arb_id, extended))
+        if verdict is None:      # (the filters are fixed once the bus is up: each identifier is judged once)
+            if len(self.verdicts) >= 4096:     # (bounded: a client sending every identifier there is)
+                self.verdicts.clear()
+            verdict = self.verdicts[(arb_id, extended)] = any(
+                (arb_id & mask) == (can_id & mask) and (ext is None or ext == extended)
+                for can_id, mask, ext in self.filters)
+        return verdict
 
 
 def _frame(opcode: int, data: bytes | bytearray) -> bytes:
@@ -206,6 +209,7 @@ class FastHub:
             config = dict(event.get("payload", {}).get("config", {}))
             client.receive_own = bool(config.get("receive_own_messages", False))
             filters = config.get("can_filters")
+            client.verdicts.clear()
             if filters:
                 client.filters = [(int(f["can_id"]), int(f["can_mask"]),
                                    None if f.get("extended") is None else bool(f["extended"])) for f in filters]

@@ -305,3 +305,17 @@ def test_a_batch_arrives_as_its_frames_in_order(pair: tuple[can.BusABC, can.BusA
     send_all(a, sent)
     for msg in sent:
         assert_same_frame(b.recv(5.0), msg)
+
+
+def test_fast_hub_judges_each_identifier_once_as_its_filters_say() -> None:
+    import socket
+
+    from drivers.fast_hub import Client
+
+    with socket.socket() as sock:
+        client = Client(sock, "test", filters=[(0x100, 0x7F0, False), (0x7FF, 0x7FF, None)])
+        for _ in range(2):      # (the second round is answered from the verdicts)
+            assert client.accepts(0x10F, False) and not client.accepts(0x10F, True)
+            assert not client.accepts(0x110, False) and client.accepts(0x7FF, True)
+        assert len(client.verdicts) == 4
+        assert Client(sock, "all").accepts(0x123, False)
