@@ -13,6 +13,7 @@ import signal
 import sys
 import threading
 import time
+import zipfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -218,8 +219,13 @@ def _one_ctrl_c(name: str) -> Callable[[], None]:
 
 
 def _save_trace(path: Path, trace: Trace) -> None:
+    """``np.savez_compressed``'s format (``np.load`` reads it) at deflate level 1: half the time of its
+    default level for 3 % more bytes (eccentric-load: 0.7 s instead of 1.1-1.5 s, 12.4 MB instead of 12.0)."""
     arrays: dict[str, Any] = {k: v for k, v in vars(trace).items() if isinstance(v, np.ndarray)}
-    np.savez_compressed(path, **arrays)
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
+        for name, array in arrays.items():
+            with zf.open(f"{name}.npy", "w", force_zip64=True) as f:
+                np.lib.format.write_array(f, np.asanyarray(array), allow_pickle=False)
 
 
 def measurement_rows(record: TestRecord) -> list[tuple[str, str, str, str, str]]:
