@@ -40,6 +40,10 @@ def node_main(argv: Sequence[str] | None, *, prog: str, record: str, telemetry_k
     add_wait_go(ap)
     args = ap.parse_args(argv)
     codec = TrayCodec()          # (the DBC parse, before the go as well)
+    # No collector pauses in the loop: what the imports built is frozen out of the collector's view now
+    # (while the orchestrator brings the rest of the bench up), what start-up builds below, before the loop.
+    gc.collect()
+    gc.freeze()
     if not wait_for_go(args):
         return 1                 # the orchestrator gave up before the bench was up
     cfg = load_config(base=json.loads(args.config.read_text()))
@@ -62,9 +66,9 @@ def node_main(argv: Sequence[str] | None, *, prog: str, record: str, telemetry_k
             log_event = getattr(node, "log_event", None)
             if log_event is not None:
                 log_event(f"real-time scheduling: {policy.note}")
-        # No collector pauses in the loop: what start-up built is frozen out of the collector's view and
-        # automatic collection is off (the loops allocate no reference cycles per period; they collect
-        # the young generation themselves while idle).
+        # Automatic collection is off (the loops allocate no reference cycles per period; they collect
+        # the young generation themselves while idle); this collection sees only what was built since the
+        # first freeze.
         gc.collect()
         gc.freeze()
         gc.disable()

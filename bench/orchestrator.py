@@ -230,9 +230,8 @@ class CanBench:
         config_path = self.out_dir / "config.json"
         # The processes first, all at once: their imports (numpy, numba's cached kernels, cantools, Zenoh,
         # Rerun) overlap each other and the hub's start; each waits for its go to read the configuration
-        # (the recorder's once config.json is written, the nodes' once the recorder listens).
-        if self.cfg.telemetry.enabled and self.cfg.telemetry.record:
-            self._spawn_recorder(config_path)
+        # (the recorder's once config.json is written, the nodes' once the recorder listens). The nodes
+        # before the recorder: their imports are the longer ones.
         if bus_cfg.interface != "virtual":
             py = [sys.executable, "-m"]
             if self.cfg.level == "sil":
@@ -242,6 +241,8 @@ class CanBench:
             self._children.append(_Child("controller", [*py, "controller.process", "--config", str(config_path),
                                                         "--out", str(self.out_dir)], self.out_dir / "controller.log",
                                          wait_go=True))
+        if self.cfg.telemetry.enabled and self.cfg.telemetry.record:
+            self._spawn_recorder(config_path)
         if bus_cfg.interface == "remote" and not channel:
             self._hub = CanHub(log_path=self.out_dir / "hub.log", server=self.cfg.bus.hub_server)
             self._hub.__enter__()
