@@ -17,6 +17,8 @@ from collections.abc import Mapping, Sequence
 from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
 from typing import Any, Literal, get_args, get_origin, get_type_hints
 
+from plantsim.clock import OverrunPolicy
+
 ControllerKind = Literal["pd", "proposed", "pose", "local-integrators"]
 Level = Literal["mil", "sil", "hil"]
 Interface = Literal["remote", "virtual", "socketcan", "udp_multicast"]
@@ -162,6 +164,12 @@ class RealtimeSection:
     hub_fifo: bool = field(default=True, metadata={"doc": "with sched_fifo: the hub under SCHED_FIFO too"})
     spin_s: float = field(default=0.2e-3, metadata=_rng(0.0, 1e-3, doc=(
         "realtime clock: the controller busy-waits this last part before each SYNC (sleeps before it)")))
+    emulator_overrun: OverrunPolicy = field(default="pause", metadata={"doc": (
+        "realtime clock: when the plant emulator was not scheduled for more than overrun_periods, pause (the "
+        "plant time waits, as a fixed-step real-time simulator's does) | run-on (integrate through the gap); "
+        "counted either way in DIR/plant_overruns.json")})
+    overrun_periods: float = field(default=3.0, metadata=_rng(1.5, 1000.0, doc=(
+        "realtime clock: an emulator loop gap longer than this many control periods is an overrun")))
 
 
 @dataclass(frozen=True)

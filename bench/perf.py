@@ -90,6 +90,8 @@ class RealtimeRun:
     outcome: str
     process_cpu: dict[str, float]                    # CPU per period [us] of each process (whole run)
     steal_s: float = math.nan                        # CPU time the hypervisor took from this VM during the run
+    overruns: int = 0                                # the plant emulator not scheduled for > rt.overrun_periods
+    paused_s: float = 0.0                            # ... and the plant time dropped for them (rt.emulator_overrun)
     loss: str = ""                                   # where levitation was lost and what preceded it
 
 
@@ -121,6 +123,8 @@ def measure_realtime_once(rate_hz: float, telemetry: bool, hold_s: float, extra:
         plant_rows = read_rows(result.out_dir / "plant.bin", PLANT_ROW)
         cpu_files = {name: json.loads(p.read_text()) for name in ("controller", "plant")
                      if (p := result.out_dir / f"{name}_cpu.json").exists()}
+        overrun_file = result.out_dir / "plant_overruns.json"
+        overruns = json.loads(overrun_file.read_text()) if overrun_file.exists() else {}
     hover = (rows["t"] >= t_hover) & (rows["t"] < t_end)
     h = rows[hover]
     tr = result.trace
@@ -141,6 +145,7 @@ def measure_realtime_once(rate_hz: float, telemetry: bool, hold_s: float, extra:
         miss_frac=float(np.count_nonzero(h["missing"])) / max(1, h.shape[0]),
         cpu_us=(_median_us(h["cpu_s"][:, 0]), _median_us(h["cpu_s"][:, 1]), _median_us(h["cpu_s"][:, 2])),
         held=held, process_cpu=process_cpu, steal_s=steal, loss=loss,
+        overruns=int(overruns.get("overruns", 0)), paused_s=float(overruns.get("paused_s", 0.0)),
         outcome=(result.outcome + (f" (fault: {fault})" if fault not in (None, "none") else ""))
         if result.outcome != "ERROR" or result.record is None else
         "ERROR (" + " ".join("; ".join(d.description for d in result.record.outcome_details).split())[-160:] + ")")
@@ -236,7 +241,8 @@ def realtime_table(repeats: int, hold_s: float, rates: Sequence[float] = REALTIM
                       f"{'/'.join(f'{x:.3f}' for x in r.period_ms)} ms, latency "
                       f"{'/'.join(f'{x:.3f}' for x in r.latency_ms)} ms, misses {100 * r.miss_frac:.1f} %, ctrl cpu "
                       f"{'/'.join(f'{x:.0f}' for x in r.cpu_us)} us, process cpu {r.process_cpu}, held {r.held}, "
-                      f"steal {r.steal_s:.2f} s, {r.outcome}" + (f"; {r.loss}" if r.loss else ""), flush=True)
+                      f"steal {r.steal_s:.2f} s, emulator overruns {r.overruns} (paused {r.paused_s:.3f} s), "
+                      f"{r.outcome}" + (f"; {r.loss}" if r.loss else ""), flush=True)
 
             def med(values: Sequence[float]) -> float:
                 return float(statistics.median(values))
@@ -251,10 +257,12 @@ def realtime_table(repeats: int, hold_s: float, rates: Sequence[float] = REALTIM
                 f"{100 * med([r.miss_frac for r in runs]):.2f} %", meds([r.cpu_us for r in runs], ".0f"),
                 meds([[r.process_cpu.get(n, float("nan")) for n in procs] for r in runs], ".0f"),
                 f"{sum(r.held for r in runs)}/{len(runs)}", f"{med([r.steal_s for r in runs]):.2f}",
+                f"{med([r.overruns for r in runs]):.0f} / {med([r.paused_s for r in runs]):.3f}",
                 ",".join(r.outcome for r in runs)))
     table = format_table(rows, ("rate Hz", "recorder", "period p50/p99/p99.9/max ms",
                                 "latency p50/p99/p99.9/max ms", "missed", "ctrl cpu us dec/ctl/send",
-                                "proc cpu us/period ctrl/plant", "held", "steal s", "outcomes"))
+                                "proc cpu us/period ctrl/plant", "held", "steal s", "emulator overruns / paused s",
+                                "outcomes"))
     return (f"real time over the hub, levitation with a {hold_s:g} s hover, medians of {repeats} runs (statistics "
             f"over the hover)\n{table}")
 

@@ -10,7 +10,9 @@ Run as ``python -m plantsim.process --config RUN/config.json --out RUN`` (the or
 
 from __future__ import annotations
 
+import contextlib
 import gc
+import json
 import math
 import sys
 import threading
@@ -41,11 +43,13 @@ from drivers.frames import (
 )
 from drivers.nodes import counter_age
 from drivers.transport import send_all
+from plantsim.clock import Overrun, PlantClock
 from plantsim.emulator import TrayEmulator, Truth
 
 HEARTBEAT_WALL_S = 0.1
 STATUS_PERIOD_S = 0.1
 REALTIME_TICK_PERIODS = 1.0   # real time, no frame: the physics catches up at least once a control period
+OVERRUN_EVENTS = 20           # overruns named one by one in the events (all are counted)
 
 
 class EmulatorHost:
@@ -72,7 +76,7 @@ class EmulatorHost:
         self._awaiting_command = False
         self._last_beat = 0.0
         self._next_status_s = 0.0
-        self._t0_wall: float | None = None
+        self.plant_clock = PlantClock(self.period_s, cfg.rt.overrun_periods * self.period_s, cfg.rt.emulator_overrun)
         self.frame_errors = 0
         self.silenced_rx = 0
         self._out_of_range_logged = False
@@ -122,9 +126,9 @@ class EmulatorHost:
             self._cpu_at_first_sync = time.process_time()
         emu = self.emulator
         if self.clock == "realtime":
-            if self._t0_wall is None:
-                self._t0_wall = time.monotonic() - emu.t
-            emu.advance_to(time.monotonic() - self._t0_wall)
+            if not self.plant_clock.started:
+                self.plant_clock.start(time.monotonic(), emu.t)
+            self._advance_realtime()
         if self._awaiting_command:
             # The previous period's command never came (its sender is gone): the drivers hold their
             # set-points (their watchdogs ramp them down) and the period runs without it.
@@ -181,9 +185,26 @@ class EmulatorHost:
             self.emulator.queue_command(cmd)
             self._advance_if_ready()
         else:
-            if self._t0_wall is not None:
-                self.emulator.advance_to(time.monotonic() - self._t0_wall)
+            if self.plant_clock.started:
+                self._advance_realtime()
             self.emulator.apply_now(cmd)
+
+    def _advance_realtime(self) -> None:
+        """Real time: the physics up to the plant time now (an overrun of the emulator itself: see
+        plantsim/clock.py and ``rt.emulator_overrun``)."""
+        t, overrun = self.plant_clock.plant_time(time.monotonic())
+        if overrun is not None:
+            self._on_overrun(overrun)
+        self.emulator.advance_to(t)
+
+    def _on_overrun(self, overrun: Overrun) -> None:
+        n = self.plant_clock.overruns
+        if n <= OVERRUN_EVENTS:
+            what = (f"plant time paused {overrun.paused_s * 1e3:.1f} ms" if overrun.paused_s
+                    else "the physics ran on through it with the held set-points")
+            self._event("rt", f"emulator overrun: not scheduled for {overrun.gap_s * 1e3:.1f} ms before plant "
+                              f"t={overrun.t_s:.3f} s; {what}" + (" (later overruns are counted only)"
+                                                                  if n == OVERRUN_EVENTS else ""))
 
     def _unwrap(self, counter: int) -> int:
         """Absolute period index of a 16-bit SYNC counter, relative to the last one seen."""
@@ -233,12 +254,11 @@ class EmulatorHost:
                 # controller leaves the coil drivers' watchdogs to land the tray).
                 # (A SYNC or a command brings the physics up to date itself, at its arrival; waking more
                 # often than that only costs CPU in the period the controller needs it most.)
-                realtime_running = self.clock == "realtime" and self._t0_wall is not None
+                realtime_running = self.clock == "realtime" and self.plant_clock.started
                 msg = self.bus.recv(timeout=REALTIME_TICK_PERIODS * self.period_s if realtime_running
                                     else (0.002 if self._dirty else 0.05))
                 if realtime_running and msg is None:
-                    assert self._t0_wall is not None
-                    self.emulator.advance_to(time.monotonic() - self._t0_wall)
+                    self._advance_realtime()
                 if msg is not None:
                     self.handle(msg)
                     self._dirty = True
@@ -255,6 +275,9 @@ class EmulatorHost:
             write_cpu_report(self.out_dir, "plant", self.n, self._cpu_at_first_sync)
             write_counts(self.out_dir, "plant", {"frame_errors": self.frame_errors, "silenced_rx": self.silenced_rx,
                                                  **self.emulator.faults.counts()})
+            if self.clock == "realtime" and self.out_dir is not None:
+                with contextlib.suppress(OSError):
+                    (self.out_dir / "plant_overruns.json").write_text(json.dumps(self.plant_clock.report()))
 
 
 def main(argv: list[str] | None = None) -> int:
