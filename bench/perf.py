@@ -52,19 +52,21 @@ LEVELS = {
 class Measured:
     bench_s: float
     speeds: list[float]
+    cpu_speeds: list[float]     # mil: simulated s per CPU s of this process (all its threads)
     cpu_ms: tuple[float, float, float] | None = None   # medians per period: decode, control, encode+send
     latency_ms: tuple[float, float] | None = None       # p50, p99 (SYNC to command)
 
 
 def measure(name: str, repeats: int, level: str = "mil") -> Measured:
     speeds: list[float] = []
+    cpu_speeds: list[float] = []
     bench_s = 0.0
     cpu = latency = None
     for _ in range(repeats):
         with tempfile.TemporaryDirectory() as tmp:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             result = run_procedure(name, Path(tmp) / "run", overrides=LEVELS[level], progress=False, figures=False)
-            wall = time.perf_counter() - t0
+            wall, cpu_s = time.perf_counter() - t0, time.process_time() - c0
             if level != "mil":
                 rows = read_rows(result.out_dir / "controller.bin", CONTROLLER_ROW)
                 cpu = tuple(float(np.median(rows["cpu_s"][:, k])) * 1e3 for k in range(3))
@@ -73,7 +75,9 @@ def measure(name: str, repeats: int, level: str = "mil") -> Measured:
         assert result.trace is not None
         bench_s = float(result.trace.t[-1])
         speeds.append(bench_s / wall)
-    return Measured(bench_s, speeds, cpu, latency)  # type: ignore[arg-type]
+        if level == "mil":
+            cpu_speeds.append(bench_s / cpu_s)
+    return Measured(bench_s, speeds, cpu_speeds, cpu, latency)  # type: ignore[arg-type]
 
 
 REALTIME_RATES_HZ = (1000.0, 2000.0)
@@ -302,14 +306,15 @@ def main(*, repeats: int = 3, only: Sequence[str] | None = None, profile: bool =
             m = measure(name, repeats, level)
             med = statistics.median(m.speeds)
             rows.append((level, name, f"{m.bench_s:.1f}", f"{med:.2f}", f"{min(m.speeds):.2f}..{max(m.speeds):.2f}",
-                         str(repeats)))
+                         f"{statistics.median(m.cpu_speeds):.2f}" if m.cpu_speeds else "-", str(repeats)))
             print(f"measured {level} {name}: median {med:.2f}x real time", flush=True)
             if m.cpu_ms is not None and m.latency_ms is not None:
                 cpu_rows.append((level, name, *(f"{x * 1e3:.0f}" for x in m.cpu_ms),
                                  f"{m.latency_ms[0]:.3f}", f"{m.latency_ms[1]:.3f}"))
     print()
-    print("lockstep speed (simulated seconds per wall second; whole procedure incl. OpenHTF, no figures)")
-    print(format_table(rows, ("level", "procedure", "bench s", "median x", "range x", "runs")))
+    print("lockstep speed (simulated seconds per wall second; whole procedure incl. OpenHTF, no figures; mil also per"
+          " CPU second of its one process: close to the wall figure when the run is bound by computation)")
+    print(format_table(rows, ("level", "procedure", "bench s", "median x", "range x", "median x per CPU s", "runs")))
     if cpu_rows:
         print("\ncontroller process CPU per period (median, us) and SYNC-to-command latency (ms), last run")
         print(format_table(cpu_rows, ("level", "procedure", "decode", "estimate+control", "encode+send",
