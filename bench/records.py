@@ -26,7 +26,9 @@ CONTROLLER_ROW = np.dtype([
     ("n", "<i8"), ("t", "<f8"), ("state", "<i1"), ("estimate", "<f8", 3), ("z_ref", "<f8"),
     ("active", "?", N_MAGNETS), ("current_cmd", "<f8", N_MAGNETS), ("gap_meas", "<f8", N_MAGNETS),
     ("virtual", "<f8", 3), ("missing", "<i1"), ("latency_s", "<f8"), ("period_s", "<f8"),
-    ("cpu_s", "<f8", 3),   # CPU per period [s]: decode, control (estimator + law), encode + send
+    # time in each stage of the period [s], by perf_counter (its CPU unless the process was preempted):
+    # decode, control (estimator + law), encode + send
+    ("cpu_s", "<f8", 3),
 ])
 
 
