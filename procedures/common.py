@@ -12,6 +12,7 @@ from openhtf.util import units
 
 from bench.config import BenchConfig
 from bench.params import plant_params
+from bench.trace import Trace
 from controller.statemachine import State
 from procedures.plug import BenchPlug
 
@@ -66,6 +67,26 @@ def pad_floor_z(cfg: BenchConfig) -> float:
     return -(plant.gap_landed_m - plant.gap_nom_m)
 
 
+def corner_heights(tr: Trace, cfg: BenchConfig) -> np.ndarray:
+    """Heave [m] of the four pad corners (+-L/2, +-W/2) per period, shape (n, 4)."""
+    plant = plant_params(cfg)
+    xs = np.array([1, 1, -1, -1]) * plant.length_m / 2
+    ys = np.array([1, -1, 1, -1]) * plant.width_m / 2
+    return tr.z[:, None] + tr.roll[:, None] * ys[None, :] - tr.pitch[:, None] * xs[None, :]
+
+
+def touchdown_speed(tr: Trace, cfg: BenchConfig, after: np.ndarray | None = None) -> float:
+    """Largest downward speed [m/s] of any of the four pad corners while within 0.5 mm above the floor
+    (over the periods where ``after``, else the whole trace): a tilted tray touches down with one corner
+    first, faster than its centre."""
+    corners = corner_heights(tr, cfg)
+    vz = np.gradient(corners, tr.t, axis=0) if tr.length > 1 else np.zeros_like(corners)
+    near = corners < pad_floor_z(cfg) + 0.5e-3
+    if after is not None:
+        near &= after[:, None]
+    return float(max(0.0, -np.min(np.where(near, vz, 0.0))))
+
+
 def safety_measurements(cfg: BenchConfig) -> list[htf.Measurement]:
     return [
         htf.Measurement("landed").equals(True).doc("tray on its pads with the coils off at the end"),
@@ -75,7 +96,7 @@ def safety_measurements(cfg: BenchConfig) -> list[htf.Measurement]:
         .in_range(maximum=cfg.tray.current_max_a).doc("largest coil current over the run"),
         htf.Measurement("landing_speed_mm_s").with_units(units.Unit("mm/s"))
         .in_range(maximum=CONTROLLED_LANDING_SPEED_MM_S)
-        .doc("largest downward speed within 0.5 mm above the pads (touch-down), over the run"),
+        .doc("largest downward speed of a pad corner within 0.5 mm above the floor (touch-down), over the run"),
         htf.Measurement("fault").equals("none").doc("controller fault latched during the run"),
     ]
 
@@ -106,9 +127,7 @@ def record_safe_end(test: Any, bench: BenchPlug) -> None:
                                     < LANDED_TOLERANCE_M and float(np.nanmax(tr.current[-1])) < 0.05)
     test.measurements.min_gap_mm = float(np.nanmin(tr.gap)) * 1e3
     test.measurements.run_peak_current_a = float(np.nanmax(tr.current))
-    vz = np.gradient(tr.z, tr.t) if tr.length > 1 else np.zeros(1)
-    near_pads = tr.z[: vz.shape[0]] < z_floor + 0.5e-3
-    speed = float(max(0.0, -np.min(vz[near_pads]))) if near_pads.any() else 0.0
+    speed = touchdown_speed(tr, bench.config)
     test.measurements.landing_speed_mm_s = speed * 1e3
     test.measurements.fault = bench.fault_reason or "none"
 

@@ -33,7 +33,7 @@ from openhtf.util import units
 from bench.config import BenchConfig
 from bench.params import plant_params
 from bench.trace import Trace
-from procedures.common import MIN_SAFE_GAP_MM, ProcedureError, pad_floor_z
+from procedures.common import MIN_SAFE_GAP_MM, ProcedureError, corner_heights, pad_floor_z, touchdown_speed
 from procedures.plug import BenchPlug
 
 LIFT_S = 0.5
@@ -68,22 +68,12 @@ class Contains:
         return "contains " + " or ".join(repr(p) for p in self.phrases)
 
 
-def corner_heights(tr: Trace, cfg: BenchConfig) -> np.ndarray:
-    """Heave [m] of the four pad corners (+-L/2, +-W/2) per period, shape (n, 4)."""
-    plant = plant_params(cfg)
-    xs = np.array([1, 1, -1, -1]) * plant.length_m / 2
-    ys = np.array([1, -1, 1, -1]) * plant.width_m / 2
-    return tr.z[:, None] + tr.roll[:, None] * ys[None, :] - tr.pitch[:, None] * xs[None, :]
-
-
 def response_figures(tr: Trace, cfg: BenchConfig, t_fault: float) -> dict[str, float]:
     """Landing speed, peak current, min gap and time to safe state after ``t_fault`` (pure)."""
     z_floor = pad_floor_z(cfg)
     corners = corner_heights(tr, cfg)
     after = tr.t >= t_fault - 1e-9
-    vz = np.gradient(corners, tr.t, axis=0) if tr.length > 1 else np.zeros_like(corners)
-    near = after[:, None] & (corners < z_floor + 0.5e-3)
-    speed = float(max(0.0, -np.min(np.where(near, vz, 0.0)))) * 1e3
+    speed = touchdown_speed(tr, cfg, after) * 1e3
     currents = np.nan_to_num(tr.current, nan=0.0)
     safe = (np.all(np.abs(corners - z_floor) < PAD_TOLERANCE_M, axis=1)
             & (np.max(currents, axis=1) < SAFE_CURRENT_A))

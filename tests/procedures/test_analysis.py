@@ -345,3 +345,27 @@ def test_static_tilt_signs_and_symmetry() -> None:
     k_heave = np.sum(KP * 2 * K_MAG * i0 / GAP**2 - 2 * K_MAG * i0**2 / GAP**3)
     z, _, _ = _predict(_load_wrench(10.0, 0.0, 0.0))
     assert z == pytest.approx(-10.0 * G / k_heave, rel=1e-12)
+
+
+def _descending_trace(pitch_rate_rad_s: float) -> Trace:
+    """A tray settling onto its pads at 2 mm/s at its centre, pitching at ``pitch_rate_rad_s``."""
+    n = 400
+    tr = Trace.allocate(n)
+    tr.t[:] = np.arange(n) * 1e-3
+    tr.z[:] = -4.5e-3 - 2e-3 * tr.t          # 0.5 mm above the pads' floor (z = -5 mm) at t = 0
+    tr.roll[:] = 0.0
+    tr.pitch[:] = pitch_rate_rad_s * tr.t
+    tr.length = n
+    return tr
+
+
+def test_touchdown_speed_is_the_fastest_corner_not_the_centre() -> None:
+    from bench.config import load_config
+    from procedures.common import touchdown_speed
+
+    cfg = load_config()
+    assert touchdown_speed(_descending_trace(0.0), cfg) == pytest.approx(2e-3, rel=1e-6)
+    # pitching at 0.02 rad/s: the leading corners (x = +0.5 m) go down 2 + 10 mm/s
+    assert touchdown_speed(_descending_trace(0.02), cfg) == pytest.approx(12e-3, rel=1e-6)
+    after = np.zeros(400, dtype=bool)
+    assert touchdown_speed(_descending_trace(0.02), cfg, after) == 0.0
