@@ -140,7 +140,10 @@ def measure_realtime_once(rate_hz: float, telemetry: bool, hold_s: float, extra:
         ok = (np.abs(z - tr.z_ref[w]) < HELD_BAND_M) & up
         held = bool(z.size and np.all(ok))
         if z.size and not held:
-            loss = loss_context(float(tr.t[w][int(np.argmin(ok))]), plant_rows, rows, 1.0 / rate_hz)
+            gave_up = rows[np.isin(rows["state"], (int(State.FAULT), int(State.LANDING)))
+                           & (rows["t"] >= cfg.levitation.lift_s)]
+            loss = loss_context(float(tr.t[w][int(np.argmin(ok))]), plant_rows, rows, 1.0 / rate_hz,
+                                n_fault=int(gave_up["n"][0]) if gave_up.shape[0] else None)
     process_cpu = {name: 1e6 * c["cpu_s"] / max(1, c["periods"]) for name, c in cpu_files.items()}
     fault = next((m.measured_value.value for ph in (result.record.phases if result.record else [])
                   for m in ph.measurements.values() if m.name == "fault" and m.measured_value.is_value_set), None)
@@ -168,21 +171,28 @@ def steal_seconds() -> float:
 LOSS_LOOKBACK_S = 0.2
 
 
-def loss_context(t_loss: float, plant_rows: np.ndarray, ctrl_rows: np.ndarray, period_s: float) -> str:
-    """What preceded the loss of levitation at plant time t_loss [s]: the longest gap between two of the
-    controller's periods (wall clock) in the LOSS_LOOKBACK_S before it. A gap of tens of ms (the tray's
+def loss_context(t_loss: float, plant_rows: np.ndarray, ctrl_rows: np.ndarray, period_s: float,
+                 n_fault: int | None = None) -> str:
+    """What preceded the loss of levitation: the tray left the band at plant time t_loss [s], or the
+    controller faulted or began a fault landing at period ``n_fault`` if that came first (a tray lost on
+    the lift ramp is out of the band from the first hover sample). Named: the longest gap between two of
+    the controller's periods (wall clock) in the LOSS_LOOKBACK_S before. A gap of tens of ms (the tray's
     open-loop time constant is about 11 ms) means the controller did not run: a scheduling stall, not
     the control law."""
     if not plant_rows.shape[0] or not ctrl_rows.shape[0]:
         return f"left the band at {t_loss:.3f} s"
     k = min(int(np.searchsorted(plant_rows["t"], t_loss)), plant_rows.shape[0] - 1)
     n_loss = int(plant_rows["n"][k])
+    what = f"left the band at {t_loss:.3f} s"
+    if n_fault is not None and n_fault < n_loss:
+        n_loss = n_fault
+        what = f"the controller gave up at period {n_fault} ({n_fault * period_s:.3f} s of its time)"
     before = ctrl_rows[(ctrl_rows["n"] <= n_loss) & (ctrl_rows["n"] > n_loss - round(LOSS_LOOKBACK_S / period_s))]
     periods = before["period_s"][np.isfinite(before["period_s"])]
     if not periods.size:
-        return f"left the band at {t_loss:.3f} s (no controller periods recorded before it)"
-    return (f"left the band at {t_loss:.3f} s; longest controller period in the {LOSS_LOOKBACK_S * 1e3:.0f} ms "
-            f"before: {periods.max() * 1e3:.1f} ms")
+        return f"{what} (no controller periods recorded before it)"
+    return (f"{what}; longest controller period in the {LOSS_LOOKBACK_S * 1e3:.0f} ms before: "
+            f"{periods.max() * 1e3:.1f} ms")
 
 
 def _median_us(v: np.ndarray) -> float:

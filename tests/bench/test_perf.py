@@ -33,6 +33,14 @@ def test_loss_context_without_a_stall_reports_the_normal_period() -> None:
     assert "0.5 ms" in loss_context(0.25, plant, ctrl, 0.5e-3)
 
 
+def test_loss_context_looks_before_the_fault_when_it_came_first() -> None:
+    plant, ctrl = _rows(1000, 1e-3)
+    ctrl["period_s"][250] = 0.041       # a stall on the lift ramp; the controller gave up at period 260
+    text = loss_context(0.6, plant, ctrl, 1e-3, n_fault=260)
+    assert "gave up at period 260" in text and "41.0 ms" in text
+    assert "1.0 ms" in loss_context(0.6, plant, ctrl, 1e-3, n_fault=700)   # the band exit came first
+
+
 def test_steal_seconds_is_a_monotonic_counter_or_nan() -> None:
     a = steal_seconds()
     b = steal_seconds()
