@@ -29,7 +29,7 @@ from bench.records import fresh_run_dir
 from bench.trace import Trace
 from procedures import Procedure, get_procedure
 from procedures.common import ProcedureError, make_loop_timing_phase
-from procedures.plug import BenchPlug, ConsoleOperator, OperatorPlug, make_plug
+from procedures.plug import DE_ENERGISED, BenchPlug, ConsoleOperator, OperatorPlug, make_plug
 
 
 @dataclass
@@ -131,7 +131,7 @@ def run_procedure(name: str, out_dir: Path, *, config_path: str | None = None, o
 
     saved_rows: list[int] = []      # the trace length save_timeline wrote
 
-    @htf.measures(htf.Measurement("teardown").doc(
+    @htf.measures(htf.Measurement("teardown").with_validator(LandedOrNothingToLand()).doc(
         "what the tear-down found and did: nothing to land, landed under control, or why the coils were "
         "de-energised (an aborted or failed procedure that left the tray up)"))
     @htf.plug(bench=BenchPlug)
@@ -238,6 +238,17 @@ def _one_ctrl_c(name: str) -> Callable[[], None]:
 
 def _save_events(path: Path, events: Sequence[tuple[float, str]]) -> None:
     path.write_text(json.dumps([{"t_s": round(t, 6), "event": e} for t, e in events], indent=1))
+
+
+class LandedOrNothingToLand:
+    """The tear-down's limit: it did not have to de-energise a levitated tray (a landing it could not
+    complete is a drop, and fails the run even if every phase before it passed)."""
+
+    def __call__(self, value: object) -> bool:
+        return isinstance(value, str) and not value.startswith(DE_ENERGISED)
+
+    def __str__(self) -> str:
+        return "the tear-down did not have to de-energise a levitated tray"
 
 
 def _save_trace(path: Path, trace: Trace) -> None:

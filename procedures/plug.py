@@ -35,6 +35,7 @@ WATCHDOG_LANDING_S = 1.0   # 10 ms watchdog + a ramp from 8 A at 400 A/s + the f
 SAFE_END_STEP_S = 0.25     # bench seconds per step while a tear-down landing waits for IDLE
 SAFE_END_WAIT_S = 30.0     # wall seconds a tear-down waits for an aborted phase to let go of the bench
 SAFE_END_MARGIN_S = 1.0    # bench seconds beyond the landing ramp and the coil-off ramp before giving up
+DE_ENERGISED = "coils de-energised"   # how a tear-down outcome starts when it could not land under control
 
 
 def landing_timeout_s(cfg: BenchConfig) -> float:
@@ -247,7 +248,7 @@ class MilBenchPlug(BenchPlug):
         if self.state in LEVITATED:
             self.bench.controller.supervisor.fault(self.bench.now, f"tear-down: {why}")
         self.bench.event(f"tear-down: could not land under control ({why}): coils de-energised")
-        return f"coils de-energised: {why}"
+        return f"{DE_ENERGISED}: {why}"
 
     def tearDown(self) -> None:
         """After the runner's tear-down phase this finds the tray on its pads; otherwise it lands it."""
@@ -467,7 +468,7 @@ class CanBenchPlug(BenchPlug):
             self.client = None
         self.bench.stop()
         self._trace = None
-        return f"coils de-energised: {why}"
+        return f"{DE_ENERGISED}: {why}"
 
     def tearDown(self) -> None:
         """Land if the tray is still up (the runner's tear-down phase normally did), then stop every process."""

@@ -138,3 +138,14 @@ def test_ctrl_c_aborts_once_writes_the_record_and_exits(tmp_path: Path) -> None:
     assert "tear-down: the procedure left the tray LEVITATING: landing under control" in events
     assert events.index("state LANDING") < events.index("state IDLE")
     assert any(e.startswith("tear-down: landed under control") for e in events)
+
+
+def test_the_teardown_limit_fails_only_a_tray_it_had_to_drop() -> None:
+    from bench.runner import LandedOrNothingToLand
+
+    limit = LandedOrNothingToLand()
+    assert limit("nothing to land: the tray is on its pads (state IDLE)")
+    assert limit("landed under control (IDLE after 1.70 s)")
+    assert limit("the controller is gone; the tray landed on the coil drivers' watchdogs")
+    assert not limit("coils de-energised: the landing did not reach IDLE within 2.20 s (state LANDING)")
+    assert not limit(None)
