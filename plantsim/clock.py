@@ -19,6 +19,7 @@ from typing import Literal
 
 OverrunPolicy = Literal["pause", "run-on"]
 OVERRUN_POLICIES: tuple[OverrunPolicy, ...] = ("pause", "run-on")
+FIRST_KEPT = 1000   # overruns kept one by one in the report (all are counted)
 
 
 @dataclass(frozen=True)
@@ -53,6 +54,7 @@ class PlantClock:
         self.overruns = 0
         self.paused_s = 0.0
         self.longest_gap_s = 0.0
+        self.first: list[Overrun] = []     # the first FIRST_KEPT overruns, for the record
 
     @property
     def started(self) -> bool:
@@ -78,9 +80,14 @@ class PlantClock:
             self._t0_wall += paused
             self.paused_s += paused
             overrun = Overrun(wall_s - self._t0_wall, gap, paused)
+            if len(self.first) < FIRST_KEPT:
+                self.first.append(overrun)
         return wall_s - self._t0_wall, overrun
 
-    def report(self) -> dict[str, float | int | str]:
-        """What the record keeps (``DIR/plant_overruns.json``)."""
+    def report(self) -> dict[str, object]:
+        """What the record keeps (``DIR/plant_overruns.json``): the counts, and the first overruns with
+        the plant time each ended at."""
         return {"policy": self.policy, "overrun_s": self.overrun_s, "overruns": self.overruns,
-                "paused_s": round(self.paused_s, 6), "longest_gap_s": round(self.longest_gap_s, 6)}
+                "paused_s": round(self.paused_s, 6), "longest_gap_s": round(self.longest_gap_s, 6),
+                "first": [{"t_s": round(o.t_s, 6), "gap_s": round(o.gap_s, 6), "paused_s": round(o.paused_s, 6)}
+                          for o in self.first]}

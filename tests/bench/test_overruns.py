@@ -10,13 +10,14 @@ import signal
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from bench.config import load_config
 from bench.orchestrator import CanBench
 from bench.records import PLANT_ROW, read_rows
 
-STOPPED_S = 0.08
+STOPPED_S = 0.2
 
 
 @pytest.mark.parametrize("policy", ["pause", "run-on"])
@@ -35,13 +36,17 @@ def test_an_emulator_overrun_is_counted_and_the_policy_applied(tmp_path: Path, p
     report = json.loads((tmp_path / "plant_overruns.json").read_text())
     assert report["policy"] == policy and report["overrun_s"] == pytest.approx(3e-3)
     assert report["overruns"] >= 1 and report["longest_gap_s"] >= STOPPED_S * 0.95, report
-    rows = read_rows(tmp_path / "plant.bin", PLANT_ROW)
-    # One row per SYNC; the SYNCs sent while the emulator was stopped wait in its socket and are served
-    # in a burst on SIGCONT: the plant time between two rows jumps across the stop only with run-on.
-    longest_step_s = float((rows["t"][1:] - rows["t"][:-1]).max())
+    # The stop as the physics saw it: the step in plant time between the last row (one per SYNC) before
+    # the overrun and the first after it. (Other steps between rows may be long too: a controller the
+    # host did not schedule sends no SYNC while the plant runs on.)
+    stop = next(o for o in report["first"] if o["gap_s"] >= STOPPED_S * 0.95)
+    t = read_rows(tmp_path / "plant.bin", PLANT_ROW)["t"]
+    after = int(np.searchsorted(t, stop["t_s"] - 1e-6))   # (the report rounds to 1 us)
+    assert 1 <= after < t.shape[0], (after, stop)
+    step_s = float(t[after] - t[after - 1])
     if policy == "pause":
         assert report["paused_s"] >= STOPPED_S * 0.95 - 1e-3, report   # the whole stop less one period
-        assert longest_step_s < 0.02, longest_step_s
+        assert step_s < STOPPED_S / 2, (step_s, stop)
     else:
         assert report["paused_s"] == 0.0
-        assert longest_step_s >= STOPPED_S * 0.95, longest_step_s
+        assert step_s >= STOPPED_S * 0.95, (step_s, stop)

@@ -32,7 +32,7 @@ def test_pause_drops_the_gap_beyond_one_period_and_counts_it() -> None:
     t2, again = clock.plant_time(1e-3 + 0.087 + 1e-3)
     assert again is None and t2 == pytest.approx(3e-3)
     assert clock.report() == {"policy": "pause", "overrun_s": 3e-3, "overruns": 1, "paused_s": 0.086,
-                              "longest_gap_s": 0.087}
+                              "longest_gap_s": 0.087, "first": [{"t_s": 0.002, "gap_s": 0.087, "paused_s": 0.086}]}
 
 
 def test_run_on_integrates_through_the_gap_but_still_counts_it() -> None:
