@@ -74,7 +74,12 @@ RECORDER_FINISH_S = 15.0
 REQUEST_TIMEOUT_S = 10.0
 MIN_LOCKSTEP_SPEED = 0.05          # x real time below which run_until is declared stuck
 WATCH_PERIOD_S = 0.02              # the supervisor polls every process it started this often
-STOP_GRACE_S = 0.1                 # after STOP: the controller's own exit, at most this long, before SIGTERM
+STOP_GRACE_S = 0.1                 # after STOP without a controller process of ours: this long before SIGTERM
+# After STOP: the controller's own exit, at most this long, before SIGTERM. Its exit (telemetry drained,
+# end of stream, Zenoh closed, the interpreter finalised) took just over 0.1 s now and then, and a
+# SIGTERM during finalisation, once Python has restored the default handler, killed it (-15) with its
+# end of stream unconfirmed.
+STOP_EXIT_WAIT_S = 3.0
 READER_WAKE_S = 0.02               # the supervisor's reader checks for the stop this often (when no frame comes)
 
 
@@ -352,7 +357,8 @@ class CanBench:
             return
         # Only a process that ended cleanly sent its end of stream: a killed one is not waited for.
         process_of = {"plant": "plant-emulator", "controller": "controller"}
-        clean = [p for p in self._publishers() if self._exit_codes.get(process_of[p], 0) == 0]
+        # (SIGTERM is the bench's own stop: such a process may well have sent its end of stream first)
+        clean = [p for p in self._publishers() if self._exit_codes.get(process_of[p], 0) in (0, -signal.SIGTERM)]
         try:
             reply = self.telemetry.query("recorder/finish", encode_json(
                 {"publishers": clean, "wait_s": 5.0}), timeout_s=RECORDER_FINISH_S)
@@ -519,7 +525,7 @@ class CanBench:
             controller = [c for c in self._children if c.name == "controller" and c.went]
             if controller:
                 with contextlib.suppress(subprocess.TimeoutExpired):
-                    controller[0].proc.wait(STOP_GRACE_S)
+                    controller[0].proc.wait(STOP_EXIT_WAIT_S)
             else:
                 time.sleep(STOP_GRACE_S)
         self._stop_threads.set()

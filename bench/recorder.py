@@ -399,18 +399,7 @@ class Recorder:
         self.telemetry = Telemetry(tc, "process", bench_endpoint, "recorder", announce=False)
         self.telemetry.subscribe("**", lambda s: self._inbox.put((s.node_topic, s.payload)))
         self.telemetry.serve("recorder/finish", self._on_finish, blocking=True)
-        self.telemetry.serve("recorder/eos", self._on_eos, blocking=False)
         self.telemetry.announce()     # alive only once it listens: the bench starts the others after this
-
-    def _on_eos(self, _topic: str, payload: bytes) -> tuple[bool, bytes]:
-        """A process's end of stream handed over as a query (see ProcessTelemetry): queued behind the
-        batches that arrived before it, as its published copy is."""
-        node = str(decode_json(payload).get("node", ""))
-        if node not in ("plant", "controller"):
-            return False, encode_json({"ok": False, "error": f"end of stream from node {node!r}: expected "
-                                                             "'plant' or 'controller'"})
-        self._inbox.put((f"{node}/eos", payload))
-        return True, encode_json({"ok": True})
 
     def _on_finish(self, _topic: str, payload: bytes) -> tuple[bool, bytes]:
         """Finish the recording once every named publisher's end of stream is in (or ``wait_s`` passed);

@@ -17,6 +17,7 @@ import contextlib
 import json
 import queue
 import socket
+import sys
 import threading
 import time
 from collections.abc import Callable, Mapping
@@ -335,9 +336,6 @@ _BATCHERS: Mapping[str, Callable[[npt.NDArray[np.void]], dict[str, npt.NDArray[n
     "plant": plant_batches, "controller": controller_batches}
 
 
-EOS_HANDOFF_S = 2.0   # a process's end of stream to the recorder: at most this long at close
-
-
 class ProcessTelemetry:
     """What a bench process publishes: its per-period rows (as the documented batch topics) and its
     events. The loop only enqueues (a copied block of rows, an event tuple); a thread converts, batches
@@ -384,16 +382,7 @@ class ProcessTelemetry:
                 pending.clear()
                 last = now
                 self._safe(lambda: self._publish(block))  # noqa: B023
-        eos = {"rows": self.rows_published}
-        self._safe(lambda: self.telemetry.put_json(f"{self.kind}/eos", eos))
-        if self.telemetry.cfg.record:
-            # ... and handed to the recorder as a query too: a put just before the session closes was lost
-            # now and then on a loaded machine (the recorder then reported this node's end of stream missing);
-            # the reply confirms it arrived, after the batches sent before it on the same session.
-            def hand_over() -> None:
-                self.telemetry.query("recorder/eos", encode_json({"node": self.kind, **eos}), timeout_s=EOS_HANDOFF_S)
-
-            self._safe(hand_over)
+        self._safe(lambda: self.telemetry.put_json(f"{self.kind}/eos", {"rows": self.rows_published}))
 
     def _publish(self, block: npt.NDArray[np.void]) -> None:
         wait = SUBSCRIBER_WAIT_S if self.telemetry.cfg.record else 0.0
@@ -409,6 +398,12 @@ class ProcessTelemetry:
                 self.errors.append(f"{type(exc).__name__}: {exc}")
 
     def close(self, timeout_s: float = 5.0) -> None:
+        """Drain, send the end of stream, close the session; what failed on the way (the publisher thread
+        counts its errors rather than stop the bench) goes to this process's log."""
         self._queue.put(None)
         self._thread.join(timeout_s)
+        if self._thread.is_alive():
+            self.errors.append(f"the publisher thread did not finish within {timeout_s:g} s (end of stream not sent)")
         self.telemetry.close()
+        for error in self.errors:
+            print(f"telemetry ({self.kind}): {error}", file=sys.stderr, flush=True)
