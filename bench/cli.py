@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import sys
 from collections.abc import Sequence
 from dataclasses import replace
@@ -18,6 +19,28 @@ EXIT_PASS, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
 UP_PORT = 7457          # `maglev-bench up` listens here unless telemetry.listen_port says otherwise
 
 
+def positive_number(text: str) -> float:
+    """An argparse type: a finite number > 0 (its message names the value and what was expected)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a finite number > 0") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a finite number > 0")
+    return value
+
+
+def positive_int(text: str) -> int:
+    """An argparse type: an integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected an integer >= 1") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected an integer >= 1")
+    return value
+
+
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="maglev-bench", description="Maglev hardware-in-the-loop test bench.")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -25,7 +48,8 @@ def _parser() -> argparse.ArgumentParser:
     ls.add_argument("--all-keys", action="store_true", help="also list every configuration key")
     run = sub.add_parser("run", help="run a procedure and write its record")
     run.add_argument("procedure", help="procedure name (see `maglev-bench list`)")
-    run.add_argument("--out", required=True, type=Path, help="run directory (a fresh one is made, never overwritten)")
+    # (a str, not a Path: Path("") is ".", and an empty --out must be refused, not run into the current directory)
+    run.add_argument("--out", required=True, help="run directory (a fresh one is made, never overwritten)")
     run.add_argument("--config", help="TOML file with configuration values")
     run.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                      help="override one configuration value (repeatable), e.g. --set controller.kind=pd")
@@ -34,8 +58,7 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--viewer", nargs="+", metavar=("MODE", "URL"),
                      help="live Rerun viewer: spawn (native) | serve (gRPC + web viewer on 127.0.0.1) | connect URL")
     upp = sub.add_parser("up", help="start a bench and keep it running for interactive work (cmd, watch)")
-    upp.add_argument("--out", type=Path, default=Path("runs/up"), help="run directory (default runs/up, never "
-                                                                        "overwritten)")
+    upp.add_argument("--out", default="runs/up", help="run directory (default runs/up, never overwritten)")
     upp.add_argument("--config", help="TOML file with configuration values")
     upp.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                      help="override one configuration value (repeatable)")
@@ -49,20 +72,22 @@ def _parser() -> argparse.ArgumentParser:
 
             p.add_argument("verb", help="status | schema | " + " | ".join(COMMANDS))
             p.add_argument("args", nargs="*", metavar="KEY=VALUE", help="arguments, e.g. distance_m=0.5 duration_s=6")
-            p.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for the reply")
+            p.add_argument("--timeout", type=positive_number, default=60.0, help="seconds to wait for the reply")
         else:
-            p.add_argument("--duration", type=float, help="stop after this many seconds (default: Ctrl-C)")
+            p.add_argument("--duration", type=positive_number, help="stop after this many seconds (default: Ctrl-C)")
         p.add_argument("--endpoint", help="the bench's Zenoh endpoint (default tcp/127.0.0.1:7457, see "
                                           "DIR/telemetry.json)")
         p.add_argument("--bench-id", default=None, help="the bench id (default bench1)")
     rp = sub.add_parser("replay", help="feed a recorded run's sensor frames to a fresh controller, compare commands")
     rp.add_argument("log", type=Path, help="DIR/can.log of a sil run (its config.json must be beside it)")
+    rc = sub.add_parser("recover", help="the final record of a run whose orchestrator was killed")
+    rc.add_argument("dir", type=Path, help="the run directory (its record.json says INCOMPLETE)")
     bl = sub.add_parser("busload", help="bus load of the CAN layout at a rate and bitrate")
-    bl.add_argument("--rate-hz", type=float, default=1000.0)
-    bl.add_argument("--bitrate", type=float, default=1e6)
-    bl.add_argument("--data-bitrate", type=float, default=5e6)
+    bl.add_argument("--rate-hz", type=positive_number, default=1000.0)
+    bl.add_argument("--bitrate", type=positive_number, default=1e6)
+    bl.add_argument("--data-bitrate", type=positive_number, default=5e6)
     perf = sub.add_parser("perf", help="benchmark: model-in-the-loop speed per procedure")
-    perf.add_argument("--repeats", type=int, default=3, help="runs per procedure (median reported)")
+    perf.add_argument("--repeats", type=positive_int, default=3, help="runs per procedure (median reported)")
     perf.add_argument("--procedure", action="append", help="only these procedures (repeatable)")
     perf.add_argument("--profile", action="store_true", help="also print where the time goes (cProfile)")
     perf.add_argument("--transports", action="store_true",
@@ -72,7 +97,7 @@ def _parser() -> argparse.ArgumentParser:
     perf.add_argument("--realtime", action="store_true",
                       help="also (or, without --level, only) the real-time hover over the hub at 1 and 2 kHz, "
                            "with and without the recorder")
-    perf.add_argument("--hold-s", type=float, default=60.0, help="--realtime: hover time (default 60 s)")
+    perf.add_argument("--hold-s", type=positive_number, default=60.0, help="--realtime: hover time (default 60 s)")
     perf.add_argument("--set", dest="extra", action="append", default=[], metavar="KEY=VALUE",
                       help="--realtime: extra configuration overrides for those runs")
     return ap
@@ -118,6 +143,7 @@ def viewer_overrides(viewer: Sequence[str] | None) -> list[str]:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    from bench.records import NoRoomError, RunDirError
     from bench.runner import format_table, measurement_rows, run_procedure
     from procedures import UnknownProcedureError
     from procedures.common import ProcedureError
@@ -127,8 +153,11 @@ def cmd_run(args: argparse.Namespace) -> int:
         overrides = [*args.overrides, *viewer_overrides(args.viewer)]
         result = run_procedure(args.procedure, args.out, config_path=args.config, overrides=overrides,
                                progress=not args.quiet, figures=not args.no_figures)
-    except (ConfigError, ProcedureError, UnknownProcedureError) as exc:
+    except (ConfigError, ProcedureError, UnknownProcedureError, RunDirError) as exc:
         print(f"maglev-bench: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except NoRoomError as exc:
+        print(f"maglev-bench: {exc.strerror}", file=sys.stderr)
         return EXIT_USAGE
     if result.record is not None:
         rows = measurement_rows(result.record)
@@ -136,8 +165,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     if result.record is not None and result.outcome not in ("PASS", "FAIL"):
         for detail in result.record.outcome_details:
             print(f"{result.outcome}: {detail.code}: {detail.description}", file=sys.stderr)
-    print(f"\n{args.procedure}: {result.outcome}  (record in {result.out_dir}, {result.wall_s:.1f} s wall)")
-    return EXIT_PASS if result.passed else EXIT_FAIL
+    for error in result.write_errors:
+        print(f"maglev-bench: {error}", file=sys.stderr)
+    where = f"record in {result.out_dir}" if result.record_written else \
+        f"record.json NOT written: the provisional one in {result.out_dir} remains"
+    print(f"\n{args.procedure}: {result.outcome}  ({where}, {result.wall_s:.1f} s wall)")
+    return EXIT_PASS if result.passed and not result.write_errors else EXIT_FAIL
 
 
 def cmd_replay(log: Path) -> int:
@@ -152,24 +185,46 @@ def cmd_replay(log: Path) -> int:
           f"max |difference| {res.max_abs_diff_a:.6g} A, undecodable frames {res.undecodable}")
     for note in res.notes:
         print(f"note: {note}")
+    if res.mismatches:
+        print(f"replay: DIFFERENT (first mismatch at period {res.first_mismatch})")
+        return EXIT_FAIL
+    if res.partial:
+        # Not a pass: the periods the log lacks were never compared.
+        print(f"replay: PARTIAL ({res.describe_partial()}; the {res.compared} commands it holds match)")
+        return EXIT_FAIL
     if res.identical:
         print("replay: IDENTICAL (the controller reproduces every recorded command)")
         return EXIT_PASS
-    print(f"replay: DIFFERENT (first mismatch at period {res.first_mismatch})")
+    print("replay: DIFFERENT (no command to compare)")
     return EXIT_FAIL
+
+
+def cmd_recover(run_dir: Path) -> int:
+    from bench.recover import RecoverError, recover
+
+    try:
+        res = recover(run_dir)
+    except RecoverError as exc:
+        print(f"maglev-bench recover: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    for error in res.write_errors:
+        print(f"maglev-bench recover: {error}", file=sys.stderr)
+    print(f"{res.out_dir}: {res.outcome}: {res.description}\nwritten: {', '.join(res.written) or 'nothing'}")
+    return EXIT_FAIL     # a killed run is not a pass
 
 
 def cmd_up(args: argparse.Namespace) -> int:
     from bench.config import load_config
     from bench.interactive import up
     from bench.orchestrator import BenchError
+    from bench.records import RunDirError
 
     try:
         cfg = load_config(args.config, [*args.overrides, *viewer_overrides(args.viewer)])
         if cfg.telemetry.listen_port == 0:     # an interactive bench sits at its documented endpoint
             cfg = replace(cfg, telemetry=replace(cfg.telemetry, listen_port=UP_PORT))
         return up(cfg, args.out, pace=args.pace)
-    except (ConfigError, BenchError) as exc:
+    except (ConfigError, BenchError, RunDirError) as exc:
         print(f"maglev-bench up: {exc}", file=sys.stderr)
         return EXIT_USAGE
 
@@ -207,10 +262,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             return EXIT_USAGE
         tcfg, ep = plane
         if args.command == "cmd":
+            if args.verb in ("status", "schema") and args.args:
+                print(f"maglev-bench cmd: {args.verb} takes no arguments, got {' '.join(args.args)!r}",
+                      file=sys.stderr)
+                return EXIT_USAGE
             return interactive.cmd(tcfg, ep, args.verb, args.args, args.timeout)
-        if args.duration is not None and not args.duration > 0:
-            print(f"maglev-bench watch: --duration must be > 0, got {args.duration}", file=sys.stderr)
-            return EXIT_USAGE
         return interactive.watch(tcfg, ep, duration_s=args.duration)
     if args.command == "list":
         return cmd_list(args.all_keys)
@@ -218,6 +274,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return cmd_run(args)
     if args.command == "replay":
         return cmd_replay(args.log)
+    if args.command == "recover":
+        return cmd_recover(args.dir)
     if args.command == "busload":
         from drivers.busload import main as busload_main
 
@@ -226,9 +284,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command == "perf":
         from bench.perf import main as perf_main
 
-        if args.repeats < 1:
-            print(f"maglev-bench: --repeats must be >= 1, got {args.repeats}", file=sys.stderr)
-            return EXIT_USAGE
         return perf_main(repeats=args.repeats, only=args.procedure, profile=args.profile, transports=args.transports,
                          levels=args.level or (() if args.realtime else ("mil", "sil-virtual", "sil-hub")),
                          realtime=args.realtime, hold_s=args.hold_s, extra=args.extra)

@@ -2,20 +2,27 @@
 
 Every field carries its unit in its name (SI unless the name says ``_mm``, ``_um``, ``_ms``) and its
 valid range in the field metadata (``lo``/``hi``, inclusive unless ``lo_open``/``hi_open``) or its
-allowed choices (``Literal`` type). Configs are frozen: build a new one with :func:`load_config`.
+allowed choices (``Literal`` type); a string field may name a ``check`` (:data:`CHECKS`: an IP address,
+a readable file, a Rerun URL) that its value must pass. Checks of the machine (a file exists) run with the
+rest of the validation unless ``load_config(check_environment=False)`` (a replay of an old run's
+configuration). Configs are frozen: build a new one with :func:`load_config`.
 """
 
 from __future__ import annotations
 
 import difflib
+import ipaddress
 import math
 import numbers
 import os
 import re
 import tomllib
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
+from pathlib import Path
+from types import MappingProxyType
 from typing import Any, Literal, get_args, get_origin, get_type_hints
+from urllib.parse import urlsplit
 
 from plantsim.clock import OverrunPolicy
 
@@ -184,7 +191,7 @@ class TelemetryConfig:
     mode: TelemetryMode = field(default="peer", metadata={"doc": "peer (default) | client (of a router)"})
     listen_host: str = field(default="127.0.0.1", metadata={
         "doc": "address the bench's Zenoh endpoint listens on (loopback unless a lab network needs it)",
-        "pattern": r"127\.0\.0\.1|::1|localhost|[0-9.]{7,15}|[0-9a-fA-F:]{2,39}"})
+        "check": "ip_address"})
     listen_port: int = field(default=0, metadata=_rng(0, 65535, doc=(
         "bench endpoint port; 0: any free one for a run (see DIR/telemetry.json), 7457 for `up`")))
     connect: str = field(default="", metadata={
@@ -194,7 +201,7 @@ class TelemetryConfig:
     record: bool = field(default=True, metadata={"doc": "run the recorder: DIR/telemetry.rrd"})
     viewer: Viewer = field(default="none", metadata={"doc": "none | spawn (native) | serve (gRPC + web) | connect"})
     viewer_url: str = field(default="", metadata={
-        "doc": "viewer=connect: the viewer's gRPC URL, e.g. rerun+http://127.0.0.1:9876/proxy"})
+        "doc": "viewer=connect: the viewer's gRPC URL, e.g. rerun+http://127.0.0.1:9876/proxy", "check": "rerun_url"})
     viewer_port: int = field(default=9876, metadata=_rng(1, 65535, doc="viewer=spawn|serve: the viewer's gRPC port"))
     web_viewer_port: int = field(default=9090, metadata=_rng(1, 65535, doc="viewer=serve: the web viewer's port"))
     scene_rate_hz: float = field(default=50.0, metadata=_rng(1.0, 1000.0, doc="3D view update rate"))
@@ -202,10 +209,11 @@ class TelemetryConfig:
         "doc": "Zenoh user/password authentication: this bench's user name (empty: authentication off)",
         "pattern": r"|[A-Za-z0-9_.-]{1,64}"})
     auth_password_file: str = field(default="", metadata={
-        "doc": "file holding this bench's Zenoh password (one line; keep it out of the config and the record)"})
+        "doc": "file holding this bench's Zenoh password (one line; keep it out of the config and the record)",
+        "check": "readable_file"})
     auth_dictionary_file: str = field(default="", metadata={
         "doc": "Zenoh credentials the bench accepts, one user:password per line (the bench endpoint refuses "
-               "any peer or client without a matching pair)"})
+               "any peer or client without a matching pair)", "check": "readable_file"})
     acl_readonly_users: str = field(default="", metadata={
         "doc": "Zenoh access control: comma-separated users that may only watch (their queries to "
                "bench/cmd/** are denied); empty: access control off",
@@ -274,6 +282,59 @@ class BenchConfig:
 # Loader: defaults < base < TOML file < "dotted.key=VALUE" overrides, validated against the dataclasses.
 # Everything below is pure: the schema is derived from the dataclasses on each call, nothing is cached.
 # --------------------------------------------------------------------------------------------------
+
+
+def _ip_address(value: str) -> str | None:
+    if value == "localhost":
+        return None
+    try:
+        ipaddress.ip_address(value)
+    except ValueError:
+        return "expected an IP address (e.g. 127.0.0.1, 10.0.0.5, ::1) or 'localhost'"
+    return None
+
+
+def _readable_file(value: str) -> str | None:
+    if not value:
+        return None
+    path = Path(value).expanduser()
+    if not path.exists():
+        return "no such file; expected the path of a readable file"
+    if not path.is_file():
+        return "not a regular file; expected the path of a readable file"
+    if not os.access(path, os.R_OK):
+        return "not readable (permission denied); expected the path of a readable file"
+    return None
+
+
+def _rerun_url(value: str) -> str | None:
+    if not value:
+        return None
+    expected = "expected a Rerun gRPC URL such as rerun+http://127.0.0.1:9876/proxy"
+    try:
+        url = urlsplit(value)
+        port = url.port
+    except ValueError:
+        return expected
+    if url.scheme not in ("rerun", "rerun+http", "rerun+https") or not url.hostname or port is None or port == 0:
+        return expected
+    return None
+
+
+@dataclass(frozen=True)
+class Check:
+    """A named check of a string value: returns what is wrong or None; ``environment``: it asks the machine."""
+
+    test: Callable[[str], str | None]
+    environment: bool = False
+
+
+#: The checks a string field can name in its metadata (``"check": NAME``).
+CHECKS: Mapping[str, Check] = MappingProxyType({
+    "ip_address": Check(_ip_address),
+    "readable_file": Check(_readable_file, environment=True),
+    "rerun_url": Check(_rerun_url),
+})
 
 
 class ConfigError(ValueError):
@@ -356,6 +417,7 @@ class _Leaf:
     hi_open: bool
     doc: str
     pattern: str | None = None   # str fields: the value must match this regular expression whole
+    check: str | None = None     # str fields: the name of a check in CHECKS
 
     @property
     def choices(self) -> tuple[Any, ...] | None:
@@ -373,6 +435,8 @@ class _Leaf:
         text = self.type.__name__
         if self.pattern is not None:
             return f"{self.doc or 'a string'} (matching {self.pattern!r})"
+        if self.check is not None:
+            return f"{self.doc or 'a string'} (checked: {self.check.replace('_', ' ')})"
         if self.type in (int, float) and (self.lo is not None or self.hi is not None):
             lo = "-inf" if self.lo is None else _fmt_num(self.lo)
             hi = "inf" if self.hi is None else _fmt_num(self.hi)
@@ -413,7 +477,7 @@ def _schema(cls: type = BenchConfig, prefix: str = "") -> dict[str, _Node]:
         md = f.metadata
         node[f.name] = _Leaf(key, tp, default, md.get("lo"), md.get("hi"), bool(md.get("lo_open", False)),
                              bool(md.get("hi_open", False)), str(md.get("doc", "")),
-                             md.get("pattern"))
+                             md.get("pattern"), md.get("check"))
     return node
 
 
@@ -444,6 +508,11 @@ def _check_leaf(leaf: _Leaf, value: Any) -> tuple[Any, str | None]:
         pattern = leaf.pattern
         if pattern is not None and re.fullmatch(pattern, value) is None:
             return None, f"expected {expected}"
+        check = CHECKS[leaf.check] if leaf.check is not None else None
+        if check is not None and not check.environment:
+            wrong = check.test(value)
+            if wrong is not None:
+                return None, wrong
         return value, None
     if leaf.type not in (int, float):  # pragma: no cover - schema uses only the types above
         raise TypeError(f"{leaf.key}: unsupported field type {leaf.type!r}")
@@ -484,10 +553,14 @@ class _Collector:
     def __init__(self, schema: dict[str, _Node]) -> None:
         self.schema = schema
         self.values: dict[str, Any] = {}
+        self.sources: dict[str, str] = {}
         self.problems: list[str] = []
 
     def problem(self, key: str, value: Any, msg: str, source: str) -> None:
         self.problems.append(f"{key or '<top level>'} = {_fmt_value(value)}: {msg} ({source})")
+
+    def problem_keys(self) -> set[str]:
+        return {p.split(" = ", 1)[0] for p in self.problems}
 
     def apply_mapping(self, node: dict[str, _Node], prefix: str, data: Mapping[Any, Any], source: str,
                       split_dots: bool) -> None:
@@ -524,6 +597,7 @@ class _Collector:
                     self.problem(key, value, err, source)
                 else:
                     self.values[key] = converted
+                    self.sources[key] = source
                 return
             node = child
         key = prefix + ".".join(parts)
@@ -560,13 +634,14 @@ def _build(cls: type, node: Mapping[str, _Node], values: Mapping[str, Any]) -> A
 
 
 def load_config(path: str | os.PathLike[str] | None = None, overrides: Sequence[str] = (),
-                base: Mapping[str, Any] | None = None) -> BenchConfig:
+                base: Mapping[str, Any] | None = None, *, check_environment: bool = True) -> BenchConfig:
     """Build a validated :class:`BenchConfig`.
 
     Precedence, lowest first: dataclass defaults, ``base`` (nested dict and/or flat dotted keys, e.g. a
     procedure's own defaults), the TOML file at ``path``, then ``overrides`` (``"dotted.key=VALUE"``,
     VALUE parsed as a TOML value, or taken as a bare string if it is not one). All problems are
-    collected and raised together as one :class:`ConfigError`.
+    collected and raised together as one :class:`ConfigError`. ``check_environment``: also the checks
+    that ask the machine (a named file exists and is readable), on the final values.
     """
     if isinstance(overrides, str):  # a lone "a.b=1" would otherwise be iterated character by character
         overrides = (overrides,)
@@ -589,7 +664,7 @@ def load_config(path: str | os.PathLike[str] | None = None, overrides: Sequence[
         except UnicodeDecodeError as exc:
             col.problems.append(f"{fname}: not valid UTF-8 TOML: {exc}")
         except OSError as exc:
-            col.problems.append(f"cannot read config file {fname}: {exc.strerror or exc}")
+            col.problems.append(f"cannot read config file {fname}: {exc.strerror or exc}; expected a TOML file")
         else:
             col.apply_mapping(schema, "", data, fname, split_dots=False)
     for item in overrides:
@@ -603,10 +678,32 @@ def load_config(path: str | os.PathLike[str] | None = None, overrides: Sequence[
             continue
         col.apply(schema, "", key.split("."), _parse_override_value(raw_value.strip()),
                   f"override {item!r}", split_dots=True)
+    if check_environment:
+        for leaf in _leaves(schema):
+            check = CHECKS[leaf.check] if leaf.check is not None else None
+            if check is None or not check.environment or leaf.key in col.problem_keys():
+                continue
+            value = col.values.get(leaf.key, leaf.default)
+            wrong = check.test(value)
+            if wrong is not None:
+                col.problem(leaf.key, value, wrong, col.sources.get(leaf.key, "default"))
     if col.problems:
         raise ConfigError(col.problems)
     cfg: BenchConfig = _build(BenchConfig, schema, col.values)
+    problems = _cross_field_problems(cfg, col.sources)
+    if problems:
+        raise ConfigError(problems)
     return cfg
+
+
+def _cross_field_problems(cfg: BenchConfig, sources: Mapping[str, str]) -> list[str]:
+    """What no single key can say wrong on its own."""
+    out = []
+    tc = cfg.telemetry
+    if tc.viewer == "connect" and not tc.viewer_url:
+        out.append(f"telemetry.viewer_url = '': telemetry.viewer = 'connect' needs the viewer's URL; expected e.g. "
+                   f"rerun+http://127.0.0.1:9876/proxy ({sources.get('telemetry.viewer', 'default')})")
+    return out
 
 
 def config_to_dict(cfg: BenchConfig) -> dict[str, Any]:

@@ -12,11 +12,13 @@ before (``cantools decode`` and ``maglev-bench replay`` read it).
 from __future__ import annotations
 
 import contextlib
-import os
 import struct
 from pathlib import Path
+from typing import Any
 
 import can
+
+from bench.records import Appender, atomic_write
 
 FRAME_RECORD = struct.Struct("<dIBB64s2x")   # timestamp [s, time.time()], id, length, flags, data
 FLAG_FD, FLAG_BRS, FLAG_RX = 0x1, 0x2, 0x4
@@ -24,10 +26,11 @@ CANDUMP_CHANNEL = "vcan0"                     # what can.Logger writes for a bus
 
 
 class FrameLog:
-    """Appends frames to ``path`` (``buffered`` records per write; ``flush``/``close`` write the rest)."""
+    """Appends frames to ``path`` (``buffered`` records per write; ``flush``/``close`` write the rest). A
+    failed write loses that block only, counted (:class:`bench.records.Appender`)."""
 
     def __init__(self, path: Path, buffered: int = 512) -> None:
-        self._file = path.open("ab", buffering=0)
+        self._out = Appender(path, FRAME_RECORD.size)
         self._buf = bytearray(buffered * FRAME_RECORD.size)
         self._capacity = buffered
         self._n = 0
@@ -42,13 +45,16 @@ class FrameLog:
 
     def flush(self) -> None:
         if self._n:
-            self._file.write(memoryview(self._buf)[: self._n * FRAME_RECORD.size])
+            self._out.append(memoryview(self._buf)[: self._n * FRAME_RECORD.size])
             self._n = 0
 
     def close(self) -> None:
-        if not self._file.closed:
+        if not self._out.closed:
             self.flush()
-            self._file.close()
+            self._out.close()
+
+    def report(self) -> dict[str, Any]:
+        return self._out.report()
 
 
 def _candump_lines(path: Path) -> list[tuple[float, str]]:
@@ -75,9 +81,7 @@ def merge_into_candump(log_path: Path, frames_path: Path) -> int:
             with contextlib.suppress(ValueError):
                 lines.append((float(line[1:line.index(")")]), line))
     merged = sorted(lines + frames, key=lambda item: item[0])
-    tmp = log_path.with_suffix(".log.tmp")
-    with tmp.open("w") as f:
-        f.writelines(text for _, text in merged)
-    os.replace(tmp, log_path)
+    # (atomic: a full disk leaves can.log and frames.bin as they were, nothing lost; OSError to the caller)
+    atomic_write(log_path, "".join(text for _, text in merged), reserve=False)
     frames_path.unlink()
     return len(frames)

@@ -24,7 +24,7 @@ import numpy as np
 from bench.command_plane import BenchClient, CommandError, parse_command
 from bench.config import BenchConfig, TelemetryConfig
 from bench.orchestrator import BenchError, CanBench
-from bench.records import fresh_run_dir
+from bench.records import claim_run_dir
 from bench.telemetry import CommandRefused, NoBench, Telemetry, TelemetryError, endpoint
 from bench.telemetry_schema import BATCH_TOPICS, PayloadError, decode_batch, decode_json
 
@@ -32,7 +32,7 @@ PACE_STEP_S = 0.05
 EXIT_OK, EXIT_REFUSED, EXIT_USAGE = 0, 1, 2
 
 
-def up(cfg: BenchConfig, out_dir: Path, *, pace: str = "realtime", stream: TextIO | None = None,
+def up(cfg: BenchConfig, out_dir: Path | str, *, pace: str = "realtime", stream: TextIO | None = None,
        ready: threading.Event | None = None, stop: threading.Event | None = None) -> int:
     """Run a bench until stopped (see the module docstring). ``ready``/``stop`` let a test drive it."""
     out = stream if stream is not None else sys.stdout
@@ -45,7 +45,7 @@ def up(cfg: BenchConfig, out_dir: Path, *, pace: str = "realtime", stream: TextI
     stop = stop if stop is not None else threading.Event()
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    run_dir = fresh_run_dir(out_dir)
+    run_dir = claim_run_dir(out_dir, {"command": "up"})
     bench = CanBench(cfg, run_dir)
     main_thread = threading.current_thread() is threading.main_thread()
     previous_sigint: Any = None

@@ -47,4 +47,8 @@ def junit_tree(record: Any, *, suite: str) -> ET.ElementTree:
 
 
 def write_junit(path: Path, record: Any, *, suite: str) -> None:
-    junit_tree(record, suite=suite).write(path, encoding="utf-8", xml_declaration=True)
+    """``path`` atomically (:func:`bench.records.atomic_write`)."""
+    from bench.records import atomic_write
+
+    tree = junit_tree(record, suite=suite)
+    atomic_write(path, lambda f: tree.write(f, encoding="utf-8", xml_declaration=True), reserve=True)

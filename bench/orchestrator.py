@@ -38,7 +38,21 @@ import can
 
 from bench.config import BenchConfig, config_to_dict
 from bench.framelog import merge_into_candump
-from bench.records import CONTROLLER_ROW, PLANT_ROW, merge_trace, read_last_row, read_rows
+from bench.records import (
+    CONTROLLER_ROW,
+    FRAME_RECORD_BYTES,
+    PERIODIC_FRAME_BYTES,
+    PLANT_ROW,
+    RRD_BYTES_PER_PERIOD,
+    SMALL_FILES_BYTES,
+    atomic_write_json,
+    describe_write_error,
+    free_bytes,
+    merge_trace,
+    read_last_row,
+    read_rows,
+    register_process,
+)
 from bench.rt import apply_policy
 from bench.telemetry import ProcessTelemetry, Telemetry, TelemetryError, endpoint, free_port, port_free
 from bench.telemetry_schema import event as telemetry_event
@@ -63,7 +77,7 @@ from drivers.frames import (
     Side,
     Sync,
 )
-from drivers.hub import CanHub, die_with_parent_preexec
+from drivers.hub import CanHub, ChildSpawner
 from drivers.nodes import counter_age
 from drivers.transport import BusConfig, open_bus
 from plantsim.process import EmulatorHost
@@ -99,6 +113,11 @@ class BenchRefused(BenchError):
     """The controller refused a request (e.g. levitate while already levitating); the message says why."""
 
 
+class DiskFullError(BenchError):
+    """The disk of the run directory is (nearly) full: the procedure is aborted while the landing and the
+    final records still fit (the message says how much room is left and how much they need)."""
+
+
 @dataclass(frozen=True)
 class Death:
     """A process of the bench that died: which, how, and when the supervisor noticed."""
@@ -108,21 +127,41 @@ class Death:
     t_s: float            # bench time when noticed
     wall_s: float         # time.monotonic() when noticed
     expected: bool = False  # provoked on purpose (a crash test)
+    after_hub: bool = False   # died after the CAN hub did (its connection was reset): a consequence
+
+
+def low_water_bytes(cfg: BenchConfig) -> int:
+    """The room the rest of a run needs once it is aborted: the landing's rows, frames and recording
+    (the ramp, the coil-off ramp and a margin, about 3.5 s) plus the small final files. Below it the
+    supervisor aborts the procedure (DiskFullError) so that the tray lands while that still fits."""
+    landing_s = cfg.controller.lift_duration_s + 2.0
+    per_period = (PLANT_ROW.itemsize + CONTROLLER_ROW.itemsize + FRAME_RECORD_BYTES * len(PERIODIC_FRAME_BYTES)
+                  + (RRD_BYTES_PER_PERIOD["sil"] if cfg.telemetry.enabled and cfg.telemetry.record else 0))
+    return int(landing_s * cfg.control.rate_hz * per_period) + SMALL_FILES_BYTES
 
 
 class _Child:
     """A process this orchestrator started (ended only by its own PID)."""
 
     def __init__(self, name: str, argv: list[str], log_path: Path, env: dict[str, str] | None = None,
-                 *, wait_go: bool = False) -> None:
+                 *, wait_go: bool = False, spawner: ChildSpawner | None = None) -> None:
         self.name = name
         self.log_path = log_path
         self._log: IO[bytes] = log_path.open("wb")
-        # SIGTERM to the child if the thread that started it dies (a crashed orchestrator leaves nothing).
-        # wait_go: started before its configuration exists, it imports and then waits for go() on stdin.
-        self.proc = subprocess.Popen([*argv, "--wait-go"] if wait_go else argv, stdout=self._log,
-                                     stderr=subprocess.STDOUT, stdin=subprocess.PIPE if wait_go else subprocess.DEVNULL,
-                                     preexec_fn=die_with_parent_preexec(os.getpid()), env=env)
+        # SIGTERM to the child when this process dies, whichever thread started it (a SIGKILLed
+        # orchestrator leaves nothing running: see ChildSpawner). wait_go: started before its
+        # configuration exists, it imports and then waits for go() on stdin.
+        self._own_spawner = spawner is None
+        self._spawner = spawner if spawner is not None else ChildSpawner(f"{name}-spawner")
+        try:
+            self.proc = self._spawner.popen([*argv, "--wait-go"] if wait_go else argv, stdout=self._log,
+                                            stderr=subprocess.STDOUT,
+                                            stdin=subprocess.PIPE if wait_go else subprocess.DEVNULL, env=env)
+        except BaseException:
+            self._log.close()
+            if self._own_spawner:
+                self._spawner.close()
+            raise
         self.went = not wait_go
 
     def go(self) -> None:
@@ -167,6 +206,8 @@ class _Child:
                 self.proc.kill()
                 self.proc.wait(timeout_s)
         self._log.close()
+        if self._own_spawner:
+            self._spawner.close()
         return self.proc.returncode
 
 
@@ -214,6 +255,13 @@ class CanBench:
         self._deaths_lock = threading.Lock()
         self._periodic_ids = frozenset(self.codec.frame_ids[name] for name in PERIODIC_FRAMES)
         self._supervised_ids = tuple(sorted(set(self.codec.frame_ids.values()) - self._periodic_ids))
+        self._spawner: ChildSpawner | None = None
+        self.disk_full: str | None = None        # the free-space watch tripped (see low_water_bytes)
+        self.write_errors: list[str] = []        # records the supervisor could not write (a full disk)
+        self._tearing_down = False
+        self._last_status: ControllerStatus | None = None   # the controller's latest status frame
+        self._canlog_failed = False
+        self._low_water = low_water_bytes(cfg)
 
     # --- lifecycle -------------------------------------------------------------------------------------
     def __enter__(self) -> CanBench:
@@ -228,6 +276,14 @@ class CanBench:
                  tb: TracebackType | None) -> None:
         self.stop()
 
+    def _spawn(self, name: str, argv: list[str], log_path: Path, env: dict[str, str] | None = None) -> _Child:
+        """A process of the run, started so that it dies with this one, registered in DIR/orchestrator.json."""
+        if self._spawner is None:
+            self._spawner = ChildSpawner("bench-spawner")
+        child = _Child(name, argv, log_path, env, wait_go=True, spawner=self._spawner)
+        register_process(self.out_dir, name, child.proc.pid)
+        return child
+
     def start(self) -> None:
         self.out_dir.mkdir(parents=True, exist_ok=True)
         bus_cfg = self.cfg.bus
@@ -240,17 +296,18 @@ class CanBench:
         if bus_cfg.interface != "virtual":
             py = [sys.executable, "-m"]
             if self.cfg.level == "sil":
-                self._children.append(_Child("plant-emulator", [*py, "plantsim.process", "--config",
-                                                                 str(config_path), "--out", str(self.out_dir)],
-                                             self.out_dir / "plant.log", wait_go=True))
-            self._children.append(_Child("controller", [*py, "controller.process", "--config", str(config_path),
-                                                        "--out", str(self.out_dir)], self.out_dir / "controller.log",
-                                         wait_go=True))
+                self._children.append(self._spawn("plant-emulator", [*py, "plantsim.process", "--config",
+                                                                     str(config_path), "--out", str(self.out_dir)],
+                                                  self.out_dir / "plant.log"))
+            self._children.append(self._spawn("controller", [*py, "controller.process", "--config",
+                                                             str(config_path), "--out", str(self.out_dir)],
+                                              self.out_dir / "controller.log"))
         if self.cfg.telemetry.enabled and self.cfg.telemetry.record:
             self._spawn_recorder(config_path)
         if bus_cfg.interface == "remote" and not channel:
             self._hub = CanHub(log_path=self.out_dir / "hub.log", server=self.cfg.bus.hub_server)
             self._hub.__enter__()
+            register_process(self.out_dir, "hub", self._hub.pid)
             channel = self._hub.url
             policy = apply_policy(self.cfg, "hub", pid=self._hub.pid)
             if policy is not None:
@@ -260,7 +317,7 @@ class CanBench:
         self.cfg = replace(self.cfg, bus=replace(bus_cfg, channel=channel))
         if self.cfg.telemetry.enabled:
             self._start_telemetry(config_path)
-        config_path.write_text(json.dumps(config_to_dict(self.cfg), indent=1))
+        atomic_write_json(config_path, config_to_dict(self.cfg))
         if self._recorder is not None:
             self._wait_recorder()
         # The supervisor takes every frame but the per-period ones (the controller logs those, merged into
@@ -313,17 +370,17 @@ class CanBench:
             viewer = tc.viewer_url
         web = (f"http://127.0.0.1:{tc.web_viewer_port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{tc.viewer_port}"
                f"%2Fproxy") if tc.record and tc.viewer == "serve" else None
-        (self.out_dir / "telemetry.json").write_text(json.dumps({
+        atomic_write_json(self.out_dir / "telemetry.json", {
             "endpoint": endpoint(tc.listen_host, port), "bench_id": tc.bench_id,
             "keys": f"maglev/{tc.bench_id}/<node>/<topic>", "recording": "telemetry.rrd" if tc.record else None,
-            "viewer": viewer, "web_viewer": web}, indent=1))
+            "viewer": viewer, "web_viewer": web})
 
     def _spawn_recorder(self, config_path: Path) -> None:
         from bench.recorder import analytics_off_env
 
-        self._recorder = _Child("recorder", [sys.executable, "-m", "bench.recorder", "--config", str(config_path),
-                                             "--out", str(self.out_dir)], self.out_dir / "recorder.log",
-                                env=analytics_off_env(), wait_go=True)
+        self._recorder = self._spawn("recorder", [sys.executable, "-m", "bench.recorder", "--config",
+                                                  str(config_path), "--out", str(self.out_dir)],
+                                     self.out_dir / "recorder.log", env=analytics_off_env())
 
     def _wait_recorder(self) -> None:
         """The recorder reads config.json (written now) and comes up: wait until it listens."""
@@ -346,14 +403,16 @@ class CanBench:
         if self._recorder is not None and (not self._recorder.went or self.telemetry is None):
             self._recorder.stop()      # the bench never came up: nothing was recorded
             self._recorder = None
+            self._write_recording({"ok": False, "error": "the bench did not come up: nothing was recorded"})
+            return
         if self._recorder is None or self.telemetry is None:
             if self.recorder_lost is not None:
-                self.recording = {"ok": False, "error": self.recorder_lost}
+                self._write_recording(self._lost_recording())
             return
         if self._recorder.proc.poll() is not None:
             self._note_death("recorder", f"recorder process (pid {self._recorder.proc.pid}) exited with code "
                                          f"{self._recorder.proc.poll()}")
-            self.recording = {"ok": False, "error": self.recorder_lost}
+            self._write_recording(self._lost_recording())
             return
         # Only a process that ended cleanly sent its end of stream: a killed one is not waited for.
         process_of = {"plant": "plant-emulator", "controller": "controller"}
@@ -370,8 +429,41 @@ class CanBench:
         # The .rrd is closed (the reply says so): the recorder exits while the rest of the bench stops
         # (_reap_recorder waits for it at the end).
         self._recorder.terminate()
-        with contextlib.suppress(OSError):   # what the recording holds, and whose end of stream was missing
-            (self.out_dir / "recording.json").write_text(json.dumps(self.recording, indent=1))
+        if self.disk_full is not None or self.write_errors:
+            # The recorder counts what it sent to Rerun; a full disk refused part of it: what the file holds.
+            lost = self._lost_recording()
+            self.recording = {**self.recording, "ok": False, "samples_sent": self.recording.get("samples"),
+                              "samples": lost["samples"], "samples_from": lost["samples_from"],
+                              "error": f"the disk filled during the run: {self.disk_full or self.write_errors[0]}"}
+        self._write_recording(self.recording)   # what the recording holds, and whose end of stream was missing
+
+    def _lost_recording(self) -> dict[str, Any]:
+        """The recorder died: what its file holds, counted by reading it back (a killed recorder leaves no
+        footer; Rerun's reader then scans the whole file), and why it ends early."""
+        import warnings
+
+        from bench.recorder import read_recording_counts
+
+        path = self.out_dir / "telemetry.rrd"
+        out: dict[str, Any] = {"ok": False, "error": self.recorder_lost, "path": str(path)}
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                out["samples"] = read_recording_counts(path)
+            out["samples_from"] = "read back from telemetry.rrd as the recorder left it"
+        except Exception as exc:     # an unreadable file is itself what the record must say
+            out["samples"] = {}
+            out["samples_from"] = f"telemetry.rrd unreadable: {type(exc).__name__}: {exc}"
+        out["rows"] = {name: int(read_rows(self.out_dir / name, dtype).shape[0])
+                       for name, dtype in (("plant.bin", PLANT_ROW), ("controller.bin", CONTROLLER_ROW))}
+        return out
+
+    def _write_recording(self, recording: dict[str, Any]) -> None:
+        self.recording = recording
+        try:
+            atomic_write_json(self.out_dir / "recording.json", recording, reserve=True)
+        except OSError as exc:
+            self.write_errors.append(describe_write_error(self.out_dir / "recording.json", exc))
 
     def _reap_recorder(self) -> None:
         if self._recorder is not None:
@@ -426,6 +518,18 @@ class CanBench:
         while not self._watch_stop.wait(WATCH_PERIOD_S):
             for name, detail in self._poll_deaths():
                 self._note_death(name, detail)
+            self._watch_disk()
+
+    def _watch_disk(self) -> None:
+        """The free-space watch: below :meth:`low_water_bytes` the procedure is aborted (once)."""
+        if self.disk_full is not None:
+            return
+        free = free_bytes(self.out_dir)
+        if free is not None and free < self._low_water:
+            self.disk_full = (f"the disk of {self.out_dir} is nearly full: {free / 1e6:.1f} MB free at bench time "
+                              f"{self.now:.3f} s, below the {self._low_water / 1e6:.1f} MB a landing and the final "
+                              f"records need; the procedure is aborted and the tray lands")
+            self.event(f"disk full: {self.disk_full}", kind="fault")
 
     def _poll_deaths(self) -> list[tuple[str, str]]:
         dead = []
@@ -447,7 +551,19 @@ class CanBench:
         with self._deaths_lock:
             if name in self.deaths:
                 return
-            death = Death(name, detail, self.now, time.monotonic(), expected=name in self._expect_death)
+            after_hub = name != "hub" and "hub" in self.deaths
+            if after_hub:
+                detail += f" after the {self.deaths['hub'].detail.removeprefix('the ')}"
+            elif name != "hub" and self._hub is not None and not self._hub.alive():
+                # (the hub's own death is polled after the processes': theirs may be noticed first)
+                self.deaths["hub"] = Death("hub", "the CAN hub process died", self.now, time.monotonic(),
+                                           expected="hub" in self._expect_death)
+                self.event("process death: the CAN hub process died" + (" (provoked)" if "hub" in
+                                                                           self._expect_death else ""), kind="fault")
+                after_hub = True
+                detail += " after the CAN hub process died"
+            death = Death(name, detail, self.now, time.monotonic(), expected=name in self._expect_death,
+                          after_hub=after_hub)
             self.deaths[name] = death
         if name == "recorder":
             self.recorder_lost = f"{detail} at bench time {self.now:.3f} s: telemetry.rrd ends there, the rows " \
@@ -456,9 +572,24 @@ class CanBench:
         self.event(f"process death: {detail}" + (" (provoked)" if death.expected else ""), kind="fault")
 
     def first_death(self) -> Death | None:
-        """The first unexpected death of a process the procedure needs (the recorder is not one)."""
+        """The first unexpected death of a process the procedure needs (the recorder is not one). After a
+        death of the hub every process loses its bus: the hub's death is the one named (a provoked hub
+        death still aborts, through the deaths it causes, which say so)."""
         deaths = [d for d in self.deaths.values() if not d.expected and d.name != "recorder"]
-        return min(deaths, key=lambda d: d.wall_s) if deaths else None
+        if not deaths:
+            return None
+        causes = [d for d in deaths if not d.after_hub]
+        return min(causes or deaths, key=lambda d: d.wall_s)
+
+    def hub_lost(self) -> Death | None:
+        """The CAN hub's death, if it died (nothing can then reach the nodes)."""
+        if "hub" not in self.deaths and self._hub is not None and not self._hub.alive():
+            self._note_death("hub", "the CAN hub process died")
+        return self.deaths.get("hub")
+
+    def begin_teardown(self) -> None:
+        """The tear-down owns the bench from now on: a full disk no longer aborts what it does."""
+        self._tearing_down = True
 
     def kill(self, name: str, sig: int = signal.SIGKILL, timeout_s: float = 5.0) -> float:
         """Kill one process this bench started (by its PID; ``plant-emulator``, ``controller``,
@@ -488,6 +619,8 @@ class CanBench:
         death = self.first_death()
         if death is not None:
             raise BenchProcessError(death.detail + self._tail_of(death.name))
+        if self.disk_full is not None and not self._tearing_down:
+            raise DiskFullError(self.disk_full)
         if self._thread_errors:
             exc = self._thread_errors[0]
             raise BenchProcessError(f"a bench thread failed: {type(exc).__name__}: {exc}") from exc
@@ -508,6 +641,9 @@ class CanBench:
             if self._hub is not None:
                 self._hub.__exit__(None, None, None)
                 self._hub = None
+            if self._spawner is not None:
+                self._spawner.close()     # (after every child is reaped)
+                self._spawner = None
 
     def _stop_bench(self) -> None:
         try:
@@ -552,15 +688,32 @@ class CanBench:
         if self._bus is not None:
             self._bus.shutdown()
             self._bus = None
+        if self.disk_full is not None or self.write_errors:
+            self._count_lost_rows()
         if self._logger is not None:
-            self._logger.stop()
+            with contextlib.suppress(OSError):
+                self._logger.stop()
             self._logger = None
-            merge_into_candump(self.out_dir / "can.log", self.out_dir / "frames.bin")
+            try:
+                merge_into_candump(self.out_dir / "can.log", self.out_dir / "frames.bin")
+            except OSError as exc:   # both files stay as they were: the frames are all in them
+                self.write_errors.append(describe_write_error(self.out_dir / "can.log", exc)
+                                         + "; the per-period frames stay in frames.bin")
+
+    def _count_lost_rows(self) -> None:
+        """After a full disk: the periods each process ran but could not write (its loop went on)."""
+        files = [("controller.bin", CONTROLLER_ROW)] + ([("plant.bin", PLANT_ROW)] if self.cfg.level == "sil" else [])
+        for name, dtype in files:
+            rows = read_rows(self.out_dir / name, dtype)
+            missing = self.n - int(rows.shape[0])
+            if missing > 2:
+                self.write_errors.append(f"{name} holds {rows.shape[0]} of the {self.n} periods the bench ran: the "
+                                         f"disk refused the others (the loop went on)")
 
     # --- the supervisor node ---------------------------------------------------------------------------
     def _read(self) -> None:
         assert self._bus is not None and self._logger is not None
-        bus, logger = self._bus, self._logger
+        bus = self._bus
         while not self._reader_stop.is_set():
             try:
                 msg = bus.recv(timeout=READER_WAKE_S)
@@ -568,7 +721,7 @@ class CanBench:
                 return
             if msg is None:
                 continue
-            logger.on_message_received(msg)
+            self._log_frame(msg)
             try:
                 value = self.codec.decode(msg)
             except FrameError:
@@ -582,6 +735,7 @@ class CanBench:
                     self._last_node_status = now
                     self._publish_node_status(now)
             elif isinstance(value, ControllerStatus):
+                self._last_status = value
                 self._status.put(value)
             elif isinstance(value, CoilStatus):
                 first = 0 if value.side is Side.LEFT else 10
@@ -595,13 +749,25 @@ class CanBench:
             self.telemetry.put_json("nodes/status", {"t_s": self.now, "nodes": nodes,
                                                      "coil_current_a": list(self._coil_current)})
 
+    def _log_frame(self, msg: can.Message) -> None:
+        """Into can.log; a full disk stops the supervisor's log (said once), never the supervisor."""
+        logger = self._logger
+        if logger is None or self._canlog_failed:
+            return
+        try:
+            logger.on_message_received(msg)
+        except OSError as exc:
+            self._canlog_failed = True
+            self.write_errors.append(describe_write_error(self.out_dir / "can.log", exc)
+                                     + f" from bench time {self.now:.3f} s on (the supervisor's frames after "
+                                       f"it are not logged)")
+
     def _send(self, value: Any) -> None:
         assert self._bus is not None
         msg = self.codec.encode(value)
         msg.timestamp = time.time()
         self._bus.send(msg)
-        if self._logger is not None:
-            self._logger.on_message_received(msg)
+        self._log_frame(msg)
 
     def _next_request_id(self) -> int:
         self._request_id = (self._request_id + 1) % 256
@@ -640,6 +806,12 @@ class CanBench:
         """Bench time, the controller's state and fault (from its record), the level and clock."""
         row = read_last_row(self.out_dir / "controller.bin", CONTROLLER_ROW)
         state = State(int(row["state"])) if row is not None else State.IDLE
+        st = self._last_status
+        if st is not None and (row is None or counter_age(st.counter, int(row["n"]) % SYNC_MODULO) > 1):
+            # The rows lag the controller's own status frame: a full disk refused them (the loop goes on,
+            # the state still comes over the bus).
+            with contextlib.suppress(ValueError):
+                state = State(st.state)
         return {"t_s": round(self.now, 6), "state": state.name, "fault_reason": self.fault_reason(),
                 "level": self.cfg.level, "clock": self.cfg.bus.clock, "bench_id": self.cfg.telemetry.bench_id}
 
@@ -760,7 +932,7 @@ class CanBench:
                 msg = self.codec.encode(Sync(counter=counter, period_us=round(self.period_s * 1e6)))
                 msg.timestamp = time.time()
                 bus.send(msg)
-                self._logger.on_message_received(msg)
+                self._log_frame(msg)
                 deadline = time.monotonic() + self.cfg.bus.step_timeout_s
                 while True:
                     remaining = deadline - time.monotonic()
@@ -769,7 +941,7 @@ class CanBench:
                     got = bus.recv(timeout=remaining)
                     if got is None or got.arbitration_id not in self._periodic_ids:
                         continue        # (the supervisor's own bus logs the rest)
-                    self._logger.on_message_received(got)
+                    self._log_frame(got)
                     with contextlib.suppress(FrameError):
                         value = self.codec.decode(got)
                         if isinstance(value, GapSample) and value.counter == counter:

@@ -1,16 +1,34 @@
-"""Per-period rows written incrementally by the bench's processes, and read back into a :class:`Trace`.
+"""The run directory's records: how they are written so that nothing is lost, and read back.
 
-Each process appends fixed-size binary rows (numpy structured dtype) to its own file in the run
-directory and flushes them in small batches, so a reader (the procedure's plug, or a post-mortem after a
-crash) sees every complete row written so far; a torn last row is ignored.
+- **Rows**: each process appends fixed-size binary rows (numpy structured dtype) to its own file in the run
+  directory and flushes them in small batches, so a reader (the procedure's plug, or a post-mortem after a
+  crash) sees every complete row written so far; a torn last row is ignored. A failed write (a full disk)
+  never stops the writer's loop: the file is cut back to its last whole row, the rows are counted as lost
+  (:class:`Appender`), and later rows are written once there is room again.
+- **Whole files** (record.json, junit.xml, events.json, trace.npz, recording.json, ...) are written by
+  :func:`atomic_write` only: a temporary file beside the target, fsync, rename, fsync of the directory, so
+  a reader sees the old file or the new one, never a torn one, whatever kills the writer.
+- **The run directory** is claimed atomically (:func:`claim_run_dir`: ``mkdir``, then an ``O_EXCL``
+  ``DIR/orchestrator.json`` that names the orchestrator and, as they start, every process of the run).
+- **Room**: :func:`estimate_run_bytes` is what a run will write (per artefact, from its duration, rate and
+  bytes per period); the runner refuses a run that does not fit, and keeps ``DIR/.space-reserve``
+  (:data:`RESERVE_BYTES`) for the final records, released by the first of them that meets a full disk.
 """
 
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Callable
+import errno
+import json
+import math
+import os
+import socket
+import threading
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
-from typing import BinaryIO
+from typing import IO, Any, BinaryIO
 
 import numpy as np
 import numpy.typing as npt
@@ -32,16 +50,69 @@ CONTROLLER_ROW = np.dtype([
 ])
 
 
+class Appender:
+    """Appends whole records of ``record_size`` bytes to a file, never raising on a failed write.
+
+    A write that fails (ENOSPC, EIO, ...) or is short cuts the file back to its last whole record (so the
+    rows after it stay aligned and a reader never meets a torn record in the middle), counts the records
+    as lost, keeps the first error, and returns; the next block is tried again (a disk that has room again
+    takes it). A control loop that writes through this never blocks longer than the write itself and never
+    dies of its record."""
+
+    def __init__(self, path: Path, record_size: int) -> None:
+        self.path = path
+        self.record_size = record_size
+        self._file: BinaryIO = path.open("ab", buffering=0)
+        self._good = self._file.seek(0, os.SEEK_END) // record_size * record_size
+        self.lost_records = 0
+        self.error: str | None = None
+
+    def append(self, block: bytes | memoryview) -> bool:
+        """Write ``block`` (whole records); False if it was not written (counted in lost_records)."""
+        view = memoryview(block).cast("B")
+        done = 0
+        try:
+            while done < len(view):
+                n = self._file.write(view[done:])
+                if not n:
+                    raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+                done += n
+        except OSError as exc:
+            self.lost_records += len(view) // self.record_size
+            if self.error is None:
+                self.error = f"{self.path.name}: {exc.strerror or exc} (errno {exc.errno})"
+            with contextlib.suppress(OSError):
+                os.ftruncate(self._file.fileno(), self._good)
+                self._file.seek(self._good)
+            return False
+        self._good += len(view)
+        return True
+
+    def close(self) -> None:
+        with contextlib.suppress(OSError):
+            self._file.close()
+
+    @property
+    def closed(self) -> bool:
+        return self._file.closed
+
+    def report(self) -> dict[str, Any]:
+        """What a process adds to its ``DIR/<name>_frames.json``: records lost and why (none: empty)."""
+        return {} if self.error is None else {f"{self.path.stem}_lost": self.lost_records,
+                                              f"{self.path.stem}_error": self.error}
+
+
 class RowWriter:
     """Appends rows of one dtype to a file, flushing every ``batch`` rows (and on close). ``tap`` gets a
-    copy of every flushed block (the process's telemetry publisher: it only enqueues it)."""
+    copy of every flushed block (the process's telemetry publisher: it only enqueues it). A failed write
+    loses that block only (see :class:`Appender`); the tap gets it anyway."""
 
     def __init__(self, path: Path, dtype: np.dtype, batch: int = 50,
                  tap: Callable[[npt.NDArray[np.void]], None] | None = None) -> None:
         self.path = path
         self.dtype = dtype
         self.tap = tap
-        self._file: BinaryIO = path.open("ab", buffering=0)
+        self._out = Appender(path, dtype.itemsize)
         self._buf = np.zeros(batch, dtype=dtype)
         self._fill = 0
 
@@ -56,25 +127,21 @@ class RowWriter:
     def flush(self) -> None:
         if self._fill:
             block = self._buf[: self._fill]
-            self._file.write(block.tobytes())
+            self._out.append(block.tobytes())
             if self.tap is not None:
                 self.tap(block.copy())
             self._fill = 0
 
     def close(self) -> None:
         self.flush()
-        self._file.close()
+        self._out.close()
 
+    @property
+    def lost_rows(self) -> int:
+        return self._out.lost_records
 
-def fresh_run_dir(requested: Path) -> Path:
-    """requested if it does not exist or is empty, else the first free requested-2, -3, ... (never overwrite)."""
-    if not requested.exists() or (requested.is_dir() and not any(requested.iterdir())):
-        return requested
-    for n in range(2, 10000):
-        candidate = requested.with_name(f"{requested.name}-{n}")
-        if not candidate.exists():
-            return candidate
-    raise FileExistsError(f"no free run directory next to {requested}")
+    def report(self) -> dict[str, Any]:
+        return self._out.report()
 
 
 def write_cpu_report(out_dir: Path | None, name: str, periods: int, cpu_at_first_period_s: float | None) -> None:
@@ -84,25 +151,20 @@ def write_cpu_report(out_dir: Path | None, name: str, periods: int, cpu_at_first
     share one process, so there the figure is the whole bench's."""
     if out_dir is None:
         return
-    import json
-    import time
-
     total = time.process_time()
     running = total - cpu_at_first_period_s if cpu_at_first_period_s is not None else None
     with contextlib.suppress(OSError):
-        (out_dir / f"{name}_cpu.json").write_text(json.dumps({"cpu_s": total, "cpu_running_s": running,
-                                                              "periods": periods}))
+        atomic_write_json(out_dir / f"{name}_cpu.json", {"cpu_s": total, "cpu_running_s": running,
+                                                         "periods": periods}, indent=None)
 
 
-def write_counts(out_dir: Path | None, name: str, counts: dict[str, int]) -> None:
+def write_counts(out_dir: Path | None, name: str, counts: Mapping[str, Any]) -> None:
     """``DIR/<name>_frames.json``: what a process counted and ignored (undecodable, stale, held frames,
-    injected frame faults), written when it stops."""
+    injected frame faults) and, if the disk refused some, the records it lost; written when it stops."""
     if out_dir is None:
         return
-    import json
-
     with contextlib.suppress(OSError):
-        (out_dir / f"{name}_frames.json").write_text(json.dumps(counts))
+        atomic_write_json(out_dir / f"{name}_frames.json", dict(counts), indent=None)
 
 
 def read_rows(path: Path, dtype: np.dtype) -> npt.NDArray[np.void]:
@@ -176,3 +238,315 @@ def _from_controller(ctrl: npt.NDArray[np.void]) -> Trace:
     tr.state[:n] = ctrl["state"]
     tr.length = n
     return tr
+
+
+# --- whole files: written atomically ---------------------------------------------------------------------
+
+RESERVE_NAME = ".space-reserve"
+#: Room kept in the run directory for the final records (record.json, junit.xml, events.json,
+#: recording.json: tens of kB for the procedures here, see ``python -m bench.space_bench``) so that a disk
+#: that fills mid-run still gets a record that says so.
+RESERVE_BYTES = 2 * 1024 * 1024
+
+
+def atomic_write(path: Path, data: bytes | str | Callable[[IO[bytes]], None], *, reserve: bool = False,
+                 mode: int = 0o644) -> int:
+    """Write ``path`` whole or not at all: a temporary file beside it (same directory, so the rename is
+    atomic), flushed and fsynced, renamed over ``path``, the directory fsynced. ``data`` is the content or
+    a function that writes it to the open binary file (``np.savez``, an XML tree). On any OSError the
+    temporary file is removed (the old ``path``, if any, is untouched) and the error raised; on ENOSPC
+    with ``reserve`` (the orchestrator's final records only: record.json, junit.xml, events.json,
+    recording.json) the run directory's space reserve is released first and the write tried once more.
+    The reserve is then taken again from what is left (so the big files written after this one, which
+    do not use it, cannot eat the room of the next final record). Returns the bytes written."""
+    payload = data.encode() if isinstance(data, str) else data
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{threading.get_ident()}")
+    released = False
+    for attempt in (0, 1):
+        try:
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, mode)
+            with os.fdopen(fd, "wb") as f:
+                if callable(payload):
+                    payload(f)
+                else:
+                    f.write(payload)
+                f.flush()
+                os.fsync(f.fileno())
+                size = f.tell()
+            os.replace(tmp, path)
+            _fsync_dir(path.parent)
+            if released:
+                free = free_bytes(path.parent) or 0
+                make_reserve(path.parent, min(RESERVE_BYTES, free))
+            return size
+        except OSError as exc:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+            if exc.errno == errno.ENOSPC and reserve and attempt == 0 and release_reserve(path.parent):
+                released = True
+                continue
+            raise
+    raise AssertionError("unreachable")  # pragma: no cover
+
+
+def atomic_write_json(path: Path, value: Any, *, indent: int | None = 1, reserve: bool = False) -> int:
+    return atomic_write(path, json.dumps(value, indent=indent), reserve=reserve)
+
+
+def _fsync_dir(path: Path) -> None:
+    with contextlib.suppress(OSError):
+        fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def describe_write_error(path: Path, exc: OSError) -> str:
+    """One line for a record that could not be written: which, why, and the room left."""
+    free = free_bytes(path.parent)
+    room = f", {free / 1e6:.1f} MB free" if free is not None else ""
+    return f"{path.name} not written: {exc.strerror or exc} (errno {exc.errno}{room} on {path.parent})"
+
+
+# --- room on the disk ------------------------------------------------------------------------------------
+
+def free_bytes(path: Path) -> int | None:
+    """Bytes an unprivileged writer may still use on the filesystem of ``path`` (or of its nearest existing
+    ancestor); None if that cannot be told."""
+    p = Path(os.path.abspath(path))
+    while True:
+        try:
+            st = os.statvfs(p)
+            return st.f_bavail * st.f_frsize
+        except FileNotFoundError:
+            if p.parent == p:
+                return None
+            p = p.parent
+        except OSError:
+            return None
+
+
+def make_reserve(run_dir: Path, nbytes: int = RESERVE_BYTES) -> bool:
+    """Allocate ``DIR/.space-reserve`` of ``nbytes`` (False if the disk has no room for it)."""
+    if nbytes <= 0:
+        return False
+    try:
+        fd = os.open(run_dir / RESERVE_NAME, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o600)
+    except OSError:
+        return False
+    try:
+        try:
+            os.posix_fallocate(fd, 0, nbytes)
+        except OSError as exc:
+            if exc.errno not in (errno.EOPNOTSUPP, errno.EINVAL):
+                raise
+            block = b"\0" * 65536          # a filesystem without fallocate: real blocks, written
+            for start in range(0, nbytes, len(block)):
+                os.write(fd, block[: min(len(block), nbytes - start)])
+            os.fsync(fd)
+        return True
+    except OSError:
+        with contextlib.suppress(OSError):
+            os.unlink(run_dir / RESERVE_NAME)
+        return False
+    finally:
+        os.close(fd)
+
+
+def release_reserve(run_dir: Path) -> bool:
+    """Free the run directory's space reserve; True if there was one."""
+    try:
+        os.unlink(run_dir / RESERVE_NAME)
+        return True
+    except OSError:
+        return False
+
+
+@dataclass(frozen=True)
+class SpaceEstimate:
+    """What a run is expected to write, per artefact [bytes], and when it peaks."""
+
+    artefacts: Mapping[str, int]
+    periods: int
+
+    @property
+    def total(self) -> int:
+        return sum(self.artefacts.values())
+
+    def describe(self) -> str:
+        parts = sorted(self.artefacts.items(), key=lambda kv: -kv[1])
+        return ", ".join(f"{name} {size / 1e6:.1f} MB" for name, size in parts if size >= 50_000)
+
+
+#: Measured bytes per control period of the Rerun recording (``python -m bench.space_bench``): the live
+#: plane at the CAN levels (loop timing, node status, position), the trace's batches at mil.
+RRD_BYTES_PER_PERIOD = {"mil": 600, "sil": 820, "hil": 820}
+#: The figures (PNG) and the small files (logs, JSON, the final records beside the reserve), measured.
+FIGURES_BYTES = 1_200_000
+SMALL_FILES_BYTES = 300_000
+#: The supervisor's own frames (heartbeats, status at 10 Hz) in can.log, per second of bench time.
+SUPERVISED_CANLOG_BYTES_PER_S = 8_000
+#: Frames of one control period (SYNC, GAP_LEFT, GAP_RIGHT, POSITION, COIL_CMD) and their candump text:
+#: "(1797486811.285117) vcan0 320##1<2 hex digits per data byte> T\n" is 35 characters + 2 per byte.
+PERIODIC_FRAME_BYTES = (4, 32, 32, 8, 48)      # data lengths, see drivers/tray.dbc (tested)
+CANDUMP_LINE_OVERHEAD = 35
+FRAME_RECORD_BYTES = 80                         # bench.framelog.FRAME_RECORD.size
+SPACE_MARGIN = 1.1
+
+
+def estimate_run_bytes(*, level: str, rig: str, rate_hz: float, duration_s: float, figures: bool,
+                       telemetry_record: bool, ems_bytes_per_period: int = 200) -> SpaceEstimate:
+    """The run's expected size per artefact: periods = duration x rate, times the bytes each artefact
+    writes per period (rows: their dtype; trace.npz: the Trace row; can.log: the candump text of the
+    per-period frames, merged from frames.bin at the end, both on the disk then; the Rerun recording and
+    the figures as measured), plus the small files and the reserve."""
+    periods = math.ceil(duration_s * rate_hz) + 1
+    a: dict[str, int] = {"small files + reserve": SMALL_FILES_BYTES + RESERVE_BYTES}
+    if figures:
+        a["figures"] = FIGURES_BYTES
+    if rig != "tray":
+        a["trace.npz"] = periods * ems_bytes_per_period
+        return SpaceEstimate(a, periods)
+    a["trace.npz"] = periods * trace_row_bytes() + 10_000
+    if telemetry_record and level in ("mil", "sil", "hil"):
+        a["telemetry.rrd"] = periods * RRD_BYTES_PER_PERIOD[level]
+    if level in ("sil", "hil"):
+        if level == "sil":
+            a["plant.bin"] = periods * PLANT_ROW.itemsize
+        a["controller.bin"] = periods * CONTROLLER_ROW.itemsize
+        a["frames.bin"] = periods * FRAME_RECORD_BYTES * len(PERIODIC_FRAME_BYTES)
+        a["can.log"] = (periods * sum(CANDUMP_LINE_OVERHEAD + 2 * n for n in PERIODIC_FRAME_BYTES)
+                        + int(duration_s * SUPERVISED_CANLOG_BYTES_PER_S))
+    return SpaceEstimate(a, periods)
+
+
+def trace_row_bytes() -> int:
+    """Bytes of one row of every array of a Trace (what trace.npz stores per period)."""
+    tr = Trace.allocate(1)
+    return sum(v.nbytes for v in vars(tr).values() if isinstance(v, np.ndarray))
+
+
+class NoRoomError(OSError):
+    """The run does not fit on the disk of its run directory (the message says how much is needed)."""
+
+
+def check_room(out: Path, estimate: SpaceEstimate) -> None:
+    """NoRoomError unless the filesystem of ``out`` has room for the estimate (with SPACE_MARGIN)."""
+    free = free_bytes(out)
+    need = int(estimate.total * SPACE_MARGIN)
+    if free is not None and free < need:
+        raise NoRoomError(errno.ENOSPC, f"--out {str(out)!r}: {free / 1e6:.1f} MB free on its filesystem, the "
+                                        f"run needs about {need / 1e6:.1f} MB ({estimate.describe()}; "
+                                        f"{estimate.periods} periods); free some space or choose another --out")
+
+
+# --- the run directory: claimed atomically, with who owns it ---------------------------------------------
+
+OWNER_NAME = "orchestrator.json"
+
+
+class RunDirError(ValueError):
+    """The run directory cannot be used (the message names the path, what is wrong and what was expected)."""
+
+
+def check_out_path(requested: Path | str) -> Path:
+    """``--out`` as given, refused with RunDirError when it cannot be a run directory: empty, the root,
+    under a file, on a pseudo-filesystem (/proc, /sys, /dev), or unwritable."""
+    text = str(requested)
+    if text.strip() == "":
+        raise RunDirError("--out '': expected a directory path for the run (e.g. --out runs/x)")
+    path = Path(os.path.abspath(os.path.expanduser(text)))
+    if path.parent == path:
+        raise RunDirError(f"--out {text!r}: the root directory; expected a directory for the run below it "
+                          f"(e.g. --out /tmp/runs/x)")
+    for pseudo in ("/proc", "/sys", "/dev"):
+        if path == Path(pseudo) or Path(pseudo) in path.parents:
+            raise RunDirError(f"--out {text!r}: {pseudo} is a kernel pseudo-filesystem; expected a directory on "
+                              f"a disk")
+    p = path
+    while not p.exists():
+        p = p.parent
+    if not p.is_dir():
+        raise RunDirError(f"--out {text!r}: {str(p)!r} is a file, not a directory; expected a directory path")
+    if not os.access(p, os.W_OK | os.X_OK):
+        raise RunDirError(f"--out {text!r}: {str(p)!r} is not writable (permission denied or a read-only "
+                          f"filesystem); expected a directory the bench may write")
+    return path
+
+
+def claim_run_dir(requested: Path | str, owner: Mapping[str, Any] | None = None) -> Path:
+    """Claim a fresh run directory and return it: ``requested`` if it does not exist or is empty, else the
+    first free ``requested-2``, ``-3``, ... (runs are never overwritten). The claim is atomic across
+    processes: ``mkdir`` of the directory, then ``O_EXCL`` creation of ``DIR/orchestrator.json`` (who
+    owns the run: this process's PID and start time, host, the ``owner`` fields); of two runs started
+    together with the same ``--out`` each gets its own directory. RunDirError when none can be made."""
+    requested = check_out_path(requested)      # (absolute from here)
+    for n in range(1, 10000):
+        candidate = requested if n == 1 else requested.with_name(f"{requested.name}-{n}")
+        try:
+            candidate.mkdir(parents=True)
+        except FileExistsError:
+            if not candidate.is_dir() or any(p.name != OWNER_NAME for p in candidate.iterdir()):
+                continue      # a file, or someone's run (an empty directory is taken, as before)
+        except OSError as exc:
+            raise RunDirError(f"--out {str(requested)!r}: cannot create {str(candidate)!r}: "
+                              f"{exc.strerror or exc}") from None
+        try:
+            fd = os.open(candidate / OWNER_NAME, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o644)
+        except FileExistsError:
+            continue          # another run claimed it between our mkdir/listing and now
+        except OSError as exc:
+            raise RunDirError(f"--out {str(requested)!r}: cannot write in {str(candidate)!r}: "
+                              f"{exc.strerror or exc}") from None
+        with os.fdopen(fd, "w") as f:
+            json.dump(owner_record(owner), f, indent=1)
+        return candidate
+    raise RunDirError(f"--out {str(requested)!r}: no free run directory next to it (tried -2 .. -9999)")
+
+
+def process_start_ticks(pid: int) -> int | None:
+    """The process's start time in clock ticks since boot (/proc/PID/stat field 22): with the PID it names
+    one process for good (PIDs are reused, start times are not). None if it is gone."""
+    try:
+        raw = Path(f"/proc/{pid}/stat").read_bytes()
+    except OSError:
+        return None
+    fields_ = raw[raw.rfind(b")") + 2:].split()
+    return int(fields_[19])
+
+
+def process_alive(pid: int, start_ticks: int | None) -> bool:
+    """The process that was ``pid`` (started at ``start_ticks``) still runs (a zombie does not)."""
+    try:
+        raw = Path(f"/proc/{pid}/stat").read_bytes()
+    except OSError:
+        return False
+    rest = raw[raw.rfind(b")") + 2:].split()
+    if rest[0] in (b"Z", b"X"):
+        return False
+    return start_ticks is None or int(rest[19]) == start_ticks
+
+
+def owner_record(extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    pid = os.getpid()
+    return {"pid": pid, "start_ticks": process_start_ticks(pid), "host": socket.gethostname(),
+            "started_unix_s": round(time.time(), 3), **(extra or {}), "processes": {}}
+
+
+def read_owner(run_dir: Path) -> dict[str, Any]:
+    """``DIR/orchestrator.json`` (an empty dict if it is missing or unreadable)."""
+    try:
+        value = json.loads((run_dir / OWNER_NAME).read_text())
+    except (OSError, ValueError):
+        return {}
+    return value if isinstance(value, dict) else {}
+
+
+def register_process(run_dir: Path, name: str, pid: int) -> None:
+    """Add a process of the run (name -> PID and start time) to ``DIR/orchestrator.json`` (atomically):
+    what ``recover`` and the tests check for survivors."""
+    owner = read_owner(run_dir) or owner_record()
+    owner.setdefault("processes", {})[name] = {"pid": pid, "start_ticks": process_start_ticks(pid)}
+    with contextlib.suppress(OSError):
+        atomic_write_json(run_dir / OWNER_NAME, owner)

@@ -4,6 +4,12 @@ A regression check for controller changes: ``maglev-bench replay DIR/can.log`` r
 configuration (``DIR/config.json``), walks the log in order, hands the controller the bench requests and
 moves exactly where they arrived between periods, and the samples of every SYNC period; each command it
 computes is compared with the COIL_CMD the recorded controller sent for that period.
+
+A log that holds fewer periods than the run recorded (``DIR/controller.bin`` beside it has one row per
+period the controller ran; without it, a log that does not end with the bench's STOP) is **partial**:
+its comparison says nothing about the periods it lacks, so it is reported as such, never as identical.
+A log that is not candump text, or a configuration that is not the run's JSON, is refused naming the line
+or the position and what was expected.
 """
 
 from __future__ import annotations
@@ -13,17 +19,19 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import can
 import numpy as np
+from can.io import CanutilsLogReader
 
-from bench.config import load_config
+from bench.config import BenchConfig, ConfigError, load_config
 from bench.params import controller_params, plant_params
+from bench.records import CONTROLLER_ROW, read_rows
 from controller.node import ControllerNode
 from controller.statemachine import TransitionError
 from controller.tray_controller import ControllerError, TrayController
 from drivers.codec import FrameError, TrayCodec
 from drivers.frames import (
     SYNC_MODULO,
+    BenchCommand,
     BenchRequest,
     CoilCommand,
     DriveCommand,
@@ -48,22 +56,96 @@ class ReplayResult:
     first_mismatch: int | None = None
     undecodable: int = 0
     notes: list[str] = field(default_factory=list)
+    expected_periods: int | None = None     # the periods the run recorded (controller.bin), if known
+    stopped: bool = False                   # the log holds the bench's STOP (the end of a run)
+
+    @property
+    def partial(self) -> bool:
+        """The log lacks periods the run had (see the module docstring)."""
+        if self.expected_periods is not None:
+            return self.periods < self.expected_periods
+        return not self.stopped
 
     @property
     def identical(self) -> bool:
-        return self.compared > 0 and self.mismatches == 0
+        return self.compared > 0 and self.mismatches == 0 and not self.partial
+
+    def describe_partial(self) -> str:
+        if self.expected_periods is not None:
+            return (f"the log holds {self.periods} of the {self.expected_periods} periods the run recorded "
+                    f"(controller.bin): truncated or cut short")
+        return "the log does not end with the bench's STOP (and there is no controller.bin beside it to count the " \
+               "run's periods): it may be cut short"
+
+
+class _Lines:
+    """The log's lines as text, counted (for the message about a line that is not candump)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.lineno = 0
+        self.line = ""
+        self._file = path.open("rb")
+
+    def __iter__(self) -> Iterator[str]:
+        for raw in self._file:
+            self.lineno += 1
+            try:
+                self.line = raw.decode("ascii")
+            except UnicodeDecodeError as exc:
+                raise ReplayError(f"{self.path} line {self.lineno}: not text (byte 0x{raw[exc.start]:02x} at column "
+                                  f"{exc.start + 1}); expected a candump log, lines like '(1712.000123) vcan0 "
+                                  f"320##1AABB...'") from None
+            yield self.line
+
+    def close(self) -> None:
+        self._file.close()
 
 
 def _frames(path: Path, codec: TrayCodec, result: ReplayResult) -> Iterator[object]:
     try:
-        reader = can.LogReader(str(path))
-    except (OSError, ValueError) as exc:
-        raise ReplayError(f"cannot read {path}: {exc}") from exc
-    for msg in reader:
-        try:
-            yield codec.decode(msg)
-        except FrameError:
-            result.undecodable += 1
+        lines = _Lines(path)
+    except OSError as exc:
+        raise ReplayError(f"cannot read {path}: {exc.strerror or exc}") from None
+    reader = CanutilsLogReader(lines)  # type: ignore[arg-type]
+    messages = iter(reader)
+    try:
+        while True:
+            try:
+                msg = next(messages)
+            except StopIteration:
+                return
+            except ReplayError:
+                raise
+            except (ValueError, IndexError, OverflowError) as exc:
+                raise ReplayError(f"{path} line {lines.lineno}: {lines.line.strip()[:60]!r} is not a candump line "
+                                  f"({exc}); expected '(timestamp) channel ID#DATA [R|T]'") from None
+            except OSError as exc:
+                raise ReplayError(f"cannot read {path}: {exc.strerror or exc}") from None
+            try:
+                yield codec.decode(msg)
+            except FrameError:
+                result.undecodable += 1
+    finally:
+        lines.close()
+
+
+def _load_run_config(config_path: Path) -> BenchConfig:
+    try:
+        raw = json.loads(config_path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ReplayError(f"cannot read {config_path}: {exc}; expected the run's configuration (JSON)") from None
+    except json.JSONDecodeError as exc:
+        raise ReplayError(f"{config_path}: not valid JSON at line {exc.lineno}, column {exc.colno} ({exc.msg}); "
+                          f"expected the run's configuration as the bench wrote it") from None
+    if not isinstance(raw, dict):
+        raise ReplayError(f"{config_path}: expected a JSON object (the run's configuration), got "
+                          f"{type(raw).__name__}")
+    try:
+        # (no environment checks: the files and addresses of the run's day need not exist for a replay)
+        return load_config(base=raw, check_environment=False)
+    except ConfigError as exc:
+        raise ReplayError(f"{config_path}: not a valid run configuration:\n" + str(exc)) from None
 
 
 def replay(log_path: Path, config_path: Path | None = None) -> ReplayResult:
@@ -73,7 +155,7 @@ def replay(log_path: Path, config_path: Path | None = None) -> ReplayResult:
     config_path = config_path or log_path.with_name("config.json")
     if not config_path.is_file():
         raise ReplayError(f"{config_path} not found: the replay needs the run's configuration beside its log")
-    cfg = load_config(base=json.loads(config_path.read_text()))
+    cfg = _load_run_config(config_path)
     period_s = 1.0 / cfg.control.rate_hz
     node = ControllerNode(TrayController(controller_params(cfg, plant_params(cfg))))
     codec = TrayCodec()
@@ -118,10 +200,15 @@ def replay(log_path: Path, config_path: Path | None = None) -> ReplayResult:
             _safely(result, lambda v=value, s=start_n: ctrl.travel(n * period_s, until_s=s * period_s + v.duration_s))
         elif isinstance(value, BenchRequest):
             finish_period()
+            if value.command is BenchCommand.STOP:
+                result.stopped = True
             _safely(result, lambda v=value, t=n * period_s: node.apply(v.command, t))
     finish_period()
     if result.periods == 0:
         raise ReplayError(f"{log_path} holds no SYNC period of the tray protocol")
+    rows = log_path.with_name("controller.bin")
+    if rows.is_file():
+        result.expected_periods = int(read_rows(rows, CONTROLLER_ROW).shape[0])
     return result
 
 

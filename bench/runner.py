@@ -1,14 +1,25 @@
 """Run one procedure: build the OpenHTF test, execute it on the configured bench, write the run directory.
 
-``DIR/record.json`` (OpenHTF's JSON record, written by its output callback), ``DIR/junit.xml``,
-``DIR/trace.npz`` (every per-period signal), ``DIR/events.json``, ``DIR/figures/*.png`` and
-``DIR/telemetry.rrd`` (the Rerun recording: from the live plane at the CAN levels, from the trace at mil).
+``DIR/record.json`` (OpenHTF's JSON record), ``DIR/junit.xml``, ``DIR/trace.npz`` (every per-period
+signal), ``DIR/events.json``, ``DIR/figures/*.png`` and ``DIR/telemetry.rrd`` (the Rerun recording: from
+the live plane at the CAN levels, from the trace at mil).
+
+Nothing lost: before anything is written the run's size is estimated and checked against the free space
+(:func:`bench.records.estimate_run_bytes`); the run directory is claimed atomically; ``record.json`` is
+provisional from the start (outcome ``INCOMPLETE``, rewritten atomically when each phase starts and ends,
+naming the orchestrator's PID and what ran), so a SIGKILLed run leaves a readable record that
+``maglev-bench recover DIR`` turns into its final one (outcome ``KILLED``). Every file is written
+atomically; one that cannot be written (a full disk) is named in the record, which is written last, from
+the space reserve if need be.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
+import os
+import shutil
 import signal
 import sys
 import threading
@@ -16,16 +27,29 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TextIO
+from typing import IO, Any, TextIO
 
 import numpy as np
 import openhtf as htf
-from openhtf.core.test_record import TestRecord
+from openhtf.core.test_record import Outcome as HtfOutcome
+from openhtf.core.test_record import OutcomeDetails, TestRecord
 from openhtf.output.callbacks import json_factory
+from openhtf.util import data as htf_data
 
 from bench.config import BenchConfig, config_to_dict, load_config
 from bench.junit import write_junit
-from bench.records import fresh_run_dir
+from bench.records import (
+    atomic_write,
+    atomic_write_json,
+    check_out_path,
+    check_room,
+    claim_run_dir,
+    describe_write_error,
+    estimate_run_bytes,
+    free_bytes,
+    make_reserve,
+    release_reserve,
+)
 from bench.trace import Trace
 from procedures import Procedure, get_procedure
 from procedures.common import ProcedureError, make_loop_timing_phase
@@ -42,6 +66,8 @@ class RunResult:
     trace: Trace | None
     events: list[tuple[float, str]] = field(default_factory=list)
     wall_s: float = 0.0
+    write_errors: list[str] = field(default_factory=list)   # records the disk refused (record.json says so)
+    record_written: bool = True
 
     @property
     def passed(self) -> bool:
@@ -85,7 +111,7 @@ class Progress:
             self.stream.flush()
 
 
-def run_procedure(name: str, out_dir: Path, *, config_path: str | None = None, overrides: Sequence[str] = (),
+def run_procedure(name: str, out_dir: Path | str, *, config_path: str | None = None, overrides: Sequence[str] = (),
                   progress: bool = True, figures: bool = True,
                   on_plug: Callable[[BenchPlug], None] | None = None,
                   operator: type[OperatorPlug] = ConsoleOperator) -> RunResult:
@@ -108,11 +134,28 @@ def run_procedure(name: str, out_dir: Path, *, config_path: str | None = None, o
     if cfg.level != "mil" and cfg.rig == "tray":
         phases = [*phases, make_loop_timing_phase(cfg)]
     total_s = procedure.duration_s(cfg)
-    out = fresh_run_dir(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-
+    requested = check_out_path(out_dir)                     # RunDirError: nothing written
+    check_room(requested, estimate_run_bytes(              # NoRoomError: nothing written
+        level=cfg.level, rig=cfg.rig, rate_hz=cfg.control.rate_hz, duration_s=total_s, figures=figures,
+        telemetry_record=cfg.telemetry.enabled and cfg.telemetry.record))
+    out = claim_run_dir(requested, {"procedure": name, "level": cfg.level})
+    make_reserve(out)
     plugs: list[BenchPlug] = []
+    keeper = RecordKeeper(out, name, cfg, plugs)
+    keeper.write("start-up")
+    try:
+        return _execute(name, procedure, cfg, phases, total_s, out, plugs, keeper, progress=progress,
+                        figures=figures, on_plug=on_plug, operator=operator)
+    finally:
+        keeper.stop()
+        release_reserve(out)
+
+
+def _execute(name: str, procedure: Procedure, cfg: BenchConfig, phases: list[Any], total_s: float, out: Path,
+             plugs: list[BenchPlug], keeper: RecordKeeper, *, progress: bool, figures: bool,
+             on_plug: Callable[[BenchPlug], None] | None, operator: type[OperatorPlug]) -> RunResult:
     display = Progress(name, total_s) if progress else None
+    write_errors: list[str] = []
 
     def created(plug: BenchPlug) -> None:
         plugs.append(plug)
@@ -131,6 +174,12 @@ def run_procedure(name: str, out_dir: Path, *, config_path: str | None = None, o
 
     saved_rows: list[int] = []      # the trace length save_timeline wrote
 
+    def save(path: Path, what: Callable[[], object]) -> None:
+        try:
+            what()
+        except OSError as exc:
+            write_errors.append(describe_write_error(path, exc))
+
     @htf.measures(htf.Measurement("teardown").with_validator(LandedOrNothingToLand()).doc(
         "what the tear-down found and did: nothing to land, landed under control, or why the coils were "
         "de-energised (an aborted or failed procedure that left the tray up)"))
@@ -147,11 +196,11 @@ def run_procedure(name: str, out_dir: Path, *, config_path: str | None = None, o
         """Teardown: the run's events and signals go to the run directory even if a phase failed."""
         rig_saver = getattr(bench, "save_timeline", None)
         if rig_saver is not None:      # a rig with its own trace layout (EMS)
-            rig_saver(out, test)
+            save(out / "trace.npz", lambda: rig_saver(out, test))
             return
         saved_rows.append(bench.trace.length)
-        _save_trace(out / "trace.npz", bench.trace)
-        _save_events(out / "events.json", bench.events)
+        save(out / "trace.npz", lambda: _save_trace(out / "trace.npz", bench.trace))
+        save(out / "events.json", lambda: _save_events(out / "events.json", bench.events))
         test.attach("events.json", json.dumps(bench.events), "application/json")
 
     teardown = [safe_end, save_timeline] if cfg.rig == "tray" else [save_timeline]
@@ -160,9 +209,12 @@ def run_procedure(name: str, out_dir: Path, *, config_path: str | None = None, o
                     level=cfg.level, bench_config=config_to_dict(cfg))
     test.configure(default_dut_id=f"{cfg.rig}-{cfg.level}")
     records: list[TestRecord] = []
-    test.add_output_callbacks(json_factory.OutputToJSON(str(out / "record.json"), indent=2), records.append)
+    test.add_output_callbacks(records.append)      # (record.json is written last, below: it names what failed)
+    keeper.watch(test)
     t0 = time.perf_counter()
     restore_sigint = _one_ctrl_c(name)
+    record: TestRecord | None = None
+    result: RunResult | None = None
     try:
         # On Ctrl-C OpenHTF aborts the phases, runs the tear-down (the plug lands) and writes the record.
         with contextlib.suppress(KeyboardInterrupt):
@@ -172,53 +224,207 @@ def run_procedure(name: str, out_dir: Path, *, config_path: str | None = None, o
             display.done()
         record = records[0] if records else None
         outcome = record.outcome.name if record is not None and record.outcome is not None else "ERROR"
+        keeper.stop()
         if record is not None:
-            write_junit(out / "junit.xml", record, suite=name)
+            keeper.write("saving the record", record.phases, final=True)
         rig_figures = getattr(plugs[0], "write_figures", None) if plugs else None
         if rig_figures is not None:        # a rig with its own figures (EMS)
             if figures:
-                rig_figures(out / "figures", f"{name} ({cfg.level})")
-            return RunResult(outcome=outcome, out_dir=out, record=record, trace=None, events=plugs[0].events,
-                             wall_s=wall)
+                save(out / "figures", lambda: rig_figures(out / "figures", f"{name} ({cfg.level})"))
+            result = RunResult(outcome=outcome, out_dir=out, record=record, trace=None, events=plugs[0].events,
+                               wall_s=wall, write_errors=write_errors)
+            return result
         trace = plugs[0].trace if plugs else None
         events = plugs[0].events if plugs else []
         if plugs and saved_rows:
             # After the plug's tear-down (the processes stopped): whatever came after save_timeline too.
-            _save_events(out / "events.json", events)
+            save(out / "events.json", lambda: _save_events(out / "events.json", events))
             if trace is not None and trace.length != saved_rows[-1]:
-                _save_trace(out / "trace.npz", trace)
+                save(out / "trace.npz", lambda: _save_trace(out / "trace.npz", trace))
         if cfg.level == "mil" and cfg.telemetry.enabled and cfg.telemetry.record and trace is not None \
                 and trace.length >= 2:
             # No processes at mil, so no live plane: the same recording, written from the trace.
             from bench.recorder import write_trace_recording
             from bench.telemetry_schema import trace_batches
 
-            write_trace_recording(out / "telemetry.rrd", cfg, trace_batches(trace), events, recording_id=out.name)
+            save(out / "telemetry.rrd", lambda: _whole_or_nothing(out / "telemetry.rrd", lambda path: (
+                write_trace_recording(path, cfg, trace_batches(trace), events, recording_id=out.name))))
         if figures and trace is not None and trace.length >= 2:
             from bench.figures import write_figures
 
-            write_figures(trace, out / "figures", title=f"{name} ({cfg.level}, {cfg.controller.kind})",
-                          events=[e for e in events if not e[1].startswith(("L#", "R#"))])
-        return RunResult(outcome=outcome, out_dir=out, record=record, trace=trace, events=events, wall_s=wall)
+            save(out / "figures", lambda: _whole_or_nothing(out / "figures", lambda path: write_figures(
+                trace, path, title=f"{name} ({cfg.level}, {cfg.controller.kind})",
+                events=[e for e in events if not e[1].startswith(("L#", "R#"))])))
+        result = RunResult(outcome=outcome, out_dir=out, record=record, trace=trace, events=events, wall_s=wall,
+                           write_errors=write_errors)
+        return result
     finally:
         restore_sigint()
+        keeper.stop()
+        bench_errors = list(getattr(getattr(plugs[0], "bench", None), "write_errors", []) if plugs else [])
+        write_errors[:0] = bench_errors
+        written = record is not None and _final_record(out, name, record, write_errors)
+        if result is not None:
+            result.record_written = written
+            if record is not None and record.outcome is not None:
+                result.outcome = record.outcome.name
+
+
+def _whole_or_nothing(target: Path, write: Callable[[Path], object]) -> None:
+    """A file or directory a library writes itself (Rerun's file sink, matplotlib): written under a
+    temporary name and renamed, or removed with an OSError when it failed or filled the disk (Rerun's
+    sink does not raise when the disk refuses its writes: a disk left with no room counts as that)."""
+    tmp = target.with_name(f".{target.name}.tmp-{os.getpid()}")
+    try:
+        try:
+            write(tmp)
+        except OSError:
+            raise
+        except Exception as exc:    # (Rerun raises RuntimeError for a refused write)
+            free = free_bytes(target.parent)
+            if free is not None and free < 4096:
+                raise OSError(errno.ENOSPC, f"{os.strerror(errno.ENOSPC)} ({type(exc).__name__}: {exc})") from None
+            raise
+        free = free_bytes(target.parent)
+        if free is not None and free < 4096:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        os.replace(tmp, target)
+    except BaseException:
+        if tmp.is_dir():
+            shutil.rmtree(tmp, ignore_errors=True)
+        else:
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+        raise
+
+
+def _final_record(out: Path, name: str, record: TestRecord, write_errors: list[str]) -> bool:
+    """record.json and junit.xml, last (from the space reserve if the disk is full): a record that could not
+    write some of its files says which, and is not a PASS."""
+    if write_errors:
+        record.outcome_details.append(OutcomeDetails("RECORD_INCOMPLETE", "; ".join(write_errors)))
+        if record.outcome is HtfOutcome.PASS:
+            record.outcome = HtfOutcome.ERROR
+    serialised = "".join(json_factory.OutputToJSON(str(out / "record.json"), indent=2).serialize_test_record(record))
+    try:
+        atomic_write(out / "record.json", serialised, reserve=True)
+    except OSError as exc:
+        write_errors.append(describe_write_error(out / "record.json", exc) + " (the provisional record remains)")
+        return False
+    try:
+        write_junit(out / "junit.xml", record, suite=name)
+    except OSError as exc:
+        write_errors.append(describe_write_error(out / "junit.xml", exc))
+    return True
+
+
+class RecordKeeper:
+    """The provisional ``record.json`` of a run in progress: written atomically at start, whenever a
+    phase starts or ends (polled every ``POLL_S``) and every ``REFRESH_S`` between (the bench time and
+    state move on), outcome ``INCOMPLETE``, with the phases done so far
+    (OpenHTF's own phase records), the one running, the bench time and state, and who writes it (the
+    orchestrator's PID). It never uses the space reserve (that is for the final record); a write the disk
+    refuses is skipped. ``stop`` before the final record is written."""
+
+    POLL_S = 0.05
+    REFRESH_S = 2.0
+
+    def __init__(self, out: Path, name: str, cfg: BenchConfig, plugs: Sequence[BenchPlug]) -> None:
+        self.out = out
+        self.name = name
+        self.cfg = cfg
+        self.plugs = plugs
+        self.started_ms = int(time.time() * 1000)
+        self.write_s: list[float] = []            # wall time of each write (the benchmark prints them)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._lock = threading.Lock()
+        self._done = False
+
+    def watch(self, test: htf.Test) -> None:
+        self._thread = threading.Thread(target=self._poll, args=(test,), name="record-keeper", daemon=True)
+        self._thread.start()
+
+    def _poll(self, test: htf.Test) -> None:
+        last: tuple[int, str | None] | None = None
+        last_s = time.monotonic()
+        while not self._stop.wait(self.POLL_S):
+            state = test.state
+            if state is None:
+                continue
+            running = state.running_phase_state
+            key = (len(state.test_record.phases), running.name if running is not None else None)
+            if key != last or time.monotonic() - last_s >= self.REFRESH_S:
+                last, last_s = key, time.monotonic()
+                self.write(key[1] or ("tear-down" if key[0] else "start-up"), list(state.test_record.phases))
+
+    def write(self, running: str, phases: Sequence[Any] = (), *, final: bool = False) -> None:
+        """``final``: one more after stop (the phases are done; the files are being written)."""
+        with self._lock:
+            if self._done and not final:
+                return
+            t0 = time.perf_counter()
+            with contextlib.suppress(OSError):
+                atomic_write_json(self.out / "record.json", self.provisional(running, phases), indent=1,
+                                  reserve=False)
+            self.write_s.append(time.perf_counter() - t0)
+
+    def provisional(self, running: str, phases: Sequence[Any]) -> dict[str, Any]:
+        bench: dict[str, Any] = {}
+        if self.plugs:
+            with contextlib.suppress(Exception):    # (what is known; a dead process's plug may not answer)
+                bench = {"t_s": round(self.plugs[0].now, 6), "state": self.plugs[0].state.name}
+        done = []
+        for ph in phases:
+            as_dict = htf_data.convert_to_base_types(ph, json_safe=True)
+            as_dict["attachments"] = sorted(getattr(ph, "attachments", {}))
+            done.append(as_dict)
+        return {
+            "dut_id": f"{self.cfg.rig}-{self.cfg.level}", "outcome": "INCOMPLETE",
+            "outcome_details": [{"code": "INCOMPLETE", "description": (
+                f"provisional record, written by the orchestrator (pid {os.getpid()}) while {running!r} ran; "
+                f"if that process is gone the run was killed there: `maglev-bench recover {self.out}` writes "
+                f"its final record from what the run left")}],
+            "start_time_millis": self.started_ms, "end_time_millis": None,
+            "metadata": {"test_name": self.name, "procedure": self.name, "level": self.cfg.level,
+                         "bench_config": config_to_dict(self.cfg)},
+            "provisional": {"orchestrator_pid": os.getpid(), "running": running,
+                            "written_unix_s": round(time.time(), 3), "bench": bench},
+            "phases": done,
+        }
+
+    def stop(self) -> None:
+        """No more provisional writes (the final record follows)."""
+        self._stop.set()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(2.0)
+        with self._lock:
+            self._done = True
+
+
+#: Signals that abort a run as Ctrl-C does (a `kill`, a closed terminal): the tray lands, the record is written.
+ABORT_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
 def _one_ctrl_c(name: str) -> Callable[[], None]:
-    """Ctrl-C aborts the procedure once: OpenHTF stops the phases, runs the tear-down (which lands the tray
-    and stops the processes) and writes the record; every later Ctrl-C is ignored until the run is written
-    (a second one inside OpenHTF's handler would deadlock it and lose the record). Returns the restorer."""
+    """Ctrl-C (or SIGTERM, SIGHUP) aborts the procedure once: OpenHTF stops the phases, runs the tear-down
+    (which lands the tray and stops the processes) and writes the record; every later one is ignored until
+    the run is written (a second one inside OpenHTF's handler would deadlock it and lose the record).
+    Returns the restorer."""
     if threading.current_thread() is not threading.main_thread():
         return lambda: None
-    previous = signal.getsignal(signal.SIGINT)
+    previous = {sig: signal.getsignal(sig) for sig in ABORT_SIGNALS}
 
     def on_sigint(signum: int, frame: Any) -> None:
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
-        print(f"\n[{name}] Ctrl-C: aborting; the tray lands and the record is written (further Ctrl-C are "
+        for sig in ABORT_SIGNALS:
+            signal.signal(sig, signal.SIG_IGN)
+        what = "Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name
+        print(f"\n[{name}] {what}: aborting; the tray lands and the record is written (further Ctrl-C are "
               f"ignored until then)", file=sys.stderr, flush=True)
-        htf.Test.handle_sig_int(signum, frame)
+        htf.Test.handle_sig_int(signal.SIGINT, frame)
 
-    signal.signal(signal.SIGINT, on_sigint)
+    for sig in ABORT_SIGNALS:
+        signal.signal(sig, on_sigint)
     previous_hook = threading.excepthook
 
     def quiet_kill(args: Any) -> None:
@@ -230,14 +436,16 @@ def _one_ctrl_c(name: str) -> Callable[[], None]:
     threading.excepthook = quiet_kill
 
     def restore() -> None:
-        signal.signal(signal.SIGINT, previous)
+        for sig, handler in previous.items():
+            if handler is not None:
+                signal.signal(sig, handler)
         threading.excepthook = previous_hook
 
     return restore
 
 
 def _save_events(path: Path, events: Sequence[tuple[float, str]]) -> None:
-    path.write_text(json.dumps([{"t_s": round(t, 6), "event": e} for t, e in events], indent=1))
+    atomic_write_json(path, [{"t_s": round(t, 6), "event": e} for t, e in events], reserve=True)
 
 
 class LandedOrNothingToLand:
@@ -256,7 +464,13 @@ def _save_trace(path: Path, trace: Trace) -> None:
     about 0.9 s for a 45 s procedure against 0.03 s (measured), more than a tenth of a MIL run; the
     other records of a run (plant.bin, controller.bin, can.log) are uncompressed too."""
     arrays: dict[str, Any] = {k: v for k, v in vars(trace).items() if isinstance(v, np.ndarray)}
-    np.savez(path, **arrays)
+
+    def write(f: IO[bytes]) -> None:
+        np.savez(f, **arrays)
+
+    # (no space reserve: it is kept for the small final records; a trace that does not fit is named in the
+    # record, and the rows files it comes from remain)
+    atomic_write(path, write, reserve=False)
 
 
 def measurement_rows(record: TestRecord) -> list[tuple[str, str, str, str, str]]:

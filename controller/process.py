@@ -82,6 +82,8 @@ class ControllerLoop:
         self._last_active: tuple[bool, ...] | None = None
         self._cpu_at_first_period: float | None = None
         self._events = (out_dir / "controller_events.jsonl").open("a", buffering=1) if out_dir is not None else None
+        self.event_write_errors = 0
+        self.event_write_error: str | None = None
         # The per-period frames it sends and receives go to DIR/frames.bin (the supervisor does not get them
         # from the bus; it merges them into DIR/can.log at the end, see bench/framelog.py).
         self.frames = FrameLog(out_dir / "frames.bin") if out_dir is not None else None
@@ -280,7 +282,12 @@ class ControllerLoop:
 
     def log_event(self, label: str, kind: str = "info") -> None:
         if self._events is not None:
-            self._events.write(json.dumps({"t_s": round(self.now, 6), "event": label}) + "\n")
+            try:
+                self._events.write(json.dumps({"t_s": round(self.now, 6), "event": label}) + "\n")
+            except OSError as exc:      # a full disk: the event still goes to the plane, the loop goes on
+                self.event_write_errors += 1
+                if self.event_write_error is None:
+                    self.event_write_error = f"controller_events.jsonl: {exc.strerror or exc} (errno {exc.errno})"
         if self.telemetry is not None:
             self.telemetry.event(self.now, kind, label)
 
@@ -386,13 +393,18 @@ class ControllerLoop:
             if self.frames is not None:
                 self.frames.close()
             if self._events is not None:
-                self._events.close()
+                with contextlib.suppress(OSError):
+                    self._events.close()
             if self.telemetry is not None:
                 self.telemetry.close()
             write_cpu_report(self.out_dir, "controller", self.n, self._cpu_at_first_period)
+            lost = {**(self.rows.report() if self.rows is not None else {}),
+                    **(self.frames.report() if self.frames is not None else {}),
+                    **({"events_lost": self.event_write_errors, "events_error": self.event_write_error}
+                       if self.event_write_error is not None else {})}
             write_counts(self.out_dir, "controller", {
                 "frame_errors": self.frame_errors, "stale_frames": self.stale_frames,
-                "held_frames": self.node.held_frames, "deadline_misses": self.deadline_misses})
+                "held_frames": self.node.held_frames, "deadline_misses": self.deadline_misses, **lost})
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -297,8 +297,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--bitrate", type=float, default=1e6, help="nominal (arbitration) bit rate, bit/s")
     parser.add_argument("--data-bitrate", type=float, default=5e6, help="CAN FD data-phase bit rate, bit/s")
     args = parser.parse_args(argv)
-    if not (args.rate_hz > 0 and args.bitrate > 0 and args.data_bitrate > 0):
-        parser.error("rate and bit rates must be positive")
+    for flag, value in (("--rate-hz", args.rate_hz), ("--bitrate", args.bitrate),
+                        ("--data-bitrate", args.data_bitrate)):
+        if not (math.isfinite(value) and value > 0):
+            parser.error(f"argument {flag}: {value!r}: expected a finite number > 0")
     ours = bus_load(args.rate_hz, args.bitrate, args.data_bitrate)
     print(format_report(ours))
     unstuffed = bus_load(args.rate_hz, args.bitrate, args.data_bitrate, stuffing=False)

@@ -139,6 +139,11 @@ class EmsCodec:
         raise TypeError(f"not an EMS frame: {frame!r}")
 
     def decode(self, msg: can.Message) -> EmsFrame:
+        """The typed value of ``msg``. Raises only :class:`FrameError` subclasses for any content of ``msg``
+        (an error or remote frame carries no signal, whatever its id: a bus error frame has id 0, SYNC's)."""
+        if msg.is_error_frame or msg.is_remote_frame:
+            raise FrameError(f"0x{msg.arbitration_id:03X}: {'error' if msg.is_error_frame else 'remote'} frame, "
+                             f"expected a data frame of {DBC_PATH.name}")
         m = self._by_id.get(msg.arbitration_id)
         if m is None or msg.is_extended_id:
             raise UnknownFrameError(f"frame id 0x{msg.arbitration_id:x} is not in {DBC_PATH.name}")

@@ -30,6 +30,7 @@ import contextlib
 import ctypes
 import http.client
 import os
+import queue
 import signal
 import socket
 import subprocess
@@ -44,7 +45,7 @@ from typing import Any
 
 from drivers.transport import BusConfig, BusError
 
-__all__ = ["CanHub", "HubError", "free_port"]
+__all__ = ["CanHub", "ChildSpawner", "HubError", "free_port"]
 
 HOST = "127.0.0.1"
 #: The hub's server programs (``bus.hub_server``): both speak python-can-remote's protocol to its clients.
@@ -67,7 +68,8 @@ def die_with_parent_preexec(parent_pid: int) -> Any:
     PR_SET_PDEATHSIG), so a crashed test or bench does not leave a hub behind, and puts it in a process
     group of its own, so a Ctrl-C at the terminal reaches only the orchestrator (which lands the tray and
     then stops its processes in order) and not the controller directly (which would drop the tray).
-    Only used from the main thread: the death signal follows the *thread* that forked, not the process."""
+    The death signal follows the *thread* that forked, not the process: start children through a
+    :class:`ChildSpawner`, whose thread lives as long as the process."""
     try:
         libc = ctypes.CDLL(None, use_errno=True)
         prctl = libc.prctl
@@ -83,6 +85,52 @@ def die_with_parent_preexec(parent_pid: int) -> Any:
             os._exit(1)
 
     return preexec
+
+
+class ChildSpawner:
+    """Starts child processes from one thread of its own, so that each child's parent-death signal
+    (PR_SET_PDEATHSIG, :func:`die_with_parent_preexec`) fires when this *process* dies, whichever thread
+    asked for the child: the kernel sends it when the forking thread ends, and this thread ends only with
+    the process (it is a daemon blocked on its queue) or at :meth:`close`, after its children are reaped.
+
+    A child forked from a short-lived thread would get its signal when that thread ends (OpenHTF starts
+    plugs, and so the bench's processes, in its executor thread); a child forked without the signal
+    outlives a SIGKILLed parent, reparented to init (the hub did, still listening)."""
+
+    def __init__(self, name: str = "child-spawner") -> None:
+        self._requests: queue.Queue[tuple[list[str], dict[str, Any], queue.Queue[Any]] | None] = queue.Queue()
+        self._thread = threading.Thread(target=self._serve, name=name, daemon=True)
+        self._thread.start()
+
+    def popen(self, argv: list[str], **kwargs: Any) -> subprocess.Popen[bytes]:
+        """``subprocess.Popen(argv, **kwargs)`` forked from the spawner's thread, with the parent-death
+        signal and a process group of its own (any ``preexec_fn`` given is replaced)."""
+        if not self._thread.is_alive():
+            raise HubError("the child spawner is closed")
+        reply: queue.Queue[Any] = queue.Queue()
+        self._requests.put((argv, kwargs, reply))
+        result = reply.get()
+        if isinstance(result, BaseException):
+            raise result
+        proc: subprocess.Popen[bytes] = result
+        return proc
+
+    def _serve(self) -> None:
+        while True:
+            item = self._requests.get()
+            if item is None:
+                return
+            argv, kwargs, reply = item
+            try:
+                reply.put(subprocess.Popen(argv, **{**kwargs, "preexec_fn": die_with_parent_preexec(os.getpid())}))
+            except BaseException as exc:  # to the caller's thread, never lost
+                reply.put(exc)
+
+    def close(self) -> None:
+        """End the thread (its children, if any are left, then get their parent-death signal)."""
+        if self._thread.is_alive():
+            self._requests.put(None)
+            self._thread.join(5.0)
 
 
 class CanHub:
@@ -115,6 +163,7 @@ class CanHub:
         self._proc: subprocess.Popen[bytes] | None = None
         self._port: int | None = None
         self._pid: int | None = None
+        self._spawner: ChildSpawner | None = None
 
     # ------------------------------------------------------------------ properties
     @property
@@ -181,23 +230,25 @@ class CanHub:
                 last = exc
                 self._reap()
         self._remove_log()
+        if self._spawner is not None:
+            self._spawner.close()
+            self._spawner = None
         assert last is not None
         raise last
 
     def _launch(self, port: int) -> None:
         assert self._log_path is not None
-        preexec = None
-        if self.die_with_parent and threading.current_thread() is threading.main_thread():
-            preexec = die_with_parent_preexec(os.getpid())
         with open(self._log_path, "ab") as log:
-            self._proc = subprocess.Popen(
-                self.command(port),
-                stdin=subprocess.DEVNULL,
-                stdout=log,
-                stderr=subprocess.STDOUT,
-                preexec_fn=preexec,
-                close_fds=True,
-            )
+            kwargs: dict[str, Any] = {"stdin": subprocess.DEVNULL, "stdout": log, "stderr": subprocess.STDOUT,
+                                      "close_fds": True}
+            if self.die_with_parent:
+                # (from a thread that lives as long as this process: the hub dies with it, whichever
+                # thread started it; see ChildSpawner)
+                if self._spawner is None:
+                    self._spawner = ChildSpawner("hub-spawner")
+                self._proc = self._spawner.popen(self.command(port), **kwargs)
+            else:
+                self._proc = subprocess.Popen(self.command(port), **kwargs)
         self._port = port
         self._pid = self._proc.pid
         deadline = time.monotonic() + self.start_timeout
@@ -233,6 +284,9 @@ class CanHub:
         """Terminate the server (SIGTERM, then SIGKILL after ``stop_timeout``) and reap it. Idempotent."""
         self._reap()
         self._remove_log()
+        if self._spawner is not None:
+            self._spawner.close()
+            self._spawner = None
 
     def _reap(self) -> None:
         proc, self._proc = self._proc, None

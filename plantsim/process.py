@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import contextlib
 import gc
-import json
 import math
 import sys
 import threading
@@ -25,7 +24,7 @@ import numpy as np
 from bench.config import BenchConfig
 from bench.node_main import node_main
 from bench.params import emulator_params
-from bench.records import PLANT_ROW, RowWriter, write_counts, write_cpu_report
+from bench.records import PLANT_ROW, RowWriter, atomic_write_json, write_counts, write_cpu_report
 from bench.telemetry import ProcessTelemetry
 from bench.trace import N_MAGNETS
 from drivers.codec import FrameError, FrameValueError, TrayCodec
@@ -151,8 +150,9 @@ class EmulatorHost:
                 self._event("fault", f"sample not sent: {exc}")
                 if not self._out_of_range_logged:
                     self._out_of_range_logged = True
-                    print(f"plant emulator at t={self.emulator.t:.4f} s: sample not sent (and later ones "
-                          f"like it): {exc}", flush=True)
+                    with contextlib.suppress(OSError):     # (its log on a full disk: the loop goes on)
+                        print(f"plant emulator at t={self.emulator.t:.4f} s: sample not sent (and later ones "
+                              f"like it): {exc}", flush=True)
                 continue
             if corrupt:            # a wrong length: the receiver's decode must refuse it
                 msg.data = msg.data[:24] if msg.dlc > 8 else msg.data[:-1]
@@ -274,10 +274,11 @@ class EmulatorHost:
                 self.telemetry.close()
             write_cpu_report(self.out_dir, "plant", self.n, self._cpu_at_first_sync)
             write_counts(self.out_dir, "plant", {"frame_errors": self.frame_errors, "silenced_rx": self.silenced_rx,
-                                                 **self.emulator.faults.counts()})
+                                                 **self.emulator.faults.counts(),
+                                                 **(self.rows.report() if self.rows is not None else {})})
             if self.clock == "realtime" and self.out_dir is not None:
                 with contextlib.suppress(OSError):
-                    (self.out_dir / "plant_overruns.json").write_text(json.dumps(self.plant_clock.report()))
+                    atomic_write_json(self.out_dir / "plant_overruns.json", self.plant_clock.report(), indent=None)
 
 
 def main(argv: list[str] | None = None) -> int:

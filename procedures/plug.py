@@ -426,7 +426,10 @@ class CanBenchPlug(BenchPlug):
 
     def safe_end(self) -> str:
         if self._safe_end is None:
-            self._safe_end = self._bring_to_safe_state()
+            try:
+                self._safe_end = self._bring_to_safe_state()
+            except Exception as exc:   # whatever failed: a defined end (coils off), said once, never UNSET
+                self._safe_end = self._de_energise(f"the tear-down failed: {type(exc).__name__}: {exc}")
         return self._safe_end
 
     def _bring_to_safe_state(self) -> str:
@@ -442,6 +445,10 @@ class CanBenchPlug(BenchPlug):
             return self._de_energise(f"a command of the aborted phase still ran after "
                                      f"{self._step_timeout_s():.0f} s")
         try:
+            self.bench.begin_teardown()
+            hub = self.bench.hub_lost()
+            if hub is not None:
+                return self._hub_lost(hub.t_s)
             if not self.bench.controller_alive():
                 if self._watchdog_landed:
                     outcome = "the controller is gone; the tray landed on the watchdogs already"
@@ -459,15 +466,41 @@ class CanBenchPlug(BenchPlug):
         finally:
             self._lock.release()
 
-    def _de_energise(self, why: str) -> str:
-        """The landing cannot complete: say why, then stop the bench (STOP first: the controller sends a
-        disabling command, the tray falls onto its pads)."""
-        self._note(f"tear-down: could not land under control ({why}): coils de-energised")
+    def _hub_lost(self, t_hub_s: float) -> str:
+        """The CAN hub died: nothing reaches the nodes any more, so nothing can be landed. The safe state is
+        the coil drivers' own: without commands their watchdogs ramp the coils to zero (10 ms, then 400
+        A/s), so a levitated tray drops onto its pads. Says which state the tray was left in, from the
+        controller's last row."""
+        state = self.state
+        if state in LEVITATED:
+            outcome = (f"{DE_ENERGISED}: the CAN hub died at bench time {t_hub_s:.3f} s with the tray {state.name}; "
+                       f"no command reaches the coil drivers, whose watchdogs ramp the coils to zero: the tray "
+                       f"drops onto its pads from t = {t_hub_s:.3f} s (at lockstep the emulator's time stops "
+                       f"with the bus)")
+        else:
+            outcome = (f"nothing to land: the tray is on its pads (state {state.name}); the CAN hub died at bench "
+                       f"time {t_hub_s:.3f} s, the coil drivers' watchdogs hold the coils off")
+        self._note(f"tear-down: hub lost: {outcome}")
+        self._stop_bench()
+        return outcome
+
+    def _stop_bench(self) -> None:
         if self.client is not None:
-            self.client.close()
+            with contextlib.suppress(Exception):
+                self.client.close()
             self.client = None
         self.bench.stop()
         self._trace = None
+
+    def _de_energise(self, why: str) -> str:
+        """The landing cannot complete: say why, then stop the bench (STOP first: the controller sends a
+        disabling command, the tray falls onto its pads)."""
+        with contextlib.suppress(Exception):
+            self._note(f"tear-down: could not land under control ({why}): coils de-energised")
+        try:
+            self._stop_bench()
+        except Exception as exc:    # (the outcome stands; how the stop failed is said beside it)
+            why += f"; stopping the bench failed: {type(exc).__name__}: {exc}"
         return f"{DE_ENERGISED}: {why}"
 
     def tearDown(self) -> None:

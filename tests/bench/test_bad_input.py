@@ -1,11 +1,23 @@
 """Bad input never gives a traceback: every CLI subcommand and argument, config key, value and TOML
-syntax, unknown procedure and command-plane request gets a clear one-line error (exit status 2), and a
-CAN frame the loops cannot use is counted and ignored."""
+syntax, run directory, replayed log, unknown procedure and command-plane request gets a clear message
+naming the bad value and what was expected (exit status 2; a partial replay, exit 1, is said to be
+partial), nothing is written, and a CAN frame the loops cannot use is counted and ignored.
+
+The catalogue (``CASES``) is one table: each case is the argument vector, what its message must contain
+(the value and what was expected), the exit status, and the setup it needs; every case is checked for
+no traceback and for an unchanged file tree (its workspace, the run directory it reads, ``/`` for
+``--out /``). All cases run in one interpreter, as the console script would (``sys.argv`` set).
+"""
 
 from __future__ import annotations
 
+import json
+import os
+import shutil
 import subprocess
 import sys
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import can
@@ -22,66 +34,257 @@ def _cli(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
                           timeout=timeout, check=False)
 
 
+Setup = Callable[[Path, Path], None]     # (the case's workspace, the reference run directory)
+
+
+@dataclass(frozen=True)
+class Case:
+    """One bad input: ``argv`` ({ws}: the case's empty workspace, {run}: a finished sil run to read),
+    the fragments its message must hold, its exit status, where the message goes."""
+
+    id: str
+    argv: tuple[str, ...]
+    expect: tuple[str, ...]
+    code: int = 2
+    stream: str = "stderr"
+    setup: Setup | None = None
+    watch: tuple[str, ...] = field(default=())     # more trees that must stay unchanged ("/", "{run}")
+
+
+def _copy_run(*names: str, transform: Callable[[str, bytes], bytes] | None = None) -> Setup:
+    """Copy files of the reference run into ws/r (optionally changed)."""
+    def setup(ws: Path, run: Path) -> None:
+        (ws / "r").mkdir()
+        for name in names:
+            data = (run / name).read_bytes()
+            (ws / "r" / name).write_bytes(transform(name, data) if transform else data)
+    return setup
+
+
+def _write(name: str, data: bytes, *, with_config: bool = True) -> Setup:
+    def setup(ws: Path, run: Path) -> None:
+        (ws / "r").mkdir()
+        (ws / "r" / name).write_bytes(data)
+        if with_config and name != "config.json":
+            shutil.copy(run / "config.json", ws / "r" / "config.json")
+    return setup
+
+
+def _half_log(name: str, data: bytes) -> bytes:
+    return data[: len(data) // 2] if name == "can.log" else data
+
+
+def _file(name: str, data: bytes = b"x") -> Setup:
+    def setup(ws: Path, run: Path) -> None:
+        (ws / name).write_bytes(data)
+    return setup
+
+
+def _dir(name: str) -> Setup:
+    def setup(ws: Path, run: Path) -> None:
+        (ws / name).mkdir()
+    return setup
+
+
+RUN = ("run", "levitation", "--out", "{ws}/out")
 CASES = [
-    ([], "required"),
-    (["frobnicate"], "invalid choice"),
-    (["list", "--bogus"], "unrecognized arguments"),
-    (["run"], "procedure"),
-    (["run", "fault-sensor-los", "--out", "{out}"], "did you mean 'fault-sensor-loss'"),
-    (["run", "levitation", "--out", "{out}", "--set", "telemetry.listen_port=70000"], "telemetry.listen_port"),
-    (["run", "levitation", "--out", "{out}", "--set", "bus.clock=sometimes"], "bus.clock"),
-    (["run", "levitation", "--out", "{out}", "--set", "sensors.noise_um=[1,2]"], "sensors.noise_um"),
-    (["run", "levitation", "--out", "{out}", "--set", "=3"], "=3"),
-    (["run", "levitation", "--out", "{out}", "--set", "telemetry.auth_user=a b"], "telemetry.auth_user"),
-    (["run", "levitation", "--out", "{out}", "--config", "{bad_toml}"], "line 2"),
-    (["run", "levitation", "--out", "{out}", "--config", "{bad_key}"], "contoller"),
-    (["run", "levitation", "--out", "{out}", "--viewer", "holo"], "--viewer"),
-    (["run", "fault-controller-crash", "--out", "{out}", "--set", "level=mil"], "needs level 'sil'"),
-    (["busload", "--rate-hz", "fast"], "invalid float"),
-    (["perf", "--repeats", "0"], "--repeats"),
-    (["cmd", "levitate", "--endpoint", "http://x"], "--endpoint"),
-    (["cmd", "inject", "fault=sensor-noisy", "channel=3", "--endpoint", "tcp/127.0.0.1:1"], "needs a value"),
-    (["cmd", "move", "distance_m=9", "--endpoint", "tcp/127.0.0.1:1"], "distance_m"),
-    (["watch", "--duration", "-1"], "--duration"),
-    (["replay", "{out}/nothing.log"], "nothing.log"),
+    # --- usage ---
+    Case("no-command", (), ("required",)),
+    Case("unknown-command", ("frobnicate",), ("'frobnicate'", "invalid choice")),
+    Case("list-bogus", ("list", "--bogus"), ("--bogus", "unrecognized arguments")),
+    Case("run-no-procedure", ("run",), ("procedure", "required")),
+    Case("procedure-typo", ("run", "fault-sensor-los", "--out", "{ws}/out"), ("'fault-sensor-los'",
+                                                                             "did you mean 'fault-sensor-loss'")),
+    # --- configuration values (at every level) ---
+    Case("port-range", (*RUN, "--set", "telemetry.listen_port=70000"), ("telemetry.listen_port = 70000",
+                                                                        "expected int in [0, 65535]")),
+    Case("clock-choice", (*RUN, "--set", "bus.clock=sometimes"), ("bus.clock = 'sometimes'", "expected one of")),
+    Case("list-for-float", (*RUN, "--set", "sensors.noise_um=[1,2]"), ("sensors.noise_um = [1, 2]", "expected")),
+    Case("empty-key", (*RUN, "--set", "=3"), ("'=3'", "expected 'dotted.key=VALUE'")),
+    Case("auth-user", (*RUN, "--set", "telemetry.auth_user=a b"), ("telemetry.auth_user = 'a b'", "expected")),
+    Case("toml-syntax", (*RUN, "--config", "{ws}/bad.toml"), ("bad.toml", "line 2"),
+         setup=_file("bad.toml", b"[controller]\nkind = = 'pd'\n")),
+    Case("toml-key", (*RUN, "--config", "{ws}/key.toml"), ("'contoller'", "did you mean 'controller'"),
+         setup=_file("key.toml", b"[contoller]\nkind = 'pd'\n")),
+    Case("config-missing", (*RUN, "--config", "{ws}/none.toml"), ("none.toml", "not found")),
+    Case("config-directory", (*RUN, "--config", "{ws}/d"), ("cannot read config file", "expected a TOML file"),
+         setup=_dir("d")),
+    Case("viewer-mode", (*RUN, "--viewer", "holo"), ("--viewer 'holo'", "expected one of")),
+    Case("crash-at-mil", ("run", "fault-controller-crash", "--out", "{ws}/out", "--set", "level=mil"),
+         ("needs level 'sil'",)),
+    Case("listen-host", (*RUN, "--set", "telemetry.listen_host=999.999.999.999"),
+         ("telemetry.listen_host = '999.999.999.999'", "expected an IP address")),
+    Case("listen-host-mil", (*RUN, "--set", "level=mil", "--set", "telemetry.listen_host=bench.local"),
+         ("telemetry.listen_host = 'bench.local'", "expected an IP address")),
+    Case("password-file-missing", (*RUN, "--set", "telemetry.auth_password_file={ws}/none.pw"),
+         ("telemetry.auth_password_file = ", "none.pw", "no such file; expected the path of a readable file")),
+    Case("password-file-mil", (*RUN, "--set", "level=mil", "--set", "telemetry.auth_password_file={ws}/none.pw"),
+         ("telemetry.auth_password_file = ", "no such file")),
+    Case("dictionary-is-directory", (*RUN, "--set", "telemetry.auth_dictionary_file={ws}/d"),
+         ("telemetry.auth_dictionary_file = ", "not a regular file; expected"), setup=_dir("d")),
+    Case("viewer-url", (*RUN, "--set", "telemetry.viewer_url=^^^^"),
+         ("telemetry.viewer_url = '^^^^'", "expected a Rerun gRPC URL")),
+    Case("viewer-url-port", (*RUN, "--viewer", "connect", "rerun+http://127.0.0.1:99999/proxy"),
+         ("rerun+http://127.0.0.1:99999/proxy", "expected a Rerun gRPC URL")),
+    Case("viewer-connect-no-url", (*RUN, "--set", "telemetry.viewer=connect"),
+         ("telemetry.viewer_url = ''", "needs the viewer's URL")),
+    Case("up-listen-host", ("up", "--out", "{ws}/out", "--set", "telemetry.listen_host=300.1.1.1"),
+         ("telemetry.listen_host = '300.1.1.1'", "expected an IP address")),
+    # --- the run directory ---
+    Case("out-empty", ("run", "levitation", "--out", ""), ("--out ''", "expected a directory path")),
+    Case("out-root", ("run", "levitation", "--out", "/"), ("--out '/'", "root directory; expected"),
+         watch=("/",)),
+    Case("out-under-file", ("run", "levitation", "--out", "{ws}/f/run"), ("is a file, not a directory",
+                                                                          "expected a directory path"),
+         setup=_file("f")),
+    Case("out-is-file", ("run", "levitation", "--out", "{ws}/f"), ("/f' is a file", "expected a directory path"),
+         setup=_file("f")),
+    Case("out-proc", ("run", "levitation", "--out", "/proc/maglev-run"), ("'/proc/maglev-run'",
+                                                                         "expected a directory on a disk")),
+    Case("out-sys", ("run", "levitation", "--out", "/sys/maglev-run"), ("'/sys/maglev-run'",
+                                                                       "expected a directory on a disk")),
+    Case("up-out-empty", ("up", "--out", ""), ("--out ''", "expected a directory path")),
+    Case("up-out-under-file", ("up", "--out", "{ws}/f/up"), ("is a file, not a directory",), setup=_file("f")),
+    # --- replay ---
+    Case("replay-missing", ("replay", "{ws}/nothing.log"), ("nothing.log", "expected DIR/can.log")),
+    Case("replay-directory", ("replay", "{ws}/d"), ("/d is not a file", "expected DIR/can.log"), setup=_dir("d")),
+    Case("replay-no-config", ("replay", "{ws}/r/can.log"), ("config.json not found", "needs the run's config"),
+         setup=_write("can.log", b"(1.0) vcan0 010#00000000\n", with_config=False)),
+    Case("replay-half", ("replay", "{ws}/r/can.log"), ("PARTIAL", "of the 5500 periods the run recorded"),
+         code=1, stream="stdout", setup=_copy_run("can.log", "config.json", "controller.bin", transform=_half_log)),
+    Case("replay-half-no-rows", ("replay", "{ws}/r/can.log"), ("PARTIAL", "does not end with the bench's STOP"),
+         code=1, stream="stdout", setup=_copy_run("can.log", "config.json", transform=_half_log)),
+    Case("replay-garbage", ("replay", "{ws}/r/can.log"), ("line 2", "'hello there'", "expected '(timestamp) "
+                                                          "channel ID#DATA"),
+         setup=_write("can.log", b"(1.0) vcan0 010#00000000 R\nhello there\n")),
+    Case("replay-bad-hex", ("replay", "{ws}/r/can.log"), ("line 1", "'(1.0) vcan0 0Z0#00'", "expected"),
+         setup=_write("can.log", b"(1.0) vcan0 0Z0#00\n")),
+    Case("replay-binary", ("replay", "{ws}/r/can.log"), ("line 1: not text (byte 0xff", "expected a candump log"),
+         setup=_write("can.log", bytes(range(255, 0, -1)) * 20)),
+    Case("replay-config-json", ("replay", "{ws}/r/can.log"), ("config.json: not valid JSON at line 1, column 2",
+                                                              "expected the run's configuration"),
+         setup=_copy_run("can.log", "config.json", transform=lambda n, d: b"{bad" if n == "config.json" else d)),
+    Case("replay-config-list", ("replay", "{ws}/r/can.log"), ("config.json: expected a JSON object", "got list"),
+         setup=_copy_run("can.log", "config.json", transform=lambda n, d: b"[1]" if n == "config.json" else d)),
+    Case("replay-config-value", ("replay", "{ws}/r/can.log"), ("control.rate_hz = -5", "out of range: expected"),
+         setup=_copy_run("can.log", "config.json", transform=lambda n, d: json.dumps(
+             {**json.loads(d), "control": {"rate_hz": -5}}).encode() if n == "config.json" else d)),
+    Case("replay-config-binary", ("replay", "{ws}/r/can.log"), ("cannot read", "expected the run's configuration"),
+         setup=_copy_run("can.log", "config.json", transform=lambda n, d: b"\xff\xfe" if n == "config.json" else d)),
+    # --- recover ---
+    Case("recover-missing", ("recover", "{ws}/none"), ("/none: not a directory", "expected the run directory")),
+    Case("recover-not-a-run", ("recover", "{ws}"), ("no record.json", "expected the run directory")),
+    Case("recover-final", ("recover", "{run}"), ("record.json is final (outcome 'PASS')", "nothing to recover"),
+         watch=("{run}",)),
+    Case("recover-bad-record", ("recover", "{ws}/r"), ("record.json: not readable as JSON", "expected the run's "
+                                                       "record"), setup=_write("record.json", b"{", with_config=False)),
+    # --- the other verbs' numbers ---
+    Case("busload-word", ("busload", "--rate-hz", "fast"), ("'fast'", "expected a finite number > 0")),
+    Case("busload-nan", ("busload", "--rate-hz", "nan"), ("--rate-hz: 'nan'", "expected a finite number > 0")),
+    Case("busload-inf", ("busload", "--bitrate", "inf"), ("--bitrate: 'inf'", "expected a finite number > 0")),
+    Case("busload-negative", ("busload", "--data-bitrate", "-5"), ("--data-bitrate: '-5'", "expected")),
+    Case("perf-repeats", ("perf", "--repeats", "0"), ("--repeats: '0'", "expected an integer >= 1")),
+    Case("perf-hold", ("perf", "--realtime", "--hold-s", "nan"), ("--hold-s: 'nan'", "expected a finite number")),
+    Case("watch-duration", ("watch", "--duration", "-1"), ("--duration: '-1'", "expected a finite number > 0")),
+    Case("watch-duration-nan", ("watch", "--duration", "nan"), ("--duration: 'nan'", "expected")),
+    Case("cmd-timeout", ("cmd", "status", "--timeout", "nan"), ("--timeout: 'nan'", "expected a finite number")),
+    # --- commands ---
+    Case("cmd-endpoint", ("cmd", "levitate", "--endpoint", "http://x"), ("'http://x'", "expected a Zenoh endpoint")),
+    Case("cmd-inject-value", ("cmd", "inject", "fault=sensor-noisy", "channel=3", "--endpoint", "tcp/127.0.0.1:1"),
+         ("sensor-noisy", "needs a value")),
+    Case("cmd-move-range", ("cmd", "move", "distance_m=9", "--endpoint", "tcp/127.0.0.1:1"), ("distance_m",
+                                                                                              "expected")),
+    Case("cmd-status-args", ("cmd", "status", "extra=1", "--endpoint", "tcp/127.0.0.1:1"),
+         ("'extra=1'", "status takes no arguments")),
+    Case("cmd-schema-args", ("cmd", "schema", "x=1", "--endpoint", "tcp/127.0.0.1:1"),
+         ("'x=1'", "schema takes no arguments")),
 ]
 
 
 _HARNESS = """
-import contextlib, io, json, sys
+import contextlib, io, json, os, sys, traceback
 from bench.cli import main
 out = []
-for argv in json.loads(sys.stdin.read()):
-    err = io.StringIO()
+for argv, cwd in json.loads(sys.stdin.read()):
+    os.chdir(cwd)
+    err, std = io.StringIO(), io.StringIO()
     sys.argv = ["maglev-bench", *argv]          # as the console script sees them
-    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(std):
         try:
             code = main(argv)
         except SystemExit as exc:               # argparse's usage errors
             code = exc.code
-    out.append([code, err.getvalue()])
+        except BaseException:
+            code = "exception"
+            err.write(traceback.format_exc())
+    out.append([code, err.getvalue(), std.getvalue()])
 print(json.dumps(out))
 """
 
 
-def test_bad_cli_input_is_a_clear_message_and_exit_2(tmp_path: Path) -> None:
-    """Every case in one interpreter started as the CLI would be (sys.argv holds the arguments)."""
-    import json
+def _tree(root: Path) -> dict[str, tuple[int, int]]:
+    """Every file and directory under ``root`` (only its top level for ``/``): size and mtime."""
+    if not root.exists():
+        return {}
+    if root == Path("/"):
+        return {p.name: (0, 0) for p in root.iterdir()}
+    out = {}
+    for dirpath, dirnames, filenames in os.walk(root):
+        for name in [*dirnames, *filenames]:
+            st = os.lstat(os.path.join(dirpath, name))
+            out[os.path.relpath(os.path.join(dirpath, name), root)] = (st.st_size, st.st_mtime_ns)
+    return out
 
-    (tmp_path / "bad.toml").write_text("[controller]\nkind = = 'pd'\n")
-    (tmp_path / "key.toml").write_text("[contoller]\nkind = 'pd'\n")
-    cases = [[a.format(out=tmp_path / "run", bad_toml=tmp_path / "bad.toml", bad_key=tmp_path / "key.toml")
-              for a in args] for args, _ in CASES]
-    proc = subprocess.run([sys.executable, "-c", _HARNESS], input=json.dumps(cases), capture_output=True, text=True,
-                          timeout=300, check=False)
-    assert proc.returncode == 0, proc.stderr[-2000:]
+
+@pytest.fixture(scope="module")
+def reference_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A finished sil run to replay and recover (one process, virtual bus: the same record files)."""
+    from bench.runner import run_procedure
+
+    res = run_procedure("levitation", tmp_path_factory.mktemp("ref") / "run", progress=False, figures=False,
+                        overrides=["level=sil", "bus.interface=virtual", "telemetry.enabled=false",
+                                   "levitation.hold_s=0.5"])
+    assert res.outcome == "PASS" and (res.out_dir / "controller.bin").exists()
+    return res.out_dir
+
+
+def test_bad_input_catalogue(tmp_path: Path, reference_run: Path) -> None:
+    """Each case: its exit status, a message naming the value and what was expected, no traceback, and
+    nothing written (its workspace and any tree it names unchanged; the run it would have made absent)."""
+    from bench.records import CONTROLLER_ROW, read_rows
+
+    periods = read_rows(reference_run / "controller.bin", CONTROLLER_ROW).shape[0]
+    assert periods == 5500, periods    # the replay-half case names it
+    work = []
+    for case in CASES:
+        ws = tmp_path / case.id
+        ws.mkdir()
+        if case.setup is not None:
+            case.setup(ws, reference_run)
+        fmt = {"ws": str(ws), "run": str(reference_run)}
+        watched = [Path(w.format(**fmt)) for w in case.watch] + [ws]
+        work.append((case, [a.format(**fmt) for a in case.argv], ws, {w: _tree(w) for w in watched}))
+    proc = subprocess.run([sys.executable, "-c", _HARNESS], input=json.dumps([[argv, str(ws)] for _, argv, ws, _
+                                                                               in work]),
+                          capture_output=True, text=True, timeout=600, check=False)
+    assert proc.returncode == 0, proc.stderr[-3000:]
     results = json.loads(proc.stdout.strip().splitlines()[-1])
-    for (args, expected), (code, err) in zip(CASES, results, strict=True):
-        assert code == 2, (args, code, err)
-        assert "Traceback" not in err, (args, err)
-        assert expected in err, (args, err)
-        assert len([ln for ln in err.splitlines() if ln.startswith(("maglev-bench", "usage", "cli.py"))]) >= 1
-    assert not (tmp_path / "run").exists()
+    failures = []
+    for (case, argv, ws, before), (code, err, std) in zip(work, results, strict=True):
+        text = err if case.stream == "stderr" else std
+        problems = []
+        if code != case.code:
+            problems.append(f"exit {code}, expected {case.code}")
+        if "Traceback" in err or "Traceback" in std:
+            problems.append("a traceback")
+        problems += [f"no {frag!r} in the message" for frag in case.expect if frag not in text]
+        problems += [f"{w} changed" for w, tree in before.items() if _tree(w) != tree]
+        if (ws / "out").exists():
+            problems.append("the run directory was made")
+        if problems:
+            failures.append(f"{case.id} {argv}: {'; '.join(problems)}\n    stderr: {err.strip()[-600:]}"
+                            f"\n    stdout: {std.strip()[-300:]}")
+    assert not failures, "\n".join(failures)
 
 
 def test_the_console_script_takes_config_files(tmp_path: Path) -> None:
