@@ -38,7 +38,7 @@ import numpy as np
 from bench.config import BenchConfig, config_to_dict, load_config
 from bench.ems_bench import EmsTrace, ems_controller_params, ems_emulator_params
 from bench.orchestrator import BenchError, BenchProcessError, BenchStartError, _Child
-from bench.records import RowWriter, read_rows
+from bench.records import RowWriter, atomic_write_json, read_rows
 from controller.ems import DesignKind, EmsController
 from controller.ems_node import EmsControllerNode
 from drivers.codec import FrameError
@@ -304,8 +304,8 @@ class EmsCanSession:
             channel = channel or f"maglev-ems-{uuid.uuid4().hex[:12]}"
         self.cfg = replace(self.cfg, bus=replace(self.cfg.bus, channel=channel))
         spec = self.out_dir / "session.json"
-        spec.write_text(json.dumps({"config": config_to_dict(self.cfg), "design": self.design,
-                                    "scenario": asdict(self.scenario)}, indent=1))
+        atomic_write_json(spec, {"config": config_to_dict(self.cfg), "design": self.design,
+                                 "scenario": asdict(self.scenario)})
         self._bus = open_bus(self._bus_config())
         self._logger = can.Logger(str(self.out_dir / "can.log"))
         self._reader = threading.Thread(target=self._read, name="ems-supervisor", daemon=True)

@@ -24,7 +24,7 @@ import numpy as np
 from bench.command_plane import BenchClient, CommandError, parse_command
 from bench.config import BenchConfig, TelemetryConfig
 from bench.orchestrator import BenchError, CanBench
-from bench.records import claim_run_dir
+from bench.records import atomic_write_json, claim_run_dir
 from bench.telemetry import CommandRefused, NoBench, Telemetry, TelemetryError, endpoint
 from bench.telemetry_schema import BATCH_TOPICS, PayloadError, decode_batch, decode_json
 
@@ -91,7 +91,7 @@ def up(cfg: BenchConfig, out_dir: Path | str, *, pace: str = "realtime", stream:
             signal.signal(signal.SIGINT, previous_sigint)
         events = sorted([*bench.events, *bench.controller_events()], key=lambda e: e[0])
         with contextlib.suppress(OSError):
-            (run_dir / "events.json").write_text(json.dumps([{"t_s": t, "event": e} for t, e in events], indent=1))
+            atomic_write_json(run_dir / "events.json", [{"t_s": t, "event": e} for t, e in events], reserve=True)
     print(f"bench {cfg.telemetry.bench_id!r} stopped; record in {run_dir}", file=out, flush=True)
     return EXIT_OK
 

@@ -381,7 +381,7 @@ class SpaceEstimate:
 
 #: Measured bytes per control period of the Rerun recording (``python -m bench.space_bench``): the live
 #: plane at the CAN levels (loop timing, node status, position), the trace's batches at mil.
-RRD_BYTES_PER_PERIOD = {"mil": 600, "sil": 820, "hil": 820}
+RRD_BYTES_PER_PERIOD = {"mil": 650, "sil": 900, "hil": 900}
 #: The figures (PNG) and the small files (logs, JSON, the final records beside the reserve), measured.
 FIGURES_BYTES = 1_200_000
 SMALL_FILES_BYTES = 300_000

@@ -68,6 +68,7 @@ class RunResult:
     wall_s: float = 0.0
     write_errors: list[str] = field(default_factory=list)   # records the disk refused (record.json says so)
     record_written: bool = True
+    provisional_writes: list[tuple[str, float]] = field(default_factory=list)  # (what ran, wall s of the write)
 
     @property
     def passed(self) -> bool:
@@ -266,6 +267,7 @@ def _execute(name: str, procedure: Procedure, cfg: BenchConfig, phases: list[Any
         written = record is not None and _final_record(out, name, record, write_errors)
         if result is not None:
             result.record_written = written
+            result.provisional_writes = list(keeper.writes)
             if record is not None and record.outcome is not None:
                 result.outcome = record.outcome.name
 
@@ -326,7 +328,7 @@ class RecordKeeper:
     orchestrator's PID). It never uses the space reserve (that is for the final record); a write the disk
     refuses is skipped. ``stop`` before the final record is written."""
 
-    POLL_S = 0.05
+    POLL_S = 0.02
     REFRESH_S = 2.0
 
     def __init__(self, out: Path, name: str, cfg: BenchConfig, plugs: Sequence[BenchPlug]) -> None:
@@ -335,7 +337,7 @@ class RecordKeeper:
         self.cfg = cfg
         self.plugs = plugs
         self.started_ms = int(time.time() * 1000)
-        self.write_s: list[float] = []            # wall time of each write (the benchmark prints them)
+        self.writes: list[tuple[str, float]] = []   # (what ran, wall time of the write): the benchmark prints them
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._lock = threading.Lock()
@@ -367,7 +369,7 @@ class RecordKeeper:
             with contextlib.suppress(OSError):
                 atomic_write_json(self.out / "record.json", self.provisional(running, phases), indent=1,
                                   reserve=False)
-            self.write_s.append(time.perf_counter() - t0)
+            self.writes.append((running, time.perf_counter() - t0))
 
     def provisional(self, running: str, phases: Sequence[Any]) -> dict[str, Any]:
         bench: dict[str, Any] = {}

@@ -73,10 +73,12 @@ class EmsBenchPlug(BenchPlug):
         for label, (_, _, tr) in self.runs.items():
             for name, arr in tr.arrays().items():
                 arrays[f"{label.replace('/', '__')}__{name}"] = arr
-        np.savez_compressed(out / "trace.npz", **arrays)
+        from bench.records import atomic_write, atomic_write_json
+
         sweeps = {f"{d}/{s}": {"offsets_mm": o, "captured": c} for (d, s), (o, c) in self.sweeps.items()}
-        (out / "roa.json").write_text(json.dumps(sweeps, indent=1))
-        (out / "events.json").write_text(json.dumps([{"t_s": t, "event": e} for t, e in self._events], indent=1))
+        atomic_write_json(out / "events.json", [{"t_s": t, "event": e} for t, e in self._events], reserve=True)
+        atomic_write_json(out / "roa.json", sweeps, reserve=True)
+        atomic_write(out / "trace.npz", lambda f: np.savez_compressed(f, **arrays))
         test.attach("events.json", json.dumps(self._events), "application/json")
 
     def write_figures(self, fig_dir: Path, title: str) -> list[Path]:

@@ -66,6 +66,12 @@ def _filler(run: Path, filler: Path, wait_file: str, wait_text: str, leave: int)
                             stdout=subprocess.PIPE, text=True)
 
 
+def _reap(proc: subprocess.Popen[str]) -> None:
+    if proc.poll() is None:
+        proc.kill()
+    proc.communicate()
+
+
 def _estimate(procedure: str, overrides: list[str], *, figures: bool) -> int:
     proc = get_procedure(procedure)
     cfg = load_config(overrides=overrides, base=dict(proc.defaults))
@@ -106,8 +112,11 @@ def test_a_disk_filled_by_another_writer_at_mil_gives_a_record_that_says_so(
     size = int(_estimate("levitation", overrides, figures=True) * SPACE_MARGIN) + (2 << 20)
     disk = small_disk(size)
     filler = _filler(disk / "run", disk / "filler", "record.json", "INCOMPLETE", 0)
-    proc = _cli("run", "levitation", "--out", str(disk / "run"), "--set", "level=mil", "--quiet")
-    assert filler.wait(60) == 0
+    try:
+        proc = _cli("run", "levitation", "--out", str(disk / "run"), "--set", "level=mil", "--quiet")
+        assert filler.wait(60) == 0
+    finally:
+        _reap(filler)
     assert proc.returncode == 1, proc.stderr
     assert "Traceback" not in proc.stderr and "Traceback" not in proc.stdout
     assert "maglev-bench: trace.npz not written: No space left on device" in proc.stderr
@@ -129,9 +138,12 @@ def _sil_fill(small_disk: Callable[[int], Path], leave: Callable[[int], int]) ->
     disk = small_disk(size)
     low_water = low_water_bytes(load_config(overrides=overrides))
     filler = _filler(disk / "run", disk / "filler", "controller_events.jsonl", "state LEVITATING", leave(low_water))
-    proc = _cli("run", "levitation", "--out", str(disk / "run"), *(a for o in overrides for a in ("--set", o)),
-                "--quiet", "--no-figures")
-    assert filler.wait(60) == 0
+    try:
+        proc = _cli("run", "levitation", "--out", str(disk / "run"), *(a for o in overrides for a in ("--set", o)),
+                    "--quiet", "--no-figures")
+        assert filler.wait(60) == 0
+    finally:
+        _reap(filler)
     assert proc.returncode == 1, proc.stderr
     assert "Traceback" not in proc.stderr and "Traceback" not in proc.stdout
     run = disk / "run"

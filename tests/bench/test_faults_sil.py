@@ -9,6 +9,7 @@ import os
 import signal
 import time
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -92,3 +93,60 @@ def test_fault_controller_crash_lands_on_the_watchdogs(tmp_path: Path) -> None:
               for k, m in ph["measurements"].items()}
     assert values["detection_s"] < 0.1 and values["time_to_safe_s"] < 1.0
     print({k: values[k] for k in ("landing_speed_mm_s", "peak_current_a", "time_to_safe_s", "detection_s")})
+
+
+def _kill_when_levitating(victim: str, out: list[Path]) -> Callable[[object], None]:
+    """on_plug: SIGKILL ``victim`` (by the bench's kill, by PID) half a second into the hover."""
+    def on_plug(plug: object) -> None:
+        import threading
+
+        bench = plug.bench  # type: ignore[attr-defined]
+        out.append(bench.out_dir)
+
+        def later() -> None:
+            events = bench.out_dir / "controller_events.jsonl"
+            deadline = time.monotonic() + 120
+            while not (events.exists() and "state LEVITATING" in events.read_text()):
+                if time.monotonic() > deadline:
+                    return
+                time.sleep(0.02)
+            time.sleep(0.5)
+            bench.kill(victim)
+        threading.Thread(target=later, daemon=True).start()
+    return on_plug
+
+
+def test_a_hub_death_mid_run_ends_in_a_defined_safe_state_said_once(tmp_path: Path) -> None:
+    """The CAN hub SIGKILLed while the tray levitates: nothing can reach the nodes any more, so the tear-down
+    does not try (no TransportError): it says which safe state the bench is in (the coil drivers' watchdogs
+    de-energise the coils, the tray drops from its last state) once, the teardown measurement is set (and
+    fails: a levitated tray was de-energised), and the record's cause is the hub, not the deaths it caused."""
+    res = run_procedure("levitation", tmp_path / "run", overrides=["levitation.hold_s=20"], progress=False,
+                        figures=False, on_plug=_kill_when_levitating("hub", []))
+    assert res.outcome in ("ERROR", "FAIL")
+    record = json.loads((res.out_dir / "record.json").read_text())
+    safe_end = {ph["name"]: ph for ph in record["phases"]}["safe_end"]
+    teardown = safe_end["measurements"]["teardown"]
+    assert teardown["outcome"] == "FAIL" and safe_end["outcome"] == "FAIL", safe_end
+    value = teardown["measured_value"]
+    assert value.startswith("coils de-energised: the CAN hub died at bench time"), value
+    assert "with the tray LEVITATING" in value and "watchdogs ramp the coils to zero" in value
+    events = [e["event"] for e in json.loads((res.out_dir / "events.json").read_text())]
+    assert len([e for e in events if e.startswith("tear-down:")]) == 1, events
+    causes = " ".join(d["description"] for d in record["outcome_details"])
+    assert "after the CAN hub process died" in causes, causes
+    assert (res.out_dir / "recording.json").exists()
+
+
+def test_a_recorder_death_still_leaves_recording_json_with_what_the_file_holds(tmp_path: Path) -> None:
+    """The README promises recording.json: after a SIGKILL of the recorder it says so (ok false, the error
+    naming the process and where telemetry.rrd ends) and counts what the file holds, read back."""
+    res = run_procedure("levitation", tmp_path / "run", overrides=["levitation.hold_s=1"], progress=False,
+                        figures=False, on_plug=_kill_when_levitating("recorder", []))
+    assert res.outcome == "PASS"          # a dead recorder does not abort a run
+    recording = json.loads((res.out_dir / "recording.json").read_text())
+    assert recording["ok"] is False
+    assert "recorder process" in recording["error"] and "telemetry.rrd ends there" in recording["error"]
+    assert recording["samples"].get("plant/pose/heave_mm", 0) >= 1000, recording
+    assert recording["samples"] == _rrd_counts(res.out_dir / "telemetry.rrd")
+    assert recording["rows"]["controller.bin"] == read_rows(res.out_dir / "controller.bin", CONTROLLER_ROW).shape[0]
