@@ -240,6 +240,8 @@ class MilBenchPlug(BenchPlug):
             return self._land_under_control()
         except SafeEndError as exc:
             return self._de_energise(str(exc))
+        except Exception as exc:   # whatever failed: a defined end (coils off), never an UNSET teardown
+            return self._de_energise(f"the tear-down failed: {type(exc).__name__}: {exc}")
         finally:
             self._lock.release()
 

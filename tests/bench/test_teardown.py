@@ -93,3 +93,34 @@ def test_ctrl_c_at_sil_lands_the_tray_under_control_and_records_it(tmp_path: Pat
     assert order == sorted(order), events
     assert not any(e.startswith("process death") for e in events), events
     assert (out / "can.log").stat().st_size > 0 and (out / "trace.npz").exists()
+
+
+def test_sigterm_aborts_like_ctrl_c_the_tray_lands_and_the_record_is_written(tmp_path: Path) -> None:
+    """`kill PID` (SIGTERM) of `maglev-bench run` while the tray levitates (mil): not a silent death, but the
+    Ctrl-C path: the phases abort, the tear-down lands the tray, record.json says ABORTED, exit 1."""
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "bench.cli", "run", "levitation", "--out", str(out), "--quiet",
+                             "--no-figures", "--set", "level=mil", "--set", "levitation.hold_s=300"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while True:
+            assert proc.poll() is None and time.monotonic() < deadline, "never levitating"
+            try:
+                state = json.loads((out / "record.json").read_text())["provisional"]["bench"].get("state")
+            except (OSError, ValueError, KeyError):
+                state = None
+            if state == "LEVITATING":
+                break
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 1 and "SIGTERM: aborting" in err and "Traceback" not in err, err
+    record = json.loads((out / "record.json").read_text())
+    assert record["outcome"] == "ABORTED"
+    teardown = {ph["name"]: ph for ph in record["phases"]}["safe_end"]["measurements"]["teardown"]
+    assert teardown["measured_value"].startswith("landed under control"), teardown
