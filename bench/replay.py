@@ -58,10 +58,13 @@ class ReplayResult:
     notes: list[str] = field(default_factory=list)
     expected_periods: int | None = None     # the periods the run recorded (controller.bin), if known
     stopped: bool = False                   # the log holds the bench's STOP (the end of a run)
+    torn: bool = False                      # its last line has no end of line: the log was cut there
 
     @property
     def partial(self) -> bool:
         """The log lacks periods the run had (see the module docstring)."""
+        if self.torn:
+            return True
         if self.expected_periods is not None:
             return self.periods < self.expected_periods
         return not self.stopped
@@ -71,6 +74,10 @@ class ReplayResult:
         return self.compared > 0 and self.mismatches == 0 and not self.partial
 
     def describe_partial(self) -> str:
+        torn = "its last line is torn (no end of line): it was cut there; " if self.torn else ""
+        return torn + self._describe_periods()
+
+    def _describe_periods(self) -> str:
         if self.expected_periods is not None:
             return (f"the log holds {self.periods} of the {self.expected_periods} periods the run recorded "
                     f"(controller.bin): truncated or cut short")
@@ -85,11 +92,15 @@ class _Lines:
         self.path = path
         self.lineno = 0
         self.line = ""
+        self.torn = False           # a last line without its end of line (not handed on: it is incomplete)
         self._file = path.open("rb")
 
     def __iter__(self) -> Iterator[str]:
         for raw in self._file:
             self.lineno += 1
+            if not raw.endswith(b"\n"):
+                self.torn = True
+                return
             try:
                 self.line = raw.decode("ascii")
             except UnicodeDecodeError as exc:
@@ -114,6 +125,7 @@ def _frames(path: Path, codec: TrayCodec, result: ReplayResult) -> Iterator[obje
             try:
                 msg = next(messages)
             except StopIteration:
+                result.torn = lines.torn
                 return
             except ReplayError:
                 raise

@@ -71,7 +71,13 @@ def _write(name: str, data: bytes, *, with_config: bool = True) -> Setup:
 
 
 def _half_log(name: str, data: bytes) -> bytes:
-    return data[: len(data) // 2] if name == "can.log" else data
+    """The first half of the log's lines (whole lines)."""
+    return data[: data.index(b"\n", len(data) // 2) + 1] if name == "can.log" else data
+
+
+def _torn_log(name: str, data: bytes) -> bytes:
+    """Cut in the middle of a line (a copy that stopped, a disk that filled)."""
+    return data[: data.index(b"\n", len(data) // 2) + 12] if name == "can.log" else data
 
 
 def _file(name: str, data: bytes = b"x") -> Setup:
@@ -154,6 +160,8 @@ CASES = [
          code=1, stream="stdout", setup=_copy_run("can.log", "config.json", "controller.bin", transform=_half_log)),
     Case("replay-half-no-rows", ("replay", "{ws}/r/can.log"), ("PARTIAL", "does not end with the bench's STOP"),
          code=1, stream="stdout", setup=_copy_run("can.log", "config.json", transform=_half_log)),
+    Case("replay-torn", ("replay", "{ws}/r/can.log"), ("PARTIAL", "its last line is torn", "of the 5500 periods"),
+         code=1, stream="stdout", setup=_copy_run("can.log", "config.json", "controller.bin", transform=_torn_log)),
     Case("replay-garbage", ("replay", "{ws}/r/can.log"), ("line 2", "'hello there'", "expected '(timestamp) "
                                                           "channel ID#DATA"),
          setup=_write("can.log", b"(1.0) vcan0 010#00000000 R\nhello there\n")),
@@ -408,3 +416,22 @@ def test_bad_frames_are_counted_and_ignored_by_both_loops(tmp_path: Path) -> Non
     finally:
         bus.shutdown()
         sender.shutdown()
+
+
+@pytest.mark.parametrize("codec_name", ["tray", "ems"])
+@pytest.mark.parametrize("kind", ["error", "remote"])
+def test_an_error_or_remote_frame_is_never_decoded_as_data(codec_name: str, kind: str) -> None:
+    """A bus error frame (socketcan puts the error class in the id: CAN_ERR_TRX = 0x10, SYNC's id) or a
+    remote frame carries no signal: both codecs refuse it with a FrameError, whatever its id and length."""
+    from drivers.codec import FrameError, TrayCodec
+    from drivers.ems_codec import EmsCodec
+
+    codec = TrayCodec() if codec_name == "tray" else EmsCodec()
+    sync = codec.encode(__import__("drivers.frames", fromlist=["Sync"]).Sync(counter=1, period_us=1000))
+    msg = can.Message(arbitration_id=sync.arbitration_id, data=bytes(sync.data), is_extended_id=False,
+                      is_fd=sync.is_fd, is_error_frame=kind == "error", is_remote_frame=kind == "remote",
+                      dlc=len(sync.data))
+    if kind == "remote":
+        msg.data = bytearray()
+    with pytest.raises(FrameError, match=f"{kind} frame"):
+        codec.decode(msg)

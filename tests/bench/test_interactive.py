@@ -82,7 +82,9 @@ def test_cli_plane_arguments_are_checked(capsys: pytest.CaptureFixture[str]) -> 
     assert "telemetry.bench_id = 'a/b'" in capsys.readouterr().err
     assert cli_main(["cmd", "status", "--endpoint", endpoint("127.0.0.1", free_port())]) == 2
     assert "no bench listening at" in capsys.readouterr().err
-    assert cli_main(["watch", "--duration", "0"]) == 2
+    with pytest.raises(SystemExit) as bad_duration:      # (argparse: the value is refused as it is parsed)
+        cli_main(["watch", "--duration", "0"])
+    assert bad_duration.value.code == 2
     assert cli_main(["cmd", "move", "distance", "--endpoint", endpoint("127.0.0.1", free_port())]) == 2
     assert "expected KEY=VALUE" in capsys.readouterr().err
     assert cli_main(["run", "levitation", "--out", "/tmp/x", "--viewer", "teleport"]) == 2

@@ -22,6 +22,7 @@ from bench.records import (
     RowWriter,
     atomic_write,
     estimate_run_bytes,
+    free_bytes,
     make_reserve,
     merge_trace,
     read_last_row,
@@ -122,7 +123,10 @@ def test_an_atomic_write_leaves_the_old_file_or_the_new_one(small_disk: Callable
         atomic_write(target, b"x" * 100_000)           # no reserve: refused, old file intact
     assert no_room.value.errno == errno.ENOSPC and target.read_bytes() == b"old"
     atomic_write(target, b"new" * 30_000, reserve=True)  # from the reserve
-    assert target.read_bytes() == b"new" * 30_000 and not (disk / RESERVE_NAME).exists()
+    assert target.read_bytes() == b"new" * 30_000
+    # The reserve is taken again from what is left, so a big writer after this cannot eat the next record's room.
+    assert 0 < (disk / RESERVE_NAME).stat().st_size < 256 * 1024
+    assert (free_bytes(disk) or 0) < 8192
     assert not [p for p in disk.iterdir() if p.name.startswith(".record.json.tmp")]
 
 
