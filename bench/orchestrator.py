@@ -40,14 +40,11 @@ from bench.config import BenchConfig, config_to_dict
 from bench.framelog import merge_into_candump
 from bench.records import (
     CONTROLLER_ROW,
-    FRAME_RECORD_BYTES,
-    PERIODIC_FRAME_BYTES,
     PLANT_ROW,
-    RRD_BYTES_PER_PERIOD,
-    SMALL_FILES_BYTES,
     atomic_write_json,
     describe_write_error,
     free_bytes,
+    landing_room_bytes,
     merge_trace,
     read_last_row,
     read_rows,
@@ -134,10 +131,9 @@ def low_water_bytes(cfg: BenchConfig) -> int:
     """The room the rest of a run needs once it is aborted: the landing's rows, frames and recording
     (the ramp, the coil-off ramp and a margin, about 3.5 s) plus the small final files. Below it the
     supervisor aborts the procedure (DiskFullError) so that the tray lands while that still fits."""
-    landing_s = cfg.controller.lift_duration_s + 2.0
-    per_period = (PLANT_ROW.itemsize + CONTROLLER_ROW.itemsize + FRAME_RECORD_BYTES * len(PERIODIC_FRAME_BYTES)
-                  + (RRD_BYTES_PER_PERIOD["sil"] if cfg.telemetry.enabled and cfg.telemetry.record else 0))
-    return int(landing_s * cfg.control.rate_hz * per_period) + SMALL_FILES_BYTES
+    return landing_room_bytes(rate_hz=cfg.control.rate_hz, landing_s=cfg.controller.lift_duration_s + 2.0,
+                              plant_rows=cfg.level == "sil",
+                              telemetry_record=cfg.telemetry.enabled and cfg.telemetry.record)
 
 
 class _Child:

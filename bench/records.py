@@ -427,17 +427,29 @@ def trace_row_bytes() -> int:
     return sum(v.nbytes for v in vars(tr).values() if isinstance(v, np.ndarray))
 
 
+def landing_room_bytes(*, rate_hz: float, landing_s: float, plant_rows: bool, telemetry_record: bool) -> int:
+    """What the processes of a CAN level write during a landing of ``landing_s`` (rows, frames, the
+    recording) plus the small final files: the room the supervisor keeps (below it, it aborts)."""
+    per_period = (CONTROLLER_ROW.itemsize + (PLANT_ROW.itemsize if plant_rows else 0)
+                  + FRAME_RECORD_BYTES * len(PERIODIC_FRAME_BYTES)
+                  + (RRD_BYTES_PER_PERIOD["sil"] if telemetry_record else 0))
+    return int(landing_s * rate_hz * per_period) + SMALL_FILES_BYTES
+
+
 class NoRoomError(OSError):
     """The run does not fit on the disk of its run directory (the message says how much is needed)."""
 
 
-def check_room(out: Path, estimate: SpaceEstimate) -> None:
-    """NoRoomError unless the filesystem of ``out`` has room for the estimate (with SPACE_MARGIN)."""
+def check_room(out: Path, estimate: SpaceEstimate, keep_bytes: int = 0) -> None:
+    """NoRoomError unless the filesystem of ``out`` has room for the estimate (with SPACE_MARGIN) and
+    still ``keep_bytes`` after it (what the supervisor keeps for a landing: the run's own writes must
+    never trip its watch)."""
     free = free_bytes(out)
-    need = int(estimate.total * SPACE_MARGIN)
+    need = int(estimate.total * SPACE_MARGIN) + keep_bytes
     if free is not None and free < need:
+        keep = f", with {keep_bytes / 1e6:.1f} MB kept for a landing" if keep_bytes else ""
         raise NoRoomError(errno.ENOSPC, f"--out {str(out)!r}: {free / 1e6:.1f} MB free on its filesystem, the "
-                                        f"run needs about {need / 1e6:.1f} MB ({estimate.describe()}; "
+                                        f"run needs about {need / 1e6:.1f} MB ({estimate.describe()}{keep}; "
                                         f"{estimate.periods} periods); free some space or choose another --out")
 
 

@@ -38,6 +38,7 @@ from openhtf.util import data as htf_data
 
 from bench.config import BenchConfig, config_to_dict, load_config
 from bench.junit import write_junit
+from bench.orchestrator import low_water_bytes
 from bench.records import (
     atomic_write,
     atomic_write_json,
@@ -138,7 +139,8 @@ def run_procedure(name: str, out_dir: Path | str, *, config_path: str | None = N
     requested = check_out_path(out_dir)                     # RunDirError: nothing written
     check_room(requested, estimate_run_bytes(              # NoRoomError: nothing written
         level=cfg.level, rig=cfg.rig, rate_hz=cfg.control.rate_hz, duration_s=total_s, figures=figures,
-        telemetry_record=cfg.telemetry.enabled and cfg.telemetry.record))
+        telemetry_record=cfg.telemetry.enabled and cfg.telemetry.record),
+        keep_bytes=low_water_bytes(cfg) if cfg.level != "mil" and cfg.rig == "tray" else 0)
     out = claim_run_dir(requested, {"procedure": name, "level": cfg.level})
     make_reserve(out)
     plugs: list[BenchPlug] = []

@@ -134,9 +134,9 @@ def test_a_disk_filled_by_another_writer_at_mil_gives_a_record_that_says_so(
 def _sil_fill(small_disk: Callable[[int], Path], leave: Callable[[int], int]) -> tuple[Path, dict, str]:
     """A sil levitation whose disk is filled once the tray levitates, leaving ``leave(low_water)`` bytes."""
     overrides = ["level=sil", "levitation.hold_s=3"]
-    size = int(_estimate("levitation", overrides, figures=False) * SPACE_MARGIN) + (4 << 20)
-    disk = small_disk(size)
     low_water = low_water_bytes(load_config(overrides=overrides))
+    size = int(_estimate("levitation", overrides, figures=False) * SPACE_MARGIN) + low_water + (4 << 20)
+    disk = small_disk(size)
     filler = _filler(disk / "run", disk / "filler", "controller_events.jsonl", "state LEVITATING", leave(low_water))
     try:
         proc = _cli("run", "levitation", "--out", str(disk / "run"), *(a for o in overrides for a in ("--set", o)),
