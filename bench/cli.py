@@ -282,8 +282,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         return busload_main(["--rate-hz", str(args.rate_hz), "--bitrate", str(args.bitrate),
                              "--data-bitrate", str(args.data_bitrate)])
     if args.command == "perf":
+        from bench.config import load_config
         from bench.perf import main as perf_main
+        from procedures import UnknownProcedureError, get_procedure
 
+        try:      # (checked before any benchmark starts: a bad name or override is a usage error)
+            for name in args.procedure or ():
+                get_procedure(name)
+            load_config(overrides=args.extra)
+        except (ConfigError, UnknownProcedureError) as exc:
+            print(f"maglev-bench perf: {exc}", file=sys.stderr)
+            return EXIT_USAGE
         return perf_main(repeats=args.repeats, only=args.procedure, profile=args.profile, transports=args.transports,
                          levels=args.level or (() if args.realtime else ("mil", "sil-virtual", "sil-hub")),
                          realtime=args.realtime, hold_s=args.hold_s, extra=args.extra)

@@ -340,6 +340,7 @@ class RecordKeeper:
         self.plugs = plugs
         self.started_ms = int(time.time() * 1000)
         self.writes: list[tuple[str, float]] = []   # (what ran, wall time of the write): the benchmark prints them
+        self.errors: list[str] = []                 # provisional writes that failed (a full disk)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._lock = threading.Lock()
@@ -368,9 +369,11 @@ class RecordKeeper:
             if self._done and not final:
                 return
             t0 = time.perf_counter()
-            with contextlib.suppress(OSError):
+            try:
                 atomic_write_json(self.out / "record.json", self.provisional(running, phases), indent=1,
                                   reserve=False)
+            except (OSError, TypeError, ValueError) as exc:   # (never the run's end: the next write may do)
+                self.errors.append(f"{running}: {type(exc).__name__}: {exc}")
             self.writes.append((running, time.perf_counter() - t0))
 
     def provisional(self, running: str, phases: Sequence[Any]) -> dict[str, Any]:
