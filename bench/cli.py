@@ -1,4 +1,5 @@
-"""``maglev-bench``: list procedures, run one, keep a bench up and command or watch it, measure its speed.
+"""``maglev-bench``: list procedures, run one, compare runs, keep a bench up and command or watch it, measure
+its speed.
 
 Exit status: 0 PASS, 1 FAIL (or a procedure error), 2 bad usage or configuration.
 """
@@ -7,10 +8,13 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
+import time
 from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 from bench.config import ConfigError, TelemetryConfig, describe_keys
 
@@ -55,6 +59,12 @@ def _parser() -> argparse.ArgumentParser:
         p.add_argument("--endpoint", help="the bench's Zenoh endpoint (default tcp/127.0.0.1:7457, see "
                                           "DIR/telemetry.json)")
         p.add_argument("--bench-id", default=None, help="the bench id (default bench1)")
+    cp = sub.add_parser("compare", help="overlay runs of one procedure and tabulate their measurement differences")
+    cp.add_argument("runs", nargs="+", type=Path, metavar="RUN_DIR",
+                    help="run directories (the first is the reference)")
+    cp.add_argument("--out", type=Path, default=Path("runs/compare"),
+                    help="where to write compare.html and the figures (default runs/compare, never overwritten)")
+    cp.add_argument("--no-figures", action="store_true", help="only the table")
     rp = sub.add_parser("replay", help="feed a recorded run's sensor frames to a fresh controller, compare commands")
     rp.add_argument("log", type=Path, help="DIR/can.log of a sil run (its config.json must be beside it)")
     bl = sub.add_parser("busload", help="bus load of the CAN layout at a rate and bitrate")
@@ -118,7 +128,7 @@ def viewer_overrides(viewer: Sequence[str] | None) -> list[str]:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from bench.runner import format_table, measurement_rows, run_procedure
+    from bench.runner import run_procedure
     from procedures import UnknownProcedureError
     from procedures.common import ProcedureError
 
@@ -130,14 +140,109 @@ def cmd_run(args: argparse.Namespace) -> int:
     except (ConfigError, ProcedureError, UnknownProcedureError) as exc:
         print(f"maglev-bench: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    paint = Paint.for_stream(sys.stdout)
     if result.record is not None:
-        rows = measurement_rows(result.record)
-        print(format_table(rows, ("phase", "measurement", "value", "limits", "outcome")))
+        _print_measurements(args.procedure, result.record, paint)
     if result.record is not None and result.outcome not in ("PASS", "FAIL"):
         for detail in result.record.outcome_details:
             print(f"{result.outcome}: {detail.code}: {detail.description}", file=sys.stderr)
-    print(f"\n{args.procedure}: {result.outcome}  (record in {result.out_dir}, {result.wall_s:.1f} s wall)")
+    wall = command_wall_s()
+    print(f"\n{args.procedure}: {paint.outcome(result.outcome)}  (record in {result.out_dir}, report "
+          f"{result.out_dir / 'report.html'}; {wall:.1f} s wall: procedure {result.wall_s:.1f} s, figures and "
+          f"report {result.figures_s:.1f} s)")
     return EXIT_PASS if result.passed else EXIT_FAIL
+
+
+def _print_measurements(procedure: str, record: Any, paint: Paint) -> None:
+    """Every measurement, or the procedure's own summary table and the measurements that did not pass."""
+    from bench.runner import format_table, measurement_rows, record_values
+    from procedures import get_procedure
+
+    rows = measurement_rows(record)
+    header = ("phase", "measurement", "value", "limits", "outcome")
+    summary = get_procedure(procedure).summary_table
+    values = summary(record_values(record)) if summary is not None else None
+    if values is None:
+        print(paint.table(format_table(rows, header), len(header) - 1))
+        return
+    head, body = values
+    print(format_table(body, head))
+    bad = [r for r in rows if r[4] != "PASS"]
+    print(f"\n{len(rows)} measurements, {len(bad)} not passing (every one: DIR/report.html, DIR/record.json)")
+    if bad:
+        print(paint.table(format_table(bad, header), len(header) - 1))
+
+
+class Paint:
+    """Outcomes in colour on a terminal (FAIL red, PASS green); plain when the stream is not a terminal,
+    or ``NO_COLOR`` is set (https://no-color.org), or ``TERM=dumb``."""
+
+    RED, GREEN, YELLOW, RESET = "\033[31;1m", "\033[32m", "\033[33m", "\033[0m"
+
+    def __init__(self, enabled: bool) -> None:
+        self.enabled = enabled
+
+    @classmethod
+    def for_stream(cls, stream: object) -> Paint:
+        isatty = getattr(stream, "isatty", None)
+        tty = bool(isatty()) if callable(isatty) else False
+        return cls(tty and not os.environ.get("NO_COLOR") and os.environ.get("TERM") != "dumb")
+
+    def outcome(self, text: str) -> str:
+        if not self.enabled:
+            return text
+        word = text.strip()
+        colour = self.GREEN if word == "PASS" else self.RED if word in ("FAIL", "ERROR") else self.YELLOW
+        return text.replace(word, f"{colour}{word}{self.RESET}", 1) if word else text
+
+    def table(self, text: str, column: int) -> str:
+        """``text`` (a :func:`bench.runner.format_table`) with its outcome column coloured."""
+        if not self.enabled:
+            return text
+        lines = text.split("\n")
+        if len(lines) < 2:
+            return text
+        starts = [i for i, ch in enumerate(lines[1]) if ch == "-" and (i == 0 or lines[1][i - 1] == " ")]
+        at = starts[column] if column < len(starts) else None
+        if at is None:
+            return text
+        return "\n".join([*lines[:2], *(ln[:at] + self.outcome(ln[at:]) for ln in lines[2:])])
+
+
+def command_wall_s() -> float:
+    """Wall time since this process started [s] (Linux: from /proc, so the interpreter's start-up and the
+    imports count; elsewhere since this module was imported)."""
+    try:
+        fields = Path(f"/proc/{os.getpid()}/stat").read_text().rsplit(")", 1)[1].split()
+        start_ticks = int(fields[19])                 # field 22 of stat: start time since boot [ticks]
+        uptime_s = float(Path("/proc/uptime").read_text().split()[0])
+        age = uptime_s - start_ticks / os.sysconf("SC_CLK_TCK")
+        if 0 <= age < 1e7:
+            return age
+    except (OSError, ValueError, IndexError):
+        pass
+    return time.monotonic() - _IMPORTED
+
+
+_IMPORTED = time.monotonic()
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from bench.compare import CompareError, compare
+    from bench.runner import format_table
+
+    try:
+        result = compare(args.runs, args.out, figures=not args.no_figures)
+    except CompareError as exc:
+        print(f"maglev-bench compare: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    for i, r in enumerate(result.runs):
+        print(f"[{i + 1}] {r.label}: {r.path} ({Paint.for_stream(sys.stdout).outcome(r.outcome)})")
+    print()
+    print(format_table(result.rows, result.header))
+    print(f"\ncompare: {result.out_dir / 'compare.html'}" + "".join(f", {p.name}" for p in result.files
+                                                                  if p.suffix == ".png"))
+    return EXIT_PASS
 
 
 def cmd_replay(log: Path) -> int:
@@ -218,6 +323,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return cmd_run(args)
     if args.command == "replay":
         return cmd_replay(args.log)
+    if args.command == "compare":
+        return cmd_compare(args)
     if args.command == "busload":
         from drivers.busload import main as busload_main
 

@@ -2,7 +2,8 @@
 
 ``DIR/record.json`` (OpenHTF's JSON record, written by its output callback), ``DIR/junit.xml``,
 ``DIR/trace.npz`` (every per-period signal), ``DIR/events.json``, ``DIR/figures/*.png`` and
-``DIR/telemetry.rrd`` (the Rerun recording: from the live plane at the CAN levels, from the trace at mil).
+``DIR/telemetry.rrd`` (the Rerun recording: from the live plane at the CAN levels, from the trace at mil)
+and ``DIR/report.html`` (:mod:`bench.report`: the verdict, the figures, the timeline, links to the rest).
 """
 
 from __future__ import annotations
@@ -42,6 +43,9 @@ class RunResult:
     trace: Trace | None
     events: list[tuple[float, str]] = field(default_factory=list)
     wall_s: float = 0.0
+    """Wall time of the procedure itself (OpenHTF's execution) [s]."""
+    figures_s: float = 0.0
+    """Wall time of the figures and the report [s]."""
 
     @property
     def passed(self) -> bool:
@@ -54,30 +58,53 @@ def resolve_config(procedure: Procedure, config_path: str | None, overrides: Seq
 
 
 class Progress:
-    """A one-line progress display on a terminal, sparse lines otherwise (logs, CI)."""
+    """The run's progress: one line redrawn in place on a terminal (at most every ``TTY_EVERY_S`` of wall
+    time), one line per ``LOG_EVERY_S`` of wall time otherwise (logs, CI), and a line whenever the state
+    changes. ``clock`` is the wall clock [s] (a parameter so tests can step it)."""
 
-    def __init__(self, name: str, total_s: float, stream: TextIO | None = None) -> None:
+    TTY_EVERY_S = 0.2
+    LOG_EVERY_S = 1.0
+
+    def __init__(self, name: str, total_s: float, stream: TextIO | None = None,
+                 clock: Callable[[], float] = time.perf_counter) -> None:
         self.name = name
         self.total_s = total_s
         self.stream = stream if stream is not None else sys.stderr
         self.tty = self.stream.isatty()
-        self._last_line_s = -1e9
-        self._t0 = time.perf_counter()
+        self._clock = clock
+        self._t0 = clock()
+        self._last_wall = -1e9
+        self._last_state: str | None = None
+        self._width = 0
 
     def __call__(self, now_s: float, state: str) -> None:
+        wall = self._clock() - self._t0
+        every = self.TTY_EVERY_S if self.tty else self.LOG_EVERY_S
+        if wall - self._last_wall < every and state == self._last_state:
+            return
+        self._last_wall, self._last_state = wall, state
         frac = min(1.0, now_s / self.total_s) if self.total_s > 0 else 1.0
-        wall = time.perf_counter() - self._t0
         speed = now_s / wall if wall > 0 else float("nan")
         if self.tty:
             bar = "#" * int(30 * frac)
-            self.stream.write(f"\r[{self.name}] {bar:<30} {now_s:6.1f}/{self.total_s:.1f} s bench  "
-                              f"{state:<11} {speed:5.1f}x real time")
-            self.stream.flush()
-        elif now_s - self._last_line_s >= max(5.0, self.total_s / 5):
-            self._last_line_s = now_s
+            line = (f"[{self.name}] {bar:<30} {now_s:6.1f}/{self.total_s:.1f} s bench  {state:<11} "
+                    f"{speed:5.1f}x real time")
+            self.stream.write("\r" + line.ljust(self._width))
+            self._width = len(line)
+        else:
             self.stream.write(f"[{self.name}] {now_s:.1f}/{self.total_s:.1f} s bench, {state}, "
                               f"{speed:.1f}x real time\n")
-            self.stream.flush()
+        self.stream.flush()
+
+    def note(self, text: str) -> None:
+        """A step after the run (figures, report): on the progress line, or a line of its own."""
+        line = f"[{self.name}] {text}"
+        if self.tty:
+            self.stream.write("\r" + line.ljust(self._width))
+            self._width = len(line)
+        else:
+            self.stream.write(line + "\n")
+        self.stream.flush()
 
     def done(self) -> None:
         if self.tty:
@@ -168,18 +195,22 @@ def run_procedure(name: str, out_dir: Path, *, config_path: str | None = None, o
         with contextlib.suppress(KeyboardInterrupt):
             test.execute()
         wall = time.perf_counter() - t0
-        if display is not None:
-            display.done()
         record = records[0] if records else None
         outcome = record.outcome.name if record is not None and record.outcome is not None else "ERROR"
         if record is not None:
             write_junit(out / "junit.xml", record, suite=name)
         rig_figures = getattr(plugs[0], "write_figures", None) if plugs else None
         if rig_figures is not None:        # a rig with its own figures (EMS)
+            t_fig = time.perf_counter()
             if figures:
+                if display is not None:
+                    display.note("figures ...")
                 rig_figures(out / "figures", f"{name} ({cfg.level})")
+            _report(out, display)
+            if display is not None:
+                display.done()
             return RunResult(outcome=outcome, out_dir=out, record=record, trace=None, events=plugs[0].events,
-                             wall_s=wall)
+                             wall_s=wall, figures_s=time.perf_counter() - t_fig)
         trace = plugs[0].trace if plugs else None
         events = plugs[0].events if plugs else []
         if plugs and saved_rows:
@@ -194,14 +225,31 @@ def run_procedure(name: str, out_dir: Path, *, config_path: str | None = None, o
             from bench.telemetry_schema import trace_batches
 
             write_trace_recording(out / "telemetry.rrd", cfg, trace_batches(trace), events, recording_id=out.name)
+        t_fig = time.perf_counter()
         if figures and trace is not None and trace.length >= 2:
             from bench.figures import write_figures
 
+            if display is not None:
+                display.note("figures ...")
             write_figures(trace, out / "figures", title=f"{name} ({cfg.level}, {cfg.controller.kind})",
-                          events=[e for e in events if not e[1].startswith(("L#", "R#"))])
-        return RunResult(outcome=outcome, out_dir=out, record=record, trace=trace, events=events, wall_s=wall)
+                          events=[e for e in events if not e[1].startswith(("L#", "R#"))],
+                          controller_kind=cfg.controller.kind)
+        _report(out, display)
+        if display is not None:
+            display.done()
+        return RunResult(outcome=outcome, out_dir=out, record=record, trace=trace, events=events, wall_s=wall,
+                         figures_s=time.perf_counter() - t_fig)
     finally:
         restore_sigint()
+
+
+def _report(out: Path, display: Progress | None) -> None:
+    """``DIR/report.html`` from what the run directory holds (the last file written)."""
+    from bench.report import write_report
+
+    if display is not None:
+        display.note("report ...")
+    write_report(out)
 
 
 def _one_ctrl_c(name: str) -> Callable[[], None]:
@@ -269,6 +317,12 @@ def measurement_rows(record: TestRecord) -> list[tuple[str, str, str, str, str]]
             rows.append((phase.name, m.name, _fmt(value) + (f" {unit}" if unit else ""),
                          "; ".join(str(v) for v in m.validators), m.outcome.name if m.outcome else "?"))
     return rows
+
+
+def record_values(record: TestRecord) -> dict[str, Any]:
+    """Every measured value of the record by name (unset: None)."""
+    return {m.name: m.measured_value.value if m.measured_value.is_value_set else None
+            for phase in record.phases for m in phase.measurements.values()}
 
 
 def _fmt(value: Any) -> str:

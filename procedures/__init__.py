@@ -34,12 +34,15 @@ class Procedure:
     phases: Callable[[BenchConfig], list[Any]]
     duration_s: Callable[[BenchConfig], float]
     rig: str = "tray"
+    summary_table: Callable[[Mapping[str, Any]], tuple[tuple[str, ...], list[tuple[str, ...]]] | None] | None = None
+    """Measured values by name -> (header, rows) of the procedure's own summary (the console and the run
+    report show it instead of, resp. above, every measurement), or None."""
 
 
 def _from_module(module: Any) -> Procedure:
     return Procedure(name=module.NAME, summary=module.SUMMARY, defaults=MappingProxyType(dict(module.DEFAULTS)),
                      keys=tuple(module.KEYS), phases=module.phases, duration_s=module.duration_s,
-                     rig=getattr(module, "RIG", "tray"))
+                     rig=getattr(module, "RIG", "tray"), summary_table=getattr(module, "summary_table", None))
 
 
 PROCEDURES: Mapping[str, Procedure] = MappingProxyType(

@@ -12,6 +12,8 @@ pulled in).
 from __future__ import annotations
 
 import io
+import re
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -49,8 +51,10 @@ def supplies(cfg: BenchConfig) -> list[tuple[str, BenchConfig]]:
 
 
 def duration_s(cfg: BenchConfig) -> float:
+    """Bench time of every run: the scenarios of every design, then the region-of-attraction sweep."""
     n = len(DESIGNS)
-    return n * (ems_initial_gap.duration_s(cfg) + ems_mass_step.duration_s(cfg) + ems_rail_bump.duration_s(cfg))
+    scenarios = n * (ems_initial_gap.duration_s(cfg) + ems_mass_step.duration_s(cfg) + ems_rail_bump.duration_s(cfg))
+    return scenarios + n * len(supplies(cfg)) * len(roa_grid_mm(cfg)) * cfg.ems.roa_run_s
 
 
 def captured_interval(offsets: list[float], ok: list[bool]) -> tuple[float, float]:
@@ -88,7 +92,8 @@ def make_roa_phase(cfg: BenchConfig) -> Any:
             for d in DESIGNS:
                 ok = []
                 for off in grid:
-                    tr = bench.simulate_mil(d, initial_gap_scenario(c, off * 1e-3, c.ems.roa_run_s), cfg=c)  # type: ignore[arg-type]
+                    tr = bench.simulate_mil(d, initial_gap_scenario(c, off * 1e-3, c.ems.roa_run_s), cfg=c,  # type: ignore[arg-type]
+                                            label=f"region of attraction {d} {name}")
                     ok.append(roa_captured(c, tr))
                 bench.sweeps[(d, name)] = (grid, ok)
                 lo, hi = captured_interval(grid, ok)
@@ -98,10 +103,50 @@ def make_roa_phase(cfg: BenchConfig) -> Any:
         from bench.ems_figures import write_roa_figure
 
         buf = io.BytesIO()
-        write_roa_figure(buf, bench.sweeps, list(DESIGNS), [n for n, _ in supplies(cfg)])
+        names = [n for n, _ in supplies(cfg)]
+        write_roa_figure(buf, bench.sweeps, list(DESIGNS), names, hold_limit_mm=bench.hold_limits_mm(names),
+                         title="region of attraction over the initial offset")
         test.attach("region_of_attraction.png", buf.getvalue(), "image/png")
 
     return region_of_attraction
+
+
+_ROA_KEY = re.compile(r"roa_[a-z_]+?_((?:unlimited|[\d.]+V))_lo_mm")
+
+
+def summary_table(values: Mapping[str, Any]) -> tuple[tuple[str, ...], list[tuple[str, ...]]] | None:
+    """The design table (as the README's): per design the 0.2 mm and +6 mm settling times, the mass step's
+    steady error, the bump's peak and settling time, and the captured interval of the region of attraction
+    for each supply; "—" where the record has no value."""
+    found = {m.group(1) for k in values if (m := _ROA_KEY.fullmatch(k))}
+    supplies = sorted(found, key=lambda s: (s != "unlimited", s))
+    header = ("design", "0.2 mm settle", "+6 mm settle", "mass step steady error", "bump peak / settle",
+              *(f"region of attraction {s.replace('V', ' V')}" for s in supplies))
+    rows = []
+    for d in DESIGNS:
+        p = d.replace("-", "_")
+        if not any(k.startswith((f"{p}_", f"roa_{p}_")) for k in values):
+            continue
+        roa = []
+        for s in supplies:
+            lo, hi = values.get(f"roa_{p}_{s}_lo_mm"), values.get(f"roa_{p}_{s}_hi_mm")
+            roa.append("none captured" if _nan(lo) or _nan(hi) else
+                       "—" if lo is None or hi is None else f"{lo:+g} .. {hi:+g} mm")
+        v = {k.removeprefix(f"{p}_"): x for k, x in values.items() if k.startswith(f"{p}_")}
+        bump = f"{_q(v.get('bump_peak_deviation_mm'), 'mm')} / {_q(v.get('bump_settle_time_s'), 's')}"
+        rows.append((d, _q(v.get("p0p2mm_settle_time_s"), "s"), _q(v.get("p6mm_settle_time_s"), "s"),
+                     _q(v.get("mass_steady_error_mm"), "mm"), bump, *roa))
+    return (header, rows) if rows else None
+
+
+def _nan(v: Any) -> bool:
+    return isinstance(v, float) and v != v
+
+
+def _q(v: Any, unit: str) -> str:
+    if not isinstance(v, int | float) or isinstance(v, bool):
+        return "—"
+    return f"{0.0 if abs(v) < 5e-4 else v:.3f} {unit}"
 
 
 def phases(cfg: BenchConfig) -> list[Any]:

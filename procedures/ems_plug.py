@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from bench.config import BenchConfig
-from bench.ems_bench import EmsTrace, ems_plant_params, simulate_mil
+from bench.ems_bench import EmsTrace, simulate_mil
 from bench.ems_can import simulate_sil
 from controller.ems import DesignKind
 from drivers.hub import CanHub
@@ -63,9 +63,15 @@ class EmsBenchPlug(BenchPlug):
             self.progress(self._bench_s, label)
         return tr
 
-    def simulate_mil(self, design: DesignKind, scenario: EmsScenario, *, cfg: BenchConfig | None = None
-                     ) -> EmsTrace:
-        return simulate_mil(cfg or self.config, design, scenario)
+    def simulate_mil(self, design: DesignKind, scenario: EmsScenario, *, cfg: BenchConfig | None = None,
+                     label: str = "") -> EmsTrace:
+        """One run at ``mil`` whatever the level (the region-of-attraction sweep); not kept, but counted in
+        the progress (``label`` names it there)."""
+        tr = simulate_mil(cfg or self.config, design, scenario)
+        self._bench_s += scenario.duration_s
+        if self.progress is not None:
+            self.progress(self._bench_s, label or design)
+        return tr
 
     # --- what the runner writes -------------------------------------------------------------------------
     def save_timeline(self, out: Path, test: Any) -> None:
@@ -80,25 +86,17 @@ class EmsBenchPlug(BenchPlug):
         test.attach("events.json", json.dumps(self._events), "application/json")
 
     def write_figures(self, fig_dir: Path, title: str) -> list[Path]:
-        from bench.ems_figures import write_roa_figure, write_scenario_figure
+        from bench.ems_figures import write_ems_figures
 
-        fig_dir.mkdir(parents=True, exist_ok=True)
-        z0 = ems_plant_params(self.config).gap_nom_m
         by_tag: dict[str, dict[str, EmsTrace]] = {}
         for design, tag, tr in self.runs.values():
             by_tag.setdefault(tag, {})[design] = tr
-        paths = []
-        for tag, runs in by_tag.items():
-            path = fig_dir / f"{tag}.png"
-            write_scenario_figure(path, f"{title}: {tag}", runs, z0)
-            paths.append(path)
-        if self.sweeps:
-            designs = list(dict.fromkeys(d for d, _ in self.sweeps))
-            supplies = list(dict.fromkeys(s for _, s in self.sweeps))
-            path = fig_dir / "region_of_attraction.png"
-            write_roa_figure(path, self.sweeps, designs, supplies)
-            paths.append(path)
-        return paths
+        return write_ems_figures(fig_dir, self.config, by_tag, self.sweeps, title=title)
+
+    def hold_limits_mm(self, supplies: list[str]) -> dict[str, float]:
+        from bench.ems_figures import hold_limits_mm
+
+        return hold_limits_mm(self.config, supplies)
 
 
 class MilEmsPlug(EmsBenchPlug):
