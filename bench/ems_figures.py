@@ -5,7 +5,8 @@ tray's figures (:mod:`bench.figures`: an event strip on top, the layout frozen b
 legends outside the data):
 
 * ``<scenario>.png``: gap z [mm] (top) and the applied voltage [V] (bottom) against time, one line per
-  design: colour and line style per design (``fl`` and ``fl-i`` solid and wide, ``linear`` and
+  design (the event strip only for the scenarios that have moments of their own: the mass step, the
+  bump): colour and line style per design (``fl`` and ``fl-i`` solid and wide, ``linear`` and
   ``linear-i`` dashed on top of them, ``pid`` dash-dotted), so designs that coincide stay distinguishable;
   z0 and, when the magnet gets near them, the stops are labelled lines; a supply limit is drawn as
   labelled lines at +-V_s, and commands beyond the axis are named in a note;
@@ -94,7 +95,7 @@ def write_scenario_figure(path: Path, title: str, runs: Mapping[str, EmsTrace], 
 def build_scenario_figure(title: str, runs: Mapping[str, EmsTrace], stops: Stops, *,
                           supply_v: float | None = None, events: Sequence[tuple[float, str]] = ()) -> Figure:
     """Gap and applied voltage of every design's run of one scenario (see the module docstring)."""
-    fig, strip, (ax_z, ax_v) = new_time_figure(2, height_ratios=[1.3, 1.0], title=title)
+    fig, strip, (ax_z, ax_v) = new_time_figure(2, height_ratios=[1.3, 1.0], title=title, strip=bool(events))
     t_lo = min((float(tr.t[0]) for tr in runs.values() if tr.length), default=0.0)
     t_hi = max((float(tr.t[-1]) for tr in runs.values() if tr.length), default=1.0)
     window = (t_lo, t_hi if t_hi > t_lo else t_lo + 1.0)
@@ -128,20 +129,25 @@ def build_scenario_figure(title: str, runs: Mapping[str, EmsTrace], stops: Stops
     if v_lim is not None:
         ax_v.set_ylim(*v_lim)
         cmd = np.concatenate([c[np.isfinite(c)] for c in cmd_out]) if cmd_out else np.empty(0)
-        if cmd.size and (cmd.min() < v_lim[0] or cmd.max() > v_lim[1]):
-            ax_v.set_title(f"commanded voltages beyond the supply: {cmd.min():.0f} .. {cmd.max():.0f} V",
+        beyond = ([f"down to {cmd.min():.0f} V"] if cmd.size and cmd.min() < v_lim[0] else []) + \
+                 ([f"up to {cmd.max():+.0f} V"] if cmd.size and cmd.max() > v_lim[1] else [])
+        if beyond:
+            ax_v.set_title(f"commanded beyond the axis (the supply clips them): {' and '.join(beyond)}",
                            loc="right", **_NOTE)
     ax_v.set_ylabel("applied voltage [V]")
     handles = [Line2D([], [], label=DESIGN_NAMES.get(d, d),
                       **{k: v for k, v in DESIGN_STYLES.get(d, _FALLBACK).items() if k != "zorder"})
                for d in runs]
-    fig.legend(handles=handles, loc="outside right center", fontsize=7.5, frameon=False, handlelength=3.0)
+    fig.legend(handles=handles, loc="outside lower center", ncol=3, fontsize=7.5, frameon=False, handlelength=3.0)
     ax_z.set_xlim(*window)
-    strip.set_xlim(*window)
     for ax in (ax_z, ax_v):
         ax.grid(True, linewidth=0.4, alpha=0.6)
     ax_v.set_xlabel("time [s]")
-    EventStrip(fig, strip, [ax_z, ax_v]).draw(events, window)
+    if strip is not None:
+        strip.set_xlim(*window)
+        EventStrip(fig, strip, [ax_z, ax_v]).draw(events, window)
+    else:
+        freeze_layout(fig)
     return fig
 
 
@@ -167,8 +173,9 @@ def build_roa_figure(sweeps: Mapping[tuple[str, str], tuple[Sequence[float], Seq
                      title: str = "region of attraction") -> Figure:
     """Captured (filled) and lost (crosses) initial offsets per design and supply; see the module doc."""
     fig = new_figure((3.2 + 3.4 * len(supplies), 1.9 + 0.42 * len(designs)))
-    axes = fig.subplots(1, len(supplies), squeeze=False, sharey=True)[0]
+    axes = fig.subplots(1, len(supplies), squeeze=False, sharey=True, sharex=True)[0]
     limits = dict(hold_limit_mm or {})
+    all_offsets = [float(o) for offsets, _ in sweeps.values() for o in offsets]
     for ax, supply in zip(axes, supplies, strict=True):
         for row, design in enumerate(designs):
             if (design, supply) not in sweeps:
@@ -184,11 +191,16 @@ def build_roa_figure(sweeps: Mapping[tuple[str, str], tuple[Sequence[float], Seq
         limit = limits.get(supply)
         if limit is not None and np.isfinite(limit):
             ax.axvline(limit, color="0.3", linewidth=0.9, linestyle=(0, (4, 2)), zorder=1)
-            ax.annotate(f"holdable\nup to +{limit:.2f} mm", xy=(limit, 1.0), xycoords=("data", "axes fraction"),
-                        xytext=(3, -3), textcoords="offset points", ha="left", va="top", fontsize=7, color="0.3")
+            ax.annotate(f"holdable up to +{limit:.2f} mm", xy=(limit, -0.95), xycoords="data",
+                        xytext=(-3, 0), textcoords="offset points", ha="right", va="center", fontsize=7,
+                        color="0.3", bbox={"facecolor": "white", "edgecolor": "none", "pad": 1.0})
         ax.axvline(0.0, color="k", linewidth=0.6, linestyle=":", zorder=1)
         ax.set_yticks(range(len(designs)), list(designs))
-        ax.set_ylim(len(designs) - 0.5, -0.5)
+        ax.set_ylim(len(designs) - 0.5, -1.3)             # (headroom above the first row for the note)
+        if all_offsets:
+            lo, hi = min(all_offsets), max(all_offsets)
+            pad = 0.03 * (hi - lo) if hi > lo else 1.0
+            ax.set_xlim(lo - pad, hi + pad)
         ax.set_xlabel("initial offset z(0) − z0 [mm]")
         ax.set_title(f"supply {_supply_name(supply)}", fontsize=10)
         ax.grid(True, axis="x", linewidth=0.4, alpha=0.6)

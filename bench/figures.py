@@ -43,7 +43,7 @@ import math
 from collections.abc import Collection, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, overload
 
 import numpy as np
 import numpy.typing as npt
@@ -395,21 +395,31 @@ def new_figure(figsize: tuple[float, float] = FIGSIZE) -> Figure:
     return fig
 
 
-def new_time_figure(n_rows: int, *, height_ratios: Sequence[float] | None = None, title: str = ""
-                    ) -> tuple[Figure, Axes, list[Axes]]:
-    """A figure with an event strip on top and ``n_rows`` data axes sharing the time axis."""
+@overload
+def new_time_figure(n_rows: int, *, height_ratios: Sequence[float] | None = ..., title: str = ...,
+                    strip: Literal[True] = ...) -> tuple[Figure, Axes, list[Axes]]: ...
+@overload
+def new_time_figure(n_rows: int, *, height_ratios: Sequence[float] | None = ..., title: str = ...,
+                    strip: bool) -> tuple[Figure, Axes | None, list[Axes]]: ...
+def new_time_figure(n_rows: int, *, height_ratios: Sequence[float] | None = None, title: str = "",
+                    strip: bool = True) -> tuple[Figure, Axes | None, list[Axes]]:
+    """A figure with an event strip on top (unless ``strip`` is False: a kind of figure that never has
+    events) and ``n_rows`` data axes sharing the time axis."""
     fig = new_figure()
     ratios = list(height_ratios) if height_ratios is not None else [1.0] * n_rows
     data_in = FIGSIZE[1] * 0.72                          # about the height the data rows get
     strip_ratio = sum(ratios) * _STRIP_HEIGHT_IN / data_in
-    all_axes = fig.subplots(n_rows + 1, 1, sharex=True, height_ratios=[strip_ratio, *ratios],
-                            gridspec_kw={"hspace": 0.02})
-    strip, axes = all_axes[0], list(all_axes[1:])
-    strip.set_gid(EVENT_STRIP_GID)
-    strip.set_axis_off()
+    rows = [strip_ratio, *ratios] if strip else ratios
+    all_axes = list(np.atleast_1d(fig.subplots(len(rows), 1, sharex=True, height_ratios=rows,
+                                               gridspec_kw={"hspace": 0.02})))
+    strip_ax: Axes | None = None
+    if strip:
+        strip_ax, all_axes = all_axes[0], all_axes[1:]
+        strip_ax.set_gid(EVENT_STRIP_GID)
+        strip_ax.set_axis_off()
     if title:
         fig.suptitle(title, fontsize=11)
-    return fig, strip, axes
+    return fig, strip_ax, all_axes
 
 
 def _finish(fig: Figure, strip: Axes, axes: list[Axes], window: tuple[float, float],

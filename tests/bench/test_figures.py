@@ -106,7 +106,7 @@ def test_travel_only_when_the_tray_travels_virtual_inputs_only_for_the_pose_cont
 def test_virtual_inputs_are_not_drawn_while_on_the_pads() -> None:
     tr = synthetic_trace(travel=False).view()
     figs = dict(build_figures(tr, title="x", controller_kind="pose", only={"virtual_inputs"}))
-    ax_f = [ax for ax in figs["virtual_inputs"].axes if ax.get_ylabel() == "F [N]"][0]
+    ax_f = next(ax for ax in figs["virtual_inputs"].axes if ax.get_ylabel() == "F [N]")
     x, y = (np.concatenate([ln.get_xdata() for ln in ax_f.get_lines() if len(ln.get_xdata()) > 2]),
             np.concatenate([ln.get_ydata() for ln in ax_f.get_lines() if len(ln.get_xdata()) > 2]))
     on_pads = (x < tr.t[tr.state == int(State.LIFTING)][0]) | (x > tr.t[tr.state == int(State.LANDING)][-1] + 0.01)
@@ -121,7 +121,7 @@ def _data_lines(ax: object) -> list[tuple[np.ndarray, np.ndarray]]:
 def test_pose_draws_the_deviation_while_levitating_in_um() -> None:
     tr = synthetic_trace(travel=False).view()
     fig = dict(build_figures(tr, title="x", only={"pose"}))["pose"]
-    heave = [ax for ax in fig.axes if ax.get_ylabel().startswith("heave")][0]
+    heave = next(ax for ax in fig.axes if ax.get_ylabel().startswith("heave"))
     lo, hi = heave.get_ylim()
     assert -30 < lo < 0 < hi < 30                       # a few um, not the 5000 um of the lift
     t_lev = tr.t[tr.state == int(State.LEVITATING)]
@@ -151,8 +151,8 @@ def test_an_estimate_that_leaves_the_truth_while_the_loop_is_on_is_masked_and_na
     lev = np.flatnonzero(tr.state[: tr.length] == int(State.LEVITATING))
     tr.pitch_hat[lev[len(lev) // 2]:lev[-1]] = 0.03         # 30 mrad: inside the envelope, far off the truth
     fig = dict(build_figures(tr, title="x", only={"pose"}))["pose"]
-    pitch = [ax for ax in fig.axes if ax.get_ylabel().startswith("pitch")][0]
-    assert abs(pitch.get_ylim()[1]) < 1.0                  # mrad of noise, not 300
+    pitch = next(ax for ax in fig.axes if ax.get_ylabel().startswith("pitch"))
+    assert abs(pitch.get_ylim()[1]) < 1.0                  # mrad of noise, not 30
     assert "masked from" in pitch.get_title(loc="right")
 
 
