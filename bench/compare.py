@@ -25,11 +25,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from matplotlib.figure import Figure
 
 from bench.html import Raw, badge, esc, figure, link, outcome_class, page, section, table
 from bench.report import Measurement, measurements
 
-__all__ = ["CompareError", "Comparison", "RunInfo", "compare", "difference_rows", "load_run"]
+__all__ = ["CompareError", "Comparison", "RunInfo", "compare", "difference_rows", "load_run", "pose_overlay"]
 
 
 class CompareError(ValueError):
@@ -197,14 +198,28 @@ def _load_tray(run: RunInfo) -> Any:
 
 
 def _tray_figures(runs: Sequence[RunInfo], out: Path) -> list[Path]:
-    from bench.figures import DPI, ENVELOPE, _envelope, decimate, new_time_figure, robust_limits
+    from bench.figures import DPI
+
+    fig = pose_overlay(runs)
+    if fig is None:
+        return []
+    path = out / "pose.png"
+    fig.savefig(path, dpi=DPI)
+    return [path]
+
+
+def pose_overlay(runs: Sequence[RunInfo]) -> Figure | None:
+    """Heave deviation [um], roll and pitch [mrad] while levitating, every run's truth overlaid (None when
+    no run has a trace)."""
+    from bench.figures import ENVELOPE, _envelope, decimate, freeze_layout, new_time_figure, robust_limits
     from bench.figures import _Run as FigRun
 
     traces = [(r, _load_tray(r)) for r in runs]
     traces = [(r, t) for r, t in traces if t is not None and t.length >= 2]
     if not traces:
-        return []
-    fig, strip, axes = new_time_figure(3, title=f"{runs[0].procedure}: pose while levitating, runs overlaid")
+        return None
+    fig, _, axes = new_time_figure(3, title=f"{runs[0].procedure}: pose while levitating, runs overlaid",
+                                   strip=False)
     windows = []
     series: list[list[np.ndarray]] = [[], [], []]
     for i, (r, tr) in enumerate(traces):
@@ -228,26 +243,21 @@ def _tray_figures(runs: Sequence[RunInfo], out: Path) -> list[Path]:
         ax.set_ylabel(label)
         ax.grid(True, linewidth=0.4, alpha=0.6)
     axes[0].set_xlim(*window)
-    strip.set_xlim(*window)
     axes[-1].set_xlabel("time [s]")
     fig.legend(loc="outside lower center", ncol=min(3, len(traces)), fontsize=8, frameon=False)
-    from bench.figures import EventStrip
-
-    EventStrip(fig, strip, axes).draw([], window)         # (the strip keeps the run figures' layout)
-    path = out / "pose.png"
-    fig.savefig(path, dpi=DPI)
-    return [path]
+    freeze_layout(fig)
+    return fig
 
 
 def _ems_figures(runs: Sequence[RunInfo], out: Path) -> list[Path]:
     from bench.ems_figures import DESIGN_STYLES, load_ems_run
-    from bench.figures import DPI, EventStrip, decimate, new_time_figure, robust_limits
+    from bench.figures import DPI, decimate, freeze_layout, new_time_figure, robust_limits
 
     loaded = [load_ems_run(r.path)[0] if (r.path / "trace.npz").is_file() else {} for r in runs]
     tags = list(dict.fromkeys(tag for by_tag in loaded for tag in by_tag))
     paths = []
     for tag in tags:
-        fig, strip, (ax,) = new_time_figure(1, title=f"{runs[0].procedure}: {tag}, runs overlaid")
+        fig, _, (ax,) = new_time_figure(1, title=f"{runs[0].procedure}: {tag}, runs overlaid", strip=False)
         gaps: list[np.ndarray] = []
         spans: list[tuple[float, float]] = []
         for i, (r, by_tag) in enumerate(zip(runs, loaded, strict=True)):
@@ -263,12 +273,11 @@ def _ems_figures(runs: Sequence[RunInfo], out: Path) -> list[Path]:
         if lim is not None:
             ax.set_ylim(*lim)
         ax.set_xlim(*window)
-        strip.set_xlim(*window)
         ax.set_ylabel("gap z [mm]")
         ax.set_xlabel("time [s]")
         ax.grid(True, linewidth=0.4, alpha=0.6)
         fig.legend(loc="outside right center", fontsize=7, frameon=False, handlelength=3.0)
-        EventStrip(fig, strip, [ax]).draw([], window)
+        freeze_layout(fig)
         path = out / f"{tag}.png"
         fig.savefig(path, dpi=DPI)
         paths.append(path)
