@@ -142,7 +142,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     paint = Paint.for_stream(sys.stdout)
     if result.record is not None:
-        _print_measurements(args.procedure, result.record, paint)
+        print_measurements(args.procedure, result.record, paint)
     if result.record is not None and result.outcome not in ("PASS", "FAIL"):
         for detail in result.record.outcome_details:
             print(f"{result.outcome}: {detail.code}: {detail.description}", file=sys.stderr)
@@ -153,7 +153,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     return EXIT_PASS if result.passed else EXIT_FAIL
 
 
-def _print_measurements(procedure: str, record: Any, paint: Paint) -> None:
+def print_measurements(procedure: str, record: Any, paint: Paint) -> None:
     """Every measurement, or the procedure's own summary table and the measurements that did not pass."""
     from bench.runner import format_table, measurement_rows, record_values
     from procedures import get_procedure

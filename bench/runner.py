@@ -115,9 +115,11 @@ class Progress:
 def run_procedure(name: str, out_dir: Path, *, config_path: str | None = None, overrides: Sequence[str] = (),
                   progress: bool = True, figures: bool = True,
                   on_plug: Callable[[BenchPlug], None] | None = None,
-                  operator: type[OperatorPlug] = ConsoleOperator) -> RunResult:
+                  operator: type[OperatorPlug] = ConsoleOperator,
+                  display: Progress | None = None) -> RunResult:
     """Run a procedure end to end. Bad names and config raise (UnknownProcedureError, ConfigError,
-    ProcedureError) before anything is written."""
+    ProcedureError) before anything is written. ``display``: the progress display to use (default: a
+    :class:`Progress` on stderr when ``progress``)."""
     procedure = get_procedure(name)
     cfg = resolve_config(procedure, config_path, overrides)
     if cfg.rig != procedure.rig:
@@ -139,7 +141,8 @@ def run_procedure(name: str, out_dir: Path, *, config_path: str | None = None, o
     out.mkdir(parents=True, exist_ok=True)
 
     plugs: list[BenchPlug] = []
-    display = Progress(name, total_s) if progress else None
+    if display is None and progress:
+        display = Progress(name, total_s)
 
     def created(plug: BenchPlug) -> None:
         plugs.append(plug)
