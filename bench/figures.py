@@ -258,7 +258,7 @@ class EventStrip:
             self.strip.text(t_ev, y, placed.text,
                             transform=offset_copy(trans, fig=self.fig, x=placed.side * 3.0, units="points"),
                             ha="left" if placed.side > 0 else "right", va="center", fontsize=_EVENT_FONT,
-                            color="0.15", in_layout=False, clip_on=False)
+                            color="0.15", in_layout=False, clip_on=False, parse_math=False)
 
     def _tolerance(self, window: tuple[float, float]) -> float:
         """Events closer than 3 px share a label."""
