@@ -1,8 +1,9 @@
 """Run one procedure: build the OpenHTF test, execute it on the configured bench, write the run directory.
 
 ``DIR/record.json`` (OpenHTF's JSON record), ``DIR/junit.xml``, ``DIR/trace.npz`` (every per-period
-signal), ``DIR/events.json``, ``DIR/figures/*.png`` and ``DIR/telemetry.rrd`` (the Rerun recording: from
-the live plane at the CAN levels, from the trace at mil).
+signal), ``DIR/events.json``, ``DIR/figures/*.png``, ``DIR/telemetry.rrd`` (the Rerun recording: from
+the live plane at the CAN levels, from the trace at mil) and ``DIR/report.html`` (:mod:`bench.report`:
+the verdict, the figures, the timeline, links to the rest).
 
 Nothing lost: before anything is written the run's size is estimated and checked against the free space
 (:func:`bench.records.estimate_run_bytes`); the run directory is claimed atomically; ``record.json`` is
@@ -51,6 +52,7 @@ from bench.records import (
     make_reserve,
     release_reserve,
 )
+from bench.report import REPORT_NAME
 from bench.trace import Trace
 from procedures import Procedure, get_procedure
 from procedures.common import ProcedureError, make_loop_timing_phase
@@ -67,6 +69,9 @@ class RunResult:
     trace: Trace | None
     events: list[tuple[float, str]] = field(default_factory=list)
     wall_s: float = 0.0
+    """Wall time of the procedure itself (OpenHTF's execution) [s]."""
+    figures_s: float = 0.0
+    """Wall time of the figures and the report [s]."""
     write_errors: list[str] = field(default_factory=list)   # records the disk refused (record.json says so)
     record_written: bool = True
     provisional_writes: list[tuple[str, float]] = field(default_factory=list)  # (what ran, wall s of the write)
@@ -82,30 +87,53 @@ def resolve_config(procedure: Procedure, config_path: str | None, overrides: Seq
 
 
 class Progress:
-    """A one-line progress display on a terminal, sparse lines otherwise (logs, CI)."""
+    """The run's progress: one line redrawn in place on a terminal (at most every ``TTY_EVERY_S`` of wall
+    time), one line per ``LOG_EVERY_S`` of wall time otherwise (logs, CI), and a line whenever the state
+    changes. ``clock`` is the wall clock [s] (a parameter so tests can step it)."""
 
-    def __init__(self, name: str, total_s: float, stream: TextIO | None = None) -> None:
+    TTY_EVERY_S = 0.2
+    LOG_EVERY_S = 1.0
+
+    def __init__(self, name: str, total_s: float, stream: TextIO | None = None,
+                 clock: Callable[[], float] = time.perf_counter) -> None:
         self.name = name
         self.total_s = total_s
         self.stream = stream if stream is not None else sys.stderr
         self.tty = self.stream.isatty()
-        self._last_line_s = -1e9
-        self._t0 = time.perf_counter()
+        self._clock = clock
+        self._t0 = clock()
+        self._last_wall = -1e9
+        self._last_state: str | None = None
+        self._width = 0
 
     def __call__(self, now_s: float, state: str) -> None:
+        wall = self._clock() - self._t0
+        every = self.TTY_EVERY_S if self.tty else self.LOG_EVERY_S
+        if wall - self._last_wall < every and state == self._last_state:
+            return
+        self._last_wall, self._last_state = wall, state
         frac = min(1.0, now_s / self.total_s) if self.total_s > 0 else 1.0
-        wall = time.perf_counter() - self._t0
         speed = now_s / wall if wall > 0 else float("nan")
         if self.tty:
             bar = "#" * int(30 * frac)
-            self.stream.write(f"\r[{self.name}] {bar:<30} {now_s:6.1f}/{self.total_s:.1f} s bench  "
-                              f"{state:<11} {speed:5.1f}x real time")
-            self.stream.flush()
-        elif now_s - self._last_line_s >= max(5.0, self.total_s / 5):
-            self._last_line_s = now_s
+            line = (f"[{self.name}] {bar:<30} {now_s:6.1f}/{self.total_s:.1f} s bench  {state:<11} "
+                    f"{speed:5.1f}x real time")
+            self.stream.write("\r" + line.ljust(self._width))
+            self._width = len(line)
+        else:
             self.stream.write(f"[{self.name}] {now_s:.1f}/{self.total_s:.1f} s bench, {state}, "
                               f"{speed:.1f}x real time\n")
-            self.stream.flush()
+        self.stream.flush()
+
+    def note(self, text: str) -> None:
+        """A step after the run (figures, report): on the progress line, or a line of its own."""
+        line = f"[{self.name}] {text}"
+        if self.tty:
+            self.stream.write("\r" + line.ljust(self._width))
+            self._width = len(line)
+        else:
+            self.stream.write(line + "\n")
+        self.stream.flush()
 
     def done(self) -> None:
         if self.tty:
@@ -116,9 +144,11 @@ class Progress:
 def run_procedure(name: str, out_dir: Path | str, *, config_path: str | None = None, overrides: Sequence[str] = (),
                   progress: bool = True, figures: bool = True,
                   on_plug: Callable[[BenchPlug], None] | None = None,
-                  operator: type[OperatorPlug] = ConsoleOperator) -> RunResult:
+                  operator: type[OperatorPlug] = ConsoleOperator,
+                  display: Progress | None = None) -> RunResult:
     """Run a procedure end to end. Bad names and config raise (UnknownProcedureError, ConfigError,
-    ProcedureError) before anything is written."""
+    ProcedureError) before anything is written. ``display``: the progress display to use (default: a
+    :class:`Progress` on stderr when ``progress``)."""
     procedure = get_procedure(name)
     cfg = resolve_config(procedure, config_path, overrides)
     if cfg.rig != procedure.rig:
@@ -146,9 +176,11 @@ def run_procedure(name: str, out_dir: Path | str, *, config_path: str | None = N
     plugs: list[BenchPlug] = []
     keeper = RecordKeeper(out, name, cfg, plugs)
     keeper.write("start-up")
+    if display is None and progress:
+        display = Progress(name, total_s)
     try:
         return _execute(name, procedure, cfg, phases, total_s, out, plugs, keeper, progress=progress,
-                        figures=figures, on_plug=on_plug, operator=operator)
+                        figures=figures, on_plug=on_plug, operator=operator, display=display)
     finally:
         keeper.stop()
         release_reserve(out)
@@ -156,8 +188,8 @@ def run_procedure(name: str, out_dir: Path | str, *, config_path: str | None = N
 
 def _execute(name: str, procedure: Procedure, cfg: BenchConfig, phases: list[Any], total_s: float, out: Path,
              plugs: list[BenchPlug], keeper: RecordKeeper, *, progress: bool, figures: bool,
-             on_plug: Callable[[BenchPlug], None] | None, operator: type[OperatorPlug]) -> RunResult:
-    display = Progress(name, total_s) if progress else None
+             on_plug: Callable[[BenchPlug], None] | None, operator: type[OperatorPlug],
+             display: Progress | None) -> RunResult:
     write_errors: list[str] = []
 
     def created(plug: BenchPlug) -> None:
@@ -218,21 +250,23 @@ def _execute(name: str, procedure: Procedure, cfg: BenchConfig, phases: list[Any
     restore_sigint = _one_ctrl_c(name)
     record: TestRecord | None = None
     result: RunResult | None = None
+    t_fig = time.perf_counter()
     try:
         # On Ctrl-C OpenHTF aborts the phases, runs the tear-down (the plug lands) and writes the record.
         with contextlib.suppress(KeyboardInterrupt):
             test.execute()
         wall = time.perf_counter() - t0
-        if display is not None:
-            display.done()
         record = records[0] if records else None
         outcome = record.outcome.name if record is not None and record.outcome is not None else "ERROR"
         keeper.stop()
         if record is not None:
             keeper.write("saving the record", record.phases, final=True)
         rig_figures = getattr(plugs[0], "write_figures", None) if plugs else None
+        t_fig = time.perf_counter()
         if rig_figures is not None:        # a rig with its own figures (EMS)
             if figures:
+                if display is not None:
+                    display.note("figures ...")
                 save(out / "figures", lambda: rig_figures(out / "figures", f"{name} ({cfg.level})"))
             result = RunResult(outcome=outcome, out_dir=out, record=record, trace=None, events=plugs[0].events,
                                wall_s=wall, write_errors=write_errors)
@@ -252,12 +286,16 @@ def _execute(name: str, procedure: Procedure, cfg: BenchConfig, phases: list[Any
 
             save(out / "telemetry.rrd", lambda: _whole_or_nothing(out / "telemetry.rrd", lambda path: (
                 write_trace_recording(path, cfg, trace_batches(trace), events, recording_id=out.name))))
+        t_fig = time.perf_counter()
         if figures and trace is not None and trace.length >= 2:
             from bench.figures import write_figures
 
+            if display is not None:
+                display.note("figures ...")
             save(out / "figures", lambda: _whole_or_nothing(out / "figures", lambda path: write_figures(
                 trace, path, title=f"{name} ({cfg.level}, {cfg.controller.kind})",
-                events=[e for e in events if not e[1].startswith(("L#", "R#"))])))
+                events=[e for e in events if not e[1].startswith(("L#", "R#"))],
+                controller_kind=cfg.controller.kind)))
         result = RunResult(outcome=outcome, out_dir=out, record=record, trace=trace, events=events, wall_s=wall,
                            write_errors=write_errors)
         return result
@@ -267,8 +305,18 @@ def _execute(name: str, procedure: Procedure, cfg: BenchConfig, phases: list[Any
         bench_errors = list(getattr(getattr(plugs[0], "bench", None), "write_errors", []) if plugs else [])
         write_errors[:0] = bench_errors
         written = record is not None and _final_record(out, name, record, write_errors)
+        if written and result is not None:
+            # The report reads the final record (and so comes after it); one that cannot be written is
+            # named in the record too.
+            before = len(write_errors)
+            save(out / REPORT_NAME, lambda: _report(out, display))
+            if len(write_errors) > before and record is not None:
+                _final_record(out, name, record, write_errors)
+        if display is not None:
+            display.done()
         if result is not None:
             result.record_written = written
+            result.figures_s = time.perf_counter() - t_fig
             result.provisional_writes = list(keeper.writes)
             if record is not None and record.outcome is not None:
                 result.outcome = record.outcome.name
@@ -306,6 +354,7 @@ def _final_record(out: Path, name: str, record: TestRecord, write_errors: list[s
     """record.json and junit.xml, last (from the space reserve if the disk is full): a record that could not
     write some of its files says which, and is not a PASS."""
     if write_errors:
+        record.outcome_details[:] = [d for d in record.outcome_details if d.code != "RECORD_INCOMPLETE"]
         record.outcome_details.append(OutcomeDetails("RECORD_INCOMPLETE", "; ".join(write_errors)))
         if record.outcome is HtfOutcome.PASS:
             record.outcome = HtfOutcome.ERROR
@@ -413,6 +462,15 @@ class RecordKeeper:
 ABORT_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
+def _report(out: Path, display: Progress | None) -> None:
+    """``DIR/report.html`` from what the run directory holds (the last file written)."""
+    from bench.report import write_report
+
+    if display is not None:
+        display.note("report ...")
+    write_report(out)
+
+
 def _one_ctrl_c(name: str) -> Callable[[], None]:
     """Ctrl-C (or SIGTERM, SIGHUP) aborts the procedure once: OpenHTF stops the phases, runs the tear-down
     (which lands the tray and stops the processes) and writes the record; every later one is ignored until
@@ -490,6 +548,12 @@ def measurement_rows(record: TestRecord) -> list[tuple[str, str, str, str, str]]
             rows.append((phase.name, m.name, _fmt(value) + (f" {unit}" if unit else ""),
                          "; ".join(str(v) for v in m.validators), m.outcome.name if m.outcome else "?"))
     return rows
+
+
+def record_values(record: TestRecord) -> dict[str, Any]:
+    """Every measured value of the record by name (unset: None)."""
+    return {m.name: m.measured_value.value if m.measured_value.is_value_set else None
+            for phase in record.phases for m in phase.measurements.values()}
 
 
 def _fmt(value: Any) -> str:

@@ -179,6 +179,10 @@ CASES = [
              {**json.loads(d), "control": {"rate_hz": -5}}).encode() if n == "config.json" else d)),
     Case("replay-config-binary", ("replay", "{ws}/r/can.log"), ("cannot read", "expected the run's configuration"),
          setup=_copy_run("can.log", "config.json", transform=lambda n, d: b"\xff\xfe" if n == "config.json" else d)),
+    Case("compare-out-empty", ("compare", "{run}", "{run}", "--out", ""), ("--out ''", "expected a directory path"),
+         watch=("{run}",)),
+    Case("compare-out-under-file", ("compare", "{run}", "{run}", "--out", "{ws}/f/c"),
+         ("is a file, not a directory",), setup=_file("f"), watch=("{run}",)),
     # --- recover ---
     Case("recover-missing", ("recover", "{ws}/none"), ("/none: not a directory", "expected the run directory")),
     Case("recover-not-a-run", ("recover", "{ws}"), ("no record.json", "expected the run directory")),
