@@ -87,9 +87,9 @@ def load_run(path: Path) -> RunInfo:
                    outcome=str(record.get("outcome", "?")), config=cfg, measurements=measurements(record))
 
 
-def compare(dirs: Sequence[Path], out_dir: Path, *, figures: bool = True) -> Comparison:
+def compare(dirs: Sequence[Path], out_dir: Path | str, *, figures: bool = True) -> Comparison:
     """Compare the runs in ``dirs`` (the first is the reference); write into a fresh ``out_dir``."""
-    from bench.records import fresh_run_dir
+    from bench.records import RunDirError, claim_run_dir
 
     if len(dirs) < 2:
         raise CompareError(f"compare needs at least two run directories, got {len(dirs)}")
@@ -100,8 +100,10 @@ def compare(dirs: Sequence[Path], out_dir: Path, *, figures: bool = True) -> Com
         raise CompareError(f"the runs are of different procedures: {listing}; compare runs of one procedure")
     _label(runs)
     header, rows = difference_rows(runs)
-    out = fresh_run_dir(Path(out_dir))
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out = claim_run_dir(out_dir, {"command": "compare"})     # (atomic, never an existing one)
+    except RunDirError as exc:
+        raise CompareError(str(exc)) from None
     result = Comparison(runs=runs, header=header, rows=rows, out_dir=out)
     if figures:
         if runs[0].rig == "ems":
@@ -305,7 +307,9 @@ def _write_html(c: Comparison) -> Path:
                                                      table_id="differences-table")),
     ]
     path = c.out_dir / "compare.html"
-    path.write_text(page(f"compare: {c.runs[0].procedure}", *parts), encoding="utf-8")
+    from bench.records import atomic_write
+
+    atomic_write(path, page(f"compare: {c.runs[0].procedure}", *parts))
     return path
 
 

@@ -133,9 +133,9 @@ def write_report(run_dir: Path) -> Path:
             ("level", "message"), [(_level(r.get("level", 0)), r.get("message", "")) for r in warnings])))
     parts.append(section("files", "Files", _files(run_dir)))
     path = run_dir / REPORT_NAME
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(page(f"{name}: {outcome}", *parts), encoding="utf-8")
-    tmp.replace(path)
+    from bench.records import atomic_write
+
+    atomic_write(path, page(f"{name}: {outcome}", *parts))   # (whole or not at all; OSError on a full disk)
     return path
 
 
@@ -286,7 +286,7 @@ def _configuration(cfg: Mapping[str, Any]) -> Raw:
 def _files(run_dir: Path) -> Raw:
     rows = []
     for p in sorted(run_dir.rglob("*")):
-        if p.is_file() and p.name not in (REPORT_NAME, REPORT_NAME + ".tmp"):
+        if p.is_file() and p.name != REPORT_NAME and not p.name.startswith("."):   # (temporary files, the reserve)
             rel = p.relative_to(run_dir).as_posix()
             rows.append((link(rel), _size(p.stat().st_size)))
     return table(("file", "size"), rows, numeric=(1,), table_id="files-table", compact=True)
