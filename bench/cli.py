@@ -11,6 +11,7 @@ import sys
 from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 from bench.config import ConfigError, TelemetryConfig, describe_keys
 
@@ -33,6 +34,8 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--quiet", action="store_true", help="no progress display")
     run.add_argument("--viewer", nargs="+", metavar=("MODE", "URL"),
                      help="live Rerun viewer: spawn (native) | serve (gRPC + web viewer on 127.0.0.1) | connect URL")
+    run.add_argument("--viewer-linger", type=float, metavar="S",
+                     help="--viewer serve: keep serving S seconds after the run (default: until Ctrl-C; 0: no)")
     upp = sub.add_parser("up", help="start a bench and keep it running for interactive work (cmd, watch)")
     upp.add_argument("--out", type=Path, default=Path("runs/up"), help="run directory (default runs/up, never "
                                                                         "overwritten)")
@@ -42,6 +45,13 @@ def _parser() -> argparse.ArgumentParser:
     upp.add_argument("--pace", choices=["realtime", "manual"], default="realtime",
                      help="realtime: bench time follows the wall clock; manual: only `cmd run-until` advances it")
     upp.add_argument("--viewer", nargs="+", metavar=("MODE", "URL"), help="as for run")
+    upp.add_argument("--viewer-linger", type=float, metavar="S", help="as for run")
+    vw = sub.add_parser("view", help="serve a recorded run's telemetry.rrd on 127.0.0.1 (web viewer and gRPC)")
+    vw.add_argument("dir", type=Path, help="run directory (or an .rrd file)")
+    vw.add_argument("--port", type=int, default=None, help="gRPC port (default telemetry.viewer_port, 9876)")
+    vw.add_argument("--web-port", type=int, default=None,
+                    help="web viewer port (default telemetry.web_viewer_port, 9090)")
+    vw.add_argument("--duration", type=float, help="stop after this many seconds (default: Ctrl-C)")
     for name, text in (("cmd", "send a command to a running bench"), ("watch", "show a running bench's values")):
         p = sub.add_parser(name, help=text)
         if name == "cmd":
@@ -101,10 +111,12 @@ def cmd_list(all_keys: bool) -> int:
     return EXIT_PASS
 
 
-def viewer_overrides(viewer: Sequence[str] | None) -> list[str]:
-    """``--viewer MODE [URL]`` as telemetry overrides (ConfigError on a bad mode or a missing URL)."""
+def viewer_overrides(viewer: Sequence[str] | None, linger_s: float | None = None) -> list[str]:
+    """``--viewer MODE [URL]`` and ``--viewer-linger S`` as telemetry overrides (ConfigError on a bad mode
+    or a missing URL; the linger's range is checked with the configuration)."""
+    linger = [] if linger_s is None else [f"telemetry.viewer_linger_s={linger_s!r}"]
     if not viewer:
-        return []
+        return linger
     mode, rest = viewer[0], list(viewer[1:])
     modes = ("none", "spawn", "serve", "connect")
     if mode not in modes:
@@ -114,30 +126,40 @@ def viewer_overrides(viewer: Sequence[str] | None) -> list[str]:
                           "rerun+http://127.0.0.1:9876/proxy")
     if mode != "connect" and rest:
         raise ConfigError(f"--viewer {mode} takes no URL, got {' '.join(rest)!r}")
-    return [f"telemetry.viewer={mode}", *(f"telemetry.viewer_url={u}" for u in rest)]
+    return [f"telemetry.viewer={mode}", *(f"telemetry.viewer_url={u}" for u in rest), *linger]
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from bench.runner import format_table, measurement_rows, run_procedure
-    from procedures import UnknownProcedureError
+    from bench.liveview import hosted_viewer, linger
+    from bench.recorder import ViewerError
+    from bench.runner import format_table, measurement_rows, resolve_config, run_procedure
+    from procedures import UnknownProcedureError, get_procedure
     from procedures.common import ProcedureError
 
     logging.getLogger("openhtf").setLevel(logging.WARNING)
     try:
-        overrides = [*args.overrides, *viewer_overrides(args.viewer)]
-        result = run_procedure(args.procedure, args.out, config_path=args.config, overrides=overrides,
-                               progress=not args.quiet, figures=not args.no_figures)
-    except (ConfigError, ProcedureError, UnknownProcedureError) as exc:
+        overrides = [*args.overrides, *viewer_overrides(args.viewer, args.viewer_linger)]
+        cfg = resolve_config(get_procedure(args.procedure), args.config, overrides)
+        with hosted_viewer(cfg, overrides) as viewer:
+            result = run_procedure(args.procedure, args.out, config_path=args.config, overrides=overrides,
+                                   progress=not args.quiet, figures=not args.no_figures)
+            _print_result(args, result, format_table, measurement_rows)
+            linger(viewer, cfg, result.out_dir)
+    except (ConfigError, ProcedureError, UnknownProcedureError, ViewerError) as exc:
         print(f"maglev-bench: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    return EXIT_PASS if result.passed else EXIT_FAIL
+
+
+def _print_result(args: argparse.Namespace, result: Any, format_table: Any, measurement_rows: Any) -> None:
     if result.record is not None:
         rows = measurement_rows(result.record)
         print(format_table(rows, ("phase", "measurement", "value", "limits", "outcome")))
     if result.record is not None and result.outcome not in ("PASS", "FAIL"):
         for detail in result.record.outcome_details:
             print(f"{result.outcome}: {detail.code}: {detail.description}", file=sys.stderr)
-    print(f"\n{args.procedure}: {result.outcome}  (record in {result.out_dir}, {result.wall_s:.1f} s wall)")
-    return EXIT_PASS if result.passed else EXIT_FAIL
+    print(f"\n{args.procedure}: {result.outcome}  (record in {result.out_dir}, {result.wall_s:.1f} s wall)",
+          flush=True)
 
 
 def cmd_replay(log: Path) -> int:
@@ -162,16 +184,38 @@ def cmd_replay(log: Path) -> int:
 def cmd_up(args: argparse.Namespace) -> int:
     from bench.config import load_config
     from bench.interactive import up
+    from bench.liveview import hosted_viewer, linger
     from bench.orchestrator import BenchError
+    from bench.recorder import ViewerError
 
     try:
-        cfg = load_config(args.config, [*args.overrides, *viewer_overrides(args.viewer)])
-        if cfg.telemetry.listen_port == 0:     # an interactive bench sits at its documented endpoint
-            cfg = replace(cfg, telemetry=replace(cfg.telemetry, listen_port=UP_PORT))
-        return up(cfg, args.out, pace=args.pace)
-    except (ConfigError, BenchError) as exc:
+        overrides = [*args.overrides, *viewer_overrides(args.viewer, args.viewer_linger)]
+        cfg = load_config(args.config, overrides)
+        with hosted_viewer(cfg, overrides) as viewer:
+            run_cfg = load_config(args.config, overrides)
+            if run_cfg.telemetry.listen_port == 0:     # an interactive bench sits at its documented endpoint
+                run_cfg = replace(run_cfg, telemetry=replace(run_cfg.telemetry, listen_port=UP_PORT))
+            code = up(run_cfg, args.out, pace=args.pace)
+            linger(viewer, cfg, None)
+            return code
+    except (ConfigError, BenchError, ViewerError) as exc:
         print(f"maglev-bench up: {exc}", file=sys.stderr)
         return EXIT_USAGE
+
+
+def cmd_view(args: argparse.Namespace) -> int:
+    from bench.config import load_config
+    from bench.liveview import view
+
+    tc = load_config().telemetry
+    for flag, port in (("--port", args.port), ("--web-port", args.web_port)):
+        if port is not None and not 1 <= port <= 65535:
+            print(f"maglev-bench view: {flag} {port}: expected a TCP port in [1, 65535]", file=sys.stderr)
+            return EXIT_USAGE
+    if args.duration is not None and not args.duration > 0:
+        print(f"maglev-bench view: --duration must be > 0, got {args.duration}", file=sys.stderr)
+        return EXIT_USAGE
+    return view(args.dir, args.port or tc.viewer_port, args.web_port or tc.web_viewer_port, args.duration)
 
 
 def _plane(args: argparse.Namespace) -> tuple[TelemetryConfig, str] | None:
@@ -214,6 +258,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return interactive.watch(tcfg, ep, duration_s=args.duration)
     if args.command == "list":
         return cmd_list(args.all_keys)
+    if args.command == "view":
+        return cmd_view(args)
     if args.command == "run":
         return cmd_run(args)
     if args.command == "replay":

@@ -198,6 +198,11 @@ class TelemetryConfig:
     viewer_port: int = field(default=9876, metadata=_rng(1, 65535, doc="viewer=spawn|serve: the viewer's gRPC port"))
     web_viewer_port: int = field(default=9090, metadata=_rng(1, 65535, doc="viewer=serve: the web viewer's port"))
     scene_rate_hz: float = field(default=50.0, metadata=_rng(1.0, 1000.0, doc="3D view update rate"))
+    viewer_rate_hz: float = field(default=50.0, metadata=_rng(1.0, 1000.0, doc=(
+        "live viewer: scalar samples per second it gets (telemetry.rrd keeps every period)")))
+    viewer_linger_s: float = field(default=-1.0, metadata=_rng(-1.0, 86400.0, doc=(
+        "`run`/`up --viewer serve`: keep serving this long after the bench stopped (-1: until Ctrl-C, 0: stop "
+        "with it)")))
     auth_user: str = field(default="", metadata={
         "doc": "Zenoh user/password authentication: this bench's user name (empty: authentication off)",
         "pattern": r"|[A-Za-z0-9_.-]{1,64}"})

@@ -46,6 +46,8 @@ from bench.trace import N_MAGNETS
 from controller.statemachine import State
 
 FLUSH_S = 0.25
+LIVE_FLUSH_S = 2.0
+LIVE_WINDOW_S = 30.0      # the live viewer's plots: the last 30 s of bench time
 TIMELINE = "bench_time"
 VERTICAL_EXAGGERATION = 20.0
 APPLICATION_ID = "maglev-bench"
@@ -113,76 +115,155 @@ def analytics_off_env() -> dict[str, str]:
     return {**os.environ, "XDG_CONFIG_HOME": str(ANALYTICS_CONFIG_DIR)}
 
 
-def blueprint() -> rrb.Blueprint:
-    """What operators look at: gaps, currents, forces, pose with estimates, virtual inputs, loop timing,
-    and the tray over the magnet track in 3D."""
-    def series(name: str, *paths: str) -> rrb.TimeSeriesView:
-        return rrb.TimeSeriesView(name=name, contents=list(paths))
+def _side_colors() -> list[list[int]]:
+    """One colour per magnet: the left side in blues, the right side in oranges, darker to lighter along
+    the track (so a side and a position can be told apart in a 20-series plot)."""
+    out = []
+    for k in range(N_MAGNETS):
+        f = (k % 10) / 9.0
+        out.append([int(30 + 90 * f), int(90 + 110 * f), int(200 + 55 * f)] if k < 10 else
+                   [int(200 + 55 * f), int(90 + 110 * f), int(20 + 60 * f)])
+    return out
+
+
+# entity path -> (series names, line width); the names say what each line is and its unit. Paths with 20
+# series name the magnets; the blueprint hides those legends (hovering a line names it).
+SERIES: Mapping[str, tuple[tuple[str, ...], float]] = {
+    "plant/pose/x_cg_m": (("x truth [m]",), 1.5),
+    "plant/pose/heave_mm": (("heave truth [mm]",), 1.5),
+    "plant/pose/roll_mrad": (("roll truth [mrad]",), 1.5),
+    "plant/pose/pitch_mrad": (("pitch truth [mrad]",), 1.5),
+    "plant/gap_mm": (tuple(f"{m} true gap [mm]" for m in MAGNET_NAMES), 1.5),
+    "plant/current_a": (tuple(f"{m} current [A]" for m in MAGNET_NAMES), 1.5),
+    "plant/force_n": (tuple(f"{m} force [N]" for m in MAGNET_NAMES), 1.5),
+    "sensors/gap_mm": (tuple(f"{m} sensor gap [mm]" for m in MAGNET_NAMES), 0.75),
+    "sensors/position_m": (("x encoder [m]",), 1.0),
+    "controller/estimate/heave_mm": (("heave estimate [mm]",), 1.0),
+    "controller/estimate/roll_mrad": (("roll estimate [mrad]",), 1.0),
+    "controller/estimate/pitch_mrad": (("pitch estimate [mrad]",), 1.0),
+    "controller/estimate/heave_ref_mm": (("heave reference [mm]",), 1.0),
+    "controller/virtual/force_n": (("F, total lift [N]",), 1.5),
+    "controller/virtual/pitch_force_n": (("F_q, pitch pair [N]",), 1.5),
+    "controller/virtual/roll_split": (("alpha, roll split [1]",), 1.5),
+    "controller/command_a": (tuple(f"{m} set-point [A]" for m in MAGNET_NAMES), 0.75),
+    "controller/active": (tuple(f"{m} active [0/1]" for m in MAGNET_NAMES), 1.0),
+    "controller/timing/period_ms": (("loop period [ms]",), 1.0),
+    "controller/timing/latency_ms": (("SYNC-to-command latency [ms]",), 1.0),
+    "controller/timing/missing_samples": (("samples missing at the deadline [count]",), 1.0),
+    "controller/timing/cpu_us": (tuple(f"{n} [us]" for n in TIMING_NAMES), 1.0),
+    "controller/state": ((" ".join(f"{s.value}={s.name}" for s in State),), 1.5),
+    "nodes/coil_current_a": (tuple(f"{m} measured by its driver [A]" for m in MAGNET_NAMES), 1.0),
+}
+
+# The camera of the 3D view: from the front right, above the track's middle, looking at the tray's
+# stretch of track (x from -0.5 to 1.5 m covers the start and the end of a travel), so the tray sits in
+# the middle of the view and the magnets' labels read left to right.
+EYE_POSITION_M = (0.55, -2.3, 1.35)
+EYE_TARGET_M = (0.55, 0.0, -0.15)
+
+
+def blueprint(window_s: float | None = None) -> rrb.Blueprint:
+    """What operators look at: the tray over the track in 3D and the event log (left); gaps, currents,
+    forces, heave, roll and pitch with estimates, the virtual inputs, the loop's timing and the state
+    (right). Each plot has one unit on its y axis; the 20-magnet plots hide their legends (a legend of 20
+    or 40 names covers half the plot), the others keep theirs in the corner their data leave free.
+    ``window_s`` (the live viewer's): the plots show the last ``window_s`` of bench time before the cursor,
+    so a long session does not redraw its whole history every frame; the recording's shows the whole run."""
+    hidden = rrb.PlotLegend(visible=False)
+    window = None if window_s is None else rrb.VisibleTimeRange(
+        TIMELINE, start=rrb.TimeRangeBoundary.cursor_relative(seconds=-window_s),
+        end=rrb.TimeRangeBoundary.cursor_relative())
+
+    def series(name: str, *paths: str, legend: rrb.PlotLegend | None = None) -> rrb.TimeSeriesView:
+        return rrb.TimeSeriesView(name=name, contents=list(paths), plot_legend=legend, time_ranges=window)
 
     plots = rrb.Grid(
-        series("Gaps [mm]", "plant/gap_mm", "sensors/gap_mm"),
-        series("Coil currents [A]", "plant/current_a", "controller/command_a"),
-        series("Magnet forces [N]", "plant/force_n"),
-        series("Heave [mm] (truth, estimate, reference)", "plant/pose/heave_mm", "controller/estimate/heave_mm",
-               "controller/estimate/heave_ref_mm"),
-        series("Roll, pitch [mrad] (truth, estimate)", "plant/pose/roll_mrad", "plant/pose/pitch_mrad",
-               "controller/estimate/roll_mrad", "controller/estimate/pitch_mrad"),
-        series("Virtual inputs", "controller/virtual/force_n", "controller/virtual/pitch_force_n",
-               "controller/virtual/roll_split"),
-        series("Loop timing", "controller/timing/period_ms", "controller/timing/latency_ms",
-               "controller/timing/cpu_us"),
-        series("State", "controller/state"),
+        series("Gaps [mm]: true, sensor (20 magnets)", "plant/gap_mm", "sensors/gap_mm", legend=hidden),
+        series("Coil currents [A]: actual, set-point", "plant/current_a", "controller/command_a", legend=hidden),
+        series("Magnet forces [N]", "plant/force_n", legend=hidden),
+        series("Heave [mm]", "plant/pose/heave_mm", "controller/estimate/heave_mm",
+               "controller/estimate/heave_ref_mm", legend=rrb.PlotLegend(rrb.Corner2D.LeftTop)),
+        series("Roll, pitch [mrad]", "plant/pose/roll_mrad", "plant/pose/pitch_mrad",
+               "controller/estimate/roll_mrad", "controller/estimate/pitch_mrad",
+               legend=rrb.PlotLegend(rrb.Corner2D.LeftTop)),
+        rrb.Vertical(
+            series("Virtual forces F, F_q [N]", "controller/virtual/force_n", "controller/virtual/pitch_force_n",
+                   legend=rrb.PlotLegend(rrb.Corner2D.RightBottom)),
+            series("Roll split alpha [1]", "controller/virtual/roll_split",
+                   legend=rrb.PlotLegend(rrb.Corner2D.RightTop))),
+        rrb.Vertical(
+            series("Loop period, latency [ms]", "controller/timing/period_ms", "controller/timing/latency_ms",
+                   legend=rrb.PlotLegend(rrb.Corner2D.LeftTop)),
+            series("Controller CPU per stage [us]", "controller/timing/cpu_us",
+                   legend=rrb.PlotLegend(rrb.Corner2D.LeftTop))),
+        series("State", "controller/state", legend=rrb.PlotLegend(rrb.Corner2D.RightTop)),
+        grid_columns=3,
     )
+    scene = rrb.Spatial3DView(
+        name=f"Tray over the track (vertical x{VERTICAL_EXAGGERATION:g})", origin="world",
+        eye_controls=rrb.EyeControls3D(position=EYE_POSITION_M, look_target=EYE_TARGET_M, eye_up=(0.0, 0.0, 1.0)))
+    events = rrb.TextLogView(name="Events", origin="events",
+                             columns=rrb.TextLogColumns(timeline_columns=[TIMELINE],
+                                                        text_log_columns=["loglevel", "body"]))
     return rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Vertical(rrb.Spatial3DView(name=f"Tray over the track (vertical x{VERTICAL_EXAGGERATION:g})",
-                                           origin="world"),
-                         rrb.TextLogView(name="Events", origin="events"), row_shares=[3, 2]),
-            plots, column_shares=[2, 3]),
+        rrb.Horizontal(rrb.Vertical(scene, events, row_shares=[1, 1]), plots, column_shares=[2, 3]),
         collapse_panels=True)
 
 
 class RerunRecording:
-    """One run's Rerun recording: the file sink always, plus an optional live viewer."""
+    """One run's Rerun recording: the file sink (every sample), plus an optional live viewer.
+
+    The live viewer gets its own stream of the same recording (same application and recording id: the
+    viewer shows one recording) with the scalars decimated to ``telemetry.viewer_rate_hz`` (the first
+    sample of each 1/rate interval of bench time) and the 3D scene, events and node status as recorded:
+    a viewer that ingests every 1 kHz period of 170 series falls minutes behind (see
+    ``tests/perf_liveview.py``), one that gets 50 of them a second keeps up. ``telemetry.rrd`` keeps every
+    period."""
 
     def __init__(self, path: Path, cfg: BenchConfig, *, recording_id: str, viewer: str = "none",
                  viewer_url: str = "", viewer_port: int = 9876, web_viewer_port: int = 9090) -> None:
         self.path = path
         self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
-        sinks: list[Any] = [rr.FileSink(str(path))]
-        self.viewer: subprocess.Popen[bytes] | None = None
+        self.rec.set_sinks(rr.FileSink(str(path)))
+        self.live: rr.RecordingStream | None = None
+        self.viewer: ServedViewer | None = None
         self.viewer_url: str | None = None
         if viewer in ("spawn", "serve"):
             # The viewer binary, bound to loopback, with analytics off; "serve" hosts gRPC and the web
             # viewer (http://127.0.0.1:9090) headless, "spawn" opens the native window (needs a display).
-            argv = [_rerun_cli(), "--bind", "127.0.0.1", "--port", str(viewer_port), "--hide-welcome-screen"]
-            if viewer == "serve":
-                argv += ["--serve-web", "--web-viewer-port", str(web_viewer_port), "--server-memory-limit", "25%"]
-            self.viewer = subprocess.Popen(argv, env=analytics_off_env(), stdin=subprocess.DEVNULL,
-                                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-            self.viewer_url = f"rerun+http://127.0.0.1:{viewer_port}/proxy"
-            _wait_port("127.0.0.1", viewer_port, 15.0)
-            sinks.append(rr.GrpcSink(self.viewer_url))
+            self.viewer = ServedViewer(viewer_port, web_viewer_port if viewer == "serve" else None,
+                                       die_with_parent=False)
+            self.viewer_url = self.viewer.grpc_url
         elif viewer == "connect":
             if not viewer_url:
                 raise ValueError("viewer 'connect' needs telemetry.viewer_url, e.g. rerun+http://127.0.0.1:9876/proxy")
             self.viewer_url = viewer_url
-            sinks.append(rr.GrpcSink(viewer_url))
         elif viewer != "none":
             raise ValueError(f"viewer {viewer!r}: expected one of 'none', 'spawn', 'serve', 'connect'")
-        self.rec.set_sinks(*sinks)
+        if self.viewer_url is not None:
+            self.live = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
+            self.live.set_sinks(rr.GrpcSink(self.viewer_url))
         self.samples: dict[str, int] = {}
+        self.live_samples: dict[str, int] = {}
         self._scene_every_s = 1.0 / cfg.telemetry.scene_rate_hz
         self._scene_next_s = 0.0
+        self._live_every_s = 1.0 / cfg.telemetry.viewer_rate_hz
+        self._live_next_s: dict[str, float] = {}
         self._pose_pending: list[FloatMatrix] = []
         self._current_pending: list[FloatMatrix] = []
-        self._static(cfg)
+        self._static(self.rec, cfg)
         self.rec.send_blueprint(blueprint())
+        if self.live is not None:
+            self._static(self.live, cfg)
+            self.live.send_blueprint(blueprint(LIVE_WINDOW_S))
 
-    def _static(self, cfg: BenchConfig) -> None:
+    def _streams(self) -> list[rr.RecordingStream]:
+        return [self.rec] if self.live is None else [self.rec, self.live]
+
+    def _static(self, rec: rr.RecordingStream, cfg: BenchConfig) -> None:
         p = plant_params(cfg)
         self._gap_nom_m = p.gap_nom_m
-        rec = self.rec
+        rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         centers = np.column_stack([p.magnet_x_m, p.magnet_y_m, np.zeros(N_MAGNETS)])
         rec.log("world/track", rr.Boxes3D(centers=centers, half_sizes=[[0.06, 0.04, 0.02]] * N_MAGNETS,
                                           labels=MAGNET_NAMES, colors=[[90, 90, 90]] * N_MAGNETS,
@@ -192,35 +273,42 @@ class RerunRecording:
         rec.log("world/tray", rr.Boxes3D(centers=[[0.0, 0.0, 0.0]],
                                          half_sizes=[[p.length_m / 2, p.width_m / 2, 0.004 * VERTICAL_EXAGGERATION]],
                                          colors=[[60, 130, 200]], fill_mode="solid"), static=True)
-        for topic, ents in ENTITIES.items():
-            for path, c0, c1, _ in ents:
-                if c1 - c0 == N_MAGNETS:
-                    rec.log(path, rr.SeriesLines(names=MAGNET_NAMES), static=True)
-                elif path.endswith("cpu_us"):
-                    rec.log(path, rr.SeriesLines(names=TIMING_NAMES), static=True)
-                else:
-                    rec.log(path, rr.SeriesLines(names=[BATCH_TOPICS[topic][c0]]), static=True)
-        rec.log("controller/state", rr.SeriesLines(names=[" ".join(f"{s.value}={s.name}" for s in State)]),
-                static=True)
+        colors = _side_colors()
+        for path, (names, width) in SERIES.items():
+            if len(names) == N_MAGNETS:
+                rec.log(path, rr.SeriesLines(names=list(names), colors=colors, widths=[width] * N_MAGNETS),
+                        static=True)
+            else:
+                rec.log(path, rr.SeriesLines(names=list(names), widths=[width] * len(names)), static=True)
 
     # --- data --------------------------------------------------------------------------------------------
     def batch(self, topic: str, m: FloatMatrix) -> None:
-        """One topic's matrix (column 0 = t_s) as columns of its entities."""
+        """One topic's matrix (column 0 = t_s) as columns of its entities: every row to the file, the rows
+        at ``viewer_rate_hz`` to the live viewer."""
         ents = ENTITIES.get(topic)
         if ents is None or m.shape[0] == 0:
             return
-        t = rr.TimeColumn(TIMELINE, duration=m[:, 0])
-        for path, c0, c1, scale in ents:
-            values = m[:, c0:c1] * scale if scale != 1.0 else m[:, c0:c1]
-            if c1 - c0 == 1:
-                values = values[:, 0]
-            self.rec.send_columns(path, indexes=[t], columns=rr.Scalars.columns(scalars=values))
-            self.samples[path] = self.samples.get(path, 0) + m.shape[0]
+        self._send_scalars(self.rec, topic, m, self.samples)
+        if self.live is not None:
+            pick = _decimate(m[:, 0], self._live_next_s.get(topic, 0.0), self._live_every_s)
+            if pick.size:
+                self._live_next_s[topic] = _next_slot(float(m[pick[-1], 0]), self._live_every_s)
+                self._send_scalars(self.live, topic, m[pick], self.live_samples)
         if topic == "plant/pose":
             self._pose_pending.append(m)
         elif topic == "plant/current":
             self._current_pending.append(m)
         self._scene()
+
+    @staticmethod
+    def _send_scalars(rec: rr.RecordingStream, topic: str, m: FloatMatrix, counts: dict[str, int]) -> None:
+        t = rr.TimeColumn(TIMELINE, duration=m[:, 0])
+        for path, c0, c1, scale in ENTITIES[topic]:
+            values = m[:, c0:c1] * scale if scale != 1.0 else m[:, c0:c1]
+            if c1 - c0 == 1:
+                values = values[:, 0]
+            rec.send_columns(path, indexes=[t], columns=rr.Scalars.columns(scalars=values))
+            counts[path] = counts.get(path, 0) + m.shape[0]
 
     def _scene(self) -> None:
         """The 3D view at ``scene_rate_hz``: the tray's pose and the magnets coloured by current."""
@@ -237,7 +325,7 @@ class RerunRecording:
         pick = _decimate(pose[:, 0], self._scene_next_s, self._scene_every_s)
         if pick.size == 0:
             return
-        self._scene_next_s = float(pose[pick[-1], 0]) + self._scene_every_s
+        self._scene_next_s = _next_slot(float(pose[pick[-1], 0]), self._scene_every_s)
         t = rr.TimeColumn(TIMELINE, duration=pose[pick, 0])
         x, heave, roll, pitch = pose[pick, 1], pose[pick, 2], pose[pick, 3], pose[pick, 4]
         ex = VERTICAL_EXAGGERATION
@@ -245,12 +333,13 @@ class RerunRecording:
         translation = np.column_stack([np.nan_to_num(x), np.zeros_like(x),
                                        -(self._gap_nom_m - np.nan_to_num(heave)) * ex])
         quats = _quaternions(np.nan_to_num(roll) * ex, np.nan_to_num(pitch) * ex)
-        self.rec.send_columns("world/tray", indexes=[t],
-                              columns=rr.Transform3D.columns(translation=translation, quaternion=quats))
         colors = _current_colors(cur[pick, 1:])
-        self.rec.send_columns("world/magnets", indexes=[t],
-                              columns=rr.Boxes3D.columns(colors=colors.reshape(-1, 4)).partition(
-                                  [N_MAGNETS] * pick.size))
+        for rec in self._streams():
+            rec.send_columns("world/tray", indexes=[t],
+                             columns=rr.Transform3D.columns(translation=translation, quaternion=quats))
+            rec.send_columns("world/magnets", indexes=[t],
+                             columns=rr.Boxes3D.columns(colors=colors.reshape(-1, 4)).partition(
+                                 [N_MAGNETS] * pick.size))
         for path in ("world/tray", "world/magnets"):
             self.samples[path] = self.samples.get(path, 0) + int(pick.size)
 
@@ -260,9 +349,10 @@ class RerunRecording:
             return
         path = f"events/{source}"
         levels = ["ERROR" if e.get("kind") == "fault" else "INFO" for e in rows]
-        self.rec.send_columns(path, indexes=[rr.TimeColumn(TIMELINE, duration=[float(e["t_s"]) for e in rows])],
-                              columns=rr.TextLog.columns(text=[f"[{e.get('kind', '')}] {e.get('text', '')}"
-                                                               for e in rows], level=levels))
+        texts = [f"{source} [{e.get('kind', '')}] {e.get('text', '')}" for e in rows]
+        for rec in self._streams():
+            rec.send_columns(path, indexes=[rr.TimeColumn(TIMELINE, duration=[float(e["t_s"]) for e in rows])],
+                             columns=rr.TextLog.columns(text=texts, level=levels))
         self.samples[path] = self.samples.get(path, 0) + len(rows)
 
     def node_status(self, items: Sequence[Mapping[str, Any]]) -> None:
@@ -273,25 +363,26 @@ class RerunRecording:
                         [math.nan] * N_MAGNETS for e in rows], dtype=float)
         if cur.shape[1] != N_MAGNETS:
             return
-        self.rec.send_columns("nodes/coil_current_a",
-                              indexes=[rr.TimeColumn(TIMELINE, duration=[float(e["t_s"]) for e in rows])],
-                              columns=rr.Scalars.columns(scalars=cur))
+        for rec in self._streams():
+            rec.send_columns("nodes/coil_current_a",
+                             indexes=[rr.TimeColumn(TIMELINE, duration=[float(e["t_s"]) for e in rows])],
+                             columns=rr.Scalars.columns(scalars=cur))
         self.samples["nodes/coil_current_a"] = self.samples.get("nodes/coil_current_a", 0) + len(rows)
 
     def close(self, keep_viewer: bool = False) -> None:
-        """Flush and close the file (and the viewer this recording started for ``serve``; a spawned native
-        window stays open for the operator unless ``keep_viewer`` is False and it was started here)."""
+        """Flush and close the file and the live stream (and the viewer this recording started for
+        ``serve``; a spawned native window stays open for the operator with ``keep_viewer``)."""
         with contextlib.suppress(Exception):
             self.rec.flush()
         with contextlib.suppress(Exception):
             self.rec.disconnect()
+        if self.live is not None:
+            with contextlib.suppress(Exception):
+                self.live.flush(timeout_sec=LIVE_FLUSH_S)     # (a viewer that went away must not hold us)
+            with contextlib.suppress(Exception):
+                self.live.disconnect()
         if self.viewer is not None and not keep_viewer:
-            self.viewer.terminate()
-            try:
-                self.viewer.wait(5.0)
-            except subprocess.TimeoutExpired:
-                self.viewer.kill()
-                self.viewer.wait(5.0)
+            self.viewer.stop()
             self.viewer = None
 
 
@@ -308,23 +399,126 @@ def _rerun_cli() -> str:
     return "rerun"
 
 
-def _wait_port(host: str, port: int, timeout_s: float) -> None:
+def _wait_port(host: str, port: int, timeout_s: float, proc: subprocess.Popen[bytes] | None = None) -> None:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         with contextlib.suppress(OSError), socket.create_connection((host, port), timeout=0.2):
             return
+        if proc is not None and proc.poll() is not None:
+            raise ViewerError(f"the Rerun viewer exited with code {proc.returncode} before it listened on "
+                              f"{host}:{port} (is the port in use?)")
         time.sleep(0.1)
-    raise RuntimeError(f"the Rerun viewer did not listen on {host}:{port} within {timeout_s:.0f} s")
+    raise ViewerError(f"the Rerun viewer did not listen on {host}:{port} within {timeout_s:.0f} s")
+
+
+class ViewerError(RuntimeError):
+    """The Rerun viewer could not be started (the message says why)."""
+
+
+class ServedViewer:
+    """The Rerun viewer binary as a child process on 127.0.0.1: a gRPC proxy on ``grpc_port`` (what SDKs
+    connect to and viewers read from), with ``web_port`` also the web viewer over HTTP; without it the
+    native window (needs a display). ``paths``: recordings it loads and serves (``maglev-bench view``).
+    It holds what it received in memory (``--server-memory-limit``) for viewers that connect late.
+
+    ``die_with_parent``: SIGTERM when the thread that started it ends (PR_SET_PDEATHSIG), and in a process
+    group of its own, so a Ctrl-C at the terminal reaches the command, which stops it by its PID."""
+
+    def __init__(self, grpc_port: int, web_port: int | None, paths: Sequence[Path] = (), *,
+                 die_with_parent: bool = True, memory_limit: str = "25%", start_timeout_s: float = 30.0) -> None:
+        from drivers.hub import die_with_parent_preexec
+
+        for port in (grpc_port, web_port):
+            if port is not None and not _port_free("127.0.0.1", port):
+                raise ViewerError(f"port {port} on 127.0.0.1 is in use (another viewer?): choose another one")
+        argv = [_rerun_cli(), "--bind", "127.0.0.1", "--port", str(grpc_port), "--hide-welcome-screen"]
+        if web_port is not None:
+            argv += ["--serve-web", "--web-viewer-port", str(web_port), "--server-memory-limit", memory_limit]
+        argv += [str(p) for p in paths]
+        self.grpc_port, self.web_port = grpc_port, web_port
+        self.proc: subprocess.Popen[bytes] | None = subprocess.Popen(
+            argv, env=analytics_off_env(), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL, preexec_fn=die_with_parent_preexec(os.getpid()) if die_with_parent else None)
+        try:
+            _wait_port("127.0.0.1", grpc_port, start_timeout_s, self.proc)
+            if web_port is not None:
+                _wait_port("127.0.0.1", web_port, start_timeout_s, self.proc)
+        except BaseException:
+            self.stop()
+            raise
+
+    @property
+    def grpc_url(self) -> str:
+        return f"rerun+http://127.0.0.1:{self.grpc_port}/proxy"
+
+    @property
+    def web_url(self) -> str | None:
+        """The web viewer's page, opened on this viewer's gRPC stream."""
+        if self.web_port is None:
+            return None
+        return (f"http://127.0.0.1:{self.web_port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{self.grpc_port}"
+                f"%2Fproxy")
+
+    def __enter__(self) -> ServedViewer:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def wait(self, timeout_s: float | None) -> bool:
+        """Until the viewer exits or ``timeout_s`` (None: for ever) passes; True if it exited."""
+        if self.proc is None:
+            return True
+        try:
+            self.proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            return False
+        return True
+
+    def stop(self) -> None:
+        """SIGTERM by its PID, SIGKILL after 5 s, reaped."""
+        if self.proc is None:
+            return
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(5.0)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5.0)
+        self.proc = None
+
+
+def _port_free(host: str, port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
+def _next_slot(t_s: float, every_s: float) -> float:
+    """The start of the decimation interval after the one ``t_s`` is in (intervals k * every_s)."""
+    return (math.floor(t_s / every_s + 1e-6) + 1) * every_s
 
 
 def _decimate(t: FloatMatrix, next_s: float, every_s: float) -> npt.NDArray[np.intp]:
-    """Indices of the first sample at or after next_s, next_s + every_s, ... (t increasing)."""
-    picks: list[int] = []
-    for i, ti in enumerate(t):
-        if ti >= next_s - 1e-9:
-            picks.append(i)
-            next_s = ti + every_s
-    return np.asarray(picks, dtype=np.intp)
+    """Indices of the first sample at or after ``next_s`` in each interval [k every_s, (k+1) every_s)
+    (``t`` increasing): at most one sample per interval, on a fixed grid of bench time, so batches
+    arriving in any split give the same picks."""
+    t = np.asarray(t, dtype=float)
+    ok = t >= next_s - 1e-9
+    if not ok.any():
+        return np.zeros(0, dtype=np.intp)
+    slot = np.floor(t / every_s + 1e-6)
+    idx = np.flatnonzero(ok)
+    first = np.concatenate([[True], slot[idx][1:] != slot[idx][:-1]])
+    return idx[first].astype(np.intp)
 
 
 def _quaternions(roll: FloatMatrix, pitch: FloatMatrix) -> FloatMatrix:
