@@ -53,14 +53,16 @@ def _parser() -> argparse.ArgumentParser:
                     help="web viewer port (default telemetry.web_viewer_port, 9090)")
     vw.add_argument("--duration", type=float, help="stop after this many seconds (default: Ctrl-C)")
     for name, text in (("cmd", "send a command to a running bench"), ("watch", "show a running bench's values")):
-        p = sub.add_parser(name, help=text)
         if name == "cmd":
-            from bench.command_plane import COMMANDS
+            from bench.command_plane import COMMANDS, usage_text
 
-            p.add_argument("verb", help="status | schema | " + " | ".join(COMMANDS))
+            p = sub.add_parser(name, help=text, description=text, epilog=usage_text(),
+                               formatter_class=argparse.RawDescriptionHelpFormatter)
+            p.add_argument("verb", help="status | schema | " + " | ".join(COMMANDS) + " (arguments below)")
             p.add_argument("args", nargs="*", metavar="KEY=VALUE", help="arguments, e.g. distance_m=0.5 duration_s=6")
             p.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for the reply")
         else:
+            p = sub.add_parser(name, help=text)
             p.add_argument("--duration", type=float, help="stop after this many seconds (default: Ctrl-C)")
         p.add_argument("--endpoint", help="the bench's Zenoh endpoint (default tcp/127.0.0.1:7457, see "
                                           "DIR/telemetry.json)")

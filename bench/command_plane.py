@@ -123,6 +123,47 @@ COMMANDS: Mapping[str, CommandSpec] = {c.verb: c for c in (
 )}
 
 
+def _arg_usage(a: Arg) -> str:
+    """``distance_m=<-1..1.5 m>``, ``on=<true|false>``, ``[start_s=<0..86400 s>]`` (optional)."""
+    if a.choices:
+        value = "|".join(a.choices)
+    elif a.type is bool:
+        value = "true|false"
+    elif a.type is str:
+        value = f"text, 1-{a.max_len} chars"
+    else:
+        kind = "integer " if a.type is int else ""
+        value = f"{kind}{a.lo:g}..{a.hi:g}" if a.lo is not None and a.hi is not None else kind.strip() or "number"
+        value += f" {a.unit}" if a.unit else ""
+    text = f"{a.name}=<{value}>"
+    return text if a.required else f"[{text}]"
+
+
+def usage_text(width: int = 100) -> str:
+    """Every verb of :data:`COMMANDS` with its arguments, ranges and units (and ``status``/``schema``),
+    from the validators themselves: what ``maglev-bench cmd --help`` prints."""
+    import textwrap
+
+    lines = ["verbs and their arguments (KEY=VALUE; [optional]):"]
+    entries: list[tuple[str, str, tuple[str, ...]]] = [
+        ("status", "the bench's time, state and fault (answers at once, even during a run-until)", ()),
+        ("schema", "the telemetry plane's keys and payload layouts (JSON)", ())]
+    for spec in COMMANDS.values():
+        # (inject's value: the ranges its check applies per fault kind, FAULT_VALUES)
+        notes = tuple(f"{a.name}: {a.doc}" for a in spec.args if a.doc and (spec.verb, a.name) != ("inject", "value"))
+        if spec.verb == "inject":
+            notes = (*notes, "value, by fault: " + "; ".join(f"{k} {lo}..{hi} {unit}"
+                                                            for k, (lo, hi, unit) in FAULT_VALUES.items())
+                     + "; the others take none")
+        entries.append((" ".join([spec.verb, *(_arg_usage(a) for a in spec.args)]), spec.doc, notes))
+    for head, doc, notes in entries:
+        lines += textwrap.wrap(head, width=width, initial_indent="  ", subsequent_indent="      ",
+                               break_on_hyphens=False)
+        for text in (doc, *notes):
+            lines += textwrap.wrap(text, width=width, initial_indent="      ", subsequent_indent="        ")
+    return "\n".join(lines)
+
+
 @dataclass(frozen=True)
 class Command:
     verb: str
@@ -224,6 +265,7 @@ class CommandServer:
             self._check_open(cmd)              # (a tear-down may hold the lock: refuse at once, not after it)
             with self.lock:
                 self._check_open(cmd)
+                before = self.bench.status()["state"]
                 extra = self.execute(cmd)
         except Exception as exc:  # every failure is a reply naming it; the bench goes on
             from bench.orchestrator import BenchError
@@ -233,18 +275,21 @@ class CommandServer:
                 exc = RuntimeError(f"{type(exc).__name__}: {exc}")
             return False, encode_json({"ok": False, "error": str(exc), "command": verb})
         self.handled += 1
-        return True, encode_json({**self.status(), **extra, "command": verb})
+        return True, encode_json({**self.status(), "state_before": before, **extra, "command": verb})
 
     def execute(self, cmd: Command) -> dict[str, Any]:
+        """Carry out a parsed command; what the reply adds to the bench's status. A controller request
+        (levitate, land, pose) replies with the state the controller acknowledged it in (LIFTING after a
+        levitate): the state in ``controller.bin`` lags by up to 50 periods."""
+        from controller.statemachine import State
+
         b, a = self.bench, cmd.args
-        if cmd.verb == "levitate":
-            b.levitate()
-        elif cmd.verb == "land":
-            b.land()
-        elif cmd.verb == "move":
+        if cmd.verb in ("levitate", "land", "pose"):
+            ack = b.levitate() if cmd.verb == "levitate" else b.land() if cmd.verb == "land" else \
+                b.set_pose_control(a["on"])
+            return {"state": State(int(ack.state)).name}
+        if cmd.verb == "move":
             b.move(a["distance_m"], a["duration_s"], a.get("start_s"))
-        elif cmd.verb == "pose":
-            b.set_pose_control(a["on"])
         elif cmd.verb == "load":
             b.set_load(a["mass_kg"], a["x_m"], a["y_m"])
         elif cmd.verb == "inject":

@@ -10,31 +10,33 @@ from __future__ import annotations
 
 import contextlib
 import json
-import math
 import signal
 import sys
 import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, TextIO
-
-import numpy as np
+from typing import TYPE_CHECKING, Any, TextIO
 
 from bench.command_plane import BenchClient, CommandError, parse_command
 from bench.config import BenchConfig, TelemetryConfig
-from bench.orchestrator import BenchError, CanBench
 from bench.records import fresh_run_dir
 from bench.telemetry import CommandRefused, NoBench, Telemetry, TelemetryError, endpoint
-from bench.telemetry_schema import BATCH_TOPICS, PayloadError, decode_batch, decode_json
+
+if TYPE_CHECKING:
+    from bench.orchestrator import CanBench
 
 PACE_STEP_S = 0.05
-EXIT_OK, EXIT_REFUSED, EXIT_USAGE = 0, 1, 2
+EXIT_OK, EXIT_REFUSED, EXIT_USAGE, EXIT_GONE = 0, 1, 2, 3
+GONE_CHECK_S = 1.0
 
 
 def up(cfg: BenchConfig, out_dir: Path, *, pace: str = "realtime", stream: TextIO | None = None,
        ready: threading.Event | None = None, stop: threading.Event | None = None) -> int:
     """Run a bench until stopped (see the module docstring). ``ready``/``stop`` let a test drive it."""
+    # (imported here: the bench's modules take seconds to import, which `cmd` and `watch` do not need)
+    from bench.orchestrator import BenchError, CanBench
+
     out = stream if stream is not None else sys.stdout
     if cfg.level not in ("sil", "hil"):
         raise BenchError(f"up runs the CAN levels 'sil' or 'hil', not {cfg.level!r} (set level=sil)")
@@ -55,7 +57,8 @@ def up(cfg: BenchConfig, out_dir: Path, *, pace: str = "realtime", stream: TextI
             server = bench.commands
             server.allow_shutdown(stop)
             tc = bench.cfg.telemetry
-            print(f"bench {tc.bench_id!r} up ({cfg.level}, {cfg.bus.clock}, pace {pace}); record in {run_dir}\n"
+            print(f"bench {tc.bench_id!r} up ({cfg.level}, {cfg.bus.clock}, pace {pace}); controller "
+                  f"{cfg.controller.kind!r}{_kind_hint(cfg.controller.kind)}; record in {run_dir}\n"
                   f"  endpoint {endpoint(tc.listen_host, tc.listen_port)}, keys maglev/{tc.bench_id}/<node>/<topic>\n"
                   f"  try: maglev-bench cmd levitate --endpoint {endpoint(tc.listen_host, tc.listen_port)}"
                   f" --bench-id {tc.bench_id}\n  Ctrl-C (or cmd shutdown) lands the tray and stops the bench.",
@@ -96,7 +99,16 @@ def up(cfg: BenchConfig, out_dir: Path, *, pace: str = "realtime", stream: TextI
     return EXIT_OK
 
 
+def _kind_hint(kind: str) -> str:
+    """What the controller kind means for the operator's commands."""
+    if kind == "pose":
+        return " (pose control: `cmd pose on=true|false`)"
+    return " (no pose control: `cmd pose` is refused; `up --set controller.kind=pose` for it)"
+
+
 def _land_if_up(bench: CanBench) -> None:
+    from bench.orchestrator import BenchError
+
     try:
         if bench.controller_alive() and bench.status()["state"] in ("LIFTING", "LEVITATING", "TRAVELLING"):
             bench.land()
@@ -156,74 +168,16 @@ def cmd(tcfg: TelemetryConfig, bench_endpoint: str, verb: str, pairs: Sequence[s
     return EXIT_OK
 
 
-class Watcher:
-    """Latest values of a running bench, from its telemetry (what ``watch`` prints)."""
-
-    def __init__(self) -> None:
-        self.latest: dict[str, np.ndarray] = {}
-        self.events: list[str] = []
-        self.messages = 0
-        self.bad = 0
-        self._lock = threading.Lock()
-
-    def on_sample(self, node_topic: str, payload: bytes) -> None:
-        try:
-            if node_topic in BATCH_TOPICS:
-                m = decode_batch(payload, len(BATCH_TOPICS[node_topic]))
-                if m.shape[0]:
-                    with self._lock:
-                        self.latest[node_topic] = m[-1].copy()
-            elif node_topic.endswith("/events"):
-                e = decode_json(payload)
-                with self._lock:
-                    self.events.append(f"{e.get('t_s', math.nan):9.3f} s  {e.get('source', '?'):<10} "
-                                       f"[{e.get('kind', '')}] {e.get('text', '')}")
-            self.messages += 1
-        except PayloadError:
-            self.bad += 1
-
-    def line(self) -> str:
-        from controller.statemachine import State
-
-        with self._lock:
-            pose = self.latest.get("plant/pose")
-            est = self.latest.get("controller/estimate")
-            cur = self.latest.get("plant/current")
-            if cur is None:
-                cur = self.latest.get("controller/command")
-            gap = self.latest.get("plant/gap")
-            if gap is None:
-                gap = self.latest.get("sensors/gap")
-            state = self.latest.get("controller/state")
-            timing = self.latest.get("controller/timing")
-        parts = []
-        t = next((float(v[0]) for v in (pose, est, state) if v is not None), math.nan)
-        parts.append(f"t {t:8.3f} s")
-        if state is not None:
-            parts.append(f"{State(int(state[1])).name:<10}")
-        src = pose[2:5] if pose is not None else (est[1:4] if est is not None else None)
-        if src is not None:
-            parts.append(f"heave {src[0] * 1e6:+8.1f} um  roll {src[1] * 1e3:+7.3f}  pitch {src[2] * 1e3:+7.3f} mrad")
-        if gap is not None and np.isfinite(gap[1:]).any():
-            parts.append(f"gap {np.nanmin(gap[1:]) * 1e3:5.3f}-{np.nanmax(gap[1:]) * 1e3:5.3f} mm")
-        if cur is not None:
-            parts.append(f"I max {np.nanmax(cur[1:]):5.2f} A")
-        if timing is not None:
-            parts.append(f"latency {timing[2] * 1e3:5.2f} ms")
-        return "  ".join(parts) if len(parts) > 1 else "waiting for telemetry..."
-
-    def take_events(self) -> list[str]:
-        with self._lock:
-            out, self.events = self.events, []
-        return out
-
-
 def watch(tcfg: TelemetryConfig, bench_endpoint: str, *, duration_s: float | None = None,
-          stream: TextIO | None = None) -> int:
-    """Print live values until Ctrl-C (or for ``duration_s``): a refreshed line on a terminal, a line per
-    second otherwise; events as they come."""
+          stream: TextIO | None = None, plain: bool | None = None) -> int:
+    """Show live values until Ctrl-C (or for ``duration_s``), until the bench goes away: a live panel on a
+    terminal, or (``plain``, and whenever the output is not a terminal) a line per second and each event
+    as it comes. Exit status: 0 (stopped by Ctrl-C or the duration), 1 (nothing received), 3 (the bench
+    went away: its liveliness token is gone)."""
+    from bench.watch_view import Watcher
+
     out = stream if stream is not None else sys.stdout
-    tty = out.isatty()
+    plain = plain if plain is not None else not out.isatty()
     watcher = Watcher()
     try:
         session = Telemetry(tcfg, "client", bench_endpoint, "watch")
@@ -231,28 +185,80 @@ def watch(tcfg: TelemetryConfig, bench_endpoint: str, *, duration_s: float | Non
         print(f"maglev-bench watch: {exc}", file=sys.stderr)
         return EXIT_USAGE
     end = None if duration_s is None else time.monotonic() + duration_s
+    gone = False
+    title = f"bench {tcfg.bench_id!r} at {bench_endpoint}"
     try:
         session.subscribe("**", lambda s: watcher.on_sample(s.node_topic, s.payload))
-        last_line = 0.0
-        while end is None or time.monotonic() < end:
-            time.sleep(0.2)
-            for e in watcher.take_events():
-                out.write(("\r\x1b[K" if tty else "") + e + "\n")
-            now = time.monotonic()
-            if tty:
-                out.write("\r\x1b[K" + watcher.line())
-            elif now - last_line >= 1.0:
-                last_line = now
-                out.write(watcher.line() + "\n")
-            out.flush()
+        gone = (_watch_plain if plain else _watch_panel)(watcher, session, out, end, title)
     except KeyboardInterrupt:
         pass
     finally:
         session.close()
-        if tty:
-            out.write("\n")
+    if gone:
+        print(f"bench gone: {tcfg.bench_id!r} at {bench_endpoint} stopped (its liveliness token went away)",
+              file=out, flush=True)
+        return EXIT_GONE
     if watcher.messages == 0:
         print(f"maglev-bench watch: nothing received from bench {tcfg.bench_id!r} at {bench_endpoint}",
               file=sys.stderr)
         return EXIT_REFUSED
     return EXIT_OK
+
+
+class _Gone:
+    """Whether the bench went away: its ``alive/bench`` token, asked once a second once something came."""
+
+    def __init__(self, session: Telemetry, watcher: Any) -> None:
+        self.session, self.watcher = session, watcher
+        self._next = 0.0
+
+    def __call__(self) -> bool:
+        now = time.monotonic()
+        if self.watcher.messages == 0 or now < self._next:
+            return False
+        self._next = now + GONE_CHECK_S
+        try:
+            return "bench" not in self.session.alive("bench", timeout_s=GONE_CHECK_S)
+        except Exception:
+            return True
+
+
+def _watch_plain(watcher: Any, session: Telemetry, out: TextIO, end: float | None, title: str) -> bool:
+    from bench.watch_view import line
+
+    gone = _Gone(session, watcher)
+    last_line = 0.0
+    print(f"watching {title} (Ctrl-C stops)", file=out, flush=True)
+    while end is None or time.monotonic() < end:
+        time.sleep(0.2)
+        for e in watcher.take_events():
+            out.write(e + "\n")
+        now = time.monotonic()
+        if now - last_line >= 1.0:
+            last_line = now
+            out.write(line(watcher) + "\n")
+        out.flush()
+        if gone():
+            return True
+    return False
+
+
+def _watch_panel(watcher: Any, session: Telemetry, out: TextIO, end: float | None, title: str) -> bool:
+    from rich.console import Console
+    from rich.live import Live
+
+    from bench.watch_view import panel
+
+    gone = _Gone(session, watcher)
+    console = Console(file=out)
+    with Live(panel(watcher, title), console=console, refresh_per_second=4, transient=False) as live:
+        while end is None or time.monotonic() < end:
+            time.sleep(0.25)
+            watcher.take_events()          # (the panel shows the last ones)
+            age = "" if watcher.last_message_s is None else \
+                f"last message {time.monotonic() - watcher.last_message_s:.1f} s ago; Ctrl-C stops"
+            live.update(panel(watcher, title, age))
+            if gone():
+                live.update(panel(watcher, title + " - GONE", "bench gone"))
+                return True
+    return False

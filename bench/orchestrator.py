@@ -705,17 +705,21 @@ class CanBench:
             if progress is not None:
                 progress(self.now)
 
-    def levitate(self) -> None:
-        self.request(BenchCommand.LEVITATE)
+    def levitate(self) -> ControllerStatus:
+        """Returns the controller's acknowledgement: its state once the request took effect."""
+        status = self.request(BenchCommand.LEVITATE)
         self.event("levitate", kind="command")
+        return status
 
-    def land(self) -> None:
-        self.request(BenchCommand.LAND)
+    def land(self) -> ControllerStatus:
+        status = self.request(BenchCommand.LAND)
         self.event("land", kind="command")
+        return status
 
-    def set_pose_control(self, on: bool) -> None:
-        self.request(BenchCommand.POSE_ON if on else BenchCommand.POSE_OFF)
+    def set_pose_control(self, on: bool) -> ControllerStatus:
+        status = self.request(BenchCommand.POSE_ON if on else BenchCommand.POSE_OFF)
         self.event(f"pose control {'on' if on else 'off'}", kind="command")
+        return status
 
     def move(self, distance_m: float, duration_s: float, start_s: float | None = None) -> None:
         start = self.now if start_s is None else start_s

@@ -193,7 +193,8 @@ class TrayController:
     def set_pose_control(self, on: bool) -> None:
         """Pose loops on or off; off resets their integrators (SPEC)."""
         if on and self.params.kind != "pose":
-            raise ControllerError(f"pose control needs controller kind 'pose', this one is {self.params.kind!r}")
+            raise ControllerError(f"pose control needs controller kind 'pose', this one is {self.params.kind!r} "
+                                  f"(start the bench with --set controller.kind=pose)")
         if not on:
             self.pose.reset()
         self.pose_enabled = on

@@ -301,7 +301,7 @@ class CanBenchPlug(BenchPlug):
             self.bench.check_alive()      # a dead process is the better explanation
             raise BenchError(f"{verb}: {exc}") from None
 
-    def _direct(self, op: Callable[[], None]) -> None:
+    def _direct(self, op: Callable[[], object]) -> None:
         """A bench operation without the plane (telemetry off), under the bench's lock."""
         with self._lock:
             op()
