@@ -13,7 +13,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from bench.config import ConfigError, TelemetryConfig, describe_keys
+from bench.config import ConfigError, TelemetryConfig
 
 EXIT_PASS, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
 UP_PORT = 7457          # `maglev-bench up` listens here unless telemetry.listen_port says otherwise
@@ -24,6 +24,10 @@ def _parser() -> argparse.ArgumentParser:
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
     ls = sub.add_parser("list", help="procedures and their parameters")
     ls.add_argument("--all-keys", action="store_true", help="also list every configuration key")
+    cf = sub.add_parser("config", help="write a commented example TOML of every configuration key")
+    cf.add_argument("--dump", action="store_true", help="print every key with its type, range, default and meaning")
+    cf.add_argument("procedure", nargs="?", help="with this procedure's own defaults applied")
+    cf.add_argument("-o", "--output", type=Path, help="write to this new file instead of stdout")
     run = sub.add_parser("run", help="run a procedure and write its record")
     run.add_argument("procedure", help="procedure name (see `maglev-bench list`)")
     run.add_argument("--out", required=True, type=Path, help="run directory (a fresh one is made, never overwritten)")
@@ -46,6 +50,10 @@ def _parser() -> argparse.ArgumentParser:
                      help="realtime: bench time follows the wall clock; manual: only `cmd run-until` advances it")
     upp.add_argument("--viewer", nargs="+", metavar=("MODE", "URL"), help="as for run")
     upp.add_argument("--viewer-linger", type=float, metavar="S", help="as for run")
+    ex = sub.add_parser("export", help="a run's trace (every control period) as CSV or Parquet, units in names")
+    ex.add_argument("dir", type=Path, help="run directory (holding trace.npz)")
+    ex.add_argument("--format", required=True, choices=["csv", "parquet"], help="csv | parquet")
+    ex.add_argument("-o", "--output", type=Path, help="file to write (default DIR/trace.csv or DIR/trace.parquet)")
     vw = sub.add_parser("view", help="serve a recorded run's telemetry.rrd on 127.0.0.1 (web viewer and gRPC)")
     vw.add_argument("dir", type=Path, help="run directory (or an .rrd file)")
     vw.add_argument("--port", type=int, default=None, help="gRPC port (default telemetry.viewer_port, 9876)")
@@ -91,25 +99,57 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def cmd_list(all_keys: bool) -> int:
+    import shutil
+    import textwrap
+
+    from bench.config_doc import describe_text, key_lines, leaf_of, toml_value
     from procedures import PROCEDURES
 
-    keys = {k: (kind, default, doc) for k, kind, default, doc in describe_keys()}
+    width = min(shutil.get_terminal_size((100, 24)).columns, 120)
     for proc in PROCEDURES.values():
-        print(f"{proc.name}\n  {proc.summary}")
+        print(proc.name)
+        print("\n".join(textwrap.wrap(proc.summary, width, initial_indent="  ", subsequent_indent="  ")))
         for key in proc.keys:
-            kind, default, doc = keys[key]
-            value = proc.defaults.get(key, default)
-            print(f"    {key} = {value!r}  ({kind}) {doc}")
+            leaf = leaf_of(key)
+            print("\n".join(key_lines(leaf, proc.defaults.get(key, leaf.default), width, indent="    ")))
         for key, value in proc.defaults.items():
             if key not in proc.keys:
-                print(f"    {key} = {value!r}  (procedure default)")
+                print(f"    {key} = {toml_value(value)}   (procedure default)")
         print()
     if all_keys:
-        print("configuration keys (TOML tables or --set KEY=VALUE):")
-        for key, (kind, default, doc) in keys.items():
-            print(f"  {key} = {default!r}  ({kind}) {doc}")
+        print("configuration keys (TOML tables, or --set TABLE.KEY=VALUE), with their defaults:\n")
+        print(describe_text(width))
+        print("`maglev-bench config --dump [PROCEDURE]` writes them as a commented TOML file.")
     else:
         print("`maglev-bench list --all-keys` shows every configuration key.")
+    return EXIT_PASS
+
+
+def cmd_config(args: argparse.Namespace) -> int:
+    from bench.config_doc import dump_toml
+    from procedures import UnknownProcedureError, get_procedure
+
+    if not args.dump:
+        print("maglev-bench config: nothing to do: expected --dump [PROCEDURE]", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        base = dict(get_procedure(args.procedure).defaults) if args.procedure else None
+    except UnknownProcedureError as exc:
+        print(f"maglev-bench config: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    text = dump_toml(base, title=args.procedure or "")
+    if args.output is None:
+        sys.stdout.write(text)
+        return EXIT_PASS
+    if args.output.exists():
+        print(f"maglev-bench config: {args.output} exists: expected a new file (nothing written)", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        args.output.write_text(text)
+    except OSError as exc:
+        print(f"maglev-bench config: cannot write {args.output}: {exc.strerror or exc}", file=sys.stderr)
+        return EXIT_USAGE
+    print(f"wrote {args.output}")
     return EXIT_PASS
 
 
@@ -260,6 +300,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         return interactive.watch(tcfg, ep, duration_s=args.duration)
     if args.command == "list":
         return cmd_list(args.all_keys)
+    if args.command == "export":
+        from bench.export import ExportError, export
+
+        try:
+            print(f"wrote {export(args.dir, args.format, args.output)}")
+        except ExportError as exc:
+            print(f"maglev-bench export: {exc}", file=sys.stderr)
+            return EXIT_USAGE
+        return EXIT_PASS
+    if args.command == "config":
+        return cmd_config(args)
     if args.command == "view":
         return cmd_view(args)
     if args.command == "run":
