@@ -155,17 +155,35 @@ SERIES: Mapping[str, tuple[tuple[str, ...], float]] = {
     "nodes/coil_current_a": (tuple(f"{m} measured by its driver [A]" for m in MAGNET_NAMES), 1.0),
 }
 
-# The camera of the 3D view: from the front right, above the track's middle, looking at the tray's
-# stretch of track (x from -0.5 to 1.5 m covers the start and the end of a travel), so the tray sits in
-# the middle of the view and the magnets' labels read left to right.
-EYE_POSITION_M = (0.55, -2.3, 1.35)
-EYE_TARGET_M = (0.55, 0.0, -0.15)
+# The plots of the blueprint: (title with the unit of its y axis, entity paths, legend corner or None for
+# no legend). Every series name of a plot's entities (SERIES) carries that unit (tested).
+PLOT_VIEWS: Sequence[tuple[str, tuple[str, ...], str | None]] = (
+    ("Gaps [mm] (true, sensor)", ("plant/gap_mm", "sensors/gap_mm"), None),
+    ("Currents [A] (actual, set-point)", ("plant/current_a", "controller/command_a"), None),
+    ("Magnet forces [N]", ("plant/force_n",), None),
+    ("Heave [mm]", ("plant/pose/heave_mm", "controller/estimate/heave_mm", "controller/estimate/heave_ref_mm"),
+     "LeftTop"),
+    ("Roll, pitch [mrad]", ("plant/pose/roll_mrad", "plant/pose/pitch_mrad", "controller/estimate/roll_mrad",
+                            "controller/estimate/pitch_mrad"), "LeftTop"),
+    ("Virtual forces F, F_q [N]", ("controller/virtual/force_n", "controller/virtual/pitch_force_n"),
+     "RightBottom"),
+    ("Roll split alpha [1]", ("controller/virtual/roll_split",), "RightTop"),
+    ("Loop period, latency [ms]", ("controller/timing/period_ms", "controller/timing/latency_ms"), "LeftTop"),
+    ("Controller CPU per stage [us]", ("controller/timing/cpu_us",), "LeftTop"),
+    ("State", ("controller/state",), "RightTop"),
+)
+
+# The camera of the 3D view: in front of the track and above it, looking at the middle of the tray's
+# travel (x = 0.25 m: the tray spans -0.5..0.5 m at the start and 0..1 m after the 0.5 m move), so the
+# tray sits in the middle of the view and the magnets' labels read left to right.
+EYE_POSITION_M = (0.25, -2.3, 1.25)
+EYE_TARGET_M = (0.25, 0.0, -0.12)
 
 
 def blueprint(window_s: float | None = None) -> rrb.Blueprint:
-    """What operators look at: the tray over the track in 3D and the event log (left); gaps, currents,
-    forces, heave, roll and pitch with estimates, the virtual inputs, the loop's timing and the state
-    (right). Each plot has one unit on its y axis; the 20-magnet plots hide their legends (a legend of 20
+    """What operators look at: the tray over the track in 3D (left); gaps, currents, forces, heave, roll
+    and pitch with estimates, the virtual inputs, the loop's timing and the state (right); the event log
+    across the bottom. Each plot has one unit on its y axis; the 20-magnet plots hide their legends (a legend of 20
     or 40 names covers half the plot), the others keep theirs in the corner their data leave free.
     ``window_s`` (the live viewer's): the plots show the last ``window_s`` of bench time before the cursor,
     so a long session does not redraw its whole history every frame; the recording's shows the whole run."""
@@ -177,36 +195,23 @@ def blueprint(window_s: float | None = None) -> rrb.Blueprint:
     def series(name: str, *paths: str, legend: rrb.PlotLegend | None = None) -> rrb.TimeSeriesView:
         return rrb.TimeSeriesView(name=name, contents=list(paths), plot_legend=legend, time_ranges=window)
 
-    plots = rrb.Grid(
-        series("Gaps [mm]: true, sensor (20 magnets)", "plant/gap_mm", "sensors/gap_mm", legend=hidden),
-        series("Coil currents [A]: actual, set-point", "plant/current_a", "controller/command_a", legend=hidden),
-        series("Magnet forces [N]", "plant/force_n", legend=hidden),
-        series("Heave [mm]", "plant/pose/heave_mm", "controller/estimate/heave_mm",
-               "controller/estimate/heave_ref_mm", legend=rrb.PlotLegend(rrb.Corner2D.LeftTop)),
-        series("Roll, pitch [mrad]", "plant/pose/roll_mrad", "plant/pose/pitch_mrad",
-               "controller/estimate/roll_mrad", "controller/estimate/pitch_mrad",
-               legend=rrb.PlotLegend(rrb.Corner2D.LeftTop)),
-        rrb.Vertical(
-            series("Virtual forces F, F_q [N]", "controller/virtual/force_n", "controller/virtual/pitch_force_n",
-                   legend=rrb.PlotLegend(rrb.Corner2D.RightBottom)),
-            series("Roll split alpha [1]", "controller/virtual/roll_split",
-                   legend=rrb.PlotLegend(rrb.Corner2D.RightTop))),
-        rrb.Vertical(
-            series("Loop period, latency [ms]", "controller/timing/period_ms", "controller/timing/latency_ms",
-                   legend=rrb.PlotLegend(rrb.Corner2D.LeftTop)),
-            series("Controller CPU per stage [us]", "controller/timing/cpu_us",
-                   legend=rrb.PlotLegend(rrb.Corner2D.LeftTop))),
-        series("State", "controller/state", legend=rrb.PlotLegend(rrb.Corner2D.RightTop)),
-        grid_columns=3,
-    )
+    def view(title: str, paths: Sequence[str], corner: str | None) -> rrb.TimeSeriesView:
+        legend = hidden if corner is None else rrb.PlotLegend(getattr(rrb.Corner2D, corner))
+        return series(title, *paths, legend=legend)
+
+    views = [view(*v) for v in PLOT_VIEWS]
+    # (grid cells: the two virtual-input plots share one, the two timing plots another)
+    plots = rrb.Grid(*views[:5], rrb.Vertical(views[5], views[6]), rrb.Vertical(views[7], views[8]), views[9],
+                     grid_columns=3)
     scene = rrb.Spatial3DView(
         name=f"Tray over the track (vertical x{VERTICAL_EXAGGERATION:g})", origin="world",
         eye_controls=rrb.EyeControls3D(position=EYE_POSITION_M, look_target=EYE_TARGET_M, eye_up=(0.0, 0.0, 1.0)))
     events = rrb.TextLogView(name="Events", origin="events",
                              columns=rrb.TextLogColumns(timeline_columns=[TIMELINE],
                                                         text_log_columns=["loglevel", "body"]))
+    # The event log spans the window's width at the bottom: its rows are long ("bench up: CONTROLLER, ...").
     return rrb.Blueprint(
-        rrb.Horizontal(rrb.Vertical(scene, events, row_shares=[1, 1]), plots, column_shares=[2, 3]),
+        rrb.Vertical(rrb.Horizontal(scene, plots, column_shares=[2, 3]), events, row_shares=[4, 1]),
         collapse_panels=True)
 
 
