@@ -71,6 +71,8 @@ def _parser() -> argparse.ArgumentParser:
             p.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for the reply")
         else:
             p = sub.add_parser(name, help=text)
+            p.add_argument("--plain", action="store_true",
+                           help="a line a second (for logs) instead of the live panel (also when not a terminal)")
             p.add_argument("--duration", type=float, help="stop after this many seconds (default: Ctrl-C)")
         p.add_argument("--endpoint", help="the bench's Zenoh endpoint (default tcp/127.0.0.1:7457, see "
                                           "DIR/telemetry.json)")
@@ -297,7 +299,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.duration is not None and not args.duration > 0:
             print(f"maglev-bench watch: --duration must be > 0, got {args.duration}", file=sys.stderr)
             return EXIT_USAGE
-        return interactive.watch(tcfg, ep, duration_s=args.duration)
+        return interactive.watch(tcfg, ep, duration_s=args.duration, plain=True if args.plain else None)
     if args.command == "list":
         return cmd_list(args.all_keys)
     if args.command == "export":
