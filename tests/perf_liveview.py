@@ -18,8 +18,11 @@ Viewer Control API's encoded ``GetStateResponse``) is read every 0.5 s: its ``be
 the latest bench time the viewer has ingested (it follows a live stream); with the read-back, the largest
 ``bench_time`` in the file. The **latency** of a reading is the
 wall time since the bench was at that bench time (interpolated in the status pairs): how old what the
-operator sees is. Printed: speed per set-up, latency p50 / p90 / max over the run, and the wall time the
-viewer needed after the run's end to show its last sample.
+operator sees is. Printed: speed per set-up, latency p50 / p90 / max over the run, the wall time the
+viewer needed after the run's end to show its last sample (negative: it had it before the run's end line),
+and the CPU per control period of the recorder process (``DIR/recorder_cpu.json``, from its first period)
+and of the viewer process (from /proc, sampled every 0.2 s while it runs) and of the browser's processes
+(its process group, until the run's end), in us: robust to the machine's load, unlike the speed.
 
 Error sources: the status poll's own round trip (a few ms), the 0.5 s viewer poll (a latency reading is
 exact at its instant), the viewer's time cursor granularity (its latest ingested sample: the live stream's
@@ -34,6 +37,7 @@ import itertools
 import json
 import os
 import signal
+import socket
 import statistics
 import subprocess
 import sys
@@ -188,6 +192,8 @@ def run_once(procedure: str, setup: str, extra: list[str], linger_key: bool = Tr
     errors: list[str] = []
     lines: list[str] = []
     t_end_holder = [float("inf")]
+    viewer_cpu = [float("nan")]
+    browser_cpu = [float("nan")]
 
     def read_output() -> None:
         assert proc.stdout is not None
@@ -211,16 +217,23 @@ def run_once(procedure: str, setup: str, extra: list[str], linger_key: bool = Tr
                 with contextlib.suppress(Exception):
                     t = float(client.status(timeout_s=2.0)["t_s"])
                     status.append((time.monotonic(), t))
+                cpu = _viewer_cpu_s(grpc)
+                if cpu is not None:
+                    viewer_cpu[0] = cpu
                 time.sleep(0.2)
 
     def viewer_up() -> bool:
+        """Until the served viewer's gRPC and web ports accept connections (the command's own, or the one
+        the recorder starts in the code before)."""
         while proc.poll() is None:
-            if any(ln.startswith("live viewer:") for ln in lines):
+            ok = True
+            for port in (grpc, web):
+                try:
+                    socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
+                except OSError:
+                    ok = False
+            if ok:
                 return True
-            with contextlib.suppress(OSError, ValueError):        # (a bench whose recorder hosts the viewer)
-                if json.loads((out / "telemetry.json").read_text()).get("web_viewer"):
-                    time.sleep(1.0)
-                    return True
             time.sleep(0.05)
         return False
 
@@ -242,15 +255,18 @@ def run_once(procedure: str, setup: str, extra: list[str], linger_key: bool = Tr
             saver.wait(10)
 
     def poll_until_caught_up(read: Any, every_s: float) -> None:
+        last_new = time.monotonic()
         while True:
             vt = read()
             if vt is not None:
+                if not seen or vt > seen[-1][1]:
+                    last_new = time.monotonic()
                 seen.append((time.monotonic(), vt))
             if done.is_set() and status and vt is not None and vt >= status[-1][1] - 0.1:
                 break
-            stalled = len(seen) > 20 and seen[-1][1] == seen[-20][1]
-            if done.is_set() and (stalled or time.monotonic() > t_end_holder[0] + 300):
-                break       # (no new data for 20 readings after the run: the viewer has all it will get)
+            now = time.monotonic()
+            if done.is_set() and (now - max(last_new, t_end_holder[0]) > 20 * every_s or now > t_end_holder[0] + 300):
+                break       # (nothing new for 20 readings after the run: the viewer has all it will get)
             time.sleep(every_s)
 
     def watch_viewer() -> None:
@@ -261,8 +277,15 @@ def run_once(procedure: str, setup: str, extra: list[str], linger_key: bool = Tr
             with Browser(timeout_s=60) as b:
                 b.open(url, timeout_s=60)
                 b.wait_for("!!window._handle", 180)
-                poll_until_caught_up(lambda: viewer_time_s(bytes(b.evaluate(
-                    "Array.from(window._handle.viewer_state())"))), 0.5)
+                assert b.proc is not None
+                group = b.proc.pid
+
+                def read() -> float | None:
+                    if not done.is_set():
+                        browser_cpu[0] = _group_cpu_s(group)      # (until the run's end)
+                    return viewer_time_s(bytes(b.evaluate("Array.from(window._handle.viewer_state())")))
+
+                poll_until_caught_up(read, 0.5)
                 b.screenshot(out.parent / "browser.png")
         except Exception as exc:
             errors.append(f"browser: {type(exc).__name__}: {exc}")
@@ -291,11 +314,49 @@ def run_once(procedure: str, setup: str, extra: list[str], linger_key: bool = Tr
         last_bench = status[-1][1]
         caught = [w for w, vt in seen if vt >= last_bench - 0.1]
         catch_up = (caught[0] - t_end) if caught else None
-    return {"setup": setup, "wall_s": t_end - t_start, "speed": _fit_speed(status),
+    rec_cpu = float("nan")
+    with contextlib.suppress(OSError, ValueError, TypeError, ZeroDivisionError):
+        rc = json.loads((out / "recorder_cpu.json").read_text())
+        rec_cpu = rc["cpu_running_s"] / rc["periods"] * 1e6
+    periods = status[-1][1] * 1000 if status else float("nan")
+    return {"setup": setup, "wall_s": t_end - t_start, "recorder_us": rec_cpu,
+            "viewer_us": viewer_cpu[0] / periods * 1e6 if periods else float("nan"),
+            "browser_us": browser_cpu[0] / periods * 1e6 if periods else float("nan"), "speed": _fit_speed(status),
             "bench_end_s": status[-1][1] if status else float("nan"), "latency": lat, "catch_up_s": catch_up,
             "outcome": next((ln for ln in text.splitlines() if ln.startswith(f"{procedure}:")), text[-300:]),
             "errors": errors, "load": os.getloadavg()[0], "seen": [(w - t_start, vt) for w, vt in seen],
             "status": [(w - t_start, b) for w, b in status]}
+
+
+def _viewer_cpu_s(grpc_port: int) -> float | None:
+    """CPU seconds (user + system) the viewer process serving ``grpc_port`` has used so far (found by its
+    command line in /proc), or None while there is none."""
+    tick = os.sysconf("SC_CLK_TCK")
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            argv = (d / "cmdline").read_bytes().split(b"\0")
+            if b"--serve-web" not in argv or str(grpc_port).encode() not in argv:
+                continue
+            fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
+            return (int(fields[11]) + int(fields[12])) / tick
+        except (OSError, IndexError, ValueError):
+            continue
+    return None
+
+
+def _group_cpu_s(pgid: int) -> float:
+    """CPU seconds used so far by the processes of a process group (the browser and its helpers)."""
+    tick = os.sysconf("SC_CLK_TCK")
+    total = 0.0
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            with contextlib.suppress(OSError, IndexError, ValueError):
+                fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
+                if int(fields[2]) == pgid:
+                    total += (int(fields[11]) + int(fields[12])) / tick
+    return total
 
 
 def _q(xs: list[float], q: float) -> float:
@@ -317,7 +378,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     setups = args.setups.split(",")
     print(f"{'set-up':<8} {'speed':>6} {'wall':>7} {'lat p50':>8} {'p90':>7} {'max':>7} {'after end':>9} "
-          f"{'load':>5}  outcome")
+          f"{'rec us':>7} {'view us':>7} {'browser us':>10} {'load':>5}  outcome")
     for _ in range(args.repeats):
         for setup in setups:
             r = run_once(args.procedure, setup, args.extra, linger_key=not args.before)
@@ -325,7 +386,8 @@ def main(argv: list[str] | None = None) -> int:
             after = "-" if r["catch_up_s"] is None else f"{r['catch_up_s']:.1f} s"
             lat_txt = (f"{_q(lat, 0.5):6.2f} s {_q(lat, 0.9):5.2f} s {max(lat):5.2f} s" if lat else
                        f"{'-':>8} {'-':>7} {'-':>7}")
-            print(f"{setup:<8} {r['speed']:5.2f}x {r['wall_s']:6.1f}s {lat_txt} {after:>9} {r['load']:5.1f}  "
+            print(f"{setup:<8} {r['speed']:5.2f}x {r['wall_s']:6.1f}s {lat_txt} {after:>9} {r['recorder_us']:7.0f} "
+                  f"{r['viewer_us']:7.0f} {r['browser_us']:10.0f} {r['load']:5.1f}  "
                   f"{r['outcome']}", flush=True)
             if args.verbose:
                 print("  viewer (wall s since start, bench s):", " ".join(f"{w:.1f}:{v:.2f}" for w, v in r["seen"]))
