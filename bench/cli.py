@@ -17,7 +17,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from bench.config import ConfigError, TelemetryConfig, describe_keys
+from bench.config import ConfigError, TelemetryConfig
 
 EXIT_PASS, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
 UP_PORT = 7457          # `maglev-bench up` listens here unless telemetry.listen_port says otherwise
@@ -50,6 +50,10 @@ def _parser() -> argparse.ArgumentParser:
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
     ls = sub.add_parser("list", help="procedures and their parameters")
     ls.add_argument("--all-keys", action="store_true", help="also list every configuration key")
+    cf = sub.add_parser("config", help="write a commented example TOML of every configuration key")
+    cf.add_argument("--dump", action="store_true", help="print every key with its type, range, default and meaning")
+    cf.add_argument("procedure", nargs="?", help="with this procedure's own defaults applied")
+    cf.add_argument("-o", "--output", type=Path, help="write to this new file instead of stdout")
     run = sub.add_parser("run", help="run a procedure and write its record")
     run.add_argument("procedure", help="procedure name (see `maglev-bench list`)")
     # (a str, not a Path: Path("") is ".", and an empty --out must be refused, not run into the current directory)
@@ -61,6 +65,8 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--quiet", action="store_true", help="no progress display")
     run.add_argument("--viewer", nargs="+", metavar=("MODE", "URL"),
                      help="live Rerun viewer: spawn (native) | serve (gRPC + web viewer on 127.0.0.1) | connect URL")
+    run.add_argument("--viewer-linger", type=float, metavar="S",
+                     help="--viewer serve: keep serving S seconds after the run (default: until Ctrl-C; 0: no)")
     upp = sub.add_parser("up", help="start a bench and keep it running for interactive work (cmd, watch)")
     upp.add_argument("--out", default="runs/up", help="run directory (default runs/up, never overwritten)")
     upp.add_argument("--config", help="TOML file with configuration values")
@@ -69,15 +75,30 @@ def _parser() -> argparse.ArgumentParser:
     upp.add_argument("--pace", choices=["realtime", "manual"], default="realtime",
                      help="realtime: bench time follows the wall clock; manual: only `cmd run-until` advances it")
     upp.add_argument("--viewer", nargs="+", metavar=("MODE", "URL"), help="as for run")
+    upp.add_argument("--viewer-linger", type=float, metavar="S", help="as for run")
+    ex = sub.add_parser("export", help="a run's trace (every control period) as CSV or Parquet, units in names")
+    ex.add_argument("dir", type=Path, help="run directory (holding trace.npz)")
+    ex.add_argument("--format", required=True, choices=["csv", "parquet"], help="csv | parquet")
+    ex.add_argument("-o", "--output", type=Path, help="file to write (default DIR/trace.csv or DIR/trace.parquet)")
+    vw = sub.add_parser("view", help="serve a recorded run's telemetry.rrd on 127.0.0.1 (web viewer and gRPC)")
+    vw.add_argument("dir", type=Path, help="run directory (or an .rrd file)")
+    vw.add_argument("--port", type=int, default=None, help="gRPC port (default telemetry.viewer_port, 9876)")
+    vw.add_argument("--web-port", type=int, default=None,
+                    help="web viewer port (default telemetry.web_viewer_port, 9090)")
+    vw.add_argument("--duration", type=float, help="stop after this many seconds (default: Ctrl-C)")
     for name, text in (("cmd", "send a command to a running bench"), ("watch", "show a running bench's values")):
-        p = sub.add_parser(name, help=text)
         if name == "cmd":
-            from bench.command_plane import COMMANDS
+            from bench.command_plane import COMMANDS, usage_text
 
-            p.add_argument("verb", help="status | schema | " + " | ".join(COMMANDS))
+            p = sub.add_parser(name, help=text, description=text, epilog=usage_text(),
+                               formatter_class=argparse.RawDescriptionHelpFormatter)
+            p.add_argument("verb", help="status | schema | " + " | ".join(COMMANDS) + " (arguments below)")
             p.add_argument("args", nargs="*", metavar="KEY=VALUE", help="arguments, e.g. distance_m=0.5 duration_s=6")
             p.add_argument("--timeout", type=positive_number, default=60.0, help="seconds to wait for the reply")
         else:
+            p = sub.add_parser(name, help=text)
+            p.add_argument("--plain", action="store_true",
+                           help="a line a second (for logs) instead of the live panel (also when not a terminal)")
             p.add_argument("--duration", type=positive_number, help="stop after this many seconds (default: Ctrl-C)")
         p.add_argument("--endpoint", help="the bench's Zenoh endpoint (default tcp/127.0.0.1:7457, see "
                                           "DIR/telemetry.json)")
@@ -114,32 +135,66 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def cmd_list(all_keys: bool) -> int:
+    import shutil
+    import textwrap
+
+    from bench.config_doc import describe_text, key_lines, leaf_of, toml_value
     from procedures import PROCEDURES
 
-    keys = {k: (kind, default, doc) for k, kind, default, doc in describe_keys()}
+    width = min(shutil.get_terminal_size((100, 24)).columns, 120)
     for proc in PROCEDURES.values():
-        print(f"{proc.name}\n  {proc.summary}")
+        print(proc.name)
+        print("\n".join(textwrap.wrap(proc.summary, width, initial_indent="  ", subsequent_indent="  ")))
         for key in proc.keys:
-            kind, default, doc = keys[key]
-            value = proc.defaults.get(key, default)
-            print(f"    {key} = {value!r}  ({kind}) {doc}")
+            leaf = leaf_of(key)
+            print("\n".join(key_lines(leaf, proc.defaults.get(key, leaf.default), width, indent="    ")))
         for key, value in proc.defaults.items():
             if key not in proc.keys:
-                print(f"    {key} = {value!r}  (procedure default)")
+                print(f"    {key} = {toml_value(value)}   (procedure default)")
         print()
     if all_keys:
-        print("configuration keys (TOML tables or --set KEY=VALUE):")
-        for key, (kind, default, doc) in keys.items():
-            print(f"  {key} = {default!r}  ({kind}) {doc}")
+        print("configuration keys (TOML tables, or --set TABLE.KEY=VALUE), with their defaults:\n")
+        print(describe_text(width))
+        print("`maglev-bench config --dump [PROCEDURE]` writes them as a commented TOML file.")
     else:
         print("`maglev-bench list --all-keys` shows every configuration key.")
     return EXIT_PASS
 
 
-def viewer_overrides(viewer: Sequence[str] | None) -> list[str]:
-    """``--viewer MODE [URL]`` as telemetry overrides (ConfigError on a bad mode or a missing URL)."""
+def cmd_config(args: argparse.Namespace) -> int:
+    from bench.config_doc import dump_toml
+    from procedures import UnknownProcedureError, get_procedure
+
+    if not args.dump:
+        print("maglev-bench config: nothing to do: expected --dump [PROCEDURE]", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        base = dict(get_procedure(args.procedure).defaults) if args.procedure else None
+    except UnknownProcedureError as exc:
+        print(f"maglev-bench config: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    text = dump_toml(base, title=args.procedure or "")
+    if args.output is None:
+        sys.stdout.write(text)
+        return EXIT_PASS
+    if args.output.exists():
+        print(f"maglev-bench config: {args.output} exists: expected a new file (nothing written)", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        args.output.write_text(text)
+    except OSError as exc:
+        print(f"maglev-bench config: cannot write {args.output}: {exc.strerror or exc}", file=sys.stderr)
+        return EXIT_USAGE
+    print(f"wrote {args.output}")
+    return EXIT_PASS
+
+
+def viewer_overrides(viewer: Sequence[str] | None, linger_s: float | None = None) -> list[str]:
+    """``--viewer MODE [URL]`` and ``--viewer-linger S`` as telemetry overrides (ConfigError on a bad mode
+    or a missing URL; the linger's range is checked with the configuration)."""
+    linger = [] if linger_s is None else [f"telemetry.viewer_linger_s={linger_s!r}"]
     if not viewer:
-        return []
+        return linger
     mode, rest = viewer[0], list(viewer[1:])
     modes = ("none", "spawn", "serve", "connect")
     if mode not in modes:
@@ -149,26 +204,37 @@ def viewer_overrides(viewer: Sequence[str] | None) -> list[str]:
                           "rerun+http://127.0.0.1:9876/proxy")
     if mode != "connect" and rest:
         raise ConfigError(f"--viewer {mode} takes no URL, got {' '.join(rest)!r}")
-    return [f"telemetry.viewer={mode}", *(f"telemetry.viewer_url={u}" for u in rest)]
+    return [f"telemetry.viewer={mode}", *(f"telemetry.viewer_url={u}" for u in rest), *linger]
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    from bench.liveview import hosted_viewer, linger
+    from bench.recorder import ViewerError
     from bench.records import NoRoomError, RunDirError
-    from bench.runner import run_procedure
-    from procedures import UnknownProcedureError
+    from bench.runner import resolve_config, run_procedure
+    from procedures import UnknownProcedureError, get_procedure
     from procedures.common import ProcedureError
 
     logging.getLogger("openhtf").setLevel(logging.WARNING)
     try:
-        overrides = [*args.overrides, *viewer_overrides(args.viewer)]
-        result = run_procedure(args.procedure, args.out, config_path=args.config, overrides=overrides,
-                               progress=not args.quiet, figures=not args.no_figures)
-    except (ConfigError, ProcedureError, UnknownProcedureError, RunDirError) as exc:
+        overrides = [*args.overrides, *viewer_overrides(args.viewer, args.viewer_linger)]
+        cfg = resolve_config(get_procedure(args.procedure), args.config, overrides)
+        with hosted_viewer(cfg, overrides) as viewer:
+            result = run_procedure(args.procedure, args.out, config_path=args.config, overrides=overrides,
+                                   progress=not args.quiet, figures=not args.no_figures)
+            code = _print_result(args, result)
+            linger(viewer, cfg, result.out_dir)
+    except (ConfigError, ProcedureError, UnknownProcedureError, RunDirError, ViewerError) as exc:
         print(f"maglev-bench: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except NoRoomError as exc:
         print(f"maglev-bench: {exc.strerror}", file=sys.stderr)
         return EXIT_USAGE
+    return code
+
+
+def _print_result(args: argparse.Namespace, result: Any) -> int:
+    """The measurements, errors and the final line of a run; the exit code."""
     paint = Paint.for_stream(sys.stdout)
     if result.record is not None:
         print_measurements(args.procedure, result.record, paint)
@@ -181,7 +247,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     where = (f"record in {result.out_dir}, report {result.out_dir / 'report.html'}" if result.record_written
              else f"record.json NOT written: the provisional one in {result.out_dir} remains")
     print(f"\n{args.procedure}: {paint.outcome(result.outcome)}  ({where}; {wall:.1f} s wall: procedure "
-          f"{result.wall_s:.1f} s, figures and report {result.figures_s:.1f} s)")
+          f"{result.wall_s:.1f} s, figures and report {result.figures_s:.1f} s)", flush=True)
     return EXIT_PASS if result.passed and not result.write_errors else EXIT_FAIL
 
 
@@ -320,17 +386,39 @@ def cmd_recover(run_dir: Path) -> int:
 def cmd_up(args: argparse.Namespace) -> int:
     from bench.config import load_config
     from bench.interactive import up
+    from bench.liveview import hosted_viewer, linger
     from bench.orchestrator import BenchError
+    from bench.recorder import ViewerError
     from bench.records import RunDirError
 
     try:
-        cfg = load_config(args.config, [*args.overrides, *viewer_overrides(args.viewer)])
-        if cfg.telemetry.listen_port == 0:     # an interactive bench sits at its documented endpoint
-            cfg = replace(cfg, telemetry=replace(cfg.telemetry, listen_port=UP_PORT))
-        return up(cfg, args.out, pace=args.pace)
-    except (ConfigError, BenchError, RunDirError) as exc:
+        overrides = [*args.overrides, *viewer_overrides(args.viewer, args.viewer_linger)]
+        cfg = load_config(args.config, overrides)
+        with hosted_viewer(cfg, overrides) as viewer:
+            run_cfg = load_config(args.config, overrides)
+            if run_cfg.telemetry.listen_port == 0:     # an interactive bench sits at its documented endpoint
+                run_cfg = replace(run_cfg, telemetry=replace(run_cfg.telemetry, listen_port=UP_PORT))
+            code = up(run_cfg, args.out, pace=args.pace)
+            linger(viewer, cfg, None)
+            return code
+    except (ConfigError, BenchError, RunDirError, ViewerError) as exc:
         print(f"maglev-bench up: {exc}", file=sys.stderr)
         return EXIT_USAGE
+
+
+def cmd_view(args: argparse.Namespace) -> int:
+    from bench.config import load_config
+    from bench.liveview import view
+
+    tc = load_config().telemetry
+    for flag, port in (("--port", args.port), ("--web-port", args.web_port)):
+        if port is not None and not 1 <= port <= 65535:
+            print(f"maglev-bench view: {flag} {port}: expected a TCP port in [1, 65535]", file=sys.stderr)
+            return EXIT_USAGE
+    if args.duration is not None and not args.duration > 0:
+        print(f"maglev-bench view: --duration must be > 0, got {args.duration}", file=sys.stderr)
+        return EXIT_USAGE
+    return view(args.dir, args.port or tc.viewer_port, args.web_port or tc.web_viewer_port, args.duration)
 
 
 def _plane(args: argparse.Namespace) -> tuple[TelemetryConfig, str] | None:
@@ -371,9 +459,22 @@ def main(argv: Sequence[str] | None = None) -> int:
                       file=sys.stderr)
                 return EXIT_USAGE
             return interactive.cmd(tcfg, ep, args.verb, args.args, args.timeout)
-        return interactive.watch(tcfg, ep, duration_s=args.duration)
+        return interactive.watch(tcfg, ep, duration_s=args.duration, plain=True if args.plain else None)
     if args.command == "list":
         return cmd_list(args.all_keys)
+    if args.command == "export":
+        from bench.export import ExportError, export
+
+        try:
+            print(f"wrote {export(args.dir, args.format, args.output)}")
+        except ExportError as exc:
+            print(f"maglev-bench export: {exc}", file=sys.stderr)
+            return EXIT_USAGE
+        return EXIT_PASS
+    if args.command == "config":
+        return cmd_config(args)
+    if args.command == "view":
+        return cmd_view(args)
     if args.command == "run":
         return cmd_run(args)
     if args.command == "replay":

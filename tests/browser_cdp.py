@@ -10,6 +10,9 @@ descriptors 3 and 4 of the browser): no port, no websocket library, no network. 
 process group with a fresh, empty profile directory; leaving the context closes it (``Browser.close``)
 and then kills the group by its PID, so no renderer or GPU process outlives the test.
 :func:`chromium_path` is None where Chromium is not installed (tests skip on that, naming the package).
+``Browser.start(webgl=True)`` runs WebGL on SwiftShader (``--use-angle=swiftshader``), for the Rerun web
+viewer's wasm app; :meth:`Page.wait_for` polls an expression until the app is ready (a load event fires
+long before it is).
 """
 
 from __future__ import annotations
@@ -27,9 +30,12 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+FLAGS = ("--headless", "--no-sandbox", "--disable-quic", "--no-first-run",
          "--disable-background-networking", "--disable-component-update", "--disable-sync",
-         "--hide-scrollbars", "--mute-audio", "--remote-debugging-pipe")
+         "--hide-scrollbars", "--mute-audio", "--remote-debugging-pipe",
+         "--disable-features=Translate,MediaRouter,OptimizationHints")
+NO_GPU_FLAGS = ("--disable-gpu",)
+WEBGL_FLAGS = ("--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--disable-gpu-sandbox")
 
 
 def chromium_path() -> str | None:
@@ -59,7 +65,9 @@ class Browser:
 
     @classmethod
     @contextlib.contextmanager
-    def start(cls, *, width: int = 1280, height: int = 900, timeout_s: float = 30.0) -> Iterator[Browser]:
+    def start(cls, *, width: int = 1280, height: int = 900, timeout_s: float = 30.0,
+              webgl: bool = False) -> Iterator[Browser]:
+        """A headless Chromium (killed with its process group on leaving); ``webgl``: WebGL on SwiftShader."""
         exe = chromium_path()
         if exe is None:
             raise FileNotFoundError("chromium not found (Debian: apt-get install -y chromium)")
@@ -75,7 +83,8 @@ class Browser:
         # close_fds=False: the child's own fds 3 and 4 must survive (every other fd of ours is
         # non-inheritable, PEP 446, so nothing else leaks into the browser)
         proc = subprocess.Popen(
-            [exe, *FLAGS, f"--user-data-dir={profile}", f"--window-size={width},{height}", "about:blank"],
+            [exe, *FLAGS, *(WEBGL_FLAGS if webgl else NO_GPU_FLAGS), f"--user-data-dir={profile}",
+             f"--window-size={width},{height}", "about:blank"],
             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
             close_fds=False, preexec_fn=child_fds, start_new_session=True)
         os.close(r_cmd)
@@ -135,7 +144,7 @@ class Browser:
         return [json.loads(m) for m in messages if m]
 
     # --- pages ------------------------------------------------------------------------------------------
-    def open(self, url: str, *, width: int = 1280, height: int = 900) -> Page:
+    def open(self, url: str, *, width: int = 1280, height: int = 900, timeout_s: float | None = None) -> Page:
         """A new tab at ``url``, returned once its load event fired."""
         target = self.call("Target.createTarget", {"url": "about:blank"})["targetId"]
         session = self.call("Target.attachToTarget", {"targetId": target, "flatten": True})["sessionId"]
@@ -147,7 +156,7 @@ class Browser:
         nav = page.call("Page.navigate", {"url": url})
         if nav.get("errorText"):
             raise CdpError(f"navigating to {url}: {nav['errorText']}")
-        self.wait_event("Page.loadEventFired", session)
+        self.wait_event("Page.loadEventFired", session, timeout_s)
         return page
 
     def close(self) -> None:
@@ -173,12 +182,13 @@ class Page:
         self.browser = browser
         self.session = session
 
-    def call(self, method: str, params: dict[str, Any] | None = None) -> dict[str, Any]:
-        return self.browser.call(method, params, session=self.session)
+    def call(self, method: str, params: dict[str, Any] | None = None, timeout_s: float | None = None) -> dict[str, Any]:
+        return self.browser.call(method, params, session=self.session, timeout_s=timeout_s)
 
-    def evaluate(self, expression: str) -> Any:
+    def evaluate(self, expression: str, timeout_s: float | None = None) -> Any:
         """The value of a JavaScript expression (promises awaited; CdpError on an exception)."""
-        res = self.call("Runtime.evaluate", {"expression": expression, "returnByValue": True, "awaitPromise": True})
+        res = self.call("Runtime.evaluate", {"expression": expression, "returnByValue": True, "awaitPromise": True},
+                        timeout_s)
         if "exceptionDetails" in res:
             raise CdpError(f"{expression!r}: {res['exceptionDetails'].get('text')} "
                            f"{res['exceptionDetails'].get('exception', {}).get('description', '')}")
@@ -196,3 +206,20 @@ class Page:
         path = Path(path)
         path.write_bytes(base64.b64decode(data))
         return path
+
+    def wait_for(self, expression: str, timeout_s: float = 60.0, poll_s: float = 0.25) -> Any:
+        """Poll a JavaScript expression until it is truthy; its value (CdpError after ``timeout_s``)."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            value = self.evaluate(expression)
+            if value:
+                return value
+            if time.monotonic() > deadline:
+                raise CdpError(f"{expression[:80]!r} still falsy after {timeout_s:.0f} s")
+            time.sleep(poll_s)
+
+    def console(self) -> list[str]:
+        """The page's console messages received so far."""
+        return [" ".join(str(a.get("value", a.get("description", ""))) for a in e.get("params", {}).get("args", []))
+                for e in self.browser._events
+                if e.get("method") == "Runtime.consoleAPICalled" and e.get("sessionId") == self.session]

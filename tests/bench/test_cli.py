@@ -35,10 +35,17 @@ def test_list_shows_procedures_and_parameters(capsys: pytest.CaptureFixture[str]
 def test_list_all_keys(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["list", "--all-keys"]) == 0
     out = capsys.readouterr().out
+    sections: dict[str, str] = {}          # (keys are grouped by table: "[control] ...", then "  rate_hz = ...")
+    table = ""
+    for line in out.splitlines():
+        if line.startswith("["):
+            table = line[1:line.index("]")]
+        sections[table] = sections.get(table, "") + line + "\n"
     for key in ("controller.kind", "control.rate_hz", "control.delay_samples", "tray.mass_kg", "load.mass_kg",
                 "load.x_m", "load.y_m", "sensors.noise_um", "sensors.bias_um", "sensors.seed",
                 "travel.distance_m", "level"):
-        assert f"  {key} = " in out, key
+        table, _, leaf = key.rpartition(".")
+        assert f"\n  {leaf} = " in sections.get(table, ""), key
 
 
 @pytest.mark.parametrize(
