@@ -354,7 +354,14 @@ class _FakeBench:
         return {"t_s": 0.0, "state": "IDLE"}
 
     def __getattr__(self, name: str) -> object:
-        return lambda *a: self.calls.append((name, a))
+        def call(*a: object) -> object:
+            self.calls.append((name, a))
+            return _FakeAck()            # (levitate, land and pose reply with the acknowledged state)
+        return call
+
+
+class _FakeAck:
+    state = 0
 
 
 class _FakePlane:
