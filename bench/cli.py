@@ -55,6 +55,18 @@ def _parser() -> argparse.ArgumentParser:
         p.add_argument("--endpoint", help="the bench's Zenoh endpoint (default tcp/127.0.0.1:7457, see "
                                           "DIR/telemetry.json)")
         p.add_argument("--bench-id", default=None, help="the bench id (default bench1)")
+    camp = sub.add_parser("campaign", help="many runs of a procedure on Dask, judged against the spec's [expect]")
+    camp.add_argument("spec", help="campaign spec (TOML; see docs/campaigns.md)")
+    camp.add_argument("--out", required=True, type=Path,
+                      help="campaign directory (the same one again resumes the same spec; another spec is refused)")
+    camp.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                      help="a fixed override for every run (repeatable), as [set]")
+    camp.add_argument("--workers", type=int, help="embedded cluster: worker processes (default: one per core)")
+    camp.add_argument("--scheduler", metavar="ADDRESS",
+                      help="an existing Dask scheduler, e.g. tcp://10.0.0.5:8786 (default: an embedded cluster)")
+    camp.add_argument("--keep", choices=["disagreeing", "all", "none"],
+                      help="which runs keep their full artefacts (default: the spec's, else disagreeing)")
+    camp.add_argument("--quiet", action="store_true", help="no progress display")
     rp = sub.add_parser("replay", help="feed a recorded run's sensor frames to a fresh controller, compare commands")
     rp.add_argument("log", type=Path, help="DIR/can.log of a sil run (its config.json must be beside it)")
     bl = sub.add_parser("busload", help="bus load of the CAN layout at a rate and bitrate")
@@ -216,6 +228,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         return cmd_list(args.all_keys)
     if args.command == "run":
         return cmd_run(args)
+    if args.command == "campaign":
+        from bench.campaign import main as campaign_main
+
+        if args.workers is not None and args.workers < 1:
+            print(f"maglev-bench campaign: --workers must be >= 1, got {args.workers}", file=sys.stderr)
+            return EXIT_USAGE
+        return campaign_main(args.spec, args.out, cli_set=args.overrides, workers=args.workers,
+                             scheduler=args.scheduler, keep=args.keep, progress=not args.quiet)
     if args.command == "replay":
         return cmd_replay(args.log)
     if args.command == "busload":

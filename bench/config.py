@@ -29,6 +29,9 @@ Viewer = Literal["none", "spawn", "serve", "connect"]
 Rig = Literal["tray", "ems"]
 EmsDesign = Literal["fl", "linear", "fl-i", "linear-i", "pid"]
 EmsGains = Literal["butterworth", "explicit"]
+FaultKindName = Literal["sensor-lost", "sensor-stuck", "sensor-noisy", "sensor-bias", "coil-trip", "coil-stuck",
+                        "encoder-lost", "frame-drop", "frame-delay", "frame-corrupt", "bus-silent"]
+FaultState = Literal["hover", "travel", "landing"]
 
 
 def _rng(lo: float | None = None, hi: float | None = None, *, lo_open: bool = False,
@@ -134,6 +137,30 @@ class EccentricConfig:
     pose_off_s: float = field(default=38.0, metadata=_rng(0.0, 600.0, doc="pose control off"))
     land_s: float = field(default=42.0, metadata=_rng(0.0, 600.0, doc="land command"))
     end_s: float = field(default=45.0, metadata=_rng(0.0, 600.0, doc="end of the run"))
+
+
+@dataclass(frozen=True)
+class FaultSection:
+    """The fault-injection procedure: one fault of any kind, on any channel, at any time of a bench state.
+
+    Which channels and values a kind takes is the command plane's (``bench/command_plane.py``); the
+    procedure checks them before the run."""
+
+    kind: FaultKindName = field(default="sensor-lost", metadata={
+        "doc": "the injected fault (FAULT_CMD kind): sensor-lost | sensor-stuck | sensor-noisy | sensor-bias | "
+               "coil-trip | coil-stuck | encoder-lost | frame-drop | frame-delay | frame-corrupt | bus-silent"})
+    channel: int = field(default=0, metadata=_rng(0, 19, doc=(
+        "sensor 0-19 (L#1..L#10, R#1..R#10), coil driver side 0/1, or sample frame 0-3; ignored by kinds "
+        "without a channel")))
+    value: int = field(default=0, metadata=_rng(-5000, 30000, doc=(
+        "the fault's value where its kind takes one (um rms, um, frames, periods or ms); 0 otherwise")))
+    state: FaultState = field(default="hover", metadata={
+        "doc": "bench state when the fault comes: hover | travel (during the move) | landing (during the ramp)"})
+    at_s: float = field(default=0.5, metadata=_rng(0.0, 600.0, doc="seconds into that state when the fault comes"))
+    hold_s: float = field(default=0.3, metadata=_rng(0.0, 60.0, doc=(
+        "the fault is cleared after this long (0: never cleared)")))
+    observe_s: float = field(default=3.0, metadata=_rng(0.5, 60.0, doc=(
+        "observation after the fault before the bench lands a tray that is still up")))
 
 
 @dataclass(frozen=True)
@@ -268,6 +295,7 @@ class BenchConfig:
     telemetry: TelemetryConfig = field(default_factory=TelemetryConfig)
     rt: RealtimeSection = field(default_factory=RealtimeSection)
     ems: EmsConfig = field(default_factory=EmsConfig)
+    fault: FaultSection = field(default_factory=FaultSection)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -629,3 +657,39 @@ def flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
 def describe_keys() -> list[tuple[str, str, Any, str]]:
     """``(dotted key, type/choices/range text, default, doc)`` for every leaf, in declaration order."""
     return [(leaf.key, leaf.expected(), leaf.default, leaf.doc) for leaf in _leaves(_schema())]
+
+
+def config_keys() -> tuple[str, ...]:
+    """Every dotted configuration key, in declaration order."""
+    return tuple(leaf.key for leaf in _leaves(_schema()))
+
+
+def check_value(key: str, value: Any) -> Any:
+    """``value`` converted for the dotted ``key`` (as a TOML file or ``--set`` would), or ConfigError naming
+    the key, the value and what was expected (an unknown key with the closest known one)."""
+    col = _Collector(_schema())
+    col.apply(col.schema, "", key.split("."), value, "campaign spec", split_dots=True)
+    if col.problems:
+        raise ConfigError(col.problems)
+    return col.values[key]
+
+
+def key_expected(key: str) -> str:
+    """What a valid value of ``key`` looks like (``float in [0, 30] kg``, ``one of 'pd', ...``)."""
+    for leaf in _leaves(_schema()):
+        if leaf.key == key:
+            return leaf.expected()
+    raise ConfigError(f"unknown configuration key {key!r}")
+
+
+def key_type(key: str) -> Any:
+    """The Python type of ``key`` (float, int, bool, str) or its Literal type (choices)."""
+    for leaf in _leaves(_schema()):
+        if leaf.key == key:
+            return leaf.type
+    raise ConfigError(f"unknown configuration key {key!r}")
+
+
+def closest_key(word: str) -> str | None:
+    """The known dotted key closest to ``word`` (for 'did you mean' hints), or None."""
+    return _closest(word, list(config_keys()))

@@ -53,6 +53,27 @@ def resolve_config(procedure: Procedure, config_path: str | None, overrides: Seq
     return load_config(config_path, overrides, base=dict(procedure.defaults))
 
 
+def check_run(procedure: Procedure, cfg: BenchConfig) -> list[Any]:
+    """The run's phases, once the configuration fits the procedure (ProcedureError otherwise): its rig, its
+    level, and the procedure's own checks of its schedule. Nothing is written."""
+    name = procedure.name
+    if cfg.rig != procedure.rig:
+        raise ProcedureError(f"procedure {name!r} runs on rig {procedure.rig!r}, but the configuration selects "
+                             f"rig={cfg.rig!r} (leave rig unset: the procedure selects its own)")
+    if cfg.rig == "ems" and cfg.level not in ("mil", "sil"):
+        raise ProcedureError(f"the EMS rig runs at levels 'mil' and 'sil', not {cfg.level!r}")
+    if cfg.level == "hil":
+        if cfg.bus.clock != "realtime":
+            raise ProcedureError("level 'hil' drives real hardware, which runs in real time: set bus.clock=realtime")
+        if not cfg.bus.channel:
+            raise ProcedureError("level 'hil' needs the real bus in bus.channel (e.g. bus.interface=socketcan "
+                                 "bus.channel=can0); the bench starts only the controller on it")
+    phases = procedure.phases(cfg)          # validates the schedule before any output exists
+    if cfg.level != "mil" and cfg.rig == "tray":
+        phases = [*phases, make_loop_timing_phase(cfg)]
+    return phases
+
+
 class Progress:
     """A one-line progress display on a terminal, sparse lines otherwise (logs, CI)."""
 
@@ -93,20 +114,7 @@ def run_procedure(name: str, out_dir: Path, *, config_path: str | None = None, o
     ProcedureError) before anything is written."""
     procedure = get_procedure(name)
     cfg = resolve_config(procedure, config_path, overrides)
-    if cfg.rig != procedure.rig:
-        raise ProcedureError(f"procedure {name!r} runs on rig {procedure.rig!r}, but the configuration selects "
-                             f"rig={cfg.rig!r} (leave rig unset: the procedure selects its own)")
-    if cfg.rig == "ems" and cfg.level not in ("mil", "sil"):
-        raise ProcedureError(f"the EMS rig runs at levels 'mil' and 'sil', not {cfg.level!r}")
-    if cfg.level == "hil":
-        if cfg.bus.clock != "realtime":
-            raise ProcedureError("level 'hil' drives real hardware, which runs in real time: set bus.clock=realtime")
-        if not cfg.bus.channel:
-            raise ProcedureError("level 'hil' needs the real bus in bus.channel (e.g. bus.interface=socketcan "
-                                 "bus.channel=can0); the bench starts only the controller on it")
-    phases = procedure.phases(cfg)          # validates the schedule before any output exists
-    if cfg.level != "mil" and cfg.rig == "tray":
-        phases = [*phases, make_loop_timing_phase(cfg)]
+    phases = check_run(procedure, cfg)
     total_s = procedure.duration_s(cfg)
     out = fresh_run_dir(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,312 @@
+"""``DIR/report.html`` of a campaign: one self-contained page (figures as base64 PNG, no script, no network).
+
+Sections: the counts (outcome by agreement with ``[expect]``); verdict maps over the varied keys coloured
+by outcome (a strip for one key, a scatter for two, a pairs matrix for more; a run that disagrees with
+``[expect]`` is ringed in black); histograms of the key measurements (those ``[expect]`` names, then those
+with limits) stacked by outcome, with the procedure's limits drawn (a shaded band where the limit depends
+on the configuration) and ``[expect]``'s bounds dashed; the runs that disagree, with their reasons, links
+to their run directories and their re-run commands; and every run in a table.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+import math
+import os
+from collections import Counter
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bench.campaign_spec import CampaignSpec
+
+OUTCOME_COLOURS = {"PASS": "#2ca02c", "FAIL": "#d62728", "ERROR": "#9467bd", "ABORTED": "#ff7f0e"}
+OTHER_COLOUR = "#7f7f7f"
+MAX_HISTOGRAMS = 12
+MAX_PAIR_KEYS = 6
+
+
+def _colour(outcome: str) -> str:
+    return OUTCOME_COLOURS.get(outcome, OTHER_COLOUR)
+
+
+def _png(fig: Any) -> str:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+    return base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+def _is_num(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+def _axis_values(rows: Sequence[Mapping[str, Any]], key: str) -> tuple[np.ndarray, list[str] | None]:
+    """Positions of every row on a key's axis: the number, or the category's index (with its labels)."""
+    vals = [r.get("values", {}).get(key) for r in rows]
+    if all(_is_num(v) for v in vals):
+        return np.array(vals, dtype=float), None
+    cats = sorted({str(v) for v in vals})
+    return np.array([cats.index(str(v)) for v in vals], dtype=float), cats
+
+
+def verdict_map(rows: Sequence[Mapping[str, Any]], keys: Sequence[str]) -> str | None:
+    """Base64 PNG of the verdict map over ``keys`` (None without varied keys or rows)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
+
+    if not keys or not rows:
+        return None
+    keys = list(keys)[:MAX_PAIR_KEYS]
+    outcomes = [str(r.get("outcome")) for r in rows]
+    colours = [_colour(o) for o in outcomes]
+    disagree = np.array([not r.get("agrees") for r in rows])
+    jitter_rng = np.random.default_rng(0)
+    axes_vals = {k: _axis_values(rows, k) for k in keys}
+
+    def jittered(k: str) -> np.ndarray:
+        v, cats = axes_vals[k]
+        return v + (jitter_rng.uniform(-0.25, 0.25, v.size) if cats is not None else 0.0)
+
+    def label_axis(ax: Any, k: str, which: str) -> None:
+        _, cats = axes_vals[k]
+        if cats is not None:
+            getattr(ax, f"set_{which}ticks")(range(len(cats)))
+            getattr(ax, f"set_{which}ticklabels")(cats, fontsize=8)
+        getattr(ax, f"set_{which}label")(k)
+
+    def dots(ax: Any, x: np.ndarray, y: np.ndarray) -> None:
+        ax.scatter(x, y, c=colours, s=28, alpha=0.85, edgecolors="none")
+        if disagree.any():
+            ax.scatter(x[disagree], y[disagree], s=90, facecolors="none", edgecolors="black", linewidths=1.3)
+
+    if len(keys) == 1:
+        fig, ax = plt.subplots(figsize=(9, 3.2), constrained_layout=True)
+        order = [o for o in OUTCOME_COLOURS if o in outcomes] + sorted(set(outcomes) - set(OUTCOME_COLOURS))
+        y = np.array([order.index(o) for o in outcomes], dtype=float) + jitter_rng.uniform(-0.2, 0.2, len(rows))
+        dots(ax, jittered(keys[0]), y)
+        ax.set_yticks(range(len(order)))
+        ax.set_yticklabels(order)
+        ax.set_ylim(-0.6, len(order) - 0.4)
+        label_axis(ax, keys[0], "x")
+        ax.set_title(f"verdict by {keys[0]} ({len(rows)} runs)")
+    elif len(keys) == 2:
+        fig, ax = plt.subplots(figsize=(7.5, 6), constrained_layout=True)
+        dots(ax, jittered(keys[0]), jittered(keys[1]))
+        label_axis(ax, keys[0], "x")
+        label_axis(ax, keys[1], "y")
+        ax.set_title(f"verdict over {keys[0]} x {keys[1]} ({len(rows)} runs)")
+    else:
+        n = len(keys)
+        fig, grid = plt.subplots(n, n, figsize=(2.4 * n, 2.4 * n), constrained_layout=True, squeeze=False)
+        for i, ki in enumerate(keys):
+            for j, kj in enumerate(keys):
+                ax = grid[i][j]
+                if j > i:
+                    ax.axis("off")
+                    continue
+                if i == j:
+                    v, _ = axes_vals[ki]
+                    groups = [v[np.array(outcomes) == o] for o in OUTCOME_COLOURS]
+                    ax.hist(groups, bins=12, stacked=True, color=list(OUTCOME_COLOURS.values()))
+                else:
+                    dots(ax, jittered(kj), jittered(ki))
+                if i == n - 1:
+                    label_axis(ax, kj, "x")
+                else:
+                    ax.set_xticklabels([])
+                if j == 0 and i != 0:
+                    label_axis(ax, ki, "y")
+                ax.tick_params(labelsize=7)
+        fig.suptitle(f"verdict over {n} varied keys ({len(rows)} runs)")
+        ax = grid[0][n - 1]
+    handles = [Line2D([], [], marker="o", ls="", color=c, label=o) for o, c in OUTCOME_COLOURS.items()
+               if o in outcomes]
+    if disagree.any():
+        handles.append(Line2D([], [], marker="o", ls="", markerfacecolor="none", markeredgecolor="black",
+                              markersize=9, label="disagrees with [expect]"))
+    fig.legend(handles=handles, loc="upper right", fontsize=8, framealpha=0.9)
+    return _png(fig)
+
+
+def _expect_bounds(spec: CampaignSpec) -> dict[str, list[float]]:
+    """Numeric bounds [expect] puts on measurements (to draw them)."""
+    out: dict[str, list[float]] = {}
+    for case in spec.expect.cases:
+        for check in case.checks:
+            for b in (check.lo, check.hi):
+                if _is_num(b):
+                    out.setdefault(check.name, []).append(float(b))  # type: ignore[arg-type]
+    return out
+
+
+def key_measurements(spec: CampaignSpec, rows: Sequence[Mapping[str, Any]]) -> list[str]:
+    """Numeric measurements worth a histogram: those [expect] names, then those with limits, then others."""
+    numeric: dict[str, None] = {}
+    for r in rows:
+        for k, v in r.get("measurements", {}).items():
+            if _is_num(v):
+                numeric[k] = None
+    named = {c.name for case in spec.expect.cases for c in case.checks} | {
+        n for e in spec.expect.exprs() for n in e.names}
+    limited = {k for r in rows for k in r.get("limits", {})}
+    ranked = sorted(numeric, key=lambda k: (k not in named, k not in limited))
+    return ranked[:MAX_HISTOGRAMS]
+
+
+def histograms(spec: CampaignSpec, rows: Sequence[Mapping[str, Any]]) -> str | None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = key_measurements(spec, rows)
+    if not names:
+        return None
+    cols = min(3, len(names))
+    nrows = math.ceil(len(names) / cols)
+    fig, grid = plt.subplots(nrows, cols, figsize=(4.3 * cols, 3.0 * nrows), constrained_layout=True,
+                             squeeze=False)
+    bounds = _expect_bounds(spec)
+    for ax in grid.flat[len(names):]:
+        ax.axis("off")
+    for ax, name in zip(grid.flat, names, strict=False):
+        vals = [(r.get("measurements", {}).get(name), str(r.get("outcome"))) for r in rows]
+        finite = [(float(v), o) for v, o in vals if _is_num(v) and math.isfinite(v)]
+        dropped = sum(1 for v, _ in vals if _is_num(v) and not math.isfinite(v))
+        if finite:
+            data = np.array([v for v, _ in finite])
+            lo, hi = float(data.min()), float(data.max())
+            edges = np.linspace(lo, hi if hi > lo else lo + 1e-9, 21)
+            groups = [[v for v, o in finite if o == out] for out in OUTCOME_COLOURS]
+            ax.hist(groups, bins=edges, stacked=True, color=list(OUTCOME_COLOURS.values()), label=list(OUTCOME_COLOURS))
+        limits = [r.get("limits", {}).get(name) for r in rows if r.get("limits", {}).get(name)]
+        for side in (0, 1):
+            xs = sorted({lim[side] for lim in limits if lim[side] is not None and math.isfinite(lim[side])})
+            if not xs:
+                continue
+            if xs[-1] - xs[0] <= 1e-12 * max(1.0, abs(xs[0])):
+                ax.axvline(xs[0], color="black", lw=1.5)
+            else:
+                ax.axvspan(xs[0], xs[-1], color="black", alpha=0.12, lw=0)
+                ax.axvline(xs[0], color="black", lw=0.8, ls=":")
+                ax.axvline(xs[-1], color="black", lw=0.8, ls=":")
+        for b in bounds.get(name, []):
+            ax.axvline(b, color="#1f77b4", lw=1.5, ls="--")
+        title = name + (f" ({dropped} infinite not shown)" if dropped else "")
+        ax.set_title(title, fontsize=9)
+        ax.tick_params(labelsize=7)
+    fig.suptitle("key measurements by outcome: limits in black (shaded where they depend on the configuration), "
+                 "[expect] bounds dashed blue", fontsize=9)
+    return _png(fig)
+
+
+def _cell(v: Any) -> str:
+    if isinstance(v, float):
+        return html.escape(f"{v:.5g}")
+    if isinstance(v, list):
+        return html.escape("[" + ", ".join(f"{x:.4g}" if isinstance(x, float) else str(x) for x in v) + "]")
+    return html.escape("" if v is None else str(v))
+
+
+def _link(out_dir: Path, run_dir: str) -> str:
+    rel = os.path.relpath(run_dir, out_dir)
+    return (f'<a href="{html.escape(rel)}/">{html.escape(rel)}</a> '
+            f'(<a href="{html.escape(rel)}/record.json">record</a>)')
+
+
+CSS = """
+body{font-family:system-ui,sans-serif;margin:1.5em;color:#222;max-width:1400px}
+table{border-collapse:collapse;margin:.5em 0 1.2em}th,td{border:1px solid #ccc;padding:3px 7px;font-size:13px;
+text-align:left;vertical-align:top}th{background:#f2f2f2}td.PASS{color:#2ca02c;font-weight:600}
+td.FAIL{color:#d62728;font-weight:600}td.ERROR{color:#9467bd;font-weight:600}code{font-size:12px}
+img{max-width:100%;border:1px solid #ddd;margin:.3em 0}.warn{background:#fff3cd;padding:.5em;border:1px solid #e0c36b}
+"""
+
+
+def render(spec: CampaignSpec, rows: Sequence[Mapping[str, Any]], *, total: int, interrupted: bool,
+           value_keys: Sequence[str], out_dir: Path) -> str:
+    rows = sorted(rows, key=lambda r: r["run"])
+    counts = Counter((str(r.get("outcome")), bool(r.get("agrees"))) for r in rows)
+    outcomes = sorted({o for o, _ in counts}, key=lambda o: (o not in OUTCOME_COLOURS, o))
+    h: list[str] = ["<!DOCTYPE html><html><head><meta charset='utf-8'>",
+                    f"<title>campaign {html.escape(spec.procedure)}</title><style>{CSS}</style></head><body>",
+                    f"<h1>Campaign: {html.escape(spec.procedure)}</h1>"]
+    if spec.description:
+        h.append(f"<p>{html.escape(spec.description)}</p>")
+    h.append(f"<p>spec <code>{html.escape(spec.path)}</code>, hash <code>{spec.spec_hash[:12]}</code>, seed "
+             f"{spec.seed}, {spec.grid_size} grid point(s) x {spec.runs} run(s) = {total} runs.</p>")
+    if len(rows) < total:
+        h.append(f"<p class='warn'>{len(rows)} of {total} runs recorded"
+                 f"{' (interrupted; re-run with the same --out to resume)' if interrupted else ''}.</p>")
+    h.append("<h2>Counts</h2><table id='counts'><thead><tr><th>outcome</th><th>agrees with [expect]</th>"
+             "<th>disagrees</th><th>total</th></tr></thead><tbody>")
+    for o in outcomes:
+        a, d = counts.get((o, True), 0), counts.get((o, False), 0)
+        h.append(f"<tr><td class='{html.escape(o)}'>{html.escape(o)}</td><td>{a}</td><td>{d}</td><td>{a + d}</td></tr>")
+    n_agree = sum(v for (_, a), v in counts.items() if a)
+    h.append(f"<tr><th>all</th><th>{n_agree}</th><th>{len(rows) - n_agree}</th><th>{len(rows)}</th></tr>"
+             "</tbody></table>")
+    h.append("<h2>Expectation</h2><ul>")
+    from bench.campaign import _case_text
+
+    for case in spec.expect.cases:
+        h.append(f"<li><code>{html.escape(_case_text(case))}</code></li>")
+    h.append("</ul>")
+    varied = [a.key for a in spec.axes]
+    fig = verdict_map(rows, varied)
+    h.append("<h2>Verdict map</h2>")
+    h.append(f"<img id='verdict-map' alt='verdict map' src='data:image/png;base64,{fig}'>" if fig
+             else "<p>No varied keys.</p>")
+    hist = histograms(spec, rows)
+    h.append("<h2>Key measurements</h2>")
+    h.append(f"<img id='histograms' alt='histograms' src='data:image/png;base64,{hist}'>" if hist
+             else "<p>No numeric measurements.</p>")
+    bad = [r for r in rows if not r.get("agrees")]
+    h.append(f"<h2>Runs that disagree with [expect] ({len(bad)})</h2>")
+    if bad:
+        h.append("<table id='disagree'><thead><tr><th>run</th>" + "".join(f"<th>{html.escape(k)}</th>" for k in value_keys)
+                 + "<th>outcome</th><th>expected</th><th>what differs</th><th>reason</th><th>run directory</th>"
+                   "<th>re-run</th></tr></thead><tbody>")
+        for r in bad:
+            o = str(r.get("outcome"))
+            h.append(f"<tr><td>{r['run']}</td>" + "".join(f"<td>{_cell(r.get('values', {}).get(k))}</td>"
+                                                          for k in value_keys)
+                     + f"<td class='{html.escape(o)}'>{html.escape(o)}</td><td>{_cell(r.get('expected'))}</td>"
+                       f"<td>{_cell(r.get('why'))}</td><td>{_cell(r.get('reason'))}</td>"
+                       f"<td>{_link(out_dir, str(r.get('run_dir')))}</td><td><code>{_cell(r.get('rerun'))}</code></td></tr>")
+        h.append("</tbody></table>")
+    else:
+        h.append("<p>None: every recorded run met its expectation.</p>")
+    names = key_measurements(spec, rows)
+    h.append(f"<h2>All runs ({len(rows)})</h2><details open><summary>table</summary><table id='runs'><thead><tr>"
+             "<th>run</th>" + "".join(f"<th>{html.escape(k)}</th>" for k in value_keys)
+             + "<th>outcome</th><th>expected</th><th>agrees</th>" + "".join(f"<th>{html.escape(n)}</th>" for n in names)
+             + "<th>wall s</th><th>run directory</th></tr></thead><tbody>")
+    for r in rows:
+        o = str(r.get("outcome"))
+        h.append(f"<tr><td>{r['run']}</td>" + "".join(f"<td>{_cell(r.get('values', {}).get(k))}</td>" for k in value_keys)
+                 + f"<td class='{html.escape(o)}'>{html.escape(o)}</td><td>{_cell(r.get('expected'))}</td>"
+                   f"<td>{'yes' if r.get('agrees') else 'NO'}</td>"
+                 + "".join(f"<td>{_cell(r.get('measurements', {}).get(n))}</td>" for n in names)
+                 + f"<td>{_cell(r.get('wall_s'))}</td><td>{_link(out_dir, str(r.get('run_dir')))}</td></tr>")
+    h.append("</tbody></table></details></body></html>")
+    return "\n".join(h)
+
+
+def write_report(path: Path, *, spec: CampaignSpec, rows: Sequence[Mapping[str, Any]], total: int,
+                 interrupted: bool, value_keys: Sequence[str]) -> None:
+    from bench.campaign import atomic_write
+
+    text = render(spec, rows, total=total, interrupted=interrupted, value_keys=value_keys, out_dir=path.parent)
+    atomic_write(path, text.encode())
+

@@ -1,0 +1,128 @@
+"""Benchmark: campaign throughput at ``mil`` against N times a single warm run's speed.
+
+    python -m bench.perf_campaign [--workers 2] [--runs 24] [--rounds 2] [--set KEY=VALUE ...]
+
+Each round measures, back to back: (1) a single warm run's wall time in this process (imports and one
+run first, then the median of ``--single`` runs), and (2) a campaign of ``--runs`` runs on an embedded
+cluster of ``--workers`` workers (lean mode, no figures). It prints the campaign's steady throughput
+(runs finished between the first run's start and the last run's end, from the journal's timestamps),
+the same including the cluster's start, the ratio to ``workers x`` the single speed, and where the rest
+goes: the runs' own wall time on the workers against the single run's (CPU contention: the campaign
+process, the scheduler and the nannies share the cores), the idle gap between a worker's consecutive
+runs (scheduling, result transfer, the client's loop and journal), each worker's warm-up, the parquet
+and report writing. Figures are printed, never asserted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from bench.campaign import CampaignOutcome, run_campaign, write_parquet
+from bench.campaign_spec import parse_spec, plan
+
+BASE = ("level=mil", "levitation.hold_s=0.5")
+
+
+def single_run_s(overrides: Sequence[str], repeats: int) -> list[float]:
+    """Wall seconds of ``repeats`` lean levitation runs in this (warm) process, after one unmeasured run."""
+    from bench.campaign_worker import LEAN_OVERRIDES, quiet_openhtf, warm_up
+    from bench.runner import run_procedure
+
+    warm_up()
+    quiet_openhtf()
+    times = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for i in range(repeats + 1):
+            t0 = time.perf_counter()
+            run_procedure("levitation", Path(tmp) / f"r{i}", overrides=[*overrides, *LEAN_OVERRIDES],
+                          progress=False, figures=False)
+            if i:
+                times.append(time.perf_counter() - t0)
+    return times
+
+
+def campaign_round(workers: int, runs: int, seed: int, extra: Sequence[str]) -> tuple[CampaignOutcome, float, Path]:
+    data: dict[str, Any] = {"campaign": {"procedure": "levitation", "runs": runs, "seed": seed},
+                            "set": dict(o.split("=", 1) for o in (*BASE, *extra)),
+                            "vary": {"controller.kd_a_s_per_m": {"uniform": [9.0, 11.0]}}}
+    for k, v in data["set"].items():
+        data["set"][k] = json.loads(v) if v[:1].isdigit() or v[:1] in "-[" else v
+    spec = parse_spec(data)
+    tmp = Path(tempfile.mkdtemp(prefix="perf-campaign-"))
+    t0 = time.perf_counter()
+    result = run_campaign(spec, tmp / "c", workers=workers, progress=False, plans_configs=plan(spec))
+    return result, time.perf_counter() - t0, tmp / "c"
+
+
+def analyse(result: CampaignOutcome, wall_s: float, out: Path, single_s: float, workers: int) -> dict[str, float]:
+    rows = [r for r in result.rows.values() if r.get("started")]
+    first, last = min(r["started"] for r in rows), max(r["ended"] for r in rows)
+    steady = len(rows) / (last - first) * 60
+    run_walls = [r["wall_s"] for r in rows]
+    by_worker: dict[str, list[dict[str, Any]]] = {}
+    for r in rows:
+        by_worker.setdefault(r["worker"], []).append(r)
+    gaps = []
+    first_runs, later_runs = [], []
+    for wrows in by_worker.values():
+        wrows.sort(key=lambda r: r["started"])
+        gaps += [b["started"] - a["ended"] for a, b in zip(wrows, wrows[1:], strict=False)]
+        first_runs.append(wrows[0]["wall_s"])
+        later_runs += [r["wall_s"] for r in wrows[1:]]
+    t0 = time.perf_counter()
+    write_parquet(out / "bench.parquet", rows, ["controller.kd_a_s_per_m"])
+    parquet_s = time.perf_counter() - t0
+    ideal = workers * 60 / single_s
+    return {"single_run_s": single_s, "ideal_runs_per_min": ideal, "steady_runs_per_min": steady,
+            "ratio_steady": steady / ideal, "total_runs_per_min": len(rows) / wall_s * 60,
+            "ratio_total": len(rows) / wall_s * 60 / ideal, "campaign_wall_s": wall_s, "span_s": last - first,
+            "run_wall_median_s": statistics.median(run_walls),
+            "first_run_on_worker_median_s": statistics.median(first_runs),
+            "later_runs_median_s": statistics.median(later_runs) if later_runs else float("nan"),
+            "gap_between_runs_median_ms": statistics.median(gaps) * 1e3 if gaps else float("nan"),
+            "gap_between_runs_max_ms": max(gaps) * 1e3 if gaps else float("nan"),
+            "warm_up_s_per_worker": max(result.warm_setup_s) if result.warm_setup_s else float("nan"),
+            "start_and_finish_s": wall_s - (last - first), "parquet_write_s": parquet_s,
+            **{f"stage_{k}_s": v for k, v in result.stages_s.items()}}
+
+
+def cold_import_s() -> float:
+    """Seconds a fresh interpreter takes to import the worker module (what a cold worker pays per process)."""
+    code = "import time; t=time.perf_counter(); import bench.campaign_worker; print(time.perf_counter()-t)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=300)
+    return float(out.stdout.strip().splitlines()[-1])
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bench.perf_campaign", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--runs", type=int, default=24, help="runs per campaign")
+    ap.add_argument("--single", type=int, default=5, help="single runs per round (median)")
+    ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--set", dest="extra", action="append", default=[], metavar="KEY=VALUE")
+    args = ap.parse_args(argv)
+    print(f"cold import of the worker module: {cold_import_s():.2f} s (paid once per worker process)")
+    overrides = [*BASE, *args.extra]
+    for k in range(args.rounds):
+        singles = single_run_s(overrides, args.single)
+        single = statistics.median(singles)
+        result, wall, out = campaign_round(args.workers, args.runs, k + 1, args.extra)
+        singles_after = single_run_s(overrides, args.single)
+        figs = analyse(result, wall, out, statistics.median([*singles, *singles_after]), args.workers)
+        print(f"round {k + 1}: single warm run {single:.3f} s before, {statistics.median(singles_after):.3f} s after")
+        for name, value in figs.items():
+            print(f"  {name:32s} {value:10.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
