@@ -134,7 +134,10 @@ def verdict_map(rows: Sequence[Mapping[str, Any]], keys: Sequence[str]) -> str |
     if disagree.any():
         handles.append(Line2D([], [], marker="o", ls="", markerfacecolor="none", markeredgecolor="black",
                               markersize=9, label="disagrees with [expect]"))
-    fig.legend(handles=handles, loc="upper right", fontsize=8, framealpha=0.9)
+    if len(keys) <= 2:
+        ax.legend(handles=handles, loc="best", fontsize=8, framealpha=0.9)
+    else:
+        fig.legend(handles=handles, loc="upper right", fontsize=8, framealpha=0.9)
     return _png(fig)
 
 
@@ -183,25 +186,42 @@ def histograms(spec: CampaignSpec, rows: Sequence[Mapping[str, Any]]) -> str | N
         vals = [(r.get("measurements", {}).get(name), str(r.get("outcome"))) for r in rows]
         finite = [(float(v), o) for v, o in vals if _is_num(v) and math.isfinite(v)]
         dropped = sum(1 for v, _ in vals if _is_num(v) and not math.isfinite(v))
+        limits = [r.get("limits", {}).get(name) for r in rows if r.get("limits", {}).get(name)]
+        lines = [(lim[side], "limit") for lim in limits for side in (0, 1)
+                 if lim[side] is not None and math.isfinite(lim[side])]
+        lines += [(b, "expect") for b in bounds.get(name, [])]
         if finite:
             data = np.array([v for v, _ in finite])
             lo, hi = float(data.min()), float(data.max())
-            edges = np.linspace(lo, hi if hi > lo else lo + 1e-9, 21)
+        else:
+            xs = [x for x, _ in lines] or [0.0]
+            lo, hi = min(xs), max(xs)
+        span = max(hi - lo, 1e-3 * max(abs(lo), abs(hi)), 1e-9)
+        view = [lo - 0.1 * span, hi + 0.1 * span]
+        near = [x for x, _ in lines if lo - 3 * span <= x <= hi + 3 * span]
+        view = [min([view[0], *(x - 0.05 * span for x in near)]), max([view[1], *(x + 0.05 * span for x in near)])]
+        if finite:
+            edges = np.linspace(lo, lo + span if hi == lo else hi, 21) if hi > lo else np.linspace(
+                lo - 0.5 * span, lo + 0.5 * span, 3)
             groups = [[v for v, o in finite if o == out] for out in OUTCOME_COLOURS]
-            ax.hist(groups, bins=edges, stacked=True, color=list(OUTCOME_COLOURS.values()), label=list(OUTCOME_COLOURS))
-        limits = [r.get("limits", {}).get(name) for r in rows if r.get("limits", {}).get(name)]
-        for side in (0, 1):
-            xs = sorted({lim[side] for lim in limits if lim[side] is not None and math.isfinite(lim[side])})
+            ax.hist(groups, bins=edges, stacked=True, color=list(OUTCOME_COLOURS.values()))
+        ax.set_xlim(*view)
+        off_scale: list[str] = []
+        for kind in ("limit", "expect"):
+            xs = sorted({x for x, k in lines if k == kind})
             if not xs:
                 continue
-            if xs[-1] - xs[0] <= 1e-12 * max(1.0, abs(xs[0])):
-                ax.axvline(xs[0], color="black", lw=1.5)
-            else:
-                ax.axvspan(xs[0], xs[-1], color="black", alpha=0.12, lw=0)
-                ax.axvline(xs[0], color="black", lw=0.8, ls=":")
-                ax.axvline(xs[-1], color="black", lw=0.8, ls=":")
-        for b in bounds.get(name, []):
-            ax.axvline(b, color="#1f77b4", lw=1.5, ls="--")
+            colour, style = ("black", "-") if kind == "limit" else ("#1f77b4", "--")
+            inside = [x for x in xs if view[0] <= x <= view[1]]
+            if kind == "limit" and len(inside) > 1 and inside[-1] - inside[0] < 0.5 * span and \
+                    len({x for x, k in lines if k == kind}) > 2:
+                ax.axvspan(inside[0], inside[-1], color="black", alpha=0.12, lw=0)  # a limit that varies
+            for x in inside:
+                ax.axvline(x, color=colour, lw=1.5, ls=style)
+            off_scale += [f"{kind} {x:.4g} {'<' if x < view[0] else '>'}" for x in xs if x not in inside]
+        if off_scale:
+            ax.text(0.98, 0.95, "off scale: " + ", ".join(off_scale[:3]), transform=ax.transAxes, ha="right",
+                    va="top", fontsize=7, color="#444")
         title = name + (f" ({dropped} infinite not shown)" if dropped else "")
         ax.set_title(title, fontsize=9)
         ax.tick_params(labelsize=7)
