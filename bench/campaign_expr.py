@@ -123,6 +123,8 @@ def _check(node: ast.AST, names: set[str], source: str) -> None:
         name = _dotted(node)
         if name is None:
             raise bad("an attribute of a non-name")
+        if any(part.startswith("_") for part in name.split(".")):
+            raise bad(f"the name {name!r} (names never start with '_')")
         if name not in CONSTANTS and name not in FUNCTIONS:
             names.add(name)
         elif name in FUNCTIONS:

@@ -1,0 +1,309 @@
+"""Campaigns end to end on real Dask clusters (mil, 2 workers, short levitations): expectations that
+runs disagree with (exit 1, listed, full artefacts kept for them only), re-running a run alone, resume
+(skips what is recorded, reproduces what it reruns, refuses another spec), Ctrl-C (no process left,
+parquet readable), an external scheduler and worker started here on 127.0.0.1, an ERROR run recorded
+with its reason, and the report in headless Chromium."""
+
+from __future__ import annotations
+
+import json
+import os
+import shlex
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import pyarrow.parquet as pq
+import pytest
+
+from tests.browser_cdp import Browser, find_chromium
+
+ROOT = Path(__file__).resolve().parents[2]
+DISAGREE_SPEC = """
+[campaign]
+procedure = "levitation"
+runs = 2
+seed = 3
+description = "test: the expectation is wrong for the stiff gain on purpose"
+[set]
+level = "mil"
+"levitation.hold_s" = 0.5
+[vary."controller.kp_a_per_m"]
+values = [1300.0, 1700.0]
+[vary."controller.kd_a_s_per_m"]
+uniform = [9.0, 11.0]
+[[expect.case]]
+when = "controller.kp_a_per_m > 1500"
+outcome = "FAIL"
+[[expect.case]]
+outcome = "PASS"
+measurements.hover_gap_mm = [4.95, 5.05]
+"""
+
+
+def campaign(*args: str, timeout: float = 400) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "bench.cli", "campaign", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT, check=False)
+
+
+def rows_of(out: Path) -> list[dict[str, Any]]:
+    return sorted(pq.read_table(out / "campaign.parquet").to_pylist(), key=lambda r: r["run"])
+
+
+def journal_lines(out: Path) -> list[str]:
+    return [line for line in (out / "results.jsonl").read_text().splitlines() if line.strip()]
+
+
+@pytest.fixture(scope="module")
+def disagree(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, subprocess.CompletedProcess[str]]:
+    base = tmp_path_factory.mktemp("campaign")
+    spec = base / "disagree.toml"
+    spec.write_text(DISAGREE_SPEC)
+    out = base / "out"
+    res = campaign(str(spec), "--out", str(out), "--workers", "2", "--quiet")
+    return spec, out, res
+
+
+def test_runs_that_disagree_exit_1_are_listed_and_keep_their_artefacts(
+        disagree: tuple[Path, Path, subprocess.CompletedProcess[str]]) -> None:
+    _, out, res = disagree
+    assert res.returncode == 1, res.stderr[-3000:]
+    rows = rows_of(out)
+    assert [r["run"] for r in rows] == [0, 1, 2, 3]
+    assert all(r["outcome"] == "PASS" for r in rows), [r["reason"] for r in rows]
+    assert [r["agrees"] for r in rows] == [True, True, False, False]
+    assert [r["expected"] for r in rows[2:]] == ["FAIL", "FAIL"]
+    assert rows[0]["expected"] == "PASS; 4.95 <= hover_gap_mm <= 5.05"
+    assert all(4.95 <= r["m.hover_gap_mm"] <= 5.05 for r in rows)
+    for r in rows[2:]:
+        assert f"run {r['run']} (controller.kp_a_per_m=1700" in res.stdout
+        assert r["rerun"] in res.stdout
+        assert "expected FAIL, got PASS" in r["why"]
+        assert r["kept"]
+        assert (Path(r["run_dir"]) / "trace.npz").exists()
+        assert list((Path(r["run_dir"]) / "figures").glob("*.png"))
+    for r in rows[:2]:
+        assert not r["kept"]
+        names = {p.name for p in Path(r["run_dir"]).iterdir()}
+        assert {"record.json", "junit.xml", "events.json"} <= names and "trace.npz" not in names
+    meta = json.loads((out / "campaign.json").read_text())
+    assert meta["status"] == "complete" and meta["disagree"] == 2 and len(meta["plan"]) == 4
+    # every run on a warm worker: two workers, each starting its runs in turn
+    assert {r["worker_run"] for r in rows} <= {1, 2, 3} and len({r["worker"] for r in rows}) == 2
+
+
+def test_a_run_rerun_alone_gives_the_same_measurements(
+        disagree: tuple[Path, Path, subprocess.CompletedProcess[str]], tmp_path: Path) -> None:
+    _, out, _ = disagree
+    row = rows_of(out)[1]
+    argv = shlex.split(row["rerun"])
+    argv[argv.index("--out") + 1] = str(tmp_path / "alone")
+    res = subprocess.run([sys.executable, "-m", "bench.cli", *argv[1:], "--no-figures", "--quiet"],
+                         capture_output=True, text=True, timeout=300, cwd=ROOT, check=False)
+    assert res.returncode == 0, res.stderr[-2000:]
+    record = json.loads((tmp_path / "alone" / "record.json").read_text())
+    alone = {name: m.get("measured_value") for phase in record["phases"]
+             for name, m in phase["measurements"].items()}
+    campaign_values = {k[2:]: v for k, v in row.items() if k.startswith("m.")}
+    assert campaign_values.keys() == alone.keys()
+    for name, value in campaign_values.items():
+        assert alone[name] == value, name             # bit for bit: the same seed and configuration
+    assert record["metadata"]["bench_config"]["sensors"]["seed"] == row["seed"]
+
+
+def test_another_spec_into_a_campaign_directory_is_refused(
+        disagree: tuple[Path, Path, subprocess.CompletedProcess[str]], tmp_path: Path) -> None:
+    _, out, _ = disagree
+    other = tmp_path / "other.toml"
+    other.write_text(DISAGREE_SPEC.replace("runs = 2", "runs = 3"))
+    meta = (out / "campaign.json").read_bytes()
+    journal = (out / "results.jsonl").read_bytes()
+    res = campaign(str(other), "--out", str(out), "--workers", "2")
+    assert res.returncode == 2
+    assert "holds another campaign" in res.stderr
+    assert (out / "campaign.json").read_bytes() == meta and (out / "results.jsonl").read_bytes() == journal
+
+
+def test_report_in_headless_chromium(disagree: tuple[Path, Path, subprocess.CompletedProcess[str]],
+                                     tmp_path: Path) -> None:
+    if find_chromium() is None:
+        pytest.skip("no Chromium installed (apt-get install chromium; .ci/run installs it)")
+    _, out, _ = disagree
+    with Browser() as browser:
+        page = browser.open((out / "report.html").as_uri())
+        counts = page.evaluate("document.querySelectorAll('#counts tbody tr').length")
+        disagreeing = page.evaluate("Array.from(document.querySelectorAll('#disagree tbody tr'))"
+                                    ".map(r => r.cells[0].textContent)")
+        runs = page.evaluate("document.querySelectorAll('#runs tbody tr').length")
+        images = page.images()
+        links = page.evaluate("Array.from(document.querySelectorAll('#disagree a')).map(a => a.href)")
+        shot = page.screenshot(tmp_path / "report.png")
+    assert counts == 2                      # PASS, and the total line
+    assert disagreeing == ["2", "3"]
+    assert runs == 4
+    assert {i["id"] for i in images} == {"verdict-map", "histograms"}
+    assert all(i["complete"] and i["width"] > 0 and i["height"] > 0 for i in images), images
+    assert links and all(Path(link.removeprefix("file://")).exists() for link in links if link.endswith(".json"))
+    assert page_resources_offline(out)
+    assert shot.stat().st_size > 20_000
+    shutil.copy(shot, Path(os.environ.get("CAMPAIGN_SCREENSHOT_DIR", tmp_path)) / "campaign-report.png")
+
+
+def page_resources_offline(out: Path) -> bool:
+    """The report references nothing outside itself but its own run directories (no CDN, no script)."""
+    text = (out / "report.html").read_text()
+    return "http://" not in text and "https://" not in text and "<script" not in text
+
+
+# --- Ctrl-C ---------------------------------------------------------------------------------------------
+
+
+def descendants(pid: int) -> set[int]:
+    """Every process below ``pid`` (by the ppid of /proc/*/stat)."""
+    parents: dict[int, int] = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                raw = Path(f"/proc/{entry}/stat").read_bytes()
+            except OSError:
+                continue
+            parents[int(entry)] = int(raw[raw.rfind(b")") + 2:].split()[1])
+    out: set[int] = set()
+    frontier = {pid}
+    while frontier:
+        frontier = {p for p, pp in parents.items() if pp in frontier} - out
+        out |= frontier
+    return out
+
+
+def alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_bytes()
+    except OSError:
+        return False
+    return state[state.rfind(b")") + 2:].split()[0] not in (b"Z", b"X")
+
+
+def test_ctrl_c_stops_cleanly_then_a_rerun_resumes_and_reproduces(
+        disagree: tuple[Path, Path, subprocess.CompletedProcess[str]], tmp_path: Path) -> None:
+    """Ctrl-C to the campaign's process group (as a terminal sends it) while runs are going: exit 1, no
+    process left, the parquet readable with exactly the journal's runs, status interrupted. The same
+    command again resumes: runs only the missing ones, and run i of this spec reproduces run i of the
+    module's campaign (same campaign seed: the same draws, sensor seed and measurements)."""
+    spec = tmp_path / "long.toml"
+    spec.write_text(DISAGREE_SPEC.replace("runs = 2", "runs = 4"))
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "bench.cli", "campaign", str(spec), "--out", str(out),
+                             "--workers", "2", "--quiet"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 300
+        seen: set[int] = set()
+        while time.monotonic() < deadline:
+            seen |= descendants(proc.pid)
+            if (out / "results.jsonl").exists() and len(journal_lines(out)) >= 2:
+                break
+            assert proc.poll() is None, proc.communicate()
+            time.sleep(0.2)
+        seen |= descendants(proc.pid)
+        assert len(seen) >= 2, "the campaign's worker processes were not seen"
+        os.killpg(proc.pid, signal.SIGINT)        # as a terminal does: the whole process group
+        stdout, stderr = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 1, stderr[-3000:]
+    assert "Ctrl-C: no new runs" in stderr
+    assert "interrupted" in stdout
+    deadline = time.monotonic() + 10
+    while any(alive(p) for p in seen) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not [p for p in seen if alive(p)], "processes left behind"
+    rows = rows_of(out)
+    done = {json.loads(line)["run"] for line in journal_lines(out)}
+    assert 2 <= len(rows) < 8 and {r["run"] for r in rows} == done
+    assert json.loads((out / "campaign.json").read_text())["status"] == "interrupted"
+    assert (out / "report.html").exists()
+
+    res = campaign(str(spec), "--out", str(out), "--workers", "2", "--quiet")
+    assert res.returncode == 1, res.stderr[-3000:]          # the stiff-gain runs still disagree
+    assert f"resuming {out}: {len(rows)} of 8 runs recorded, {8 - len(rows)} to run" in res.stderr
+    after = rows_of(out)
+    assert [r["run"] for r in after] == list(range(8))
+    assert {r["run"]: r["m.hover_gap_mm"] for r in after if r["run"] in done} == \
+        {r["run"]: r["m.hover_gap_mm"] for r in rows}
+    assert json.loads((out / "campaign.json").read_text())["status"] == "complete"
+    first = rows_of(disagree[1])
+    for i in (0, 1):
+        assert after[i]["seed"] == first[i]["seed"]
+        assert {k: v for k, v in after[i].items() if k.startswith(("m.", "controller."))} == \
+            {k: v for k, v in first[i].items() if k.startswith(("m.", "controller."))}
+    n_dirs = len(list((out / "runs").iterdir()))
+    res = campaign(str(spec), "--out", str(out), "--workers", "2", "--quiet")
+    assert res.returncode == 1 and "8 of 8 runs recorded, 0 to run" in res.stderr
+    assert len(list((out / "runs").iterdir())) == n_dirs
+
+
+# --- an external scheduler and worker ---------------------------------------------------------------------
+
+
+EXTERNAL_SPEC = """
+[campaign]
+procedure = "levitation"
+seed = 11
+[set]
+"levitation.hold_s" = 0.5
+"bus.interface" = "socketcan"
+"bus.channel" = "vcan-campaign-none"
+[vary.level]
+values = ["mil", "sil"]
+[[expect.case]]
+when = "level == 'sil'"
+outcome = "ERROR"
+reason = "no network interface"
+[[expect.case]]
+outcome = "PASS"
+"""
+
+
+def test_external_scheduler_runs_the_campaign_and_records_an_error_run(tmp_path: Path) -> None:
+    """A scheduler and a worker started here on 127.0.0.1 (free ports), stopped by PID afterwards. The sil
+    run cannot open its bus: an ERROR with its reason, which this spec expects (exit 0)."""
+    dask = Path(sys.executable).with_name("dask")
+    sched_file = tmp_path / "scheduler.json"
+    procs = []
+    try:
+        procs.append(subprocess.Popen([str(dask), "scheduler", "--host", "127.0.0.1", "--port", "0",
+                                       "--no-dashboard", "--scheduler-file", str(sched_file)],
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT))
+        deadline = time.monotonic() + 60
+        while not sched_file.exists() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        address = json.loads(sched_file.read_text())["address"]
+        assert address.startswith("tcp://127.0.0.1:")
+        procs.append(subprocess.Popen([str(dask), "worker", "--scheduler-file", str(sched_file), "--nthreads", "1",
+                                       "--no-nanny", "--no-dashboard", "--host", "127.0.0.1"],
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT))
+        spec = tmp_path / "external.toml"
+        spec.write_text(EXTERNAL_SPEC)
+        out = tmp_path / "out"
+        res = campaign(str(spec), "--out", str(out), "--scheduler", address, "--quiet")
+        assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-3000:]
+        rows = rows_of(out)
+        assert [(r["outcome"], r["agrees"]) for r in rows] == [("PASS", True), ("ERROR", True)]
+        assert "no network interface 'vcan-campaign-none'" in rows[1]["reason"]
+        assert {r["worker"] for r in rows} == {rows[0]["worker"]} and rows[0]["worker"].startswith("tcp://127.0.0.1:")
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in reversed(procs):
+            try:
+                p.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
