@@ -5,7 +5,8 @@ and writes nothing); then the runs go to a Dask cluster, the embedded default a 
 127.0.0.1 (one single-threaded worker process per core, no dashboard) or an existing one
 (``--scheduler tcp://host:8786``). The client keeps two runs in flight per worker thread (one
 running, the next ready on the worker), so a Ctrl-C finds at most two runs per worker under way: the
-first lets them finish and submits no more, a second stops the workers at once. Each finished run is appended (one JSON line, flushed and fsynced)
+first lets them finish and submits no more, a second stops the workers at once. Each finished run is
+appended (one JSON line, flushed and fsynced)
 to ``DIR/results.jsonl``, written only by this process; ``DIR/campaign.parquet`` and ``DIR/report.html``
 are rewritten from it atomically (temporary file, fsync, rename). Re-running with the same ``--out``
 resumes: a run whose row is in the journal is not run again, after checking that ``DIR/campaign.json``
@@ -202,7 +203,8 @@ class CampaignProgress:
             return
         now = time.monotonic()
         step = max(1, self.total // 10)
-        if force or self.done - self._last_done >= step or (now - self._last_line >= 30 and self.done > self._last_done):
+        due = self.done - self._last_done >= step or (now - self._last_line >= 30 and self.done > self._last_done)
+        if force or due:
             self._last_line, self._last_done = now, self.done
             self.stream.write(self.line() + "\n")
             self.stream.flush()

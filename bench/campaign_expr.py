@@ -191,10 +191,10 @@ def _eval(node: ast.AST, env: Mapping[str, Any]) -> Any:
         left, right = _eval(node.left, env), _eval(node.right, env)
         if not (_is_number(left) and _is_number(right)):
             raise ExprError(f"arithmetic needs numbers, got {left!r} and {right!r}")
-        result = _BINOPS[type(node.op)](left, right)
-        if isinstance(result, float) and math.isinf(result) and math.isfinite(left) and math.isfinite(right):
+        number = _BINOPS[type(node.op)](left, right)
+        if isinstance(number, float) and math.isinf(number) and math.isfinite(left) and math.isfinite(right):
             raise ExprError("arithmetic overflow")
-        return result
+        return number
     if isinstance(node, ast.UnaryOp):
         value = _eval(node.operand, env)
         if isinstance(node.op, ast.Not):
@@ -210,12 +210,11 @@ def _eval(node: ast.AST, env: Mapping[str, Any]) -> Any:
                 if not _truth(result):
                     return result
             return result
-        result = False
         for v in node.values:
             result = _eval(v, env)
             if _truth(result):
                 return result
-        return result
+        return False
     if isinstance(node, ast.Compare):
         left = _eval(node.left, env)
         for op, comp in zip(node.ops, node.comparators, strict=True):

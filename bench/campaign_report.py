@@ -218,10 +218,11 @@ def histograms(spec: CampaignSpec, rows: Sequence[Mapping[str, Any]]) -> str | N
                 ax.axvspan(inside[0], inside[-1], color="black", alpha=0.12, lw=0)  # a limit that varies
             for x in inside:
                 ax.axvline(x, color=colour, lw=1.5, ls=style)
-            off_scale += [f"{kind} {x:.4g} {'<' if x < view[0] else '>'}" for x in xs if x not in inside]
+            off_scale += [f"{'<-' if x < view[0] else '->'} {kind} {x:.4g}" for x in xs if x not in inside]
         if off_scale:
-            ax.text(0.98, 0.95, "off scale: " + ", ".join(off_scale[:3]), transform=ax.transAxes, ha="right",
-                    va="top", fontsize=7, color="#444")
+            ax.text(0.98, 0.95, "off scale:\n" + "\n".join(dict.fromkeys(off_scale[:4])), transform=ax.transAxes,
+                    ha="right", va="top", fontsize=7, color="#444",
+                    bbox={"facecolor": "white", "alpha": 0.8, "lw": 0})
         title = name + (f" ({dropped} infinite not shown)" if dropped else "")
         ax.set_title(title, fontsize=9)
         ax.tick_params(labelsize=7)
@@ -294,7 +295,8 @@ def render(spec: CampaignSpec, rows: Sequence[Mapping[str, Any]], *, total: int,
     bad = [r for r in rows if not r.get("agrees")]
     h.append(f"<h2>Runs that disagree with [expect] ({len(bad)})</h2>")
     if bad:
-        h.append("<table id='disagree'><thead><tr><th>run</th>" + "".join(f"<th>{html.escape(k)}</th>" for k in value_keys)
+        key_heads = "".join(f"<th>{html.escape(k)}</th>" for k in value_keys)
+        h.append("<table id='disagree'><thead><tr><th>run</th>" + key_heads
                  + "<th>outcome</th><th>expected</th><th>what differs</th><th>reason</th><th>run directory</th>"
                    "<th>re-run</th></tr></thead><tbody>")
         for r in bad:
@@ -303,7 +305,8 @@ def render(spec: CampaignSpec, rows: Sequence[Mapping[str, Any]], *, total: int,
                                                           for k in value_keys)
                      + f"<td class='{html.escape(o)}'>{html.escape(o)}</td><td>{_cell(r.get('expected'))}</td>"
                        f"<td>{_cell(r.get('why'))}</td><td>{_cell(r.get('reason'))}</td>"
-                       f"<td>{_link(out_dir, str(r.get('run_dir')))}</td><td><code>{_cell(r.get('rerun'))}</code></td></tr>")
+                       f"<td>{_link(out_dir, str(r.get('run_dir')))}</td>"
+                       f"<td><code>{_cell(r.get('rerun'))}</code></td></tr>")
         h.append("</tbody></table>")
     else:
         h.append("<p>None: every recorded run met its expectation.</p>")
@@ -314,7 +317,8 @@ def render(spec: CampaignSpec, rows: Sequence[Mapping[str, Any]], *, total: int,
              + "<th>wall s</th><th>run directory</th></tr></thead><tbody>")
     for r in rows:
         o = str(r.get("outcome"))
-        h.append(f"<tr><td>{r['run']}</td>" + "".join(f"<td>{_cell(r.get('values', {}).get(k))}</td>" for k in value_keys)
+        cells = "".join(f"<td>{_cell(r.get('values', {}).get(k))}</td>" for k in value_keys)
+        h.append(f"<tr><td>{r['run']}</td>" + cells
                  + f"<td class='{html.escape(o)}'>{html.escape(o)}</td><td>{_cell(r.get('expected'))}</td>"
                    f"<td>{'yes' if r.get('agrees') else 'NO'}</td>"
                  + "".join(f"<td>{_cell(r.get('measurements', {}).get(n))}</td>" for n in names)

@@ -49,7 +49,6 @@ from bench.config import (
     flatten,
     key_expected,
     key_type,
-    load_config,
 )
 
 GRID_KINDS = ("values", "linspace")
@@ -129,7 +128,7 @@ class Axis:
             return list(self.args)
         a, b, n = self.args
         pts = [float(x) for x in np.linspace(a, b, int(n))]
-        return [int(round(p)) for p in pts] if self.integral else pts
+        return [round(p) for p in pts] if self.integral else pts
 
     def draw(self, rng: np.random.Generator) -> Any:
         """One random value (random axes only); deterministic for a given generator state."""
@@ -212,8 +211,9 @@ def _parse_axis(key: str, table: Mapping[str, Any], problems: list[str]) -> Axis
             return None
         args = (raw[0], raw[1], raw[2])
         probe = Axis(key, kind, args, integral=integral)
-        if integral and any(abs(p - round(p)) > 1e-9 for p in np.linspace(*raw[:2], raw[2])):
-            bad(f"{key} is an integer; the points {[float(p) for p in np.linspace(*raw[:2], raw[2])]} are not")
+        pts = [float(p) for p in np.linspace(float(raw[0]), float(raw[1]), int(raw[2]))]
+        if integral and any(abs(p - round(p)) > 1e-9 for p in pts):
+            bad(f"{key} is an integer; the points {pts} are not")
         else:
             for p in probe.points():
                 valid(p, "point")

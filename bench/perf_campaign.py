@@ -16,6 +16,7 @@ and report writing. Figures are printed, never asserted.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import statistics
 import subprocess
@@ -75,7 +76,7 @@ def analyse(result: CampaignOutcome, wall_s: float, out: Path, single_s: float, 
     first_runs, later_runs = [], []
     for wrows in by_worker.values():
         wrows.sort(key=lambda r: r["started"])
-        gaps += [b["started"] - a["ended"] for a, b in zip(wrows, wrows[1:], strict=False)]
+        gaps += [b["started"] - a["ended"] for a, b in itertools.pairwise(wrows)]
         first_runs.append(wrows[0]["wall_s"])
         later_runs += [r["wall_s"] for r in wrows[1:]]
     t0 = time.perf_counter()

@@ -89,12 +89,13 @@ numbers = st.floats(min_value=-1e3, max_value=1e3, allow_nan=False) | st.integer
 
 
 @settings(max_examples=60, deadline=None)
-@given(st.lists(numbers, min_size=3, max_size=3), st.sampled_from(["+", "-", "*"]), st.sampled_from(["<", "<=", ">", "=="]))
+@given(st.lists(numbers, min_size=3, max_size=3), st.sampled_from(["+", "-", "*"]),
+       st.sampled_from(["<", "<=", ">", "=="]))
 def test_arithmetic_and_comparison_agree_with_python(xs: list[float], op: str, cmp: str) -> None:
     """On numbers the language means what Python means (the oracle is Python on the same literals)."""
     a, b, c = xs
     source = f"a {op} b {cmp} c"
-    assert parse_expr(source).evaluate({"a": a, "b": b, "c": c}) == eval(source, {}, {"a": a, "b": b, "c": c})  # noqa: S307
+    assert parse_expr(source).evaluate({"a": a, "b": b, "c": c}) == eval(source, {}, {"a": a, "b": b, "c": c})
 
 
 # --- validation: every bad spec exits 2, names the key and value, writes nothing -----------------------
@@ -189,8 +190,9 @@ def test_grid_times_runs_and_reproducible_draws() -> None:
 
 def test_draws_of_a_run_do_not_depend_on_the_campaign_size() -> None:
     """Run i's draws come from child i of the campaign seed: a longer campaign extends a shorter one."""
-    small, _ = plan(spec_of(GOOD.replace("values = [1300.0, 1700.0]", "values = [1300.0]")))
-    big, _ = plan(spec_of(GOOD.replace("values = [1300.0, 1700.0]", "values = [1300.0]").replace("runs = 3", "runs = 5")))
+    one_point = GOOD.replace("values = [1300.0, 1700.0]", "values = [1300.0]")
+    small, _ = plan(spec_of(one_point))
+    big, _ = plan(spec_of(one_point.replace("runs = 3", "runs = 5")))
     assert [p.values for p in small] == [p.values for p in big[:3]]
 
 
