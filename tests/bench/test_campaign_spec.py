@@ -315,3 +315,12 @@ def test_journal_skips_a_torn_line_and_appends_on_a_fresh_one(tmp_path: Path) ->
     assert set(j.read()) == {0}
     j.append({"run": 2, "outcome": "FAIL"})
     assert {k: v["outcome"] for k, v in j.read().items()} == {0: "PASS", 2: "FAIL"}
+
+
+@pytest.mark.parametrize("path", sorted((Path(__file__).resolve().parents[2] / "campaigns").glob("*.toml")),
+                         ids=lambda p: p.name)
+def test_shipped_campaigns_are_valid(path: Path) -> None:
+    from bench.campaign_spec import load_spec
+
+    plans, _ = plan(load_spec(path))
+    assert plans
