@@ -49,6 +49,7 @@ PARQUET = "campaign.parquet"
 REPORT = "report.html"
 PARQUET_EVERY_S = 5.0
 IN_FLIGHT_PER_THREAD = 2
+WORKER_WAIT_S = 60.0
 FIXED_COLUMNS = ("run", "outcome", "expected", "agrees", "reason", "why", "wall_s", "run_dir", "rerun", "seed",
                  "kept", "worker", "worker_run", "started", "ended")
 
@@ -189,10 +190,11 @@ class CampaignProgress:
         elapsed = time.monotonic() - self.t0
         rate = self.new / elapsed * 60 if elapsed > 0 and self.new else math.nan
         left = self.total - self.done
-        eta = f"{left / rate:.1f} min" if rate == rate and rate > 0 else "?"
+        known = rate == rate and rate > 0
+        eta = f"{left / rate:.1f} min" if known else "?"
         bar = "#" * int(24 * self.done / max(1, self.total))
         return (f"[campaign] {bar:<24} {self.done}/{self.total} runs, {self.disagree} disagree, {self.errors} "
-                f"errors, {rate:.1f} runs/min, ETA {eta}")
+                f"errors, {f'{rate:.1f}' if known else '?'} runs/min, ETA {eta}")
 
     def render(self, force: bool = False) -> None:
         if not self.enabled:
@@ -326,7 +328,10 @@ def dask_client(scheduler: str | None, workers: int | None) -> Iterator[tuple[An
                 client = Client(scheduler, timeout="20s")
             except OSError as exc:
                 raise CampaignError(f"--scheduler {scheduler}: cannot connect: {exc}") from None
-            client.wait_for_workers(1, timeout=60)
+            try:
+                client.wait_for_workers(1, timeout=WORKER_WAIT_S)
+            except TimeoutError:
+                raise CampaignError(f"--scheduler {scheduler}: no worker joined within {WORKER_WAIT_S:.0f} s") from None
         else:
             n = workers or os.cpu_count() or 1
             with _sigint_ignored():
@@ -535,7 +540,8 @@ def _short(v: Any) -> str:
 def main(spec_path: str, out: Path, *, cli_set: Sequence[str] = (), workers: int | None = None,
          scheduler: str | None = None, keep: Keep | None = None, progress: bool = True) -> int:
     """The CLI verb. Exit 0: every run met its expectation; 1: some did not (or the campaign was
-    interrupted); 2: a bad spec, or an --out that holds something else (nothing written)."""
+    interrupted); 2: a bad spec, an --out that holds something else, or a --scheduler that cannot be
+    reached (nothing written)."""
     try:
         spec = load_spec(spec_path, cli_set)
         plans_configs = plan(spec)
@@ -549,8 +555,8 @@ def main(spec_path: str, out: Path, *, cli_set: Sequence[str] = (), workers: int
     try:
         result = run_campaign(spec, out, workers=workers, scheduler=scheduler, keep=keep, progress=progress,
                               plans_configs=plans_configs)
-    except CampaignError as exc:
+    except CampaignError as exc:      # raised before anything is written
         print(f"maglev-bench campaign: {exc}", file=sys.stderr)
-        return EXIT_DISAGREE
+        return EXIT_SPEC
     print(summary(result, out))
     return result.exit_code

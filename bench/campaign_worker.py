@@ -3,7 +3,7 @@ against the spec's ``[expect]``, its heavy artefacts pruned in lean mode; return
 
 This module imports the bench (OpenHTF, the procedures, the numba kernels) at import time, so a worker
 pays for it once, when it first unpickles a task or the :class:`WarmBench` plugin; :class:`WarmBench`
-also steps a tiny MIL bench once so the first real run finds every compiled path warm.
+also makes one short MIL run, so the first real run finds every first-call path warm.
 """
 
 from __future__ import annotations
@@ -54,8 +54,8 @@ class RunTask:
 
 
 class WarmBench(WorkerPlugin):
-    """Makes a worker warm once: the bench's imports (by unpickling this class) and one tiny MIL bench
-    stepped through a lift, so numba's cached kernels are loaded and every first-call path has run.
+    """Makes a worker warm once: the bench's imports (by unpickling this class) and one short MIL run
+    (:func:`warm_up`), so numba's cached kernels are loaded and every first-call path has run.
     ``setup_s`` and ``runs`` are read back by the campaign (the benchmark reports them)."""
 
     name = WARM_PLUGIN
@@ -87,15 +87,18 @@ class WarmBench(WorkerPlugin):
             return self.runs
 
 
-def warm_up() -> None:
-    """Step a MIL bench (default tray, no output) through the start of a lift."""
-    from bench.config import load_config
-    from bench.mil import MilBench
+WARM_UP_OVERRIDES = ("level=mil", "levitation.lift_s=0", "controller.lift_duration_s=0.1", "levitation.hold_s=0.5",
+                     *LEAN_OVERRIDES)
 
-    bench = MilBench(load_config(overrides=["level=mil"]), capacity_s=0.3)
-    bench.levitate()
-    bench.run_until(0.2)
+
+def warm_up() -> None:
+    """One short lean levitation at mil into a temporary directory (removed): the first run of a process
+    pays for OpenHTF's first test, the first record and the kernels' first calls, and this is it."""
+    import tempfile
+
     quiet_openhtf()
+    with tempfile.TemporaryDirectory(prefix="maglev-warm-") as tmp:
+        run_procedure("levitation", Path(tmp) / "run", overrides=WARM_UP_OVERRIDES, progress=False, figures=False)
 
 
 def quiet_openhtf() -> None:
