@@ -50,7 +50,7 @@ REPORT = "report.html"
 PARQUET_EVERY_S = 5.0
 IN_FLIGHT_PER_THREAD = 2
 WORKER_WAIT_S = 60.0
-FIXED_COLUMNS = ("run", "outcome", "expected", "agrees", "reason", "why", "wall_s", "run_dir", "rerun", "seed",
+FIXED_COLUMNS = ("run", "outcome", "expected", "agrees", "reason", "why", "wall_s", "cpu_s", "run_dir", "rerun", "seed",
                  "kept", "worker", "worker_run", "started", "ended")
 
 
@@ -231,6 +231,7 @@ class CampaignOutcome:
     wall_s: float = 0.0
     warm_setup_s: list[float] = field(default_factory=list)
     stages_s: dict[str, float] = field(default_factory=dict)   # wall time of start, warm-up, runs, finish
+    client_cpu_runs_s: float = 0.0   # this process's CPU while the runs went (client, and an embedded scheduler)
 
     @property
     def disagreeing(self) -> list[dict[str, Any]]:
@@ -431,6 +432,7 @@ def run_campaign(spec: CampaignSpec, out: Path, *, workers: int | None = None, s
                 result.warm_setup_s = [float(v) for v in client.run(_warm_setup_s).values() if v == v]
                 result.stages_s["warm_up"] = time.monotonic() - t_stage
                 t_stage = time.monotonic()
+                cpu_stage = time.process_time()
                 in_flight: dict[str, tuple[Any, RunPlan]] = {}
                 interrupt.in_flight = lambda: len(in_flight)
 
@@ -463,6 +465,7 @@ def run_campaign(spec: CampaignSpec, out: Path, *, workers: int | None = None, s
                         write_parquet(out / PARQUET, list(result.rows.values()), value_keys)
                         last_parquet = time.monotonic()
                 result.stages_s["runs"] = time.monotonic() - t_stage
+                result.client_cpu_runs_s = time.process_time() - cpu_stage
                 if in_flight:
                     client.cancel([f for f, _ in in_flight.values()], force=True)
                 t_stage = time.monotonic()

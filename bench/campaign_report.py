@@ -81,7 +81,10 @@ def verdict_map(rows: Sequence[Mapping[str, Any]], keys: Sequence[str]) -> str |
         _, cats = axes_vals[k]
         if cats is not None:
             getattr(ax, f"set_{which}ticks")(range(len(cats)))
-            getattr(ax, f"set_{which}ticklabels")(cats, fontsize=8)
+            if which == "x" and len(cats) > 2:
+                ax.set_xticklabels(cats, fontsize=7, rotation=35, ha="right")
+            else:
+                getattr(ax, f"set_{which}ticklabels")(cats, fontsize=8)
         getattr(ax, f"set_{which}label")(k)
 
     def dots(ax: Any, x: np.ndarray, y: np.ndarray) -> None:

@@ -179,6 +179,7 @@ def run_one(task: RunTask) -> dict[str, Any]:
     worker, nth = _worker_info()
     started = time.time()
     t0 = time.perf_counter()
+    cpu0 = time.process_time()
     full = task.keep == "all"
     overrides = [*task.overrides, *task.isolation, *(() if full else LEAN_OVERRIDES)]
     row: dict[str, Any] = {"run": task.index, "values": dict(task.values), "run_dir": task.out_dir,
@@ -205,6 +206,7 @@ def run_one(task: RunTask) -> dict[str, Any]:
         reason = f"{type(exc).__name__}: {exc}"
         row["traceback"] = traceback.format_exc(limit=8)
     wall = time.perf_counter() - t0
+    cpu = time.process_time() - cpu0      # this worker process's CPU over the run (its Dask threads included)
     try:
         cfg = resolve_config(get_procedure(task.procedure), None, task.overrides)
         judgement = task.expect.judge(expectation_env(cfg, measurements, record), outcome, reason)
@@ -215,7 +217,7 @@ def run_one(task: RunTask) -> dict[str, Any]:
     if result is not None:
         _finish_artefacts(result, task, kept, full)
     row.update(outcome=outcome, expected=expected, agrees=agrees, reason=reason, why=why,
-               measurements=measurements, limits=limits, wall_s=wall, kept=kept, ended=time.time())
+               measurements=measurements, limits=limits, wall_s=wall, cpu_s=cpu, kept=kept, ended=time.time())
     return row
 
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -33,22 +34,24 @@ from bench.campaign_spec import parse_spec, plan
 BASE = ("level=mil", "levitation.hold_s=0.5")
 
 
-def single_run_s(overrides: Sequence[str], repeats: int) -> list[float]:
-    """Wall seconds of ``repeats`` lean levitation runs in this (warm) process, after one unmeasured run."""
+def single_run_s(overrides: Sequence[str], repeats: int) -> tuple[list[float], list[float]]:
+    """(wall, CPU) seconds of ``repeats`` lean levitation runs in this (warm) process, after one unmeasured
+    run."""
     from bench.campaign_worker import LEAN_OVERRIDES, quiet_openhtf, warm_up
     from bench.runner import run_procedure
 
     warm_up()
     quiet_openhtf()
-    times = []
+    times, cpus = [], []
     with tempfile.TemporaryDirectory() as tmp:
         for i in range(repeats + 1):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             run_procedure("levitation", Path(tmp) / f"r{i}", overrides=[*overrides, *LEAN_OVERRIDES],
                           progress=False, figures=False)
             if i:
                 times.append(time.perf_counter() - t0)
-    return times
+                cpus.append(time.process_time() - c0)
+    return times, cpus
 
 
 def campaign_round(workers: int, runs: int, seed: int, extra: Sequence[str]) -> tuple[CampaignOutcome, float, Path]:
@@ -64,7 +67,8 @@ def campaign_round(workers: int, runs: int, seed: int, extra: Sequence[str]) -> 
     return result, time.perf_counter() - t0, tmp / "c"
 
 
-def analyse(result: CampaignOutcome, wall_s: float, out: Path, single_s: float, workers: int) -> dict[str, float]:
+def analyse(result: CampaignOutcome, wall_s: float, out: Path, single_s: float, single_cpu_s: float,
+            workers: int) -> dict[str, float]:
     rows = [r for r in result.rows.values() if r.get("started")]
     first, last = min(r["started"] for r in rows), max(r["ended"] for r in rows)
     steady = len(rows) / (last - first) * 60
@@ -83,6 +87,11 @@ def analyse(result: CampaignOutcome, wall_s: float, out: Path, single_s: float, 
     write_parquet(out / "bench.parquet", rows, ["controller.kd_a_s_per_m"])
     parquet_s = time.perf_counter() - t0
     ideal = workers * 60 / single_s
+    worker_cpu = statistics.median(r["cpu_s"] for r in rows)
+    client_cpu = result.client_cpu_runs_s / len(rows)
+    # On `workers` cores of our own: each run costs its worker's CPU plus its share of this process's
+    # (client and scheduler), so the throughput would be workers / (worker_cpu + client_cpu) per second.
+    cpu_ratio = single_cpu_s / (worker_cpu + client_cpu)
     return {"single_run_s": single_s, "ideal_runs_per_min": ideal, "steady_runs_per_min": steady,
             "ratio_steady": steady / ideal, "total_runs_per_min": len(rows) / wall_s * 60,
             "ratio_total": len(rows) / wall_s * 60 / ideal, "campaign_wall_s": wall_s, "span_s": last - first,
@@ -92,6 +101,8 @@ def analyse(result: CampaignOutcome, wall_s: float, out: Path, single_s: float, 
             "gap_between_runs_median_ms": statistics.median(gaps) * 1e3 if gaps else float("nan"),
             "gap_between_runs_max_ms": max(gaps) * 1e3 if gaps else float("nan"),
             "warm_up_s_per_worker": max(result.warm_setup_s) if result.warm_setup_s else float("nan"),
+            "single_run_cpu_s": single_cpu_s, "worker_cpu_per_run_s": worker_cpu,
+            "client_and_scheduler_cpu_per_run_s": client_cpu, "ratio_by_cpu": cpu_ratio,
             "start_and_finish_s": wall_s - (last - first), "parquet_write_s": parquet_s,
             **{f"stage_{k}_s": v for k, v in result.stages_s.items()}}
 
@@ -114,12 +125,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"cold import of the worker module: {cold_import_s():.2f} s (paid once per worker process)")
     overrides = [*BASE, *args.extra]
     for k in range(args.rounds):
-        singles = single_run_s(overrides, args.single)
+        singles, cpus = single_run_s(overrides, args.single)
         single = statistics.median(singles)
         result, wall, out = campaign_round(args.workers, args.runs, k + 1, args.extra)
-        singles_after = single_run_s(overrides, args.single)
-        figs = analyse(result, wall, out, statistics.median([*singles, *singles_after]), args.workers)
-        print(f"round {k + 1}: single warm run {single:.3f} s before, {statistics.median(singles_after):.3f} s after")
+        singles_after, cpus_after = single_run_s(overrides, args.single)
+        figs = analyse(result, wall, out, statistics.median([*singles, *singles_after]),
+                       statistics.median([*cpus, *cpus_after]), args.workers)
+        print(f"round {k + 1}: single warm run {single:.3f} s before, {statistics.median(singles_after):.3f} s after; "
+              f"load average {os.getloadavg()[0]:.1f}")
         for name, value in figs.items():
             print(f"  {name:32s} {value:10.3f}")
     return 0
