@@ -50,6 +50,12 @@ REPORT = "report.html"
 PARQUET_EVERY_S = 5.0
 IN_FLIGHT_PER_THREAD = 2
 WORKER_WAIT_S = 60.0
+# The embedded cluster's workers run CPU-bound Python for seconds per task: Dask's statistical profiler
+# (a stack sample of the running task every 10 ms) and its half-second system and GIL monitors cost CPU
+# the runs need and tell a campaign nothing (python -m bench.perf_campaign measures the difference).
+EMBEDDED_DASK_CONFIG = {"distributed.worker.profile.enabled": False,
+                        "distributed.admin.system-monitor.interval": "5s",
+                        "distributed.admin.system-monitor.gil.enabled": False}
 FIXED_COLUMNS = ("run", "outcome", "expected", "agrees", "reason", "why", "wall_s", "cpu_s", "run_dir", "rerun", "seed",
                  "kept", "worker", "worker_run", "started", "ended")
 
@@ -334,8 +340,10 @@ def dask_client(scheduler: str | None, workers: int | None) -> Iterator[tuple[An
             except TimeoutError:
                 raise CampaignError(f"--scheduler {scheduler}: no worker joined within {WORKER_WAIT_S:.0f} s") from None
         else:
+            import dask
+
             n = workers or os.cpu_count() or 1
-            with _sigint_ignored():
+            with _sigint_ignored(), dask.config.set(EMBEDDED_DASK_CONFIG):
                 cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
                                        scheduler_port=0, dashboard_address=None, silence_logs=logging.ERROR,
                                        memory_limit=0)

@@ -28,7 +28,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from bench.campaign import CampaignOutcome, run_campaign, write_parquet
+from bench.campaign import EMBEDDED_DASK_CONFIG, CampaignOutcome, run_campaign, write_parquet
+from bench.campaign_expr import parse_expr
 from bench.campaign_spec import parse_spec, plan
 
 BASE = ("level=mil", "levitation.hold_s=0.5")
@@ -107,6 +108,58 @@ def analyse(result: CampaignOutcome, wall_s: float, out: Path, single_s: float, 
             **{f"stage_{k}_s": v for k, v in result.stages_s.items()}}
 
 
+def task_wrapper_overhead(overrides: Sequence[str], repeats: int) -> tuple[float, float]:
+    """Median CPU seconds of a run through the campaign's task function (no Dask: judging, measurements,
+    pruning included) and of the same run by run_procedure alone, interleaved in this warm process."""
+    from bench.campaign_spec import Case, Expectation
+    from bench.campaign_worker import LEAN_OVERRIDES, RunTask, run_one
+    from bench.runner import run_procedure
+
+    expect = Expectation((Case(outcome=parse_expr("PASS")),))
+    direct, wrapped = [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        for i in range(repeats):
+            c0 = time.process_time()
+            run_procedure("levitation", Path(tmp) / f"d{i}", overrides=[*overrides, *LEAN_OVERRIDES],
+                          progress=False, figures=False)
+            direct.append(time.process_time() - c0)
+            task = RunTask(index=i, procedure="levitation", overrides=tuple(overrides), isolation=(),
+                           out_dir=str(Path(tmp) / f"w{i}"), keep="disagreeing", expect=expect, values={}, rerun="")
+            c0 = time.process_time()
+            run_one(task)
+            wrapped.append(time.process_time() - c0)
+    return statistics.median(direct), statistics.median(wrapped)
+
+
+def worker_cpu_per_run(config: dict[str, Any], overrides: Sequence[str], repeats: int) -> tuple[float, float]:
+    """(median CPU seconds of the worker process per run, idle CPU seconds per second) of one embedded
+    worker with ``config``: Dask's own threads (profiler, monitors, heartbeats) are in the difference to
+    a run in a plain process."""
+    import dask
+    from distributed import Client, LocalCluster
+
+    from bench.campaign_spec import Case, Expectation
+    from bench.campaign_worker import RunTask, WarmBench, run_one
+
+    def cpu(dask_worker: Any) -> float:
+        return time.process_time()
+
+    expect = Expectation((Case(outcome=parse_expr("PASS")),))
+    with tempfile.TemporaryDirectory() as tmp, dask.config.set(config), \
+            LocalCluster(n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None,
+                         memory_limit=0) as cluster, Client(cluster) as client:
+        client.register_plugin(WarmBench())
+        (a,) = client.run(cpu).values()
+        time.sleep(5.0)
+        (b,) = client.run(cpu).values()
+        cpus = []
+        for i in range(repeats):
+            task = RunTask(index=i, procedure="levitation", overrides=tuple(overrides), isolation=(),
+                           out_dir=str(Path(tmp) / f"w{i}"), keep="disagreeing", expect=expect, values={}, rerun="")
+            cpus.append(client.submit(run_one, task, pure=False).result()["cpu_s"])
+    return statistics.median(cpus), (b - a) / 5.0
+
+
 def cold_import_s() -> float:
     """Seconds a fresh interpreter takes to import the worker module (what a cold worker pays per process)."""
     code = "import time; t=time.perf_counter(); import bench.campaign_worker; print(time.perf_counter()-t)"
@@ -121,7 +174,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--single", type=int, default=5, help="single runs per round (median)")
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--set", dest="extra", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--overheads", action="store_true",
+                    help="also: the task function's CPU against run_procedure's (interleaved), and an idle "
+                         "worker's CPU per second with Dask's defaults and with the campaign's settings")
     args = ap.parse_args(argv)
+    if args.overheads:
+        direct, wrapped = task_wrapper_overhead([*BASE, *args.extra], max(3, args.single))
+        print(f"CPU per run: run_procedure {direct:.3f} s, the campaign's task function {wrapped:.3f} s "
+              f"(+{(wrapped - direct) * 1e3:.0f} ms)")
+        for label, config in (("Dask defaults", {}), ("campaign settings", EMBEDDED_DASK_CONFIG)):
+            per_run, idle = worker_cpu_per_run(config, [*BASE, *args.extra], max(3, args.single))
+            print(f"worker, {label}: {per_run:.3f} s CPU per run (idle: {idle * 1e3:.1f} ms CPU per second)")
     print(f"cold import of the worker module: {cold_import_s():.2f} s (paid once per worker process)")
     overrides = [*BASE, *args.extra]
     for k in range(args.rounds):
