@@ -50,6 +50,7 @@ REPORT = "report.html"
 PARQUET_EVERY_S = 5.0
 IN_FLIGHT_PER_THREAD = 2
 WORKER_WAIT_S = 60.0
+CAPACITY_REFRESH_S = 5.0
 # The embedded cluster's workers run CPU-bound Python for seconds per task: Dask's statistical profiler
 # (a stack sample of the running task every 10 ms) and its half-second system and GIL monitors cost CPU
 # the runs need and tell a campaign nothing (python -m bench.perf_campaign measures the difference).
@@ -444,10 +445,15 @@ def run_campaign(spec: CampaignSpec, out: Path, *, workers: int | None = None, s
                 in_flight: dict[str, tuple[Any, RunPlan]] = {}
                 interrupt.in_flight = lambda: len(in_flight)
 
+                threads = [sum(client.nthreads().values()), time.monotonic()]
+
                 def capacity() -> int:
                     """Runs kept in flight: two per worker thread (one running, the next one ready on the
-                    worker, so it never waits for the client between runs)."""
-                    return IN_FLIGHT_PER_THREAD * max(1, sum(client.nthreads().values()))
+                    worker, so it never waits for the client between runs). The cluster's size is asked
+                    of the scheduler every few seconds (it may grow or shrink), not at every step."""
+                    if time.monotonic() - threads[1] > CAPACITY_REFRESH_S:
+                        threads[:] = [sum(client.nthreads().values()), time.monotonic()]
+                    return IN_FLIGHT_PER_THREAD * max(1, int(threads[0]))
 
                 result.workers = sum(client.nthreads().values())
                 bar.render(force=True)

@@ -206,22 +206,22 @@ def run_one(task: RunTask) -> dict[str, Any]:
         reason = f"{type(exc).__name__}: {exc}"
         row["traceback"] = traceback.format_exc(limit=8)
     wall = time.perf_counter() - t0
-    cpu = time.process_time() - cpu0      # this worker process's CPU over the run (its Dask threads included)
+    cfg = resolve_config(get_procedure(task.procedure), None, task.overrides)   # valid: the plan checked it
     try:
-        cfg = resolve_config(get_procedure(task.procedure), None, task.overrides)
         judgement = task.expect.judge(expectation_env(cfg, measurements, record), outcome, reason)
         expected, agrees, why = judgement.expected, judgement.agrees, judgement.why
     except Exception as exc:  # pragma: no cover - the plan validated the configuration
         expected, agrees, why = "?", False, f"the expectation could not be judged: {exc}"
     kept = full or (task.keep == "disagreeing" and not agrees)
     if result is not None:
-        _finish_artefacts(result, task, kept, full)
+        _finish_artefacts(result, task, kept, full, cfg)
+    cpu = time.process_time() - cpu0      # this worker process's CPU for the run (its Dask threads included)
     row.update(outcome=outcome, expected=expected, agrees=agrees, reason=reason, why=why,
                measurements=measurements, limits=limits, wall_s=wall, cpu_s=cpu, kept=kept, ended=time.time())
     return row
 
 
-def _finish_artefacts(result: Any, task: RunTask, kept: bool, full: bool) -> None:
+def _finish_artefacts(result: Any, task: RunTask, kept: bool, full: bool, cfg: BenchConfig) -> None:
     """Lean mode: a kept run gets the figures and recording it skipped; any other run loses its heavy files."""
     out = Path(result.out_dir)
     if full:
@@ -239,7 +239,6 @@ def _finish_artefacts(result: Any, task: RunTask, kept: bool, full: bool) -> Non
         from bench.recorder import write_trace_recording
         from bench.telemetry_schema import trace_batches
 
-        cfg = resolve_config(get_procedure(task.procedure), None, task.overrides)
         events = list(result.events)
         write_figures(trace, out / "figures", title=f"{task.procedure} ({cfg.level}, {cfg.controller.kind}) "
                                                     f"campaign run {task.index}",
