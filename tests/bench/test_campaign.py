@@ -20,7 +20,7 @@ from typing import Any
 import pyarrow.parquet as pq
 import pytest
 
-from tests.browser_cdp import Browser, find_chromium
+from tests.browser_cdp import Browser, need_chromium
 
 ROOT = Path(__file__).resolve().parents[2]
 DISAGREE_SPEC = """
@@ -130,10 +130,9 @@ def test_another_spec_into_a_campaign_directory_is_refused(
 
 def test_report_in_headless_chromium(disagree: tuple[Path, Path, subprocess.CompletedProcess[str]],
                                      tmp_path: Path) -> None:
-    if find_chromium() is None:
-        pytest.skip("no Chromium installed (apt-get install chromium; .ci/run installs it)")
+    need_chromium()
     _, out, _ = disagree
-    with Browser() as browser:
+    with Browser.start() as browser:
         page = browser.open((out / "report.html").as_uri())
         counts = page.evaluate("document.querySelectorAll('#counts tbody tr').length")
         disagreeing = page.evaluate("Array.from(document.querySelectorAll('#disagree tbody tr'))"
