@@ -11,7 +11,6 @@ to their run directories and their re-run commands; and every run in a table.
 from __future__ import annotations
 
 import base64
-import html
 import io
 import math
 import os
@@ -23,9 +22,11 @@ from typing import Any
 import numpy as np
 
 from bench.campaign_spec import CampaignSpec
+from bench.html import Raw, badge, esc, link, outcome_class, page, section, table
 
-OUTCOME_COLOURS = {"PASS": "#2ca02c", "FAIL": "#d62728", "ERROR": "#9467bd", "ABORTED": "#ff7f0e"}
-OTHER_COLOUR = "#7f7f7f"
+# PASS and FAIL as bench/html.py's badges; ERROR and ABORTED apart from FAIL in the figures
+OUTCOME_COLOURS = {"PASS": "#1a7f37", "FAIL": "#cf222e", "ERROR": "#8250df", "ABORTED": "#bc4c00"}
+OTHER_COLOUR = "#9a6700"
 MAX_HISTOGRAMS = 12
 MAX_PAIR_KEYS = 6
 
@@ -123,6 +124,15 @@ def verdict_map(rows: Sequence[Mapping[str, Any]], keys: Sequence[str]) -> str |
                     ax.hist(groups, bins=12, stacked=True, color=list(OUTCOME_COLOURS.values()))
                 else:
                     dots(ax, jittered(kj), jittered(ki))
+                    # a categorical key's ticks at its categories in every panel (labels on the edges only)
+                    y_cats = axes_vals[ki][1]
+                    if y_cats is not None:
+                        ax.set_yticks(range(len(y_cats)))
+                    if j != 0:
+                        ax.set_yticklabels([])
+                x_cats = axes_vals[kj][1]
+                if x_cats is not None:
+                    ax.set_xticks(range(len(x_cats)))
                 if i == n - 1:
                     label_axis(ax, kj, "x")
                 else:
@@ -222,112 +232,125 @@ def histograms(spec: CampaignSpec, rows: Sequence[Mapping[str, Any]]) -> str | N
             for x in inside:
                 ax.axvline(x, color=colour, lw=1.5, ls=style)
             off_scale += [f"{'<-' if x < view[0] else '->'} {kind} {x:.4g}" for x in xs if x not in inside]
-        if off_scale:
-            ax.text(0.98, 0.95, "off scale:\n" + "\n".join(dict.fromkeys(off_scale[:4])), transform=ax.transAxes,
-                    ha="right", va="top", fontsize=7, color="#444",
-                    bbox={"facecolor": "white", "alpha": 0.8, "lw": 0})
         title = name + (f" ({dropped} infinite not shown)" if dropped else "")
+        if off_scale:      # (in the title, outside the data: a note inside the axes would hide bars)
+            title += "\noff scale: " + ", ".join(dict.fromkeys(off_scale[:4]))
         ax.set_title(title, fontsize=9)
         ax.tick_params(labelsize=7)
-    fig.suptitle("key measurements by outcome: limits in black (shaded where they depend on the configuration), "
-                 "[expect] bounds dashed blue", fontsize=9)
     return _png(fig)
 
 
 def _cell(v: Any) -> str:
     if isinstance(v, float):
-        return html.escape(f"{v:.5g}")
+        return f"{v:.5g}"
     if isinstance(v, list):
-        return html.escape("[" + ", ".join(f"{x:.4g}" if isinstance(x, float) else str(x) for x in v) + "]")
-    return html.escape("" if v is None else str(v))
+        return "[" + ", ".join(f"{x:.4g}" if isinstance(x, float) else str(x) for x in v) + "]"
+    return "" if v is None else str(v)
 
 
-def _link(out_dir: Path, run_dir: str) -> str:
+def _link(out_dir: Path, run_dir: str) -> Raw:
     rel = os.path.relpath(run_dir, out_dir)
-    return (f'<a href="{html.escape(rel)}/">{html.escape(rel)}</a> '
-            f'(<a href="{html.escape(rel)}/record.json">record</a>)')
+    return Raw(f"{link(rel + '/', rel)} ({link(rel + '/record.json', 'record')})")
 
 
-CSS = """
-body{font-family:system-ui,sans-serif;margin:1.5em;color:#222;max-width:1400px}
-table{border-collapse:collapse;margin:.5em 0 1.2em}th,td{border:1px solid #ccc;padding:3px 7px;font-size:13px;
-text-align:left;vertical-align:top}th{background:#f2f2f2}td.PASS{color:#2ca02c;font-weight:600}
-td.FAIL{color:#d62728;font-weight:600}td.ERROR{color:#9467bd;font-weight:600}code{font-size:12px}
-img{max-width:100%;border:1px solid #ddd;margin:.3em 0}.warn{background:#fff3cd;padding:.5em;border:1px solid #e0c36b}
-"""
+def _image(ident: str, alt: str, png: str, caption: str) -> Raw:
+    """An inline (base64) figure: the campaign's page is one self-contained file."""
+    return Raw(f'<figure><img id="{esc(ident)}" alt="{esc(alt)}" src="data:image/png;base64,{png}">'
+               f"<figcaption>{esc(caption)}</figcaption></figure>")
+
+
+def _nowrap(text: str) -> Raw:
+    """A value kept on one line (``frame-drop``, not ``frame-`` / ``drop``)."""
+    return Raw(f'<span style="white-space:nowrap">{esc(text)}</span>')
+
+
+def _scroll(inner: Raw) -> Raw:
+    """A wide table scrolls sideways in its own box instead of squashing its columns."""
+    return Raw(f'<div style="overflow-x:auto">{inner}</div>')
 
 
 def render(spec: CampaignSpec, rows: Sequence[Mapping[str, Any]], *, total: int, interrupted: bool,
            value_keys: Sequence[str], out_dir: Path) -> str:
+    from bench.campaign import _case_text
+
     rows = sorted(rows, key=lambda r: r["run"])
     counts = Counter((str(r.get("outcome")), bool(r.get("agrees"))) for r in rows)
     outcomes = sorted({o for o, _ in counts}, key=lambda o: (o not in OUTCOME_COLOURS, o))
-    h: list[str] = ["<!DOCTYPE html><html><head><meta charset='utf-8'>",
-                    f"<title>campaign {html.escape(spec.procedure)}</title><style>{CSS}</style></head><body>",
-                    f"<h1>Campaign: {html.escape(spec.procedure)}</h1>"]
+    bad = [r for r in rows if not r.get("agrees")]
+    parts: list[object] = []
+    verdict, cls = ((f"{len(bad)} disagree", "fail") if bad else ("all agree", "pass") if len(rows) == total
+                    else ("incomplete", "other"))
+    parts.append(Raw(f'<h1>Campaign: {esc(spec.procedure)} <span class="badge {cls}">{esc(verdict)}</span></h1>'))
     if spec.description:
-        h.append(f"<p>{html.escape(spec.description)}</p>")
-    h.append(f"<p>spec <code>{html.escape(spec.path)}</code>, hash <code>{spec.spec_hash[:12]}</code>, seed "
-             f"{spec.seed}, {spec.grid_size} grid point(s) x {spec.runs} run(s) = {total} runs.</p>")
+        parts.append(Raw(f"<p>{esc(spec.description)}</p>"))
+    parts.append(Raw(f'<p class="meta">spec <code>{esc(spec.path)}</code>, hash <code>{esc(spec.spec_hash[:12])}'
+                     f"</code>, seed {spec.seed}, {spec.grid_size} grid point(s) x {spec.runs} run(s) = {total} runs; "
+                     f"{len(bad)} disagree with [expect].</p>"))
+    parts.append(Raw('<nav><a href="#counts-section">counts</a><a href="#expect">expectation</a>'
+                     '<a href="#verdict">verdict map</a><a href="#measurements">key measurements</a>'
+                     '<a href="#disagreeing">runs that disagree</a><a href="#all-runs">all runs</a></nav>'))
     if len(rows) < total:
-        h.append(f"<p class='warn'>{len(rows)} of {total} runs recorded"
-                 f"{' (interrupted; re-run with the same --out to resume)' if interrupted else ''}.</p>")
-    h.append("<h2>Counts</h2><table id='counts'><thead><tr><th>outcome</th><th>agrees with [expect]</th>"
-             "<th>disagrees</th><th>total</th></tr></thead><tbody>")
+        note = " (interrupted; re-run with the same --out to resume)" if interrupted else ""
+        parts.append(Raw(f'<table class="compact"><tbody><tr class="other"><td>{len(rows)} of {total} runs '
+                         f"recorded{esc(note)}.</td></tr></tbody></table>"))
+    count_rows: list[list[object]] = []
     for o in outcomes:
         a, d = counts.get((o, True), 0), counts.get((o, False), 0)
-        h.append(f"<tr><td class='{html.escape(o)}'>{html.escape(o)}</td><td>{a}</td><td>{d}</td><td>{a + d}</td></tr>")
+        count_rows.append([badge(o), a, d, a + d])
     n_agree = sum(v for (_, a), v in counts.items() if a)
-    h.append(f"<tr><th>all</th><th>{n_agree}</th><th>{len(rows) - n_agree}</th><th>{len(rows)}</th></tr>"
-             "</tbody></table>")
-    h.append("<h2>Expectation</h2><ul>")
-    from bench.campaign import _case_text
-
-    for case in spec.expect.cases:
-        h.append(f"<li><code>{html.escape(_case_text(case))}</code></li>")
-    h.append("</ul>")
+    count_rows.append([Raw("<strong>all</strong>"), n_agree, len(rows) - n_agree, len(rows)])
+    parts.append(section("counts-section", "Counts",
+                         table(["outcome", "agrees with [expect]", "disagrees", "total"], count_rows,
+                               numeric=(1, 2, 3), table_id="counts", compact=True)))
+    parts.append(section("expect", "Expectation",
+                         Raw("<ul>" + "".join(f"<li><code>{esc(_case_text(c))}</code></li>" for c in spec.expect.cases)
+                             + "</ul>")))
     varied = [a.key for a in spec.axes]
     fig = verdict_map(rows, varied)
-    h.append("<h2>Verdict map</h2>")
-    h.append(f"<img id='verdict-map' alt='verdict map' src='data:image/png;base64,{fig}'>" if fig
-             else "<p>No varied keys.</p>")
+    parts.append(section("verdict", "Verdict map",
+                         _image("verdict-map", "verdict map", fig, "each run at its varied values, coloured by "
+                                "outcome; a run that disagrees with [expect] is ringed in black") if fig
+                         else Raw("<p>No varied keys.</p>")))
     hist = histograms(spec, rows)
-    h.append("<h2>Key measurements</h2>")
-    h.append(f"<img id='histograms' alt='histograms' src='data:image/png;base64,{hist}'>" if hist
-             else "<p>No numeric measurements.</p>")
-    bad = [r for r in rows if not r.get("agrees")]
-    h.append(f"<h2>Runs that disagree with [expect] ({len(bad)})</h2>")
+    parts.append(section("measurements", "Key measurements",
+                         _image("histograms", "histograms", hist, "stacked by outcome; the procedure's limits in "
+                                "black (shaded where they depend on the configuration), [expect] bounds dashed "
+                                "blue") if hist
+                         else Raw("<p>No numeric measurements.</p>")))
+    def values(r: Mapping[str, Any]) -> list[object]:
+        return [_nowrap(_cell(r.get("values", {}).get(k))) for k in value_keys]
+
     if bad:
-        key_heads = "".join(f"<th>{html.escape(k)}</th>" for k in value_keys)
-        h.append("<table id='disagree'><thead><tr><th>run</th>" + key_heads
-                 + "<th>outcome</th><th>expected</th><th>what differs</th><th>reason</th><th>run directory</th>"
-                   "<th>re-run</th></tr></thead><tbody>")
-        for r in bad:
-            o = str(r.get("outcome"))
-            h.append(f"<tr><td>{r['run']}</td>" + "".join(f"<td>{_cell(r.get('values', {}).get(k))}</td>"
-                                                          for k in value_keys)
-                     + f"<td class='{html.escape(o)}'>{html.escape(o)}</td><td>{_cell(r.get('expected'))}</td>"
-                       f"<td>{_cell(r.get('why'))}</td><td>{_cell(r.get('reason'))}</td>"
-                       f"<td>{_link(out_dir, str(r.get('run_dir')))}</td>"
-                       f"<td><code>{_cell(r.get('rerun'))}</code></td></tr>")
-        h.append("</tbody></table>")
+        head = ["run", *value_keys, "outcome", "expected", "what differs", "reason", "run directory"]
+        body = [[r["run"], *values(r), badge(str(r.get("outcome"))), _cell(r.get("expected")), _cell(r.get("why")),
+                 _cell(r.get("reason")), _link(out_dir, str(r.get("run_dir")))] for r in bad]
+        reruns = "".join(f"<p>run {esc(r['run'])} alone:</p><pre>{esc(_cell(r.get('rerun')))}</pre>" for r in bad)
+        listed = _scroll(table(head, body, numeric=(0,), table_id="disagree",
+                               row_classes=[outcome_class(str(r.get("outcome"))) for r in bad]))
+        disagree: object = Raw(f'{listed}<details id="reruns" open><summary>re-run commands</summary>{reruns}'
+                               "</details>")
     else:
-        h.append("<p>None: every recorded run met its expectation.</p>")
+        disagree = Raw("<p>None: every recorded run met its expectation.</p>")
+    parts.append(section("disagreeing", f"Runs that disagree with [expect] ({len(bad)})", disagree))
     names = key_measurements(spec, rows)
-    h.append(f"<h2>All runs ({len(rows)})</h2><details open><summary>table</summary><table id='runs'><thead><tr>"
-             "<th>run</th>" + "".join(f"<th>{html.escape(k)}</th>" for k in value_keys)
-             + "<th>outcome</th><th>expected</th><th>agrees</th>" + "".join(f"<th>{html.escape(n)}</th>" for n in names)
-             + "<th>wall s</th><th>run directory</th></tr></thead><tbody>")
-    for r in rows:
-        o = str(r.get("outcome"))
-        cells = "".join(f"<td>{_cell(r.get('values', {}).get(k))}</td>" for k in value_keys)
-        h.append(f"<tr><td>{r['run']}</td>" + cells
-                 + f"<td class='{html.escape(o)}'>{html.escape(o)}</td><td>{_cell(r.get('expected'))}</td>"
-                   f"<td>{'yes' if r.get('agrees') else 'NO'}</td>"
-                 + "".join(f"<td>{_cell(r.get('measurements', {}).get(n))}</td>" for n in names)
-                 + f"<td>{_cell(r.get('wall_s'))}</td><td>{_link(out_dir, str(r.get('run_dir')))}</td></tr>")
-    h.append("</tbody></table></details></body></html>")
-    return "\n".join(h)
+    expected = {_cell(r.get("expected")) for r in rows}
+    one_expected = len(expected) == 1          # (then said once above the table, not on every row)
+    head = ["run", *value_keys, "outcome", *([] if one_expected else ["expected"]), "agrees", *names, "wall s",
+            "run directory"]
+    body = [[r["run"], *values(r), badge(str(r.get("outcome"))),
+             *([] if one_expected else [_cell(r.get("expected"))]), "yes" if r.get("agrees") else "NO",
+             *(_cell(r.get("measurements", {}).get(n)) for n in names), _cell(r.get("wall_s")),
+             _link(out_dir, str(r.get("run_dir")))] for r in rows]
+    first_num = 1 + len(value_keys) + (2 if one_expected else 3)
+    said_once = (Raw(f'<p class="meta">every run expected: <code>{esc(next(iter(expected)))}</code></p>')
+                 if one_expected and rows else Raw(""))
+    parts.append(section("all-runs", f"All runs ({len(rows)})", said_once,
+                         Raw("<details open><summary>table</summary>"),
+                         _scroll(table(head, body, row_classes=["" if r.get("agrees") else "fail" for r in rows],
+                                       numeric=(0, *range(first_num, first_num + len(names) + 1)),
+                                       table_id="runs")),
+                         Raw("</details>")))
+    return page(f"campaign {spec.procedure}", *parts)
 
 
 def write_report(path: Path, *, spec: CampaignSpec, rows: Sequence[Mapping[str, Any]], total: int,
