@@ -162,6 +162,18 @@ def test_bad_cli_set_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[str])
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.parametrize("workers", ["0", "-2", "two"])
+def test_bad_worker_count_exits_2_naming_it(tmp_path: Path, capsys: pytest.CaptureFixture[str], workers: str) -> None:
+    spec = tmp_path / "spec.toml"
+    spec.write_text(GOOD)
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["campaign", str(spec), "--out", str(tmp_path / "o"), "--workers", workers])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert f"--workers: {workers!r}: expected an integer >= 1" in err, err
+    assert not (tmp_path / "o").exists()
+
+
 def test_out_dir_that_is_not_a_campaign_is_refused(tmp_path: Path) -> None:
     (tmp_path / "other").mkdir()
     (tmp_path / "other" / "notes.txt").write_text("mine")
