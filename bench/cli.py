@@ -103,6 +103,18 @@ def _parser() -> argparse.ArgumentParser:
         p.add_argument("--endpoint", help="the bench's Zenoh endpoint (default tcp/127.0.0.1:7457, see "
                                           "DIR/telemetry.json)")
         p.add_argument("--bench-id", default=None, help="the bench id (default bench1)")
+    camp = sub.add_parser("campaign", help="many runs of a procedure on Dask, judged against the spec's [expect]")
+    camp.add_argument("spec", help="campaign spec (TOML; see docs/campaigns.md)")
+    camp.add_argument("--out", required=True, type=Path,
+                      help="campaign directory (the same one again resumes the same spec; another spec is refused)")
+    camp.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                      help="a fixed override for every run (repeatable), as [set]")
+    camp.add_argument("--workers", type=positive_int, help="embedded cluster: worker processes (default: one per core)")
+    camp.add_argument("--scheduler", metavar="ADDRESS",
+                      help="an existing Dask scheduler, e.g. tcp://10.0.0.5:8786 (default: an embedded cluster)")
+    camp.add_argument("--keep", choices=["disagreeing", "all", "none"],
+                      help="which runs keep their full artefacts (default: the spec's, else disagreeing)")
+    camp.add_argument("--quiet", action="store_true", help="no progress display")
     cp = sub.add_parser("compare", help="overlay runs of one procedure and tabulate their measurement differences")
     cp.add_argument("runs", nargs="+", type=Path, metavar="RUN_DIR",
                     help="run directories (the first is the reference)")
@@ -477,6 +489,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return cmd_view(args)
     if args.command == "run":
         return cmd_run(args)
+    if args.command == "campaign":
+        from bench.campaign import main as campaign_main
+
+        return campaign_main(args.spec, args.out, cli_set=args.overrides, workers=args.workers,
+                             scheduler=args.scheduler, keep=args.keep, progress=not args.quiet)
     if args.command == "replay":
         return cmd_replay(args.log)
     if args.command == "recover":

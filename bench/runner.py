@@ -86,6 +86,27 @@ def resolve_config(procedure: Procedure, config_path: str | None, overrides: Seq
     return load_config(config_path, overrides, base=dict(procedure.defaults))
 
 
+def check_run(procedure: Procedure, cfg: BenchConfig) -> list[Any]:
+    """The run's phases, once the configuration fits the procedure (ProcedureError otherwise): its rig, its
+    level, and the procedure's own checks of its schedule. Nothing is written."""
+    name = procedure.name
+    if cfg.rig != procedure.rig:
+        raise ProcedureError(f"procedure {name!r} runs on rig {procedure.rig!r}, but the configuration selects "
+                             f"rig={cfg.rig!r} (leave rig unset: the procedure selects its own)")
+    if cfg.rig == "ems" and cfg.level not in ("mil", "sil"):
+        raise ProcedureError(f"the EMS rig runs at levels 'mil' and 'sil', not {cfg.level!r}")
+    if cfg.level == "hil":
+        if cfg.bus.clock != "realtime":
+            raise ProcedureError("level 'hil' drives real hardware, which runs in real time: set bus.clock=realtime")
+        if not cfg.bus.channel:
+            raise ProcedureError("level 'hil' needs the real bus in bus.channel (e.g. bus.interface=socketcan "
+                                 "bus.channel=can0); the bench starts only the controller on it")
+    phases = procedure.phases(cfg)          # validates the schedule before any output exists
+    if cfg.level != "mil" and cfg.rig == "tray":
+        phases = [*phases, make_loop_timing_phase(cfg)]
+    return phases
+
+
 class Progress:
     """The run's progress: one line redrawn in place on a terminal (at most every ``TTY_EVERY_S`` of wall
     time), one line per ``LOG_EVERY_S`` of wall time otherwise (logs, CI), and a line whenever the state
@@ -151,20 +172,7 @@ def run_procedure(name: str, out_dir: Path | str, *, config_path: str | None = N
     :class:`Progress` on stderr when ``progress``)."""
     procedure = get_procedure(name)
     cfg = resolve_config(procedure, config_path, overrides)
-    if cfg.rig != procedure.rig:
-        raise ProcedureError(f"procedure {name!r} runs on rig {procedure.rig!r}, but the configuration selects "
-                             f"rig={cfg.rig!r} (leave rig unset: the procedure selects its own)")
-    if cfg.rig == "ems" and cfg.level not in ("mil", "sil"):
-        raise ProcedureError(f"the EMS rig runs at levels 'mil' and 'sil', not {cfg.level!r}")
-    if cfg.level == "hil":
-        if cfg.bus.clock != "realtime":
-            raise ProcedureError("level 'hil' drives real hardware, which runs in real time: set bus.clock=realtime")
-        if not cfg.bus.channel:
-            raise ProcedureError("level 'hil' needs the real bus in bus.channel (e.g. bus.interface=socketcan "
-                                 "bus.channel=can0); the bench starts only the controller on it")
-    phases = procedure.phases(cfg)          # validates the schedule before any output exists
-    if cfg.level != "mil" and cfg.rig == "tray":
-        phases = [*phases, make_loop_timing_phase(cfg)]
+    phases = check_run(procedure, cfg)
     total_s = procedure.duration_s(cfg)
     requested = check_out_path(out_dir)                     # RunDirError: nothing written
     check_room(requested, estimate_run_bytes(              # NoRoomError: nothing written

@@ -47,13 +47,12 @@ import time
 from pathlib import Path
 from typing import Any
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from browser_cdp import Browser
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))     # (run as a script: tests/ is a package)
 
 from bench.command_plane import BenchClient
 from bench.config import load_config
 from bench.telemetry import free_port
+from tests.browser_cdp import Browser
 
 
 def _varint(b: bytes, i: int) -> tuple[int, int]:

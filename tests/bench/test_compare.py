@@ -4,7 +4,6 @@ their measurement differences on the console and in compare.html; bad input exit
 from __future__ import annotations
 
 import os
-import sys
 from pathlib import Path
 
 import matplotlib.image as mpimg
@@ -14,9 +13,7 @@ import pytest
 from bench.cli import main
 from bench.compare import CompareError, compare, load_run
 from bench.runner import RunResult, run_procedure
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from browser_cdp import Browser, chromium_path
+from tests.browser_cdp import Browser, need_chromium
 
 
 @pytest.fixture(scope="module")
@@ -105,10 +102,7 @@ def test_identical_configurations_are_told_apart_by_their_directories(runs: dict
 
 
 def test_compare_html_loads_in_a_real_browser(runs: dict[str, RunResult], tmp_path: Path) -> None:
-    if chromium_path() is None:
-        if os.environ.get("CI"):
-            pytest.fail("chromium is not installed (.ci/run installs the Debian package)")
-        pytest.skip("chromium not installed (apt-get install -y chromium)")
+    need_chromium()
     c = compare([runs["pd"].out_dir, runs["proposed"].out_dir], tmp_path / "cmp")
     shots = Path(os.environ.get("MAGLEV_SCREENSHOTS", tmp_path))
     with Browser.start() as browser:

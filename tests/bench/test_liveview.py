@@ -29,10 +29,8 @@ from bench.recorder import (
 )
 from bench.telemetry import free_port
 from bench.telemetry_schema import BATCH_TOPICS
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from browser_cdp import Browser, chromium_path
-from perf_liveview import latest_bench_time, viewer_time_s
+from tests.browser_cdp import Browser, chromium_path
+from tests.perf_liveview import latest_bench_time, viewer_time_s
 
 UNIT = re.compile(r"\[([^\]]+)\]")
 

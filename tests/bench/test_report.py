@@ -7,16 +7,13 @@ from __future__ import annotations
 import html.parser
 import os
 import re
-import sys
 from pathlib import Path
 
 import pytest
 
 from bench.report import margin, write_report
 from bench.runner import RunResult, run_procedure
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from browser_cdp import Browser, chromium_path
+from tests.browser_cdp import Browser, need_chromium
 
 
 class _Refs(html.parser.HTMLParser):
@@ -105,15 +102,8 @@ def test_a_directory_without_a_record_still_gets_a_readable_report(tmp_path: Pat
     assert "NO RECORD" in text and "notes.txt" in text
 
 
-def _need_chromium() -> None:
-    if chromium_path() is None:
-        if os.environ.get("CI"):
-            pytest.fail("chromium is not installed (.ci/run installs the Debian package)")
-        pytest.skip("chromium not installed (apt-get install -y chromium)")
-
-
 def test_the_report_loads_in_a_real_browser(runs: dict[str, RunResult], tmp_path: Path) -> None:
-    _need_chromium()
+    need_chromium()
     shots = Path(os.environ.get("MAGLEV_SCREENSHOTS", tmp_path))
     with Browser.start() as browser:
         for key, result in runs.items():
