@@ -1,12 +1,16 @@
 """``maglev-bench``: list procedures, run one, keep a bench up and command or watch it, measure its speed.
 
-Exit status: 0 PASS, 1 FAIL (or a procedure error), 2 bad usage or configuration.
+Exit status: 0 PASS, 1 FAIL (or a procedure error), 2 bad usage or configuration. ``cmd`` and ``watch``:
+0 done, 1 the bench refused the command (or ``watch`` received nothing), 2 bad usage or no bench at that
+endpoint, 3 the endpoint refused the session (authentication: no, wrong or unknown credentials).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
+import re
 import sys
 from collections.abc import Sequence
 from dataclasses import replace
@@ -53,8 +57,15 @@ def _parser() -> argparse.ArgumentParser:
         else:
             p.add_argument("--duration", type=float, help="stop after this many seconds (default: Ctrl-C)")
         p.add_argument("--endpoint", help="the bench's Zenoh endpoint (default tcp/127.0.0.1:7457, see "
-                                          "DIR/telemetry.json)")
+                                          "DIR/telemetry.json), or a router's (tcp/... or tls/...)")
         p.add_argument("--bench-id", default=None, help="the bench id (default bench1)")
+        p.add_argument("--user", help="Zenoh user of an authenticating bench (telemetry.auth_user)")
+        p.add_argument("--password-file", help="file holding that user's password, mode 0600 "
+                                               "(telemetry.auth_password_file)")
+        p.add_argument("--config", help="TOML file with telemetry values (e.g. [telemetry] auth_user, "
+                                        "auth_password_file, tls_root_ca_file)")
+        p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                       help="override one configuration value (repeatable), e.g. telemetry.tls_root_ca_file=ca.pem")
     rp = sub.add_parser("replay", help="feed a recorded run's sensor frames to a fresh controller, compare commands")
     rp.add_argument("log", type=Path, help="DIR/can.log of a sil run (its config.json must be beside it)")
     bl = sub.add_parser("busload", help="bus load of the CAN layout at a rate and bitrate")
@@ -178,16 +189,24 @@ def _plane(args: argparse.Namespace) -> tuple[TelemetryConfig, str] | None:
     from bench.config import load_config
     from bench.telemetry import endpoint
 
-    overrides = [f"telemetry.bench_id={args.bench_id}"] if args.bench_id is not None else []
+    overrides = list(args.overrides)
+    for option, key in ((args.bench_id, "bench_id"), (args.user, "auth_user"), (args.password_file,
+                                                                                 "auth_password_file")):
+        if option is not None:
+            overrides.append(f"telemetry.{key}={json.dumps(option)}")
     try:
-        tcfg: TelemetryConfig = load_config(overrides=overrides).telemetry
+        tcfg: TelemetryConfig = load_config(args.config, overrides=overrides).telemetry
     except ConfigError as exc:
         print(f"maglev-bench {args.command}: {exc}", file=sys.stderr)
         return None
     ep = args.endpoint or endpoint(tcfg.listen_host, tcfg.listen_port or UP_PORT)
-    if not ep.startswith(("tcp/", "udp/", "tls/", "quic/")):
-        print(f"maglev-bench {args.command}: --endpoint {ep!r}: expected a Zenoh endpoint such as "
-              f"tcp/127.0.0.1:7457", file=sys.stderr)
+    if re.fullmatch(r"(tcp|tls)/[^/\s]+:[0-9]{1,5}", ep) is None:
+        print(f"maglev-bench {args.command}: --endpoint {ep!r}: expected a Zenoh endpoint tcp/HOST:PORT or "
+              f"tls/HOST:PORT such as tcp/127.0.0.1:7457", file=sys.stderr)
+        return None
+    if ep.startswith("tls/") and not tcfg.tls_root_ca_file:
+        print(f"maglev-bench {args.command}: --endpoint {ep!r}: a tls/ endpoint needs the CA that signed its "
+              f"certificate: --set telemetry.tls_root_ca_file=FILE", file=sys.stderr)
         return None
     return tcfg, ep
 

@@ -1,10 +1,16 @@
 """The bench's command plane: requests validated at the edge, served over Zenoh, and a client for them.
 
-Commands are Zenoh queries on ``maglev/<bench-id>/bench/cmd/<verb>`` with a JSON object payload (the
-arguments) and a JSON reply: ``{"ok": true, "t_s": ..., "state": ..., ...}``, or an error reply
-``{"ok": false, "error": "..."}`` naming the bad value and what was expected. ``bench/status`` and
-``bench/schema`` answer at once (they never wait for a command in progress). The verbs and their
-arguments are :data:`COMMANDS` (README "Telemetry" lists them).
+Commands are Zenoh queries on ``maglev/<bench-id>/bench/cmd/<verb>`` (``.../<verb>/by/<user>`` from a
+client with a user: with authentication on, the bench's access control lets a user query only the key
+with its own name, so the key says who sent it) with a JSON object payload (the arguments), an attachment
+naming the client (``{"client": "cmd", "pid": ..., "host": ..., "session": ...}``: what it says of
+itself), and a JSON reply: ``{"ok": true, "t_s": ..., "state": ..., ...}``, or an error reply
+``{"ok": false, "error": "..."}`` naming the bad value and what was expected. Only concrete keys are
+commands: a key with wildcards (``bench/c$*/levitate``) is refused, whatever it matches. Every command is
+logged with its sender in ``DIR/commands.jsonl``, and the events it causes name it. ``bench/status``,
+``bench/schema`` and ``bench/access/by/<user>`` (may this user command?) answer at once (they never wait
+for a command in progress). The verbs and their arguments are :data:`COMMANDS` (README "Telemetry" lists
+them).
 
 :func:`parse_command` is pure; :class:`CommandServer` executes parsed commands on a
 :class:`bench.orchestrator.CanBench` one at a time; :class:`BenchClient` is what ``maglev-bench cmd``,
@@ -13,15 +19,28 @@ arguments are :data:`COMMANDS` (README "Telemetry" lists them).
 
 from __future__ import annotations
 
+import json
 import math
+import os
+import socket
 import threading
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from bench.config import TelemetryConfig
-from bench.telemetry import CommandRefused, Telemetry, endpoint
+from bench.telemetry import (
+    USERNAME,
+    CommandRefused,
+    NoBench,
+    Request,
+    Telemetry,
+    authenticates,
+    endpoint,
+    readonly_users,
+)
 from bench.telemetry_schema import PayloadError, decode_json, encode_json, schema_document
 
 if TYPE_CHECKING:
@@ -183,21 +202,98 @@ def _check_inject(args: Mapping[str, Any]) -> None:
         raise CommandError(f"inject: value = {args['value']}: expected an integer in [{lo}, {hi}] {unit} for {fault}")
 
 
+MAX_ATTACHMENT = 512
+_CHUNK_WILDCARDS = ("*", "$")
+
+
+@dataclass(frozen=True)
+class Sender:
+    """Who sent a command: ``user`` from the key (``by/<user>``; checked by Zenoh's access control when
+    ``verified``), the rest as the client said of itself in the query's attachment (unverified)."""
+
+    user: str = ""
+    verified: bool = False
+    client: str = ""
+    pid: int | None = None
+    host: str = ""
+    session: str = ""
+
+    def short(self) -> str:
+        """For an event label: ``cmd, user alice`` (``plug``; ``unidentified client``)."""
+        who = self.client or "unidentified client"
+        if self.user:
+            who += f", user {self.user}" + ("" if self.verified else " (unauthenticated)")
+        return who
+
+    def describe(self) -> str:
+        parts = [self.short()]
+        if self.pid is not None:
+            parts.append(f"pid {self.pid}" + (f" on {self.host}" if self.host else ""))
+        if self.session:
+            parts.append(f"session {self.session}")
+        return ", ".join(parts)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"user": self.user or None, "verified": self.verified, "client": self.client or None,
+                "pid": self.pid, "host": self.host or None, "session": self.session or None}
+
+
+def parse_sender(attachment: bytes, user: str, verified: bool) -> Sender:
+    """The sender of a query from its key's user and its attachment (which anyone can write: only short,
+    printable, well-typed fields are kept, the rest is dropped)."""
+    fields: dict[str, Any] = {}
+    if 0 < len(attachment) <= MAX_ATTACHMENT:
+        try:
+            raw = json.loads(attachment.decode("utf-8"))
+        except (UnicodeDecodeError, ValueError):
+            raw = None
+        if isinstance(raw, dict):
+            for name, limit in (("client", 32), ("host", 64), ("session", 32)):
+                value = raw.get(name)
+                if isinstance(value, str) and 0 < len(value) <= limit and value.isprintable():
+                    fields[name] = value
+            pid = raw.get("pid")
+            if isinstance(pid, int) and not isinstance(pid, bool) and 0 < pid < 2**31:
+                fields["pid"] = pid
+    return Sender(user=user, verified=verified and bool(user), **fields)
+
+
+def command_key(node_topic: str) -> tuple[str, str]:
+    """``(verb, user)`` of a command's key ``bench/cmd/<verb>`` or ``bench/cmd/<verb>/by/<user>``; a key
+    with wildcards, or of another shape, is a CommandError (a queryable on ``bench/cmd/**`` answers every
+    query that intersects it, e.g. ``bench/c$*/levitate`` or ``**``: only concrete keys are commands)."""
+    parts = node_topic.split("/")
+    if any(w in chunk for chunk in parts for w in _CHUNK_WILDCARDS):
+        raise CommandError(f"{node_topic!r}: a command goes to one concrete key, bench/cmd/<verb>[/by/<user>], "
+                           f"not a key expression with wildcards")
+    if len(parts) == 3 and parts[:2] == ["bench", "cmd"]:
+        return parts[2], ""
+    if len(parts) == 5 and parts[:2] == ["bench", "cmd"] and parts[3] == "by" and USERNAME.fullmatch(parts[4]):
+        return parts[2], parts[4]
+    raise CommandError(f"{node_topic!r}: expected bench/cmd/<verb> or bench/cmd/<verb>/by/<user>")
+
+
 class CommandServer:
     """Serves a running CanBench's commands on its Zenoh session. Every bench operation runs under one
     lock, so commands and any pacing thread never interleave on the bench; :meth:`quiesce` closes the
     plane to commands and takes the bench (a tear-down that must land the tray)."""
 
-    def __init__(self, bench: CanBench, telemetry: Telemetry) -> None:
+    def __init__(self, bench: CanBench, telemetry: Telemetry, log_path: Path | None = None) -> None:
         self.bench = bench
         self.lock = threading.RLock()
         self.handled = 0
         self.refused = 0
         self._shutdown: threading.Event | None = None
         self._closed: str | None = None
-        telemetry.serve("bench/cmd/*", self._on_command, blocking=True)
+        tcfg = telemetry.cfg
+        self.verified = authenticates(tcfg)     # the key's user is checked by the endpoint's access control
+        self.readonly = set(readonly_users(tcfg))
+        self.log_path = log_path
+        self._log_lock = threading.Lock()
+        telemetry.serve_requests("bench/cmd/**", self._on_command, blocking=True)
         telemetry.serve("bench/status", lambda *_: (True, encode_json(self.status())), blocking=False)
         telemetry.serve("bench/schema", lambda *_: (True, encode_json(schema_document())), blocking=False)
+        telemetry.serve("bench/access/**", self._on_access, blocking=False)
 
     def allow_shutdown(self, stop: threading.Event) -> None:
         """``shutdown`` sets ``stop`` (only ``maglev-bench up`` offers it; a procedure run refuses it)."""
@@ -217,57 +313,93 @@ class CommandServer:
         if self._closed is not None and cmd.verb != "shutdown":
             raise CommandError(f"{cmd.verb}: refused, the bench takes no more commands ({self._closed})")
 
-    def _on_command(self, node_topic: str, payload: bytes) -> tuple[bool, bytes]:
-        verb = node_topic.rsplit("/", 1)[-1]
+    def _on_access(self, node_topic: str, _payload: bytes) -> tuple[bool, bytes]:
+        """``bench/access/by/<user>``: whether that user may command (a read-only user is told at once; the
+        endpoint's access control drops its command queries without an answer)."""
+        parts = node_topic.split("/")
+        if len(parts) != 4 or parts[2] != "by" or USERNAME.fullmatch(parts[3]) is None:
+            return False, encode_json({"ok": False, "error": f"{node_topic!r}: expected bench/access/by/<user>"})
+        user = parts[3]
+        return True, encode_json({"ok": True, "user": user, "may_command": user not in self.readonly,
+                                  "authenticated": self.verified})
+
+    def _on_command(self, request: Request) -> tuple[bool, bytes]:
+        verb = request.node_topic.rsplit("/", 1)[-1]
+        sender = parse_sender(request.attachment, "", False)
         try:
-            cmd = parse_command(verb, payload)
+            verb, user = command_key(request.node_topic)
+            sender = parse_sender(request.attachment, user, self.verified)
+            if user in self.readonly:
+                raise CommandError(f"{verb}: user {user!r} may only watch this bench (telemetry.acl_readonly_users)")
+            cmd = parse_command(verb, request.payload)
             self._check_open(cmd)              # (a tear-down may hold the lock: refuse at once, not after it)
             with self.lock:
                 self._check_open(cmd)
-                extra = self.execute(cmd)
+                extra = self.execute(cmd, sender)
         except Exception as exc:  # every failure is a reply naming it; the bench goes on
             from bench.orchestrator import BenchError
 
             self.refused += 1
             if not isinstance(exc, CommandError | BenchError):
                 exc = RuntimeError(f"{type(exc).__name__}: {exc}")
+            self._log(verb, request.payload, sender, str(exc))
             return False, encode_json({"ok": False, "error": str(exc), "command": verb})
         self.handled += 1
+        self._log(verb, request.payload, sender, None)
         return True, encode_json({**self.status(), **extra, "command": verb})
 
-    def execute(self, cmd: Command) -> dict[str, Any]:
+    def _log(self, verb: str, payload: bytes, sender: Sender, error: str | None) -> None:
+        """One line per command in ``DIR/commands.jsonl``: when, what, from whom, and the outcome."""
+        if self.log_path is None:
+            return
+        line = {"wall_time": round(time.time(), 3), "t_s": round(self.bench.now, 6), "command": verb[:64],
+                "args": payload[:512].decode("utf-8", "replace"), "from": sender.as_dict(), "sender": sender.describe(),
+                "ok": error is None, **({"error": error} if error is not None else {})}
+        with self._log_lock, self.log_path.open("a") as f:
+            f.write(json.dumps(line) + "\n")
+
+    def execute(self, cmd: Command, sender: Sender | None = None) -> dict[str, Any]:
+        """Run one command on the bench; the events it causes name ``sender`` (``(from cmd, user alice)``)."""
         b, a = self.bench, cmd.args
+        by = sender.short() if sender is not None else ""
         if cmd.verb == "levitate":
-            b.levitate()
+            b.levitate(source=by)
         elif cmd.verb == "land":
-            b.land()
+            b.land(source=by)
         elif cmd.verb == "move":
-            b.move(a["distance_m"], a["duration_s"], a.get("start_s"))
+            b.move(a["distance_m"], a["duration_s"], a.get("start_s"), source=by)
         elif cmd.verb == "pose":
-            b.set_pose_control(a["on"])
+            b.set_pose_control(a["on"], source=by)
         elif cmd.verb == "load":
-            b.set_load(a["mass_kg"], a["x_m"], a["y_m"])
+            b.set_load(a["mass_kg"], a["x_m"], a["y_m"], source=by)
         elif cmd.verb == "inject":
-            b.inject_fault(a["fault"], a.get("channel", 0), a.get("value", 0))
+            b.inject_fault(a["fault"], a.get("channel", 0), a.get("value", 0), source=by)
         elif cmd.verb == "run-until":
             b.run_until(a["t_s"])
         elif cmd.verb == "mark":
-            b.event(a["label"], kind="phase")
+            b.event(a["label"] + (f" (from {by})" if by else ""), kind="phase")
         elif cmd.verb == "shutdown":
             if self._shutdown is None:
                 raise CommandError("shutdown: this bench runs a procedure, which ends by itself; only a bench "
                                    "started with `maglev-bench up` can be shut down from the plane")
+            b.event("shutdown" + (f" (from {by})" if by else ""), kind="command")
             self._shutdown.set()
             return {"shutdown": True}
         return {}
 
 
 class BenchClient:
-    """Commands to a bench over its plane (a Zenoh client session to the bench endpoint)."""
+    """Commands to a bench over its plane (a Zenoh client session to the bench endpoint). ``label`` names
+    this client in the bench's log (``cmd``, ``plug``, ...); with ``telemetry.auth_user`` its commands go to
+    the keys of that user."""
 
-    def __init__(self, tcfg: TelemetryConfig, bench_endpoint: str | None = None) -> None:
+    def __init__(self, tcfg: TelemetryConfig, bench_endpoint: str | None = None, *, label: str = "client") -> None:
+        self.user = tcfg.auth_user
         self.telemetry = Telemetry(tcfg, "client", bench_endpoint or endpoint(tcfg.listen_host, tcfg.listen_port),
                                    "client")
+        self.attachment = json.dumps({"client": label[:32], "pid": os.getpid(), "host": socket.gethostname()[:64],
+                                      "session": self.telemetry.session_id[:32]}).encode()
+        self._may_command: bool | None = None
 
     def __enter__(self) -> BenchClient:
         return self
@@ -279,10 +411,26 @@ class BenchClient:
         self.telemetry.close()
 
     def command(self, verb: str, timeout_s: float = 30.0, **args: Any) -> dict[str, Any]:
-        """Send a command; its reply, or CommandRefused (the bench's error text) / NoBench."""
+        """Send a command; its reply, or CommandRefused (the bench's error text, or this user may only
+        watch) / NoBench."""
         cmd = parse_command(verb, args)      # refuse bad input here already, with the same message
-        reply = self.telemetry.query(f"bench/cmd/{cmd.verb}", encode_json(dict(cmd.args)), timeout_s)
+        if self.user and not self.may_command():
+            raise CommandRefused(f"{cmd.verb}: user {self.user!r} may only watch this bench "
+                                 f"(telemetry.acl_readonly_users at the bench)")
+        key = f"bench/cmd/{cmd.verb}" + (f"/by/{self.user}" if self.user else "")
+        reply = self.telemetry.query(key, encode_json(dict(cmd.args)), timeout_s, attachment=self.attachment)
         return decode_json(reply)
+
+    def may_command(self, timeout_s: float = 5.0) -> bool:
+        """Whether this client's user may command (asked once; a bench that does not answer is assumed to
+        allow it, and its access control decides)."""
+        if self._may_command is None:
+            try:
+                reply = decode_json(self.telemetry.query(f"bench/access/by/{self.user}", b"", timeout_s))
+                self._may_command = bool(reply.get("may_command", True))
+            except (NoBench, CommandRefused):
+                self._may_command = True
+        return self._may_command
 
     def status(self, timeout_s: float = 5.0) -> dict[str, Any]:
         return decode_json(self.telemetry.query("bench/status", b"", timeout_s))

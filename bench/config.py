@@ -24,7 +24,7 @@ Level = Literal["mil", "sil", "hil"]
 Interface = Literal["remote", "virtual", "socketcan", "udp_multicast"]
 Clock = Literal["lockstep", "realtime"]
 HubServer = Literal["fast", "can-remote"]
-TelemetryMode = Literal["peer", "client"]
+TelemetryMode = Literal["peer"]
 Viewer = Literal["none", "spawn", "serve", "connect"]
 Rig = Literal["tray", "ems"]
 EmsDesign = Literal["fl", "linear", "fl-i", "linear-i", "pid"]
@@ -146,6 +146,9 @@ class BusSection:
     clock: Clock = field(default="lockstep", metadata={"doc": "lockstep (deterministic) | realtime"})
     hub_server: HubServer = field(default="fast", metadata={
         "doc": "embedded hub: fast (one-thread server of python-can-remote's protocol) | can-remote (its own)"})
+    hub_token_file: str = field(default="", metadata={
+        "doc": "remote: file holding the hub's client token (mode 0600); the bench writes it for its embedded hub, "
+               "set it for a hub of your own in bus.channel"})
     step_timeout_s: float = field(default=2.0, metadata=_rng(0.01, 60.0, doc="lockstep: max wait for a frame"))
 
 
@@ -181,15 +184,18 @@ class TelemetryConfig:
     bench_id: str = field(default="bench1", metadata={
         "doc": "the <bench-id> of the key expressions maglev/<bench-id>/<node>/<topic>",
         "pattern": r"[A-Za-z0-9_-]{1,32}"})
-    mode: TelemetryMode = field(default="peer", metadata={"doc": "peer (default) | client (of a router)"})
+    mode: TelemetryMode = field(default="peer", metadata={
+        "doc": "peer: the bench is a Zenoh peer, its processes and tools are its clients (the only mode; join a "
+               "lab's router with telemetry.connect)"})
     listen_host: str = field(default="127.0.0.1", metadata={
         "doc": "address the bench's Zenoh endpoint listens on (loopback unless a lab network needs it)",
         "pattern": r"127\.0\.0\.1|::1|localhost|[0-9.]{7,15}|[0-9a-fA-F:]{2,39}"})
     listen_port: int = field(default=0, metadata=_rng(0, 65535, doc=(
         "bench endpoint port; 0: any free one for a run (see DIR/telemetry.json), 7457 for `up`")))
     connect: str = field(default="", metadata={
-        "doc": "router endpoint for multi-machine use, e.g. tcp/10.0.0.5:7447 (empty: none)",
-        "pattern": r"|(tcp|udp|quic|tls)/[A-Za-z0-9.:\[\]-]+:[0-9]{1,5}"})
+        "doc": "router endpoint for multi-machine use, tcp/HOST:PORT or tls/HOST:PORT (with tls_root_ca_file; "
+               "needed with authentication); empty: none",
+        "pattern": r"|(tcp|tls)/[A-Za-z0-9.:\[\]-]+:[0-9]{1,5}"})
     batch_s: float = field(default=0.05, metadata=_rng(0.005, 1.0, doc="high-rate topics: one message per"))
     record: bool = field(default=True, metadata={"doc": "run the recorder: DIR/telemetry.rrd"})
     viewer: Viewer = field(default="none", metadata={"doc": "none | spawn (native) | serve (gRPC + web) | connect"})
@@ -205,11 +211,17 @@ class TelemetryConfig:
         "doc": "file holding this bench's Zenoh password (one line; keep it out of the config and the record)"})
     auth_dictionary_file: str = field(default="", metadata={
         "doc": "Zenoh credentials the bench accepts, one user:password per line (the bench endpoint refuses "
-               "any peer or client without a matching pair)"})
+               "any client without a matching pair; readable by its owner only)"})
     acl_readonly_users: str = field(default="", metadata={
-        "doc": "Zenoh access control: comma-separated users that may only watch (their queries to "
-               "bench/cmd/** are denied); empty: access control off",
+        "doc": "with auth_dictionary_file: comma-separated users that may only watch (their commands are denied); "
+               "every other user of the dictionary may command, under its own name",
         "pattern": r"|[A-Za-z0-9_.,-]{1,512}"})
+    tls_root_ca_file: str = field(default="", metadata={
+        "doc": "PEM file of the CA that signed the certificate of a tls/ endpoint this connects to (a router)"})
+    tls_cert_file: str = field(default="", metadata={
+        "doc": "python -m bench.router on a tls/ endpoint: its certificate (PEM, signed by that CA)"})
+    tls_key_file: str = field(default="", metadata={
+        "doc": "python -m bench.router on a tls/ endpoint: its private key (PEM, readable by its owner only)"})
 
 
 @dataclass(frozen=True)
@@ -606,7 +618,64 @@ def load_config(path: str | os.PathLike[str] | None = None, overrides: Sequence[
     if col.problems:
         raise ConfigError(col.problems)
     cfg: BenchConfig = _build(BenchConfig, schema, col.values)
+    problems = _security_problems(cfg)
+    if problems:
+        raise ConfigError(problems)
     return cfg
+
+
+_LOOPBACK = ("127.0.0.1", "::1", "localhost")
+
+
+def _secret_file_problem(key: str, path: str) -> str | None:
+    """A secret (password, dictionary, token, private key) must exist and be readable by its owner only."""
+    try:
+        mode = os.stat(path).st_mode
+    except OSError as exc:
+        return f"{key} = {path!r}: {exc.strerror or exc}: expected a readable file"
+    if not os.path.isfile(path) or not os.access(path, os.R_OK):
+        return f"{key} = {path!r}: expected a readable file"
+    if mode & 0o077:
+        return (f"{key} = {path!r}: other users may read it (mode {mode & 0o777:04o}): expected a file only its "
+                f"owner can read (chmod 600 {path})")
+    return None
+
+
+def _security_problems(cfg: BenchConfig) -> list[str]:
+    """What the telemetry and bus keys say together (README "Security"): files that must exist (and be
+    private), and combinations the bench would only fail on later or, worse, accept without the protection
+    they seem to promise."""
+    t, problems = cfg.telemetry, []
+    secrets = [("telemetry.auth_password_file", t.auth_password_file),
+               ("telemetry.auth_dictionary_file", t.auth_dictionary_file), ("telemetry.tls_key_file", t.tls_key_file),
+               ("bus.hub_token_file", cfg.bus.hub_token_file)]
+    problems += [p for key, path in secrets if path and (p := _secret_file_problem(key, path)) is not None]
+    for key, path in (("telemetry.tls_root_ca_file", t.tls_root_ca_file), ("telemetry.tls_cert_file", t.tls_cert_file)):
+        if path and not os.path.isfile(path):
+            problems.append(f"{key} = {path!r}: no such file: expected a PEM certificate")
+    if t.auth_user and not t.auth_password_file:
+        problems.append(f"telemetry.auth_user = {t.auth_user!r}: expected telemetry.auth_password_file too (the file "
+                        f"holding that user's password)")
+    if t.auth_password_file and not t.auth_user:
+        problems.append(f"telemetry.auth_password_file = {t.auth_password_file!r}: expected telemetry.auth_user too")
+    if t.acl_readonly_users and not t.auth_dictionary_file:
+        problems.append(f"telemetry.acl_readonly_users = {t.acl_readonly_users!r}: read-only users need "
+                        f"authentication: expected telemetry.auth_dictionary_file too")
+    if t.auth_user and t.auth_user in [u.strip() for u in t.acl_readonly_users.split(",")]:
+        problems.append(f"telemetry.acl_readonly_users = {t.acl_readonly_users!r}: the bench's own user "
+                        f"{t.auth_user!r} cannot be read-only (its processes publish and its plug commands)")
+    if t.enabled and t.listen_host not in _LOOPBACK and not t.auth_dictionary_file:
+        problems.append(f"telemetry.listen_host = {t.listen_host!r} without authentication: anyone on that network "
+                        f"could command the bench; expected telemetry.auth_dictionary_file (and auth_user) too, or "
+                        f"a loopback address")
+    if t.connect.startswith("tls/") and not t.tls_root_ca_file:
+        problems.append(f"telemetry.connect = {t.connect!r}: a tls/ endpoint needs telemetry.tls_root_ca_file (the CA "
+                        f"that signed the router's certificate)")
+    if t.connect.startswith("tcp/") and t.auth_dictionary_file:
+        problems.append(f"telemetry.connect = {t.connect!r} with authentication on: over tcp the bench cannot tell its "
+                        f"router from anyone else (Zenoh's user/password authenticates only the connecting side); "
+                        f"expected tls/HOST:PORT with telemetry.tls_root_ca_file")
+    return problems
 
 
 def config_to_dict(cfg: BenchConfig) -> dict[str, Any]:

@@ -255,7 +255,7 @@ class EmsCanSession:
     """One scenario with one design on the CAN bench (lockstep). Use as a context manager, then ``run()``."""
 
     def __init__(self, cfg: BenchConfig, design: DesignKind, scenario: EmsScenario, out_dir: Path,
-                 hub_url: str | None = None) -> None:
+                 hub: CanHub | None = None) -> None:
         if cfg.bus.clock != "lockstep":
             raise BenchError("the EMS rig's CAN bench runs lockstep only (bus.clock=lockstep)")
         if cfg.bus.interface not in ("remote", "virtual"):
@@ -264,7 +264,7 @@ class EmsCanSession:
         self.cfg, self.design, self.scenario, self.out_dir = cfg, design, scenario, out_dir
         self.codec = EmsCodec()
         self.period_s = 1.0 / cfg.control.rate_hz
-        self._hub_url = hub_url
+        self._shared_hub = hub            # (a hub of the caller's, shared by its sessions; not stopped here)
         self._hub: CanHub | None = None
         self._children: list[_Child] = []
         self._threads: list[threading.Thread] = []
@@ -293,16 +293,16 @@ class EmsCanSession:
 
     def start(self) -> None:
         self.out_dir.mkdir(parents=True, exist_ok=True)
-        channel = self.cfg.bus.channel
+        channel, token_file = self.cfg.bus.channel, self.cfg.bus.hub_token_file
         if self.cfg.bus.interface == "remote" and not channel:
-            if self._hub_url is None:
-                self._hub = CanHub(log_path=self.out_dir / "hub.log")
+            hub = self._shared_hub
+            if hub is None:
+                hub = self._hub = CanHub(log_path=self.out_dir / "hub.log")
                 self._hub.__enter__()
-                self._hub_url = self._hub.url
-            channel = self._hub_url
+            channel, token_file = hub.url, hub.token_file
         elif self.cfg.bus.interface == "virtual":
             channel = channel or f"maglev-ems-{uuid.uuid4().hex[:12]}"
-        self.cfg = replace(self.cfg, bus=replace(self.cfg.bus, channel=channel))
+        self.cfg = replace(self.cfg, bus=replace(self.cfg.bus, channel=channel, hub_token_file=token_file))
         spec = self.out_dir / "session.json"
         spec.write_text(json.dumps({"config": config_to_dict(self.cfg), "design": self.design,
                                     "scenario": asdict(self.scenario)}, indent=1))
@@ -326,7 +326,8 @@ class EmsCanSession:
             time.sleep(0.01)
 
     def _bus_config(self) -> BusConfig:
-        return BusConfig(interface=self.cfg.bus.interface, channel=self.cfg.bus.channel)
+        return BusConfig(interface=self.cfg.bus.interface, channel=self.cfg.bus.channel,
+                         token_file=self.cfg.bus.hub_token_file)
 
     def _start_threads(self) -> None:
         def spawn(name: str, target: Callable[[], None]) -> None:
@@ -431,8 +432,8 @@ class EmsCanSession:
 
 
 def simulate_sil(cfg: BenchConfig, design: DesignKind, scenario: EmsScenario, out_dir: Path,
-                 hub_url: str | None = None) -> EmsTrace:
-    with EmsCanSession(cfg, design, scenario, out_dir, hub_url) as session:
+                 hub: CanHub | None = None) -> EmsTrace:
+    with EmsCanSession(cfg, design, scenario, out_dir, hub) as session:
         return session.run()
 
 
@@ -450,7 +451,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         stop.set()
 
     signal.signal(signal.SIGTERM, on_term)
-    bus = open_bus(BusConfig(interface=cfg.bus.interface, channel=cfg.bus.channel))
+    bus = open_bus(BusConfig(interface=cfg.bus.interface, channel=cfg.bus.channel, token_file=cfg.bus.hub_token_file))
     try:
         if args.role == "plant":
             EmsPlantHost(cfg, EmsScenario(**spec["scenario"]), bus, EmsCodec(), args.out).run(stop)

@@ -25,11 +25,11 @@ from bench.command_plane import BenchClient, CommandError, parse_command
 from bench.config import BenchConfig, TelemetryConfig
 from bench.orchestrator import BenchError, CanBench
 from bench.records import fresh_run_dir
-from bench.telemetry import CommandRefused, NoBench, Telemetry, TelemetryError, endpoint
+from bench.telemetry import AuthRefused, CommandRefused, NoBench, Telemetry, TelemetryError, endpoint
 from bench.telemetry_schema import BATCH_TOPICS, PayloadError, decode_batch, decode_json
 
 PACE_STEP_S = 0.05
-EXIT_OK, EXIT_REFUSED, EXIT_USAGE = 0, 1, 2
+EXIT_OK, EXIT_REFUSED, EXIT_USAGE, EXIT_AUTH = 0, 1, 2, 3
 
 
 def up(cfg: BenchConfig, out_dir: Path, *, pace: str = "realtime", stream: TextIO | None = None,
@@ -136,7 +136,7 @@ def cmd(tcfg: TelemetryConfig, bench_endpoint: str, verb: str, pairs: Sequence[s
         args = parse_cli_args(pairs)
         if verb not in ("status", "schema"):
             parse_command(verb, args)       # bad input is refused before any connection is tried
-        with BenchClient(tcfg, bench_endpoint) as client:
+        with BenchClient(tcfg, bench_endpoint, label="cmd") as client:
             if verb == "status":
                 reply = client.status(timeout_s)
             elif verb == "schema":
@@ -149,6 +149,9 @@ def cmd(tcfg: TelemetryConfig, bench_endpoint: str, verb: str, pairs: Sequence[s
     except CommandRefused as exc:
         print(f"maglev-bench cmd: refused: {exc}", file=sys.stderr)
         return EXIT_REFUSED
+    except AuthRefused as exc:
+        print(f"maglev-bench cmd: {exc}", file=sys.stderr)
+        return EXIT_AUTH
     except (NoBench, TelemetryError) as exc:
         print(f"maglev-bench cmd: {exc}", file=sys.stderr)
         return EXIT_USAGE
@@ -229,7 +232,7 @@ def watch(tcfg: TelemetryConfig, bench_endpoint: str, *, duration_s: float | Non
         session = Telemetry(tcfg, "client", bench_endpoint, "watch")
     except TelemetryError as exc:
         print(f"maglev-bench watch: {exc}", file=sys.stderr)
-        return EXIT_USAGE
+        return EXIT_AUTH if isinstance(exc, AuthRefused) else EXIT_USAGE
     end = None if duration_s is None else time.monotonic() + duration_s
     try:
         session.subscribe("**", lambda s: watcher.on_sample(s.node_topic, s.payload))

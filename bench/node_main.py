@@ -55,7 +55,7 @@ def node_main(argv: Sequence[str] | None, *, prog: str, record: str, telemetry_k
         except TelemetryError as exc:
             raise SystemExit(f"{prog}: {exc}") from None
         telemetry = ProcessTelemetry(session, telemetry_kind)
-    bus = open_bus(BusConfig(interface=cfg.bus.interface, channel=cfg.bus.channel))
+    bus = open_bus(BusConfig(interface=cfg.bus.interface, channel=cfg.bus.channel, token_file=cfg.bus.hub_token_file))
     try:
         stop = threading.Event()
         signal.signal(signal.SIGTERM, lambda *_: stop.set())   # the orchestrator's stop: finish cleanly

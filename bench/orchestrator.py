@@ -248,16 +248,17 @@ class CanBench:
                                          wait_go=True))
         if self.cfg.telemetry.enabled and self.cfg.telemetry.record:
             self._spawn_recorder(config_path)
+        token_file = bus_cfg.hub_token_file
         if bus_cfg.interface == "remote" and not channel:
             self._hub = CanHub(log_path=self.out_dir / "hub.log", server=self.cfg.bus.hub_server)
             self._hub.__enter__()
-            channel = self._hub.url
+            channel, token_file = self._hub.url, self._hub.token_file   # (the token itself is in no config)
             policy = apply_policy(self.cfg, "hub", pid=self._hub.pid)
             if policy is not None:
                 self.event(f"real-time scheduling: {policy.note}")
         elif bus_cfg.interface == "virtual":
             channel = channel or f"maglev-{uuid.uuid4().hex[:12]}"
-        self.cfg = replace(self.cfg, bus=replace(bus_cfg, channel=channel))
+        self.cfg = replace(self.cfg, bus=replace(bus_cfg, channel=channel, hub_token_file=token_file))
         if self.cfg.telemetry.enabled:
             self._start_telemetry(config_path)
         config_path.write_text(json.dumps(config_to_dict(self.cfg), indent=1))
@@ -287,7 +288,7 @@ class CanBench:
                 raise BenchStartError(str(exc)) from None
             from bench.command_plane import CommandServer
 
-            self.commands = CommandServer(self, self.telemetry)
+            self.commands = CommandServer(self, self.telemetry, self.out_dir / "commands.jsonl")
         self.event("bench up: " + ", ".join(n.name for n in sorted(expected)))
 
     def _publishers(self) -> list[str]:
@@ -379,7 +380,8 @@ class CanBench:
             self._recorder = None
 
     def _bus_config(self) -> BusConfig:
-        return BusConfig(interface=self.cfg.bus.interface, channel=self.cfg.bus.channel)
+        return BusConfig(interface=self.cfg.bus.interface, channel=self.cfg.bus.channel,
+                         token_file=self.cfg.bus.hub_token_file)
 
     def _start_threads(self) -> None:
         def spawn(name: str, target: Callable[[], None]) -> None:
@@ -506,6 +508,8 @@ class CanBench:
             self._stop_bench()
         finally:
             if self._hub is not None:
+                for refused in self._hub.refusals():    # (someone without the token tried the bus)
+                    self.event(f"CAN hub {refused}", kind="fault")
                 self._hub.__exit__(None, None, None)
                 self._hub = None
 
@@ -705,36 +709,43 @@ class CanBench:
             if progress is not None:
                 progress(self.now)
 
-    def levitate(self) -> None:
+    # ``source``: who asked (``cmd, user alice``), named in the event as ``levitate (from cmd, user alice)``;
+    # empty for the bench's own operations (a tear-down, a procedure without the plane).
+    @staticmethod
+    def _by(label: str, source: str) -> str:
+        return f"{label} (from {source})" if source else label
+
+    def levitate(self, *, source: str = "") -> None:
         self.request(BenchCommand.LEVITATE)
-        self.event("levitate", kind="command")
+        self.event(self._by("levitate", source), kind="command")
 
-    def land(self) -> None:
+    def land(self, *, source: str = "") -> None:
         self.request(BenchCommand.LAND)
-        self.event("land", kind="command")
+        self.event(self._by("land", source), kind="command")
 
-    def set_pose_control(self, on: bool) -> None:
+    def set_pose_control(self, on: bool, *, source: str = "") -> None:
         self.request(BenchCommand.POSE_ON if on else BenchCommand.POSE_OFF)
-        self.event(f"pose control {'on' if on else 'off'}", kind="command")
+        self.event(self._by(f"pose control {'on' if on else 'off'}", source), kind="command")
 
-    def move(self, distance_m: float, duration_s: float, start_s: float | None = None) -> None:
+    def move(self, distance_m: float, duration_s: float, start_s: float | None = None, *, source: str = "") -> None:
         start = self.now if start_s is None else start_s
         self._send(DriveCommand(distance_m, duration_s, round(start / self.period_s) % SYNC_MODULO))
-        self.event(f"move {distance_m:+.3f} m", kind="command")
+        self.event(self._by(f"move {distance_m:+.3f} m", source), kind="command")
 
-    def set_load(self, mass_kg: float, x_m: float, y_m: float) -> None:
+    def set_load(self, mass_kg: float, x_m: float, y_m: float, *, source: str = "") -> None:
         if self.cfg.level != "sil":
             raise BenchError("the load actuator exists only on the emulator (level 'sil')")
         self._send(LoadCommand(mass_kg, x_m, y_m))
-        self.event(f"load {mass_kg:.2f} kg at ({x_m:+.3f}, {y_m:+.3f}) m", kind="command")
+        self.event(self._by(f"load {mass_kg:.2f} kg at ({x_m:+.3f}, {y_m:+.3f}) m", source), kind="command")
 
-    def inject_fault(self, fault: str, channel: int = 0, value: int = 0) -> None:
+    def inject_fault(self, fault: str, channel: int = 0, value: int = 0, *, source: str = "") -> None:
         """Fault insertion in the emulated nodes (``bench.command_plane.FAULT_KINDS``)."""
         if self.cfg.level != "sil":
             raise BenchError("fault injection exists only on the emulator (level 'sil')")
         self._send(FaultInjection(FaultKind[fault.upper().replace("-", "_")], channel, value))
-        self.event(f"inject {fault}" + (f" on channel {channel}" if fault not in ("encoder-lost", "clear", "bus-silent")
-                                        else "") + (f" value {value}" if value else ""), kind="fault")
+        label = f"inject {fault}" + (f" on channel {channel}" if fault not in ("encoder-lost", "clear", "bus-silent")
+                                     else "") + (f" value {value}" if value else "")
+        self.event(self._by(label, source), kind="fault")
 
     def controller_alive(self) -> bool:
         return all(c.proc.poll() is None for c in self._children if c.name == "controller") and not any(

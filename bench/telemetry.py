@@ -1,10 +1,12 @@
 """The one module that knows Zenoh: sessions, publishers, subscribers, queryables and liveliness.
 
 Topology (README "Telemetry"): the bench (orchestrator) is a Zenoh peer listening on the bench endpoint
-``tcp/<telemetry.listen_host>:<telemetry.listen_port>`` (127.0.0.1:7457 by default); every process of the
-bench is a peer that connects to it and listens on an ephemeral loopback port (so the peers mesh by
-gossip); tools (``maglev-bench cmd|watch``, an independent subscriber) connect to the endpoint in client
-mode. Multicast scouting is always off. A router endpoint (``telemetry.connect``) joins a lab network.
+``tcp/<telemetry.listen_host>:<telemetry.listen_port>`` (127.0.0.1:7457 by default), its only listener;
+every process of the bench (controller, emulator, recorder) and every tool (``maglev-bench cmd|watch``, the
+procedures' plug, an independent subscriber) is a Zenoh client of that endpoint, which routes between its
+clients. So the one listener is the one place that authenticates and checks access (:func:`access_control`).
+Multicast scouting and gossip are always off. A router (``telemetry.connect``, :mod:`bench.router`) joins a
+lab network.
 
 Payload layouts and keys are in :mod:`bench.telemetry_schema` (pure); this module only moves bytes.
 Every session is closed explicitly (``close``/context manager): an open callback subscriber would keep
@@ -15,12 +17,15 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import queue
+import re
 import socket
+import stat
 import sys
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -41,7 +46,7 @@ from bench.telemetry_schema import (
     split_key,
 )
 
-Role = Literal["bench", "process", "client"]
+Role = Literal["bench", "process", "client", "router"]
 QUERY_TIMEOUT_S = 10.0
 SUBSCRIBER_WAIT_S = 5.0     # a recorded run: a topic's first batch waits this long for the recorder at most
 
@@ -56,6 +61,10 @@ class CommandRefused(TelemetryError):
 
 class NoBench(TelemetryError):
     """Nobody answered: no bench at that endpoint and id, or it did not reply in time."""
+
+
+class AuthRefused(TelemetryError):
+    """The endpoint is there but refused this session: no credentials, wrong ones, or (tls) the certificate."""
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -82,52 +91,214 @@ def port_free(host: str, port: int) -> bool:
     return True
 
 
+#: Zenoh 1.x access-control message kinds (``access_control/rules/*/messages``).
+ACL_MESSAGES = ("put", "delete", "declare_subscriber", "query", "declare_queryable", "reply", "liveliness_token",
+                "declare_liveliness_subscriber", "liveliness_query")
+USERNAME = re.compile(r"[A-Za-z0-9_.-]{1,64}")      # (no key-expression wildcards: a user names a key chunk)
+LOOPBACK_HOSTS = ("127.0.0.1", "::1", "localhost")
+
+
+def read_secret(path: str, key: str) -> str:
+    """The first line of a secret file (a password, a token); refused when other users may read it."""
+    try:
+        mode = os.stat(path).st_mode
+        text = Path(path).read_text()
+    except OSError as exc:
+        raise TelemetryError(f"{key} = {path!r}: cannot read it ({exc.strerror})") from None
+    if mode & 0o077:
+        raise TelemetryError(f"{key} = {path!r}: other users may read it (mode {stat.S_IMODE(mode):04o}); "
+                             f"expected a file only its owner can read: chmod 600 {path}")
+    return text.strip()
+
+
+def dictionary_users(path: str) -> list[str]:
+    """The user names of a Zenoh user/password dictionary (``user:password`` per line; blank lines and
+    ``#`` comments skipped). A malformed line is named by its number, never by its content."""
+    text = read_secret(path, "telemetry.auth_dictionary_file")
+    users = []
+    for n, line in enumerate(text.splitlines(), 1):
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        user, sep, password = line.partition(":")
+        if not sep or not password or USERNAME.fullmatch(user) is None:
+            raise TelemetryError(f"telemetry.auth_dictionary_file = {path!r}, line {n}: expected user:password "
+                                 f"with a user name of 1-64 letters, digits, '_', '.' or '-'")
+        users.append(user)
+    return users
+
+
+def access_control(tcfg: TelemetryConfig, users: Sequence[str], *, tls_upstream: bool) -> dict[str, Any]:
+    """The ``access_control`` block of an authenticating listener (the bench endpoint, or a router of the
+    plane): everything not allowed here is denied (``default_permission: deny``; a Zenoh deny rule only
+    matches keys it includes, so a wildcard query such as ``bench/c$*/levitate`` would pass a deny-list).
+
+    - the bench's own user (``telemetry.auth_user``: its processes, the procedures' plug) may do anything
+      under ``maglev/<bench-id>/``;
+    - every other user of the dictionary may subscribe, query liveliness, ``bench/status`` and
+      ``bench/schema``, receive what the bench sends, and ask ``bench/access/by/<itself>``;
+    - a user not in ``telemetry.acl_readonly_users`` may also command, but only on its own key
+      ``bench/cmd/<verb>/by/<itself>``: the key names the sender, and Zenoh checks the name is the
+      authenticated one;
+    - ``tls_upstream``: the router the bench connects to (``telemetry.connect = "tls/..."``, its certificate
+      checked against ``telemetry.tls_root_ca_file``; the bench's own listener speaks only tcp) relays its
+      users' commands and subscriptions (it runs this same block for them: ``python -m bench.router``).
+
+    Nobody but the bench publishes, declares queryables or liveliness tokens, or queries the recorder."""
+    root = f"maglev/{tcfg.bench_id}"
+    readonly = set(readonly_users(tcfg))
+    others = [u for u in users if u != tcfg.auth_user]
+    ingress, egress = ["ingress"], ["egress"]
+    rules: list[dict[str, Any]] = [
+        {"id": "bench", "permission": "allow", "flows": [*ingress, *egress], "messages": list(ACL_MESSAGES),
+         "key_exprs": [f"{root}/**"]},
+        {"id": "watch", "permission": "allow", "flows": ingress,
+         "messages": ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"],
+         "key_exprs": [f"{root}/**"]},
+        {"id": "read", "permission": "allow", "flows": ingress, "messages": ["query"],
+         "key_exprs": [f"{root}/bench/status", f"{root}/bench/schema"]},
+        {"id": "receive", "permission": "allow", "flows": egress, "messages": list(ACL_MESSAGES),
+         "key_exprs": [f"{root}/**"]},
+    ]
+    subjects: list[dict[str, Any]] = [{"id": "bench", "usernames": [tcfg.auth_user]}]
+    policies: list[dict[str, Any]] = [{"rules": ["bench"], "subjects": ["bench"]}]
+    if others:
+        subjects.append({"id": "users", "usernames": others})
+        policies.append({"rules": ["watch", "read", "receive"], "subjects": ["users"]})
+    for i, user in enumerate(others):
+        own = [f"{root}/bench/access/by/{user}"]
+        if user not in readonly:
+            own.append(f"{root}/bench/cmd/*/by/{user}")
+        rules.append({"id": f"own-{i}", "permission": "allow", "flows": ingress, "messages": ["query"],
+                      "key_exprs": own})
+        subjects.append({"id": f"user-{i}", "usernames": [user]})
+        policies.append({"rules": [f"own-{i}"], "subjects": [f"user-{i}"]})
+    if tls_upstream:
+        rules.append({"id": "relay", "permission": "allow", "flows": ingress, "messages": ["query"],
+                      "key_exprs": [f"{root}/bench/cmd/*/by/*", f"{root}/bench/access/by/*"]})
+        subjects.append({"id": "router", "link_protocols": ["tls"]})
+        policies.append({"rules": ["watch", "read", "receive", "relay"], "subjects": ["router"]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
+
+
+def readonly_users(tcfg: TelemetryConfig) -> list[str]:
+    return [u.strip() for u in tcfg.acl_readonly_users.split(",") if u.strip()]
+
+
+def authenticates(tcfg: TelemetryConfig) -> bool:
+    """Whether the bench's endpoint (and a router run from this configuration) refuses unknown users."""
+    return bool(tcfg.auth_dictionary_file)
+
+
 def _auth(conf: zenoh.Config, tcfg: TelemetryConfig, role: Role) -> None:
     """Zenoh 1.x user/password authentication (``transport/auth/usrpwd``: ``user``, ``password``,
-    ``dictionary_file``) and access control (``access_control``: rules, subjects by username, policies),
-    from the telemetry config. The password is read from its file, never from the config itself."""
+    ``dictionary_file``) and access control, from the telemetry config. The password is read from its file
+    (only its owner may read it), never from the config itself. A listener (the bench, a router) that
+    authenticates gets :func:`access_control`; the others only present their user."""
+    listener = role in ("bench", "router")
+    if listener and tcfg.auth_user and not tcfg.auth_dictionary_file:
+        raise TelemetryError(f"telemetry.auth_user = {tcfg.auth_user!r} without telemetry.auth_dictionary_file: a "
+                             f"bench (or router) that authenticates must also check the users that connect to it "
+                             f"(Zenoh then refuses every connection); set telemetry.auth_dictionary_file")
+    if listener and tcfg.auth_dictionary_file and not tcfg.auth_user:
+        raise TelemetryError("telemetry.auth_dictionary_file without telemetry.auth_user: the bench's own processes "
+                             "need a user of the dictionary (telemetry.auth_user, telemetry.auth_password_file)")
     if tcfg.auth_user:
-        try:
-            password = Path(tcfg.auth_password_file).read_text().strip() if tcfg.auth_password_file else ""
-        except OSError as exc:
-            raise TelemetryError(f"telemetry.auth_password_file = {tcfg.auth_password_file!r}: cannot read it "
-                                 f"({exc.strerror})") from None
+        if not tcfg.auth_password_file:
+            raise TelemetryError(f"telemetry.auth_user = {tcfg.auth_user!r} needs telemetry.auth_password_file")
+        password = read_secret(tcfg.auth_password_file, "telemetry.auth_password_file")
         conf.insert_json5("transport/auth/usrpwd/user", json.dumps(tcfg.auth_user))
         conf.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
-    if role == "client":
+    if not listener or not tcfg.auth_dictionary_file:
         return
-    if tcfg.auth_dictionary_file:
-        if not Path(tcfg.auth_dictionary_file).is_file():
-            raise TelemetryError(f"telemetry.auth_dictionary_file = {tcfg.auth_dictionary_file!r}: no such file")
-        conf.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(tcfg.auth_dictionary_file))
-    readonly = [u.strip() for u in tcfg.acl_readonly_users.split(",") if u.strip()]
-    if readonly and role == "bench":
-        conf.insert_json5("access_control", json.dumps({
-            "enabled": True, "default_permission": "allow",
-            "rules": [{"id": "no-commands", "permission": "deny", "flows": ["ingress"], "messages": ["query"],
-                       "key_exprs": [f"maglev/{tcfg.bench_id}/bench/cmd/**"]}],
-            "subjects": [{"id": "watchers", "usernames": readonly}],
-            "policies": [{"rules": ["no-commands"], "subjects": ["watchers"]}]}))
+    users = dictionary_users(tcfg.auth_dictionary_file)
+    if tcfg.auth_user not in users:
+        raise TelemetryError(f"telemetry.auth_user = {tcfg.auth_user!r} is not in telemetry.auth_dictionary_file = "
+                             f"{tcfg.auth_dictionary_file!r}: the bench's own processes could not connect")
+    unknown = sorted(set(readonly_users(tcfg)) - set(users))
+    if unknown:
+        raise TelemetryError(f"telemetry.acl_readonly_users = {tcfg.acl_readonly_users!r}: {', '.join(unknown)} "
+                             f"not in telemetry.auth_dictionary_file")
+    conf.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(tcfg.auth_dictionary_file))
+    tls_upstream = role == "bench" and tcfg.connect.startswith("tls/")
+    conf.insert_json5("access_control", json.dumps(access_control(tcfg, users, tls_upstream=tls_upstream)))
+
+
+def _tls(conf: zenoh.Config, tcfg: TelemetryConfig, role: Role, listen: str) -> None:
+    """TLS (``transport/link/tls``): the CA that signed the certificate of whatever this session connects
+    to over ``tls/`` (a router), and, for a router listening on ``tls/``, its own certificate and key."""
+    if tcfg.tls_root_ca_file:
+        conf.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(tcfg.tls_root_ca_file))
+    if role == "router" and listen.startswith("tls/"):
+        if not (tcfg.tls_cert_file and tcfg.tls_key_file):
+            raise TelemetryError(f"a router listening on {listen} needs telemetry.tls_cert_file and "
+                                 f"telemetry.tls_key_file (its certificate, signed by the CA the bench and the "
+                                 f"tools trust, and its private key)")
+        read_secret(tcfg.tls_key_file, "telemetry.tls_key_file")      # (only its owner may read the key)
+        conf.insert_json5("transport/link/tls/listen_certificate", json.dumps(tcfg.tls_cert_file))
+        conf.insert_json5("transport/link/tls/listen_private_key", json.dumps(tcfg.tls_key_file))
 
 
 def zenoh_config(tcfg: TelemetryConfig, role: Role, bench_endpoint: str) -> zenoh.Config:
-    """The session config for one role; never multicast scouting, never a non-loopback listener unless
-    ``telemetry.listen_host`` says so."""
+    """The session config for one role; never multicast scouting or gossip, never a listener but the
+    bench endpoint (or a router's), never a non-loopback listener unless ``telemetry.listen_host`` says so.
+
+    - ``bench``: a peer listening on ``bench_endpoint`` and connecting to ``telemetry.connect`` (a router);
+    - ``process`` (the controller, the emulator, the recorder) and ``client`` (tools, the plug): clients of
+      ``bench_endpoint`` that listen nowhere (the bench's peer routes between its clients);
+    - ``router``: a Zenoh router listening on ``bench_endpoint`` (``python -m bench.router``).
+    """
     conf = zenoh.Config()
     conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("scouting/gossip/enabled", "false")
+    conf.insert_json5("adminspace/enabled", "false")
     _auth(conf, tcfg, role)
-    if role == "client":
+    _tls(conf, tcfg, role, bench_endpoint)
+    if role in ("client", "process"):
         conf.insert_json5("mode", '"client"')
         conf.insert_json5("connect/endpoints", json.dumps([bench_endpoint]))
         return conf
-    conf.insert_json5("mode", json.dumps(tcfg.mode))
-    if role == "bench":
-        conf.insert_json5("listen/endpoints", json.dumps([bench_endpoint]))
-        conf.insert_json5("connect/endpoints", json.dumps([tcfg.connect] if tcfg.connect else []))
-    else:
-        conf.insert_json5("listen/endpoints", json.dumps([endpoint(tcfg.listen_host, 0)]))
-        conf.insert_json5("connect/endpoints", json.dumps([bench_endpoint]))
+    conf.insert_json5("mode", json.dumps("router" if role == "router" else "peer"))
+    conf.insert_json5("listen/endpoints", json.dumps([bench_endpoint]))
+    conf.insert_json5("connect/endpoints", json.dumps([tcfg.connect] if role == "bench" and tcfg.connect else []))
     return conf
+
+
+def reachable(ep: str, timeout_s: float = 1.0) -> bool:
+    """Whether something accepts TCP connections at a ``tcp/`` or ``tls/`` endpoint."""
+    proto, _, address = ep.partition("/")
+    host, _, port = address.rpartition(":")
+    if proto not in ("tcp", "tls") or not port.isdigit():
+        return False
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s):
+            return True
+    except OSError:
+        return False
+
+
+def _refused(tcfg: TelemetryConfig, ep: str) -> TelemetryError:
+    """Why a client could not open its session: nobody there, or an endpoint that refused it."""
+    if not reachable(ep):
+        return NoBench(f"no bench listening at {ep} (is `maglev-bench up` running? a run's endpoint is in its "
+                       f"DIR/telemetry.json)")
+    tls = " or its TLS certificate was not accepted (telemetry.tls_root_ca_file)," if ep.startswith("tls/") else ""
+    if tcfg.auth_user:
+        return AuthRefused(f"authentication refused by {ep} for user {tcfg.auth_user!r}:{tls} the password does not "
+                           f"match or the user is not in the bench's telemetry.auth_dictionary_file (a bench "
+                           f"without authentication refuses every user: then connect without --user)")
+    return AuthRefused(f"authentication refused by {ep}:{tls} the bench requires a user and a password "
+                       f"(--user NAME --password-file FILE, or telemetry.auth_user and telemetry.auth_password_file)")
+
+
+@dataclass(frozen=True)
+class Request:
+    """A query as a queryable got it: ``node_topic`` under the bench id (as the querier wrote it: it may hold
+    wildcards), its payload and its attachment (empty when none)."""
+
+    node_topic: str
+    payload: bytes
+    attachment: bytes = b""
 
 
 @dataclass(frozen=True)
@@ -151,9 +322,8 @@ class Telemetry:
         try:
             self.session = zenoh.open(zenoh_config(tcfg, role, bench_endpoint))
         except zenoh.ZError as exc:
-            if role == "client":
-                raise NoBench(f"no bench listening at {bench_endpoint} (is `maglev-bench up` running? a run's "
-                              f"endpoint is in its DIR/telemetry.json)") from None
+            if role in ("client", "process"):
+                raise _refused(tcfg, bench_endpoint) from None
             raise TelemetryError(f"cannot open the Zenoh session ({role}, endpoint {bench_endpoint}): {exc}") \
                 from None
         self._declared: list[Any] = []
@@ -260,11 +430,18 @@ class Telemetry:
 
         ``blocking=False``: answered in Zenoh's callback thread (quick handlers only). ``blocking=True``:
         queued and answered one at a time by a thread of this session (commands that take time)."""
+        self.serve_requests(pattern, lambda r: handle(r.node_topic, r.payload), blocking=blocking)
+
+    def serve_requests(self, pattern: str, handle: Callable[[Request], tuple[bool, bytes]], *,
+                       blocking: bool) -> None:
+        """:meth:`serve` with the whole request: its key (``node_topic`` may hold wildcards: a queryable
+        on a pattern answers every query that intersects it), payload and attachment."""
         def answer(query: zenoh.Query) -> None:
             try:
                 _, node_topic = split_key(str(query.key_expr))
                 payload = query.payload.to_bytes() if query.payload is not None else b""
-                ok, reply = handle(node_topic, payload)
+                attachment = query.attachment.to_bytes() if query.attachment is not None else b""
+                ok, reply = handle(Request(node_topic, payload, attachment))
             except Exception as exc:  # a handler bug becomes an error reply, never a dead queryable
                 ok, reply = False, encode_json({"ok": False, "error": f"{type(exc).__name__}: {exc}"})
             with contextlib.suppress(Exception):
@@ -294,9 +471,16 @@ class Telemetry:
         th.start()
         self._declared.append(_Joiner(th))
 
-    def query(self, node_topic: str, payload: bytes = b"", timeout_s: float = QUERY_TIMEOUT_S) -> bytes:
+    @property
+    def session_id(self) -> str:
+        """This session's Zenoh id (hex)."""
+        return str(self.session.info.zid())
+
+    def query(self, node_topic: str, payload: bytes = b"", timeout_s: float = QUERY_TIMEOUT_S, *,
+              attachment: bytes | None = None) -> bytes:
         """Ask the bench; the reply's payload, CommandRefused on an error reply, NoBench on none."""
-        for reply in self.session.get(key(self.bench_id, node_topic), payload=payload, timeout=timeout_s):
+        for reply in self.session.get(key(self.bench_id, node_topic), payload=payload, timeout=timeout_s,
+                                      attachment=attachment):
             if reply.ok is not None:
                 return bytes(reply.ok.payload.to_bytes())
             if reply.err is not None:

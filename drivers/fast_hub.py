@@ -1,6 +1,6 @@
 """A single-threaded CAN hub that speaks python-can-remote's protocol: ``python -m drivers.fast_hub``.
 
-    python -m drivers.fast_hub --channel NAME -H 127.0.0.1 -p PORT
+    python -m drivers.fast_hub --channel NAME -H 127.0.0.1 -p PORT --token-file FILE
 
 python-can-remote's server (``python -m can_remote``) gives every client two threads around a virtual
 bus: a frame from one client is read by that client's thread, put on the virtual bus (one queue per other
@@ -19,6 +19,12 @@ plain HTTP request (``HEAD /``) is answered with a ``python-can`` Server header 
 for). Periodic-send requests are refused with an error event. Frames that arrive together (one
 ``recv``) leave together: each connection's frames of a round go out in one ``send``. A connection that
 stops reading does not stall the others: what it cannot take is kept in its own output buffer.
+
+Clients authenticate with the hub's token (``--token-file``: a file only its owner can read, written by
+``drivers.hub.CanHub`` for each run): the request path is ``/<token>`` (``RemoteBus("ws://HOST:PORT/<token>")``,
+what ``drivers.transport`` builds from ``BusConfig.token_file``). A request with another path, or from a web
+page (an ``Origin`` header: a browser lets any site open a WebSocket to 127.0.0.1), gets ``403 Forbidden``
+and is logged (``refused connection from ADDRESS (uid N): reason``) before anything of the bus is seen.
 """
 
 from __future__ import annotations
@@ -27,7 +33,9 @@ import argparse
 import base64
 import contextlib
 import hashlib
+import hmac
 import json
+import os
 import selectors
 import socket
 import struct
@@ -35,6 +43,7 @@ import sys
 import time
 import traceback
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from drivers.ws_frames import parse_frame
@@ -96,9 +105,50 @@ def _frame(opcode: int, data: bytes | bytearray) -> bytes:
     return header + bytes(data)
 
 
+def read_token(path: str) -> str:
+    """The hub's token: the first line of ``path``, a file only its owner may read (SystemExit otherwise)."""
+    try:
+        mode = os.stat(path).st_mode
+        token = Path(path).read_text().partition("\n")[0].strip()
+    except OSError as exc:
+        raise SystemExit(f"--token-file {path}: cannot read it ({exc.strerror})") from None
+    if mode & 0o077:
+        raise SystemExit(f"--token-file {path}: other users may read it (mode {mode & 0o777:04o}): expected 0600")
+    if len(token) < 16 or not token.isprintable() or "/" in token or " " in token:
+        raise SystemExit(f"--token-file {path}: expected one line of at least 16 URL-safe characters")
+    return token
+
+
+def peer_uid(address: tuple[str, int]) -> int | None:
+    """The uid of the process on the other end of a loopback TCP connection (from /proc/net/tcp: the
+    client's own socket, whose local address is ``address``), or None where that is not known."""
+    host, port = address[0], address[1]
+    try:
+        packed = socket.inet_aton(host)
+        lines = Path("/proc/net/tcp").read_text().splitlines()[1:]
+    except OSError:
+        return None
+    local = f"{int.from_bytes(packed, 'little'):08X}:{port:04X}"
+    for line in lines:
+        f = line.split()
+        if len(f) > 7 and f[1] == local:
+            return int(f[7])
+    return None
+
+
+def refusal(path: str, headers: dict[str, str], token: str) -> str | None:
+    """Why a request may not use the hub (None: it may): no or a wrong token, or a browser's request."""
+    if "origin" in headers:
+        return f"a web page's request (Origin: {headers['origin'][:80]})"
+    if not hmac.compare_digest(path.encode("latin-1"), f"/{token}".encode()):
+        return "no token" if path in ("", "/") else "wrong token"
+    return None
+
+
 class FastHub:
-    def __init__(self, host: str, port: int, channel: str) -> None:
+    def __init__(self, host: str, port: int, channel: str, token: str) -> None:
         self.channel = channel
+        self.token = token
         self.sel = selectors.DefaultSelector()
         self.listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         self.listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -175,6 +225,18 @@ class FastHub:
         for line in head[1:]:
             name, _, value = line.partition(":")
             headers[name.strip().lower()] = value.strip()
+        request = head[0].split()
+        why = refusal(request[1] if len(request) == 3 else "", headers, self.token)
+        if why is not None:
+            try:
+                uid = peer_uid(client.sock.getpeername())
+            except OSError:
+                uid = None
+            log(f"refused connection from {client.address}" + (f" (uid {uid})" if uid is not None else "") + f": {why}")
+            self._write(client, f"HTTP/1.1 403 Forbidden\r\nServer: {SERVER_HEADER}\r\nContent-Length: 0\r\n"
+                                f"Connection: close\r\n\r\n".encode())
+            client.closing = True
+            return
         if headers.get("upgrade", "").lower() != "websocket":
             self._write(client, (f"HTTP/1.1 200 OK\r\nServer: {SERVER_HEADER}\r\nContent-Length: 0\r\n"
                                  f"Connection: close\r\n\r\n").encode())
@@ -287,8 +349,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("-i", "--interface", default="virtual", choices=["virtual"], help="always a virtual bus")
     ap.add_argument("-H", "--host", default="127.0.0.1")
     ap.add_argument("-p", "--port", type=int, required=True)
+    ap.add_argument("--token-file", required=True, help="file holding the clients' token (mode 0600)")
     args = ap.parse_args(argv)
-    hub = FastHub(args.host, args.port, args.channel)
+    hub = FastHub(args.host, args.port, args.channel, read_token(args.token_file))
     with contextlib.suppress(KeyboardInterrupt):
         hub.serve_forever()
     return 0

@@ -1,9 +1,16 @@
 """The embedded CAN hub: python-can-remote's server in a separate process, bound to 127.0.0.1.
 
     with CanHub() as hub:                       # starts the server, waits until it answers
-        a = open_bus(hub.bus_config())          # BusConfig(interface="remote", channel=hub.url)
+        a = open_bus(hub.bus_config())          # BusConfig("remote", channel=hub.url, token_file=hub.token_file)
         ...
                                                 # exit: SIGTERM, SIGKILL after a timeout, reaped
+
+Every hub has a token of its own (32 random bytes, URL-safe): a client that does not present it is refused
+and the refusal logged, so another local user or a web page cannot put frames on the bench's bus (one
+forged FAULT_CMD drops a levitated tray). The token is in ``token_file``, in a directory of its own that
+only this user can enter (0700; the file 0600), removed when the hub stops; never on a command line
+(``/proc/PID/cmdline`` is world-readable), in the configuration or the record. A client's URL is
+``ws://127.0.0.1:PORT/<token>`` (``client_url``; ``drivers.transport`` builds it from ``BusConfig.token_file``).
 
 The server (``server="fast"``, the default) is ``python -m drivers.fast_hub``: python-can-remote's protocol
 served by one thread and a ``selectors`` loop (see that module: half the per-hop latency of the stock
@@ -30,6 +37,8 @@ import contextlib
 import ctypes
 import http.client
 import os
+import secrets
+import shutil
 import signal
 import socket
 import subprocess
@@ -115,6 +124,8 @@ class CanHub:
         self._proc: subprocess.Popen[bytes] | None = None
         self._port: int | None = None
         self._pid: int | None = None
+        self._token = secrets.token_urlsafe(32)
+        self._token_dir: Path | None = None
 
     # ------------------------------------------------------------------ properties
     @property
@@ -126,7 +137,20 @@ class CanHub:
 
     @property
     def url(self) -> str:
+        """The hub's address (without its token: this is what configurations and logs show)."""
         return f"ws://{HOST}:{self.port}/"
+
+    @property
+    def token_file(self) -> str:
+        """The file holding this hub's token (mode 0600, in a 0700 directory; gone after ``stop()``)."""
+        if self._token_dir is None:
+            raise HubError("the hub is not started")
+        return str(self._token_dir / "token")
+
+    @property
+    def client_url(self) -> str:
+        """``url`` with the token: what a plain ``can_remote.RemoteBus`` client needs (keep it secret)."""
+        return f"{self.url}{self._token}"
 
     @property
     def pid(self) -> int:
@@ -143,15 +167,21 @@ class CanHub:
         return self._proc is not None and self._proc.poll() is None
 
     def bus_config(self, **overrides: Any) -> BusConfig:
-        """A BusConfig for a client of this hub (``interface="remote"``, ``channel=self.url``)."""
-        return BusConfig(interface="remote", channel=self.url, **overrides)
+        """A BusConfig for a client of this hub (``interface="remote"``, ``channel=self.url``, its token file)."""
+        return BusConfig(interface="remote", channel=self.url, token_file=self.token_file, **overrides)
 
     def command(self, port: int) -> list[str]:
         return [
             sys.executable, "-m", HUB_SERVERS[self.server],
             "--interface", "virtual", "--channel", self.channel,
-            "-H", HOST, "-p", str(port),
+            "-H", HOST, "-p", str(port), "--token-file", self.token_file,
         ]  # fmt: skip
+
+    def refusals(self) -> list[str]:
+        """The connections the hub refused so far (``refused connection from ADDRESS (uid N): reason``), from
+        its log."""
+        return [line[line.index("refused connection"):] for line in self.log_tail(1 << 20).splitlines()
+                if "refused connection" in line]
 
     def log_tail(self, n_bytes: int = 2000) -> str:
         if self._log_path is None:
@@ -172,6 +202,7 @@ class CanHub:
             fd, name = tempfile.mkstemp(prefix="canhub-", suffix=".log")
             os.close(fd)
             self._log_path = Path(name)
+        self._write_token()
         last: HubError | None = None
         for _ in range(attempts):  # another process may take the free port before the server binds it
             try:
@@ -181,8 +212,20 @@ class CanHub:
                 last = exc
                 self._reap()
         self._remove_log()
+        self._remove_token()
         assert last is not None
         raise last
+
+    def _write_token(self) -> None:
+        self._token_dir = Path(tempfile.mkdtemp(prefix="maglev-hub-"))     # (mode 0700)
+        fd = os.open(self._token_dir / "token", os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        with os.fdopen(fd, "w") as f:
+            f.write(self._token + "\n")
+
+    def _remove_token(self) -> None:
+        if self._token_dir is not None:
+            shutil.rmtree(self._token_dir, ignore_errors=True)
+            self._token_dir = None
 
     def _launch(self, port: int) -> None:
         assert self._log_path is not None
@@ -207,7 +250,7 @@ class CanHub:
                     f"CAN hub server exited with code {self._proc.returncode} before accepting connections "
                     f"on {HOST}:{port}; its log ({self._log_path}) ends:\n{self.log_tail()}"
                 )
-            if self._answers(port):
+            if self._answers(port, self._token):
                 return
             if time.monotonic() > deadline:
                 raise HubError(
@@ -217,13 +260,14 @@ class CanHub:
             time.sleep(0.02)
 
     @staticmethod
-    def _answers(port: int) -> bool:
-        """True when python-can-remote's HTTP server answers on the port (not just anything listening)."""
+    def _answers(port: int, token: str) -> bool:
+        """True when the hub's HTTP server answers on the port (not just anything listening), and lets in
+        its token."""
         conn = http.client.HTTPConnection(HOST, port, timeout=1.0)
         try:
-            conn.request("HEAD", "/")
+            conn.request("HEAD", f"/{token}")
             resp = conn.getresponse()
-            return "python-can" in (resp.getheader("Server") or "")
+            return resp.status == 200 and "python-can" in (resp.getheader("Server") or "")
         except (OSError, http.client.HTTPException):
             return False
         finally:
@@ -233,6 +277,7 @@ class CanHub:
         """Terminate the server (SIGTERM, then SIGKILL after ``stop_timeout``) and reap it. Idempotent."""
         self._reap()
         self._remove_log()
+        self._remove_token()
 
     def _reap(self) -> None:
         proc, self._proc = self._proc, None

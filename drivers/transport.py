@@ -8,7 +8,8 @@ Registered transports (see ``TRANSPORTS``; ``register_transport`` adds one):
   ``RemoteClientBus``): WebSocket framing without per-byte Python loops (``drivers.fast_websocket``),
   TCP_NODELAY asserted on its socket (the stock client gets it only from http.client's connect; with Nagle
   on, a lockstep period stalls ~40 ms per frame burst), ``recv`` that honours ``set_filters``, and a
-  ``shutdown`` bounded in time.
+  ``shutdown`` bounded in time. ``token_file``: the hub's token (``drivers.hub``), read when the bus opens
+  and sent as the request path; the bus's ``channel`` (what logs and errors show) stays without it.
 - ``virtual``: python-can's in-process virtual bus (every node in one process; the fastest lockstep).
   ``channel`` names the bus (default ``maglev-bench``).
 - ``socketcan``: a Linux CAN interface, ``vcan0`` or a real ``can0``. It must exist and be up; the error
@@ -28,6 +29,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import os
 import socket
 import time
 from collections.abc import Callable, Sequence
@@ -75,6 +77,8 @@ class BusConfig:
     #: Accept only these 11-bit identifiers (empty: every frame). A hub applies them on its side, so the
     #: frames filtered out never cross the hub's connection to this client.
     accept_ids: tuple[int, ...] = ()
+    #: ``remote``: the file holding the hub's token (mode 0600; empty: a hub without one).
+    token_file: str = ""
 
     def can_filters(self) -> list[CanFilter] | None:
         return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in self.accept_ids] or None
@@ -262,15 +266,37 @@ def _open_remote(cfg: BusConfig) -> can.BusABC:
             f"got {cfg.channel!r}"
         )
     cls = _remote_bus_class()
+    url = cfg.channel
+    if cfg.token_file:
+        url = url.rstrip("/") + "/" + _read_token(cfg.token_file)
     # This config is sent to the hub, which opens its own bus with it (its --interface/--channel win).
-    return cls(
-        cfg.channel,
-        fd=cfg.fd,
+    try:
+        bus = cls(
+            url,
+            fd=cfg.fd,
         bitrate=cfg.bitrate,
         data_bitrate=cfg.data_bitrate,
-        receive_own_messages=cfg.receive_own_messages,
-        **({"can_filters": cfg.can_filters()} if cfg.accept_ids else {}),
-    )
+            receive_own_messages=cfg.receive_own_messages,
+            **({"can_filters": cfg.can_filters()} if cfg.accept_ids else {}),
+        )
+    except AssertionError:   # python-can-remote asserts the 101 Switching Protocols of the handshake
+        token = f"the token in {cfg.token_file} is not its" if cfg.token_file else "no token (BusConfig.token_file)"
+        raise TransportError(f"the CAN hub at {cfg.channel} refused the connection: {token}; the hub's log names "
+                             f"the refusal") from None
+    bus.channel = cfg.channel  # type: ignore[attr-defined]  # (RemoteBus.channel: without the token)
+    return bus
+
+
+def _read_token(path: str) -> str:
+    try:
+        mode = os.stat(path).st_mode
+        token = Path(path).read_text().partition("\n")[0].strip()
+    except OSError as exc:
+        raise TransportError(f"the CAN hub's token file {path!r}: cannot read it ({exc.strerror})") from None
+    if mode & 0o077:
+        raise TransportError(f"the CAN hub's token file {path!r}: other users may read it (mode "
+                             f"{mode & 0o777:04o}): expected 0600")
+    return token
 
 
 # ------------------------------------------------------------------------------------------- socketcan

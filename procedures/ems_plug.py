@@ -117,7 +117,7 @@ class SilEmsPlug(EmsBenchPlug):
 
     def _simulate(self, cfg: BenchConfig, design: DesignKind, scenario: EmsScenario, label: str) -> EmsTrace:
         d = self.out_dir / "sessions" / f"{len(self.runs):02d}-{label.replace('/', '-')}"
-        return simulate_sil(cfg, design, scenario, d, hub_url=self._hub.url if self._hub is not None else None)
+        return simulate_sil(cfg, design, scenario, d, hub=self._hub)
 
     def tearDown(self) -> None:
         if self._hub is not None:

@@ -273,7 +273,7 @@ class CanBenchPlug(BenchPlug):
         try:
             self.bench.start()
             if self.bench.cfg.telemetry.enabled:
-                self.client = BenchClient(self.bench.cfg.telemetry)
+                self.client = BenchClient(self.bench.cfg.telemetry, label="plug")
                 self.client.wait_ready()
         except BaseException:
             if self.client is not None:

@@ -106,6 +106,11 @@ def test_commands_over_the_plane_drive_the_bench(bench: CanBench) -> None:
         # ... and by the bench itself, for a client that does not check
         with pytest.raises(CommandRefused, match="unknown argument 'speed'"):
             client.telemetry.query("bench/cmd/move", b'{"distance_m": 0.1, "duration_s": 1, "speed": 2}')
+        # only concrete keys are commands: a key expression that intersects the command queryable is refused
+        # (it used to run the verb of its last chunk), whatever it matches
+        for wild in ("bench/c$*/levitate", "*/cmd/levitate", "bench/cmd/levitate/by/*", "bench/*/land"):
+            with pytest.raises(CommandRefused, match="concrete key|expected bench/access/by"):
+                client.telemetry.query(wild, b"{}")
         with pytest.raises(CommandRefused, match="shutdown: this bench runs a procedure"):
             client.command("shutdown")
         client.command("inject", fault="sensor-lost", channel=3)
@@ -127,8 +132,13 @@ def test_commands_over_the_plane_drive_the_bench(bench: CanBench) -> None:
     assert np.isnan(rows["gap_meas"][late, 3]).all() and np.isfinite(rows["gap_meas"][late, 2]).all()
     assert np.isnan(plant["gap_sample"][plant["t"] > 2.1, 3]).all()
     labels = [e for _, e in bench.events]
-    assert "inject sensor-lost on channel 3" in labels and "checked" in labels
-    assert any(e.startswith("load 5.00 kg") for e in labels)
+    # each command's events name who sent it: here a BenchClient without a user (label "client")
+    assert "inject sensor-lost on channel 3 (from client)" in labels and "checked (from client)" in labels
+    assert any(e.startswith("load 5.00 kg") and e.endswith("(from client)") for e in labels)
+    log = [json.loads(line) for line in (bench.out_dir / "commands.jsonl").read_text().splitlines()]
+    assert {"levitate", "inject", "load", "run-until", "mark"} <= {e["command"] for e in log if e["ok"]}
+    assert all(e["from"]["client"] == "client" and e["from"]["user"] is None for e in log if e["ok"]), log
+    assert any(not e["ok"] and "concrete key" in e["error"] for e in log)
 
 
 def test_no_bench_is_a_clear_error(tmp_path: Path) -> None:

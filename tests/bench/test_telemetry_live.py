@@ -111,7 +111,8 @@ def test_events_status_and_end_of_stream_arrive_as_json(live: tuple[RunResult, D
     texts = [e["text"] for e in sub.json.get("controller/events", [])]
     assert "state LEVITATING" in texts and "state IDLE" in texts
     bench_texts = [e["text"] for e in sub.json.get("bench/events", [])]
-    assert "levitate" in bench_texts and "land" in bench_texts
+    # the procedure's commands, named as the plug's (README "Telemetry": every command says who sent it)
+    assert "levitate (from plug)" in bench_texts and "land (from plug)" in bench_texts
     status = sub.json["nodes/status"]
     assert {"GAP_LEFT", "COIL_LEFT", "CONTROLLER"} <= set(status[-1]["nodes"])
     assert len(status[-1]["coil_current_a"]) == 20

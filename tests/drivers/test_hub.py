@@ -92,7 +92,7 @@ def test_hub_is_a_separate_process_on_loopback(hub: CanHub) -> None:
     assert hub.url == f"ws://127.0.0.1:{hub.port}/"
     cmdline = Path(f"/proc/{hub.pid}/cmdline").read_bytes().split(b"\0")
     assert {b"drivers.fast_hub", b"drivers.can_remote_hub"} & set(cmdline) and b"127.0.0.1" in cmdline
-    assert hub.bus_config() == BusConfig(interface="remote", channel=hub.url)
+    assert hub.bus_config() == BusConfig(interface="remote", channel=hub.url, token_file=hub.token_file)
 
 
 def test_classic_and_fd_frames_both_ways(pair: tuple[can.BusABC, can.BusABC]) -> None:
@@ -186,7 +186,7 @@ _DYING_CLIENT = textwrap.dedent(
     """
     import sys, can
     from drivers.transport import BusConfig, open_bus
-    bus = open_bus(BusConfig("remote", sys.argv[1]))
+    bus = open_bus(BusConfig("remote", sys.argv[1], token_file=sys.argv[2]))
     print("ready", flush=True)
     i = 0
     while True:  # flood until killed
@@ -201,7 +201,8 @@ def test_a_client_process_dying_does_not_break_the_others(hub: CanHub) -> None:
     b = open_bus(hub.bus_config())
     env = dict(os.environ, PYTHONPATH=str(REPO))
     child = subprocess.Popen(
-        [sys.executable, "-c", _DYING_CLIENT, hub.url], stdout=subprocess.PIPE, text=True, cwd=REPO, env=env
+        [sys.executable, "-c", _DYING_CLIENT, hub.url, hub.token_file], stdout=subprocess.PIPE, text=True, cwd=REPO,
+        env=env
     )
     try:
         assert child.stdout is not None
