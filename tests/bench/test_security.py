@@ -18,13 +18,15 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import pytest
 import zenoh
 
-from bench.telemetry import endpoint, free_port
+from bench.config import TelemetryConfig, load_config
+from bench.telemetry import AuthRefused, Telemetry, endpoint, free_port
 
 REPO = Path(__file__).resolve().parents[2]
 USERS = {"bench": "b3nch-pw", "operator": "op-pw", "watcher": "w-pw"}
@@ -158,6 +160,63 @@ def websocket_status(host: str, port: int, path: str = "/", headers: dict[str, s
     return data.split(b"\r\n", 1)[0].decode(errors="replace")
 
 
+# --- the access control of one authenticating endpoint, session by session (no bench processes) --------
+
+@pytest.fixture
+def plane(tmp_path: Path) -> Iterator[tuple[TelemetryConfig, dict[str, Path], Telemetry, Telemetry]]:
+    """A bench-role session with a command, a status and a recorder queryable, and a process-role client
+    (the bench's own user) that publishes: ``(config, password files, bench, process)``."""
+    files = write_credentials(tmp_path / "creds")
+    tcfg = load_config(overrides=[*auth_overrides(files), f"telemetry.listen_port={free_port()}"]).telemetry
+    ep = endpoint(tcfg.listen_host, tcfg.listen_port)
+    with Telemetry(tcfg, "bench", ep, "bench") as bench, Telemetry(tcfg, "process", ep, "controller") as proc:
+        bench.serve("bench/cmd/**", lambda t, p: (True, json.dumps({"command": t}).encode()), blocking=False)
+        bench.serve("bench/status", lambda *_: (True, b'{"ok": true}'), blocking=False)
+        proc.serve("recorder/finish", lambda *_: (True, b'{"samples": {}}'), blocking=False)
+        yield tcfg, files, bench, proc
+
+
+def _as(tcfg: TelemetryConfig, files: dict[str, Path], user: str | None) -> Telemetry:
+    cfg = replace(tcfg, auth_user=user or "", auth_password_file=str(files[user]) if user else "")
+    return Telemetry(cfg, "client", endpoint(tcfg.listen_host, tcfg.listen_port), "client")
+
+
+def test_the_endpoint_lets_each_user_do_what_its_role_allows_and_nothing_else(
+        plane: tuple[TelemetryConfig, dict[str, Path], Telemetry, Telemetry]) -> None:
+    tcfg, files, bench, proc = plane
+    with pytest.raises(AuthRefused, match="requires a user and a password"):
+        _as(tcfg, files, None)
+    mallory = replace(tcfg, auth_user="mallory", auth_password_file=str(files["watcher"]))
+    with pytest.raises(AuthRefused, match="for user 'mallory'"):
+        Telemetry(mallory, "client", endpoint(tcfg.listen_host, tcfg.listen_port), "client")
+    seen: list[str] = []
+    bench.subscribe("**", lambda smp: seen.append(smp.payload.decode()))
+    with _as(tcfg, files, "operator") as op, _as(tcfg, files, "watcher") as watcher, \
+            _as(tcfg, files, "watcher") as reader:
+        got: list[str] = []             # (another session: a session delivers its own puts to itself)
+        reader.subscribe("**", lambda smp: got.append(smp.payload.decode()))
+        time.sleep(0.3)
+        allowed = {"bench/cmd/levitate/by/operator": b"{}", "bench/status": b""}
+        denied = {f"maglev/bench1/{k}": b"{}" for k in (
+            "bench/cmd/levitate", "bench/cmd/levitate/by/watcher", "bench/cmd/levitate/by/bench", "bench/c$*/levitate",
+            "bench/cmd/levitate/by/operator/x", "recorder/finish", "**", "@/**")}
+        for k, payload in allowed.items():
+            assert op.query(k, payload, 3.0)
+        assert raw_queries(op.session, denied, 1.5) == {}
+        assert watcher.query("bench/status", b"", 3.0)
+        assert raw_queries(watcher.session, {**denied, "maglev/bench1/bench/cmd/levitate/by/operator": b"{}"},
+                           1.5) == {}
+        # nobody but the bench publishes or declares liveliness: a forged event or "alive/recorder" vanishes
+        for name, user in (("operator", op), ("watcher", watcher)):
+            user.put_json("controller/events", {"text": f"forged by {name}"})
+            user.session.liveliness().declare_token("maglev/bench1/alive/recorder")
+        proc.put_json("controller/events", {"text": "real"})
+        time.sleep(0.5)
+        assert seen == ['{"text":"real"}'], seen      # the process's only, not the users'
+        assert got == ['{"text":"real"}'], got        # and a read-only user receives it
+        assert bench.alive() == ["bench", "controller"], "a user's liveliness token got through"
+
+
 # --- a bench that stays up, as `maglev-bench up` runs it -----------------------------------------------
 
 @dataclass
@@ -171,9 +230,10 @@ class UpBench:
         return descendants(self.proc.pid)
 
 
-def start_up(tmp: Path, overrides: list[str], *, netns: str | None = None) -> UpBench:
+def start_up(tmp: Path, overrides: list[str], *, netns: str | None = None,
+             files: dict[str, Path] | None = None) -> UpBench:
     port = free_port()
-    files = write_credentials(tmp / "creds")
+    files = files if files is not None else write_credentials(tmp / "creds")
     argv = [sys.executable, "-m", "bench.cli", "up", "--pace", "manual", "--out", str(tmp / "up"),
             "--set", "level=sil", "--set", f"telemetry.listen_port={port}",
             *[a for o in [*auth_overrides(files), *overrides] for a in ("--set", o)]]
@@ -216,7 +276,7 @@ def up_bench(tmp_path_factory: pytest.TempPathFactory) -> Iterator[UpBench]:
         stop_up(bench)
 
 
-def _status(ep: str) -> dict[str, object]:
+def _status(ep: str) -> dict[str, Any]:
     with raw_session(ep, "operator", USERS["operator"]) as s:
         assert s is not None, "the operator could not connect to the bench endpoint"
         replies = raw_query(s, "maglev/bench1/bench/status", b"", 5.0)
@@ -341,8 +401,10 @@ def test_a_wildcard_or_borrowed_key_commands_nothing(up_bench: UpBench) -> None:
         assert op is not None
         replies = raw_queries(op, {f"maglev/bench1/{k}": b'{"t_s": 60}' for k in (
             "bench/c$*/run-until", "bench/cmd/run-until/by/*", "bench/cmd/run-until/by/watcher",
-            "bench/cmd/run-until/by/bench", "bench/cmd/run-until/by/operator/x")}, 2.0)
+            "bench/cmd/run-until/by/bench", "bench/cmd/run-until/by/operator/x", "bench/cmd/*/by/operator")}, 2.0)
     assert not any(_acted(r) for rs in replies.values() for r in rs), replies
+    # (the access control lets an operator's own bench/cmd/*/by/operator through: the plane refuses it)
+    assert any("concrete key" in r for r in replies.get("maglev/bench1/bench/cmd/*/by/operator", [])), replies
     assert _status(up_bench.endpoint)["t_s"] < 59
 
 
@@ -360,3 +422,199 @@ def test_events_name_who_sent_each_command_and_the_hub_refused_a_rogue(up_bench:
     assert any(e.startswith("CAN hub refused connection from 127.0.0.1:") and e.endswith("no token")
                for e in events), events
     assert "(uid " in next(e for e in events if e.startswith("CAN hub refused"))
+
+
+# --- across a network boundary: the bench in one namespace, the lab (router, tools) in another ----------
+
+def make_tls(d: Path, router_ip: str) -> dict[str, Path]:
+    """A throwaway CA and a router certificate for ``router_ip`` (EC P-256, valid for a day)."""
+    import datetime
+    import ipaddress
+
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+    now = datetime.datetime.now(datetime.UTC)
+    ca_key, key = ec.generate_private_key(ec.SECP256R1()), ec.generate_private_key(ec.SECP256R1())
+    ca_name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "maglev test CA")])
+
+    def build(subject: x509.Name, public: ec.EllipticCurvePublicKey) -> x509.CertificateBuilder:
+        return (x509.CertificateBuilder().subject_name(subject).issuer_name(ca_name).public_key(public)
+                .serial_number(x509.random_serial_number()).not_valid_before(now - datetime.timedelta(minutes=5))
+                .not_valid_after(now + datetime.timedelta(days=1)))
+
+    ca = (build(ca_name, ca_key.public_key()).add_extension(x509.BasicConstraints(ca=True, path_length=0), True)
+          .sign(ca_key, hashes.SHA256()))
+    cert = (build(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "maglev-router")]), key.public_key())
+            .add_extension(x509.SubjectAlternativeName([x509.IPAddress(ipaddress.ip_address(router_ip))]), False)
+            .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH]), False)
+            .sign(ca_key, hashes.SHA256()))
+    d.mkdir(parents=True, exist_ok=True)
+    files = {"ca": d / "ca.pem", "cert": d / "router.pem", "key": d / "router.key"}
+    files["ca"].write_bytes(ca.public_bytes(serialization.Encoding.PEM))
+    files["cert"].write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+    files["key"].write_bytes(key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                                               serialization.NoEncryption()))
+    files["key"].chmod(0o600)
+    return files
+
+
+def _ip(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(["ip", *args], capture_output=True, text=True, timeout=10, check=False)
+
+
+@pytest.fixture
+def two_hosts() -> Iterator[tuple[str, str, str, str]]:
+    """Two network namespaces joined by a veth pair with private /30 addresses: ``(bench_ns, bench_ip,
+    lab_ns, lab_ip)``; both deleted afterwards (with the veth pair), whatever happened."""
+    import secrets
+    import shutil
+
+    if shutil.which("ip") is None:
+        pytest.skip("the 'ip' command (iproute2) is not installed")
+    if os.geteuid() != 0:
+        pytest.skip(f"'ip netns add' needs root (this is uid {os.geteuid()}); CI runs as root")
+    tag = secrets.token_hex(3)
+    bench_ns, lab_ns = f"mbsec-b-{tag}", f"mbsec-l-{tag}"
+    net = 4 * secrets.randbelow(64)           # 10.250.<x>.<net+1|net+2>/30: no clash with a parallel run
+    x = secrets.randbelow(256)
+    bench_ip, lab_ip = f"10.250.{x}.{net + 1}", f"10.250.{x}.{net + 2}"
+    made: list[str] = []
+    try:
+        for ns in (bench_ns, lab_ns):
+            r = _ip("netns", "add", ns)
+            assert r.returncode == 0, f"ip netns add {ns} (as root): {r.stderr}"
+            made.append(ns)
+        steps: list[tuple[str, ...]] = [("link", "add", f"vb{tag}", "netns", bench_ns, "type", "veth",
+                                         "peer", "name", f"vl{tag}", "netns", lab_ns)]
+        for ns, dev, ip in ((bench_ns, f"vb{tag}", bench_ip), (lab_ns, f"vl{tag}", lab_ip)):
+            steps += [("-n", ns, "link", "set", "lo", "up"), ("-n", ns, "addr", "add", f"{ip}/30", "dev", dev),
+                      ("-n", ns, "link", "set", dev, "up")]
+        for step in steps:
+            r = _ip(*step)
+            assert r.returncode == 0, f"ip {' '.join(step)}: {r.stderr}"
+        yield bench_ns, bench_ip, lab_ns, lab_ip
+    finally:
+        failed = [f"ip netns del {ns}: {r.stderr.strip()}" for ns in made
+                  if (r := _ip("netns", "del", ns)).returncode != 0]
+        leftover = [ns for ns in _ip("netns", "list").stdout.split() if tag in ns]
+        assert not failed and not leftover, (failed, leftover)
+
+
+# What the lab side does, in its own namespace (one interpreter: raw attackers, the CLI, a subscriber).
+_LAB = r"""
+import contextlib, io, json, sys, threading, time, zenoh
+from bench.cli import main as cli_main
+args = json.loads(sys.argv[1])
+ep, ca, pw = args["endpoint"], args["ca"], args["pw"]
+out = {}
+
+def raw(user="", password="", tls=True, endpoint=ep):
+    c = zenoh.Config()
+    c.insert_json5("mode", '"client"'); c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("connect/endpoints", json.dumps([endpoint])); c.insert_json5("connect/timeout_ms", "3000")
+    if tls: c.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(ca))
+    if user:
+        c.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
+        c.insert_json5("transport/auth/usrpwd/password", json.dumps(open(pw[user]).read().strip()))
+    try:
+        return zenoh.open(c)
+    except zenoh.ZError:
+        return None
+
+def cli(*argv):
+    err, o = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(o):
+        code = cli_main([*argv, "--endpoint", ep, "--set", f"telemetry.tls_root_ca_file={ca}"])
+    return {"code": code, "out": o.getvalue(), "err": err.getvalue()}
+
+for name, session in (("anonymous", raw()), ("no_tls", raw("operator", tls=False,
+                                                            endpoint=ep.replace("tls/", "tcp/")))):
+    out[name] = session is not None
+    if session is not None:
+        session.close()
+watcher = raw("watcher")
+out["watcher_connects"] = watcher is not None
+received = {"batches": 0, "events": []}
+def on_sample(s):
+    k = str(s.key_expr)
+    if k.endswith("controller/state"):
+        received["batches"] += 1
+    elif k.endswith("/events"):
+        received["events"].append(json.loads(s.payload.to_bytes())["text"])
+sub = watcher.declare_subscriber("maglev/bench1/**", on_sample)
+acted = []
+pending = {key: watcher.get(f"maglev/bench1/{key}", payload=b"{}", timeout=2.0) for key in (
+    "bench/cmd/levitate", "bench/cmd/levitate/by/watcher", "bench/cmd/levitate/by/operator", "bench/c$*/levitate",
+    "**", "recorder/finish")}
+for key, replies in pending.items():
+    for r in replies:
+        if r.ok is not None:
+            obj = json.loads(r.ok.payload.to_bytes())
+            if {"command", "samples", "shutdown"} & set(obj):
+                acted.append(key)
+out["watcher_acted"] = acted
+user = lambda u: ("--user", u, "--password-file", pw[u])
+out["status_anonymous"] = cli("cmd", "status")
+out["status_watcher"] = cli("cmd", "status", *user("watcher"))
+out["levitate_watcher"] = cli("cmd", "levitate", *user("watcher"))
+out["levitate_operator"] = cli("cmd", "levitate", *user("operator"))
+out["run_operator"] = cli("cmd", "run-until", "t_s=2.5", *user("operator"))
+out["watch"] = cli("watch", "--duration", "1", *user("watcher"))
+time.sleep(0.5)
+sub.undeclare()
+watcher.close()
+out["received"] = received
+print(json.dumps(out))
+"""
+
+
+def test_across_hosts_through_a_tls_router_with_authentication(two_hosts: tuple[str, str, str, str],
+                                                               tmp_path: Path) -> None:
+    bench_ns, _, lab_ns, lab_ip = two_hosts
+    port = free_port()
+    tls = make_tls(tmp_path / "tls", lab_ip)
+    files = write_credentials(tmp_path / "creds")
+    router_ep = f"tls/{lab_ip}:{port}"
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    settings = [*auth_overrides(files), f"telemetry.tls_cert_file={tls['cert']}",
+                f"telemetry.tls_key_file={tls['key']}"]
+    router = subprocess.Popen(["ip", "netns", "exec", lab_ns, sys.executable, "-m", "bench.router", "--listen",
+                               router_ep, *[a for s in settings for a in ("--set", s)]],
+                              cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    bench: UpBench | None = None
+    try:
+        assert router.stdout is not None
+        line = router.stdout.readline()
+        assert line.startswith(f"router listening on {router_ep}"), line + router.stdout.read()
+        bench = start_up(tmp_path, [f"telemetry.connect={router_ep}", f"telemetry.tls_root_ca_file={tls['ca']}"],
+                         netns=bench_ns, files=files)
+        lab = subprocess.run(["ip", "netns", "exec", lab_ns, sys.executable, "-c", _LAB, json.dumps({
+            "endpoint": router_ep, "ca": str(tls["ca"]), "pw": {u: str(files[u]) for u in USERS}})],
+            cwd=REPO, env=env, capture_output=True, text=True, timeout=240)
+        assert lab.returncode == 0, lab.stderr[-3000:]
+        out = json.loads(lab.stdout.strip().splitlines()[-1])
+    finally:
+        if bench is not None:
+            stop_up(bench)
+        router.terminate()
+        try:
+            router.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            router.kill()
+            router.communicate()
+    assert not out["anonymous"] and not out["no_tls"], out
+    assert out["watcher_connects"] and out["watcher_acted"] == [], out
+    assert out["status_anonymous"]["code"] == 3 and "authentication refused" in out["status_anonymous"]["err"]
+    assert out["status_watcher"]["code"] == 0 and json.loads(out["status_watcher"]["out"])["state"] == "IDLE"
+    assert out["levitate_watcher"]["code"] == 1 and "may only watch" in out["levitate_watcher"]["err"], out
+    assert out["levitate_operator"]["code"] == 0, out["levitate_operator"]
+    ran = json.loads(out["run_operator"]["out"])
+    assert out["run_operator"]["code"] == 0 and ran["state"] == "LEVITATING", ran
+    assert out["watch"]["code"] == 0, out["watch"]
+    assert out["received"]["batches"] > 0, out["received"]
+    assert "levitate (from cmd, user operator)" in out["received"]["events"], out["received"]
+    events = [e["event"] for e in json.loads((bench.run_dir / "events.json").read_text())]
+    assert "levitate (from cmd, user operator)" in events, events

@@ -320,3 +320,86 @@ def test_fast_hub_judges_each_identifier_once_as_its_filters_say() -> None:
             assert not client.accepts(0x110, False) and client.accepts(0x7FF, True)
         assert len(client.verdicts) == 4
         assert Client(sock, "all").accepts(0x123, False)
+
+
+# ------------------------------------------------------------------------------ the hub's token
+
+
+def _upgrade_status(port: int, path: str, headers: dict[str, str] | None = None) -> str:
+    """The status line a raw WebSocket upgrade request (python-can-remote's subprotocol) gets."""
+    import base64
+
+    lines = [f"GET {path} HTTP/1.1", f"Host: 127.0.0.1:{port}", "Upgrade: websocket", "Connection: Upgrade",
+             f"Sec-WebSocket-Key: {base64.b64encode(os.urandom(16)).decode()}", "Sec-WebSocket-Version: 13",
+             "Sec-WebSocket-Protocol: can.binary+json.v1", *(f"{k}: {v}" for k, v in (headers or {}).items())]
+    with socket.create_connection(("127.0.0.1", port), timeout=3.0) as s:
+        s.sendall(("\r\n".join(lines) + "\r\n\r\n").encode())
+        data = b""
+        while b"\r\n" not in data:
+            chunk = s.recv(4096)
+            if not chunk:
+                break
+            data += chunk
+    return data.split(b"\r\n", 1)[0].decode(errors="replace")
+
+
+def test_a_client_without_the_token_is_refused_and_the_refusal_logged(hub: CanHub) -> None:
+    from can_remote import RemoteBus
+
+    before = len(hub.refusals())
+    for url in (hub.url, hub.url + "not-the-token", hub.url + hub.client_url.rsplit("/", 1)[1] + "x"):
+        with pytest.raises(AssertionError):        # the stock client's handshake check: no 101 Switching Protocols
+            RemoteBus(url)
+    token_path = "/" + hub.client_url.rsplit("/", 1)[1]
+    # a web page may open a WebSocket to 127.0.0.1: even with the token, a request with an Origin is refused
+    assert _upgrade_status(hub.port, token_path, {"Origin": "https://example.org"}).startswith("HTTP/1.1 403")
+    assert _upgrade_status(hub.port, "/").startswith("HTTP/1.1 403")
+    assert _upgrade_status(hub.port, token_path).startswith("HTTP/1.1 101")
+    with pytest.raises(TransportError, match="refused the connection: no token"):
+        open_bus(BusConfig("remote", hub.url))
+    deadline = time.monotonic() + 5.0
+    while len(hub.refusals()) < before + 6 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    new = hub.refusals()[before:]
+    reasons = [r.partition("): ")[2] for r in new]
+    assert reasons.count("no token") == 3 and reasons.count("wrong token") == 2, new
+    assert any(r.startswith("a web page's request (Origin: https://example.org") for r in reasons), new
+    assert all(f"(uid {os.getuid()})" in r for r in new), new       # who tried: the uid on the other end
+    # the bench's own clients (the token file) and a plain RemoteBus with the token still get in
+    with open_bus(hub.bus_config()) as a, RemoteBus(hub.client_url) as b:
+        msg = fd_frame(0x123, 7)
+        a.send(msg)
+        got = b.recv(5.0)
+        while got is not None and got.arbitration_id != 0x123:
+            got = b.recv(5.0)
+        assert_same_frame(got, msg)
+
+
+def test_the_token_stays_private() -> None:
+    with CanHub() as h:
+        token = h.client_url.rsplit("/", 1)[1]
+        assert len(token) >= 40
+        path = Path(h.token_file)
+        assert path.read_text().strip() == token
+        assert path.stat().st_mode & 0o777 == 0o600 and path.parent.stat().st_mode & 0o777 == 0o700
+        assert token.encode() not in Path(f"/proc/{h.pid}/cmdline").read_bytes()   # (world-readable)
+        assert token not in repr(h.bus_config()) and token not in h.url
+        with open_bus(h.bus_config()) as bus:
+            assert token not in str(getattr(bus, "channel", "")) and token not in bus.channel_info
+        leaky = path.parent / "leaky"
+        leaky.write_text(token + "\n")
+        leaky.chmod(0o644)
+        with pytest.raises(TransportError, match="other users may read it"):
+            open_bus(BusConfig("remote", h.url, token_file=str(leaky)))
+    assert not path.exists() and not path.parent.exists()
+
+
+def test_the_hub_refuses_to_start_with_a_readable_token_file(tmp_path: Path) -> None:
+    token = tmp_path / "token"
+    token.write_text("x" * 43 + "\n")
+    token.chmod(0o644)
+    for module in ("drivers.fast_hub", "drivers.can_remote_hub"):
+        proc = subprocess.run([sys.executable, "-m", module, "--channel", "c", "-p", "0", "--token-file", str(token)],
+                              capture_output=True, text=True, cwd=REPO, timeout=60,
+                              env=dict(os.environ, PYTHONPATH=str(REPO)))
+        assert proc.returncode != 0 and "other users may read it" in proc.stderr, (module, proc.stderr)
