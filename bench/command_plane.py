@@ -219,10 +219,14 @@ class Sender:
     session: str = ""
 
     def short(self) -> str:
-        """For an event label: ``cmd, user alice`` (``plug``; ``unidentified client``)."""
+        """For an event label: ``cmd, user alice``; without a user, the session it said it was
+        (``plug, session 1a2b3c4d``, the first 8 hex digits; the full id is in ``commands.jsonl``);
+        ``unidentified client`` when it said nothing."""
         who = self.client or "unidentified client"
         if self.user:
             who += f", user {self.user}" + ("" if self.verified else " (unauthenticated)")
+        elif self.session:
+            who += f", session {self.session[:8]}"
         return who
 
     def describe(self) -> str:

@@ -668,6 +668,12 @@ def _security_problems(cfg: BenchConfig) -> list[str]:
         problems.append(f"telemetry.listen_host = {t.listen_host!r} without authentication: anyone on that network "
                         f"could command the bench; expected telemetry.auth_dictionary_file (and auth_user) too, or "
                         f"a loopback address")
+    if t.auth_dictionary_file and t.viewer in ("spawn", "serve"):
+        ports = f"gRPC port {t.viewer_port}" + (f" and web port {t.web_viewer_port}" if t.viewer == "serve" else "")
+        problems.append(f"telemetry.viewer = {t.viewer!r} with authentication on: the Rerun viewer's {ports} would "
+                        f"listen without authentication (anyone on this machine could read the telemetry); expected "
+                        f"telemetry.viewer = 'none' (maglev-bench watch, or open telemetry.rrd afterwards) or "
+                        f"'connect' (telemetry.viewer_url: a viewer you run)")
     if t.connect.startswith("tls/") and not t.tls_root_ca_file:
         problems.append(f"telemetry.connect = {t.connect!r}: a tls/ endpoint needs telemetry.tls_root_ca_file (the CA "
                         f"that signed the router's certificate)")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 from typing import Any
 
@@ -109,7 +110,7 @@ def test_commands_over_the_plane_drive_the_bench(bench: CanBench) -> None:
         # only concrete keys are commands: a key expression that intersects the command queryable is refused
         # (it used to run the verb of its last chunk), whatever it matches
         for wild in ("bench/c$*/levitate", "*/cmd/levitate", "bench/cmd/levitate/by/*", "bench/*/land"):
-            with pytest.raises(CommandRefused, match="concrete key|expected bench/access/by"):
+            with pytest.raises(CommandRefused, match=r"concrete key|expected bench/access/by"):
                 client.telemetry.query(wild, b"{}")
         with pytest.raises(CommandRefused, match="shutdown: this bench runs a procedure"):
             client.command("shutdown")
@@ -132,10 +133,14 @@ def test_commands_over_the_plane_drive_the_bench(bench: CanBench) -> None:
     assert np.isnan(rows["gap_meas"][late, 3]).all() and np.isfinite(rows["gap_meas"][late, 2]).all()
     assert np.isnan(plant["gap_sample"][plant["t"] > 2.1, 3]).all()
     labels = [e for _, e in bench.events]
-    # each command's events name who sent it: here a BenchClient without a user (label "client")
-    assert "inject sensor-lost on channel 3 (from client)" in labels and "checked (from client)" in labels
-    assert any(e.startswith("load 5.00 kg") and e.endswith("(from client)") for e in labels)
     log = [json.loads(line) for line in (bench.out_dir / "commands.jsonl").read_text().splitlines()]
+    # each command's events name who sent it: here a BenchClient without a user (label "client"), by the
+    # session it said it was (the log has the whole id)
+    sessions = {e["from"]["session"] for e in log}
+    assert len(sessions) == 1 and re.fullmatch(r"[0-9a-f]{8,32}", next(iter(sessions)) or ""), sessions
+    by = f"(from client, session {next(iter(sessions))[:8]})"
+    assert f"inject sensor-lost on channel 3 {by}" in labels and f"checked {by}" in labels, labels
+    assert any(e.startswith("load 5.00 kg") and e.endswith(by) for e in labels)
     assert {"levitate", "inject", "load", "run-until", "mark"} <= {e["command"] for e in log if e["ok"]}
     assert all(e["from"]["client"] == "client" and e["from"]["user"] is None for e in log if e["ok"]), log
     assert any(not e["ok"] and "concrete key" in e["error"] for e in log)

@@ -25,8 +25,8 @@ from typing import Any
 import pytest
 import zenoh
 
-from bench.config import TelemetryConfig, load_config
-from bench.telemetry import AuthRefused, Telemetry, endpoint, free_port
+from bench.config import ConfigError, TelemetryConfig, load_config
+from bench.telemetry import AuthRefused, Telemetry, endpoint, free_port, port_free
 
 REPO = Path(__file__).resolve().parents[2]
 USERS = {"bench": "b3nch-pw", "operator": "op-pw", "watcher": "w-pw"}
@@ -158,6 +158,71 @@ def websocket_status(host: str, port: int, path: str = "/", headers: dict[str, s
                     break
                 data += chunk
     return data.split(b"\r\n", 1)[0].decode(errors="replace")
+
+
+# --- settings that would not protect what they seem to: refused before anything runs ----------------------
+
+def _security_cases(files: dict[str, Path], leaky: Path, ca: Path) -> list[tuple[list[str], str]]:
+    auth = auth_overrides(files)
+    return [
+        (["telemetry.listen_host=0.0.0.0"], "telemetry.listen_host = '0.0.0.0' without authentication"),
+        (["telemetry.auth_user=bench"], "expected telemetry.auth_password_file too"),
+        ([f"telemetry.auth_password_file={files['bench']}"], "expected telemetry.auth_user too"),
+        (["telemetry.acl_readonly_users=watcher"], "read-only users need authentication"),
+        ([*auth, "telemetry.acl_readonly_users=bench"], "the bench's own user 'bench' cannot be read-only"),
+        ([*auth[:2], f"telemetry.auth_dictionary_file={leaky}"], "other users may read it (mode 0644)"),
+        ([*auth, "telemetry.connect=tcp/10.0.0.9:7447"], "over tcp the bench cannot tell its router"),
+        (["telemetry.connect=tls/10.0.0.9:7447"], "needs telemetry.tls_root_ca_file"),
+        ([f"telemetry.tls_root_ca_file={ca}.missing"], "no such file: expected a PEM certificate"),
+        ([*auth, "telemetry.viewer=serve"], "the Rerun viewer's gRPC port 9876 and web port 9090 would listen"),
+        ([*auth, "telemetry.viewer=spawn", "telemetry.viewer_port=9911"], "the Rerun viewer's gRPC port 9911 would"),
+    ]
+
+
+def test_settings_that_would_not_protect_the_bench_are_refused(tmp_path: Path) -> None:
+    files = write_credentials(tmp_path / "creds")
+    leaky = tmp_path / "leaky.txt"
+    leaky.write_text(files["dictionary"].read_text())
+    leaky.chmod(0o644)
+    ca = tmp_path / "ca.pem"
+    for overrides, message in _security_cases(files, leaky, ca):
+        with pytest.raises(ConfigError, match=re.escape(message)):
+            load_config(overrides=overrides)
+    # the same settings without the flaw load (each refusal is about the flaw, not the keys)
+    for ok in ([*auth_overrides(files)], [*auth_overrides(files), "telemetry.viewer=none"],
+               [*auth_overrides(files), "telemetry.viewer=connect", "telemetry.viewer_url=rerun+http://127.0.0.1:1/proxy"],
+               ["telemetry.viewer=serve"], [*auth_overrides(files), "telemetry.listen_host=0.0.0.0"]):
+        load_config(overrides=ok)
+
+
+def test_the_cli_refuses_them_with_exit_2_and_writes_nothing(tmp_path: Path) -> None:
+    files = write_credentials(tmp_path / "creds")
+    out = tmp_path / "run"
+    sets = [a for o in [*auth_overrides(files), "telemetry.viewer=serve"] for a in ("--set", o)]
+    proc = subprocess.run([sys.executable, "-m", "bench.cli", "run", "levitation", "--out", str(out), *sets],
+                          capture_output=True, text=True, cwd=REPO, timeout=120,
+                          env=dict(os.environ, PYTHONPATH=str(REPO)))
+    assert proc.returncode == 2, proc.stderr
+    assert "telemetry.viewer = 'serve' with authentication on" in proc.stderr and "Traceback" not in proc.stderr
+    assert not out.exists()
+
+
+def test_a_router_refuses_an_endpoint_it_could_not_protect(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from bench.router import main as router_main
+
+    files = write_credentials(tmp_path / "creds")
+    auth = [a for o in auth_overrides(files) for a in ("--set", o)]
+    port = free_port()
+    for argv, message in (
+            (["--listen", f"udp/127.0.0.1:{port}"], "expected tcp/HOST:PORT or tls/HOST:PORT"),
+            (["--listen", "tcp/127.0.0.1:99999"], "expected tcp/HOST:PORT or tls/HOST:PORT"),
+            (["--listen", f"tcp/0.0.0.0:{port}"], "without authentication: anyone on that network"),
+            (["--listen", f"tls/127.0.0.1:{port}", *auth], "needs telemetry.tls_cert_file and telemetry.tls_key_file"),
+            (["--listen", f"tcp/127.0.0.1:{port}", "--set", "telemetry.acl_readonly_users=x"], "need authentication")):
+        assert router_main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert err.startswith("bench.router: ") and message in err, (argv, err)
+    assert port_free("127.0.0.1", port)
 
 
 # --- the access control of one authenticating endpoint, session by session (no bench processes) --------
@@ -297,14 +362,16 @@ def _acted(reply: str) -> bool:
 
 
 ATTACKS = ("bench/cmd/levitate", "bench/cmd/run-until", "bench/cmd/shutdown", "bench/c$*/levitate",
-           "bench/*/levitate", "*/cmd/levitate", "**", "bench/cmd/levitate/by/operator", "recorder/finish")
+           "bench/*/levitate", "*/cmd/levitate", "**", "bench/cmd/levitate/by/operator",
+           "bench/cmd/levitate/by/watcher", "bench/cmd/shutdown/by/watcher", "bench/cmd/mark/by/watcher",
+           "recorder/finish")
 
 
 def test_every_listener_refuses_strangers_and_the_read_only_user_commands_nothing(up_bench: UpBench) -> None:
     before = _status(up_bench.endpoint)
     ports = listening(up_bench.pids())
     assert ports, "no listening socket found for the bench's processes"
-    executed = []
+    executed, watched = [], []
     for host, port, pid, _ in ports:
         who = f"{host}:{port} ({cmdline(pid)[:80]})"
         for proto in ("tcp",):
@@ -316,6 +383,10 @@ def test_every_listener_refuses_strangers_and_the_read_only_user_commands_nothin
             with raw_session(ep, "watcher", USERS["watcher"]) as watcher:
                 if watcher is None:
                     continue             # (not a Zenoh listener, or refuses even the watcher: fine)
+                # the read-only user is in: it may read (so the refusals below are the ACL's, not a dead link)
+                readable = raw_query(watcher, "maglev/bench1/bench/status", b"", 5.0)
+                assert readable and readable[0].startswith("ok: "), f"{who}: {readable}"
+                watched.append(port)
                 queries = {f"maglev/bench1/{key}": json.dumps({"t_s": 30.0} if "run-until" in key else {}).encode()
                            for key in ATTACKS}
                 for key, replies in raw_queries(watcher, queries, 2.0).items():
@@ -324,6 +395,8 @@ def test_every_listener_refuses_strangers_and_the_read_only_user_commands_nothin
         status = websocket_status(host, port)
         assert not status.startswith("HTTP/1.1 101"), f"{who}: a WebSocket without the hub's token got in"
     assert not executed, "the read-only user's commands were executed:\n" + "\n".join(executed)
+    assert watched == [int(up_bench.endpoint.rsplit(":", 1)[1])], (watched, ports)   # the one Zenoh listener
+    print("ports tried:", ", ".join(f"{h}:{p} {name}" for h, p, _, name in ports))
     assert up_bench.proc.poll() is None, "the bench was shut down"
     after = _status(up_bench.endpoint)
     assert after["state"] == "IDLE" and after["t_s"] == before["t_s"], after
@@ -408,9 +481,20 @@ def test_a_wildcard_or_borrowed_key_commands_nothing(up_bench: UpBench) -> None:
     assert _status(up_bench.endpoint)["t_s"] < 59
 
 
-def test_events_name_who_sent_each_command_and_the_hub_refused_a_rogue(up_bench: UpBench) -> None:
+def test_events_name_who_sent_each_command_and_the_hub_refused_a_rogue(
+        up_bench: UpBench, capsys: pytest.CaptureFixture[str]) -> None:
     from can_remote import RemoteBus
 
+    from bench.cli import main as cli_main
+
+    def cmd(user: str, *argv: str) -> int:
+        code = cli_main(["cmd", *argv, "--user", user, "--password-file", str(up_bench.files[user]),
+                         "--endpoint", up_bench.endpoint])
+        capsys.readouterr()
+        return code
+
+    assert cmd("operator", "mark", "label=probe-by-operator") == 0
+    assert cmd("watcher", "mark", "label=probe-by-watcher") == 1
     hub = [(host, port) for host, port, pid, _ in listening(up_bench.pids()) if "fast_hub" in cmdline(pid)]
     assert hub
     with pytest.raises(AssertionError):              # the stock client's handshake check: not 101
@@ -418,7 +502,15 @@ def test_events_name_who_sent_each_command_and_the_hub_refused_a_rogue(up_bench:
     output = stop_up(up_bench)
     assert up_bench.proc.returncode == 0, output
     events = [e["event"] for e in json.loads((up_bench.run_dir / "events.json").read_text())]
-    assert "levitate (from cmd, user operator)" in events, events
+    log = [json.loads(line) for line in (up_bench.run_dir / "commands.jsonl").read_text().splitlines()]
+    assert "probe-by-operator (from cmd, user operator)" in events, events
+    assert not any("probe-by-watcher" in e or "user watcher" in e for e in events), events
+    # every command that makes an event (all but status/schema/run-until) has one naming its sender
+    eventful = [e for e in log if e["ok"] and e["command"] not in ("status", "schema", "run-until", "access")]
+    assert eventful and all(e["from"]["user"] == "operator" and e["from"]["verified"] for e in eventful), log
+    named = [e for e in events if e.endswith("(from cmd, user operator)")]
+    assert len(named) == len(eventful), (named, eventful)
+    assert [e for e in log if e["from"]["user"] == "watcher"] == [], "a read-only user's command reached the bench"
     assert any(e.startswith("CAN hub refused connection from 127.0.0.1:") and e.endswith("no token")
                for e in events), events
     assert "(uid " in next(e for e in events if e.startswith("CAN hub refused"))

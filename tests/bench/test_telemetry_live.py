@@ -7,6 +7,7 @@ none of the bench's modules (the endpoint comes from ``DIR/telemetry.json``, as 
 from __future__ import annotations
 
 import json
+import re
 import struct
 import subprocess
 import sys
@@ -112,7 +113,9 @@ def test_events_status_and_end_of_stream_arrive_as_json(live: tuple[RunResult, D
     assert "state LEVITATING" in texts and "state IDLE" in texts
     bench_texts = [e["text"] for e in sub.json.get("bench/events", [])]
     # the procedure's commands, named as the plug's (README "Telemetry": every command says who sent it)
-    assert "levitate (from plug)" in bench_texts and "land (from plug)" in bench_texts
+    plug = [t for t in bench_texts if t.startswith(("levitate (from plug", "land (from plug"))]
+    assert len(plug) == 2 and all(re.fullmatch(r"\w+ \(from plug, session [0-9a-f]{8}\)", t) for t in plug), \
+        bench_texts
     status = sub.json["nodes/status"]
     assert {"GAP_LEFT", "COIL_LEFT", "CONTROLLER"} <= set(status[-1]["nodes"])
     assert len(status[-1]["coil_current_a"]) == 20
