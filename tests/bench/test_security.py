@@ -396,7 +396,7 @@ def test_every_listener_refuses_strangers_and_the_read_only_user_commands_nothin
         assert not status.startswith("HTTP/1.1 101"), f"{who}: a WebSocket without the hub's token got in"
     assert not executed, "the read-only user's commands were executed:\n" + "\n".join(executed)
     assert watched == [int(up_bench.endpoint.rsplit(":", 1)[1])], (watched, ports)   # the one Zenoh listener
-    print("ports tried:", ", ".join(f"{h}:{p} {name}" for h, p, _, name in ports))
+    print("ports tried:", ", ".join(f"{h}:{p} ({cmdline(pid)[:60]})" for h, p, pid, _ in ports))
     assert up_bench.proc.poll() is None, "the bench was shut down"
     after = _status(up_bench.endpoint)
     assert after["state"] == "IDLE" and after["t_s"] == before["t_s"], after
@@ -603,14 +603,15 @@ args = json.loads(sys.argv[1])
 ep, ca, pw = args["endpoint"], args["ca"], args["pw"]
 out = {}
 
-def raw(user="", password="", tls=True, endpoint=ep):
+def raw(user="", password="", tls=True, endpoint=ep, trust=True):
     c = zenoh.Config()
     c.insert_json5("mode", '"client"'); c.insert_json5("scouting/multicast/enabled", "false")
     c.insert_json5("connect/endpoints", json.dumps([endpoint])); c.insert_json5("connect/timeout_ms", "3000")
-    if tls: c.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(ca))
+    if tls and trust: c.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(ca))
     if user:
         c.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
-        c.insert_json5("transport/auth/usrpwd/password", json.dumps(open(pw[user]).read().strip()))
+        secret = open(pw[user]).read().strip() if user in pw else "guess"
+        c.insert_json5("transport/auth/usrpwd/password", json.dumps(secret))
     try:
         return zenoh.open(c)
     except zenoh.ZError:
@@ -623,7 +624,8 @@ def cli(*argv):
     return {"code": code, "out": o.getvalue(), "err": err.getvalue()}
 
 for name, session in (("anonymous", raw()), ("no_tls", raw("operator", tls=False,
-                                                            endpoint=ep.replace("tls/", "tcp/")))):
+                                                            endpoint=ep.replace("tls/", "tcp/"))),
+                      ("untrusted", raw("operator", trust=False)), ("unknown", raw("mallory"))):
     out[name] = session is not None
     if session is not None:
         session.close()
@@ -697,7 +699,8 @@ def test_across_hosts_through_a_tls_router_with_authentication(two_hosts: tuple[
         except subprocess.TimeoutExpired:
             router.kill()
             router.communicate()
-    assert not out["anonymous"] and not out["no_tls"], out
+    # refused: no credentials, plain tcp, a router certificate the client cannot check, an unknown user
+    assert not any(out[k] for k in ("anonymous", "no_tls", "untrusted", "unknown")), out
     assert out["watcher_connects"] and out["watcher_acted"] == [], out
     assert out["status_anonymous"]["code"] == 3 and "authentication refused" in out["status_anonymous"]["err"]
     assert out["status_watcher"]["code"] == 0 and json.loads(out["status_watcher"]["out"])["state"] == "IDLE"
