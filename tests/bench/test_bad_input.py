@@ -15,6 +15,7 @@ from hypothesis import strategies as st
 
 from bench.command_plane import COMMANDS, CommandError, CommandServer, parse_command
 from bench.config import ConfigError, load_config
+from bench.telemetry import Request
 
 
 def _cli(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
@@ -135,12 +136,16 @@ class _FakeBench:
         return {"t_s": 0.0, "state": "IDLE"}
 
     def __getattr__(self, name: str) -> object:
-        return lambda *a: self.calls.append((name, a))
+        return lambda *a, **k: self.calls.append((name, a))
 
 
 class _FakePlane:
+    cfg = load_config().telemetry
+
     def serve(self, *a: object, **k: object) -> None:
         pass
+
+    serve_requests = serve
 
 
 @settings(max_examples=300, deadline=None)
@@ -153,7 +158,7 @@ class _FakePlane:
 def test_command_handler_always_replies_and_only_runs_valid_commands(verb: str, payload: bytes) -> None:
     bench = _FakeBench()
     server = CommandServer(bench, _FakePlane())  # type: ignore[arg-type]
-    ok, reply = server._on_command(f"bench/cmd/{verb}", payload)
+    ok, reply = server._on_command(Request(f"bench/cmd/{verb}", payload))
     assert isinstance(reply, bytes) and reply
     if not ok:
         assert bench.calls == [] or verb == "shutdown"

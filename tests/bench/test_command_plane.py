@@ -136,7 +136,7 @@ def test_commands_over_the_plane_drive_the_bench(bench: CanBench) -> None:
     log = [json.loads(line) for line in (bench.out_dir / "commands.jsonl").read_text().splitlines()]
     # each command's events name who sent it: here a BenchClient without a user (label "client"), by the
     # session it said it was (the log has the whole id)
-    sessions = {e["from"]["session"] for e in log}
+    sessions = {e["from"]["session"] for e in log if e["ok"]}   # (raw queries above had no attachment)
     assert len(sessions) == 1 and re.fullmatch(r"[0-9a-f]{8,32}", next(iter(sessions)) or ""), sessions
     by = f"(from client, session {next(iter(sessions))[:8]})"
     assert f"inject sensor-lost on channel 3 {by}" in labels and f"checked {by}" in labels, labels
