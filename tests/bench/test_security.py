@@ -72,10 +72,11 @@ def descendants(pid: int) -> set[int]:
     return out
 
 
-def listening(pids: set[int]) -> list[tuple[str, int, int, str]]:
+def listening(pids: set[int], netns: str | None = None) -> list[tuple[str, int, int, str]]:
     """``(host, port, pid, program)`` of every TCP socket in LISTEN state owned by one of ``pids``, as
-    ``ss -ltnp`` reports them."""
-    out = subprocess.run(["ss", "-Hltnp"], capture_output=True, text=True, check=True).stdout
+    ``ss -ltnp`` reports them (in network namespace ``netns``)."""
+    argv = ["ss", "-Hltnp"] if netns is None else ["ip", "netns", "exec", netns, "ss", "-Hltnp"]
+    out = subprocess.run(argv, capture_output=True, text=True, check=True).stdout
     found = set()
     for line in out.splitlines():
         host, _, port = line.split()[3].rpartition(":")
@@ -602,6 +603,17 @@ from bench.cli import main as cli_main
 args = json.loads(sys.argv[1])
 ep, ca, pw = args["endpoint"], args["ca"], args["pw"]
 out = {}
+# the bench's own listeners (its endpoint, the CAN hub) are on its loopback: from here, nothing answers
+import socket
+def tcp_probe(host, port):
+    try:
+        socket.create_connection((host, port), timeout=2.0).close()
+        return "open"
+    except ConnectionRefusedError:
+        return "refused"        # (the link works: the bench's kernel answered that nothing listens there)
+    except OSError as exc:
+        return repr(exc)
+out["bench_ports"] = {p: tcp_probe(args["bench"][0], p) for p in args["bench"][1]}
 
 def raw(user="", password="", tls=True, endpoint=ep, trust=True):
     c = zenoh.Config()
@@ -667,7 +679,7 @@ print(json.dumps(out))
 
 def test_across_hosts_through_a_tls_router_with_authentication(two_hosts: tuple[str, str, str, str],
                                                                tmp_path: Path) -> None:
-    bench_ns, _, lab_ns, lab_ip = two_hosts
+    bench_ns, bench_ip, lab_ns, lab_ip = two_hosts
     port = free_port()
     tls = make_tls(tmp_path / "tls", lab_ip)
     files = write_credentials(tmp_path / "creds")
@@ -685,8 +697,11 @@ def test_across_hosts_through_a_tls_router_with_authentication(two_hosts: tuple[
         assert line.startswith(f"router listening on {router_ep}"), line + router.stdout.read()
         bench = start_up(tmp_path, [f"telemetry.connect={router_ep}", f"telemetry.tls_root_ca_file={tls['ca']}"],
                          netns=bench_ns, files=files)
+        ports = listening(bench.pids(), bench_ns)
+        assert ports and all(host == "127.0.0.1" for host, *_ in ports), ports
         lab = subprocess.run(["ip", "netns", "exec", lab_ns, sys.executable, "-c", _LAB, json.dumps({
-            "endpoint": router_ep, "ca": str(tls["ca"]), "pw": {u: str(files[u]) for u in USERS}})],
+            "endpoint": router_ep, "ca": str(tls["ca"]), "pw": {u: str(files[u]) for u in USERS},
+            "bench": [bench_ip, sorted(p for _, p, *_ in ports)]})],
             cwd=REPO, env=env, capture_output=True, text=True, timeout=240)
         assert lab.returncode == 0, lab.stderr[-3000:]
         out = json.loads(lab.stdout.strip().splitlines()[-1])
@@ -701,6 +716,7 @@ def test_across_hosts_through_a_tls_router_with_authentication(two_hosts: tuple[
             router.communicate()
     # refused: no credentials, plain tcp, a router certificate the client cannot check, an unknown user
     assert not any(out[k] for k in ("anonymous", "no_tls", "untrusted", "unknown")), out
+    assert set(out["bench_ports"].values()) == {"refused"}, out["bench_ports"]
     assert out["watcher_connects"] and out["watcher_acted"] == [], out
     assert out["status_anonymous"]["code"] == 3 and "authentication refused" in out["status_anonymous"]["err"]
     assert out["status_watcher"]["code"] == 0 and json.loads(out["status_watcher"]["out"])["state"] == "IDLE"
