@@ -284,6 +284,9 @@ def _open_remote(cfg: BusConfig) -> can.BusABC:
         raise TransportError(f"the CAN hub at {cfg.channel} refused the connection: {token}; the hub's log names "
                              f"the refusal") from None
     bus.channel = cfg.channel  # type: ignore[attr-defined]  # (RemoteBus.channel: without the token)
+    # python-can-remote names the bus "<hub's bus> on <url>": str(bus), as logs and errors show it, would
+    # carry the token
+    bus.channel_info = str(bus.channel_info).replace(url, cfg.channel)
     return bus
 
 

@@ -385,7 +385,7 @@ def test_the_token_stays_private() -> None:
         assert token.encode() not in Path(f"/proc/{h.pid}/cmdline").read_bytes()   # (world-readable)
         assert token not in repr(h.bus_config()) and token not in h.url
         with open_bus(h.bus_config()) as bus:
-            assert token not in str(getattr(bus, "channel", "")) and token not in bus.channel_info
+            assert token not in str(getattr(bus, "channel", "")) and token not in str(bus)   # (its channel_info)
         leaky = path.parent / "leaky"
         leaky.write_text(token + "\n")
         leaky.chmod(0o644)
