@@ -69,7 +69,7 @@ def live(tmp_path_factory: pytest.TempPathFactory) -> tuple[RunResult, DocSubscr
     subs: list[DocSubscriber] = []
 
     def attach(plug: BenchPlug) -> None:
-        where = json.loads((plug.out_dir / "telemetry.json").read_text())  # type: ignore[attr-defined]
+        where = json.loads((plug.out_dir / "telemetry.json").read_text())
         subs.append(DocSubscriber(where["endpoint"], where["bench_id"]))
 
     out = tmp_path_factory.mktemp("live") / "run"
@@ -119,7 +119,7 @@ def test_events_status_and_end_of_stream_arrive_as_json(live: tuple[RunResult, D
     status = sub.json["nodes/status"]
     assert {"GAP_LEFT", "COIL_LEFT", "CONTROLLER"} <= set(status[-1]["nodes"])
     assert len(status[-1]["coil_current_a"]) == 20
-    eos = {k: v["rows"] for k, v in sub.json.items() if k.endswith("/eos") for v in v}
+    eos = {k: x["rows"] for k, v in sub.json.items() if k.endswith("/eos") for x in v}
     assert eos["plant/eos"]["plant/gap"] == sub.matrix("plant/gap").shape[0]
     assert eos["controller/eos"]["controller/command"] == sub.matrix("controller/command").shape[0]
 
