@@ -21,13 +21,15 @@ from typing import TYPE_CHECKING, Any, TextIO
 from bench.command_plane import BenchClient, CommandError, parse_command
 from bench.config import BenchConfig, TelemetryConfig
 from bench.records import atomic_write_json, claim_run_dir
-from bench.telemetry import CommandRefused, NoBench, Telemetry, TelemetryError, endpoint
+from bench.telemetry import AuthRefused, CommandRefused, NoBench, Telemetry, TelemetryError, endpoint
 
 if TYPE_CHECKING:
     from bench.orchestrator import CanBench
 
 PACE_STEP_S = 0.05
-EXIT_OK, EXIT_REFUSED, EXIT_USAGE, EXIT_GONE = 0, 1, 2, 3
+#: Exit codes of ``up``, ``cmd`` and ``watch``: done, the bench refused, bad input, the bench went away (``watch``
+#: after a ``shutdown``), authentication refused.
+EXIT_OK, EXIT_REFUSED, EXIT_USAGE, EXIT_GONE, EXIT_AUTH = 0, 1, 2, 3, 4
 GONE_CHECK_S = 1.0
 
 
@@ -148,7 +150,7 @@ def cmd(tcfg: TelemetryConfig, bench_endpoint: str, verb: str, pairs: Sequence[s
         args = parse_cli_args(pairs)
         if verb not in ("status", "schema"):
             parse_command(verb, args)       # bad input is refused before any connection is tried
-        with BenchClient(tcfg, bench_endpoint) as client:
+        with BenchClient(tcfg, bench_endpoint, label="cmd") as client:
             if verb == "status":
                 reply = client.status(timeout_s)
             elif verb == "schema":
@@ -161,6 +163,9 @@ def cmd(tcfg: TelemetryConfig, bench_endpoint: str, verb: str, pairs: Sequence[s
     except CommandRefused as exc:
         print(f"maglev-bench cmd: refused: {exc}", file=sys.stderr)
         return EXIT_REFUSED
+    except AuthRefused as exc:
+        print(f"maglev-bench cmd: {exc}", file=sys.stderr)
+        return EXIT_AUTH
     except (NoBench, TelemetryError) as exc:
         print(f"maglev-bench cmd: {exc}", file=sys.stderr)
         return EXIT_USAGE
@@ -183,7 +188,7 @@ def watch(tcfg: TelemetryConfig, bench_endpoint: str, *, duration_s: float | Non
         session = Telemetry(tcfg, "client", bench_endpoint, "watch")
     except TelemetryError as exc:
         print(f"maglev-bench watch: {exc}", file=sys.stderr)
-        return EXIT_USAGE
+        return EXIT_AUTH if isinstance(exc, AuthRefused) else EXIT_USAGE
     end = None if duration_s is None else time.monotonic() + duration_s
     gone = False
     title = f"bench {tcfg.bench_id!r} at {bench_endpoint}"

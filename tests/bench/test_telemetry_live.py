@@ -7,6 +7,7 @@ none of the bench's modules (the endpoint comes from ``DIR/telemetry.json``, as 
 from __future__ import annotations
 
 import json
+import re
 import struct
 import subprocess
 import sys
@@ -68,7 +69,7 @@ def live(tmp_path_factory: pytest.TempPathFactory) -> tuple[RunResult, DocSubscr
     subs: list[DocSubscriber] = []
 
     def attach(plug: BenchPlug) -> None:
-        where = json.loads((plug.out_dir / "telemetry.json").read_text())  # type: ignore[attr-defined]
+        where = json.loads((plug.out_dir / "telemetry.json").read_text())
         subs.append(DocSubscriber(where["endpoint"], where["bench_id"]))
 
     out = tmp_path_factory.mktemp("live") / "run"
@@ -111,11 +112,14 @@ def test_events_status_and_end_of_stream_arrive_as_json(live: tuple[RunResult, D
     texts = [e["text"] for e in sub.json.get("controller/events", [])]
     assert "state LEVITATING" in texts and "state IDLE" in texts
     bench_texts = [e["text"] for e in sub.json.get("bench/events", [])]
-    assert "levitate" in bench_texts and "land" in bench_texts
+    # the procedure's commands, named as the plug's (README "Telemetry": every command says who sent it)
+    plug = [t for t in bench_texts if t.startswith(("levitate (from plug", "land (from plug"))]
+    assert len(plug) == 2 and all(re.fullmatch(r"\w+ \(from plug, session [0-9a-f]{8}\)", t) for t in plug), \
+        bench_texts
     status = sub.json["nodes/status"]
     assert {"GAP_LEFT", "COIL_LEFT", "CONTROLLER"} <= set(status[-1]["nodes"])
     assert len(status[-1]["coil_current_a"]) == 20
-    eos = {k: v["rows"] for k, v in sub.json.items() if k.endswith("/eos") for v in v}
+    eos = {k: x["rows"] for k, v in sub.json.items() if k.endswith("/eos") for x in v}
     assert eos["plant/eos"]["plant/gap"] == sub.matrix("plant/gap").shape[0]
     assert eos["controller/eos"]["controller/command"] == sub.matrix("controller/command").shape[0]
 
