@@ -19,7 +19,7 @@ from typing import Any, Literal, get_args, get_origin, get_type_hints
 
 from plantsim.clock import OverrunPolicy
 
-ControllerKind = Literal["pd", "proposed", "pose", "local-integrators"]
+ControllerKind = Literal["pd", "proposed", "pose", "pose-qp", "local-integrators"]
 Level = Literal["mil", "sil", "hil"]
 Interface = Literal["remote", "virtual", "socketcan", "udp_multicast"]
 Clock = Literal["lockstep", "realtime"]
@@ -41,7 +41,8 @@ class ControllerConfig:
     """Which control law runs and its gains (SPEC section 2, Controllers)."""
 
     kind: ControllerKind = field(default="proposed",
-                                 metadata={"doc": "pd | proposed | pose | local-integrators"})
+                                 metadata={"doc": "pd | proposed | pose | pose-qp (pose loops on an allocation "
+                                                  "within the coil limits) | local-integrators"})
     kp_a_per_m: float = field(default=1500.0,
                               metadata=_rng(0.0, 1e5, lo_open=True, doc="PD proportional gain"))
     kd_a_s_per_m: float = field(default=10.0, metadata=_rng(0.0, 1e3, doc="PD derivative gain"))
@@ -58,6 +59,9 @@ class ControllerConfig:
     edge_hysteresis_m: float = field(default=0.002, metadata=_rng(0.0, 0.05, doc="active-set switching band"))
     lift_duration_s: float = field(default=1.5, metadata=_rng(0.1, 10.0, doc="cosine gap ramp for lift/land"))
     fault_gap_error_m: float = field(default=1.5e-3, metadata=_rng(1e-4, 5e-3, doc="instability trip level"))
+    qp_headroom_a: float = field(default=0.1, metadata=_rng(0.0, 10.0, doc=(
+        "pose-qp: bias currents within [this, tray.current_max_a - this] (PD authority kept both ways); "
+        "below half the current limit")))
 
 
 @dataclass(frozen=True)

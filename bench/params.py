@@ -43,7 +43,7 @@ def controller_params(cfg: BenchConfig, plant: TrayParams) -> ControllerParams:
         edge=EdgeRule(length_m=plant.length_m, hysteresis_m=c.edge_hysteresis_m),
         kalman=KalmanTuning(cfg.estimator.r_um * 1e-6, cfg.estimator.observer_hz),
         supervisor=SupervisorParams(gap_nom_m=plant.gap_nom_m, ramp_s=c.lift_duration_s),
-        fault_gap_error_m=c.fault_gap_error_m,
+        fault_gap_error_m=c.fault_gap_error_m, qp_headroom_a=c.qp_headroom_a,
     )
 
 

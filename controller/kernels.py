@@ -259,6 +259,170 @@ def triangular_bias(dx: np.ndarray, side: np.ndarray, active: np.ndarray, force_
         out[k] = gap_ref_m * math.sqrt(fn / k_mag)
 
 
+QP_MAX_ITER = 30          # (the constants of controller.allocation.project_forces, repeated: this module
+QP_MAX_HALVINGS = 50      # imports nothing of the controller; tests/controller/test_kernels.py holds them
+QP_TOL_N = 1e-9           # equal)
+QP_WEIGHT_FLOOR = 0.02
+QP_REGULARISATION = 1e-10
+QP_ARMIJO = 1e-4
+
+
+@njit("float64(float64[::1], float64[::1], float64[::1], float64[::1], float64[::1], float64[::1], int64)",
+      cache=True, nogil=True)
+def _qp_eval(c: np.ndarray, w: np.ndarray, a1: np.ndarray, a2: np.ndarray, lam: np.ndarray, f: np.ndarray,
+             n: int) -> float:
+    """f = clip(c + w A^T lam) in place is done by the caller; here the dual value for f, lam, r (r in
+    lam[3:6])."""
+    acc = 0.0
+    for k in range(n):
+        d = f[k] - c[k]
+        acc += d * d / w[k]
+    return 0.5 * acc + lam[0] * lam[3] + lam[1] * lam[4] + lam[2] * lam[5]
+
+
+@njit("int64(float64[::1], float64[::1], float64[::1], float64[::1], float64, float64, float64[::1], "
+      "float64[::1], int64)", cache=True, nogil=True)
+def qp_project(c: np.ndarray, a1: np.ndarray, a2: np.ndarray, w: np.ndarray, lo: float, hi: float,
+               lam: np.ndarray, f: np.ndarray, n: int) -> int:
+    """:func:`controller.allocation.project_forces` on the first n entries: forces nearest to c (metric
+    1/w) with the wrench of c over the rows [1, a1, a2], within [lo, hi], into ``f``; ``lam`` (length 7):
+    [0:3] the multipliers (warm start in, result out), [3:6] scratch (the residual), [6] receives max
+    |residual|. Returns the Newton iterations."""
+    t0 = t1 = t2 = 0.0
+    m00 = m01 = m02 = m11 = m12 = m22 = 0.0
+    for k in range(n):
+        t0 += c[k]
+        t1 += a1[k] * c[k]
+        t2 += a2[k] * c[k]
+        m00 += w[k]
+        m01 += w[k] * a1[k]
+        m02 += w[k] * a2[k]
+        m11 += w[k] * a1[k] * a1[k]
+        m12 += w[k] * a1[k] * a2[k]
+        m22 += w[k] * a2[k] * a2[k]
+    tol = QP_TOL_N * (1.0 + max(abs(t0), abs(t1), abs(t2)))
+    trial = np.empty(7)
+    ft = np.empty(n)
+    r0 = r1 = r2 = 0.0
+    for k in range(n):
+        v = c[k] + w[k] * (lam[0] + a1[k] * lam[1] + a2[k] * lam[2])
+        v = lo if v < lo else (hi if v > hi else v)
+        f[k] = v
+        r0 += v
+        r1 += a1[k] * v
+        r2 += a2[k] * v
+    r0, r1, r2 = t0 - r0, t1 - r1, t2 - r2
+    it = 0
+    h = np.empty((3, 4))
+    while max(abs(r0), abs(r1), abs(r2)) > tol and it < QP_MAX_ITER:
+        h00 = h01 = h02 = h11 = h12 = h22 = 0.0
+        for k in range(n):
+            y = c[k] + w[k] * (lam[0] + a1[k] * lam[1] + a2[k] * lam[2])
+            if lo < y < hi:
+                h00 += w[k]
+                h01 += w[k] * a1[k]
+                h02 += w[k] * a2[k]
+                h11 += w[k] * a1[k] * a1[k]
+                h12 += w[k] * a1[k] * a2[k]
+                h22 += w[k] * a2[k] * a2[k]
+        e = QP_REGULARISATION
+        h[0, 0], h[0, 1], h[0, 2], h[0, 3] = h00 + e * m00, h01 + e * m01, h02 + e * m02, r0
+        h[1, 0], h[1, 1], h[1, 2], h[1, 3] = h01 + e * m01, h11 + e * m11, h12 + e * m12, r1
+        h[2, 0], h[2, 1], h[2, 2], h[2, 3] = h02 + e * m02, h12 + e * m12, h22 + e * m22, r2
+        for col in range(3):                       # Gaussian elimination, partial pivoting
+            piv = col
+            for rr in range(col + 1, 3):
+                if abs(h[rr, col]) > abs(h[piv, col]):
+                    piv = rr
+            if piv != col:
+                for cc in range(4):
+                    h[col, cc], h[piv, cc] = h[piv, cc], h[col, cc]
+            for rr in range(col + 1, 3):
+                fac = h[rr, col] / h[col, col]
+                for cc in range(col, 4):
+                    h[rr, cc] -= fac * h[col, cc]
+        d2 = h[2, 3] / h[2, 2]
+        d1 = (h[1, 3] - h[1, 2] * d2) / h[1, 1]
+        d0 = (h[0, 3] - h[0, 1] * d1 - h[0, 2] * d2) / h[0, 0]
+        lam[3], lam[4], lam[5] = r0, r1, r2
+        g0 = _qp_eval(c, w, a1, a2, lam, f, n)
+        slope = r0 * d0 + r1 * d1 + r2 * d2
+        step = 1.0
+        accepted = False
+        s0 = s1 = s2 = 0.0
+        for _ in range(QP_MAX_HALVINGS):
+            trial[0], trial[1], trial[2] = lam[0] + step * d0, lam[1] + step * d1, lam[2] + step * d2
+            s0 = s1 = s2 = 0.0
+            for k in range(n):
+                v = c[k] + w[k] * (trial[0] + a1[k] * trial[1] + a2[k] * trial[2])
+                v = lo if v < lo else (hi if v > hi else v)
+                ft[k] = v
+                s0 += v
+                s1 += a1[k] * v
+                s2 += a2[k] * v
+            s0, s1, s2 = t0 - s0, t1 - s1, t2 - s2
+            trial[3], trial[4], trial[5] = s0, s1, s2
+            if _qp_eval(c, w, a1, a2, trial, ft, n) >= g0 + QP_ARMIJO * step * slope:
+                accepted = True
+                break
+            step *= 0.5
+        it += 1
+        if not accepted:
+            break
+        lam[0], lam[1], lam[2] = trial[0], trial[1], trial[2]
+        for k in range(n):
+            f[k] = ft[k]
+        r0, r1, r2 = s0, s1, s2
+    lam[6] = max(abs(r0), abs(r1), abs(r2))
+    return it
+
+
+@njit("int64(float64[::1], float64[::1], float64[::1], boolean[::1], float64, float64, float64, float64, float64, "
+      "float64, float64, float64, float64[::1], float64[::1])", cache=True, nogil=True)
+def qp_bias(dx: np.ndarray, dy: np.ndarray, side: np.ndarray, active: np.ndarray, force_n: float,
+            pitch_force_n: float, roll_split: float, length_m: float, gap_ref_m: float, k_mag: float, lo: float,
+            hi: float, lam: np.ndarray, out: np.ndarray) -> int:
+    """Controller (d)'s bias currents [A] into ``out`` (0 where inactive), as
+    :func:`controller.allocation.qp_bias_currents`: the family's (unclipped) forces for F [N], F_q [N],
+    alpha on the active magnets, projected into [lo, hi] [N] by :func:`qp_project` (``lam`` as there),
+    then gap_ref sqrt(f / K). Returns the Newton iterations."""
+    n_all = dx.shape[0]
+    c, a1, a2, w, f = np.empty(n_all), np.empty(n_all), np.empty(n_all), np.empty(n_all), np.empty(n_all)
+    half = length_m / 2
+    quarter = length_m / 4
+    n = 0
+    for k in range(n_all):
+        out[k] = 0.0
+        if not active[k]:
+            continue
+        d = dx[k]
+        share = 1.0 - abs(d) / half
+        if share < 0.0:
+            share = 0.0
+        u = d / quarter
+        au = abs(u)
+        shape = 0.0
+        if au < 2.0:
+            sgn = 1.0 if u > 0 else (-1.0 if u < 0 else 0.0)
+            shape = sgn * (1.0 - abs(au - 1.0))
+        c[n] = (1.0 + side[k] * roll_split) * force_n * share - pitch_force_n * shape
+        a1[n] = dy[k]
+        a2[n] = -d
+        w[n] = share + QP_WEIGHT_FLOOR
+        n += 1
+    if n == 0:
+        lam[6] = 0.0
+        return 0
+    it = qp_project(c, a1, a2, w, lo, hi, lam, f, n)
+    j = 0
+    for k in range(n_all):
+        if active[k]:
+            v = f[j]
+            out[k] = gap_ref_m * math.sqrt((v if v > 0.0 else 0.0) / k_mag)
+            j += 1
+    return it
+
+
 @njit("void(float64[::1], boolean[::1], float64[::1], float64[::1], boolean[::1], float64, float64, float64, "
       "float64, float64[::1])", cache=True, nogil=True)
 def pd_step(error: np.ndarray, active: np.ndarray, e_prev: np.ndarray, d: np.ndarray, was_active: np.ndarray,
@@ -342,12 +506,17 @@ the PD's was-active."""
 L_COMMAND, L_BIAS = range(2)
 """Rows of each slot of the delay line's float block: the command [A] and the bias currents [A]."""
 (P_GAP_NOM, P_VIRTUAL_HALF, P_EDGE_OFF, P_EDGE_ON, P_MIN_VALID, P_GATE_M, P_GATE_COUNT, P_GATE_DECAY, P_R_VAR,
- P_K_MAG, P_I_MAX, P_DT, P_LENGTH, P_WEIGHT, P_PD_BETA, P_PD_DT, P_KP, P_KD) = range(18)
-N_PARAMS = 18
+ P_K_MAG, P_I_MAX, P_DT, P_LENGTH, P_WEIGHT, P_PD_BETA, P_PD_DT, P_KP, P_KD, P_QP_HEADROOM) = range(19)
+N_PARAMS = 19
 """pv entries: gap_nom [m], |dx| limit of a virtual sensor [m], edge off/on thresholds [m], min valid
 sensors, gate threshold [m], gate count, gate decay, measurement variance R [m^2], K_mag [N m^2/A^2],
 current limit [A], control period [s], tray length [m], tray weight [N], PD derivative filter beta,
-PD dt [s], Kp [A/m], Kd [A s/m]."""
+PD dt [s], Kp [A/m], Kd [A s/m], the QP allocation's current headroom [A]."""
+ALLOC_UNIFORM, ALLOC_FAMILY, ALLOC_QP = range(3)
+"""act_period's ``allocation``: controller (a)'s uniform bias, the paper's family (b, c), the family
+projected into the coil limits (d, ``pose-qp``)."""
+N_QP_STATE = 7
+"""The QP state block: multipliers (warm start) [0:3], scratch [3:6], last max |residual| [N, N m] [6]."""
 
 
 @njit("void(float64[::1], float64[::1], float64[::1], float64[::1], boolean[::1], boolean[::1], float64[::1], "
@@ -490,34 +659,44 @@ def sense_period(gap_in: np.ndarray, x_cg: float, kf_on: bool, levitated: bool, 
     return n_first, gap_sum, n_active, n_measured, n_newly, n_virtual > 0, worst_error(error, measured)
 
 
-@njit("void(boolean, boolean, boolean, boolean, boolean, int64, float64, float64, float64, float64, float64, "
+@njit("int64(int64, boolean, boolean, boolean, boolean, int64, float64, float64, float64, float64, float64, "
       "float64[:, ::1], boolean[:, ::1], float64[::1], float64[:, :, ::1], boolean[:, ::1], int64, float64[::1], "
-      "float64[:, ::1], float64[:, ::1], float64[:, ::1])", cache=True, nogil=True)
-def act_period(uniform: bool, levitated: bool, on_virtual: bool, local: bool, kf_on: bool, n_active: int,
+      "float64[:, ::1], float64[:, ::1], float64[:, ::1], float64[::1])", cache=True, nogil=True)
+def act_period(allocation: int, levitated: bool, on_virtual: bool, local: bool, kf_on: bool, n_active: int,
                force_n: float, pitch_force_n: float, roll_split: float, gap_ref: float, scale: float,
                fw: np.ndarray, bw: np.ndarray, pv: np.ndarray, line: np.ndarray, line_active: np.ndarray,
-               period: int, x: np.ndarray, P: np.ndarray, m_inv: np.ndarray, Q: np.ndarray) -> None:
+               period: int, x: np.ndarray, P: np.ndarray, m_inv: np.ndarray, Q: np.ndarray,
+               qp: np.ndarray) -> int:
     """The acting half of a control period, after :func:`sense_period` (same rows), as the reference path
     of :meth:`controller.tray_controller.TrayController.step`:
 
-    bias currents on the active magnets (``uniform``: controller (a)'s one current for n_active magnets,
-    else :func:`triangular_bias` for the virtual inputs F [N], F_q [N], alpha); the PD
+    bias currents on the active magnets (``allocation`` ALLOC_UNIFORM: controller (a)'s one current for
+    n_active magnets; ALLOC_FAMILY: :func:`triangular_bias` for the virtual inputs F [N], F_q [N], alpha;
+    ALLOC_QP: :func:`qp_bias`, the same family projected into the coil limits at gap_ref with the headroom
+    pv[P_QP_HEADROOM], warm-started from and updating the state block ``qp`` (N_QP_STATE)); the PD
     (:func:`pd_step`, state in rows F_PD_*, B_PD_WAS_ACTIVE; with every magnet inactive unless
     ``levitated``) plus F_LOCAL if ``local``; the clipped commands at coil scale ``scale``
     (:func:`command_currents`), a magnet on a virtual gap (``on_virtual``) at its scaled bias only; 0 A
     unless levitated. Then the delay line of applied commands (D = line.shape[0] slots of [command, bias]
     (rows L_*) and line_active; slot ``period`` mod D holds the oldest, written D periods ago; D = 0: no
     delay) and, with ``kf_on``, the Kalman predict with the command that acts over the next period
-    (:func:`kf_predict`, about gap_ref [m] and the current dx)."""
+    (:func:`kf_predict`, about gap_ref [m] and the current dx). Returns the QP's Newton iterations (0 for
+    the other allocations)."""
     n_all = fw.shape[1]
     dx, bias, feedback, command = fw[F_DX], fw[F_BIAS], fw[F_FEEDBACK], fw[F_COMMAND]
     active = bw[B_ACTIVE]
-    if uniform:
+    iterations = 0
+    if allocation == ALLOC_UNIFORM:
         share = 0.0
         if n_active > 0:
             share = gap_ref * math.sqrt(pv[P_WEIGHT] / (n_active * pv[P_K_MAG]))
         for k in range(n_all):
             bias[k] = share if active[k] else 0.0
+    elif allocation == ALLOC_QP:
+        k_mag, i_max, head = pv[P_K_MAG], pv[P_I_MAX], pv[P_QP_HEADROOM]
+        top = i_max - head if i_max - head > head else head
+        iterations = qp_bias(dx, fw[F_MY], fw[F_SIDE], active, force_n, pitch_force_n, roll_split, pv[P_LENGTH],
+                             gap_ref, k_mag, k_mag * (head / gap_ref) ** 2, k_mag * (top / gap_ref) ** 2, qp, bias)
     else:
         triangular_bias(dx, fw[F_SIDE], active, force_n, pitch_force_n, roll_split, pv[P_LENGTH], gap_ref,
                         pv[P_K_MAG], bias)
@@ -562,3 +741,4 @@ def act_period(uniform: bool, levitated: bool, on_virtual: bool, local: bool, kf
             line[slot, L_COMMAND, k] = command[k]
             line[slot, L_BIAS, k] = bias[k]
             line_active[slot, k] = active[k]
+    return iterations

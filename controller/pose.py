@@ -7,7 +7,7 @@ resets them. Also here: the per-magnet integrators that the paper shows to be wr
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import numpy.typing as npt
@@ -29,6 +29,24 @@ class PoseGains:
     fq_max_fraction: float = 0.45
     force_min_fraction: float = 0.25
     force_max_fraction: float = 2.0
+    fq_scales_with_alpha: bool = True
+    """|F_q| <= fq_max_fraction F (1 - |alpha|) (the family's non-negativity); False: fq_max_fraction F."""
+
+
+WRENCH_ALPHA_MAX = 1.0
+"""alpha = +-1 puts the whole force on one side: the largest roll moment any non-negative distribution
+over the two rows of magnets has (2 F W for a total force 4 F)."""
+WRENCH_FQ_MAX_FRACTION = 1.5
+"""|F_q| <= 1.5 F: the pitch moment of the total force 4 F all on magnets at |dx| = 3 L / 8 (the outermost
+of four per side at x_cg on a magnet midpoint), F_q L = 4 F 3 L / 8; no non-negative distribution has more."""
+
+
+def wrench_clamps(gains: PoseGains) -> PoseGains:
+    """The integrator clamps of an allocation that respects the coil limits itself (``pose-qp``): the bounds
+    of the wrench any non-negative distribution can make, only against wind-up where a load cannot be
+    carried; the family's non-negativity clamps (alpha_max, fq_max_fraction F (1 - |alpha|)) do not apply."""
+    return replace(gains, alpha_max=WRENCH_ALPHA_MAX, fq_max_fraction=WRENCH_FQ_MAX_FRACTION,
+                   fq_scales_with_alpha=False)
 
 
 @dataclass(frozen=True)
@@ -65,7 +83,8 @@ class PoseIntegrators:
         self._roll_split = min(a_max, max(-a_max, self._roll_split + g.ki_roll_per_rad_s * roll_error_rad * dt))
         f_lo, f_hi = g.force_min_fraction * self.base_force_n, g.force_max_fraction * self.base_force_n
         self._force = min(f_hi, max(f_lo, self._force + g.ki_heave_n_per_m_s * heave_error_m * dt))
-        fq_max = pitch_force_limit(self._force, self._roll_split, g.fq_max_fraction)
+        fq_max = pitch_force_limit(self._force, self._roll_split if g.fq_scales_with_alpha else 0.0,
+                                   g.fq_max_fraction)
         self._pitch_force = min(fq_max, max(-fq_max, self._pitch_force
                                             + g.ki_pitch_n_per_rad_s * pitch_error_rad * dt))
         return self.value

@@ -20,10 +20,10 @@ import numpy.typing as npt
 
 from controller import kernels
 from controller.active_set import EdgeRule, initial_active, update_active
-from controller.allocation import bias_currents, nominal_forces, uniform_bias_current
+from controller.allocation import bias_currents, nominal_forces, qp_bias_currents, uniform_bias_current
 from controller.kalman import KalmanTuning, TrayKalman
 from controller.pd import GapPd, PdGains
-from controller.pose import LocalIntegrators, PoseGains, PoseIntegrators, VirtualInputs
+from controller.pose import LocalIntegrators, PoseGains, PoseIntegrators, VirtualInputs, wrench_clamps
 from controller.statemachine import LEVITATED, State, Supervisor, SupervisorParams
 
 FloatArray = npt.NDArray[np.float64]
@@ -31,7 +31,31 @@ BoolArray = npt.NDArray[np.bool_]
 
 GRAVITY_M_S2 = 9.81
 VIRTUAL_SENSOR_MARGIN_M = 0.05   # only magnets this far inside the plate edge run on a predicted gap
-CONTROLLER_KINDS = ("pd", "proposed", "pose", "local-integrators")
+
+
+@dataclass(frozen=True)
+class KindSpec:
+    """What a controller kind is made of: its allocation (``controller.kernels.ALLOC_*``), whether it has
+    the pose loops (F, F_q, alpha integrators) and whether it has the per-magnet integrators."""
+
+    allocation: int
+    pose_loops: bool = False
+    local_integrators: bool = False
+
+
+KINDS: dict[str, KindSpec] = {
+    "pd": KindSpec(kernels.ALLOC_UNIFORM),                                  # (a) eq. 1, uniform bias
+    "proposed": KindSpec(kernels.ALLOC_FAMILY),                             # (b) position-based forces
+    "pose": KindSpec(kernels.ALLOC_FAMILY, pose_loops=True),                # (c) + pose loops (the paper)
+    "pose-qp": KindSpec(kernels.ALLOC_QP, pose_loops=True),                 # (d) (c) within the coil limits
+    "local-integrators": KindSpec(kernels.ALLOC_FAMILY, local_integrators=True),   # the negative example
+}
+"""Controller kinds by name. ``pose-qp`` (beyond the paper): the pose loops of (c) on an allocation that
+projects the family's forces into the coil limits (:func:`controller.allocation.project_forces`), so it
+levels every load the magnets can carry; its integrators are clamped at the wrench bounds of the geometry
+(:func:`controller.pose.wrench_clamps`) instead of the family's non-negativity."""
+CONTROLLER_KINDS = tuple(KINDS)
+POSE_KINDS = tuple(k for k, spec in KINDS.items() if spec.pose_loops)
 
 
 class ControllerError(ValueError):
@@ -71,6 +95,7 @@ class ControllerParams:
     kalman: KalmanTuning = field(default_factory=KalmanTuning)
     supervisor: SupervisorParams = field(default_factory=SupervisorParams)
     fault_gap_error_m: float = 1.5e-3
+    qp_headroom_a: float = 0.1          # pose-qp: bias currents kept within [h, current_max - h] [A]
     min_valid_sensors: int = 6
     min_estimator_sensors: int = 3     # below min_valid_sensors but at least this many: controlled landing
     sensor_gate_m: float = 0.1e-3      # |reading - estimator's prediction| beyond this counts against a sensor
@@ -86,6 +111,9 @@ class ControllerParams:
             raise ControllerError(f"dt={self.dt!r} must be > 0 s")
         if self.delay_samples < 0:
             raise ControllerError(f"delay_samples={self.delay_samples!r} must be >= 0")
+        if not 0 <= self.qp_headroom_a < self.model.current_max_a / 2:
+            raise ControllerError(f"qp_headroom_a={self.qp_headroom_a!r} A must be >= 0 and below half the "
+                                  f"current limit ({self.model.current_max_a / 2:g} A)")
         if len(self.model.magnet_x_m) == 0 or len(self.model.magnet_x_m) != len(self.model.magnet_y_m):
             raise ControllerError("model.magnet_x_m/magnet_y_m must be non-empty and of equal length")
 
@@ -136,11 +164,13 @@ class TrayController:
         self._n = n
         self._weight_n = m.mass_kg * GRAVITY_M_S2
         self.supervisor = Supervisor(params.supervisor)
-        self.pose = PoseIntegrators(params.pose, self._weight_n / 4)
+        self.spec = KINDS[params.kind]
+        qp = self.spec.allocation == kernels.ALLOC_QP
+        self.pose = PoseIntegrators(wrench_clamps(params.pose) if qp else params.pose, self._weight_n / 4)
         self.local = LocalIntegrators(params.ki_local_a_per_m_s, n, m.current_max_a)
         self.kalman = TrayKalman(dt=params.dt, tuning=params.kalman, mass_matrix=m.mass_matrix(),
                                  k_mag=m.k_mag, gap_nom_m=m.gap_nom_m, reference=reference)
-        self.pose_enabled = params.kind == "pose"
+        self.pose_enabled = self.spec.pose_loops
         self._active: BoolArray | None = None
         zero = _Applied(np.zeros(n), np.zeros(n), np.zeros(n, dtype=bool))
         self._pending: list[_Applied] = [zero] * params.delay_samples
@@ -168,6 +198,9 @@ class TrayController:
         pv[kernels.P_DT] = params.dt
         pv[kernels.P_PD_BETA], pv[kernels.P_PD_DT] = self.pd.beta, self.pd.dt
         pv[kernels.P_KP], pv[kernels.P_KD] = params.pd.kp_a_per_m, params.pd.kd_a_s_per_m
+        pv[kernels.P_QP_HEADROOM] = params.qp_headroom_a
+        self._qp = np.zeros(kernels.N_QP_STATE)     # the QP's warm start (both paths keep it here)
+        self.qp_iterations = 0                      # Newton iterations of the last period's QP
         d = params.delay_samples
         self._line = np.zeros((d, 2, n))                        # the delay line of _pending: [command, bias]
         self._line_active = np.zeros((d, n), dtype=bool)        # ... and active of each slot
@@ -183,6 +216,7 @@ class TrayController:
         self._gate[:] = 0.0
         self.pose.reset()
         self.local.reset()
+        self._qp[:] = 0.0
 
     def land(self, t: float) -> None:
         self.supervisor.land(t)
@@ -192,8 +226,9 @@ class TrayController:
 
     def set_pose_control(self, on: bool) -> None:
         """Pose loops on or off; off resets their integrators (SPEC)."""
-        if on and self.params.kind != "pose":
-            raise ControllerError(f"pose control needs controller kind 'pose', this one is {self.params.kind!r}")
+        if on and not self.spec.pose_loops:
+            raise ControllerError(f"pose control needs a controller kind with pose loops {POSE_KINDS}, this one "
+                                  f"is {self.params.kind!r}")
         if not on:
             self.pose.reset()
         self.pose_enabled = on
@@ -257,15 +292,15 @@ class TrayController:
                                          roll_error_rad=-estimate[2], pitch_error_rad=-estimate[4], dt=p.dt)
             elif state is State.LANDING:
                 virtual = self.pose.value  # held, not integrated, while the reference ramps down
-        local = levitated and holding and p.kind == "local-integrators"
+        local = levitated and holding and self.spec.local_integrators
         if local:
             fw[kernels.F_LOCAL] = self.local.step(fw[kernels.F_ERROR], bw[kernels.B_ACTIVE], p.dt)
         if not levitated and kf.initialized and state is State.IDLE:
             kf.initialized = False
-        kernels.act_period(p.kind == "pd", levitated, on_virtual, local, kf.initialized, n_active,
-                           virtual.force_n, virtual.pitch_force_n, virtual.roll_split, gap_ref,
-                           sup.coil_scale(t) if levitated else 0.0, fw, bw, self._pv, self._line,
-                           self._line_active, self._periods, kf.x, kf.P, kf.mass_matrix_inv, kf.q)
+        self.qp_iterations = kernels.act_period(
+            self.spec.allocation, levitated, on_virtual, local, kf.initialized, n_active, virtual.force_n,
+            virtual.pitch_force_n, virtual.roll_split, gap_ref, sup.coil_scale(t) if levitated else 0.0, fw, bw,
+            self._pv, self._line, self._line_active, self._periods, kf.x, kf.P, kf.mass_matrix_inv, kf.q, self._qp)
         self._periods += 1
         return ControlOutput(current_cmd_a=fw[kernels.F_COMMAND].copy(), bias_current_a=fw[kernels.F_BIAS].copy(),
                              active=bw[kernels.B_ACTIVE].copy(), gap_ref_m=gap_ref, estimate=estimate,
@@ -342,8 +377,16 @@ class TrayController:
                                          pitch_error_rad=-estimate[4], dt=p.dt)
             elif sup.state is State.LANDING:
                 virtual = self.pose.value  # held, not integrated, while the reference ramps down
-        if p.kind == "pd":
+        allocation = self.spec.allocation
+        if allocation == kernels.ALLOC_UNIFORM:
             bias = np.where(active, uniform_bias_current(self._weight_n, n_active, gap_ref, m.k_mag), 0.0)
+        elif allocation == kernels.ALLOC_QP:
+            lam = self._qp[:3].copy()
+            bias, self.qp_iterations, self._qp[6] = qp_bias_currents(
+                dx, self._my, self._side, active, force_n=virtual.force_n, pitch_force_n=virtual.pitch_force_n,
+                roll_split=virtual.roll_split, length_m=m.length_m, gap_ref_m=gap_ref, k_mag=m.k_mag,
+                current_max_a=m.current_max_a, headroom_a=p.qp_headroom_a, lam=lam)
+            self._qp[:3] = lam
         else:
             fn = nominal_forces(dx, self._side, force_n=virtual.force_n, pitch_force_n=virtual.pitch_force_n,
                                 roll_split=virtual.roll_split, length_m=m.length_m)
@@ -351,7 +394,7 @@ class TrayController:
 
         if levitated:
             feedback = self.pd.step_reference(error, active)
-            if p.kind == "local-integrators" and sup.state in (State.LEVITATING, State.TRAVELLING):
+            if self.spec.local_integrators and sup.state in (State.LEVITATING, State.TRAVELLING):
                 feedback = feedback + self.local.step(error, active, p.dt)
             raw = (bias + feedback) * sup.coil_scale(t)
             command = np.where(active, np.clip(raw, 0.0, m.current_max_a), 0.0)

@@ -17,6 +17,7 @@ from controller.allocation import nominal_forces
 from controller.statemachine import State, SupervisorParams, cosine_ramp
 from controller.tray_controller import (
     CONTROLLER_KINDS,
+    POSE_KINDS,
     ControllerError,
     ControllerParams,
     ControlOutput,
@@ -88,7 +89,7 @@ def test_unknown_kind_names_the_kind_and_the_known_ones() -> None:
 
 
 def test_known_kinds() -> None:
-    assert set(CONTROLLER_KINDS) == {"pd", "proposed", "pose", "local-integrators"}
+    assert set(CONTROLLER_KINDS) == {"pd", "proposed", "pose", "pose-qp", "local-integrators"}
     for kind in CONTROLLER_KINDS:
         ControllerParams(kind=kind, dt=DT, model=MODEL)
 
@@ -178,12 +179,13 @@ def test_levitating_at_nominal_gap_commands_equal_bias(kind: str) -> None:
     np.testing.assert_array_equal(np.flatnonzero(out.active), [0, 1, 2, 3, 10, 11, 12, 13])
     # PD terms are zero: the command is the bias, exactly (up to rounding).
     np.testing.assert_allclose(out.current_cmd_a, out.bias_current_a, rtol=0, atol=1e-12)
-    # Pose kind: the Kalman estimate lags the fast 0.2 s lift ramp by ~3 um at its end, which the heave
+    # Pose kinds: the Kalman estimate lags the fast 0.2 s lift ramp by ~3 um at its end, which the heave
     # integrator turns into a few mN of F (1e-5 of it) before the estimate settles at the datum; the
     # virtual inputs are otherwise nominal. The other kinds have no integrator: rounding only.
-    rtol = 1e-4 if kind == "pose" else 1e-9
+    # pose-qp: the family is within the coil limits here, so its QP leaves the forces as they are.
+    rtol = 1e-4 if kind in POSE_KINDS else 1e-9
     np.testing.assert_allclose(out.current_cmd_a, _expected_bias(kind), rtol=rtol, atol=1e-12)
-    if kind == "pose":
+    if kind in POSE_KINDS:
         assert out.virtual.roll_split == pytest.approx(0.0, abs=1e-12)
         assert out.virtual.pitch_force_n == pytest.approx(0.0, abs=1e-9)
     # And the forces they make at gap_nom carry the tray.
