@@ -1,18 +1,38 @@
-"""Eccentric load (SPEC S3, paper Fig. 11): a 10 kg point load off-centre, pose control off, on, off.
+"""Eccentric load (SPEC S3, paper Fig. 11): a point load off-centre, pose control off, on, off.
 
-Limits come from the physics of this bench, computed from the configuration before the run:
-* tilted state (pose control off): the static deflection of the PD's stiffness (Kp b_k - a_k per magnet)
-  under the load's wrench, within 20 % (linearisation and the pose-dependent bias shifts);
-* pose control on: heave, roll and pitch settle within 6 s (1 s integral time constants; the paper: 5 s);
-* residual error: what the sensor bias bound allows (the estimator cannot see a common bias): heave
-  <= b, roll <= b / (W/2), pitch <= b sum|dx| / sum dx^2 (= 3.2 b per metre with four magnets per side);
-* converged virtual inputs: F = (m + m_l) g / 4, alpha and F_q cancelling the load's moments, within the
-  share the PD's bias terms take (Kp b / i0 ~ 1 %, allowed 3 %);
-* pose control off again: the tilt returns to within 20 % of the first tilted state.
+Every theory value is the static equilibrium of this configuration (:mod:`procedures.equilibrium`: the
+plant's magnets and gravity closed by the controller's own allocation, PD and pose loops, with the seeded
+sensor biases and the controller's Kalman filter at rest), solved before the run:
+
+* ``levels_load`` (phase ``allocation_check``, before the lift): whether this controller can level this
+  load: the virtual inputs that level it lie within its integrators' clamps and put no command at 0 A or
+  at the driver limit (``pose``: the paper's family needs a magnet below 0 N for a heavy load near a
+  corner; ``pose-qp`` projects its forces into the coil limits and levels every load the magnets can
+  carry). Where it cannot, the measurement FAILs with the reason and the saturating magnets, and the
+  pose-on measurements are judged against the equilibrium the clamped loops reach instead (so the
+  verdict is FAIL for that reason, never PASS, and the bench shows that it knew what would happen);
+* tilted state (pose control off): the equilibrium pose under the PD with the family's bias (nonlinear
+  magnets, sensor biases). Tolerance: 2 % of the prediction, at least 1 um / 2 urad: the solve is exact to
+  1e-9; what remains is sensor noise through the loop over the 1 s window and the CAN quantisation
+  (measured agreement ~0.05 um, urad);
+* pose control on: heave, roll and pitch settle within 6 s (1 s integral time constants; the paper: 5 s)
+  towards the predicted equilibrium; the residual pose is the predicted held pose (the plane through
+  the sensor biases, which the estimator cannot see, plus the Kalman filter's rest offset): tolerance 1 %
+  of it, at least 1 um / 2 urad (noise and quantisation as above, and the integrators' convergence: the
+  window starts at least RESIDUAL_AFTER_S after pose control on, ~15 time constants);
+* converged virtual inputs F, F_q, alpha: those of the same equilibrium (the closed form alpha = m_l g y_l
+  / (2 F W) misses the share of the moments the PD's terms carry on biased sensors: up to ~1e-2 in alpha);
+  tolerance 0.3 % of F, 1 % of F_q and alpha plus 0.3 N, 0.3 N and 5e-4 (the residual pose's tolerance
+  through the stiffness: 2 urad of pitch is ~0.2 N of F_q);
+* pose control off again: the tilt returns to the first tilted state's prediction, same band.
+
+At level ``hil`` the sensor biases are unknown: the predictions use none, and every band above widens by
+the first-order effect of biases within +-``sensors.bias_um`` (sum over the sensors of |d value / d b_k| b).
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -20,10 +40,8 @@ import openhtf as htf
 from openhtf.util import units
 
 from bench.config import BenchConfig
-from bench.params import plant_params
-from controller.allocation import nominal_forces
-from plantsim.tray import GRAVITY_M_S2
-from procedures import analysis
+from controller.tray_controller import POSE_KINDS
+from procedures import analysis, equilibrium
 from procedures.common import ProcedureError, check_schedule, make_land_phase
 from procedures.plug import BenchPlug, OperatorPlug
 
@@ -31,79 +49,143 @@ NAME = "eccentric-load"
 SUMMARY = "S3: 10 kg at (+0.25, +0.25) m; pose control off (tilted), on at 9 s (levels), off at 38 s"
 DEFAULTS: dict[str, Any] = {"controller.kind": "pose", "load.mass_kg": 10.0, "load.x_m": 0.25, "load.y_m": 0.25}
 KEYS = ("load.mass_kg", "load.x_m", "load.y_m", "eccentric.lift_s", "eccentric.pose_on_s", "eccentric.pose_off_s",
-        "eccentric.land_s", "eccentric.end_s", "controller.kind")
-TILT_TOLERANCE = 0.20
+        "eccentric.land_s", "eccentric.end_s", "controller.kind", "sensors.seed")
+TILT_TOLERANCE = 0.02
+TILT_FLOOR_UM, TILT_FLOOR_URAD = 1.0, 2.0
+RESIDUAL_TOLERANCE = 0.01
+RESIDUAL_FLOOR_UM, RESIDUAL_FLOOR_URAD = 1.0, 2.0
 SETTLE_LIMIT_S = 6.0
-VIRTUAL_INPUT_TOLERANCE = 0.03
-RETURN_TOLERANCE = 0.20
+SETTLE_FRACTION = 0.1
+FORCE_TOLERANCE, FORCE_FLOOR_N = 0.003, 0.3
+MOMENT_TOLERANCE, FQ_FLOOR_N, ALPHA_FLOOR = 0.01, 0.3, 5e-4
 AVERAGE_S = 1.0
+RESIDUAL_WINDOW_S = 5.0
+RESIDUAL_AFTER_S = 15.0
 
 
 def duration_s(cfg: BenchConfig) -> float:
     return cfg.eccentric.end_s + 1.0
 
 
+@dataclass(frozen=True)
+class Theory:
+    """The predictions of one configuration (SI): the tilted state, the state with pose control on, and
+    the half-widths of their bands (pose (z, p, q), virtual inputs (F, alpha, F_q))."""
+
+    tilted: equilibrium.Equilibrium
+    held: equilibrium.Equilibrium
+    carriable: bool
+    tilt_band: np.ndarray
+    held_band: np.ndarray
+    virtual_band: np.ndarray
+
+
+def _pose_band(pose: np.ndarray, tolerance: float, floor_um: float, floor_urad: float) -> np.ndarray:
+    return np.maximum(np.abs(pose) * tolerance, np.array([floor_um * 1e-6, floor_urad * 1e-6, floor_urad * 1e-6]))
+
+
+def theory(cfg: BenchConfig) -> Theory:
+    """Solve the static equilibria of ``cfg`` (pose control off and on) and their bands (module docstring)."""
+    case = equilibrium.case_from_config(cfg)
+    tilted = equilibrium.solve(case, pose_control=False)
+    held = equilibrium.solve(case, pose_control=True)
+    v = held.virtual
+    tilt_band = _pose_band(tilted.pose, TILT_TOLERANCE, TILT_FLOOR_UM, TILT_FLOOR_URAD)
+    held_band = _pose_band(held.pose, RESIDUAL_TOLERANCE, RESIDUAL_FLOOR_UM, RESIDUAL_FLOOR_URAD)
+    virtual_band = np.array([max(abs(v[0]) * FORCE_TOLERANCE, FORCE_FLOOR_N),
+                             max(abs(v[1]) * MOMENT_TOLERANCE, ALPHA_FLOOR),
+                             max(abs(v[2]) * MOMENT_TOLERANCE, FQ_FLOOR_N)])
+    if not case.bias_known:     # real sensors: widen by the first-order effect of biases within the bound
+        b = cfg.sensors.bias_um * 1e-6
+        virtual_band = virtual_band + equilibrium.virtual_sensitivity(case, b)
+        plane = np.abs(np.linalg.pinv(case.rows.T)).sum(axis=1) * b      # |H^+| b: the held pose's spread
+        held_band = held_band + plane
+        tilt_band = tilt_band + plane
+    return Theory(tilted, held, equilibrium.carriable(case), tilt_band, held_band, virtual_band)
+
+
 def predicted_tilt(cfg: BenchConfig) -> np.ndarray:
     """Static (z [m], roll [rad], pitch [rad]) of the tray under the load with pose control off."""
-    plant = plant_params(cfg)
-    dx = np.asarray(plant.magnet_x_m)
-    dy = np.asarray(plant.magnet_y_m)
-    under = np.abs(dx) < plant.length_m / 2
-    weight_share = cfg.tray.mass_kg * GRAVITY_M_S2 / 4
-    fn = nominal_forces(dx[under], np.sign(dy[under]), force_n=weight_share, length_m=plant.length_m)
-    ld = cfg.load
-    wrench = -ld.mass_kg * GRAVITY_M_S2 * np.array([1.0, ld.y_m, -ld.x_m])
-    return analysis.static_tilt_prediction(kp_a_per_m=cfg.controller.kp_a_per_m, k_mag=plant.k_mag,
-                                           gap_m=plant.gap_nom_m, nominal_forces_n=fn, dx=dx[under],
-                                           dy=dy[under], load_wrench=wrench)
+    case = equilibrium.case_from_config(cfg)
+    return equilibrium.solve(case, pose_control=False).pose
 
 
 def theory_virtual_inputs(cfg: BenchConfig) -> tuple[float, float, float]:
-    """(F [N], F_q [N], alpha) that hold tray and load level: 4F = total weight, moments cancelled."""
-    plant = plant_params(cfg)
-    ld = cfg.load
-    total = (cfg.tray.mass_kg + ld.mass_kg) * GRAVITY_M_S2
-    force = total / 4
-    # Roll: 2 alpha F W = m_l g y_l.  Pitch: the load's moment about +y is +m_l g x_l; F_q L cancels it.
-    alpha = ld.mass_kg * GRAVITY_M_S2 * ld.y_m / (2 * force * plant.width_m)
-    pitch_force = -ld.mass_kg * GRAVITY_M_S2 * ld.x_m / plant.length_m
-    return force, pitch_force, alpha
+    """(F [N], F_q [N], alpha) the pose loops converge to (the static equilibrium with them on)."""
+    v = equilibrium.solve(equilibrium.case_from_config(cfg), pose_control=True).virtual
+    return float(v[0]), float(v[2]), float(v[1])
 
 
-def _band(predicted: float, tolerance: float, floor: float) -> tuple[float, float]:
-    half = max(abs(predicted) * tolerance, floor)
-    return float(f"{predicted - half:.4g}"), float(f"{predicted + half:.4g}")
+def _range(centre: float, half: float, scale: float = 1.0, digits: int = 5) -> tuple[float, float]:
+    lo, hi = (centre - half) * scale, (centre + half) * scale
+    return float(f"{lo:.{digits}g}"), float(f"{hi:.{digits}g}")
+
+
+def levelling_text(th: Theory, kind: str) -> str:
+    """What the allocation check says, for the record: the levelling virtual inputs, or why not."""
+    v = th.held.free_virtual if not th.held.levels else th.held.virtual
+    head = (f"{kind}: levelling needs F = {v[0]:.2f} N, alpha = {v[1]:+.4f}, F_q = {v[2]:+.2f} N; the magnets "
+            f"{'can' if th.carriable else 'cannot'} carry this load level at all")
+    if th.held.levels:
+        return head + "; this controller levels it"
+    clamped = f" (the loops end with {', '.join(th.held.clamped)} at the clamp)" if th.held.clamped else ""
+    return head + f"; this controller cannot: {th.held.reason}{clamped}"
 
 
 def phases(cfg: BenchConfig) -> list[Any]:
     ec = cfg.eccentric
-    if cfg.controller.kind != "pose":
-        raise ProcedureError(f"eccentric-load needs controller.kind = 'pose' (got {cfg.controller.kind!r}): "
+    if cfg.controller.kind not in POSE_KINDS:
+        raise ProcedureError(f"eccentric-load needs controller.kind in {POSE_KINDS} (got {cfg.controller.kind!r}): "
                              "it switches pose control on and off")
     check_schedule(NAME, [("eccentric.lift_s", ec.lift_s),
                           ("levitated", ec.lift_s + cfg.controller.lift_duration_s),
                           ("eccentric.pose_on_s - 1 s", ec.pose_on_s - AVERAGE_S),
                           ("eccentric.pose_on_s + settle limit", ec.pose_on_s + SETTLE_LIMIT_S),
-                          ("eccentric.pose_off_s", ec.pose_off_s), ("eccentric.land_s", ec.land_s),
-                          ("eccentric.end_s", ec.end_s)])
-    z_pred, roll_pred, pitch_pred = predicted_tilt(cfg)
-    bias = cfg.sensors.bias_um * 1e-6
-    plant = plant_params(cfg)
-    # Bounds for the residual, from the estimator's blindness to sensor bias (see module docstring).
-    dx_typ = np.array([-0.375, -0.125, 0.125, 0.375]) * plant.length_m
-    heave_lim_um = round(bias * 1e6 + 2.0, 3)
-    roll_lim_mrad = round(bias / (plant.width_m / 2) * 1e3 + 0.005, 4)
-    pitch_lim_mrad = round(float(bias * np.sum(np.abs(dx_typ)) / np.sum(dx_typ**2)) * 1e3 + 0.005, 4)
-    f_th, fq_th, alpha_th = theory_virtual_inputs(cfg)
-    tol = VIRTUAL_INPUT_TOLERANCE
+                          (f"eccentric.pose_on_s + {RESIDUAL_AFTER_S:g} s (converged)", ec.pose_on_s + RESIDUAL_AFTER_S),
+                          (f"eccentric.pose_off_s - {RESIDUAL_WINDOW_S:g} s (residual window)",
+                           ec.pose_off_s - RESIDUAL_WINDOW_S + 1e-9),
+                          ("eccentric.pose_off_s", ec.pose_off_s + 1e-9),
+                          ("eccentric.land_s - 1 s", ec.land_s - AVERAGE_S + 1e-9), ("eccentric.land_s", ec.land_s + 2e-9),
+                          ("eccentric.end_s", ec.end_s + 2e-9)])
+    try:
+        th = theory(cfg)
+    except equilibrium.EquilibriumError as exc:
+        raise ProcedureError(str(exc)) from exc
+    tilt, tband = th.tilted.pose, th.tilt_band
+    held, hband = th.held.pose, th.held_band
+    v, vband = th.held.virtual, th.virtual_band
+    levels = th.held.levels
+    text = levelling_text(th, cfg.controller.kind)
+    sat = ", ".join(th.held.saturated or th.held.family_negative) or "none"
+    target = "the level pose it holds" if levels else "the tilted equilibrium its clamped loops reach"
+    src = ("static equilibrium of this configuration (procedures.equilibrium: nonlinear magnets, the "
+           "controller's allocation and PD, the seeded sensor biases)")
 
     @htf.measures(
-        htf.Measurement("tilt_off_pitch_mrad").with_units(units.MILLIRADIAN)
-        .in_range(*_band(pitch_pred * 1e3, TILT_TOLERANCE, 0.02)).doc("predicted from the PD stiffness"),
-        htf.Measurement("tilt_off_roll_mrad").with_units(units.MILLIRADIAN)
-        .in_range(*_band(roll_pred * 1e3, TILT_TOLERANCE, 0.02)),
+        htf.Measurement("levels_load").equals(True).doc(text),
+        htf.Measurement("magnets_carry_load").doc(
+            "recorded: a non-negative force distribution within the coil limit exists (any controller)"),
+        htf.Measurement("saturating_magnets").doc(
+            "magnets the levelling solution puts at 0 A / the driver limit (or below 0 N in the paper's family)"),
+    )
+    def allocation_check(test: Any) -> None:
+        """Before the lift and the pose phase: can this controller level this load? (From the model.)"""
+        test.measurements.levels_load = bool(levels)
+        test.measurements.magnets_carry_load = bool(th.carriable)
+        test.measurements.saturating_magnets = sat
+
+    def tilt_measurements(prefix: str, doc: str) -> list[Any]:
+        return [
+            htf.Measurement(f"{prefix}pitch_mrad").with_units(units.MILLIRADIAN)
+            .in_range(*_range(tilt[2], tband[2], 1e3)).doc(f"{doc}: predicted {tilt[2] * 1e3:+.5f} mrad, {src}"),
+            htf.Measurement(f"{prefix}roll_mrad").with_units(units.MILLIRADIAN)
+            .in_range(*_range(tilt[1], tband[1], 1e3)).doc(f"predicted {tilt[1] * 1e3:+.5f} mrad"),
+        ]
+
+    @htf.measures(
+        *tilt_measurements("tilt_off_", "pose control off"),
         htf.Measurement("heave_off_um").with_units(units.Unit("µm"))
-        .in_range(*_band(z_pred * 1e6, TILT_TOLERANCE, 10.0)),
+        .in_range(*_range(tilt[0], tband[0], 1e6)).doc(f"predicted {tilt[0] * 1e6:+.3f} um"),
     )
     @htf.plug(bench=BenchPlug, operator=OperatorPlug)
     def lift_tilted(test: Any, bench: BenchPlug, operator: OperatorPlug) -> None:
@@ -122,36 +204,38 @@ def phases(cfg: BenchConfig) -> list[Any]:
         test.measurements.tilt_off_roll_mrad = float(np.mean(tr.roll[w])) * 1e3
         test.measurements.heave_off_um = float(np.mean(tr.z[w])) * 1e6
 
+    settle = htf.Measurement("settle_time_s").with_units(units.SECOND).doc(
+        f"after pose control on, until heave, roll and pitch all stay within {SETTLE_FRACTION * 100:.0f} percent of their "
+        f"initial distance from {target} (at least its band)")
+    held_doc = f"predicted: {target}"
+
     @htf.measures(
-        htf.Measurement("settle_time_s").with_units(units.SECOND).in_range(maximum=SETTLE_LIMIT_S)
-        .doc("after pose control on, until heave, roll and pitch all stay within 10 percent of their tilt"),
+        settle.in_range(maximum=SETTLE_LIMIT_S) if levels else settle,
         htf.Measurement("residual_heave_um").with_units(units.Unit("µm"))
-        .in_range(-heave_lim_um, heave_lim_um),
+        .in_range(*_range(held[0], hband[0], 1e6)).doc(f"{held_doc}, {held[0] * 1e6:+.3f} um"),
         htf.Measurement("residual_roll_mrad").with_units(units.MILLIRADIAN)
-        .in_range(-roll_lim_mrad, roll_lim_mrad),
+        .in_range(*_range(held[1], hband[1], 1e3)).doc(f"{held_doc}, {held[1] * 1e3:+.5f} mrad"),
         htf.Measurement("residual_pitch_mrad").with_units(units.MILLIRADIAN)
-        .in_range(-pitch_lim_mrad, pitch_lim_mrad),
-        htf.Measurement("F_n").with_units(units.NEWTON).in_range(*_band(f_th, tol, 0.5))
-        .doc("theory (m + m_l) g / 4"),
-        htf.Measurement("Fq_n").with_units(units.NEWTON).in_range(*_band(fq_th, tol, 0.5))
-        .doc("theory -m_l g x_l / L"),
-        htf.Measurement("alpha").in_range(*_band(alpha_th, tol, 0.002)).doc("theory m_l g y_l / (2 F W)"),
+        .in_range(*_range(held[2], hband[2], 1e3)).doc(f"{held_doc}, {held[2] * 1e3:+.5f} mrad"),
+        htf.Measurement("F_n").with_units(units.NEWTON).in_range(*_range(v[0], vband[0]))
+        .doc(f"predicted {v[0]:.4f} N ({src})"),
+        htf.Measurement("Fq_n").with_units(units.NEWTON).in_range(*_range(v[2], vband[2]))
+        .doc(f"predicted {v[2]:+.4f} N"),
+        htf.Measurement("alpha").in_range(*_range(v[1], vband[1])).doc(f"predicted {v[1]:+.6f}"),
     )
     @htf.plug(bench=BenchPlug)
     def pose_control_on(test: Any, bench: BenchPlug) -> None:
         tr0 = bench.trace
         w0 = analysis.window(tr0, ec.pose_on_s - AVERAGE_S, ec.pose_on_s)
-        tilt = [float(np.mean(s[w0])) for s in (tr0.z, tr0.roll, tr0.pitch)]
+        start = [float(np.mean(s[w0])) for s in (tr0.z, tr0.roll, tr0.pitch)]
         bench.set_pose_control(True)
         bench.run_until(ec.pose_off_s)
         tr = bench.trace
-        # Settled: within 10 % of the tilt, but never tighter than the residual the bias allows.
-        floors = (heave_lim_um * 1e-6, roll_lim_mrad * 1e-3, pitch_lim_mrad * 1e-3)
         signals = (tr.z, tr.roll, tr.pitch)
-        settle = [analysis.settle_time(tr.t, sig, 0.0, max(0.1 * abs(x), floor), ec.pose_on_s)
-                  for sig, x, floor in zip(signals, tilt, floors, strict=True)]
-        test.measurements.settle_time_s = max(settle)
-        w = analysis.window(tr, ec.pose_off_s - 5.0, ec.pose_off_s)
+        test.measurements.settle_time_s = max(
+            analysis.settle_time(tr.t, sig, float(held[j]), max(SETTLE_FRACTION * abs(start[j] - held[j]), hband[j]),
+                                 ec.pose_on_s) for j, sig in enumerate(signals))
+        w = analysis.window(tr, ec.pose_off_s - RESIDUAL_WINDOW_S, ec.pose_off_s)
         test.measurements.residual_heave_um = float(np.mean(tr.z[w])) * 1e6
         test.measurements.residual_roll_mrad = float(np.mean(tr.roll[w])) * 1e3
         test.measurements.residual_pitch_mrad = float(np.mean(tr.pitch[w])) * 1e3
@@ -160,23 +244,19 @@ def phases(cfg: BenchConfig) -> list[Any]:
         test.measurements.alpha = float(np.mean(tr.virt_alpha[w]))
 
     @htf.measures(
-        htf.Measurement("tilt_returns").equals(True)
-        .doc(f"pitch, roll and heave back within {RETURN_TOLERANCE * 100:.0f} percent of the first tilted state"),
-        htf.Measurement("returned_pitch_mrad").with_units(units.MILLIRADIAN),
-        htf.Measurement("returned_roll_mrad").with_units(units.MILLIRADIAN),
-        htf.Measurement("returned_heave_um").with_units(units.Unit("µm")),
+        *tilt_measurements("returned_", "pose control off again: back to the first tilted state"),
+        htf.Measurement("returned_heave_um").with_units(units.Unit("µm"))
+        .in_range(*_range(tilt[0], tband[0], 1e6)).doc(f"predicted {tilt[0] * 1e6:+.3f} um"),
     )
     @htf.plug(bench=BenchPlug)
     def pose_control_off(test: Any, bench: BenchPlug) -> None:
         bench.set_pose_control(False)
         bench.run_until(ec.land_s)
         tr = bench.trace
-        first = analysis.window(tr, ec.pose_on_s - AVERAGE_S, ec.pose_on_s)
         again = analysis.window(tr, ec.land_s - AVERAGE_S, ec.land_s)
-        pairs = [(float(np.mean(s[first])), float(np.mean(s[again]))) for s in (tr.pitch, tr.roll, tr.z)]
-        test.measurements.returned_pitch_mrad = pairs[0][1] * 1e3
-        test.measurements.returned_roll_mrad = pairs[1][1] * 1e3
-        test.measurements.returned_heave_um = pairs[2][1] * 1e6
-        test.measurements.tilt_returns = all(abs(b - a) <= RETURN_TOLERANCE * abs(a) for a, b in pairs)
+        test.measurements.returned_pitch_mrad = float(np.mean(tr.pitch[again])) * 1e3
+        test.measurements.returned_roll_mrad = float(np.mean(tr.roll[again])) * 1e3
+        test.measurements.returned_heave_um = float(np.mean(tr.z[again])) * 1e6
 
-    return [lift_tilted, pose_control_on, pose_control_off, make_land_phase(cfg, land_at_s=ec.land_s)]
+    return [allocation_check, lift_tilted, pose_control_on, pose_control_off,
+            make_land_phase(cfg, land_at_s=ec.land_s)]
