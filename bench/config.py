@@ -118,6 +118,9 @@ class TravelConfig:
     duration_s: float = field(default=6.43, metadata=_rng(0.1, 600.0, doc="move duration"))
     lift_s: float = field(default=1.0, metadata=_rng(0.0, 600.0, doc="lift command time (bench time)"))
     settle_after_s: float = field(default=1.0, metadata=_rng(0.0, 60.0, doc="hold after the move, then land"))
+    pose_control: bool = field(default=False, metadata={"doc": (
+        "pose kinds: pose control on from the lift (the load's tilt levelled before and during the move; "
+        "travel.start_s then at least 15 s after levitation), else off")})
 
 
 @dataclass(frozen=True)

@@ -16,10 +16,11 @@ sensor biases and the controller's Kalman filter at rest), solved before the run
   1e-9; what remains is sensor noise through the loop over the 1 s window and the CAN quantisation
   (measured agreement ~0.05 um, urad);
 * pose control on: heave, roll and pitch settle within 6 s (1 s integral time constants; the paper: 5 s)
-  towards the predicted equilibrium; the residual pose is the predicted held pose (the plane through
+  towards the predicted equilibrium (within 10 percent of their initial distance from it, at least 5 um /
+  10 urad: single samples carry the hover noise); the residual pose is the predicted held pose (the plane through
   the sensor biases, which the estimator cannot see, plus the Kalman filter's rest offset): tolerance 1 %
   of it, at least 1 um / 2 urad (noise and quantisation as above, and the integrators' convergence: the
-  window starts at least RESIDUAL_AFTER_S after pose control on, ~15 time constants);
+  window starts at least RESIDUAL_AFTER_S = 12 s after pose control on: 12 time constants, e^-12 of the tilt);
 * converged virtual inputs F, F_q, alpha: those of the same equilibrium (the closed form alpha = m_l g y_l
   / (2 F W) misses the share of the moments the PD's terms carry on biased sensors: up to ~1e-2 in alpha);
   tolerance 0.3 % of F, 1 % of F_q and alpha plus 0.3 N, 0.3 N and 5e-4 (the residual pose's tolerance
@@ -56,11 +57,12 @@ RESIDUAL_TOLERANCE = 0.01
 RESIDUAL_FLOOR_UM, RESIDUAL_FLOOR_URAD = 1.0, 2.0
 SETTLE_LIMIT_S = 6.0
 SETTLE_FRACTION = 0.1
+SETTLE_FLOOR_UM, SETTLE_FLOOR_URAD = 5.0, 10.0   # ~5x the hover noise of single samples (1 um, 2 urad rms)
 FORCE_TOLERANCE, FORCE_FLOOR_N = 0.003, 0.3
 MOMENT_TOLERANCE, FQ_FLOOR_N, ALPHA_FLOOR = 0.01, 0.3, 5e-4
 AVERAGE_S = 1.0
 RESIDUAL_WINDOW_S = 5.0
-RESIDUAL_AFTER_S = 15.0
+RESIDUAL_AFTER_S = 12.0
 
 
 def duration_s(cfg: BenchConfig) -> float:
@@ -206,7 +208,9 @@ def phases(cfg: BenchConfig) -> list[Any]:
 
     settle = htf.Measurement("settle_time_s").with_units(units.SECOND).doc(
         f"after pose control on, until heave, roll and pitch all stay within {SETTLE_FRACTION * 100:.0f} percent of their "
-        f"initial distance from {target} (at least its band)")
+        f"initial distance from {target}, but never tighter than {SETTLE_FLOOR_UM:g} um / {SETTLE_FLOOR_URAD:g} "
+        "urad (single samples carry the hover noise, ~1 um / 2 urad rms)")
+    settle_floor = np.array([SETTLE_FLOOR_UM * 1e-6, SETTLE_FLOOR_URAD * 1e-6, SETTLE_FLOOR_URAD * 1e-6])
     held_doc = f"predicted: {target}"
 
     @htf.measures(
@@ -233,7 +237,8 @@ def phases(cfg: BenchConfig) -> list[Any]:
         tr = bench.trace
         signals = (tr.z, tr.roll, tr.pitch)
         test.measurements.settle_time_s = max(
-            analysis.settle_time(tr.t, sig, float(held[j]), max(SETTLE_FRACTION * abs(start[j] - held[j]), hband[j]),
+            analysis.settle_time(tr.t, sig, float(held[j]), max(SETTLE_FRACTION * abs(start[j] - held[j]), hband[j],
+                                                                        settle_floor[j]),
                                  ec.pose_on_s) for j, sig in enumerate(signals))
         w = analysis.window(tr, ec.pose_off_s - RESIDUAL_WINDOW_S, ec.pose_off_s)
         test.measurements.residual_heave_um = float(np.mean(tr.z[w])) * 1e6

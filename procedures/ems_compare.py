@@ -3,15 +3,27 @@ also with a 42 V supply where the paper uses one), and the region of attraction 
 initial offsets (a model-in-the-loop sweep: it is physics, not a bus test), with the paper-style figures.
 
 Per design and scenario the record holds settling time, peak deviation, steady error and peak voltage
-with the physics limits of the single-scenario procedures. The sweep records, per design and supply, the
-contiguous interval of captured offsets around z0; limits: it contains the small offsets (+-0.2 mm), and
-with a limited supply it ends at or before the largest gap the supply can hold (nothing beyond it can be
-pulled in).
+with the physics limits of the single-scenario procedures.
+
+Region of attraction, per design and supply: the boundary on each side of z0 of the contiguous interval
+of captured initial offsets (the magnet released at rest at z0 + offset with the flux that held it
+there). Captured (:func:`procedures.ems_common.roa_captured`): at the end of the ``ems.roa_run_s`` run the
+magnet is within 0.5 mm of z0, still (spread under 0.1 mm over the last 0.1 s) and on neither stop (the
+rail contact at ``gap_contact_m``, the lower stop at ``rest_depth_m``); touching a stop on the way is
+allowed. The search walks outward from +-0.2 mm in ``ems.roa_step_mm`` steps over ``ems.roa_min_mm`` ..
+``ems.roa_max_mm`` and, where the offsets are still captured at that range's edge, on to the physical
+stop (so the configured range's edge is never reported as a boundary); the first offset not captured is
+then bisected against the last captured one to ROA_RESOLUTION_MM (0.1 mm). Reported: the outermost
+captured offset (the boundary lies within 0.1 mm beyond it), or the stop itself when every offset up to it
+is captured (``*_at_stop``). Limits: the interval contains the small offsets (+-0.2 mm), and with a
+limited supply it ends at or before the largest gap the supply can hold (nothing beyond it can be pulled
+in).
 """
 
 from __future__ import annotations
 
 import io
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -32,6 +44,61 @@ DEFAULTS: dict[str, Any] = {"rig": "ems", "level": "mil"}
 KEYS = ("ems.supply_v", "ems.pole_radius_rad_per_s", "ems.roa_min_mm", "ems.roa_max_mm", "ems.roa_step_mm",
         "ems.roa_run_s", "ems.run_s")
 SMALL_OFFSET_MM = 0.2
+ROA_RESOLUTION_MM = 0.1
+
+
+def physical_range_mm(cfg: BenchConfig) -> tuple[float, float]:
+    """Initial offsets [mm] the rig can start from: the rail contact and the lower stop, relative to z0."""
+    plant = ems_plant_params(cfg)
+    return ((plant.gap_contact_m - plant.gap_nom_m) * 1e3, (plant.rest_depth_m - plant.gap_nom_m) * 1e3)
+
+
+def roa_boundary(captured: Callable[[float], bool], sign: float, start_mm: float, edge_mm: float, stop_mm: float,
+                 step_mm: float, resolution_mm: float = ROA_RESOLUTION_MM) -> tuple[float, bool, dict[float, bool]]:
+    """The outermost captured offset [mm] on one side (sign +1: positive offsets) of the contiguous
+    captured interval from ``start_mm``, by a walk in ``step_mm`` to ``edge_mm`` (and on to ``stop_mm``
+    while still captured) and a bisection to ``resolution_mm``. Returns (boundary, reached the stop, every
+    evaluated offset -> captured). NaN if ``start_mm`` itself is not captured."""
+    seen: dict[float, bool] = {}
+
+    def ok(x: float) -> bool:
+        key = round(x, 6)
+        if key not in seen:
+            seen[key] = captured(key)
+        return seen[key]
+
+    if not ok(start_mm):
+        return float("nan"), False, seen
+    inside, x = start_mm, start_mm
+    limit = edge_mm
+    while True:
+        nxt = x + sign * step_mm
+        if sign * (nxt - limit) > 0:
+            if limit == stop_mm:
+                if sign * (x - stop_mm) < 0 and ok(stop_mm):
+                    return stop_mm, True, seen
+                outside = stop_mm if sign * (x - stop_mm) < 0 else None
+                break
+            nxt = limit
+            if ok(nxt):
+                inside, x, limit = nxt, nxt, stop_mm     # captured at the configured edge: go on to the stop
+                continue
+            outside = nxt
+            break
+        if ok(nxt):
+            inside, x = nxt, nxt
+            continue
+        outside = nxt
+        break
+    if outside is None:
+        return inside, False, seen
+    while abs(outside - inside) > resolution_mm:
+        mid = 0.5 * (inside + outside)
+        if ok(mid):
+            inside = mid
+        else:
+            outside = mid
+    return inside, False, seen
 
 
 def roa_grid_mm(cfg: BenchConfig) -> list[float]:
@@ -74,27 +141,39 @@ def make_roa_phase(cfg: BenchConfig) -> Any:
         for d in DESIGNS:
             p = f"roa_{d.replace('-', '_')}_{name}"
             ms.append(htf.Measurement(f"{p}_lo_mm").with_units(units.MILLIMETRE)
-                      .in_range(maximum=-SMALL_OFFSET_MM).doc("most negative captured offset (contiguous)"))
+                      .in_range(maximum=-SMALL_OFFSET_MM).doc(
+                          f"most negative captured offset (contiguous from -{SMALL_OFFSET_MM} mm, bisected to "
+                          f"{ROA_RESOLUTION_MM} mm; see the module doc for the capture criterion)"))
             hi = htf.Measurement(f"{p}_hi_mm").with_units(units.MILLIMETRE)
             hi = hi.in_range(SMALL_OFFSET_MM, round(hold_mm, 4) if np.isfinite(hold_mm) else None)
-            ms.append(hi.doc("most positive captured offset (contiguous)" + (
+            ms.append(hi.doc("most positive captured offset (contiguous, bisected)" + (
                 f"; the supply cannot hold beyond +{hold_mm:.2f} mm" if np.isfinite(hold_mm) else "")))
+            for side in ("lo", "hi"):
+                ms.append(htf.Measurement(f"{p}_{side}_at_stop").doc(
+                    "recorded: every offset up to the physical stop is captured (the boundary is the stop)"))
 
     @htf.measures(*ms)
     @htf.plug(bench=EmsBenchPlug)
     def region_of_attraction(test: Any, bench: EmsBenchPlug) -> None:
-        grid = roa_grid_mm(cfg)
+        e = cfg.ems
+        stop_lo, stop_hi = physical_range_mm(cfg)
         for name, c in supplies(cfg):
             for d in DESIGNS:
-                ok = []
-                for off in grid:
-                    tr = bench.simulate_mil(d, initial_gap_scenario(c, off * 1e-3, c.ems.roa_run_s), cfg=c)  # type: ignore[arg-type]
-                    ok.append(roa_captured(c, tr))
-                bench.sweeps[(d, name)] = (grid, ok)
-                lo, hi = captured_interval(grid, ok)
+                def captured(off_mm: float, d: str = d, c: BenchConfig = c) -> bool:
+                    tr = bench.simulate_mil(d, initial_gap_scenario(c, off_mm * 1e-3, c.ems.roa_run_s), cfg=c)  # type: ignore[arg-type]
+                    return roa_captured(c, tr)
+
                 p = f"roa_{d.replace('-', '_')}_{name}"
-                setattr(test.measurements, f"{p}_lo_mm", lo)
-                setattr(test.measurements, f"{p}_hi_mm", hi)
+                seen: dict[float, bool] = {}
+                for side, sign, edge, stop in (("lo", -1.0, max(e.roa_min_mm, stop_lo), stop_lo),
+                                               ("hi", 1.0, min(e.roa_max_mm, stop_hi), stop_hi)):
+                    bound, at_stop, pts = roa_boundary(captured, sign, sign * SMALL_OFFSET_MM, edge, stop,
+                                                       e.roa_step_mm)
+                    seen.update(pts)
+                    setattr(test.measurements, f"{p}_{side}_mm", round(bound, 4))
+                    setattr(test.measurements, f"{p}_{side}_at_stop", at_stop)
+                grid = sorted(seen)
+                bench.sweeps[(d, name)] = (grid, [seen[x] for x in grid])
         from bench.ems_figures import write_roa_figure
 
         buf = io.BytesIO()

@@ -125,10 +125,12 @@ class StaticCase:
 
 
 def case_from_config(cfg: BenchConfig, *, x_cg_m: float = 0.0, bias_known: bool | None = None,
-                     load: tuple[float, float, float] | None = None) -> StaticCase:
-    """The static case of ``cfg`` hovering at x_cg [m] (magnets of the edge rule's initial set) with the
-    configured load (or ``load`` = (mass [kg], x [m], y [m]) instead). ``bias_known``: use the seeded
-    sensor biases (default: unless the level is ``hil``, whose sensors are real)."""
+                     load: tuple[float, float, float] | None = None,
+                     active: npt.NDArray[np.bool_] | None = None) -> StaticCase:
+    """The static case of ``cfg`` hovering at x_cg [m] (magnets of the edge rule's initial set, or the
+    magnets where ``active``, a mask over all of them) with the configured load (or ``load`` = (mass [kg],
+    x [m], y [m]) instead). ``bias_known``: use the seeded sensor biases (default: unless the level is
+    ``hil``, whose sensors are real)."""
     plant = plant_params(cfg)
     if load is not None:
         plant = replace(plant, load_mass_kg=load[0], load_x_m=load[1], load_y_m=load[2])
@@ -137,7 +139,7 @@ def case_from_config(cfg: BenchConfig, *, x_cg_m: float = 0.0, bias_known: bool 
         raise EquilibriumError(f"controller.qp_headroom_a = {params.qp_headroom_a:g} A: expected below half of "
                                f"tray.current_max_a ({plant.current_max_a / 2:g} A)")
     mx, my = np.asarray(plant.magnet_x_m), np.asarray(plant.magnet_y_m)
-    active = initial_active(params.edge, mx, x_cg_m)
+    active = initial_active(params.edge, mx, x_cg_m) if active is None else np.asarray(active, dtype=bool)
     known = cfg.level != "hil" if bias_known is None else bias_known
     bias = SensorBank(sensor_params(cfg)).gap_bias_m if known else np.zeros(mx.shape[0])
     pose = wrench_clamps(params.pose) if KINDS[cfg.controller.kind].allocation == kernels.ALLOC_QP else params.pose

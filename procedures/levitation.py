@@ -1,8 +1,15 @@
 """Levitation (SPEC S1): lift from the pads to 5 mm on a cosine ramp, hover, land.
 
 Limits: settled within the ramp time (the tray tracks the reference to within ``settle_band_um`` by the
-end of the 1.5 s ramp), overshoot under 50 um, peak current under 6 A (lift-off from 10 mm needs about
-5.5 A), and the safe end of every procedure.
+end of the 1.5 s ramp), overshoot under 50 um, and the safe end of every procedure. With a load on the
+tray (``[load]``) the hover state and the lift current are those of the static equilibrium of the
+configuration (:mod:`procedures.equilibrium`; with the pose loops of a pose kind, the pose they hold):
+
+* ``hover_gap_mm``: the predicted mean true gap of the active magnets +-0.05 mm (the sensor biases, a few
+  um, are in the prediction; the band is the old one around 5 mm);
+* ``peak_current_a``: lift-off from the landed gap needs, on each magnet, the force it carries at hover at
+  the landed gap: i = gap_landed sqrt(f_k / K) (5.2 A for the bare tray's inner magnets); allowed 16 %
+  more for the ramp's acceleration and the PD's lag (6.0 A for the bare tray, the SPEC's figure).
 """
 
 from __future__ import annotations
@@ -14,8 +21,8 @@ import openhtf as htf
 from openhtf.util import units
 
 from bench.config import BenchConfig
-from procedures import analysis
-from procedures.common import check_schedule, make_land_phase
+from procedures import analysis, equilibrium
+from procedures.common import ProcedureError, check_schedule, make_land_phase
 from procedures.plug import BenchPlug
 
 NAME = "levitation"
@@ -24,7 +31,23 @@ DEFAULTS: dict[str, Any] = {}
 KEYS = ("levitation.lift_s", "levitation.hold_s", "levitation.settle_band_um", "controller.kind",
         "controller.lift_duration_s")
 OVERSHOOT_LIMIT_UM = 50.0
-PEAK_CURRENT_LIMIT_A = 6.0
+PEAK_CURRENT_MARGIN = 0.16
+HOVER_GAP_BAND_MM = 0.05
+
+
+def hover_prediction(cfg: BenchConfig) -> tuple[float, float]:
+    """(mean true gap of the active magnets at hover [m], predicted lift-off current [A])."""
+    from bench.params import plant_params
+
+    try:
+        case = equilibrium.case_from_config(cfg)
+    except equilibrium.EquilibriumError as exc:
+        raise ProcedureError(str(exc)) from exc
+    eq = equilibrium.solve(case, pose_control=True)
+    _, cmd, gap = equilibrium.commands(case, eq.pose, eq.virtual)
+    force = case.k_mag * (cmd / np.maximum(gap, case.min_force_gap_m)) ** 2
+    lift = float(np.max(plant_params(cfg).gap_landed_m * np.sqrt(force / case.k_mag)))
+    return float(np.mean(gap)), lift
 
 
 def duration_s(cfg: BenchConfig) -> float:
@@ -35,14 +58,19 @@ def duration_s(cfg: BenchConfig) -> float:
 def phases(cfg: BenchConfig) -> list[Any]:
     lev, ramp = cfg.levitation, cfg.controller.lift_duration_s
     check_schedule(NAME, [("levitation.lift_s", lev.lift_s), ("end of hold", lev.lift_s + ramp + lev.hold_s)])
+    gap_pred, lift_a = hover_prediction(cfg)
+    peak_limit = round(lift_a * (1 + PEAK_CURRENT_MARGIN), 3)
+    gap_mm = gap_pred * 1e3
 
     @htf.measures(
         htf.Measurement("settle_time_s").with_units(units.SECOND).in_range(maximum=ramp)
         .doc(f"from the lift command until |z - z_final| stays within {lev.settle_band_um} um"),
         htf.Measurement("overshoot_um").with_units(units.Unit("µm")).in_range(maximum=OVERSHOOT_LIMIT_UM),
-        htf.Measurement("peak_current_a").with_units(units.AMPERE).in_range(maximum=PEAK_CURRENT_LIMIT_A),
-        htf.Measurement("hover_gap_mm").with_units(units.MILLIMETRE).in_range(4.95, 5.05)
-        .doc("mean true gap of the active magnets over the last half second of hover"),
+        htf.Measurement("peak_current_a").with_units(units.AMPERE).in_range(maximum=peak_limit)
+        .doc(f"predicted lift-off current {lift_a:.3f} A (the hover forces at the landed gap) + 16 percent"),
+        htf.Measurement("hover_gap_mm").with_units(units.MILLIMETRE)
+        .in_range(round(gap_mm - HOVER_GAP_BAND_MM, 4), round(gap_mm + HOVER_GAP_BAND_MM, 4))
+        .doc(f"mean true gap of the active magnets over the last half second of hover; predicted {gap_mm:.4f} mm"),
         htf.Measurement("hover_heave_rms_um").with_units(units.Unit("µm")).in_range(maximum=5.0)
         .doc("heave noise while hovering (2 um sensor noise through the PD)"),
     )
