@@ -1,9 +1,9 @@
 """Benchmark (not a test): wall time of one control period of the tray controller core.
 
-``python -m controller.bench_step [--periods N] [--repeats R] [--kind pose]`` synthesises a sample
-sequence once (the plant emulator closed around a controller: lift, 10 kg eccentric load, pose control
-on, hover), then replays it open loop into fresh controllers, the kernel path (default) and the
-``reference=True`` path, and prints the median and p90 in microseconds of
+``python -m controller.bench_step [--periods N] [--repeats R] [--kind pose] [--load M,X,Y]`` synthesises a
+sample sequence once (the plant emulator closed around a controller: lift, a 10 kg eccentric load or
+``--load``, pose control on, hover; the trip level relaxed to 5 mm so a heavy load lifts), then replays
+it open loop into fresh controllers, the kernel path (default) and the ``reference=True`` path, and prints the median and p90 in microseconds of
 
 * :meth:`controller.tray_controller.TrayController.step` (one :class:`SensorFrame` in, commands out), and
 * :meth:`controller.node.ControllerNode.step` (frame values in, a quantised :class:`CoilCommand` out),
@@ -43,18 +43,19 @@ class Recording:
     pose: bool
 
 
-def record(kind: str = "pose", *, warmup_s: float = 4.0, periods: int = 3000) -> Recording:
+def record(kind: str = "pose", *, warmup_s: float = 4.0, periods: int = 3000,
+           load: tuple[float, float, float] = (10.0, 0.25, 0.25)) -> Recording:
     """Close the emulator around a kernel-path controller and keep what it was fed."""
     from bench.config import load_config
     from bench.params import controller_params, emulator_params, plant_params
     from plantsim.emulator import TrayEmulator
 
-    cfg = load_config(overrides=[f"controller.kind={kind}"])
+    cfg = load_config(overrides=[f"controller.kind={kind}", "controller.fault_gap_error_m=5e-3"])
     emu = TrayEmulator(emulator_params(cfg))
-    emu.on_load_command(LoadCommand(10.0, 0.25, 0.25))
+    emu.on_load_command(LoadCommand(*load))
     params = controller_params(cfg, plant_params(cfg))
     node = ControllerNode(TrayController(params))
-    pose = kind == "pose"
+    pose = kind in ("pose", "pose-qp")
     warmup = round(warmup_s / params.dt)
     samples, frames = [], []
     for n in range(warmup + periods):
@@ -118,9 +119,15 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument("--periods", type=int, default=3000, help="timed periods of hover (default 3000)")
     ap.add_argument("--repeats", type=int, default=3, help="interleaved repeats of each path (default 3)")
     ap.add_argument("--kind", default="pose", help="controller kind (default pose)")
+    ap.add_argument("--load", default="10,0.25,0.25", help="point load MASS,X,Y [kg, m, m] (default 10,0.25,0.25; "
+                    "30,0.45,0.45 makes pose-qp's QP work: the paper's family cannot carry it)")
     ap.add_argument("--no-reference", action="store_true", help="time only the kernel path")
     args = ap.parse_args(argv)
-    rec = record(args.kind, periods=args.periods)
+    try:
+        mass, x, y = (float(v) for v in args.load.split(","))
+    except ValueError:
+        ap.error(f"--load {args.load!r}: expected MASS,X,Y (three numbers)")
+    rec = record(args.kind, periods=args.periods, load=(mass, x, y))
     paths = [False] if args.no_reference else [False, True]
     results: dict[tuple[str, bool], list[float]] = {}
     for _ in range(args.repeats):

@@ -143,11 +143,13 @@ def phases(cfg: BenchConfig) -> list[Any]:
                           ("levitated", ec.lift_s + cfg.controller.lift_duration_s),
                           ("eccentric.pose_on_s - 1 s", ec.pose_on_s - AVERAGE_S),
                           ("eccentric.pose_on_s + settle limit", ec.pose_on_s + SETTLE_LIMIT_S),
-                          (f"eccentric.pose_on_s + {RESIDUAL_AFTER_S:g} s (converged)", ec.pose_on_s + RESIDUAL_AFTER_S),
+                          (f"eccentric.pose_on_s + {RESIDUAL_AFTER_S:g} s (converged)",
+                           ec.pose_on_s + RESIDUAL_AFTER_S),
                           (f"eccentric.pose_off_s - {RESIDUAL_WINDOW_S:g} s (residual window)",
                            ec.pose_off_s - RESIDUAL_WINDOW_S + 1e-9),
                           ("eccentric.pose_off_s", ec.pose_off_s + 1e-9),
-                          ("eccentric.land_s - 1 s", ec.land_s - AVERAGE_S + 1e-9), ("eccentric.land_s", ec.land_s + 2e-9),
+                          ("eccentric.land_s - 1 s", ec.land_s - AVERAGE_S + 1e-9),
+                          ("eccentric.land_s", ec.land_s + 2e-9),
                           ("eccentric.end_s", ec.end_s + 2e-9)])
     try:
         th = theory(cfg)
@@ -207,8 +209,8 @@ def phases(cfg: BenchConfig) -> list[Any]:
         test.measurements.heave_off_um = float(np.mean(tr.z[w])) * 1e6
 
     settle = htf.Measurement("settle_time_s").with_units(units.SECOND).doc(
-        f"after pose control on, until heave, roll and pitch all stay within {SETTLE_FRACTION * 100:.0f} percent of their "
-        f"initial distance from {target}, but never tighter than {SETTLE_FLOOR_UM:g} um / {SETTLE_FLOOR_URAD:g} "
+        f"after pose control on, until heave, roll and pitch all stay within {SETTLE_FRACTION * 100:.0f} percent "
+        f"of their initial distance from {target}, but never tighter than {SETTLE_FLOOR_UM:g} um / {SETTLE_FLOOR_URAD:g} "
         "urad (single samples carry the hover noise, ~1 um / 2 urad rms)")
     settle_floor = np.array([SETTLE_FLOOR_UM * 1e-6, SETTLE_FLOOR_URAD * 1e-6, SETTLE_FLOOR_URAD * 1e-6])
     held_doc = f"predicted: {target}"

@@ -45,7 +45,6 @@ from bench.config import BenchConfig
 from bench.params import controller_params, plant_params, sensor_params
 from controller import kernels
 from controller.active_set import initial_active
-from controller.kalman import TrayKalman
 from controller.allocation import (
     bias_currents,
     force_bounds,
@@ -54,6 +53,7 @@ from controller.allocation import (
     uniform_bias_current,
     wrench_rows,
 )
+from controller.kalman import TrayKalman
 from controller.pose import PoseGains, wrench_clamps
 from controller.tray_controller import KINDS
 from plantsim.sensors import SensorBank
@@ -202,7 +202,7 @@ def bias_plane(case: StaticCase) -> FloatArray:
     """x_b (z [m], p, q [rad]): the least-squares plane through the sensor biases, the pose the loops hold
     when their estimate is level (the estimator takes this part of the biases for a pose)."""
     h = case.rows.T
-    out: FloatArray = np.linalg.lstsq(h, case.bias_m, rcond=None)[0]
+    out: FloatArray = np.asarray(np.linalg.lstsq(h, case.bias_m, rcond=None)[0], dtype=np.float64)
     return out
 
 
@@ -289,7 +289,7 @@ def _linear_tilt(case: StaticCase, v: FloatArray) -> FloatArray:
     b = 2 * case.k_mag * i0 / case.gap_nom_m**2
     stiff = (case.rows * (case.kp_a_per_m * b - a)) @ case.rows.T
     try:
-        out: FloatArray = np.linalg.solve(stiff, wrench_residual(case, np.zeros(3), v))
+        out: FloatArray = np.asarray(np.linalg.solve(stiff, wrench_residual(case, np.zeros(3), v)), dtype=np.float64)
     except np.linalg.LinAlgError:
         return np.zeros(3)
     return out

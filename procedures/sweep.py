@@ -96,7 +96,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             t0 = time.perf_counter()
             try:
                 res = run_procedure(args.procedure, tmp / f"run{i}", overrides=sets, progress=False, figures=False)
-            except Exception as exc:  # noqa: BLE001 - a sweep reports every kind of end
+            except Exception as exc:
                 counts["ERROR"] += 1
                 rows.append({"values": values, "seed": seed, "outcome": "ERROR", "error": str(exc)})
                 print(f"{i:4d} {values} seed={seed}: ERROR {exc}", flush=True)

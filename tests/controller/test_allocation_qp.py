@@ -82,7 +82,7 @@ def test_kernel_equals_the_reference(seed: int) -> None:
         force = (60 + mass) * 9.81 / 4
         v = (force, -mass * 9.81 * xl, mass * 9.81 * yl / (2 * force))
         lam0 = rng.normal(0.0, 30.0, 3) if rng.random() < 0.5 else np.zeros(3)
-        ref, it_ref, res_ref = qp_bias_currents(dx, MY, SIDE, active, force_n=v[0], pitch_force_n=v[1],
+        ref, it_ref, _res_ref = qp_bias_currents(dx, MY, SIDE, active, force_n=v[0], pitch_force_n=v[1],
                                                 roll_split=v[2], length_m=1.0, gap_ref_m=GAP, k_mag=K_MAG,
                                                 current_max_a=I_MAX, headroom_a=HEAD, lam=lam0.copy())
         state = np.zeros(kernels.N_QP_STATE)
