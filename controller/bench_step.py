@@ -3,7 +3,8 @@
 ``python -m controller.bench_step [--periods N] [--repeats R] [--kind pose] [--load M,X,Y]`` synthesises a
 sample sequence once (the plant emulator closed around a controller: lift, a 10 kg eccentric load or
 ``--load``, pose control on, hover; the trip level relaxed to 5 mm so a heavy load lifts), then replays
-it open loop into fresh controllers, the kernel path (default) and the ``reference=True`` path, and prints the median and p90 in microseconds of
+it open loop into fresh controllers, the kernel path (default) and the ``reference=True`` path, and
+prints the median and p90 in microseconds of
 
 * :meth:`controller.tray_controller.TrayController.step` (one :class:`SensorFrame` in, commands out), and
 * :meth:`controller.node.ControllerNode.step` (frame values in, a quantised :class:`CoilCommand` out),

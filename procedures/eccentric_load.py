@@ -210,8 +210,8 @@ def phases(cfg: BenchConfig) -> list[Any]:
 
     settle = htf.Measurement("settle_time_s").with_units(units.SECOND).doc(
         f"after pose control on, until heave, roll and pitch all stay within {SETTLE_FRACTION * 100:.0f} percent "
-        f"of their initial distance from {target}, but never tighter than {SETTLE_FLOOR_UM:g} um / {SETTLE_FLOOR_URAD:g} "
-        "urad (single samples carry the hover noise, ~1 um / 2 urad rms)")
+        f"of their initial distance from {target}, but never tighter than {SETTLE_FLOOR_UM:g} um / "
+        f"{SETTLE_FLOOR_URAD:g} urad (single samples carry the hover noise, ~1 um / 2 urad rms)")
     settle_floor = np.array([SETTLE_FLOOR_UM * 1e-6, SETTLE_FLOOR_URAD * 1e-6, SETTLE_FLOOR_URAD * 1e-6])
     held_doc = f"predicted: {target}"
 
