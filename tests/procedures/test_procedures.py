@@ -85,7 +85,8 @@ def test_eccentric_load_converges_and_returns(runs: dict[str, RunResult]) -> Non
     assert m["tilt_off_pitch_mrad"] == pytest.approx(0.6, rel=0.15)
     assert m["tilt_off_roll_mrad"] == pytest.approx(-0.17, rel=0.15)
     assert m["settle_time_s"] <= 5.5  # "within about 5 s" of pose control on
-    assert m["tilt_returns"] is True
+    assert m["levels_load"] is True
+    assert m["returned_pitch_mrad"] == pytest.approx(m["tilt_off_pitch_mrad"], rel=0.02)
     # Virtual inputs converge to theory: F = (60 + 10) g / 4; alpha = m_l g y_l / (2 F W); F_q = -m_l g x_l / L.
     g = 9.81
     assert m["F_n"] == pytest.approx(70 * g / 4, rel=0.01)
