@@ -113,11 +113,17 @@ class EstimatorConfig:
 class TravelConfig:
     """Minimum-jerk move of the tray centre (SPEC S2)."""
 
-    distance_m: float = field(default=0.5, metadata=_rng(-1.0, 1.5, doc="move length"))
+    distance_m: float = field(default=0.5, metadata=_rng(-0.125, 1.625, doc=(
+        "move length from x_cg = 0; the track span where every position within L/2 of the tray centre has a "
+        "magnet (procedures.travel.travel_span_m)")))
     start_s: float = field(default=3.09, metadata=_rng(0.0, 600.0, doc="move start (bench time)"))
     duration_s: float = field(default=6.43, metadata=_rng(0.1, 600.0, doc="move duration"))
     lift_s: float = field(default=1.0, metadata=_rng(0.0, 600.0, doc="lift command time (bench time)"))
     settle_after_s: float = field(default=1.0, metadata=_rng(0.0, 60.0, doc="hold after the move, then land"))
+    max_speed_m_s: float = field(default=1.5, metadata=_rng(0.0, 10.0, lo_open=True, doc=(
+        "the travel drive's peak speed: the move's 15/8 |distance| / duration must not exceed it")))
+    max_accel_m_s2: float = field(default=5.0, metadata=_rng(0.0, 100.0, lo_open=True, doc=(
+        "the travel drive's peak acceleration: the move's 10/sqrt(3) |distance| / duration^2 must not exceed it")))
     pose_control: bool = field(default=False, metadata={"doc": (
         "pose kinds: pose control on from the lift (the load's tilt levelled before and during the move; "
         "travel.start_s then at least 15 s after levitation), else off")})

@@ -162,7 +162,7 @@ def make_roa_phase(cfg: BenchConfig) -> Any:
         stop_lo, stop_hi = physical_range_mm(cfg)
         for name, c in supplies(cfg):
             for d in DESIGNS:
-                def captured(off_mm: float, d: str = d, c: BenchConfig = c) -> bool:
+                def captured(off_mm: float, d: str = d, c: BenchConfig = c, name: str = name) -> bool:
                     tr = bench.simulate_mil(d, initial_gap_scenario(c, off_mm * 1e-3, c.ems.roa_run_s), cfg=c,  # type: ignore[arg-type]
                                             label=f"region of attraction {d} {name}")
                     return roa_captured(c, tr)

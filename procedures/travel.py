@@ -1,32 +1,48 @@
 """Travel (SPEC S2, paper Fig. 2, 4 and 9): a minimum-jerk move with actuator switchings, with or without a
 load on the tray, with pose control off (the paper's travel) or on (``travel.pose_control``).
 
-The limits judge what the move and the switchings add, apart from what a load does statically:
+What the verdict judges, and why (issue 13). A tray that carries an eccentric load without pose loops
+hovers tilted, and along a move its static pose changes with the active set and *jumps* at each handover:
+the incoming magnet starts with the PD's current for the gap error the tilt leaves under it (a 30 kg load
+at (0.45, 0.45) m: 218 N within 10 ms, the pitch 7.7 -> 1.9 mrad), the outgoing one loses the share the
+tilt gave it. That jolt is real physics, but it is the PD's stiffness acting on the load's tilt, the same
+with any allocation: controllers (a) and (b) differ only in the allocation, and the paper's claim (Fig. 2,
+9) is the allocation's. So the run's pose is taken apart with the reduced model of the run
+(:mod:`procedures.tray_model`: the plant's physics closed by this controller's static laws, PD and delays,
+noise-free, driven by the run's own x_cg and active set), run three times: A with the load and the seeded
+sensor biases, C without the load, B with neither:
 
-* the pose before the move (mean over 0.2 s) is the load's static tilt: ``load_*`` are judged against the
-  static equilibrium of this configuration (:mod:`procedures.equilibrium`; pose control on: the level pose
-  the loops hold, or, where this controller cannot level the load, the tilt its clamped loops leave, and
-  ``levels_load`` FAILs with the reason), with the bands of eccentric-load;
-* during the move and the settle after it, the deviation of the pose from the pose before the move, less
-  the change of the load's static tilt with x_cg (the load's part of the static pose: the equilibrium with
-  the load minus the one without, solved for every active set the run passes through, interpolated in
-  x_cg; zero with pose control on, where the loops hold the pose level): ``peak_pitch_mrad`` <= 0.1,
-  ``peak_roll_mrad`` <= 0.1, ``peak_heave_um`` <= 20. Controller (b)'s allocation keeps sum f = m g and
-  zero pitch moment for every x_cg, so only the sensor biases stepping at a handover (up to 20 um per
-  sensor, a few um on the pose) and the residual share of a magnet at the switching threshold (under 1 N)
-  move the tray; controller (a)'s uniform bias pitches it by more than an order of magnitude (the paper's
-  Fig. 2), which is not the load's part, so it is not taken off;
-* ``switch_force_step_n``: the largest |f(t+10 ms) - f(t-1 ms)| of a switching magnet, less the load's
-  static share of that magnet's force at the switching x_cg (a tilted tray puts PD current on its edge
-  magnets): <= 3 N.
+* ``peak_pitch_mrad``, ``peak_roll_mrad`` <= 0.1 and ``peak_heave_um`` <= 20 (the move's part): the
+  deviation of the measured pose from the pose before the move (mean over 0.2 s) less the model's load
+  and sensor part (A - B, each relative to its own pose before the move), i.e. what the move and the
+  allocation do to an ideal tray (B) plus whatever the run does that the model does not (run - A: noise,
+  the error sources of the model). Controller (b) keeps it at a few um and hundredths of a mrad for any
+  load; (a)'s uniform bias pitches an ideal tray by more than an order of magnitude (Fig. 2);
+* ``switch_force_step_n`` <= 3: the largest step of a switching magnet's g = its measured force less the
+  model's load and sensor part of it (f_A - f_B): the jump between the lines g follows before (t-11 ms to
+  t-1 ms) and after (t+10 ms to t+20 ms) the switching, at the switching (:func:`force_steps`), so that a
+  fast move's intended ramp of the shares is not taken for a step;
+* ``load_motion_*`` (the load's part, A - C): the largest change of the pose the load
+  alone causes during the move, from the model. Recorded with pose control off (the PD's tilt, the same
+  for any allocation; pose control levels it); with pose control on it is judged with the move's limits
+  (the loops hold the loaded tray level through the handovers: the issue's "the load's tilt is gone");
+* ``model_residual_*``: the largest |run - A| (recorded; it is what the limits above see of the model's
+  error sources, see :mod:`procedures.tray_model`; at mil a few um and urad);
+* ``model_min_gap_mm``: the smallest gap of model A (recorded: a load the PD cannot carry through the
+  handovers brings the tray to the magnets; the run's own ``min_gap_mm`` of the landing phase judges it);
+* before the move, ``load_*``: the static tilt against the static equilibrium of this configuration
+  (:mod:`procedures.equilibrium`; pose control on: the pose the loops hold, or, where this controller cannot
+  level the load, the tilt its clamped loops leave, and ``levels_load`` FAILs with the reason), with the
+  bands of eccentric-load.
 
-Error sources of the subtracted static part: those of eccentric-load's tilt (< 0.1 um, urad), its
-interpolation in x_cg (7 points per active set: < 1 % of the change) and the quasi-static assumption (the
-move's accelerations are under 0.1 m/s^2 and x_cg is driven, not a degree of freedom of the levitation).
+At ``hil`` the sensor biases are unknown: the model runs without them and their part (a handover changes
+the active set's mean bias: up to ~20 um of heave) counts as the move's.
 """
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -38,7 +54,7 @@ from bench.params import plant_params
 from bench.trace import Trace
 from controller.tray_controller import POSE_KINDS
 from plantsim.tray import min_jerk
-from procedures import analysis, equilibrium
+from procedures import analysis, equilibrium, tray_model
 from procedures.common import ProcedureError, check_schedule, make_land_phase, times_near
 from procedures.plug import BenchPlug
 
@@ -46,7 +62,8 @@ NAME = "travel"
 SUMMARY = "S2: 0.5 m minimum-jerk move (3.09 s + 6.43 s), two actuator switchings"
 DEFAULTS: dict[str, Any] = {}
 KEYS = ("travel.distance_m", "travel.start_s", "travel.duration_s", "travel.lift_s", "travel.settle_after_s",
-        "travel.pose_control", "controller.kind", "load.mass_kg", "load.x_m", "load.y_m")
+        "travel.pose_control", "travel.max_speed_m_s", "travel.max_accel_m_s2", "controller.kind", "load.mass_kg",
+        "load.x_m", "load.y_m")
 PEAK_PITCH_LIMIT_MRAD = 0.1
 PEAK_ROLL_LIMIT_MRAD = 0.1
 PEAK_HEAVE_LIMIT_UM = 20.0
@@ -54,7 +71,6 @@ SWITCH_FORCE_STEP_LIMIT_N = 3.0
 SWITCH_TIME_TOLERANCE_S = 0.05
 BEFORE_S = 0.2
 POSE_SETTLE_S = 15.0          # pose control on: the loops converge (1 s time constants) before the move
-GRID_POINTS = 7
 
 
 def duration_s(cfg: BenchConfig) -> float:
@@ -77,54 +93,146 @@ def expected_switch_times(cfg: BenchConfig) -> list[float]:
     return sorted({round(x, 4) for x in analysis.expected_switch_times(t, x, left_x, plant.length_m)})
 
 
+MIN_JERK_PEAK_SPEED = 15.0 / 8.0              # peak speed of a min-jerk move, per |distance| / duration
+MIN_JERK_PEAK_ACCEL = 10.0 / math.sqrt(3.0)    # peak acceleration, per |distance| / duration^2
+
+
+def travel_span_m(cfg: BenchConfig) -> tuple[float, float]:
+    """(lo, hi) [m]: the x_cg where every position within L/2 of the tray centre has a magnet, so the triangular
+    shares of the magnets under the tray sum to 2 per side with zero moment (paper eq. 5): from the first
+    magnet less one pitch plus L/2 to the last plus one pitch less L/2 (-0.125 .. 1.625 m on the 10-magnet
+    track). Beyond it the allocation misses a magnet's share (the PD carries it: the tray sinks and tilts),
+    and a little further the sensors under the tray run out (fewer than 3 per side beyond -0.374 / 2.124 m:
+    the controller's "only N valid gap sensors" fault). The edge rule's margin and hysteresis do not move
+    it: at either end of the span the magnet that would be missing sits exactly at the plate edge, where
+    its share is 0 and the edge rule has already switched the last real one beyond it off."""
+    plant = plant_params(cfg)
+    xs = np.unique(np.asarray(plant.magnet_x_m))
+    pitch = float(np.min(np.diff(xs))) if xs.shape[0] > 1 else plant.length_m
+    half = plant.length_m / 2
+    return float(xs[0] - pitch + half), float(xs[-1] + pitch - half)
+
+
+def check_move(cfg: BenchConfig) -> None:
+    """ProcedureError (exit 2) for a move the track or the travel drive cannot do, naming the value and the
+    allowed range: the end x_cg (from x_cg = 0) outside :func:`travel_span_m`, or the min-jerk profile's peak
+    speed or acceleration beyond ``travel.max_speed_m_s`` / ``travel.max_accel_m_s2``."""
+    tv = cfg.travel
+    lo, hi = travel_span_m(cfg)
+    if not lo - 1e-12 <= tv.distance_m <= hi + 1e-12:
+        raise ProcedureError(f"travel.distance_m = {tv.distance_m:g} m: the move from x_cg = 0 must end within the "
+                             f"track span {lo:g} .. {hi:g} m (where every position under the tray has a magnet)")
+    speed = MIN_JERK_PEAK_SPEED * abs(tv.distance_m) / tv.duration_s
+    if speed > tv.max_speed_m_s:
+        raise ProcedureError(f"travel.distance_m = {tv.distance_m:g} m in travel.duration_s = {tv.duration_s:g} s "
+                             f"peaks at {speed:.3g} m/s, beyond the drive's travel.max_speed_m_s = "
+                             f"{tv.max_speed_m_s:g} m/s: expected duration_s >= "
+                             f"{MIN_JERK_PEAK_SPEED * abs(tv.distance_m) / tv.max_speed_m_s:.3g} s")
+    accel = MIN_JERK_PEAK_ACCEL * abs(tv.distance_m) / tv.duration_s**2
+    if accel > tv.max_accel_m_s2:
+        raise ProcedureError(f"travel.distance_m = {tv.distance_m:g} m in travel.duration_s = {tv.duration_s:g} s "
+                             f"peaks at {accel:.3g} m/s^2, beyond the drive's travel.max_accel_m_s2 = "
+                             f"{tv.max_accel_m_s2:g} m/s^2: expected duration_s >= "
+                             f"{math.sqrt(MIN_JERK_PEAK_ACCEL * abs(tv.distance_m) / tv.max_accel_m_s2):.3g} s")
+
+
 def _load(cfg: BenchConfig) -> tuple[float, float, float]:
     return cfg.load.mass_kg, cfg.load.x_m, cfg.load.y_m
 
 
-def load_part(cfg: BenchConfig, x_cg: np.ndarray, active: np.ndarray,
-              magnets: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """The load's part of the static state (pose control off) at each sample: (pose (n, 3) [m, rad], forces
-    (n, len(magnets)) [N] of the given magnets), the equilibrium with the load minus the one without, for
-    the sample's active set, interpolated in x_cg over GRID_POINTS solves per set (zeros without a load)."""
-    n = x_cg.shape[0]
-    magnets = np.zeros(0, dtype=int) if magnets is None else magnets
-    pose, force = np.zeros((n, 3)), np.zeros((n, magnets.shape[0]))
-    if cfg.load.mass_kg == 0.0 or n == 0:
-        return pose, force
-    keys = np.packbits(active, axis=1)
-    for key in np.unique(keys, axis=0):
-        rows = np.flatnonzero(np.all(keys == key, axis=1))
-        mask = active[rows[0]]
-        lo, hi = float(np.min(x_cg[rows])), float(np.max(x_cg[rows]))
-        grid = np.linspace(lo, hi, GRID_POINTS) if hi > lo else np.array([lo])
-        p_grid, f_grid = np.zeros((grid.shape[0], 3)), np.zeros((grid.shape[0], magnets.shape[0]))
-        for g, x in enumerate(grid):
-            parts = []
-            for load in (_load(cfg), (0.0, 0.0, 0.0)):
-                case = equilibrium.case_from_config(cfg, x_cg_m=float(x), load=load, active=mask)
-                eq = equilibrium.solve(case, pose_control=False)
-                _, cmd, gap = equilibrium.commands(case, eq.pose, eq.virtual)
-                f_all = np.zeros(active.shape[1])
-                f_all[case.magnets] = case.k_mag * (cmd / np.maximum(gap, case.min_force_gap_m)) ** 2
-                parts.append((eq.pose, f_all[magnets]))
-            p_grid[g] = parts[0][0] - parts[1][0]
-            f_grid[g] = parts[0][1] - parts[1][1]
-        for j in range(3):
-            pose[rows, j] = np.interp(x_cg[rows], grid, p_grid[:, j])
-        for j in range(magnets.shape[0]):
-            force[rows, j] = np.interp(x_cg[rows], grid, f_grid[:, j])
-    return pose, force
+NO_LOAD = (0.0, 0.0, 0.0)
 
 
-def switch_load_shares(cfg: BenchConfig, tr: Trace, events: list[analysis.SwitchEvent]) -> list[float]:
-    """The load's static share [N] of each switching magnet's force, on the side where it is active."""
+@dataclass(frozen=True)
+class MoveParts:
+    """The run's pose taken apart over the move window (see the module doc): each (n, 3) [m, rad] relative
+    to its pose before the move, forces (n, 20) [N]."""
+
+    measured: np.ndarray        # run
+    model: np.ndarray           # A: load and sensor biases
+    model_unloaded: np.ndarray  # C: sensor biases
+    ideal: np.ndarray           # B: neither
+    force_measured: np.ndarray
+    force_model: np.ndarray
+    force_ideal: np.ndarray
+    model_min_gap_m: float
+
+    @property
+    def move(self) -> np.ndarray:
+        """What the move and the allocation do: measured less the model's load and sensor part."""
+        out: np.ndarray = self.measured - (self.model - self.ideal)
+        return out
+
+    @property
+    def load(self) -> np.ndarray:
+        out: np.ndarray = self.model - self.model_unloaded
+        return out
+
+    @property
+    def residual(self) -> np.ndarray:
+        out: np.ndarray = self.measured - self.model
+        return out
+
+    @property
+    def force_move(self) -> np.ndarray:
+        out: np.ndarray = self.force_measured - (self.force_model - self.force_ideal)
+        return out
+
+
+def move_parts(cfg: BenchConfig, tr: Trace, t0: float, t1: float) -> tuple[MoveParts, np.ndarray]:
+    """The parts of the run over [t0 - BEFORE_S, t1] and the index rows of that window in the trace."""
+    rows = np.flatnonzero((tr.t >= t0 - BEFORE_S) & (tr.t <= t1))
+    t, x, act = tr.t[rows], tr.x_cg[rows], tr.active[rows]
+    before = t < t0
+    biased = cfg.level != "hil"
+    pose_on = cfg.travel.pose_control
+
+    def rel(p: np.ndarray) -> np.ndarray:
+        out: np.ndarray = p - p[before].mean(axis=0)
+        return out
+
+    a = tray_model.simulate(cfg, t, x, act, load=_load(cfg), biased=biased, pose_control=pose_on)
+    c = (a if cfg.load.mass_kg == 0.0 else
+         tray_model.simulate(cfg, t, x, act, load=NO_LOAD, biased=biased, pose_control=pose_on))
+    b = c if not biased else tray_model.simulate(cfg, t, x, act, load=NO_LOAD, biased=False, pose_control=pose_on)
+    measured = np.column_stack([tr.z[rows], tr.roll[rows], tr.pitch[rows]])
+    plant = plant_params(cfg)
+    mx, my = np.asarray(plant.magnet_x_m), np.asarray(plant.magnet_y_m)
+    dx = mx[None, :] - x[:, None]
+    gap = plant.gap_nom_m - (a.pose[:, :1] + a.pose[:, 1:2] * my[None, :] - a.pose[:, 2:3] * dx)
+    covered = np.abs(dx) < plant.length_m / 2
+    parts = MoveParts(measured=rel(measured), model=rel(a.pose), model_unloaded=rel(c.pose), ideal=rel(b.pose),
+                      force_measured=np.nan_to_num(tr.force[rows]), force_model=a.force, force_ideal=b.force,
+                      model_min_gap_m=float(np.min(np.where(covered, gap, np.inf))))
+    return parts, rows
+
+
+def force_steps(t: np.ndarray, force: np.ndarray, events: list[analysis.SwitchEvent], before_s: float = 1e-3,
+                after_s: float = 10e-3) -> list[float]:
+    """The step [N] of each switching magnet k's force series ``force`` (n, 20) at times ``t``: the line
+    through g_k at t_s - before - 10 ms and t_s - before, and the line through g_k at t_s + after and
+    t_s + after + 10 ms, both evaluated at the switching time t_s; the step is their difference. So the
+    allocation's intended ramp of a share as the tray moves (F dshare/dt: 3 N in 11 ms at 1 m/s) is not
+    taken for a step at any speed, while a jump of the force (the PD's current on a magnet entering under a
+    tilt, a uniform bias switched on) is. ``after_s`` spans many coil time constants (0.53 ms) and the
+    command's one-period delay, so the after-line is the settled force. Error: the share's curvature over
+    the 21 ms (min-jerk accelerations: < 0.01 N) and the gap noise through the force (~0.03 N)."""
     out = []
-    view = tr.view()
+    n = t.shape[0]
+
+    def at(time: float) -> int:
+        return min(max(int(np.searchsorted(t, time)), 0), n - 1)
+
+    def line(g: np.ndarray, i: int, j: int, time: float) -> float:
+        if t[j] <= t[i]:
+            return float(g[j])
+        return float(g[i] + (g[j] - g[i]) * (time - t[i]) / (t[j] - t[i]))
+
     for e in events:
-        i = int(np.searchsorted(view.t, e.t))
-        i = min(i if e.on else max(i - 1, 0), view.length - 1)   # the period where the magnet is active
-        _, f = load_part(cfg, view.x_cg[i:i + 1], view.active[i:i + 1], np.array([e.magnet]))
-        out.append(abs(float(f[0, 0])))
+        g = force[:, e.magnet]
+        b0, b1 = at(e.t - before_s - 10e-3), at(e.t - before_s)
+        a0, a1 = at(e.t + after_s), at(e.t + after_s + 10e-3)
+        out.append(abs(line(g, a0, a1, e.t) - line(g, b0, b1, e.t)))
     return out
 
 
@@ -138,6 +246,7 @@ def phases(cfg: BenchConfig) -> list[Any]:
                           ("travel.start_s - 0.2 s", tv.start_s - BEFORE_S)]
                    + ([(f"levitated + {POSE_SETTLE_S:g} s (pose loops converged)",
                         tv.lift_s + ramp + POSE_SETTLE_S), ("travel.start_s", tv.start_s + 1e-9)] if pose_on else []))
+    check_move(cfg)
     expected = expected_switch_times(cfg)
     try:
         case = equilibrium.case_from_config(cfg)
@@ -191,7 +300,22 @@ def phases(cfg: BenchConfig) -> list[Any]:
         test.measurements.load_roll_mrad = float(np.mean(tr.roll[w])) * 1e3
         test.measurements.load_pitch_mrad = float(np.mean(tr.pitch[w])) * 1e3
 
-    move_doc = "the move's and switchings' part: |pose - pose before the move - change of the load's static part|"
+    move_doc = ("the move's part: |pose - pose before the move - the model's load and sensor part| over the move "
+                "and the settle after it")
+    load_ms = []
+    for name, unit, scale_doc, limit in (("heave_um", units.Unit("µm"), "heave", PEAK_HEAVE_LIMIT_UM),
+                                         ("roll_mrad", units.MILLIRADIAN, "roll", PEAK_ROLL_LIMIT_MRAD),
+                                         ("pitch_mrad", units.MILLIRADIAN, "pitch", PEAK_PITCH_LIMIT_MRAD)):
+        m = htf.Measurement(f"load_motion_{name}").with_units(unit)
+        if pose_on:
+            m = m.in_range(maximum=limit).doc(f"the load's part of the {scale_doc} during the move (model A - C): "
+                                              "pose control holds the loaded tray level through the handovers")
+        else:
+            m = m.doc(f"recorded: the load's part of the {scale_doc} during the move (model A - C): the PD's tilt, "
+                      "the same with any allocation; pose control levels it")
+        load_ms.append(m)
+        load_ms.append(htf.Measurement(f"model_residual_{name}").with_units(unit).doc(
+            f"recorded: largest |run - model A| of the {scale_doc} (what the limits see of the model's error sources)"))
 
     @htf.measures(
         htf.Measurement("peak_pitch_mrad").with_units(units.MILLIRADIAN).in_range(maximum=PEAK_PITCH_LIMIT_MRAD)
@@ -199,13 +323,14 @@ def phases(cfg: BenchConfig) -> list[Any]:
         htf.Measurement("peak_roll_mrad").with_units(units.MILLIRADIAN).in_range(maximum=PEAK_ROLL_LIMIT_MRAD)
         .doc(move_doc + ", roll"),
         htf.Measurement("peak_heave_um").with_units(units.Unit("µm")).in_range(maximum=PEAK_HEAVE_LIMIT_UM)
-        .doc(move_doc + ", heave, during the move and the settle after it"),
-        htf.Measurement("load_part_change_mrad").with_units(units.MILLIRADIAN)
-        .doc("recorded: the largest change of the load's static pitch and roll over the move (taken off above)"),
+        .doc(move_doc + ", heave"),
+        *load_ms,
+        htf.Measurement("model_min_gap_mm").with_units(units.MILLIMETRE)
+        .doc("recorded: smallest gap of the model's loaded tray over the move (the run's min_gap_mm judges the run)"),
         htf.Measurement("switch_force_step_n").with_units(units.NEWTON)
         .in_range(maximum=SWITCH_FORCE_STEP_LIMIT_N)
-        .doc("largest |f(t+10 ms) - f(t-1 ms)| of a magnet switching on or off, less the load's static share of "
-             "its force there"),
+        .doc("largest step of a magnet switching on or off: the jump of g between its trend before (t-11..t-1 ms) "
+             "and after (t+10..t+20 ms), g = its force less the model's load and sensor part of it"),
         htf.Measurement("switch_times_s").with_units(units.SECOND)
         .with_validator(times_near(expected, SWITCH_TIME_TOLERANCE_S))
         .doc("mid-time of each left-side handover (one magnet off, the next on)"),
@@ -219,27 +344,17 @@ def phases(cfg: BenchConfig) -> list[Any]:
         bench.move(tv.distance_m, tv.duration_s, start_s=t0)
         bench.run_until(t1)
         tr = bench.trace
-        w0 = analysis.window(tr, t0 - BEFORE_S, t0)
-        during = analysis.window(tr, t0, t1)
-        pose_before = np.array([float(np.mean(s[w0])) for s in (tr.z, tr.roll, tr.pitch)])
-        pose = np.column_stack([tr.z[during], tr.roll[during], tr.pitch[during]])
-        x, act = tr.x_cg[during], tr.active[during]
-        if pose_on:
-            part = np.zeros_like(pose)
-        else:
-            part, _ = load_part(cfg, x, act)
-            part0, _ = load_part(cfg, tr.x_cg[w0][-1:], tr.active[w0][-1:])
-            part = part - part0
-        dev = pose - pose_before - part
+        parts, rows = move_parts(cfg, tr, t0, t1)
+        during = tr.t[rows] >= t0
+        move, load, res = parts.move[during], parts.load[during], parts.residual[during]
+        for j, (name, scale) in enumerate((("heave_um", 1e6), ("roll_mrad", 1e3), ("pitch_mrad", 1e3))):
+            setattr(test.measurements, f"peak_{name}", analysis.peak_abs(move[:, j]) * scale)
+            setattr(test.measurements, f"load_motion_{name}", analysis.peak_abs(load[:, j]) * scale)
+            setattr(test.measurements, f"model_residual_{name}", analysis.peak_abs(res[:, j]) * scale)
+        test.measurements.model_min_gap_mm = parts.model_min_gap_m * 1e3
         events = analysis.switch_events(tr, t0, t1)
-        test.measurements.peak_heave_um = analysis.peak_abs(dev[:, 0]) * 1e6
-        test.measurements.peak_roll_mrad = analysis.peak_abs(dev[:, 1]) * 1e3
-        test.measurements.peak_pitch_mrad = analysis.peak_abs(dev[:, 2]) * 1e3
-        test.measurements.load_part_change_mrad = float(np.max(np.abs(part[:, 1:]))) * 1e3 if part.size else 0.0
-        steps = analysis.switch_force_steps(tr, events)
-        shares = [0.0] * len(events) if pose_on else switch_load_shares(cfg, tr, events)
-        test.measurements.switch_force_step_n = max((s - f for s, f in zip(steps, shares, strict=True)),
-                                                    default=0.0)
+        steps = force_steps(tr.t[rows], parts.force_move, events)
+        test.measurements.switch_force_step_n = max(steps, default=0.0)
         test.measurements.switch_times_s = [round(x, 4) for x in analysis.switching_times(events)]
         test.measurements.switch_count = len(events)
         test.measurements.final_x_m = float(tr.x_cg[-1])
