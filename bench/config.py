@@ -54,8 +54,10 @@ class ControllerConfig:
                                         metadata=_rng(0.0, 1e8, doc="pose: pitch integral gain"))
     ki_local_a_per_m_s: float = field(default=3.0e4,
                                       metadata=_rng(0.0, 1e8, doc="per-magnet integrator gain"))
-    alpha_max: float = field(default=0.5, metadata=_rng(0.0, 0.9, doc="roll split clamp |alpha|"))
-    fq_max_fraction: float = field(default=0.45, metadata=_rng(0.0, 0.5, doc="|F_q| <= this * F (1-|alpha|)"))
+    alpha_max: float = field(default=0.5, metadata=_rng(0.0, 0.9, doc=(
+        "pose: roll split clamp |alpha| (pose-qp clamps at the geometry's wrench bound, |alpha| <= 1)")))
+    fq_max_fraction: float = field(default=0.45, metadata=_rng(0.0, 0.5, doc=(
+        "pose: |F_q| <= this * F (1-|alpha|) (pose-qp: |F_q| <= 1.5 F, the geometry's bound)")))
     edge_hysteresis_m: float = field(default=0.002, metadata=_rng(0.0, 0.05, doc="active-set switching band"))
     lift_duration_s: float = field(default=1.5, metadata=_rng(0.1, 10.0, doc="cosine gap ramp for lift/land"))
     fault_gap_error_m: float = field(default=1.5e-3, metadata=_rng(1e-4, 5e-3, doc="instability trip level"))

@@ -123,21 +123,6 @@ def expected_switch_times(t: FloatArray, x_cg: FloatArray, magnet_x: FloatArray,
     return sorted(times)
 
 
-def static_tilt_prediction(*, kp_a_per_m: float, k_mag: float, gap_m: float, nominal_forces_n: FloatArray,
-                           dx: FloatArray, dy: FloatArray, load_wrench: FloatArray) -> FloatArray:
-    """Static pose change (z [m], p, q [rad]) under a wrench (N, N m, N m) for the PD with biased allocation.
-
-    Each magnet's static stiffness on its dz_k is Kp b_k - a_k (the PD's restoring force minus the
-    magnet's negative stiffness), with a_k = 2 K i^2 / g^3 and b_k = 2 K i / g^2 at the bias point.
-    """
-    i0 = gap_m * np.sqrt(np.maximum(nominal_forces_n, 0.0) / k_mag)
-    a = 2 * k_mag * i0**2 / gap_m**3
-    b = 2 * k_mag * i0 / gap_m**2
-    w = np.column_stack([np.ones_like(dx), dy, -dx])
-    stiffness = (w.T * (kp_a_per_m * b - a)) @ w
-    return np.asarray(np.linalg.solve(stiffness, load_wrench), dtype=np.float64)
-
-
 def loop_statistics(period_s: np.ndarray, latency_s: np.ndarray, missing: np.ndarray) -> dict[str, float]:
     """Percentiles [ms] of the loop period and latency, and counts, from the controller's rows."""
     out: dict[str, float] = {"periods": float(period_s.shape[0]), "deadline_misses": float(np.count_nonzero(missing))}

@@ -29,7 +29,7 @@ import numpy as np
 DEFAULT_VARY: dict[str, dict[str, tuple[float, float]]] = {
     "eccentric-load": {"load.mass_kg": (0.0, 30.0), "load.x_m": (-0.5, 0.5), "load.y_m": (-0.5, 0.5)},
     "travel": {"load.mass_kg": (0.0, 30.0), "load.x_m": (-0.5, 0.5), "load.y_m": (-0.5, 0.5),
-               "travel.distance_m": (-1.0, 1.5), "travel.duration_s": (2.0, 10.0)},
+               "travel.distance_m": (-0.125, 1.625), "travel.duration_s": (2.5, 10.0)},
     "levitation": {"load.mass_kg": (0.0, 30.0), "load.x_m": (-0.5, 0.5), "load.y_m": (-0.5, 0.5)},
 }
 FAST_SCHEDULE: dict[str, list[str]] = {

@@ -242,10 +242,10 @@ def phases(cfg: BenchConfig) -> list[Any]:
     if pose_on and cfg.controller.kind not in POSE_KINDS:
         raise ProcedureError(f"travel.pose_control = true needs controller.kind in {POSE_KINDS} "
                              f"(got {cfg.controller.kind!r})")
-    check_schedule(NAME, [("travel.lift_s", tv.lift_s), ("levitated", tv.lift_s + ramp),
-                          ("travel.start_s - 0.2 s", tv.start_s - BEFORE_S)]
-                   + ([(f"levitated + {POSE_SETTLE_S:g} s (pose loops converged)",
-                        tv.lift_s + ramp + POSE_SETTLE_S), ("travel.start_s", tv.start_s + 1e-9)] if pose_on else []))
+    check_schedule(NAME, [("travel.lift_s", tv.lift_s), ("levitated", tv.lift_s + ramp)]
+                   + ([(f"levitated + {POSE_SETTLE_S:g} s (pose loops converged)", tv.lift_s + ramp + POSE_SETTLE_S)]
+                      if pose_on else [])
+                   + [("travel.start_s - 0.2 s", tv.start_s - BEFORE_S + (1e-9 if pose_on else 0.0))])
     check_move(cfg)
     expected = expected_switch_times(cfg)
     try:

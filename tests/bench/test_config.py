@@ -164,7 +164,7 @@ def test_load_config_does_not_mutate_base() -> None:
         ("  control.delay_samples = 4 ", lambda c: c.control.delay_samples, 4),
         ("control.delay_samples=2.0", lambda c: c.control.delay_samples, 2),  # integral float for int
         ("load={mass_kg = 3.0, x_m = 0.1}", lambda c: (c.load.mass_kg, c.load.x_m), (3.0, 0.1)),
-        ("travel.distance_m=-0.5", lambda c: c.travel.distance_m, -0.5),
+        ("travel.distance_m=-0.1", lambda c: c.travel.distance_m, -0.1),
     ],
 )
 def test_override_values_parse(override: str, getter: Any, expected: Any) -> None:
@@ -383,7 +383,7 @@ def test_malformed_override(bad: str) -> None:
 
 
 def test_single_string_override_is_not_split_into_characters() -> None:
-    assert load_config(overrides="tray.mass_kg=42").tray.mass_kg == 42.0  # type: ignore[arg-type]
+    assert load_config(overrides="tray.mass_kg=42").tray.mass_kg == 42.0
 
 
 def test_all_errors_collected_one_per_line(tmp_path: Path) -> None:
@@ -490,7 +490,7 @@ def test_out_of_range_float_override_raises_naming_key(case: tuple[str, float]) 
 NON_DEFAULT = [
     "controller.kind=pose", "controller.kp_a_per_m=1234.5", "control.delay_samples=3",
     "tray.mass_kg=75.25", "load.mass_kg=5", "load.y_m=-0.125", "sensors.seed=99",
-    "estimator.observer_hz=42", "travel.distance_m=-0.75",
+    "estimator.observer_hz=42", "travel.distance_m=-0.0625",
 ]
 
 

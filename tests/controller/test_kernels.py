@@ -131,14 +131,19 @@ def test_pd_kernel_equals_the_numpy_step() -> None:
     np.testing.assert_allclose(fast.derivative, ref.derivative, rtol=1e-14, atol=1e-18)
 
 
-@pytest.mark.parametrize("kind", ["pose", "pd"])   # the triangular bias with pose loops; the uniform bias
-def test_controller_fast_and_reference_give_the_same_commands(kind: str) -> None:
+@pytest.mark.parametrize(("kind", "load"), [
+    ("pose", (10.0, 0.25, 0.25)),       # the triangular bias with pose loops
+    ("pd", (10.0, 0.25, 0.25)),         # the uniform bias
+    ("pose-qp", (28.0, 0.42, 0.4)),     # the QP allocation, projecting (the family cannot level this load)
+])
+def test_controller_fast_and_reference_give_the_same_commands(kind: str, load: tuple[float, float, float]) -> None:
     """The whole controller both ways on the same frames: the plant is closed around the fast one, the
     reference controller reads the same samples. Lift, pose control on an eccentric load, a travel with
     actuator switching: every period's active set and state are identical, commands agree to 1e-9 A."""
-    cfg = load_config(overrides=[f"controller.kind={kind}"])
+    cfg = load_config(overrides=[f"controller.kind={kind}", "controller.fault_gap_error_m=5e-3"])
     emu = TrayEmulator(emulator_params(cfg))
-    emu.on_load_command(LoadCommand(10.0, 0.25, 0.25))
+    emu.on_load_command(LoadCommand(*load))
+    projected = 0
     params = controller_params(cfg, plant_params(cfg))
     fast, ref = ControllerNode(TrayController(params)), ControllerNode(TrayController(params, reference=True))
     dt = params.dt
@@ -147,7 +152,7 @@ def test_controller_fast_and_reference_give_the_same_commands(kind: str) -> None
         if n == 100:
             for node in (fast, ref):
                 node.controller.levitate(t)
-        if n == 2000 and kind == "pose":
+        if n == 2000 and kind in ("pose", "pose-qp"):
             for node in (fast, ref):
                 node.controller.set_pose_control(True)
         if n == 2500:
@@ -164,10 +169,15 @@ def test_controller_fast_and_reference_give_the_same_commands(kind: str) -> None
         np.testing.assert_allclose(a.current_cmd_a, b.current_cmd_a, rtol=0, atol=1e-9)
         np.testing.assert_allclose(a.bias_current_a, b.bias_current_a, rtol=0, atol=1e-9)
         np.testing.assert_allclose(a.estimate, b.estimate, rtol=1e-9, atol=1e-12, equal_nan=True)
+        assert fast.controller.qp_iterations == ref.controller.qp_iterations
+        projected += fast.controller.qp_iterations > 0
         emu.queue_command(cmd)
         emu.advance_period()
-    if kind == "pose":
+    assert a is not None
+    if kind in ("pose", "pose-qp"):
         assert a.state.name == "LEVITATING"   # (pd with this load and move faults, in both the same way)
+    if kind == "pose-qp":
+        assert projected > 100               # the projection ran (iterations: the family alone would clip)
 
 
 @pytest.mark.parametrize("seed", range(6))
@@ -249,6 +259,7 @@ def test_controller_fast_and_reference_agree_under_sensor_faults(fault: FaultInj
         states.add(a.state.name)
         emu.queue_command(cmd)
         emu.advance_period()
+    assert a is not None
     assert states == {"IDLE", "LIFTING", "LEVITATING", "LANDING"} and a.state.name == "IDLE"
     if fault is not None and fault.kind is not FaultKind.SENSOR_LOST:
         assert fast.controller.masked == {fault.channel}

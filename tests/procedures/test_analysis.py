@@ -8,9 +8,11 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq, root
 
+from bench.config import load_config
 from bench.trace import N_MAGNETS, Trace
 from controller.allocation import bias_currents, nominal_forces
 from plantsim.tray import magnet_positions, min_jerk
+from procedures import equilibrium
 from procedures.analysis import (
     SwitchEvent,
     crossing_time,
@@ -18,7 +20,6 @@ from procedures.analysis import (
     overshoot,
     peak_abs,
     settle_time,
-    static_tilt_prediction,
     switch_events,
     switch_force_steps,
     switching_times,
@@ -186,8 +187,8 @@ def test_switch_events_window_and_unfilled_rows_ignored() -> None:
     assert len(switch_events(tr)) == 6
     ev = switch_events(tr, t0=1.0, t1=2.0)
     assert [(e.magnet, e.on) for e in ev] == [(1, False), (5, True)]
-    assert switch_events(tr, t0=0.5005, t1=0.5035) == [SwitchEvent(10, pytest.approx(0.501), False),
-                                                     SwitchEvent(14, pytest.approx(0.503), True)]
+    assert switch_events(tr, t0=0.5005, t1=0.5035) == [SwitchEvent(10, pytest.approx(0.501), False),  # type: ignore[arg-type]
+                                                     SwitchEvent(14, pytest.approx(0.503), True)]  # type: ignore[arg-type]
 
 
 def test_switching_times_are_left_side_midpoints() -> None:
@@ -263,8 +264,7 @@ def test_expected_switch_times_short_move_has_none() -> None:
     assert expected_switch_times(t, x, magnet_positions()[0][:10], 1.0) == []
 
 
-# --------------------------------------------------------------------------------------------------
-# static_tilt_prediction (S3)
+# The static tilt under controller (b): procedures.equilibrium against an independent nonlinear solve (S3)
 # --------------------------------------------------------------------------------------------------
 
 KP, K_MAG, GAP, MASS = 1500.0, 0.41e-3, 5e-3, 60.0
@@ -279,9 +279,11 @@ def _load_wrench(m_l: float, x_l: float = 0.25, y_l: float = 0.25) -> np.ndarray
     return -m_l * G * np.array([1.0, y_l, -x_l])
 
 
-def _predict(wrench: np.ndarray) -> np.ndarray:
-    return static_tilt_prediction(kp_a_per_m=KP, k_mag=K_MAG, gap_m=GAP, nominal_forces_n=FN, dx=DX, dy=DY,
-                                  load_wrench=wrench)
+def _predict(m_l: float, x_l: float = 0.25, y_l: float = 0.25) -> np.ndarray:
+    """The static pose procedures.equilibrium solves for controller (b) and this load (no sensor bias)."""
+    cfg = load_config(None, ["controller.kind=proposed", f"load.mass_kg={m_l}", f"load.x_m={x_l}",
+                             f"load.y_m={y_l}"])
+    return equilibrium.solve(equilibrium.case_from_config(cfg, bias_known=False), pose_control=False).pose
 
 
 def _nonlinear_equilibrium(wrench: np.ndarray) -> np.ndarray:
@@ -304,47 +306,28 @@ def _nonlinear_equilibrium(wrench: np.ndarray) -> np.ndarray:
 
 def test_static_tilt_for_the_s3_load_matches_spec() -> None:
     """SPEC S3: 10 kg at (+0.25, +0.25) m -> heave about -0.16 mm, pitch about +0.6 mrad, roll about
-    -0.17 mrad (accept 15 %: the spec's values are rounded and from the nonlinear run)."""
-    z, p, q = _predict(_load_wrench(10.0))
+    -0.17 mrad (accept 15 %: the spec's values are rounded)."""
+    z, p, q = _predict(10.0)
     assert z == pytest.approx(-0.16e-3, rel=0.15)
     assert p == pytest.approx(-0.17e-3, rel=0.15)
     assert q == pytest.approx(0.6e-3, rel=0.15)
 
 
-def test_static_tilt_matches_nonlinear_equilibrium() -> None:
-    """The linear prediction agrees with the nonlinear static equilibrium to first order: within 6 % for the
-    10 kg load (deflection ~0.2 mm / 5 mm gap, with the sqrt current law) and ten times closer for 1 kg."""
-    errs = []
-    for m_l in (10.0, 1.0):
-        wrench = _load_wrench(m_l)
-        lin, nl = _predict(wrench), _nonlinear_equilibrium(wrench)
-        err = np.max(np.abs(lin - nl) / np.abs(nl))
-        errs.append(err)
-    assert errs[0] < 0.06
-    assert errs[1] < 0.15 * errs[0]
-
-
-def test_static_tilt_scales_linearly_with_load() -> None:
-    base = _predict(_load_wrench(10.0))
-    np.testing.assert_allclose(_predict(_load_wrench(20.0)), 2 * base, rtol=1e-12)
-    np.testing.assert_allclose(_predict(_load_wrench(2.5)), 0.25 * base, rtol=1e-12)
-    np.testing.assert_allclose(_predict(np.zeros(3)), np.zeros(3), atol=1e-20)
+@pytest.mark.parametrize(("m_l", "x_l", "y_l"), [(10.0, 0.25, 0.25), (1.0, 0.25, 0.25), (25.0, -0.4, 0.1)])
+def test_static_tilt_matches_an_independent_nonlinear_equilibrium(m_l: float, x_l: float, y_l: float) -> None:
+    got, want = _predict(m_l, x_l, y_l), _nonlinear_equilibrium(_load_wrench(m_l, x_l, y_l))
+    np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-10)
 
 
 def test_static_tilt_signs_and_symmetry() -> None:
     """A load at the centre only sinks the tray; at +x it pitches the front down (q > 0), at +y it rolls the
     left side down (p < 0). At x_cg = 0 the magnet layout is symmetric, so the axes decouple."""
-    z, p, q = _predict(_load_wrench(10.0, 0.0, 0.0))
-    assert z < 0 and p == pytest.approx(0.0, abs=1e-15) and q == pytest.approx(0.0, abs=1e-15)
-    z, p, q = _predict(_load_wrench(10.0, 0.25, 0.0))
-    assert q > 0 and p == pytest.approx(0.0, abs=1e-15)
-    z, p, q = _predict(_load_wrench(10.0, 0.0, 0.25))
-    assert p < 0 and q == pytest.approx(0.0, abs=1e-15)
-    # Heave stiffness: sum over the 8 magnets of Kp b_k - a_k.
-    i0 = bias_currents(FN, GAP, K_MAG)
-    k_heave = np.sum(KP * 2 * K_MAG * i0 / GAP**2 - 2 * K_MAG * i0**2 / GAP**3)
-    z, _, _ = _predict(_load_wrench(10.0, 0.0, 0.0))
-    assert z == pytest.approx(-10.0 * G / k_heave, rel=1e-12)
+    z, p, q = _predict(10.0, 0.0, 0.0)
+    assert z < 0 and p == pytest.approx(0.0, abs=1e-12) and q == pytest.approx(0.0, abs=1e-12)
+    z, p, q = _predict(10.0, 0.25, 0.0)
+    assert q > 0 and p == pytest.approx(0.0, abs=1e-12)
+    z, p, q = _predict(10.0, 0.0, 0.25)
+    assert p < 0 and q == pytest.approx(0.0, abs=1e-12)
 
 
 def _descending_trace(pitch_rate_rad_s: float) -> Trace:
