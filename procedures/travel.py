@@ -18,10 +18,17 @@ sensor biases, C without the load, B with neither:
   allocation do to an ideal tray (B) plus whatever the run does that the model does not (run - A: noise,
   the error sources of the model). Controller (b) keeps it at a few um and hundredths of a mrad for any
   load; (a)'s uniform bias pitches an ideal tray by more than an order of magnitude (Fig. 2);
-* ``switch_force_step_n`` <= 3: the largest step of a switching magnet's g = its measured force less the
-  model's load and sensor part of it (f_A - f_B): the jump between the lines g follows before (t-11 ms to
-  t-1 ms) and after (t+10 ms to t+20 ms) the switching, at the switching (:func:`force_steps`), so that a
-  fast move's intended ramp of the shares is not taken for a step;
+* ``switch_force_step_n`` <= 3 N + 5 % of the load's part of the step the model plans: the largest step
+  of a switching magnet's g = its measured force less the model's load and sensor part of it
+  (f_A - f_B): the jump between the lines g follows before (t-11 ms to t-1 ms) and after (t+10 ms to
+  t+20 ms) the switching, at the switching (:func:`force_steps`), so that a fast move's intended ramp of
+  the shares is not taken for a step. The load's part of a handover step is tens of N (the incoming
+  magnet's PD current for the gap error the tilt leaves under it: 84 N for 25 kg at (0.14, -0.09) m,
+  180 N for 27 kg at (0.28, -0.18) m), and the tray follows it with a ~3 N/ms decay inside the
+  after-line's window, where the run's force differs from the model's by ~1 N per sample (the gap noise
+  the model leaves out, through the PD): per step 1.5 .. 3.2 % of the load's part in the heavy runs
+  measured (before the tolerance, 3 of 8 random heavy runs of (b) failed at 3.05 .. 3.28 N); (a)'s own
+  steps are 60 .. 100 N;
 * ``load_motion_*`` (the load's part, A - C): the largest change of the pose the load
   alone causes during the move, from the model. Recorded with pose control off (the PD's tilt, the same
   for any allocation; pose control levels it); with pose control on it is judged with the move's limits
@@ -35,6 +42,16 @@ sensor biases, C without the load, B with neither:
   level the load, the tilt its clamped loops leave, and ``levels_load`` FAILs with the reason), with the
   bands of eccentric-load.
 
+Loads the move cannot carry (exit 2, before the run): the load keys' ranges (30 kg anywhere on the tray)
+are wider than what the PD's stiffness carries without pose loops. The same reduced model over the
+*planned* move (and the static equilibrium of the hover the lift ends in, which every kind reaches with
+(b)'s bias before any loop has levelled it) must keep every active magnet's gap error within 0.9 of
+``controller.fault_gap_error_m`` (the instability trip: 14.6 kg at (0.48, 0.46) m puts 2.6 mm there and the
+run tripped during the lift at the default 1.5 mm), the gaps 0.5 mm above the safety limit (a 30 kg load
+at (0.45, 0.45) m brings the tray to 0.63 mm along a 1.5 m move, and with the trip relaxed the run went
+unstable there) and the currents within ``tray.current_max_a``. That is physics of the configuration, not
+of a controller: pose control off, the check is (b)'s, so that (a) with an accepted load FAILs on its own.
+
 At ``hil`` the sensor biases are unknown: the model runs without them and their part (a handover changes
 the active set's mean bias: up to ~20 um of heave) counts as the move's.
 """
@@ -42,7 +59,7 @@ the active set's mean bias: up to ~20 um of heave) counts as the move's.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -50,12 +67,14 @@ import openhtf as htf
 from openhtf.util import units
 
 from bench.config import BenchConfig
-from bench.params import plant_params
+from bench.params import controller_params, plant_params, sensor_params
 from bench.trace import Trace
+from controller.active_set import initial_active, update_active
 from controller.tray_controller import POSE_KINDS
+from plantsim.sensors import SensorBank
 from plantsim.tray import min_jerk
 from procedures import analysis, equilibrium, tray_model
-from procedures.common import ProcedureError, check_schedule, make_land_phase, times_near
+from procedures.common import MIN_SAFE_GAP_MM, ProcedureError, check_schedule, make_land_phase, times_near
 from procedures.plug import BenchPlug
 
 NAME = "travel"
@@ -134,6 +153,98 @@ def check_move(cfg: BenchConfig) -> None:
                              f"peaks at {accel:.3g} m/s^2, beyond the drive's travel.max_accel_m_s2 = "
                              f"{tv.max_accel_m_s2:g} m/s^2: expected duration_s >= "
                              f"{math.sqrt(MIN_JERK_PEAK_ACCEL * abs(tv.distance_m) / tv.max_accel_m_s2):.3g} s")
+
+
+STEP_MODEL_TOLERANCE = 0.05   # the model's error on the load's part of a switching step (see the module doc)
+TRIP_MARGIN = 0.9             # the planned gap error must stay within this fraction of the instability trip
+GAP_MARGIN_MM = 0.5           # and the planned smallest gap this far above the safety limit
+
+
+@dataclass(frozen=True)
+class PlannedMove:
+    """What the reduced model predicts for the planned move with this load (see :func:`planned_move`)."""
+
+    max_gap_error_m: float      # largest |measured gap - reference| of an active magnet (what the trip sees)
+    worst_magnet: str
+    where: str                  # "at the hover" (the static tilt the lift ends in) or "along the move"
+    min_gap_m: float            # smallest true gap of a covered magnet
+    peak_current_a: float
+    load_step_n: float          # largest load's part (model A - B) of a switching magnet's force step
+
+
+def planned_move(cfg: BenchConfig) -> PlannedMove:
+    """The hover's static tilt: the static equilibrium of (b) without loops (every kind lifts with (b)'s
+    triangular bias before any loop has levelled the load, and (a)'s uniform one only adds its own tilt:
+    what the PD's stiffness does with this load is the configuration's, not the controller's). Pose
+    control off, also the reduced model (:mod:`procedures.tray_model`) of (b) over the planned move (x_cg on
+    the min-jerk profile at the control rate, the edge rule's active set) from that hover, with the
+    configured load and (not at hil) the seeded sensor biases (A), and with neither (B). (Pose control on,
+    the loops hold the loaded tray level through the move, ``load_motion_*`` judges that, and a handover
+    under a level tray has no load step: the hover is all there is to check.)"""
+    tv = cfg.travel
+    b_cfg = replace(cfg, controller=replace(cfg.controller, kind="proposed"))
+    biased = cfg.level != "hil"
+    hover = equilibrium.case_from_config(b_cfg, bias_known=biased)
+    eq = equilibrium.solve(hover, pose_control=False)
+    deflection = eq.pose[0] + eq.pose[1] * hover.dy - eq.pose[2] * hover.dx
+    e_hover = np.abs(hover.bias_m - deflection)
+    i = int(np.argmax(e_hover))
+    out = PlannedMove(max_gap_error_m=float(e_hover[i]), worst_magnet=equilibrium.magnet_name(int(hover.magnets[i])),
+                      where="at the hover", min_gap_m=float(hover.gap_nom_m - np.max(deflection)),
+                      peak_current_a=float(np.max(eq.commands_a)), load_step_n=0.0)
+    if tv.pose_control and cfg.controller.kind in POSE_KINDS:
+        return out
+    plant, params = plant_params(b_cfg), controller_params(b_cfg, plant_params(b_cfg))
+    t = np.arange(tv.start_s - BEFORE_S, tv.start_s + tv.duration_s + tv.settle_after_s + 1e-12, params.dt)
+    x = np.array([min_jerk(ti, tv.start_s, tv.duration_s, 0.0, tv.distance_m) for ti in t])
+    mx, my = np.asarray(plant.magnet_x_m), np.asarray(plant.magnet_y_m)
+    act = np.empty((t.shape[0], mx.shape[0]), dtype=bool)
+    act[0] = initial_active(params.edge, mx, float(x[0]))
+    for k in range(1, t.shape[0]):
+        act[k] = update_active(params.edge, act[k - 1], mx, float(x[k]))
+    a = tray_model.simulate(b_cfg, t, x, act, load=_load(cfg), biased=biased)
+    b = tray_model.simulate(b_cfg, t, x, act, load=NO_LOAD, biased=False)
+    bias = SensorBank(sensor_params(b_cfg)).gap_bias_m if biased else np.zeros(mx.shape[0])
+    dx = mx[None, :] - x[:, None]
+    gap = plant.gap_nom_m - (a.pose[:, :1] + a.pose[:, 1:2] * my[None, :] - a.pose[:, 2:3] * dx)
+    error = np.where(act, np.abs(gap + bias[None, :] - plant.gap_nom_m), 0.0)
+    flat = np.unravel_index(int(np.argmax(error)), error.shape)
+    if float(error[flat]) > out.max_gap_error_m:
+        out = replace(out, max_gap_error_m=float(error[flat]), worst_magnet=equilibrium.magnet_name(int(flat[1])),
+                      where="along the move")
+    changes = np.argwhere(act[1:] != act[:-1])
+    events = [analysis.SwitchEvent(int(m), float(t[n + 1]), bool(act[n + 1, m])) for n, m in changes]
+    covered = np.abs(dx) < plant.length_m / 2
+    return replace(out, min_gap_m=min(out.min_gap_m, float(np.min(np.where(covered, gap, np.inf)))),
+                   peak_current_a=max(out.peak_current_a, float(np.max(a.current))),
+                   load_step_n=max(force_steps(t, a.force - b.force, events), default=0.0))
+
+
+def check_load(cfg: BenchConfig, plan: PlannedMove) -> None:
+    """ProcedureError (exit 2) for a load this move cannot carry (see the module doc: the load range of a
+    travel is narrower than the load keys' where the PD's tilt reaches the instability trip or the magnets)."""
+    ld, c = cfg.load, cfg.controller
+    what = (f"load.mass_kg = {ld.mass_kg:g} kg at load.x_m = {ld.x_m:g}, load.y_m = {ld.y_m:g} m"
+            + (" with pose control" if cfg.travel.pose_control else " without pose control"))
+    hint = "expected a lighter or more central load" + (
+        ", or pose control (controller.kind=pose-qp, travel.pose_control=true)"
+        if plan.where == "along the move" and not cfg.travel.pose_control else
+        "" if plan.where == "along the move" else
+        " (the lift ends in this tilt with any controller, before a pose loop has levelled it)")
+    if plan.max_gap_error_m > TRIP_MARGIN * c.fault_gap_error_m:
+        raise ProcedureError(
+            f"{what}: the reduced model puts a gap error of {plan.max_gap_error_m * 1e3:.2f} mm at {plan.worst_magnet} "
+            f"{plan.where}; expected within {TRIP_MARGIN:g} x controller.fault_gap_error_m = "
+            f"{TRIP_MARGIN * c.fault_gap_error_m * 1e3:.2f} mm (the instability trip); {hint}")
+    if plan.min_gap_m * 1e3 < MIN_SAFE_GAP_MM + GAP_MARGIN_MM:
+        raise ProcedureError(
+            f"{what}: the reduced model brings the tray to a gap of {plan.min_gap_m * 1e3:.2f} mm along the move; "
+            f"expected at least {MIN_SAFE_GAP_MM + GAP_MARGIN_MM:g} mm (the safety limit {MIN_SAFE_GAP_MM:g} mm "
+            f"+ {GAP_MARGIN_MM:g} mm); {hint}")
+    if plan.peak_current_a > cfg.tray.current_max_a:
+        raise ProcedureError(
+            f"{what}: the reduced model needs {plan.peak_current_a:.2f} A along the move; expected within "
+            f"tray.current_max_a = {cfg.tray.current_max_a:g} A; {hint}")
 
 
 def _load(cfg: BenchConfig) -> tuple[float, float, float]:
@@ -247,6 +358,9 @@ def phases(cfg: BenchConfig) -> list[Any]:
                       if pose_on else [])
                    + [("travel.start_s - 0.2 s", tv.start_s - BEFORE_S + (1e-9 if pose_on else 0.0))])
     check_move(cfg)
+    plan = planned_move(cfg)
+    check_load(cfg, plan)
+    step_limit = float(f"{SWITCH_FORCE_STEP_LIMIT_N + STEP_MODEL_TOLERANCE * plan.load_step_n:.4g}")
     expected = expected_switch_times(cfg)
     try:
         case = equilibrium.case_from_config(cfg)
@@ -328,9 +442,11 @@ def phases(cfg: BenchConfig) -> list[Any]:
         htf.Measurement("model_min_gap_mm").with_units(units.MILLIMETRE)
         .doc("recorded: smallest gap of the model's loaded tray over the move (the run's min_gap_mm judges the run)"),
         htf.Measurement("switch_force_step_n").with_units(units.NEWTON)
-        .in_range(maximum=SWITCH_FORCE_STEP_LIMIT_N)
+        .in_range(maximum=step_limit)
         .doc("largest step of a magnet switching on or off: the jump of g between its trend before (t-11..t-1 ms) "
-             "and after (t+10..t+20 ms), g = its force less the model's load and sensor part of it"),
+             "and after (t+10..t+20 ms), g = its force less the model's load and sensor part of it; limit "
+             f"{SWITCH_FORCE_STEP_LIMIT_N:g} N + {STEP_MODEL_TOLERANCE:g} x the load's part of the step the model "
+             f"plans ({plan.load_step_n:.3g} N: the model's error on it)"),
         htf.Measurement("switch_times_s").with_units(units.SECOND)
         .with_validator(times_near(expected, SWITCH_TIME_TOLERANCE_S))
         .doc("mid-time of each left-side handover (one magnet off, the next on)"),

@@ -55,10 +55,12 @@ MAX_SUBSTEP_S = 0.5e-3
 
 @dataclass(frozen=True)
 class ModelRun:
-    """The model's pose (n, 3) [m, rad] and magnet forces (n, 20) [N] at the run's samples."""
+    """The model's pose (n, 3) [m, rad], magnet forces (n, 20) [N] and coil currents (n, 20) [A] at the
+    run's samples."""
 
     pose: FloatArray
     force: FloatArray
+    current: FloatArray
 
 
 def simulate(cfg: BenchConfig, t: FloatArray, x_cg: FloatArray, active: BoolArray, *,
@@ -110,7 +112,7 @@ def simulate(cfg: BenchConfig, t: FloatArray, x_cg: FloatArray, active: BoolArra
     state = TrayState(pose=pose, rate=np.zeros(3), currents=cmd0.copy())
     pending = [cmd0.copy() for _ in range(delay)]
     e_prev, d_filt, was = e0.copy(), np.zeros(mx.shape[0]), active[0].copy()
-    out_pose, out_force = np.empty((n, 3)), np.empty((n, mx.shape[0]))
+    out_pose, out_force, out_current = np.empty((n, 3)), np.empty((n, mx.shape[0])), np.empty((n, mx.shape[0]))
     for k in range(n):
         x, mask = float(x_cg[k]), active[k]
         dx = mx - x
@@ -132,6 +134,7 @@ def simulate(cfg: BenchConfig, t: FloatArray, x_cg: FloatArray, active: BoolArra
         applied = pending.pop(0)
         out_pose[k] = state.pose
         out_force[k] = plant.forces(state, x)
+        out_current[k] = state.currents
         if k + 1 < n:
             span = float(t[k + 1] - t[k])
             subs = max(1, math.ceil(span / MAX_SUBSTEP_S - 1e-9))
@@ -140,4 +143,4 @@ def simulate(cfg: BenchConfig, t: FloatArray, x_cg: FloatArray, active: BoolArra
                 xa = x + (float(x_cg[k + 1]) - x) * s / subs
                 xb = x + (float(x_cg[k + 1]) - x) * (s + 1) / subs
                 state = plant.step(state, applied, h, xa, xb)
-    return ModelRun(out_pose, out_force)
+    return ModelRun(out_pose, out_force, out_current)
