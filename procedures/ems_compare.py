@@ -139,6 +139,10 @@ def captured_interval(offsets: list[float], ok: list[bool]) -> tuple[float, floa
 def make_roa_phase(cfg: BenchConfig) -> Any:
     plant = ems_plant_params(cfg)
     ms = []
+    criterion = (f"captured: released at rest at z0 + offset, after ems.roa_run_s = {cfg.ems.roa_run_s:g} s within "
+                 "0.5 mm of z0, still (spread < 0.1 mm over the last 0.1 s) and in contact with neither stop "
+                 f"(gap > the rail contact {plant.gap_contact_m * 1e3:g} mm and gap + rail < the lower stop "
+                 f"{plant.rest_depth_m * 1e3:g} mm over that last 0.1 s); touching a stop on the way is allowed")
     for name, c in supplies(cfg):
         hold_mm = (ems_plant_params(c).max_hold_gap_m() - plant.gap_nom_m) * 1e3
         for d in DESIGNS:
@@ -146,11 +150,13 @@ def make_roa_phase(cfg: BenchConfig) -> Any:
             ms.append(htf.Measurement(f"{p}_lo_mm").with_units(units.MILLIMETRE)
                       .in_range(maximum=-SMALL_OFFSET_MM).doc(
                           f"most negative captured offset (contiguous from -{SMALL_OFFSET_MM} mm, bisected to "
-                          f"{ROA_RESOLUTION_MM} mm; see the module doc for the capture criterion)"))
+                          f"{ROA_RESOLUTION_MM} mm, walked on to the physical stop past ems.roa_min_mm); "
+                          + criterion))
             hi = htf.Measurement(f"{p}_hi_mm").with_units(units.MILLIMETRE)
             hi = hi.in_range(SMALL_OFFSET_MM, round(hold_mm, 4) if np.isfinite(hold_mm) else None)
-            ms.append(hi.doc("most positive captured offset (contiguous, bisected)" + (
-                f"; the supply cannot hold beyond +{hold_mm:.2f} mm" if np.isfinite(hold_mm) else "")))
+            hold_doc = f"; the supply cannot hold beyond +{hold_mm:.2f} mm" if np.isfinite(hold_mm) else ""
+            ms.append(hi.doc("most positive captured offset (contiguous, bisected, walked on to the physical stop "
+                             f"past ems.roa_max_mm){hold_doc}; {criterion}"))
             for side in ("lo", "hi"):
                 ms.append(htf.Measurement(f"{p}_{side}_at_stop").doc(
                     "recorded: every offset up to the physical stop is captured (the boundary is the stop)"))
