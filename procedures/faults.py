@@ -12,9 +12,15 @@ Every fault procedure injects its fault after the lift and records, from the tru
 * ``peak_current_a``: the largest true coil current after the fault, at most the driver limit.
 * ``min_gap_mm``: no magnet contact (>= 1 mm) over the run.
 * ``time_to_safe_s``: from the fault to the tray resting on its pads (every corner within 0.3 mm of the
-  floor) with every current below 50 mA for the rest of the run. Bounded by the response: controlled
-  landing = grace and detection (<= 0.1 s) + the 1.5 s ramp + 0.2 s coil-off ramp; watchdog landing =
-  20 ms timeout + 8 A at 20 A/s (0.4 s) + the fall; a drop = the fall (~0.05 s) and the bounce.
+  floor) with every current below 50 mA for the rest of the run. Bounded by the response
+  (:func:`time_to_safe_limit_s`): controlled landing = grace and detection (<= 0.1 s) + the landing ramp
+  (``controller.lift_duration_s``) + 0.2 s coil-off ramp + 0.7 s; watchdog landing = 10 ms timeout +
+  ``tray.current_max_a`` at 400 A/s + the fall; a drop = the fall (~0.05 s) and the bounce (1 s at least).
+
+For any configuration inside the declared ranges: the fault comes 1 s after the lift ramp ends
+(:func:`fault_s`), the run observes the limit plus 0.5 s, the drop's speed limit includes the load
+(:func:`drop_speed_limit_mm_s`), and a load the PD alone tilts beyond the instability trip at the hover is
+refused (exit 2: ``procedures.travel.check_load``), since the run would end in the lift, not in the fault.
 * ``record_complete``: every period of the run is in the record (MIL: the trace; CAN levels: the rows
   files of both processes, readable) and the fault is in the events.
 * ``cause``: what the record says happened (the controller's latched fault or the process death).
@@ -37,22 +43,57 @@ from procedures.common import MIN_SAFE_GAP_MM, ProcedureError, corner_heights, p
 from procedures.plug import BenchPlug
 
 LIFT_S = 0.5
-FAULT_S = 3.0
-OBSERVE_S = 3.0          # a controlled landing: grace + 1.5 s ramp + 0.2 s coil-off ramp, with margin
-OBSERVE_DROP_S = 1.5     # a drop or a watchdog landing: well under 1 s
+HOVER_BEFORE_FAULT_S = 1.0   # levitated this long before the fault (the lift ramp is controller.lift_duration_s)
 CONTROLLED_LANDING_MM_S = 20.0
 DROP_MARGIN = 1.25
 PAD_TOLERANCE_M = 0.3e-3
 SAFE_CURRENT_A = 0.05
-TIME_TO_SAFE_CONTROLLED_S = 2.5
-TIME_TO_SAFE_DROP_S = 1.0
+COIL_OFF_RAMP_S = 0.2        # the controller's coil-off ramp after a landing
+SAFE_MARGIN_CONTROLLED_S = 0.7
+DROP_SETTLE_S = 0.58         # a drop: the fall (~0.05 s) and the bounce on the pads, with margin
 DETECTION_LIMIT_S = 0.1
 
 
+def fault_s(cfg: BenchConfig) -> float:
+    """The fault's time: the lift at LIFT_S, its ramp, then HOVER_BEFORE_FAULT_S of hover (3 s by default)."""
+    return LIFT_S + cfg.controller.lift_duration_s + HOVER_BEFORE_FAULT_S
+
+
+def time_to_safe_limit_s(cfg: BenchConfig, controlled: bool) -> float:
+    """Controlled landing: detection (<= 0.1 s) + the landing ramp (``controller.lift_duration_s``) + the
+    coil-off ramp + 0.7 s (2.5 s by default); a drop or a watchdog landing: the watchdog's timeout and its
+    ramp of ``tray.current_max_a`` to zero, plus the fall and the bounce (1.0 s by default)."""
+    if controlled:
+        return round(DETECTION_LIMIT_S + cfg.controller.lift_duration_s + COIL_OFF_RAMP_S + SAFE_MARGIN_CONTROLLED_S,
+                     3)
+    from drivers.nodes import CoilDriverParams
+    node = CoilDriverParams()
+    ramp = cfg.tray.current_max_a / node.watchdog_ramp_a_per_s
+    return round(max(1.0, node.watchdog_timeout_s + ramp + DROP_SETTLE_S), 3)
+
+
+def observe_s(cfg: BenchConfig, controlled: bool) -> float:
+    """How long the run goes on after the fault: the time-to-safe limit plus 0.5 s (3.0 / 1.5 s by default)."""
+    return time_to_safe_limit_s(cfg, controlled) + 0.5
+
+
 def drop_speed_limit_mm_s(cfg: BenchConfig) -> float:
-    """An edge drop from the hover gap (the plate pivoting on its other edge), plus 25 %: the pads' rating."""
+    """An edge drop from the hover gap (the plate pivoting on one of its edges), plus 25 %: the pads' rating.
+
+    A rigid plate of mass M (uniform, span D across the pivot) with the point load m at rho D from the
+    pivot edge, released from the hover gap h at the far edge: energy g h (M / 2 + m rho) = omega^2 D^2
+    (M / 3 + m rho^2) / 2, so the far edge lands at v^2 = g h (M + 2 m rho) / (M / 3 + m rho^2): 3 g h
+    without a load (384 mm/s at h = 5 mm), more with a load near the pivot (a heavy load there swings the
+    light far edge: 30 kg at rho = 0.29 on the 60 kg tray, +7 %), never less than the level drop 2 g h. The
+    largest over the four edges."""
     plant = plant_params(cfg)
-    return round(math.sqrt(3 * 9.81 * (plant.gap_landed_m - plant.gap_nom_m)) * 1e3 * DROP_MARGIN, 1)
+    h = plant.gap_landed_m - plant.gap_nom_m
+    big_m, m = plant.mass_kg, cfg.load.mass_kg
+    worst = 3.0
+    for span, pos in ((plant.width_m, cfg.load.y_m), (plant.length_m, cfg.load.x_m)):
+        for rho in (0.5 + pos / span, 0.5 - pos / span):
+            worst = max(worst, (big_m + 2 * m * rho) / (big_m / 3 + m * rho**2))
+    return round(math.sqrt(worst * 9.81 * h) * 1e3 * DROP_MARGIN, 1)
 
 
 class Contains:
@@ -91,8 +132,11 @@ def make_fault_phases(cfg: BenchConfig, *, name: str, controlled: bool, cause: t
     observe, judge. ``controlled``: the fault must end in a ramp landing, else a drop is allowed."""
     if needs_processes and cfg.level == "mil":
         raise ProcedureError(f"{name} kills a bench process, so it needs level 'sil' (got 'mil')")
+    from procedures import travel
+    travel.check_load(cfg, travel.hover_plan(cfg))
     speed_limit = CONTROLLED_LANDING_MM_S if controlled else drop_speed_limit_mm_s(cfg)
-    safe_limit = TIME_TO_SAFE_CONTROLLED_S if controlled else TIME_TO_SAFE_DROP_S
+    safe_limit = time_to_safe_limit_s(cfg, controlled)
+    t_fault = fault_s(cfg)
     extra = [htf.Measurement("detection_s").with_units(units.SECOND).in_range(maximum=DETECTION_LIMIT_S)
              .doc("from the kill to the supervisor noticing the death")] if needs_processes else []
 
@@ -115,12 +159,12 @@ def make_fault_phases(cfg: BenchConfig, *, name: str, controlled: bool, cause: t
         bench.run_until(LIFT_S)
         bench.mark("lift")
         bench.levitate()
-        bench.run_until(FAULT_S)
+        bench.run_until(t_fault)
         bench.mark(f"fault: {name}")
         detection = inject(bench)
-        bench.run_until(FAULT_S + (OBSERVE_S if controlled else OBSERVE_DROP_S))
+        bench.run_until(t_fault + observe_s(cfg, controlled))
         tr = bench.trace
-        for key, value in response_figures(tr, cfg, FAULT_S).items():
+        for key, value in response_figures(tr, cfg, t_fault).items():
             setattr(test.measurements, key, value)
         test.measurements.record_complete = bench.record_complete()
         test.measurements.cause = bench.fault_reason or "none recorded"
@@ -131,4 +175,4 @@ def make_fault_phases(cfg: BenchConfig, *, name: str, controlled: bool, cause: t
 
 
 def duration_s(cfg: BenchConfig) -> float:
-    return FAULT_S + OBSERVE_S + 0.5
+    return fault_s(cfg) + observe_s(cfg, True) + 0.5

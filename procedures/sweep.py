@@ -78,6 +78,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
     from bench.runner import run_procedure
+    from procedures.common import ProcedureError
 
     vary = _parse_vary(args.vary) or DEFAULT_VARY.get(args.procedure, {})
     rng = np.random.default_rng(args.seed)
@@ -96,6 +97,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             t0 = time.perf_counter()
             try:
                 res = run_procedure(args.procedure, tmp / f"run{i}", overrides=sets, progress=False, figures=False)
+            except ProcedureError as exc:        # exit 2: a configuration the procedure refuses (and says why)
+                counts["REFUSED"] += 1
+                rows.append({"values": values, "seed": seed, "outcome": "REFUSED", "error": str(exc)})
+                print(f"{i:4d} {values} seed={seed}: REFUSED {exc}", flush=True)
+                continue
             except Exception as exc:
                 counts["ERROR"] += 1
                 rows.append({"values": values, "seed": seed, "outcome": "ERROR", "error": str(exc)})

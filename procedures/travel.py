@@ -172,26 +172,32 @@ class PlannedMove:
     load_step_n: float          # largest load's part (model A - B) of a switching magnet's force step
 
 
-def planned_move(cfg: BenchConfig) -> PlannedMove:
-    """The hover's static tilt: the static equilibrium of (b) without loops (every kind lifts with (b)'s
-    triangular bias before any loop has levelled the load, and (a)'s uniform one only adds its own tilt:
-    what the PD's stiffness does with this load is the configuration's, not the controller's). Pose
-    control off, also the reduced model (:mod:`procedures.tray_model`) of (b) over the planned move (x_cg on
-    the min-jerk profile at the control rate, the edge rule's active set) from that hover, with the
-    configured load and (not at hil) the seeded sensor biases (A), and with neither (B). (Pose control on,
-    the loops hold the loaded tray level through the move, ``load_motion_*`` judges that, and a handover
-    under a level tray has no load step: the hover is all there is to check.)"""
-    tv = cfg.travel
+def hover_plan(cfg: BenchConfig) -> PlannedMove:
+    """The hover's static tilt, the static equilibrium of (b) without loops: every kind lifts with (b)'s
+    triangular bias before any loop has levelled the load, and (a)'s uniform one only adds its own tilt
+    (what the PD's stiffness does with this load is the configuration's, not the controller's)."""
     b_cfg = replace(cfg, controller=replace(cfg.controller, kind="proposed"))
-    biased = cfg.level != "hil"
-    hover = equilibrium.case_from_config(b_cfg, bias_known=biased)
+    hover = equilibrium.case_from_config(b_cfg, bias_known=cfg.level != "hil")
     eq = equilibrium.solve(hover, pose_control=False)
     deflection = eq.pose[0] + eq.pose[1] * hover.dy - eq.pose[2] * hover.dx
     e_hover = np.abs(hover.bias_m - deflection)
     i = int(np.argmax(e_hover))
-    out = PlannedMove(max_gap_error_m=float(e_hover[i]), worst_magnet=equilibrium.magnet_name(int(hover.magnets[i])),
-                      where="at the hover", min_gap_m=float(hover.gap_nom_m - np.max(deflection)),
-                      peak_current_a=float(np.max(eq.commands_a)), load_step_n=0.0)
+    return PlannedMove(max_gap_error_m=float(e_hover[i]), worst_magnet=equilibrium.magnet_name(int(hover.magnets[i])),
+                       where="at the hover", min_gap_m=float(hover.gap_nom_m - np.max(deflection)),
+                       peak_current_a=float(np.max(eq.commands_a)), load_step_n=0.0)
+
+
+def planned_move(cfg: BenchConfig) -> PlannedMove:
+    """:func:`hover_plan`; pose control off, also the reduced model (:mod:`procedures.tray_model`) of (b)
+    over the planned move (x_cg on the min-jerk profile at the control rate, the edge rule's active set)
+    from that hover, with the configured load and (not at hil) the seeded sensor biases (A), and with
+    neither (B). (Pose control on, the loops hold the loaded tray level through the move,
+    ``load_motion_*`` judges that, and a handover under a level tray has no load step: the hover is all
+    there is to check.)"""
+    tv = cfg.travel
+    b_cfg = replace(cfg, controller=replace(cfg.controller, kind="proposed"))
+    biased = cfg.level != "hil"
+    out = hover_plan(cfg)
     if tv.pose_control and cfg.controller.kind in POSE_KINDS:
         return out
     plant, params = plant_params(b_cfg), controller_params(b_cfg, plant_params(b_cfg))
@@ -221,11 +227,13 @@ def planned_move(cfg: BenchConfig) -> PlannedMove:
 
 
 def check_load(cfg: BenchConfig, plan: PlannedMove) -> None:
-    """ProcedureError (exit 2) for a load this move cannot carry (see the module doc: the load range of a
-    travel is narrower than the load keys' where the PD's tilt reaches the instability trip or the magnets)."""
+    """ProcedureError (exit 2) for a load the tray cannot carry through this run (see the module doc: the
+    load range is narrower than the load keys' where the PD's tilt reaches the instability trip or the
+    magnets); ``plan`` from :func:`planned_move` or, without a move, :func:`hover_plan`."""
     ld, c = cfg.load, cfg.controller
     what = (f"load.mass_kg = {ld.mass_kg:g} kg at load.x_m = {ld.x_m:g}, load.y_m = {ld.y_m:g} m"
-            + (" with pose control" if cfg.travel.pose_control else " without pose control"))
+            + ("" if plan.where == "at the hover" else
+               " with pose control" if cfg.travel.pose_control else " without pose control"))
     hint = "expected a lighter or more central load" + (
         ", or pose control (controller.kind=pose-qp, travel.pose_control=true)"
         if plan.where == "along the move" and not cfg.travel.pose_control else
@@ -233,17 +241,17 @@ def check_load(cfg: BenchConfig, plan: PlannedMove) -> None:
         " (the lift ends in this tilt with any controller, before a pose loop has levelled it)")
     if plan.max_gap_error_m > TRIP_MARGIN * c.fault_gap_error_m:
         raise ProcedureError(
-            f"{what}: the reduced model puts a gap error of {plan.max_gap_error_m * 1e3:.2f} mm at {plan.worst_magnet} "
+            f"{what}: the model puts a gap error of {plan.max_gap_error_m * 1e3:.2f} mm at {plan.worst_magnet} "
             f"{plan.where}; expected within {TRIP_MARGIN:g} x controller.fault_gap_error_m = "
             f"{TRIP_MARGIN * c.fault_gap_error_m * 1e3:.2f} mm (the instability trip); {hint}")
     if plan.min_gap_m * 1e3 < MIN_SAFE_GAP_MM + GAP_MARGIN_MM:
         raise ProcedureError(
-            f"{what}: the reduced model brings the tray to a gap of {plan.min_gap_m * 1e3:.2f} mm along the move; "
+            f"{what}: the model brings the tray to a gap of {plan.min_gap_m * 1e3:.2f} mm {plan.where}; "
             f"expected at least {MIN_SAFE_GAP_MM + GAP_MARGIN_MM:g} mm (the safety limit {MIN_SAFE_GAP_MM:g} mm "
             f"+ {GAP_MARGIN_MM:g} mm); {hint}")
     if plan.peak_current_a > cfg.tray.current_max_a:
         raise ProcedureError(
-            f"{what}: the reduced model needs {plan.peak_current_a:.2f} A along the move; expected within "
+            f"{what}: the model needs {plan.peak_current_a:.2f} A {plan.where}; expected within "
             f"tray.current_max_a = {cfg.tray.current_max_a:g} A; {hint}")
 
 

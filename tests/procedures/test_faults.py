@@ -15,6 +15,7 @@ from bench.runner import run_procedure
 from controller.statemachine import State
 from drivers.frames import FaultInjection, FaultKind, FrameChannel, GapSample, Side
 from drivers.nodes import FaultInsertion
+from procedures import faults
 from procedures.faults import drop_speed_limit_mm_s
 from procedures.soak import soak_mil
 
@@ -46,6 +47,50 @@ def test_crash_procedure_refuses_mil(tmp_path: Path) -> None:
 def test_drop_limit_is_the_edge_drop_of_the_pads() -> None:
     cfg = load_config(overrides=["level=mil"])
     assert drop_speed_limit_mm_s(cfg) == pytest.approx(np.sqrt(3 * 9.81 * 5e-3) * 1e3 * 1.25, abs=0.1)
+
+
+def test_drop_limit_includes_the_load() -> None:
+    """Without a load the uniform plate's edge drop (3 g h); a load near a pivot edge swings the far edge
+    faster (30 kg at rho = 0.29 of the 1 m tray from the right edge: +7 % on the 60 kg tray, the most over
+    rho); a load at an edge pivots as the unloaded plate about that edge (still 3 g h); never below."""
+    def limit(*sets: str) -> float:
+        return drop_speed_limit_mm_s(load_config(overrides=["level=mil", *sets]))
+
+    unloaded = limit()
+    near = limit("load.mass_kg=30", "load.x_m=0", "load.y_m=-0.21")
+    assert near == pytest.approx(unloaded * np.sqrt((1 + 2 * 0.5 * 0.29) / (1 / 3 + 0.5 * 0.29**2) / 3), abs=0.2)
+    assert near > 1.06 * unloaded
+    assert limit("load.mass_kg=30", "load.x_m=0.5", "load.y_m=0.5") == pytest.approx(unloaded, abs=0.1)
+    assert limit("load.mass_kg=5", "load.x_m=0.1", "load.y_m=0.3") >= unloaded
+
+
+def test_fault_timing_follows_the_configuration() -> None:
+    """The defaults keep the figures the limits were set with (fault at 3 s, safe within 2.5 s / 1.0 s,
+    observed 3.0 s / 1.5 s); a slower lift ramp moves the fault and lengthens the controlled landing."""
+    cfg = load_config(overrides=["level=mil"])
+    assert (faults.fault_s(cfg), faults.time_to_safe_limit_s(cfg, True), faults.time_to_safe_limit_s(cfg, False),
+            faults.observe_s(cfg, True), faults.observe_s(cfg, False)) == pytest.approx((3.0, 2.5, 1.0, 3.0, 1.5))
+    slow = load_config(overrides=["level=mil", "controller.lift_duration_s=4"])
+    assert faults.fault_s(slow) == pytest.approx(5.5) and faults.time_to_safe_limit_s(slow, True) == pytest.approx(5.0)
+
+
+def test_a_load_the_pd_tilts_to_the_trip_is_refused_before_the_run(tmp_path: Path) -> None:
+    from procedures.common import ProcedureError
+
+    with pytest.raises(ProcedureError, match=r"load\.mass_kg = 30 kg.*at the hover.*controller\.fault_gap_error_m"):
+        run_procedure("fault-coil-trip", tmp_path / "x", progress=False, figures=False,
+                      overrides=["level=mil", "load.mass_kg=30", "load.x_m=0.45", "load.y_m=0.45"])
+    assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.parametrize(("name", "sets"), [
+    ("fault-sensor-loss", ["controller.lift_duration_s=3"]),          # (the fault once came during the lift)
+    ("fault-coil-trip", ["load.mass_kg=12", "load.x_m=-0.3", "load.y_m=-0.25", "sensors.seed=5"]),
+])
+def test_fault_procedures_pass_off_the_defaults(tmp_path: Path, name: str, sets: list[str]) -> None:
+    res = run_procedure(name, tmp_path / name, overrides=["level=mil", *sets], progress=False, figures=False)
+    v = _values(res.out_dir)
+    assert res.outcome == "PASS", v
 
 
 def _hover() -> MilBench:
