@@ -224,7 +224,8 @@ def summary_table(values: Mapping[str, Any]) -> tuple[tuple[str, ...], list[tupl
 
 
 def _nan(v: Any) -> bool:
-    return isinstance(v, float) and v != v
+    """NaN, also as the record keeps it once written (OpenHTF stores a NaN measurement as the string 'nan')."""
+    return (isinstance(v, float) and v != v) or (isinstance(v, str) and v.strip().lower() == "nan")
 
 
 def _q(v: Any, unit: str) -> str:

@@ -11,7 +11,7 @@ import pytest
 from bench.cli import Paint, print_measurements
 from bench.config import load_config
 from bench.runner import Progress, RunResult, run_procedure
-from procedures import ems_compare, get_procedure
+from procedures import ems_compare, ems_initial_gap, ems_mass_step, ems_rail_bump, get_procedure
 
 SHORT = ["ems.roa_step_mm=6", "ems.roa_run_s=0.2", "ems.run_s=0.5"]
 
@@ -42,10 +42,15 @@ def test_progress_moves_through_the_sweep_and_ends_at_the_procedures_duration(ru
     _, rec = run
     cfg = load_config(None, SHORT, base=dict(get_procedure("ems-compare").defaults))
     sweep = [c for c in rec.calls if c[1].startswith("region of attraction")]
-    n_sweep = len(ems_compare.DESIGNS) * len(ems_compare.supplies(cfg)) * len(ems_compare.roa_grid_mm(cfg))
-    assert len(sweep) == n_sweep                             # every point of the sweep reports
+    # every design and supply's search reports (a walk + bisection: how many runs is known only after it)
+    labels = {f"region of attraction {d} {name}" for d in ems_compare.DESIGNS for name, _ in ems_compare.supplies(cfg)}
+    assert {c[1] for c in sweep} == labels
     assert all(b[0] > a[0] for a, b in itertools.pairwise(rec.calls))
-    assert rec.calls[-1][0] == pytest.approx(ems_compare.duration_s(cfg))
+    # the progress ends at the bench time of every run: the scenarios, then each search's runs
+    n = len(ems_compare.DESIGNS)
+    scenarios = n * sum(m.duration_s(cfg) for m in (ems_initial_gap, ems_mass_step, ems_rail_bump))
+    runs = len({(c[1], c[0]) for c in sweep})
+    assert rec.calls[-1][0] == pytest.approx(scenarios + runs * cfg.ems.roa_run_s, abs=cfg.ems.roa_run_s)
 
 
 def test_the_console_prints_the_design_table(run: tuple[RunResult, Recorder],
