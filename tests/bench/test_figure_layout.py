@@ -22,8 +22,9 @@ from bench.figures import build_figures
 from bench.runner import RunResult, run_procedure
 from procedures import get_procedure
 
-ECCENTRIC_SHORT = ["eccentric.lift_s=0.5", "eccentric.pose_on_s=3.5", "eccentric.pose_off_s=10", "eccentric.land_s=12",
-                   "eccentric.end_s=14"]
+# (the shortest schedule eccentric-load accepts: the loops converged 12 s after pose on, 5 s of residual before off)
+ECCENTRIC_SHORT = ["eccentric.lift_s=0.5", "eccentric.pose_on_s=3.5", "eccentric.pose_off_s=20.5",
+                   "eccentric.land_s=22", "eccentric.end_s=24.5"]
 TRAY_RUNS = {
     "levitation-mil": ("levitation", ["level=mil", "levitation.hold_s=1"]),
     "travel-mil": ("travel", ["level=mil"]),
