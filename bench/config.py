@@ -26,7 +26,7 @@ from urllib.parse import urlsplit
 
 from plantsim.clock import OverrunPolicy
 
-ControllerKind = Literal["pd", "proposed", "pose", "local-integrators"]
+ControllerKind = Literal["pd", "proposed", "pose", "pose-qp", "local-integrators"]
 Level = Literal["mil", "sil", "hil"]
 Interface = Literal["remote", "virtual", "socketcan", "udp_multicast"]
 Clock = Literal["lockstep", "realtime"]
@@ -51,7 +51,8 @@ class ControllerConfig:
     """Which control law runs and its gains (SPEC section 2, Controllers)."""
 
     kind: ControllerKind = field(default="proposed",
-                                 metadata={"doc": "pd | proposed | pose | local-integrators"})
+                                 metadata={"doc": "pd | proposed | pose | pose-qp (pose loops on an allocation "
+                                                  "within the coil limits) | local-integrators"})
     kp_a_per_m: float = field(default=1500.0,
                               metadata=_rng(0.0, 1e5, lo_open=True, doc="PD proportional gain"))
     kd_a_s_per_m: float = field(default=10.0, metadata=_rng(0.0, 1e3, doc="PD derivative gain"))
@@ -63,11 +64,16 @@ class ControllerConfig:
                                         metadata=_rng(0.0, 1e8, doc="pose: pitch integral gain"))
     ki_local_a_per_m_s: float = field(default=3.0e4,
                                       metadata=_rng(0.0, 1e8, doc="per-magnet integrator gain"))
-    alpha_max: float = field(default=0.5, metadata=_rng(0.0, 0.9, doc="roll split clamp |alpha|"))
-    fq_max_fraction: float = field(default=0.45, metadata=_rng(0.0, 0.5, doc="|F_q| <= this * F (1-|alpha|)"))
+    alpha_max: float = field(default=0.5, metadata=_rng(0.0, 0.9, doc=(
+        "pose: roll split clamp |alpha| (pose-qp clamps at the geometry's wrench bound, |alpha| <= 1)")))
+    fq_max_fraction: float = field(default=0.45, metadata=_rng(0.0, 0.5, doc=(
+        "pose: |F_q| <= this * F (1-|alpha|) (pose-qp: |F_q| <= 1.5 F, the geometry's bound)")))
     edge_hysteresis_m: float = field(default=0.002, metadata=_rng(0.0, 0.05, doc="active-set switching band"))
     lift_duration_s: float = field(default=1.5, metadata=_rng(0.1, 10.0, doc="cosine gap ramp for lift/land"))
     fault_gap_error_m: float = field(default=1.5e-3, metadata=_rng(1e-4, 5e-3, doc="instability trip level"))
+    qp_headroom_a: float = field(default=0.1, metadata=_rng(0.0, 10.0, doc=(
+        "pose-qp: bias currents within [this, tray.current_max_a - this] (PD authority kept both ways); "
+        "below half the current limit")))
 
 
 @dataclass(frozen=True)
@@ -119,11 +125,20 @@ class EstimatorConfig:
 class TravelConfig:
     """Minimum-jerk move of the tray centre (SPEC S2)."""
 
-    distance_m: float = field(default=0.5, metadata=_rng(-1.0, 1.5, doc="move length"))
+    distance_m: float = field(default=0.5, metadata=_rng(-0.125, 1.625, doc=(
+        "move length from x_cg = 0; the track span where every position within L/2 of the tray centre has a "
+        "magnet (procedures.travel.travel_span_m)")))
     start_s: float = field(default=3.09, metadata=_rng(0.0, 600.0, doc="move start (bench time)"))
     duration_s: float = field(default=6.43, metadata=_rng(0.1, 600.0, doc="move duration"))
     lift_s: float = field(default=1.0, metadata=_rng(0.0, 600.0, doc="lift command time (bench time)"))
     settle_after_s: float = field(default=1.0, metadata=_rng(0.0, 60.0, doc="hold after the move, then land"))
+    max_speed_m_s: float = field(default=1.5, metadata=_rng(0.0, 10.0, lo_open=True, doc=(
+        "the travel drive's peak speed: the move's 15/8 |distance| / duration must not exceed it")))
+    max_accel_m_s2: float = field(default=5.0, metadata=_rng(0.0, 100.0, lo_open=True, doc=(
+        "the travel drive's peak acceleration: the move's 10/sqrt(3) |distance| / duration^2 must not exceed it")))
+    pose_control: bool = field(default=False, metadata={"doc": (
+        "pose kinds: pose control on from the lift (the load's tilt levelled before and during the move; "
+        "travel.start_s then at least 15 s after levitation), else off")})
 
 
 @dataclass(frozen=True)
