@@ -57,7 +57,13 @@ class ControllerConfig:
     fq_max_fraction: float = field(default=0.45, metadata=_rng(0.0, 0.5, doc="|F_q| <= this * F (1-|alpha|)"))
     edge_hysteresis_m: float = field(default=0.002, metadata=_rng(0.0, 0.05, doc="active-set switching band"))
     lift_duration_s: float = field(default=1.5, metadata=_rng(0.1, 10.0, doc="cosine gap ramp for lift/land"))
-    fault_gap_error_m: float = field(default=1.5e-3, metadata=_rng(1e-4, 5e-3, doc="instability trip level"))
+    trip_load_kg: float = field(default=30.0, metadata=_rng(0.0, 100.0, doc=(
+        "instability trip: the heaviest load anywhere on the tray whose errors it must tolerate (the model's "
+        "envelope; 0: the tightest trip, no load explained)")))
+    trip_margin: float = field(default=1.25, metadata=_rng(1.0, 10.0, doc=(
+        "instability trip: factor on the model's error envelope (linearisation, clipping, travel)")))
+    trip_min_gap_m: float = field(default=2e-3, metadata=_rng(0.5e-3, 4.5e-3, doc=(
+        "instability trip: any measured gap below this trips, whatever the envelope (the magnet faces)")))
 
 
 @dataclass(frozen=True)
@@ -66,6 +72,8 @@ class ControlConfig:
 
     rate_hz: float = field(default=1000.0, metadata=_rng(50.0, 20000.0, doc="control and estimator rate"))
     delay_samples: int = field(default=1, metadata=_rng(0, 10, doc="periods from sample to command"))
+    allow_unstable: bool = field(default=False, metadata={"doc": (
+        "lift even when the stability check before energising finds the loop unstable (to watch it fail)")})
 
 
 @dataclass(frozen=True)

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import TYPE_CHECKING
+
+import numpy as np
 
 from bench.config import BenchConfig
 from plantsim.tray import TrayParams
@@ -10,7 +13,8 @@ from plantsim.tray import TrayParams
 if TYPE_CHECKING:
     # Imported where used: the plant emulator and the recorder need no controller (its compiled kernels
     # take a second to load), the controller no emulator.
-    from controller.tray_controller import ControllerParams
+    from controller.stability import LoopSpec, PlantModel
+    from controller.tray_controller import ControllerParams, TripEnvelope
     from plantsim.emulator import EmulatorParams
     from plantsim.sensors import SensorParams
 
@@ -21,7 +25,9 @@ def plant_params(cfg: BenchConfig) -> TrayParams:
                       load_mass_kg=cfg.load.mass_kg, load_x_m=cfg.load.x_m, load_y_m=cfg.load.y_m)
 
 
-def controller_params(cfg: BenchConfig, plant: TrayParams) -> ControllerParams:
+def controller_params(cfg: BenchConfig, plant: TrayParams, *, checks: bool = True) -> ControllerParams:
+    """The controller's parameters; with ``checks`` (default) also its instability trip's envelope and the
+    stability check's verdict (``lift_refusal``) from the model of the configured loop (see below)."""
     from controller.active_set import EdgeRule
     from controller.kalman import KalmanTuning
     from controller.pd import PdGains
@@ -34,7 +40,7 @@ def controller_params(cfg: BenchConfig, plant: TrayParams) -> ControllerParams:
                       k_mag=cfg.tray.k_mag_n_m2_per_a2, gap_nom_m=plant.gap_nom_m,
                       gap_landed_m=plant.gap_landed_m, current_max_a=cfg.tray.current_max_a,
                       magnet_x_m=plant.magnet_x_m, magnet_y_m=plant.magnet_y_m)
-    return ControllerParams(
+    params = ControllerParams(
         kind=c.kind, dt=1.0 / cfg.control.rate_hz, model=model, delay_samples=cfg.control.delay_samples,
         pd=PdGains(c.kp_a_per_m, c.kd_a_s_per_m, c.derivative_cutoff_hz),
         pose=PoseGains(c.ki_heave_n_per_m_s, c.ki_roll_per_rad_s, c.ki_pitch_n_per_rad_s, c.alpha_max,
@@ -43,8 +49,87 @@ def controller_params(cfg: BenchConfig, plant: TrayParams) -> ControllerParams:
         edge=EdgeRule(length_m=plant.length_m, hysteresis_m=c.edge_hysteresis_m),
         kalman=KalmanTuning(cfg.estimator.r_um * 1e-6, cfg.estimator.observer_hz),
         supervisor=SupervisorParams(gap_nom_m=plant.gap_nom_m, ramp_s=c.lift_duration_s),
-        fault_gap_error_m=c.fault_gap_error_m,
     )
+    if not checks:
+        return params
+    return replace(params, trip=trip_envelope(cfg, params),
+                   lift_refusal=None if cfg.control.allow_unstable else lift_refusal(cfg, params))
+
+
+# --- the loop's model: the stability check before energising, the instability trip's envelope ------------
+def plant_model(cfg: BenchConfig, load: tuple[float, float, float] | None = None) -> PlantModel:
+    """The plant as ``controller.stability`` linearises it: the configured tray with ``load`` (mass [kg],
+    x [m], y [m]; default the configured one)."""
+    from controller.stability import PlantModel
+
+    plant = plant_params(cfg)
+    m, x, y = (cfg.load.mass_kg, cfg.load.x_m, cfg.load.y_m) if load is None else load
+    return PlantModel(mass_kg=plant.mass_kg, ixx_kg_m2=plant.ixx, iyy_kg_m2=plant.iyy, k_mag=plant.k_mag,
+                      gap_nom_m=plant.gap_nom_m, coil_bandwidth_hz=plant.coil_bandwidth_hz,
+                      current_max_a=plant.current_max_a, length_m=plant.length_m, magnet_x_m=plant.magnet_x_m,
+                      magnet_y_m=plant.magnet_y_m, load_mass_kg=m, load_x_m=x, load_y_m=y)
+
+
+def loop_spec(cfg: BenchConfig, params: ControllerParams | None = None,
+              load: tuple[float, float, float] | None = None) -> LoopSpec:
+    """The configured loop about hover at x_cg = 0 (where every procedure lifts)."""
+    from controller.stability import LoopSpec
+
+    if params is None:
+        params = controller_params(cfg, plant_params(cfg), checks=False)
+    return LoopSpec(controller=params, plant=plant_model(cfg, load))
+
+
+def lift_refusal(cfg: BenchConfig, params: ControllerParams | None = None,
+                 load: tuple[float, float, float] | None = None) -> str | None:
+    """Why the configured loop must not be energised (with ``load``: mass [kg], x [m], y [m] on the tray,
+    default the configured one), or None: the sampled-data closed loop about hover is unstable (spectral
+    radius >= 1; with the lowest control rate that would be stable), or there is no hover point."""
+    from controller.stability import StabilityError, radius_of, stabilising_rate_hz
+
+    spec = loop_spec(cfg, params, load)
+    try:
+        rho = radius_of(spec)
+    except StabilityError as exc:
+        return f"stability check before energising: {exc}"
+    if rho < 1.0:
+        return None
+    ctl = cfg.control
+    why = (f"control.rate_hz = {ctl.rate_hz:g} with {ctl.delay_samples} sample{'s' if ctl.delay_samples != 1 else ''} "
+           f"of delay: closed-loop spectral radius {rho:.3f} > 1")
+    rate = stabilising_rate_hz(spec)
+    hints = [f"stable from about {rate:.0f} Hz" if rate is not None else "no control rate up to 20 kHz is stable"]
+    if ctl.delay_samples > 0:
+        from dataclasses import replace as _replace
+
+        zero = _replace(spec, controller=_replace(spec.controller, delay_samples=0))
+        if radius_of(zero) < 1.0:
+            hints.append("or with control.delay_samples = 0")
+    return (f"refusing to lift: {why}; {' '.join(hints)} (set control.allow_unstable = true to lift anyway)")
+
+
+def trip_envelope(cfg: BenchConfig, params: ControllerParams | None = None) -> TripEnvelope:
+    """The instability trip's envelope from the model (``controller.stability.error_envelope``): the pose
+    errors a load up to ``controller.trip_load_kg`` anywhere on the tray and the ramps cause about hover,
+    times ``controller.trip_margin``, plus what the gap sensors' bias bound and noise put on the plane
+    through the readings (heave b, roll b / (W/2), pitch b sum|dx| / sum dx^2 for four magnets per side,
+    with b = bias bound + 5 rms of noise)."""
+    from controller.stability import StabilityError, error_envelope
+    from controller.tray_controller import TripEnvelope
+
+    c = cfg.controller
+    spec = loop_spec(cfg, params, load=(0.0, 0.0, 0.0))
+    plant = spec.plant
+    try:
+        env = error_envelope(spec, load_mass_kg=c.trip_load_kg, gap_ref_m=plant.gap_nom_m, ramp_s=c.lift_duration_s)
+    except StabilityError:          # (no hover point even without a load: the lift is refused anyway)
+        return TripEnvelope(min_gap_m=c.trip_min_gap_m, load_mass_kg=c.trip_load_kg)
+    b = (cfg.sensors.bias_um + 5 * cfg.sensors.noise_um) * 1e-6
+    dx = np.array([-0.375, -0.125, 0.125, 0.375]) * plant.length_m
+    sensor = np.array([b, b / max(abs(y) for y in plant.magnet_y_m), b * np.sum(np.abs(dx)) / np.sum(dx**2)])
+    heave, roll, pitch = (env * c.trip_margin + sensor).tolist()
+    return TripEnvelope(heave_m=heave, roll_rad=roll, pitch_rad=pitch, min_gap_m=c.trip_min_gap_m,
+                        load_mass_kg=c.trip_load_kg)
 
 
 def emulator_params(cfg: BenchConfig) -> EmulatorParams:

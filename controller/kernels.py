@@ -342,24 +342,84 @@ the PD's was-active."""
 L_COMMAND, L_BIAS = range(2)
 """Rows of each slot of the delay line's float block: the command [A] and the bias currents [A]."""
 (P_GAP_NOM, P_VIRTUAL_HALF, P_EDGE_OFF, P_EDGE_ON, P_MIN_VALID, P_GATE_M, P_GATE_COUNT, P_GATE_DECAY, P_R_VAR,
- P_K_MAG, P_I_MAX, P_DT, P_LENGTH, P_WEIGHT, P_PD_BETA, P_PD_DT, P_KP, P_KD) = range(18)
-N_PARAMS = 18
+ P_K_MAG, P_I_MAX, P_DT, P_LENGTH, P_WEIGHT, P_PD_BETA, P_PD_DT, P_KP, P_KD, P_MIN_EST) = range(19)
+N_PARAMS = 19
 """pv entries: gap_nom [m], |dx| limit of a virtual sensor [m], edge off/on thresholds [m], min valid
 sensors, gate threshold [m], gate count, gate decay, measurement variance R [m^2], K_mag [N m^2/A^2],
 current limit [A], control period [s], tray length [m], tray weight [N], PD derivative filter beta,
-PD dt [s], Kp [A/m], Kd [A s/m]."""
+PD dt [s], Kp [A/m], Kd [A s/m], min sensors for the estimator (with the rows spanning the pose)."""
+OBSERVABLE_DET = 1e-12
+"""The measured rows [1, dy_k, -dx_k] span heave, roll and pitch when det(sum w w^T) exceeds this [m^4]:
+three sensors at distinct places of a 1 m tray give 1e-3 or more, a degenerate set (one side only, or
+all at one dx) gives rounding, 1e-17."""
 
 
-@njit("void(float64[::1], float64[::1], float64[::1], float64[::1], boolean[::1], boolean[::1], float64[::1], "
+@njit("boolean(boolean[::1], float64[::1], float64[::1], float64)", cache=True, nogil=True)
+def pose_observable(on: np.ndarray, dx: np.ndarray, dy: np.ndarray, min_count: float) -> bool:
+    """Whether the readings where ``on`` (at offsets dx_k, dy_k [m]) pin heave, roll and pitch: at least
+    ``min_count`` of them, with rows [1, dy_k, -dx_k] of rank 3 (det of the normal matrix above
+    OBSERVABLE_DET). The estimator stays corrected by them, so its prediction may stand in for a missing
+    reading (a virtual sensor)."""
+    a00 = a01 = a02 = a11 = a12 = a22 = 0.0
+    n = 0
+    for k in range(on.shape[0]):
+        if on[k]:
+            w1, w2 = dy[k], -dx[k]
+            a00 += 1.0
+            a01 += w1
+            a02 += w2
+            a11 += w1 * w1
+            a12 += w1 * w2
+            a22 += w2 * w2
+            n += 1
+    if n < min_count or n < 3:
+        return False
+    det = a00 * (a11 * a22 - a12 * a12) - a01 * (a01 * a22 - a12 * a02) + a02 * (a01 * a12 - a11 * a02)
+    return det > OBSERVABLE_DET
+
+
+@njit("boolean(float64[::1], boolean[::1], float64[::1], float64[::1], float64[::1])", cache=True, nogil=True)
+def plane_fit(value: np.ndarray, on: np.ndarray, dx: np.ndarray, dy: np.ndarray, out: np.ndarray) -> bool:
+    """Least-squares rigid-body fit value_k = c0 + c1 dy_k - c2 dx_k over the readings where ``on``
+    (normal equations, Cramer's rule) into ``out`` (c0, c1, c2): with value = dz (or minus a gap error)
+    that is the pose (heave [m], roll, pitch [rad]) the readings say. False (out untouched) with fewer
+    than 3 readings or rows that do not span the pose (:data:`OBSERVABLE_DET`)."""
+    a00 = a01 = a02 = a11 = a12 = a22 = b0 = b1 = b2 = 0.0
+    n = 0
+    for k in range(on.shape[0]):
+        if on[k]:
+            w1, w2, v = dy[k], -dx[k], value[k]
+            a00 += 1.0
+            a01 += w1
+            a02 += w2
+            a11 += w1 * w1
+            a12 += w1 * w2
+            a22 += w2 * w2
+            b0 += v
+            b1 += w1 * v
+            b2 += w2 * v
+            n += 1
+    det = a00 * (a11 * a22 - a12 * a12) - a01 * (a01 * a22 - a12 * a02) + a02 * (a01 * a12 - a11 * a02)
+    if n < 3 or not det > OBSERVABLE_DET:
+        return False
+    out[0] = (b0 * (a11 * a22 - a12 * a12) - a01 * (b1 * a22 - a12 * b2) + a02 * (b1 * a12 - a11 * b2)) / det
+    out[1] = (a00 * (b1 * a22 - a12 * b2) - b0 * (a01 * a22 - a12 * a02) + a02 * (a01 * b2 - b1 * a02)) / det
+    out[2] = (a00 * (a11 * b2 - b1 * a12) - a01 * (a01 * b2 - b1 * a02) + b0 * (a01 * a12 - a11 * a02)) / det
+    return True
+
+
+@njit("int64(float64[::1], float64[::1], float64[::1], float64[::1], boolean[::1], boolean[::1], float64[::1], "
       "float64[::1])", cache=True, nogil=True)
 def gate_sensors(gap: np.ndarray, dx: np.ndarray, dy: np.ndarray, gate: np.ndarray, measured: np.ndarray,
-                 newly: np.ndarray, pv: np.ndarray, fit: np.ndarray) -> None:
+                 newly: np.ndarray, pv: np.ndarray, fit: np.ndarray) -> int:
     """The sensor plausibility gate of :meth:`controller.tray_controller.TrayController._gate_sensors`:
     the least-squares plane dz = c0 + c1 dy - c2 dx through the measured readings (3x3 normal equations,
     Gaussian elimination with partial pivoting), the leaky count ``gate`` of the worst-fitting one up by
     1 if it is off by more than pv[P_GATE_M] [m], every other one down by pv[P_GATE_DECAY] (floored at 0);
     ``newly`` marks the sensors whose count reaches pv[P_GATE_COUNT]. Nothing with fewer than
-    pv[P_MIN_VALID] readings. ``fit`` (length 3) receives the plane's coefficients (scratch)."""
+    pv[P_MIN_VALID] readings. ``fit`` (length 3) receives the plane's coefficients (scratch). Returns the
+    index of the worst-fitting reading if it is off by more than pv[P_GATE_M] (this period's outlier),
+    else -1."""
     n_all = gap.shape[0]
     gap_nom = pv[P_GAP_NOM]
     count = 0
@@ -368,7 +428,7 @@ def gate_sensors(gap: np.ndarray, dx: np.ndarray, dy: np.ndarray, gate: np.ndarr
         if measured[k]:
             count += 1
     if count < pv[P_MIN_VALID]:
-        return
+        return -1
     a = np.zeros((3, 4))     # [A | b] of the normal equations A c = b, A = sum w w^T, b = sum w dz
     for k in range(n_all):
         if measured[k]:
@@ -413,12 +473,13 @@ def gate_sensors(gap: np.ndarray, dx: np.ndarray, dy: np.ndarray, gate: np.ndarr
             g = gate[k] + (1.0 if (flag and k == worst) else -pv[P_GATE_DECAY])
             gate[k] = g if g > 0.0 else 0.0
             newly[k] = gate[k] >= pv[P_GATE_COUNT]
+    return worst if flag else -1
 
 
 @njit("Tuple((int64, float64, int64, int64, int64, boolean, int64))(float64[::1], float64, boolean, boolean, "
-      "boolean, boolean, float64, float64[:, ::1], boolean[:, ::1], float64[::1], float64[::1], float64[:, ::1])",
+      "boolean, float64, float64[:, ::1], boolean[:, ::1], float64[::1], float64[::1], float64[:, ::1])",
       cache=True, nogil=True)
-def sense_period(gap_in: np.ndarray, x_cg: float, kf_on: bool, levitated: bool, holding: bool, has_prev: bool,
+def sense_period(gap_in: np.ndarray, x_cg: float, kf_on: bool, levitated: bool, has_prev: bool,
                  gap_ref: float, fw: np.ndarray, bw: np.ndarray, pv: np.ndarray, x: np.ndarray,
                  P: np.ndarray) -> tuple[int, float, int, int, int, bool, int]:
     """The sensing half of a control period, in place on the controller's rows ``fw``/``bw`` (see
@@ -426,12 +487,14 @@ def sense_period(gap_in: np.ndarray, x_cg: float, kf_on: bool, levitated: bool, 
     :meth:`controller.tray_controller.TrayController.step`:
 
     readings ``gap_in`` [m] with the masked sensors taken out; with the filter running (``kf_on``) and
-    the tray ``levitated``, a virtual gap (the prior's surface height) for a magnet well under the tray
-    without a reading; the active set at x_cg [m] (edge hysteresis, :func:`active_set`); virtual gaps
-    dropped again unless enough real ones pin the estimate and the tray is ``holding`` (levitating or
-    travelling); the plausibility gate (:func:`gate_sensors`, masks latch in B_MASKED); the Kalman update
-    with the measured ones (:func:`kf_update`, only with ``kf_on``, at least 3 and levitated); the gap
-    errors against gap_ref [m].
+    the tray ``levitated``, a virtual gap (the prior's surface height) for a magnet under the tray
+    (|dx| below the edge rule's off threshold, pv[P_VIRTUAL_HALF]) without a reading; the active set at
+    x_cg [m] (edge hysteresis, :func:`active_set`); virtual gaps dropped again unless the real ones pin
+    the estimate (:func:`pose_observable`; in every levitated state, ramps included); the plausibility
+    gate (:func:`gate_sensors`, levitated only; masks latch in B_MASKED): a sensor masked now, and this
+    period's outlier, run on the predicted gap too while the rest pin the estimate (a masked one is
+    dropped otherwise, an outlier stays measured); the Kalman update with the measured ones
+    (:func:`kf_update`, only with ``kf_on``, at least 3 and levitated); the gap errors against gap_ref [m].
 
     Returns (readings under the tray before the virtual/gate steps and the sum of their gaps [m] (for the
     last-gap memory), final active count, measured count, sensors masked now, virtual gaps in use, index
@@ -459,8 +522,9 @@ def sense_period(gap_in: np.ndarray, x_cg: float, kf_on: bool, levitated: bool, 
         measured[k] = active[k] and not virtual[k]
         if measured[k]:
             n_measured += 1
-    if n_virtual and (n_measured < pv[P_MIN_VALID] or not holding):
-        # predicted gaps only while enough real ones pin the estimate, and never on a ramp
+    if n_virtual and not pose_observable(measured, dx, my, pv[P_MIN_EST]):
+        # predicted gaps only while the real ones pin the estimate (in every levitated state: on the lift
+        # and landing ramps too, so the active set does not change when a ramp starts)
         for k in range(n_all):
             if virtual[k]:
                 if active[k]:
@@ -470,18 +534,34 @@ def sense_period(gap_in: np.ndarray, x_cg: float, kf_on: bool, levitated: bool, 
                 virtual[k] = False
         n_virtual = 0
     n_newly = 0
-    if holding and kf_on and n_measured:
+    if levitated and kf_on and n_measured:
         newly = bw[B_NEWLY]
-        gate_sensors(gap, dx, my, fw[F_GATE], measured, newly, pv, np.empty(3))
+        suspect = gate_sensors(gap, dx, my, fw[F_GATE], measured, newly, pv, np.empty(3))
+        n_out = 0
         for k in range(n_all):
             if newly[k]:
                 masked[k] = True
-                gap[k] = math.nan
-                active[k] = False
-                measured[k] = False
                 n_newly += 1
-        n_active -= n_newly
-        n_measured -= n_newly
+            if newly[k] or k == suspect:
+                measured[k] = False
+                n_out += 1
+        if n_out:
+            n_measured -= n_out
+            keep = pose_observable(measured, dx, my, pv[P_MIN_EST])
+            for k in range(n_all):
+                if not (newly[k] or k == suspect):
+                    continue
+                if keep:     # on the gap the prior predicts, as a lost sensor
+                    gap[k] = gap_nom - ((x[0] + x[2] * my[k]) - x[4] * dx[k])
+                    virtual[k] = True
+                    n_virtual += 1
+                elif newly[k]:
+                    gap[k] = math.nan
+                    active[k] = False
+                    n_active -= 1
+                else:        # an outlier the estimate cannot do without stays measured
+                    measured[k] = True
+                    n_measured += 1
     for k in range(n_all):
         dz[k] = gap_nom - gap[k]
         error[k] = gap[k] - gap_ref

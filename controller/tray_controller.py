@@ -30,7 +30,7 @@ FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
 
 GRAVITY_M_S2 = 9.81
-VIRTUAL_SENSOR_MARGIN_M = 0.05   # only magnets this far inside the plate edge run on a predicted gap
+PAD_ALLOWANCE_M = 0.3e-3    # on a ramp a tray on its pads sits up to this far below the landed gap (pad compression)
 CONTROLLER_KINDS = ("pd", "proposed", "pose", "local-integrators")
 
 
@@ -57,6 +57,30 @@ class TrayModel:
 
 
 @dataclass(frozen=True)
+class TripEnvelope:
+    """The instability trip: the pose errors (heave [m], roll, pitch [rad] of the plane through the
+    measured gaps, from the reference pose) that the loop's response to the reference and to any load it
+    must carry can explain at the nominal gap. Beyond them the controller drops the tray. They scale with
+    the gap reference above the nominal gap (the PD's stiffness falls as 1 / gap, the errors grow with
+    it); on the lift and landing ramps a tray (partly) resting on its pads is explained too. Whatever the
+    envelope, a measured gap below ``min_gap_m`` (the tray rising into the magnet faces) trips.
+    ``bench.params.trip_envelope`` derives one from the model (``controller.stability``); the default
+    here is the bench's former fixed limit (1.5 mm at the plate edge) and carries no load."""
+
+    heave_m: float = 1.5e-3
+    roll_rad: float = 3.0e-3
+    pitch_rad: float = 3.0e-3
+    min_gap_m: float = 2.0e-3
+    load_mass_kg: float = 0.0
+    """The heaviest load the envelope was computed for [kg] (for the message)."""
+
+    def limits(self, gap_ref_m: float, gap_nom_m: float) -> tuple[float, float, float]:
+        """(heave [m], roll [rad], pitch [rad]) at the gap reference [m]."""
+        k = max(1.0, gap_ref_m / gap_nom_m)
+        return self.heave_m * k, self.roll_rad * k, self.pitch_rad * k
+
+
+@dataclass(frozen=True)
 class ControllerParams:
     """Everything the controller needs, validated on construction."""
 
@@ -70,7 +94,8 @@ class ControllerParams:
     edge: EdgeRule = field(default_factory=EdgeRule)
     kalman: KalmanTuning = field(default_factory=KalmanTuning)
     supervisor: SupervisorParams = field(default_factory=SupervisorParams)
-    fault_gap_error_m: float = 1.5e-3
+    trip: TripEnvelope = field(default_factory=TripEnvelope)
+    lift_refusal: str | None = None    # why this loop must not be energised (a stability check's verdict)
     min_valid_sensors: int = 6
     min_estimator_sensors: int = 3     # below min_valid_sensors but at least this many: controlled landing
     sensor_gate_m: float = 0.1e-3      # |reading - estimator's prediction| beyond this counts against a sensor
@@ -160,7 +185,7 @@ class TrayController:
         self._pv = np.zeros(kernels.N_PARAMS)
         pv = self._pv
         pv[kernels.P_GAP_NOM], pv[kernels.P_LENGTH], pv[kernels.P_WEIGHT] = m.gap_nom_m, m.length_m, self._weight_n
-        pv[kernels.P_VIRTUAL_HALF] = m.length_m / 2 - VIRTUAL_SENSOR_MARGIN_M
+        pv[kernels.P_VIRTUAL_HALF] = params.edge.off_threshold_m
         pv[kernels.P_EDGE_OFF], pv[kernels.P_EDGE_ON] = params.edge.off_threshold_m, params.edge.on_threshold_m
         pv[kernels.P_MIN_VALID], pv[kernels.P_GATE_M] = params.min_valid_sensors, params.sensor_gate_m
         pv[kernels.P_GATE_COUNT], pv[kernels.P_GATE_DECAY] = params.sensor_gate_count, params.sensor_gate_decay
@@ -168,15 +193,20 @@ class TrayController:
         pv[kernels.P_DT] = params.dt
         pv[kernels.P_PD_BETA], pv[kernels.P_PD_DT] = self.pd.beta, self.pd.dt
         pv[kernels.P_KP], pv[kernels.P_KD] = params.pd.kp_a_per_m, params.pd.kd_a_s_per_m
+        pv[kernels.P_MIN_EST] = params.min_estimator_sensors
         d = params.delay_samples
         self._line = np.zeros((d, 2, n))                        # the delay line of _pending: [command, bias]
         self._line_active = np.zeros((d, n), dtype=bool)        # ... and active of each slot
         self._periods = 0                                       # kernel periods stepped (slot period % d)
         self._no_estimate: FloatArray = np.full(6, np.nan)
+        self._pose_error = np.zeros(3)                          # (the trip's plane fit, scratch)
         self._base_virtual = VirtualInputs(self._weight_n / 4)  # (immutable: shared by every period)
 
     # --- operator commands (explicit time) -------------------------------------------------------------
     def levitate(self, t: float) -> None:
+        """Lift (ControllerError naming why if the loop must not be energised, see ``lift_refusal``)."""
+        if self.params.lift_refusal is not None:
+            raise ControllerError(self.params.lift_refusal)
         self.supervisor.levitate(t, self._last_gap_m)
         self.masked.clear()
         self._bw[kernels.B_MASKED] = False
@@ -231,7 +261,7 @@ class TrayController:
         gap_ref = sup.gap_reference(t)
         has_prev = self._active is not None
         n_first, gap_sum, n_active, n_measured, n_newly, on_virtual, worst = kernels.sense_period(
-            gap_in, x_cg, kf.initialized, levitated, holding, has_prev, gap_ref, fw, bw, self._pv, kf.x, kf.P)
+            gap_in, x_cg, kf.initialized, levitated, has_prev, gap_ref, fw, bw, self._pv, kf.x, kf.P)
         if not has_prev:
             self._active = bw[kernels.B_GEOMETRIC]
         if n_first:
@@ -245,7 +275,8 @@ class TrayController:
 
         if levitated:
             self._check_position(t, x_valid)
-            self._check_faults(t, fw[kernels.F_ERROR], n_measured, bw[kernels.B_MEASURED], fw[kernels.F_DX], worst)
+            self._check_faults(t, fw[kernels.F_ERROR], n_measured, bw[kernels.B_MEASURED], fw[kernels.F_DX], worst,
+                               gap_ref, fw[kernels.F_GAP])
             state = sup.state
             levitated = state in LEVITATED
             holding = state is State.LEVITATING or state is State.TRAVELLING
@@ -260,8 +291,8 @@ class TrayController:
         local = levitated and holding and p.kind == "local-integrators"
         if local:
             fw[kernels.F_LOCAL] = self.local.step(fw[kernels.F_ERROR], bw[kernels.B_ACTIVE], p.dt)
-        if not levitated and kf.initialized and state is State.IDLE:
-            kf.initialized = False
+        if not levitated and kf.initialized:
+            kf.initialized = False     # the loop is off (FAULT, IDLE): no model to predict with, no estimate
         kernels.act_period(p.kind == "pd", levitated, on_virtual, local, kf.initialized, n_active,
                            virtual.force_n, virtual.pitch_force_n, virtual.roll_split, gap_ref,
                            sup.coil_scale(t) if levitated else 0.0, fw, bw, self._pv, self._line,
@@ -300,23 +331,34 @@ class TrayController:
         if virtual_gap is not None:
             measured = active & ~virtual_gap
             n_measured = int(np.count_nonzero(measured))
-            if n_measured < p.min_valid_sensors or sup.state not in (State.LEVITATING, State.TRAVELLING):
-                # Predicted gaps only while enough real ones pin the estimate, and never on a ramp (the
-                # feed-forward at a moving reference would pull a tray that is not following it).
+            if not kernels.pose_observable(measured, dx, self._my, p.min_estimator_sensors):
+                # Predicted gaps only while the real ones pin the estimate (heave, roll and pitch observable),
+                # in every levitated state: a ramp that starts must not change the active set.
                 n_active -= int(np.count_nonzero(active & virtual_gap))
                 active = measured
                 gap = np.where(virtual_gap, np.nan, gap)
                 virtual_gap = None
-        if sup.state in (State.LEVITATING, State.TRAVELLING) and self.kalman.initialized and n_measured:
-            newly = self._gate_sensors(gap, dx, measured)
-            if newly.shape[0]:
+        if levitated and self.kalman.initialized and n_measured:
+            newly, suspect = self._gate_sensors(gap, dx, measured)
+            out_now = np.flatnonzero(np.isin(np.arange(self._n), newly) | (np.arange(self._n) == suspect))
+            if out_now.shape[0]:
+                # masked now, or this period's outlier: on the predicted gap while the rest pin the estimate
+                measured = measured.copy()
+                measured[out_now] = False
+                n_measured -= int(out_now.shape[0])
                 gap = gap.copy()
-                gap[newly] = np.nan
-                active = active.copy()
-                active[newly] = False
-                measured = active if virtual_gap is None else active & ~virtual_gap
-                n_active -= int(newly.shape[0])
-                n_measured -= int(newly.shape[0])
+                if kernels.pose_observable(measured, dx, self._my, p.min_estimator_sensors):
+                    gap[out_now] = self._predicted_gap(dx)[out_now]
+                    virtual_gap = np.zeros(self._n, dtype=bool) if virtual_gap is None else virtual_gap.copy()
+                    virtual_gap[out_now] = True
+                else:
+                    gap[newly] = np.nan
+                    active = active.copy()
+                    active[newly] = False
+                    n_active -= int(newly.shape[0])
+                    if suspect >= 0 and suspect not in newly:   # an outlier the estimate cannot do without
+                        measured[suspect] = True
+                        n_measured += 1
         # Estimator: correct with this period's samples (measured sensors only).
         if levitated and n_measured >= 3:
             dz_meas = m.gap_nom_m - gap
@@ -331,7 +373,7 @@ class TrayController:
         if levitated:
             self._check_position(t, frame.x_valid)
             worst = int(np.argmax(np.where(measured, np.abs(error), -1.0)))
-            self._check_faults(t, error, n_measured, measured, dx, worst)
+            self._check_faults(t, error, n_measured, measured, dx, worst, gap_ref, gap)
             levitated = sup.state in LEVITATED
 
         virtual = VirtualInputs(self._weight_n / 4)
@@ -363,8 +405,7 @@ class TrayController:
         else:
             self.pd.step_reference(error, np.zeros(self._n, dtype=bool))
             command = np.zeros(self._n)
-            if self.kalman.initialized and sup.state is State.IDLE:
-                self.kalman.initialized = False
+            self.kalman.initialized = False    # the loop is off (FAULT, IDLE): no estimate until the next lift
 
         # Estimator: predict to the next sample with the command that will act over that period.
         self._pending.append(_Applied(command, bias, active))   # (active is this period's own array)
@@ -389,28 +430,34 @@ class TrayController:
         missing = ~np.isfinite(gap)
         if not missing.any():
             return gap, None
-        m = self.params.model
         dx = self._mx - x_cg
-        fill = missing & (np.abs(dx) < m.length_m / 2 - VIRTUAL_SENSOR_MARGIN_M)
+        fill = missing & (np.abs(dx) < self.params.edge.off_threshold_m)
         if not fill.any():
             return gap, None
-        x = self.kalman.state
-        predicted = m.gap_nom_m - (x[0] + x[2] * self._my - x[4] * dx)
         out = gap.copy()
-        out[fill] = predicted[fill]
+        out[fill] = self._predicted_gap(dx)[fill]
         return out, fill
 
-    def _gate_sensors(self, gap: FloatArray, dx: FloatArray, active: BoolArray) -> npt.NDArray[np.intp]:
+    def _predicted_gap(self, dx: FloatArray) -> FloatArray:
+        """The gap [m] under every magnet (offsets dx [m]) that the estimator's state predicts."""
+        x = self.kalman.x
+        out: FloatArray = self.params.model.gap_nom_m - ((x[0] + x[2] * self._my) - x[4] * dx)
+        return out
+
+    def _gate_sensors(self, gap: FloatArray, dx: FloatArray, active: BoolArray) -> tuple[npt.NDArray[np.intp], int]:
         """Plausibility: the measured gaps of a rigid tray lie on one plane (heave, roll, pitch). Each
         reading is compared with the least-squares plane through all of them; the sensor that keeps
         disagreeing by more than ``sensor_gate_m`` (biased, noisy, stuck while the tray moves) is masked out
         of the estimator and runs on the predicted gap (see _virtual_sensors), latched until the next
         levitation. Geometry only (no dynamic model), so a mis-modelled command cannot trip it; it needs
-        redundancy (at least min_valid_sensors readings for 3 unknowns). Returns the sensors masked now."""
+        redundancy (at least min_valid_sensors readings for 3 unknowns). Returns the sensors masked now and
+        this period's outlier (the worst one if it is off by more than ``sensor_gate_m``, else -1): the
+        caller runs both on the predicted gap, so one wrong reading never reaches the PD, the estimator or
+        the instability trip."""
         p = self.params
         idx = np.flatnonzero(active)
         if idx.shape[0] < p.min_valid_sensors:   # too little redundancy to tell which one is wrong
-            return idx[:0]
+            return idx[:0], -1
         rows = np.column_stack([np.ones(idx.shape[0]), self._my[idx], -dx[idx]])
         dz = p.model.gap_nom_m - gap[idx]
         coef = np.linalg.solve(rows.T @ rows, rows.T @ dz)
@@ -422,7 +469,7 @@ class TrayController:
         self._gate[idx] = np.maximum(g, 0.0)
         newly = idx[self._gate[idx] >= p.sensor_gate_count]
         self.masked.update(int(k) for k in newly)
-        return newly
+        return newly, (int(idx[worst]) if off[worst] else -1)
 
     def _check_position(self, t: float, x_valid: bool) -> None:
         if x_valid:
@@ -435,11 +482,15 @@ class TrayController:
                                           "landing on the ramp (x held at its last reading)")
 
     def _check_faults(self, t: float, error: FloatArray, n_valid: int, measured: BoolArray, dx: FloatArray,
-                      worst: int) -> None:
+                      worst: int, gap_ref: float, gap: FloatArray) -> None:
         """Too few valid sensors (after a grace time): a controlled landing while the measured rows still
-        span heave, roll and pitch, else a fault; a measured gap error [m] beyond the instability limit
-        (``worst`` is the index of the largest measured |error|): a fault."""
+        span heave, roll and pitch, else a fault. Then the instability trip over the measured gaps only (a
+        predicted gap must never hide a real one closing; ``worst`` is the index of the largest measured
+        |error| [m]): a fault when the pose of the plane through them departs from the reference pose by
+        more than the trip envelope allows at this gap reference [m], or a gap [m] is below its floor."""
         p = self.params
+        measured = np.ascontiguousarray(measured)
+        dx = np.ascontiguousarray(dx)
         if n_valid >= p.min_valid_sensors:
             self._few_since = None
         elif self._few_since is None or t - self._few_since < p.sensor_grace_s:
@@ -448,16 +499,45 @@ class TrayController:
         else:
             reason = (f"only {n_valid} valid gap sensors under the tray, need at least {p.min_valid_sensors}")
             # The estimator still sees heave, roll and pitch if the measured rows [1, dy, -dx] span 3 dims.
-            rows = np.column_stack([np.ones(n_valid), self._my[measured], -dx[measured]])
-            observable = n_valid >= p.min_estimator_sensors and int(np.linalg.matrix_rank(rows, tol=1e-6)) == 3
-            if observable and self.kalman.initialized:
+            if kernels.pose_observable(measured, dx, self._my, p.min_estimator_sensors) and self.kalman.initialized:
                 self.supervisor.fault_land(t, reason + f" (>= {p.min_estimator_sensors} left: landing on the ramp)")
             else:
                 self.supervisor.fault(t, reason)
                 return
-        # (over the measured gaps only: a predicted gap must never hide a real one closing)
-        if abs(error[worst]) > p.fault_gap_error_m:
-            side = "left" if worst < self._n // 2 else "right"
-            self.supervisor.fault(
-                t, f"gap error {error[worst] * 1e3:+.2f} mm at {side} magnet #{worst % (self._n // 2) + 1} "
-                   f"exceeds the {p.fault_gap_error_m * 1e3:.2f} mm instability limit")
+        if n_valid == 0:
+            return
+        low = int(np.argmin(np.where(measured, gap, np.inf)))
+        named = self._magnet_name
+        trip = p.trip
+        if gap[low] < trip.min_gap_m:
+            self.supervisor.fault(t, f"gap {gap[low] * 1e3:.2f} mm at {named(low)} is below the "
+                                     f"{trip.min_gap_m * 1e3:.2f} mm instability limit (the magnet faces)")
+            return
+        pose = self._pose_error
+        if not kernels.plane_fit(np.ascontiguousarray(-error), measured, dx, self._my, pose):
+            return
+        lim = list(trip.limits(gap_ref, p.model.gap_nom_m))
+        down = lim[0]
+        if self.supervisor.state in (State.LIFTING, State.LANDING):
+            # on a ramp the tray may rest on (some of) its pads: a fall to them is explained
+            pads = max(0.0, p.model.gap_landed_m - gap_ref) + PAD_ALLOWANCE_M
+            down = max(down, pads)
+            lim[1] = max(lim[1], pads / (p.model.width_m / 2))
+            lim[2] = max(lim[2], pads / (p.model.length_m / 2))
+        over = [(pose[0] - lim[0]) / lim[0], (-pose[0] - down) / down,
+                (abs(pose[1]) - lim[1]) / lim[1], (abs(pose[2]) - lim[2]) / lim[2]]
+        axis = int(np.argmax(over))
+        if over[axis] <= 0:
+            return
+        what = [f"heave error {pose[0] * 1e3:+.2f} mm beyond {lim[0] * 1e3:.2f} mm",
+                f"heave error {pose[0] * 1e3:+.2f} mm beyond {-down * 1e3:.2f} mm",
+                f"roll error {pose[1] * 1e3:+.2f} mrad beyond {lim[1] * 1e3:.2f} mrad",
+                f"pitch error {pose[2] * 1e3:+.2f} mrad beyond {lim[2] * 1e3:.2f} mrad"][axis]
+        load = f"a load up to {trip.load_mass_kg:g} kg" if trip.load_mass_kg > 0 else "no load"
+        self.supervisor.fault(
+            t, f"gap error {error[worst] * 1e3:+.2f} mm at {named(worst)}: {what}, the instability limit (what "
+               f"the reference and {load} explain at the {gap_ref * 1e3:.2f} mm gap reference)")
+
+    def _magnet_name(self, k: int) -> str:
+        half = self._n // 2
+        return f"{'left' if k < half else 'right'} magnet #{k % half + 1}"

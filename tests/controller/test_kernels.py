@@ -216,7 +216,9 @@ def test_controller_fast_and_reference_agree_under_sensor_faults(fault: FaultInj
     """The fused kernel path against the reference on the same frames with a biased (masked by the gate),
     lost (virtual sensor) or noisy sensor, other command delays, the local integrators, and a landing to
     idle: same active sets, masks and states, commands to 1e-9 A."""
-    cfg = load_config(overrides=[f"controller.kind={kind}", f"control.delay_samples={delay}"])
+    # (two samples of delay at 1 kHz is just unstable, spectral radius 1.004: allowed, the paths must agree anyway)
+    cfg = load_config(overrides=[f"controller.kind={kind}", f"control.delay_samples={delay}",
+                                 "control.allow_unstable=true"])
     emu = TrayEmulator(emulator_params(cfg))
     params = controller_params(cfg, plant_params(cfg))
     fast, ref = ControllerNode(TrayController(params)), ControllerNode(TrayController(params, reference=True))

@@ -241,36 +241,79 @@ def test_bias_follows_the_active_set_during_travel(kind: str) -> None:
 # --------------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize(("index", "error_m", "name"), [
-    (1, 2.0e-3, "left magnet #2"), (12, -1.6e-3, "right magnet #3"), (3, 1.51e-3, "left magnet #4"),
+def _pose_gaps(x_cg: float, gap: float, heave: float = 0.0, roll: float = 0.0, pitch: float = 0.0) -> np.ndarray:
+    """The covered magnets' gaps of a rigid tray at (heave [m], roll, pitch [rad]) about gap."""
+    return np.where(np.abs(MX - x_cg) < MODEL.length_m / 2, gap - (heave + roll * MY - pitch * (MX - x_cg)), np.nan)
+
+
+@pytest.mark.parametrize(("pose", "axis", "name"), [
+    ((-1.6e-3, 0.0, 0.0), "heave error -1.60 mm", "left magnet #1"),
+    ((1.6e-3, 0.0, 0.0), "heave error +1.60 mm", "left magnet #1"),
+    ((0.0, 3.2e-3, 0.0), "roll error +3.20 mrad", "left magnet #1"),
+    ((0.0, 0.0, -3.3e-3), "pitch error -3.30 mrad", "left magnet #1"),
 ])
-def test_gap_error_beyond_limit_faults_naming_the_magnet(index: int, error_m: float, name: str) -> None:
+def test_pose_error_beyond_the_envelope_faults_naming_axis_and_magnet(pose: tuple[float, float, float], axis: str,
+                                                                     name: str) -> None:
+    """The instability trip judges the pose of the plane through the measured gaps against the envelope
+    (default: 1.5 mm heave, 3 mrad roll and pitch): beyond it a fault, coils off, settling to IDLE with
+    the reason latched; the message names the axis and the magnet with the largest gap error."""
     ctrl, k = _levitated("proposed")
-    gaps = _gaps(0.0, GAP_NOM)
-    gaps[index] += error_m
-    out = _step(ctrl, k, gaps)
+    out = _step(ctrl, k, _pose_gaps(0.0, GAP_NOM, *pose))
     assert out.state is State.FAULT
-    assert out.fault_reason is not None
-    assert name in out.fault_reason
-    assert f"{error_m * 1e3:+.2f} mm" in out.fault_reason
+    assert out.fault_reason is not None and axis in out.fault_reason and name in out.fault_reason
+    assert "instability limit" in out.fault_reason
     np.testing.assert_array_equal(out.current_cmd_a, np.zeros(20))
-    # Coils stay off; the fault settles to IDLE with the reason latched.
     settle = ctrl.params.supervisor.fault_settle_s
     for j in range(1, round(settle / DT) + 2):
         out = _step(ctrl, k + j, GAP_NOM)
         np.testing.assert_array_equal(out.current_cmd_a, np.zeros(20))
+        assert np.all(np.isnan(out.estimate))     # the loop is off: no estimate (never a diverging one)
     assert out.state is State.IDLE
-    assert out.fault_reason is not None and name in out.fault_reason
+    assert out.fault_reason is not None and axis in out.fault_reason
 
 
-def test_gap_error_within_limit_does_not_fault() -> None:
+def test_pose_error_within_the_envelope_does_not_fault() -> None:
     ctrl, k = _levitated("proposed")
-    gaps = _gaps(0.0, GAP_NOM)
-    gaps[2] += 1.45e-3
-    gaps[11] -= 1.45e-3
-    out = _step(ctrl, k, gaps)
+    out = _step(ctrl, k, _pose_gaps(0.0, GAP_NOM, -1.4e-3, 2.8e-3, -2.8e-3))
     assert out.state is State.LEVITATING
     assert out.fault_reason is None
+
+
+@pytest.mark.parametrize(("index", "offset_m"), [(1, 2.0e-3), (12, -1.6e-3), (3, 3.0e-3)])
+def test_one_reading_off_the_plane_is_a_sensor_fault_not_an_instability(index: int, offset_m: float) -> None:
+    """A single reading far off the plane of the others (a sensor fault: a jump in its bias) is this
+    period's outlier: it runs on the predicted gap (its magnet keeps its feed-forward share) and neither
+    trips the controller nor reaches the PD; masked once the gate's count is reached."""
+    ctrl, k = _levitated("proposed")
+    ref = _step(ctrl, k, GAP_NOM)
+    gaps = _gaps(0.0, GAP_NOM)
+    gaps[index] += offset_m
+    for j in range(1, ctrl.params.sensor_gate_count + 2):
+        out = _step(ctrl, k + j, gaps)
+        assert out.state is State.LEVITATING, out.fault_reason
+        assert out.active[index]
+        assert out.current_cmd_a[index] == pytest.approx(ref.current_cmd_a[index], abs=0.05)
+    assert ctrl.masked == {index}
+
+
+def test_a_gap_below_the_floor_trips_whatever_the_envelope() -> None:
+    ctrl, k = _levitated("proposed")
+    out = _step(ctrl, k, _pose_gaps(0.0, GAP_NOM, 0.0, 0.0, 0.0) - np.where(MX > 0.3, 3.05e-3, 0.0))
+    assert out.state is State.FAULT
+    assert out.fault_reason is not None and "below the 2.00 mm instability limit" in out.fault_reason
+
+
+def test_resting_on_the_pads_is_explained_on_the_lift_ramp() -> None:
+    """Lifting, a tray still on its pads (a heavy load not yet off them) sits up to the landed gap below
+    the ramp: no trip; levitating, the same fall is one."""
+    ctrl = TrayController(_params("proposed"))
+    ctrl.levitate(0.0)
+    for k in range(round(0.8 * RAMP_S / DT)):
+        out = _step(ctrl, k, GAP_LANDED)
+        assert out.state is State.LIFTING, out.fault_reason
+    ctrl2, k2 = _levitated("proposed")
+    out = _step(ctrl2, k2, _pose_gaps(0.0, GAP_NOM, -(GAP_LANDED - GAP_NOM)))
+    assert out.state is State.FAULT
 
 
 @pytest.mark.parametrize("n_lost", [3, 5])
