@@ -101,7 +101,8 @@ class CommandSpec:
 
 COMMANDS: Mapping[str, CommandSpec] = {c.verb: c for c in (
     CommandSpec("levitate", "lift from the pads to the nominal gap"),
-    CommandSpec("land", "ramp down to the pads"),
+    CommandSpec("land", "ramp down to the pads; replies once the tray is down (an error if it was dropped)", (
+        Arg("wait", bool, required=False, doc="false: reply as soon as the landing has begun"),)),
     CommandSpec("move", "minimum-jerk move of the tray centre", (
         Arg("distance_m", float, -1.0, 1.5, "m"), Arg("duration_s", float, 0.1, 600.0, "s"),
         Arg("start_s", float, 0.0, MAX_RUN_S, "s", required=False, doc="bench time to start (default: now)"))),
@@ -241,6 +242,8 @@ class CommandServer:
             b.levitate()
         elif cmd.verb == "land":
             b.land()
+            if a.get("wait", True):
+                return b.finish_landing()
         elif cmd.verb == "move":
             b.move(a["distance_m"], a["duration_s"], a.get("start_s"))
         elif cmd.verb == "pose":

@@ -63,7 +63,8 @@ class ControllerConfig:
     trip_margin: float = field(default=1.25, metadata=_rng(1.0, 10.0, doc=(
         "instability trip: factor on the model's error envelope (linearisation, clipping, travel)")))
     trip_min_gap_m: float = field(default=2e-3, metadata=_rng(0.5e-3, 4.5e-3, doc=(
-        "instability trip: any measured gap below this trips, whatever the envelope (the magnet faces)")))
+        "instability trip: a measured gap that, switched off now, would close below this trips, whatever the "
+        "envelope (the magnet faces)")))
 
 
 @dataclass(frozen=True)

@@ -214,6 +214,7 @@ class CanBench:
         self._deaths_lock = threading.Lock()
         self._periodic_ids = frozenset(self.codec.frame_ids[name] for name in PERIODIC_FRAMES)
         self._supervised_ids = tuple(sorted(set(self.codec.frame_ids.values()) - self._periodic_ids))
+        self.load = (cfg.load.mass_kg, cfg.load.x_m, cfg.load.y_m)   # what the load actuator last placed
 
     # --- lifecycle -------------------------------------------------------------------------------------
     def __enter__(self) -> CanBench:
@@ -706,12 +707,43 @@ class CanBench:
                 progress(self.now)
 
     def levitate(self) -> None:
+        """LEVITATE, unless the stability check before energising refuses it for the load now on the tray
+        (BenchRefused naming why; the controller checks the configured load itself)."""
+        if not self.cfg.control.allow_unstable and self.load != (self.cfg.load.mass_kg, self.cfg.load.x_m,
+                                                                 self.cfg.load.y_m):
+            from bench.params import lift_refusal
+
+            refusal = lift_refusal(self.cfg, load=self.load)
+            if refusal is not None:
+                self.event(f"request LEVITATE refused: {refusal}", kind="command")
+                raise BenchRefused(f"request LEVITATE refused: {refusal} (with the {self.load[0]:g} kg load at "
+                                   f"({self.load[1]:+.3f}, {self.load[2]:+.3f}) m)")
         self.request(BenchCommand.LEVITATE)
         self.event("levitate", kind="command")
 
     def land(self) -> None:
         self.request(BenchCommand.LAND)
         self.event("land", kind="command")
+
+    def finish_landing(self, step_s: float = 0.1) -> dict[str, Any]:
+        """After :meth:`land`: run bench time through the landing until the controller is IDLE (landed)
+        and say so; BenchError if it dropped the tray (FAULT) on the way, naming why, or did not land
+        within the ramp, the coil-off ramp and a second."""
+        from controller.statemachine import SupervisorParams
+
+        t0 = self.now
+        deadline = t0 + self.cfg.controller.lift_duration_s + SupervisorParams.coil_off_ramp_s + 1.0
+        while True:
+            state = self.status()["state"]
+            if state == "IDLE":
+                return {"landed": True, "landing_s": round(self.now - t0, 6)}
+            if state == "FAULT":
+                raise BenchError(f"land: the landing began at {t0:.3f} s but the controller dropped the tray "
+                                 f"before {self.now:.3f} s ({self.fault_reason()})")
+            if self.now >= deadline - 1e-9:
+                raise BenchError(f"land: the tray was not down (IDLE) {self.now - t0:.2f} s after the landing "
+                                 f"began (state {state})")
+            self.run_until(min(deadline, self.now + step_s))
 
     def set_pose_control(self, on: bool) -> None:
         self.request(BenchCommand.POSE_ON if on else BenchCommand.POSE_OFF)
@@ -726,6 +758,7 @@ class CanBench:
         if self.cfg.level != "sil":
             raise BenchError("the load actuator exists only on the emulator (level 'sil')")
         self._send(LoadCommand(mass_kg, x_m, y_m))
+        self.load = (mass_kg, x_m, y_m)
         self.event(f"load {mass_kg:.2f} kg at ({x_m:+.3f}, {y_m:+.3f}) m", kind="command")
 
     def inject_fault(self, fault: str, channel: int = 0, value: int = 0) -> None:

@@ -105,7 +105,7 @@ def lift_refusal(cfg: BenchConfig, params: ControllerParams | None = None,
         zero = _replace(spec, controller=_replace(spec.controller, delay_samples=0))
         if radius_of(zero) < 1.0:
             hints.append("or with control.delay_samples = 0")
-    return (f"refusing to lift: {why}; {' '.join(hints)} (set control.allow_unstable = true to lift anyway)")
+    return (f"refusing to lift: {why}; {', '.join(hints)} (set control.allow_unstable = true to lift anyway)")
 
 
 def trip_envelope(cfg: BenchConfig, params: ControllerParams | None = None) -> TripEnvelope:
@@ -113,23 +113,25 @@ def trip_envelope(cfg: BenchConfig, params: ControllerParams | None = None) -> T
     errors a load up to ``controller.trip_load_kg`` anywhere on the tray and the ramps cause about hover,
     times ``controller.trip_margin``, plus what the gap sensors' bias bound and noise put on the plane
     through the readings (heave b, roll b / (W/2), pitch b sum|dx| / sum dx^2 for four magnets per side,
-    with b = bias bound + 5 rms of noise)."""
+    with b = bias bound + 5 rms of noise); the gap floor ``controller.trip_min_gap_m`` with the reaction
+    time (delay_samples + 1) periods + the coil's time constant."""
     from controller.stability import StabilityError, error_envelope
     from controller.tray_controller import TripEnvelope
 
     c = cfg.controller
     spec = loop_spec(cfg, params, load=(0.0, 0.0, 0.0))
     plant = spec.plant
+    reaction = (cfg.control.delay_samples + 1) / cfg.control.rate_hz + 1 / (2 * np.pi * cfg.tray.coil_bandwidth_hz)
     try:
         env = error_envelope(spec, load_mass_kg=c.trip_load_kg, gap_ref_m=plant.gap_nom_m, ramp_s=c.lift_duration_s)
     except StabilityError:          # (no hover point even without a load: the lift is refused anyway)
-        return TripEnvelope(min_gap_m=c.trip_min_gap_m, load_mass_kg=c.trip_load_kg)
+        return TripEnvelope(min_gap_m=c.trip_min_gap_m, reaction_s=reaction, load_mass_kg=c.trip_load_kg)
     b = (cfg.sensors.bias_um + 5 * cfg.sensors.noise_um) * 1e-6
     dx = np.array([-0.375, -0.125, 0.125, 0.375]) * plant.length_m
     sensor = np.array([b, b / max(abs(y) for y in plant.magnet_y_m), b * np.sum(np.abs(dx)) / np.sum(dx**2)])
     heave, roll, pitch = (env * c.trip_margin + sensor).tolist()
     return TripEnvelope(heave_m=heave, roll_rad=roll, pitch_rad=pitch, min_gap_m=c.trip_min_gap_m,
-                        load_mass_kg=c.trip_load_kg)
+                        reaction_s=reaction, load_mass_kg=c.trip_load_kg)
 
 
 def emulator_params(cfg: BenchConfig) -> EmulatorParams:

@@ -25,10 +25,11 @@ from openhtf.output.callbacks import json_factory
 
 from bench.config import BenchConfig, config_to_dict, load_config
 from bench.junit import write_junit
+from bench.params import lift_refusal
 from bench.records import fresh_run_dir
 from bench.trace import Trace
 from procedures import Procedure, get_procedure
-from procedures.common import ProcedureError, make_loop_timing_phase
+from procedures.common import ProcedureError, make_loop_timing_phase, make_stability_phase
 from procedures.plug import DE_ENERGISED, BenchPlug, ConsoleOperator, OperatorPlug, make_plug
 
 
@@ -105,6 +106,11 @@ def run_procedure(name: str, out_dir: Path, *, config_path: str | None = None, o
             raise ProcedureError("level 'hil' needs the real bus in bus.channel (e.g. bus.interface=socketcan "
                                  "bus.channel=can0); the bench starts only the controller on it")
     phases = procedure.phases(cfg)          # validates the schedule before any output exists
+    if cfg.rig == "tray":
+        refusal = None if cfg.control.allow_unstable else lift_refusal(cfg)
+        if refusal is not None:             # (the controller would refuse the lift: say so before anything runs)
+            raise ProcedureError(refusal)
+        phases = [make_stability_phase(cfg), *phases]
     if cfg.level != "mil" and cfg.rig == "tray":
         phases = [*phases, make_loop_timing_phase(cfg)]
     total_s = procedure.duration_s(cfg)

@@ -408,6 +408,33 @@ def plane_fit(value: np.ndarray, on: np.ndarray, dx: np.ndarray, dy: np.ndarray,
     return True
 
 
+@njit("int64(float64[::1], float64[::1], boolean[::1], float64[::1], float64[::1], boolean[::1], float64, float64, "
+      "float64, float64, float64[::1])", cache=True, nogil=True)
+def stopping_gap(gap: np.ndarray, error: np.ndarray, on: np.ndarray, e_prev: np.ndarray, d: np.ndarray,
+                 was_active: np.ndarray, beta: float, dt: float, reaction_s: float, g_acc: float,
+                 out: np.ndarray) -> int:
+    """The gap [m] each magnet where ``on`` would still close to if the coils were switched off now: its
+    gap minus what it closes at its present speed v (the PD's derivative filter advanced by this period's
+    error, as :func:`pd_step` will: state e_prev, d, was_active, filter factor beta, period dt [s]) over
+    the reaction time ``reaction_s`` [s] (command delay and coil decay), and then v^2 / (2 g) while only
+    gravity ``g_acc`` [m/s^2] decelerates it (a tray rising into the magnets is stopped by nothing else).
+    Returns the index of the smallest (-1 if none is on) and puts (that gap [m], its closing speed [m/s])
+    into ``out``."""
+    best, k_best, v_best = math.inf, -1, 0.0
+    for k in range(gap.shape[0]):
+        if not on[k]:
+            continue
+        e = error[k]
+        ep = e_prev[k] if was_active[k] else e
+        dk = d[k] + beta * ((e - ep) / dt - d[k])
+        v = -dk if dk < 0.0 else 0.0          # closing (the gap shrinking) [m/s]
+        g = gap[k] - v * reaction_s - v * v / (2.0 * g_acc)
+        if g < best:
+            best, k_best, v_best = g, k, v
+    out[0], out[1] = best, v_best
+    return k_best
+
+
 @njit("int64(float64[::1], float64[::1], float64[::1], float64[::1], boolean[::1], boolean[::1], float64[::1], "
       "float64[::1])", cache=True, nogil=True)
 def gate_sensors(gap: np.ndarray, dx: np.ndarray, dy: np.ndarray, gate: np.ndarray, measured: np.ndarray,
@@ -611,10 +638,11 @@ def act_period(uniform: bool, levitated: bool, on_virtual: bool, local: bool, kf
                 feedback[k] = feedback[k] + lc[k]
         command_currents(bias, feedback, scale, active, i_max, command)
         if on_virtual:
-            virtual = bw[B_VIRTUAL]
+            # a magnet on a predicted gap: its share's current at that gap (force-neutral feed-forward)
+            virtual, gap = bw[B_VIRTUAL], fw[F_GAP]
             for k in range(n_all):
                 if active[k] and virtual[k]:
-                    v = bias[k] * scale
+                    v = bias[k] * scale * (gap[k] / gap_ref)
                     command[k] = v if v < i_max else i_max
     else:
         pd_step(fw[F_ERROR], bw[B_NONE], fw[F_PD_E_PREV], fw[F_PD_D], bw[B_PD_WAS_ACTIVE], pv[P_PD_BETA],

@@ -241,9 +241,18 @@ def _checked(spec: LoopSpec, eq: Equilibrium) -> Equilibrium:
 
 # --- the closed loop --------------------------------------------------------------------------------------
 def _expm(a: FloatArray) -> FloatArray:
-    from scipy.linalg import expm  # (imported here: the controller's hot path never needs scipy)
-
-    out: FloatArray = expm(a)
+    """expm(a) by scaling and squaring with a Taylor series of order 14 on a / 2^s, ||a / 2^s||_1 <= 0.5
+    (truncation below 0.5^15 / 15! ~ 2e-17 relative; tested against scipy's expm). A few dozen small
+    matrix products: scipy's Pade on these 20-30 state matrices took ~10 ms a call on the bench's VM."""
+    norm = float(np.max(np.sum(np.abs(a), axis=0))) if a.size else 0.0
+    s = max(0, math.ceil(math.log2(norm / 0.5))) if norm > 0.5 else 0
+    x = a / 2.0**s
+    eye = np.eye(a.shape[0])
+    out: FloatArray = eye.copy()
+    for k in range(14, 0, -1):      # Horner: I + x/1 (I + x/2 (... (I + x/14)))
+        out = eye + (x @ out) / k
+    for _ in range(s):
+        out = out @ out
     return out
 
 

@@ -71,6 +71,10 @@ class TripEnvelope:
     roll_rad: float = 3.0e-3
     pitch_rad: float = 3.0e-3
     min_gap_m: float = 2.0e-3
+    """Floor [m] of the gap a magnet would close to if the coils went off now (its gap minus its stopping
+    distance at its closing speed: reaction, then gravity alone; see kernels.stopping_gap)."""
+    reaction_s: float = 2.5e-3
+    """Command delay plus coil decay [s] before switching off takes effect."""
     load_mass_kg: float = 0.0
     """The heaviest load the envelope was computed for [kg] (for the message)."""
 
@@ -200,6 +204,7 @@ class TrayController:
         self._periods = 0                                       # kernel periods stepped (slot period % d)
         self._no_estimate: FloatArray = np.full(6, np.nan)
         self._pose_error = np.zeros(3)                          # (the trip's plane fit, scratch)
+        self._stop = np.zeros(2)                                # (the trip's stopping gap and speed, scratch)
         self._base_virtual = VirtualInputs(self._weight_n / 4)  # (immutable: shared by every period)
 
     # --- operator commands (explicit time) -------------------------------------------------------------
@@ -398,10 +403,12 @@ class TrayController:
             raw = (bias + feedback) * sup.coil_scale(t)
             command = np.where(active, np.clip(raw, 0.0, m.current_max_a), 0.0)
             if virtual_gap is not None:
-                # A magnet on a predicted gap gets its feed-forward share only: no feedback on an estimate,
-                # so an estimator that drifts (a stuck or wrong reading it trusts) cannot pull the tray up.
+                # A magnet on a predicted gap gets its feed-forward share only, at that gap (the current that
+                # makes its nominal force there: neither stiffness nor the negative stiffness of a fixed
+                # current), and no feedback on an estimate, so an estimator that drifts cannot pull the tray up.
                 on_estimate = active & virtual_gap
-                command[on_estimate] = np.minimum(bias[on_estimate] * sup.coil_scale(t), m.current_max_a)
+                command[on_estimate] = np.minimum(bias[on_estimate] * sup.coil_scale(t) * (gap[on_estimate] / gap_ref),
+                                                  m.current_max_a)
         else:
             self.pd.step_reference(error, np.zeros(self._n, dtype=bool))
             command = np.zeros(self._n)
@@ -506,11 +513,16 @@ class TrayController:
                 return
         if n_valid == 0:
             return
-        low = int(np.argmin(np.where(measured, gap, np.inf)))
         named = self._magnet_name
         trip = p.trip
-        if gap[low] < trip.min_gap_m:
-            self.supervisor.fault(t, f"gap {gap[low] * 1e3:.2f} mm at {named(low)} is below the "
+        fw, bw, stop = self._fw, self._bw, self._stop
+        low = kernels.stopping_gap(np.ascontiguousarray(gap), np.ascontiguousarray(error), measured,
+                                   fw[kernels.F_PD_E_PREV], fw[kernels.F_PD_D], bw[kernels.B_PD_WAS_ACTIVE],
+                                   self.pd.beta, p.dt, trip.reaction_s, GRAVITY_M_S2, stop)
+        if low >= 0 and stop[0] < trip.min_gap_m:
+            moving = (f" closing at {stop[1] * 1e3:.0f} mm/s: off now it would close to {stop[0] * 1e3:.2f} mm,"
+                      if stop[1] > 0 else "")
+            self.supervisor.fault(t, f"gap {gap[low] * 1e3:.2f} mm at {named(low)}{moving} below the "
                                      f"{trip.min_gap_m * 1e3:.2f} mm instability limit (the magnet faces)")
             return
         pose = self._pose_error

@@ -87,6 +87,54 @@ def touchdown_speed(tr: Trace, cfg: BenchConfig, after: np.ndarray | None = None
     return float(max(0.0, -np.min(np.where(near, vz, 0.0))))
 
 
+class Below:
+    """A validator for number measurements: strictly below a bound."""
+
+    def __init__(self, bound: float) -> None:
+        self.bound = bound
+
+    def __call__(self, value: Any) -> bool:
+        return isinstance(value, int | float) and value < self.bound
+
+    def __str__(self) -> str:
+        return f"< {self.bound:g}"
+
+
+def make_stability_phase(cfg: BenchConfig) -> Any:
+    """The stability check before energising, recorded: the sampled-data closed loop of the configured
+    controller about hover with the configured load (``controller.stability``; its docstring says what is
+    in the linear loop). A radius of 1 or more fails the run (the lift itself is refused unless
+    ``control.allow_unstable``)."""
+
+    @htf.measures(
+        htf.Measurement("spectral_radius").with_validator(Below(1.0))
+        .doc("largest |eigenvalue| of the closed loop over one control period about hover (stable below 1)"),
+        htf.Measurement("delay_margin_samples").with_units(units.NONE)
+        .doc("extra command delay, in control periods, the loop tolerates before its radius reaches 1"),
+        htf.Measurement("gain_margin_up").with_units(units.NONE)
+        .doc("factor on Kp and Kd above which the loop is unstable"),
+        htf.Measurement("gain_margin_down").with_units(units.NONE)
+        .doc("factor on Kp and Kd below which the loop is unstable (the magnets' negative stiffness)"),
+        htf.Measurement("stability_mode").doc("the slowest-decaying mode: pose axis and frequency"),
+    )
+    def stability(test: Any) -> None:
+        from bench.params import loop_spec
+        from controller.stability import StabilityError, analyse
+
+        try:
+            report = analyse(loop_spec(cfg))
+        except StabilityError as exc:
+            test.logger.error("stability check: %s", exc)
+            return
+        test.measurements.spectral_radius = report.spectral_radius
+        test.measurements.delay_margin_samples = report.delay_margin_samples
+        test.measurements.gain_margin_up = report.gain_margin_up
+        test.measurements.gain_margin_down = report.gain_margin_down
+        test.measurements.stability_mode = f"{report.mode_axis}, {report.mode_hz:.1f} Hz"
+
+    return stability
+
+
 def safety_measurements(cfg: BenchConfig) -> list[htf.Measurement]:
     return [
         htf.Measurement("landed").equals(True).doc("tray on its pads with the coils off at the end"),

@@ -358,7 +358,8 @@ class CanBenchPlug(BenchPlug):
         self._command("levitate") if self.client is not None else self._direct(self.bench.levitate)
 
     def land(self) -> None:
-        self._command("land") if self.client is not None else self._direct(self.bench.land)
+        # (wait=false: the procedure runs the landing itself and judges it by its measurements)
+        self._command("land", wait=False) if self.client is not None else self._direct(self.bench.land)
 
     def move(self, distance_m: float, duration_s: float, start_s: float | None = None) -> Move:
         start = self.now if start_s is None else start_s

@@ -157,7 +157,7 @@ def test_load_config_does_not_mutate_base() -> None:
     ("override", "getter", "expected"),
     [
         ("controller.kp_a_per_m=10", lambda c: c.controller.kp_a_per_m, 10.0),
-        ("controller.fault_gap_error_m=1e-3", lambda c: c.controller.fault_gap_error_m, 1e-3),
+        ("controller.trip_load_kg=10", lambda c: c.controller.trip_load_kg, 10.0),
         ('controller.kind="pd"', lambda c: c.controller.kind, "pd"),
         ("controller.kind=pd", lambda c: c.controller.kind, "pd"),  # bare string
         ("controller.kind=local-integrators", lambda c: c.controller.kind, "local-integrators"),

@@ -23,6 +23,7 @@ from controller.tray_controller import (
     SensorFrame,
     TrayController,
     TrayModel,
+    TripEnvelope,
 )
 from plantsim.tray import magnet_positions
 
@@ -32,6 +33,7 @@ G = 9.81
 WEIGHT = MODEL.mass_kg * G
 DT = 1e-3
 RAMP_S = 0.2  # short lift ramp for speed (the default 1.5 s one is exercised once)
+NO_FLOOR = TripEnvelope(min_gap_m=-1.0)   # the trip's envelope alone: synthetic gaps jump, at absurd speeds
 GAP_NOM = MODEL.gap_nom_m
 GAP_LANDED = MODEL.gap_landed_m
 
@@ -256,8 +258,9 @@ def test_pose_error_beyond_the_envelope_faults_naming_axis_and_magnet(pose: tupl
                                                                      name: str) -> None:
     """The instability trip judges the pose of the plane through the measured gaps against the envelope
     (default: 1.5 mm heave, 3 mrad roll and pitch): beyond it a fault, coils off, settling to IDLE with
-    the reason latched; the message names the axis and the magnet with the largest gap error."""
-    ctrl, k = _levitated("proposed")
+    the reason latched; the message names the axis and the magnet with the largest gap error. (The
+    gaps jump there in one period: the stopping-gap floor, tested below, is off here.)"""
+    ctrl, k = _levitated("proposed", trip=NO_FLOOR)
     out = _step(ctrl, k, _pose_gaps(0.0, GAP_NOM, *pose))
     assert out.state is State.FAULT
     assert out.fault_reason is not None and axis in out.fault_reason and name in out.fault_reason
@@ -273,7 +276,7 @@ def test_pose_error_beyond_the_envelope_faults_naming_axis_and_magnet(pose: tupl
 
 
 def test_pose_error_within_the_envelope_does_not_fault() -> None:
-    ctrl, k = _levitated("proposed")
+    ctrl, k = _levitated("proposed", trip=NO_FLOOR)
     out = _step(ctrl, k, _pose_gaps(0.0, GAP_NOM, -1.4e-3, 2.8e-3, -2.8e-3))
     assert out.state is State.LEVITATING
     assert out.fault_reason is None
@@ -296,11 +299,23 @@ def test_one_reading_off_the_plane_is_a_sensor_fault_not_an_instability(index: i
     assert ctrl.masked == {index}
 
 
-def test_a_gap_below_the_floor_trips_whatever_the_envelope() -> None:
-    ctrl, k = _levitated("proposed")
-    out = _step(ctrl, k, _pose_gaps(0.0, GAP_NOM, 0.0, 0.0, 0.0) - np.where(MX > 0.3, 3.05e-3, 0.0))
-    assert out.state is State.FAULT
-    assert out.fault_reason is not None and "below the 2.00 mm instability limit" in out.fault_reason
+@pytest.mark.parametrize("speed_m_s", [0.001, 0.05, 0.15])
+def test_a_gap_closing_below_the_floor_trips_whatever_the_envelope(speed_m_s: float) -> None:
+    """The tray pitches so that the magnets at dx = +0.375 m close at a steady speed v: the trip fires when
+    the gap they would still close to if switched off now, gap - v t_r - v^2 / (2 g) (t_r = 2.5 ms), falls
+    below the 2 mm floor, and not before (to the derivative filter's lag and a period's travel)."""
+    ctrl, k = _levitated("proposed", trip=TripEnvelope(heave_m=1.0, roll_rad=1.0, pitch_rad=1.0, reaction_s=2.5e-3))
+    rate = speed_m_s / 0.375
+    stop_at = 2.0e-3 + speed_m_s * 2.5e-3 + speed_m_s**2 / (2 * G)
+    for j in range(round(3.5 / speed_m_s * 1e-3 / DT) + 1):
+        gap = GAP_NOM + (-rate * j * DT) * 0.375
+        out = _step(ctrl, k + j, _pose_gaps(0.0, GAP_NOM, pitch=-rate * j * DT))
+        if out.state is State.FAULT:
+            break
+        assert gap > stop_at - 2 * speed_m_s * DT, (gap, stop_at)
+    assert out.state is State.FAULT and out.fault_reason is not None
+    assert "left magnet #4" in out.fault_reason and "below the 2.00 mm instability limit" in out.fault_reason
+    assert gap == pytest.approx(stop_at, abs=3 * speed_m_s * DT + 5e-6), (gap, stop_at, out.fault_reason)
 
 
 def test_resting_on_the_pads_is_explained_on_the_lift_ramp() -> None:
@@ -368,8 +383,9 @@ def test_min_valid_sensors_is_enough_and_the_lost_magnets_run_on_the_estimate() 
 def test_commands_stay_within_limits(kind: str) -> None:
     """Random gap errors up to +-1.4 mm (just inside the fault limit) every period: the PD then asks for far
     more than 8 A and far less than 0 A; every command must stay in [0, current_max]. (Readings this wild
-    are implausible, so the plausibility gate is opened wide here: it would mask them.)"""
-    ctrl, k = _levitated(kind, sensor_gate_m=1.0)
+    are implausible, so the plausibility gate is opened wide here: it would mask them; and they jump at
+    absurd speeds, so the trip's stopping-gap floor is off.)"""
+    ctrl, k = _levitated(kind, sensor_gate_m=1.0, trip=NO_FLOOR)
     rng = np.random.default_rng(7)
     i_max = MODEL.current_max_a
     hit_lo = hit_hi = False
