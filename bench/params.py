@@ -111,7 +111,7 @@ def lift_refusal(cfg: BenchConfig, params: ControllerParams | None = None,
 def trip_envelope(cfg: BenchConfig, params: ControllerParams | None = None) -> TripEnvelope:
     """The instability trip's envelope from the model (``controller.stability.error_envelope``): the pose
     errors a load up to ``controller.trip_load_kg`` anywhere on the tray and the ramps cause about hover,
-    times ``controller.trip_margin``, plus what the gap sensors' bias bound and noise put on the plane
+    the worst over the tray's positions along one magnet pitch, times ``controller.trip_margin``, plus what the gap sensors' bias bound and noise put on the plane
     through the readings (heave b, roll b / (W/2), pitch b sum|dx| / sum dx^2 for four magnets per side,
     with b = bias bound + 5 rms of noise); the gap floor ``controller.trip_min_gap_m`` with the reaction
     time (delay_samples + 1) periods + the coil's time constant."""
@@ -123,7 +123,12 @@ def trip_envelope(cfg: BenchConfig, params: ControllerParams | None = None) -> T
     plant = spec.plant
     reaction = (cfg.control.delay_samples + 1) / cfg.control.rate_hz + 1 / (2 * np.pi * cfg.tray.coil_bandwidth_hz)
     try:
-        env = error_envelope(spec, load_mass_kg=c.trip_load_kg, gap_ref_m=plant.gap_nom_m, ramp_s=c.lift_duration_s)
+        # over one magnet pitch of travel (the active set repeats every pitch): centred, a quarter pitch
+        # off, and at a switching (the fewest magnets: three a side)
+        pitch = float(np.min(np.diff(np.unique(plant.magnet_x_m))))
+        env = np.max([error_envelope(replace(spec, x_cg_m=x), load_mass_kg=c.trip_load_kg,
+                                     gap_ref_m=plant.gap_nom_m, ramp_s=c.lift_duration_s)
+                      for x in (0.0, pitch / 4, pitch / 2)], axis=0)
     except StabilityError:          # (no hover point even without a load: the lift is refused anyway)
         return TripEnvelope(min_gap_m=c.trip_min_gap_m, reaction_s=reaction, load_mass_kg=c.trip_load_kg)
     b = (cfg.sensors.bias_um + 5 * cfg.sensors.noise_um) * 1e-6

@@ -503,12 +503,12 @@ def gate_sensors(gap: np.ndarray, dx: np.ndarray, dy: np.ndarray, gate: np.ndarr
     return worst if flag else -1
 
 
-@njit("Tuple((int64, float64, int64, int64, int64, boolean, int64))(float64[::1], float64, boolean, boolean, "
+@njit("Tuple((int64, float64, int64, int64, int64, boolean, int64, int64))(float64[::1], float64, boolean, boolean, "
       "boolean, float64, float64[:, ::1], boolean[:, ::1], float64[::1], float64[::1], float64[:, ::1])",
       cache=True, nogil=True)
 def sense_period(gap_in: np.ndarray, x_cg: float, kf_on: bool, levitated: bool, has_prev: bool,
                  gap_ref: float, fw: np.ndarray, bw: np.ndarray, pv: np.ndarray, x: np.ndarray,
-                 P: np.ndarray) -> tuple[int, float, int, int, int, bool, int]:
+                 P: np.ndarray) -> tuple[int, float, int, int, int, bool, int, int]:
     """The sensing half of a control period, in place on the controller's rows ``fw``/``bw`` (see
     F_*/B_*) and the Kalman state (x, P), as the reference path of
     :meth:`controller.tray_controller.TrayController.step`:
@@ -525,7 +525,8 @@ def sense_period(gap_in: np.ndarray, x_cg: float, kf_on: bool, levitated: bool, 
 
     Returns (readings under the tray before the virtual/gate steps and the sum of their gaps [m] (for the
     last-gap memory), final active count, measured count, sensors masked now, virtual gaps in use, index
-    of the largest measured |error| (:func:`worst_error`))."""
+    of the largest measured |error| (:func:`worst_error`), readings of magnets outside the active set
+    (the plate is over them: one entering or leaving at the edge, between the on and off thresholds))."""
     n_all = gap_in.shape[0]
     gap, dx, dz, error = fw[F_GAP], fw[F_DX], fw[F_DZ], fw[F_ERROR]
     mx, my = fw[F_MX], fw[F_MY]
@@ -545,10 +546,13 @@ def sense_period(gap_in: np.ndarray, x_cg: float, kf_on: bool, levitated: bool, 
                                   active)
     n_active = n_first
     n_measured = 0
+    n_edge = 0
     for k in range(n_all):
         measured[k] = active[k] and not virtual[k]
         if measured[k]:
             n_measured += 1
+        elif not active[k] and not masked[k] and math.isfinite(gap_in[k]):
+            n_edge += 1
     if n_virtual and not pose_observable(measured, dx, my, pv[P_MIN_EST]):
         # predicted gaps only while the real ones pin the estimate (in every levitated state: on the lift
         # and landing ramps too, so the active set does not change when a ramp starts)
@@ -594,7 +598,7 @@ def sense_period(gap_in: np.ndarray, x_cg: float, kf_on: bool, levitated: bool, 
         error[k] = gap[k] - gap_ref
     if levitated and n_measured >= 3 and kf_on:
         kf_update(x, P, dz, dx, my, measured, pv[P_R_VAR])
-    return n_first, gap_sum, n_active, n_measured, n_newly, n_virtual > 0, worst_error(error, measured)
+    return n_first, gap_sum, n_active, n_measured, n_newly, n_virtual > 0, worst_error(error, measured), n_edge
 
 
 @njit("void(boolean, boolean, boolean, boolean, boolean, int64, float64, float64, float64, float64, float64, "

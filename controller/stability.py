@@ -572,10 +572,11 @@ def stabilising_rate_hz(spec: LoopSpec, max_rate_hz: float = 20000.0) -> float |
 
 
 # --- what a load explains: the instability trip's envelope -------------------------------------------------
-def load_step_pose(spec: LoopSpec, wrench: FloatArray, *, horizon_s: float = 0.5) -> tuple[FloatArray, FloatArray]:
+def load_step_pose(spec: LoopSpec, wrench: FloatArray, *, horizon_s: float = 0.3) -> tuple[FloatArray, FloatArray]:
     """(peak |pose error| per axis over the horizon, the final pose error) [m, rad, rad] of the linear
     closed loop (about ``spec``'s operating point, with ``spec.plant``'s mass matrix) after a step of the
-    generalised force ``wrench`` [N, N m, N m] on the tray at t = 0."""
+    generalised force ``wrench`` [N, N m, N m] on the tray at t = 0. (The slowest mode of a loaded loop
+    is ~7 Hz: its first overshoot, the largest, comes within 0.1 s.)"""
     prep = _Prepared(spec)
     a = prep.matrix()
     dt = spec.controller.dt
