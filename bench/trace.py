@@ -8,7 +8,7 @@ name                  shape      meaning
 t                     (N,)       bench time of the sample [s]
 x_cg                  (N,)       true tray-centre travel position [m]
 z, roll, pitch        (N,)       true pose: heave [m] (0 = nominal gap), roll p, pitch q [rad]
-z_hat, roll_hat, ...  (N,)       Kalman-filter estimates (NaN where the controller has none)
+z_hat, roll_hat, ...  (N,)       Kalman-filter estimates (loop off: the pose the readings say, at rest; never NaN)
 z_ref                 (N,)       heave reference [m]
 gap                   (N, 20)    true gap under each magnet [m] (NaN where uncovered)
 gap_meas              (N, 20)    gap-sensor reading [m] (NaN where invalid)

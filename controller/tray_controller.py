@@ -13,6 +13,7 @@ definition instead (:meth:`TrayController._step_reference`; tested to give the s
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -202,7 +203,10 @@ class TrayController:
         self._line = np.zeros((d, 2, n))                        # the delay line of _pending: [command, bias]
         self._line_active = np.zeros((d, n), dtype=bool)        # ... and active of each slot
         self._periods = 0                                       # kernel periods stepped (slot period % d)
-        self._no_estimate: FloatArray = np.full(6, np.nan)
+        # the estimate while the loop is off (see _rest_estimate): the tray on its pads until a reading says
+        self._rest: FloatArray = np.zeros(6)
+        self._rest[0] = m.gap_nom_m - m.gap_landed_m
+        self._rest_fit = np.zeros(3)
         self._pose_error = np.zeros(3)                          # (the trip's plane fit, scratch)
         self._stop = np.zeros(2)                                # (the trip's stopping gap and speed, scratch)
         self._base_virtual = VirtualInputs(self._weight_n / 4)  # (immutable: shared by every period)
@@ -265,7 +269,7 @@ class TrayController:
         holding = state is State.LEVITATING or state is State.TRAVELLING
         gap_ref = sup.gap_reference(t)
         has_prev = self._active is not None
-        n_first, gap_sum, n_active, n_measured, n_newly, on_virtual, worst = kernels.sense_period(
+        n_first, gap_sum, n_active, n_measured, n_newly, on_virtual, worst, n_edge = kernels.sense_period(
             gap_in, x_cg, kf.initialized, levitated, has_prev, gap_ref, fw, bw, self._pv, kf.x, kf.P)
         if not has_prev:
             self._active = bw[kernels.B_GEOMETRIC]
@@ -276,12 +280,12 @@ class TrayController:
         if levitated and n_measured >= 3 and not kf.initialized:
             active = bw[kernels.B_ACTIVE]
             kf.reset(fw[kernels.F_DZ][active], fw[kernels.F_DX][active], self._my[active])
-        estimate = kf.x.copy() if kf.initialized else self._no_estimate.copy()
+        estimate = kf.x.copy() if kf.initialized else self._rest_estimate(gap_in, x_cg)
 
         if levitated:
             self._check_position(t, x_valid)
             self._check_faults(t, fw[kernels.F_ERROR], n_measured, bw[kernels.B_MEASURED], fw[kernels.F_DX], worst,
-                               gap_ref, fw[kernels.F_GAP])
+                               gap_ref, fw[kernels.F_GAP], n_edge)
             state = sup.state
             levitated = state in LEVITATED
             holding = state is State.LEVITATING or state is State.TRAVELLING
@@ -319,6 +323,7 @@ class TrayController:
         if self.masked:
             gap = gap.copy()
             gap[list(self.masked)] = np.nan
+        readings = np.isfinite(gap)
         virtual_gap: BoolArray | None = None
         if self.kalman.initialized and sup.state in LEVITATED:
             gap, virtual_gap = self._virtual_sensors(gap, x_cg)
@@ -326,6 +331,7 @@ class TrayController:
                      else update_active(p.edge, self._active, self._mx, x_cg))
         self._active = geometric
         active = geometric & np.isfinite(gap)
+        n_edge = int(np.count_nonzero(~active & readings))   # (real readings outside the active set)
         dx = self._mx - x_cg
         n_active = int(np.count_nonzero(active))
         if n_active:
@@ -371,14 +377,14 @@ class TrayController:
                 self.kalman.reset(dz_meas[active], dx[active], self._my[active])
             else:
                 self.kalman.update(dz_meas, dx, self._my, measured)
-        estimate = self.kalman.state if self.kalman.initialized else np.full(6, np.nan)
+        estimate = self.kalman.state if self.kalman.initialized else self._rest_estimate(frame.gap_m, x_cg)
 
         gap_ref = sup.gap_reference(t)
         error = gap - gap_ref
         if levitated:
             self._check_position(t, frame.x_valid)
             worst = int(np.argmax(np.where(measured, np.abs(error), -1.0)))
-            self._check_faults(t, error, n_measured, measured, dx, worst, gap_ref, gap)
+            self._check_faults(t, error, n_measured, measured, dx, worst, gap_ref, gap, n_edge)
             levitated = sup.state in LEVITATED
 
         virtual = VirtualInputs(self._weight_n / 4)
@@ -423,6 +429,23 @@ class TrayController:
         return ControlOutput(current_cmd_a=command, bias_current_a=bias, active=active, gap_ref_m=gap_ref,
                              estimate=estimate, virtual=virtual, state=sup.state,
                              fault_reason=sup.fault_reason)
+
+    def _rest_estimate(self, gap_m: FloatArray, x_cg: float) -> FloatArray:
+        """The estimate while the Kalman filter is off (IDLE, FAULT: no loop, so no model to predict with;
+        predicting on regardless diverged to 1e6 m and then NaN): the pose the valid readings say (their
+        least-squares plane, at rest: rates 0), else the last such pose (the tray on its pads before the
+        first reading). Finite whatever the readings (NaN, inf, a lost position: the last pose)."""
+        gap = np.asarray(gap_m, dtype=np.float64)
+        on = np.isfinite(gap)
+        if self.masked:
+            on[list(self.masked)] = False
+        dz = np.where(on, self.params.model.gap_nom_m - np.where(on, gap, 0.0), 0.0)
+        fit = self._rest_fit
+        if math.isfinite(x_cg) and kernels.plane_fit(dz, on, np.ascontiguousarray(self._mx - x_cg), self._my, fit):
+            rest = self._rest
+            rest[:] = 0.0
+            rest[0], rest[2], rest[4] = fit
+        return self._rest.copy()
 
     def _predict(self, applied: _Applied, dx: FloatArray, gap_ref: float) -> None:
         if not applied.active.any():
@@ -489,15 +512,22 @@ class TrayController:
                                           "landing on the ramp (x held at its last reading)")
 
     def _check_faults(self, t: float, error: FloatArray, n_valid: int, measured: BoolArray, dx: FloatArray,
-                      worst: int, gap_ref: float, gap: FloatArray) -> None:
+                      worst: int, gap_ref: float, gap: FloatArray, n_edge: int = 0) -> None:
         """Too few valid sensors (after a grace time): a controlled landing while the measured rows still
-        span heave, roll and pitch, else a fault. Then the instability trip over the measured gaps only (a
+        span heave, roll and pitch, else a fault. The count is of real readings of the plate: the measured
+        ones and those of the ``n_edge`` magnets entering or leaving at the plate's edge, outside the
+        active set (as the tray travels, the magnet leaving switches off 1 mm before its sensor loses the
+        plate and the one entering switches on 3 mm after its sensor finds it: without them a single lost
+        sensor made every switching a 'too few sensors' landing at a slow move). Then the instability trip
+        over the measured gaps only (a
         predicted gap must never hide a real one closing; ``worst`` is the index of the largest measured
         |error| [m]): a fault when the pose of the plane through them departs from the reference pose by
         more than the trip envelope allows at this gap reference [m], or a gap [m] is below its floor."""
         p = self.params
         measured = np.ascontiguousarray(measured)
         dx = np.ascontiguousarray(dx)
+        n_valid_m = n_valid
+        n_valid = n_valid + n_edge
         if n_valid >= p.min_valid_sensors:
             self._few_since = None
         elif self._few_since is None or t - self._few_since < p.sensor_grace_s:
@@ -511,7 +541,7 @@ class TrayController:
             else:
                 self.supervisor.fault(t, reason)
                 return
-        if n_valid == 0:
+        if n_valid_m == 0:
             return
         named = self._magnet_name
         trip = p.trip

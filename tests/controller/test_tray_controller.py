@@ -268,9 +268,10 @@ def test_pose_error_beyond_the_envelope_faults_naming_axis_and_magnet(pose: tupl
     np.testing.assert_array_equal(out.current_cmd_a, np.zeros(20))
     settle = ctrl.params.supervisor.fault_settle_s
     for j in range(1, round(settle / DT) + 2):
-        out = _step(ctrl, k + j, GAP_NOM)
+        out = _step(ctrl, k + j, GAP_LANDED)
         np.testing.assert_array_equal(out.current_cmd_a, np.zeros(20))
-        assert np.all(np.isnan(out.estimate))     # the loop is off: no estimate (never a diverging one)
+        # the loop is off: no model-based estimate (it diverged), the pose the readings say, at rest
+        np.testing.assert_allclose(out.estimate, [GAP_NOM - GAP_LANDED, 0, 0, 0, 0, 0], atol=1e-12)
     assert out.state is State.IDLE
     assert out.fault_reason is not None and axis in out.fault_reason
 
