@@ -16,6 +16,7 @@ import pytest
 
 from bench.runner import RunResult, run_procedure
 from controller.statemachine import State
+from procedures.common import ProcedureError
 from procedures.travel import expected_switch_times
 
 
@@ -125,8 +126,13 @@ def test_1khz_with_one_sample_delay_is_stable(tmp_path: Path) -> None:
 
 
 def test_500hz_with_one_sample_delay_detects_instability_and_lands(tmp_path: Path) -> None:
-    """SPEC: about 650 Hz is the minimum with a one-sample delay; at 500 Hz the loop must trip, not crash."""
-    res = _run(tmp_path, "levitation", "control.rate_hz=500")
+    """SPEC: about 650 Hz is the minimum with a one-sample delay: at 500 Hz the run is refused before
+    anything is written, naming why; lifted anyway (control.allow_unstable) the loop must trip, not crash."""
+    with pytest.raises(ProcedureError, match=r"control\.rate_hz = 500 with 1 sample of delay: closed-loop "
+                                             r"spectral radius 1\.06\d > 1; stable from about 6\d\d Hz"):
+        _run(tmp_path / "refused", "levitation", "control.rate_hz=500")
+    assert not (tmp_path / "refused").exists()
+    res = _run(tmp_path, "levitation", "control.rate_hz=500", "control.allow_unstable=true")
     m = measurements(res)
     assert res.outcome == "FAIL"
     assert "instability limit" in m["fault"]
