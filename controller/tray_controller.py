@@ -76,6 +76,11 @@ class TripEnvelope:
     distance at its closing speed: reaction, then gravity alone; see kernels.stopping_gap)."""
     reaction_s: float = 2.5e-3
     """Command delay plus coil decay [s] before switching off takes effect."""
+    drop_speed_m_s: float = 0.1
+    """On the landing ramp (where a tray resting on its pads is explained): a measured gap error
+    opening faster than this [m/s] is the tray falling, not landing under control (measured at MIL: at
+    most 5.5 mm/s bare, 8.8 mm/s with 30 kg at a corner, 18 mm/s for the just unstable two-sample delay;
+    a side whose coils went off passes 100 mm/s ~10 ms after and reaches the pads at ~350 mm/s)."""
     load_mass_kg: float = 0.0
     """The heaviest load the envelope was computed for [kg] (for the message)."""
 
@@ -555,6 +560,19 @@ class TrayController:
             self.supervisor.fault(t, f"gap {gap[low] * 1e3:.2f} mm at {named(low)}{moving} below the "
                                      f"{trip.min_gap_m * 1e3:.2f} mm instability limit (the magnet faces)")
             return
+        if self.supervisor.state is State.LANDING:
+            # ... in position, not in speed (a coil driver tripping on the landing ramp dropped a side at
+            # 346 mm/s, unseen, and land replied 'landed'). (On the lift ramp the oscillation of an
+            # unstable loop opens gaps this fast too: the envelope and the floor name it an instability.)
+            e_prev = np.where(bw[kernels.B_PD_WAS_ACTIVE], fw[kernels.F_PD_E_PREV], error)
+            d = fw[kernels.F_PD_D] + self.pd.beta * ((error - e_prev) / p.dt - fw[kernels.F_PD_D])
+            opening = np.where(measured, d, -np.inf)
+            fast = int(np.argmax(opening))
+            if opening[fast] > trip.drop_speed_m_s:
+                self.supervisor.fault(t, f"dropping: the gap at {named(fast)} opens at {opening[fast] * 1e3:.0f} "
+                                         f"mm/s on the landing ramp, faster than the "
+                                         f"{trip.drop_speed_m_s * 1e3:.0f} mm/s of a controlled landing")
+                return
         pose = self._pose_error
         if not kernels.plane_fit(np.ascontiguousarray(-error), measured, dx, self._my, pose):
             return

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import threading
@@ -87,3 +88,47 @@ def test_cli_plane_arguments_are_checked(capsys: pytest.CaptureFixture[str]) -> 
     assert "expected KEY=VALUE" in capsys.readouterr().err
     assert cli_main(["run", "levitation", "--out", "/tmp/x", "--viewer", "teleport"]) == 2
     assert "--viewer 'teleport'" in capsys.readouterr().err
+
+
+def test_land_replies_once_down_and_never_ok_for_a_drop(tmp_path: Path) -> None:
+    """``cmd land`` on ``up --pace manual`` (sil) runs bench time through the landing and replies once the
+    tray is down: ok ("landed": true) for a landing with a sensor lost (issue 12's case); an error naming
+    the drop when the controller drops the tray on the way (a coil driver tripped just before)."""
+    port = free_port()
+    cfg = load_config(overrides=["level=sil", f"telemetry.listen_port={port}"])
+    ep, tc = endpoint("127.0.0.1", port), cfg.telemetry
+    ready, stop = threading.Event(), threading.Event()
+    errors: list[BaseException] = []
+
+    def serve() -> None:
+        try:
+            interactive.up(cfg, tmp_path / "up", pace="manual", stream=io.StringIO(), ready=ready, stop=stop)
+        except BaseException as exc:
+            errors.append(exc)
+
+    th = threading.Thread(target=serve, name="up")
+    th.start()
+    try:
+        assert ready.wait(60), errors
+        assert interactive.cmd(tc, ep, "levitate", [], 30.0) == interactive.EXIT_OK
+        assert interactive.cmd(tc, ep, "run-until", ["t_s=2"], 60.0) == interactive.EXIT_OK
+        assert interactive.cmd(tc, ep, "inject", ["fault=sensor-lost", "channel=3"], 30.0) == interactive.EXIT_OK
+        assert interactive.cmd(tc, ep, "run-until", ["t_s=2.5"], 60.0) == interactive.EXIT_OK
+        out = io.StringIO()
+        assert interactive.cmd(tc, ep, "land", [], 60.0, stream=out) == interactive.EXIT_OK
+        reply = json.loads(out.getvalue())
+        assert reply["landed"] is True and 1.5 <= reply["landing_s"] <= 2.5, reply
+        assert interactive.cmd(tc, ep, "inject", ["fault=clear"], 30.0) == interactive.EXIT_OK
+        assert interactive.cmd(tc, ep, "levitate", [], 30.0) == interactive.EXIT_OK
+        assert interactive.cmd(tc, ep, "run-until", ["t_s=7"], 60.0) == interactive.EXIT_OK
+        assert interactive.cmd(tc, ep, "inject", ["fault=coil-trip", "channel=0"], 30.0) == interactive.EXIT_OK
+        err, out = io.StringIO(), io.StringIO()
+        with contextlib.redirect_stderr(err):
+            code = interactive.cmd(tc, ep, "land", [], 60.0, stream=out)
+        assert code != interactive.EXIT_OK, out.getvalue()
+        msg = err.getvalue()
+        assert "dropped the tray" in msg and "dropping: the gap at left magnet" in msg, msg
+    finally:
+        stop.set()
+        th.join(60)
+    assert not errors, errors

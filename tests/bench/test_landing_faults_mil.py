@@ -132,3 +132,23 @@ def test_the_issue_sequence_lands() -> None:
     bench.run_until(22.5)
     speed = _assert_landed_under_control(bench, 20.0, "issue sequence")
     print(f"issue sequence: {speed:.1f} mm/s")
+
+
+@pytest.mark.parametrize(("side", "name"), [(0, "left"), (1, "right")])
+@pytest.mark.parametrize("into_s", [0.0, 0.3, 1.0])
+def test_a_drop_on_the_landing_ramp_is_a_fault_not_a_landing(side: int, name: str, into_s: float) -> None:
+    """A coil driver tripping during the landing drops its side (one side alone cannot hold the roll
+    moment) at ~350 mm/s: on the ramp a tray resting on its pads is explained in position, so the trip
+    judges the speed: FAULT ('dropping') within 20 ms, never IDLE as if it had landed. (It used to land
+    'under control' by the state machine, and ``cmd land`` replied 'landed'.)"""
+    bench = MilBench(load_config(overrides=["level=mil"]), capacity_s=5.0)
+    bench.levitate()
+    bench.run_until(1.7)
+    bench.land()
+    bench.run_until(1.7 + into_s)
+    t_trip = bench.now
+    bench.emulator.on_fault(FaultInjection(FaultKind.COIL_TRIP, side, 0))
+    bench.run_until(t_trip + 0.1)
+    fault = next(((t, e) for t, e in bench.events if e.startswith("state FAULT")), None)
+    assert fault is not None, bench.events[-3:]
+    assert 0.0 <= fault[0] - t_trip < 0.02 and f"dropping: the gap at {name} magnet" in fault[1], fault
