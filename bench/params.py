@@ -111,7 +111,8 @@ def lift_refusal(cfg: BenchConfig, params: ControllerParams | None = None,
 def trip_envelope(cfg: BenchConfig, params: ControllerParams | None = None) -> TripEnvelope:
     """The instability trip's envelope from the model (``controller.stability.error_envelope``): the pose
     errors a load up to ``controller.trip_load_kg`` anywhere on the tray and the ramps cause about hover,
-    the worst over the tray's positions along one magnet pitch, times ``controller.trip_margin``, plus what the gap sensors' bias bound and noise put on the plane
+    the worst over the tray's positions along one magnet pitch, times ``controller.trip_margin``, plus
+    what the gap sensors' bias bound and noise put on the plane
     through the readings (heave b, roll b / (W/2), pitch b sum|dx| / sum dx^2 for four magnets per side,
     with b = bias bound + 5 rms of noise); the gap floor ``controller.trip_min_gap_m`` with the reaction
     time (delay_samples + 1) periods + the coil's time constant."""
