@@ -88,8 +88,12 @@ def test_run_pass_then_fail_exit_codes_and_no_overwrite(tmp_path: Path) -> None:
     first = json.loads((out / "record.json").read_text())
     assert first["outcome"] == "PASS"
 
+    refused = run_cli("run", "levitation", "--out", str(out), "--no-figures", "--quiet", "--set",
+                      "control.rate_hz=500", "--set", "level=mil")       # the stability check refuses it
+    assert refused.returncode == 2 and "control.rate_hz = 500 with 1 sample of delay" in refused.stderr
+    assert not out.with_name("lev-2").exists()
     bad = run_cli("run", "levitation", "--out", str(out), "--no-figures", "--quiet", "--set", "control.rate_hz=500",
-                  "--set", "level=mil")
+                  "--set", "control.allow_unstable=true", "--set", "level=mil")
     assert bad.returncode == 1, bad.stderr
     assert "Traceback" not in bad.stderr
     second = out.with_name("lev-2")
