@@ -114,3 +114,8 @@ def test_no_nan_or_inf_reaches_the_trace_after_a_fault(tmp_path: Path) -> None:
     rest = tr["t"] > t_fault + 0.5
     np.testing.assert_allclose(tr["z_hat"][rest], tr["z"][rest], atol=0.1e-3)
     np.testing.assert_allclose(tr["roll_hat"][rest], tr["roll"][rest], atol=0.3e-3)
+    # every tray procedure records the stability check's margins (the runner's first phase)
+    record = json.loads((res.out_dir / "record.json").read_text())
+    values = {k: m["measured_value"] for ph in record["phases"] for k, m in ph["measurements"].items()}
+    assert values["spectral_radius"] == pytest.approx(radius_of(loop_spec(load_config(overrides=["level=mil"]))))
+    assert 0.0 < values["delay_margin_samples"] < 2.0 and values["gain_margin_up"] > 1.0 > values["gain_margin_down"]

@@ -135,6 +135,7 @@ def test_500hz_with_one_sample_delay_detects_instability_and_lands(tmp_path: Pat
     res = _run(tmp_path, "levitation", "control.rate_hz=500", "control.allow_unstable=true")
     m = measurements(res)
     assert res.outcome == "FAIL"
+    assert m["spectral_radius"] > 1.0                      # recorded (and failing) before the lift
     assert "instability limit" in m["fault"]
     assert m["landed"] is True
     assert m["min_gap_mm"] > 1.0              # never reached a magnet
