@@ -120,7 +120,8 @@ class CommandSpec:
 
 COMMANDS: Mapping[str, CommandSpec] = {c.verb: c for c in (
     CommandSpec("levitate", "lift from the pads to the nominal gap"),
-    CommandSpec("land", "ramp down to the pads"),
+    CommandSpec("land", "ramp down to the pads; replies once the tray is down (an error if it was dropped)", (
+        Arg("wait", bool, required=False, doc="false: reply as soon as the landing has begun"),)),
     CommandSpec("move", "minimum-jerk move of the tray centre", (
         Arg("distance_m", float, -1.0, 1.5, "m"), Arg("duration_s", float, 0.1, 600.0, "s"),
         Arg("start_s", float, 0.0, MAX_RUN_S, "s", required=False, doc="bench time to start (default: now)"))),
@@ -413,9 +414,13 @@ class CommandServer:
 
         b, a = self.bench, cmd.args
         by = sender.short() if sender is not None else ""
-        if cmd.verb in ("levitate", "land", "pose"):
-            ack = (b.levitate(source=by) if cmd.verb == "levitate" else b.land(source=by) if cmd.verb == "land"
-                   else b.set_pose_control(a["on"], source=by))
+        if cmd.verb == "land":
+            ack = b.land(source=by)
+            if a.get("wait", True):
+                return {"state": State(int(ack.state)).name, **b.finish_landing()}
+            return {"state": State(int(ack.state)).name}
+        if cmd.verb in ("levitate", "pose"):
+            ack = b.levitate(source=by) if cmd.verb == "levitate" else b.set_pose_control(a["on"], source=by)
             return {"state": State(int(ack.state)).name}
         if cmd.verb == "move":
             b.move(a["distance_m"], a["duration_s"], a.get("start_s"), source=by)

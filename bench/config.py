@@ -70,7 +70,14 @@ class ControllerConfig:
         "pose: |F_q| <= this * F (1-|alpha|) (pose-qp: |F_q| <= 1.5 F, the geometry's bound)")))
     edge_hysteresis_m: float = field(default=0.002, metadata=_rng(0.0, 0.05, doc="active-set switching band"))
     lift_duration_s: float = field(default=1.5, metadata=_rng(0.1, 10.0, doc="cosine gap ramp for lift/land"))
-    fault_gap_error_m: float = field(default=1.5e-3, metadata=_rng(1e-4, 5e-3, doc="instability trip level"))
+    trip_load_kg: float = field(default=30.0, metadata=_rng(0.0, 100.0, doc=(
+        "instability trip: the heaviest load anywhere on the tray whose errors it must tolerate (the model's "
+        "envelope; 0: the tightest trip, no load explained)")))
+    trip_margin: float = field(default=1.25, metadata=_rng(1.0, 10.0, doc=(
+        "instability trip: factor on the model's error envelope (linearisation, clipping, travel)")))
+    trip_min_gap_m: float = field(default=2e-3, metadata=_rng(0.5e-3, 4.5e-3, doc=(
+        "instability trip: a measured gap that, switched off now, would close below this trips, whatever the "
+        "envelope (the magnet faces)")))
     qp_headroom_a: float = field(default=0.1, metadata=_rng(0.0, 10.0, doc=(
         "pose-qp: bias currents within [this, tray.current_max_a - this] (PD authority kept both ways); "
         "below half the current limit")))
@@ -82,6 +89,8 @@ class ControlConfig:
 
     rate_hz: float = field(default=1000.0, metadata=_rng(50.0, 20000.0, doc="control and estimator rate"))
     delay_samples: int = field(default=1, metadata=_rng(0, 10, doc="periods from sample to command"))
+    allow_unstable: bool = field(default=False, metadata={"doc": (
+        "lift even when the stability check before energising finds the loop unstable (to watch it fail)")})
 
 
 @dataclass(frozen=True)

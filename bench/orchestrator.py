@@ -258,6 +258,7 @@ class CanBench:
         self._last_status: ControllerStatus | None = None   # the controller's latest status frame
         self._canlog_failed = False
         self._low_water = low_water_bytes(cfg)
+        self.load = (cfg.load.mass_kg, cfg.load.x_m, cfg.load.y_m)   # what the load actuator last placed
 
     # --- lifecycle -------------------------------------------------------------------------------------
     def __enter__(self) -> CanBench:
@@ -884,7 +885,18 @@ class CanBench:
         return f"{label} (from {source})" if source else label
 
     def levitate(self, *, source: str = "") -> ControllerStatus:
-        """Returns the controller's acknowledgement: its state once the request took effect."""
+        """LEVITATE, unless the stability check before energising refuses it for the load now on the tray
+        (BenchRefused naming why; the controller checks the configured load itself). Returns the
+        controller's acknowledgement: its state once the request took effect."""
+        if not self.cfg.control.allow_unstable and self.load != (self.cfg.load.mass_kg, self.cfg.load.x_m,
+                                                                 self.cfg.load.y_m):
+            from bench.params import lift_refusal
+
+            refusal = lift_refusal(self.cfg, load=self.load)
+            if refusal is not None:
+                self.event(self._by(f"request LEVITATE refused: {refusal}", source), kind="command")
+                raise BenchRefused(f"request LEVITATE refused: {refusal} (with the {self.load[0]:g} kg load at "
+                                   f"({self.load[1]:+.3f}, {self.load[2]:+.3f}) m)")
         status = self.request(BenchCommand.LEVITATE)
         self.event(self._by("levitate", source), kind="command")
         return status
@@ -893,6 +905,26 @@ class CanBench:
         status = self.request(BenchCommand.LAND)
         self.event(self._by("land", source), kind="command")
         return status
+
+    def finish_landing(self, step_s: float = 0.1) -> dict[str, Any]:
+        """After :meth:`land`: run bench time through the landing until the controller is IDLE (landed)
+        and say so; BenchError if it dropped the tray (FAULT) on the way, naming why, or did not land
+        within the ramp, the coil-off ramp and a second."""
+        from controller.statemachine import SupervisorParams
+
+        t0 = self.now
+        deadline = t0 + self.cfg.controller.lift_duration_s + SupervisorParams.coil_off_ramp_s + 1.0
+        while True:
+            state = self.status()["state"]
+            if state == "IDLE":
+                return {"landed": True, "landing_s": round(self.now - t0, 6)}
+            if state == "FAULT":
+                raise BenchError(f"land: the landing began at {t0:.3f} s but the controller dropped the tray "
+                                 f"before {self.now:.3f} s ({self.fault_reason()})")
+            if self.now >= deadline - 1e-9:
+                raise BenchError(f"land: the tray was not down (IDLE) {self.now - t0:.2f} s after the landing "
+                                 f"began (state {state})")
+            self.run_until(min(deadline, self.now + step_s))
 
     def set_pose_control(self, on: bool, *, source: str = "") -> ControllerStatus:
         status = self.request(BenchCommand.POSE_ON if on else BenchCommand.POSE_OFF)
@@ -908,6 +940,7 @@ class CanBench:
         if self.cfg.level != "sil":
             raise BenchError("the load actuator exists only on the emulator (level 'sil')")
         self._send(LoadCommand(mass_kg, x_m, y_m))
+        self.load = (mass_kg, x_m, y_m)
         self.event(self._by(f"load {mass_kg:.2f} kg at ({x_m:+.3f}, {y_m:+.3f}) m", source), kind="command")
 
     def inject_fault(self, fault: str, channel: int = 0, value: int = 0, *, source: str = "") -> None:

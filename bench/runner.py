@@ -40,6 +40,7 @@ from openhtf.util import data as htf_data
 from bench.config import BenchConfig, config_to_dict, load_config
 from bench.junit import write_junit
 from bench.orchestrator import low_water_bytes
+from bench.params import lift_refusal
 from bench.records import (
     atomic_write,
     atomic_write_json,
@@ -55,7 +56,7 @@ from bench.records import (
 from bench.report import REPORT_NAME
 from bench.trace import Trace
 from procedures import Procedure, get_procedure
-from procedures.common import ProcedureError, make_loop_timing_phase
+from procedures.common import ProcedureError, make_loop_timing_phase, make_stability_phase
 from procedures.plug import DE_ENERGISED, BenchPlug, ConsoleOperator, OperatorPlug, make_plug
 
 
@@ -102,6 +103,11 @@ def check_run(procedure: Procedure, cfg: BenchConfig) -> list[Any]:
             raise ProcedureError("level 'hil' needs the real bus in bus.channel (e.g. bus.interface=socketcan "
                                  "bus.channel=can0); the bench starts only the controller on it")
     phases = procedure.phases(cfg)          # validates the schedule before any output exists
+    if cfg.rig == "tray":
+        refusal = None if cfg.control.allow_unstable else lift_refusal(cfg)
+        if refusal is not None:             # (the controller would refuse the lift: say so before anything runs)
+            raise ProcedureError(refusal)
+        phases = [make_stability_phase(cfg), *phases]
     if cfg.level != "mil" and cfg.rig == "tray":
         phases = [*phases, make_loop_timing_phase(cfg)]
     return phases

@@ -51,7 +51,7 @@ def record(kind: str = "pose", *, warmup_s: float = 4.0, periods: int = 3000,
     from bench.params import controller_params, emulator_params, plant_params
     from plantsim.emulator import TrayEmulator
 
-    cfg = load_config(overrides=[f"controller.kind={kind}", "controller.fault_gap_error_m=5e-3"])
+    cfg = load_config(overrides=[f"controller.kind={kind}"])
     emu = TrayEmulator(emulator_params(cfg))
     emu.on_load_command(LoadCommand(*load))
     params = controller_params(cfg, plant_params(cfg))

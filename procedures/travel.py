@@ -45,11 +45,12 @@ sensor biases, C without the load, B with neither:
 Loads the move cannot carry (exit 2, before the run): the load keys' ranges (30 kg anywhere on the tray)
 are wider than what the PD's stiffness carries without pose loops. The same reduced model over the
 *planned* move (and the static equilibrium of the hover the lift ends in, which every kind reaches with
-(b)'s bias before any loop has levelled it) must keep every active magnet's gap error within 0.9 of
-``controller.fault_gap_error_m`` (the instability trip: 14.6 kg at (0.48, 0.46) m puts 2.6 mm there and the
-run tripped during the lift at the default 1.5 mm), the gaps 0.5 mm above the safety limit (a 30 kg load
-at (0.45, 0.45) m brings the tray to 0.63 mm along a 1.5 m move, and with the trip relaxed the run went
-unstable there) and the currents within ``tray.current_max_a``. That is physics of the configuration, not
+(b)'s bias before any loop has levelled it) must keep the tray's pose (heave, roll, pitch) within 0.9 of
+the instability trip's envelope (``bench.params.trip_envelope``: what loads up to
+``controller.trip_load_kg`` explain; a heavier load than the trip was computed for would trip the run
+during the lift), the gaps 0.5 mm above the trip's floor ``controller.trip_min_gap_m`` and the safety
+limit (a 30 kg load at (0.45, 0.45) m brings the tray to 0.63 mm along a 1.5 m move) and the currents
+within ``tray.current_max_a``. That is physics of the configuration, not
 of a controller: pose control off, the check is (b)'s, so that (a) with an accepted load FAILs on its own.
 
 At ``hil`` the sensor biases are unknown: the model runs without them and their part (a handover changes
@@ -67,7 +68,7 @@ import openhtf as htf
 from openhtf.util import units
 
 from bench.config import BenchConfig
-from bench.params import controller_params, plant_params, sensor_params
+from bench.params import controller_params, plant_params, sensor_params, trip_envelope
 from bench.trace import Trace
 from controller.active_set import initial_active, update_active
 from controller.tray_controller import POSE_KINDS
@@ -156,17 +157,18 @@ def check_move(cfg: BenchConfig) -> None:
 
 
 STEP_MODEL_TOLERANCE = 0.05   # the model's error on the load's part of a switching step (see the module doc)
-TRIP_MARGIN = 0.9             # the planned gap error must stay within this fraction of the instability trip
-GAP_MARGIN_MM = 0.5           # and the planned smallest gap this far above the safety limit
+TRIP_MARGIN = 0.9             # the planned pose must stay within this fraction of the instability trip's envelope
+GAP_MARGIN_MM = 0.5           # and the planned smallest gap this far above the trip's floor and the safety limit
 
 
 @dataclass(frozen=True)
 class PlannedMove:
     """What the reduced model predicts for the planned move with this load (see :func:`planned_move`)."""
 
-    max_gap_error_m: float      # largest |measured gap - reference| of an active magnet (what the trip sees)
+    max_gap_error_m: float      # largest |measured gap - reference| of an active magnet
     worst_magnet: str
     where: str                  # "at the hover" (the static tilt the lift ends in) or "along the move"
+    max_pose: tuple[float, float, float]   # largest |heave| [m], |roll|, |pitch| [rad] from the reference pose
     min_gap_m: float            # smallest true gap of a covered magnet
     peak_current_a: float
     load_step_n: float          # largest load's part (model A - B) of a switching magnet's force step
@@ -183,7 +185,8 @@ def hover_plan(cfg: BenchConfig) -> PlannedMove:
     e_hover = np.abs(hover.bias_m - deflection)
     i = int(np.argmax(e_hover))
     return PlannedMove(max_gap_error_m=float(e_hover[i]), worst_magnet=equilibrium.magnet_name(int(hover.magnets[i])),
-                       where="at the hover", min_gap_m=float(hover.gap_nom_m - np.max(deflection)),
+                       where="at the hover", max_pose=_abs_pose(np.asarray(eq.pose)[None, :3]),
+                       min_gap_m=float(hover.gap_nom_m - np.max(deflection)),
                        peak_current_a=float(np.max(eq.commands_a)), load_step_n=0.0)
 
 
@@ -215,15 +218,33 @@ def planned_move(cfg: BenchConfig) -> PlannedMove:
     gap = plant.gap_nom_m - (a.pose[:, :1] + a.pose[:, 1:2] * my[None, :] - a.pose[:, 2:3] * dx)
     error = np.where(act, np.abs(gap + bias[None, :] - plant.gap_nom_m), 0.0)
     flat = np.unravel_index(int(np.argmax(error)), error.shape)
-    if float(error[flat]) > out.max_gap_error_m:
+    move_pose = _abs_pose(a.pose[:, :3])
+    limits = _trip_limits(cfg)
+    if float(error[flat]) > out.max_gap_error_m or _ratio(move_pose, limits) > _ratio(out.max_pose, limits):
         out = replace(out, max_gap_error_m=float(error[flat]), worst_magnet=equilibrium.magnet_name(int(flat[1])),
-                      where="along the move")
+                      where="along the move",
+                      max_pose=_abs_pose(np.array([out.max_pose, move_pose])))
     changes = np.argwhere(act[1:] != act[:-1])
     events = [analysis.SwitchEvent(int(m), float(t[n + 1]), bool(act[n + 1, m])) for n, m in changes]
     covered = np.abs(dx) < plant.length_m / 2
     return replace(out, min_gap_m=min(out.min_gap_m, float(np.min(np.where(covered, gap, np.inf)))),
                    peak_current_a=max(out.peak_current_a, float(np.max(a.current))),
                    load_step_n=max(force_steps(t, a.force - b.force, events), default=0.0))
+
+
+def _abs_pose(pose: np.ndarray) -> tuple[float, float, float]:
+    peak = np.max(np.abs(pose), axis=0)
+    return float(peak[0]), float(peak[1]), float(peak[2])
+
+
+def _trip_limits(cfg: BenchConfig) -> tuple[float, float, float]:
+    """The instability trip's envelope at the nominal gap (heave [m], roll, pitch [rad])."""
+    env = trip_envelope(cfg)
+    return env.heave_m, env.roll_rad, env.pitch_rad
+
+
+def _ratio(pose: tuple[float, float, float], limits: tuple[float, float, float]) -> float:
+    return max(p / lim for p, lim in zip(pose, limits, strict=True))
 
 
 def check_load(cfg: BenchConfig, plan: PlannedMove) -> None:
@@ -239,16 +260,22 @@ def check_load(cfg: BenchConfig, plan: PlannedMove) -> None:
         if plan.where == "along the move" and not cfg.travel.pose_control else
         "" if plan.where == "along the move" else
         " (the lift ends in this tilt with any controller, before a pose loop has levelled it)")
-    if plan.max_gap_error_m > TRIP_MARGIN * c.fault_gap_error_m:
-        raise ProcedureError(
-            f"{what}: the model puts a gap error of {plan.max_gap_error_m * 1e3:.2f} mm at {plan.worst_magnet} "
-            f"{plan.where}; expected within {TRIP_MARGIN:g} x controller.fault_gap_error_m = "
-            f"{TRIP_MARGIN * c.fault_gap_error_m * 1e3:.2f} mm (the instability trip); {hint}")
-    if plan.min_gap_m * 1e3 < MIN_SAFE_GAP_MM + GAP_MARGIN_MM:
+    limits = _trip_limits(cfg)
+    for axis, value, limit, unit, scale in zip(("heave", "roll", "pitch"), plan.max_pose, limits,
+                                               ("mm", "mrad", "mrad"), (1e3, 1e3, 1e3), strict=True):
+        if value > TRIP_MARGIN * limit:
+            raise ProcedureError(
+                f"{what}: the model puts the tray's {axis} {value * scale:.2f} {unit} from the reference "
+                f"{plan.where} (largest gap error {plan.max_gap_error_m * 1e3:.2f} mm at {plan.worst_magnet}); "
+                f"expected within {TRIP_MARGIN:g} x the instability trip's {limit * scale:.2f} {unit} (what "
+                f"controller.trip_load_kg = {c.trip_load_kg:g} kg explains); {hint}")
+    floor_mm = max(MIN_SAFE_GAP_MM, c.trip_min_gap_m * 1e3) + GAP_MARGIN_MM
+    if plan.min_gap_m * 1e3 < floor_mm:
         raise ProcedureError(
             f"{what}: the model brings the tray to a gap of {plan.min_gap_m * 1e3:.2f} mm {plan.where}; "
-            f"expected at least {MIN_SAFE_GAP_MM + GAP_MARGIN_MM:g} mm (the safety limit {MIN_SAFE_GAP_MM:g} mm "
-            f"+ {GAP_MARGIN_MM:g} mm); {hint}")
+            f"expected at least {floor_mm:g} mm (the instability trip's floor controller.trip_min_gap_m = "
+            f"{c.trip_min_gap_m * 1e3:g} mm, the safety limit {MIN_SAFE_GAP_MM:g} mm, + {GAP_MARGIN_MM:g} mm); "
+            f"{hint}")
     if plan.peak_current_a > cfg.tray.current_max_a:
         raise ProcedureError(
             f"{what}: the model needs {plan.peak_current_a:.2f} A {plan.where}; expected within "

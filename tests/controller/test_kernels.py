@@ -140,7 +140,7 @@ def test_controller_fast_and_reference_give_the_same_commands(kind: str, load: t
     """The whole controller both ways on the same frames: the plant is closed around the fast one, the
     reference controller reads the same samples. Lift, pose control on an eccentric load, a travel with
     actuator switching: every period's active set and state are identical, commands agree to 1e-9 A."""
-    cfg = load_config(overrides=[f"controller.kind={kind}", "controller.fault_gap_error_m=5e-3"])
+    cfg = load_config(overrides=[f"controller.kind={kind}"])
     emu = TrayEmulator(emulator_params(cfg))
     emu.on_load_command(LoadCommand(*load))
     projected = 0
@@ -226,7 +226,9 @@ def test_controller_fast_and_reference_agree_under_sensor_faults(fault: FaultInj
     """The fused kernel path against the reference on the same frames with a biased (masked by the gate),
     lost (virtual sensor) or noisy sensor, other command delays, the local integrators, and a landing to
     idle: same active sets, masks and states, commands to 1e-9 A."""
-    cfg = load_config(overrides=[f"controller.kind={kind}", f"control.delay_samples={delay}"])
+    # (two samples of delay at 1 kHz is just unstable, spectral radius 1.004: allowed, the paths must agree anyway)
+    cfg = load_config(overrides=[f"controller.kind={kind}", f"control.delay_samples={delay}",
+                                 "control.allow_unstable=true"])
     emu = TrayEmulator(emulator_params(cfg))
     params = controller_params(cfg, plant_params(cfg))
     fast, ref = ControllerNode(TrayController(params)), ControllerNode(TrayController(params, reference=True))

@@ -24,6 +24,7 @@ from controller.tray_controller import (
     SensorFrame,
     TrayController,
     TrayModel,
+    TripEnvelope,
 )
 from plantsim.tray import magnet_positions
 
@@ -33,6 +34,7 @@ G = 9.81
 WEIGHT = MODEL.mass_kg * G
 DT = 1e-3
 RAMP_S = 0.2  # short lift ramp for speed (the default 1.5 s one is exercised once)
+NO_FLOOR = TripEnvelope(min_gap_m=-1.0)   # the trip's envelope alone: synthetic gaps jump, at absurd speeds
 GAP_NOM = MODEL.gap_nom_m
 GAP_LANDED = MODEL.gap_landed_m
 
@@ -243,36 +245,93 @@ def test_bias_follows_the_active_set_during_travel(kind: str) -> None:
 # --------------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize(("index", "error_m", "name"), [
-    (1, 2.0e-3, "left magnet #2"), (12, -1.6e-3, "right magnet #3"), (3, 1.51e-3, "left magnet #4"),
+def _pose_gaps(x_cg: float, gap: float, heave: float = 0.0, roll: float = 0.0, pitch: float = 0.0) -> np.ndarray:
+    """The covered magnets' gaps of a rigid tray at (heave [m], roll, pitch [rad]) about gap."""
+    return np.where(np.abs(MX - x_cg) < MODEL.length_m / 2, gap - (heave + roll * MY - pitch * (MX - x_cg)), np.nan)
+
+
+@pytest.mark.parametrize(("pose", "axis", "name"), [
+    ((-1.6e-3, 0.0, 0.0), "heave error -1.60 mm", "left magnet #1"),
+    ((1.6e-3, 0.0, 0.0), "heave error +1.60 mm", "left magnet #1"),
+    ((0.0, 3.2e-3, 0.0), "roll error +3.20 mrad", "left magnet #1"),
+    ((0.0, 0.0, -3.3e-3), "pitch error -3.30 mrad", "left magnet #1"),
 ])
-def test_gap_error_beyond_limit_faults_naming_the_magnet(index: int, error_m: float, name: str) -> None:
-    ctrl, k = _levitated("proposed")
-    gaps = _gaps(0.0, GAP_NOM)
-    gaps[index] += error_m
-    out = _step(ctrl, k, gaps)
+def test_pose_error_beyond_the_envelope_faults_naming_axis_and_magnet(pose: tuple[float, float, float], axis: str,
+                                                                     name: str) -> None:
+    """The instability trip judges the pose of the plane through the measured gaps against the envelope
+    (default: 1.5 mm heave, 3 mrad roll and pitch): beyond it a fault, coils off, settling to IDLE with
+    the reason latched; the message names the axis and the magnet with the largest gap error. (The
+    gaps jump there in one period: the stopping-gap floor, tested below, is off here.)"""
+    ctrl, k = _levitated("proposed", trip=NO_FLOOR)
+    out = _step(ctrl, k, _pose_gaps(0.0, GAP_NOM, *pose))
     assert out.state is State.FAULT
-    assert out.fault_reason is not None
-    assert name in out.fault_reason
-    assert f"{error_m * 1e3:+.2f} mm" in out.fault_reason
+    assert out.fault_reason is not None and axis in out.fault_reason and name in out.fault_reason
+    assert "instability limit" in out.fault_reason
     np.testing.assert_array_equal(out.current_cmd_a, np.zeros(20))
-    # Coils stay off; the fault settles to IDLE with the reason latched.
     settle = ctrl.params.supervisor.fault_settle_s
     for j in range(1, round(settle / DT) + 2):
-        out = _step(ctrl, k + j, GAP_NOM)
+        out = _step(ctrl, k + j, GAP_LANDED)
         np.testing.assert_array_equal(out.current_cmd_a, np.zeros(20))
+        # the loop is off: no model-based estimate (it diverged), the pose the readings say, at rest
+        np.testing.assert_allclose(out.estimate, [GAP_NOM - GAP_LANDED, 0, 0, 0, 0, 0], atol=1e-12)
     assert out.state is State.IDLE
-    assert out.fault_reason is not None and name in out.fault_reason
+    assert out.fault_reason is not None and axis in out.fault_reason
 
 
-def test_gap_error_within_limit_does_not_fault() -> None:
-    ctrl, k = _levitated("proposed")
-    gaps = _gaps(0.0, GAP_NOM)
-    gaps[2] += 1.45e-3
-    gaps[11] -= 1.45e-3
-    out = _step(ctrl, k, gaps)
+def test_pose_error_within_the_envelope_does_not_fault() -> None:
+    ctrl, k = _levitated("proposed", trip=NO_FLOOR)
+    out = _step(ctrl, k, _pose_gaps(0.0, GAP_NOM, -1.4e-3, 2.8e-3, -2.8e-3))
     assert out.state is State.LEVITATING
     assert out.fault_reason is None
+
+
+@pytest.mark.parametrize(("index", "offset_m"), [(1, 2.0e-3), (12, -1.6e-3), (3, 3.0e-3)])
+def test_one_reading_off_the_plane_is_a_sensor_fault_not_an_instability(index: int, offset_m: float) -> None:
+    """A single reading far off the plane of the others (a sensor fault: a jump in its bias) is this
+    period's outlier: it runs on the predicted gap (its magnet keeps its feed-forward share) and neither
+    trips the controller nor reaches the PD; masked once the gate's count is reached."""
+    ctrl, k = _levitated("proposed")
+    ref = _step(ctrl, k, GAP_NOM)
+    gaps = _gaps(0.0, GAP_NOM)
+    gaps[index] += offset_m
+    for j in range(1, ctrl.params.sensor_gate_count + 2):
+        out = _step(ctrl, k + j, gaps)
+        assert out.state is State.LEVITATING, out.fault_reason
+        assert out.active[index]
+        assert out.current_cmd_a[index] == pytest.approx(ref.current_cmd_a[index], abs=0.05)
+    assert ctrl.masked == {index}
+
+
+@pytest.mark.parametrize("speed_m_s", [0.001, 0.05, 0.15])
+def test_a_gap_closing_below_the_floor_trips_whatever_the_envelope(speed_m_s: float) -> None:
+    """The tray pitches so that the magnets at dx = +0.375 m close at a steady speed v: the trip fires when
+    the gap they would still close to if switched off now, gap - v t_r - v^2 / (2 g) (t_r = 2.5 ms), falls
+    below the 2 mm floor, and not before (to the derivative filter's lag and a period's travel)."""
+    ctrl, k = _levitated("proposed", trip=TripEnvelope(heave_m=1.0, roll_rad=1.0, pitch_rad=1.0, reaction_s=2.5e-3))
+    rate = speed_m_s / 0.375
+    stop_at = 2.0e-3 + speed_m_s * 2.5e-3 + speed_m_s**2 / (2 * G)
+    for j in range(round(3.5 / speed_m_s * 1e-3 / DT) + 1):
+        gap = GAP_NOM + (-rate * j * DT) * 0.375
+        out = _step(ctrl, k + j, _pose_gaps(0.0, GAP_NOM, pitch=-rate * j * DT))
+        if out.state is State.FAULT:
+            break
+        assert gap > stop_at - 2 * speed_m_s * DT, (gap, stop_at)
+    assert out.state is State.FAULT and out.fault_reason is not None
+    assert "left magnet #4" in out.fault_reason and "below the 2.00 mm instability limit" in out.fault_reason
+    assert gap == pytest.approx(stop_at, abs=3 * speed_m_s * DT + 5e-6), (gap, stop_at, out.fault_reason)
+
+
+def test_resting_on_the_pads_is_explained_on_the_lift_ramp() -> None:
+    """Lifting, a tray still on its pads (a heavy load not yet off them) sits up to the landed gap below
+    the ramp: no trip; levitating, the same fall is one."""
+    ctrl = TrayController(_params("proposed"))
+    ctrl.levitate(0.0)
+    for k in range(round(0.8 * RAMP_S / DT)):
+        out = _step(ctrl, k, GAP_LANDED)
+        assert out.state is State.LIFTING, out.fault_reason
+    ctrl2, k2 = _levitated("proposed")
+    out = _step(ctrl2, k2, _pose_gaps(0.0, GAP_NOM, -(GAP_LANDED - GAP_NOM)))
+    assert out.state is State.FAULT
 
 
 @pytest.mark.parametrize("n_lost", [3, 5])
@@ -327,8 +386,9 @@ def test_min_valid_sensors_is_enough_and_the_lost_magnets_run_on_the_estimate() 
 def test_commands_stay_within_limits(kind: str) -> None:
     """Random gap errors up to +-1.4 mm (just inside the fault limit) every period: the PD then asks for far
     more than 8 A and far less than 0 A; every command must stay in [0, current_max]. (Readings this wild
-    are implausible, so the plausibility gate is opened wide here: it would mask them.)"""
-    ctrl, k = _levitated(kind, sensor_gate_m=1.0)
+    are implausible, so the plausibility gate is opened wide here: it would mask them; and they jump at
+    absurd speeds, so the trip's stopping-gap floor is off.)"""
+    ctrl, k = _levitated(kind, sensor_gate_m=1.0, trip=NO_FLOOR)
     rng = np.random.default_rng(7)
     i_max = MODEL.current_max_a
     hit_lo = hit_hi = False

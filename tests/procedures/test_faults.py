@@ -77,9 +77,12 @@ def test_fault_timing_follows_the_configuration() -> None:
 def test_a_load_the_pd_tilts_to_the_trip_is_refused_before_the_run(tmp_path: Path) -> None:
     from procedures.common import ProcedureError
 
-    with pytest.raises(ProcedureError, match=r"load\.mass_kg = 30 kg.*at the hover.*controller\.fault_gap_error_m"):
+    # (the trip's envelope explains loads up to controller.trip_load_kg: computed for 5 kg, 30 kg at a corner
+    # tilts the tray beyond it at the hover, and the run would end in the lift, not in the fault)
+    with pytest.raises(ProcedureError, match=r"load\.mass_kg = 30 kg.*at the hover.*controller\.trip_load_kg = 5"):
         run_procedure("fault-coil-trip", tmp_path / "x", progress=False, figures=False,
-                      overrides=["level=mil", "load.mass_kg=30", "load.x_m=0.45", "load.y_m=0.45"])
+                      overrides=["level=mil", "load.mass_kg=30", "load.x_m=0.45", "load.y_m=0.45",
+                                 "controller.trip_load_kg=5"])
     assert not (tmp_path / "x").exists()
 
 

@@ -2,10 +2,10 @@
 declared ranges. One or two derandomized draws each (the suite's budget: under a minute on an idle core);
 ``python -m procedures.sweep`` runs the campaigns.
 
-Heavy loads near an edge tilt the tray beyond the controller's instability trip (1.5 mm of gap error) under
-the PD alone: eccentric-load lifts without pose loops, so these tests relax the trip
-(controller.fault_gap_error_m = 5 mm) so that every load lifts; travel refuses such a load (exit 2, from its
-reduced model), tested here at the default trip.
+The instability trip explains the tilt of any load up to controller.trip_load_kg (30 kg) anywhere on the
+tray (its envelope comes from the model), so every load of the declared ranges lifts; travel refuses a load
+whose planned move the trip would not explain or that brings the tray near the magnet faces (exit 2, from its
+reduced model).
 """
 
 from __future__ import annotations
@@ -24,7 +24,6 @@ from bench.runner import run_procedure
 from procedures import get_procedure, travel
 from procedures.common import ProcedureError
 
-RELAXED_TRIP = "controller.fault_gap_error_m=5e-3"
 FAST_ECCENTRIC = ["eccentric.lift_s=0.5", "eccentric.pose_on_s=3.5", "eccentric.pose_off_s=20.5",
                   "eccentric.land_s=22", "eccentric.end_s=24.5"]
 
@@ -59,7 +58,7 @@ def test_eccentric_verdict_follows_the_allocation_check(tmp_path: Path, kind: st
     m, x, y = load
     res = run_procedure("eccentric-load", tmp_path / f"e{seed}", progress=False, figures=False, overrides=[
         "level=mil", f"controller.kind={kind}", f"load.mass_kg={m}", f"load.x_m={x}", f"load.y_m={y}",
-        f"sensors.seed={seed}", RELAXED_TRIP, *FAST_ECCENTRIC])
+        f"sensors.seed={seed}", *FAST_ECCENTRIC])
     ms = _record(res)
     fails = _failing(ms)
     if ms["levels_load"]["measured_value"]:
@@ -104,7 +103,7 @@ def test_travel_proposed_passes_and_pd_fails_with_any_load(tmp_path: Path, load:
     PD's current at a handover under the load's tilt is the model's to take off, within its tolerance) and
     (a) FAILs on the move's measures; the model reproduces the run (residual a few um and urad). Trip
     relaxed so that heavy corner loads are accepted (at the default trip they are refused: below)."""
-    common = [*_travel_sets(load, distance, _duration(distance, slower), seed), RELAXED_TRIP]
+    common = [*_travel_sets(load, distance, _duration(distance, slower), seed)]
     b = run_procedure("travel", tmp_path / "b", progress=False, figures=False, overrides=common)
     mb = _record(b)
     assert b.outcome == "PASS", _failing(mb)
@@ -115,16 +114,20 @@ def test_travel_proposed_passes_and_pd_fails_with_any_load(tmp_path: Path, load:
     assert a.outcome == "FAIL" and _failing(_record(a)) & MOVE_MEASUREMENTS
 
 
-def test_travel_refuses_a_load_the_pd_tilts_to_the_trip() -> None:
-    """14.6 kg at (0.48, 0.46) m at the default 1.5 mm trip: the run tripped during the lift (ERROR); the
-    procedure now refuses it before the run naming the load, the gap error and the trip. The same load is
-    accepted with the trip relaxed; a central load is accepted at the default trip."""
+def test_travel_refuses_a_load_the_trip_does_not_explain_or_that_nears_the_magnets() -> None:
+    """14.6 kg at (0.48, 0.46) m: accepted at the default trip (its envelope explains loads up to 30 kg),
+    refused before the run with a trip computed for 5 kg (naming the load, the axis and the trip); 30 kg at
+    (0.45, 0.45) m over 1.5 m brings the tray to 0.63 mm of the magnets in the model: refused naming the
+    gap and the trip's floor; a central load is accepted."""
     base = dict(get_procedure("travel").defaults)
     sets = _travel_sets((14.6, 0.48, 0.46), 1.14, 2.977, 7)
-    with pytest.raises(ProcedureError, match=r"load\.mass_kg = 14\.6 kg.*gap error of [23]\.\d\d mm.*"
-                                             r"controller\.fault_gap_error_m"):
-        travel.phases(load_config(None, sets, base=base))
-    travel.phases(load_config(None, [*sets, RELAXED_TRIP], base=base))
+    travel.phases(load_config(None, sets, base=base))
+    with pytest.raises(ProcedureError, match=r"load\.mass_kg = 14\.6 kg.*heave 0\.\d\d mm.*instability trip's "
+                                             r"0\.\d\d mm.*controller\.trip_load_kg = 5 kg"):
+        travel.phases(load_config(None, [*sets, "controller.trip_load_kg=5"], base=base))
+    with pytest.raises(ProcedureError, match=r"load\.mass_kg = 30 kg.*gap of 0\.\d\d mm along the move.*"
+                                             r"controller\.trip_min_gap_m"):
+        travel.phases(load_config(None, _travel_sets((30.0, 0.45, 0.45), 1.5, 3.0, 7), base=base))
     travel.phases(load_config(None, _travel_sets((14.6, 0.05, 0.05), 1.14, 2.977, 7), base=base))
 
 
@@ -140,7 +143,7 @@ def test_travel_with_pose_control_levels_the_load_through_the_move(tmp_path: Pat
         "level=mil", "controller.kind=pose-qp", "travel.pose_control=true", "travel.lift_s=0.5",
         "travel.start_s=17.5", f"travel.distance_m={distance}", f"travel.duration_s={_duration(distance, 1.5)}",
         "travel.settle_after_s=0.3", f"load.mass_kg={m}", f"load.x_m={x}", f"load.y_m={y}", f"sensors.seed={seed}",
-        RELAXED_TRIP])
+        ])
     ms = _record(res)
     assert res.outcome == "PASS", _failing(ms)
     assert _value(ms, "load_motion_pitch_mrad") <= 0.1 and ms["load_motion_pitch_mrad"]["outcome"] == "PASS"
