@@ -36,6 +36,7 @@ Viewer = Literal["none", "spawn", "serve", "connect"]
 Rig = Literal["tray", "ems"]
 EmsDesign = Literal["fl", "linear", "fl-i", "linear-i", "pid"]
 EmsGains = Literal["butterworth", "explicit"]
+DutKind = Literal["bench", "external"]
 
 
 def _rng(lo: float | None = None, hi: float | None = None, *, lo_open: bool = False,
@@ -157,6 +158,23 @@ class BusSection:
 
 
 @dataclass(frozen=True)
+class DutSection:
+    """The controller under test: the bench's own controller process, or an external node on the bus that
+    speaks ``drivers/tray.dbc`` (another process, another language, a microcontroller; ``docs/dut.md``)."""
+
+    kind: DutKind = field(default="bench", metadata={
+        "doc": "bench (the bench's controller process) | external (any node on the bus: docs/dut.md)"})
+    name: str = field(default="", metadata={"check": "dut_name", "doc": (
+        "external: the controller's identity, recorded as the record's dut_id (letters, digits, . _ - :)")})
+    heartbeat_timeout_s: float = field(default=10.0, metadata=_rng(0.1, 600.0, doc=(
+        "external: the bench's start waits this long for HEARTBEAT_CONTROLLER")))
+    answer_timeout_s: float = field(default=0.5, metadata=_rng(0.001, 60.0, doc=(
+        "external, lockstep: wall time the bench waits for a period's COIL_CMD")))
+    lost_after_s: float = field(default=0.5, metadata=_rng(0.05, 60.0, doc=(
+        "external: no heartbeat (or, in real time, no COIL_CMD) for this long = stopped answering")))
+
+
+@dataclass(frozen=True)
 class RealtimeSection:
     """Scheduling of the bench's processes in ``bus.clock = "realtime"`` (``bench/rt.py``): SCHED_FIFO and
     CPU affinity where the kernel permits them (refused: a note in the process's log, the run goes on)."""
@@ -270,6 +288,7 @@ class BenchConfig:
                                                       "select it themselves)"})
     bus: BusSection = field(default_factory=BusSection)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
+    dut: DutSection = field(default_factory=DutSection)
     control: ControlConfig = field(default_factory=ControlConfig)
     tray: TrayConfig = field(default_factory=TrayConfig)
     load: LoadConfig = field(default_factory=LoadConfig)
@@ -334,11 +353,18 @@ class Check:
     environment: bool = False
 
 
+def _dut_name(value: str) -> str | None:
+    if value == "" or re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._:-]{0,63}", value):
+        return None
+    return "expected 1-64 letters, digits, '.', '_', '-' or ':' starting with a letter or digit (e.g. 'stm32-pd-v1')"
+
+
 #: The checks a string field can name in its metadata (``"check": NAME``).
 CHECKS: Mapping[str, Check] = MappingProxyType({
     "ip_address": Check(_ip_address),
     "readable_file": Check(_readable_file, environment=True),
     "rerun_url": Check(_rerun_url),
+    "dut_name": Check(_dut_name),
 })
 
 
@@ -708,6 +734,30 @@ def _cross_field_problems(cfg: BenchConfig, sources: Mapping[str, str]) -> list[
     if tc.viewer == "connect" and not tc.viewer_url:
         out.append(f"telemetry.viewer_url = '': telemetry.viewer = 'connect' needs the viewer's URL; expected e.g. "
                    f"rerun+http://127.0.0.1:9876/proxy ({sources.get('telemetry.viewer', 'default')})")
+    return out + _dut_problems(cfg, sources)
+
+
+def _dut_problems(cfg: BenchConfig, sources: Mapping[str, str]) -> list[str]:
+    """An external controller needs a bus the bench and it share, and the tray rig's emulator on it."""
+    if cfg.dut.kind != "external":
+        return []
+    src = sources.get("dut.kind", "default")
+    # (the bench's level, rig and transport that cannot carry an external controller, and why)
+    refusals = {
+        ("level", "mil"): "level 'mil' runs everything in one process: there is no bus for an external "
+                          "controller to join; expected level = 'sil' (the emulated rig on a CAN bus)",
+        ("level", "hil"): "level 'hil' has no emulator and the bench would run nothing of the rig; expected "
+                          "level = 'sil' (the emulated rig on a CAN bus, e.g. bus.interface = 'socketcan')",
+        ("rig", "ems"): "the external-controller contract (docs/dut.md) is the tray rig's; expected rig = 'tray'",
+        ("bus.interface", "virtual"): "the 'virtual' bus lives inside the bench's process; expected remote, "
+                                      "socketcan or udp_multicast, a bus another process or device can reach",
+    }
+    values = {"level": cfg.level, "rig": cfg.rig, "bus.interface": cfg.bus.interface}
+    out = [f"dut.kind = 'external' with {key} = {value!r}: refused: {why} ({src})"
+           for (key, value), why in refusals.items() if values[key] == value]
+    if not cfg.dut.name:
+        out.append(f"dut.name = '': dut.kind = 'external' needs the controller's identity (it names the controller "
+                   f"under test in the record); expected e.g. dut.name = 'stm32-pd-v1' ({src})")
     return out
 
 

@@ -3,6 +3,8 @@
 ``sil``: an embedded CAN hub (for ``bus.interface = "remote"`` without a channel), the plant-emulator
 process and the controller process; ``virtual`` runs both loops as threads of this process instead.
 ``hil``: only the controller; the nodes are real hardware on the bus.
+``dut.kind = "external"`` (``sil``): no controller process; the controller under test is a node on the bus
+and the bench is the time master (:mod:`bench.dut`, ``docs/dut.md``).
 The orchestrator is itself a node (the supervisor): it sends bench requests, watches heartbeats and the
 controller's status, and logs every frame of the bus to ``DIR/can.log`` (candump format).
 Any death of a process it started raises :class:`BenchProcessError` naming the process and its exit code.
@@ -37,6 +39,7 @@ from typing import IO, Any
 import can
 
 from bench.config import BenchConfig, config_to_dict
+from bench.dut import controller_host
 from bench.framelog import merge_into_candump
 from bench.records import (
     CONTROLLER_ROW,
@@ -258,6 +261,7 @@ class CanBench:
         self._last_status: ControllerStatus | None = None   # the controller's latest status frame
         self._canlog_failed = False
         self._low_water = low_water_bytes(cfg)
+        self.host = controller_host(cfg.dut.kind, self)    # who controls the tray (bench.dut)
 
     # --- lifecycle -------------------------------------------------------------------------------------
     def __enter__(self) -> CanBench:
@@ -295,9 +299,7 @@ class CanBench:
                 self._children.append(self._spawn("plant-emulator", [*py, "plantsim.process", "--config",
                                                                      str(config_path), "--out", str(self.out_dir)],
                                                   self.out_dir / "plant.log"))
-            self._children.append(self._spawn("controller", [*py, "controller.process", "--config",
-                                                             str(config_path), "--out", str(self.out_dir)],
-                                              self.out_dir / "controller.log"))
+            self.host.spawn()
         if self.cfg.telemetry.enabled and self.cfg.telemetry.record:
             self._spawn_recorder(config_path)
         if bus_cfg.interface == "remote" and not channel:
@@ -322,7 +324,7 @@ class CanBench:
         self._logger = can.Logger(str(self.out_dir / "can.log"))
         self._reader = threading.Thread(target=self._read, name="bench-supervisor", daemon=True)
         self._reader.start()
-        expected = {NodeId.CONTROLLER}
+        expected = set(self.host.expected_at_start)
         if bus_cfg.interface == "virtual":
             self._start_threads()
         else:
@@ -333,6 +335,7 @@ class CanBench:
         self._watcher.start()
         # (hil: these are the real nodes; the bench waits for each one's heartbeat before it runs)
         self._wait_heartbeats(expected)
+        self.host.wait_up()
         if self.telemetry is not None:
             try:
                 self.telemetry.wait_alive(set(self._publishers()), START_TIMEOUT_S)
@@ -345,7 +348,14 @@ class CanBench:
 
     def _publishers(self) -> list[str]:
         """The bench processes that publish rows (and send an end of stream when they stop)."""
-        return ["plant", "controller"] if self.cfg.level == "sil" else ["controller"]
+        return list(self.host.publishers)
+
+    def _spawn_controller(self) -> None:
+        """The bench's controller process (``dut.kind = "bench"``)."""
+        config_path = self.out_dir / "config.json"
+        self._children.append(self._spawn("controller", [sys.executable, "-m", "controller.process", "--config",
+                                                         str(config_path), "--out", str(self.out_dir)],
+                                          self.out_dir / "controller.log"))
 
     def _start_telemetry(self, config_path: Path) -> None:
         tc = self.cfg.telemetry
@@ -660,6 +670,7 @@ class CanBench:
                     controller[0].proc.wait(STOP_EXIT_WAIT_S)
             else:
                 time.sleep(STOP_GRACE_S)
+        self.host.stop()
         self._stop_threads.set()
         if self._watcher is not None:
             self._watcher.join(1.0)
@@ -831,6 +842,9 @@ class CanBench:
         for _, label in self.controller_events():
             if label.startswith("state FAULT") or label.startswith("state LANDING: "):
                 return label.partition(": ")[2] or "fault"
+        lost = self.host.fault()
+        if lost is not None:
+            return lost
         death = self.first_death() or next(iter(d for d in self.deaths.values() if d.name != "recorder"), None)
         return death.detail if death is not None else None
 
@@ -857,6 +871,10 @@ class CanBench:
         return self.n * self.period_s
 
     def run_until(self, t_end: float, progress: Callable[[float], None] | None = None) -> None:
+        self.host.run_until(t_end, progress)
+
+    def _run_until_by_requests(self, t_end: float, progress: Callable[[float], None] | None = None) -> None:
+        """The bench's controller process runs to ``t_end`` (RUN_UNTIL requests, half a second each)."""
         target = round(t_end / self.period_s)
         if target <= self.n:
             return
@@ -909,10 +927,18 @@ class CanBench:
                                         else "") + (f" value {value}" if value else ""), kind="fault")
 
     def controller_alive(self) -> bool:
+        return self.host.alive()
+
+    def _controller_process_alive(self) -> bool:
         return all(c.proc.poll() is None for c in self._children if c.name == "controller") and not any(
             th.name == "controller" and not th.is_alive() for th in self._threads)
 
     def run_plant_without_controller(self, duration_s: float) -> None:
+        """After the controller died (or an external one stopped answering): the plant runs on, its
+        coil drivers' watchdogs land the tray (see the host's ``run_without``)."""
+        self.host.run_without(duration_s)
+
+    def _sync_plant_alone(self, duration_s: float) -> None:
         """After the controller died: keep the plant's time going so the coil drivers' watchdogs ramp the
         currents to zero and the tray lands on its pads, as on a real bench. In lockstep the supervisor
         becomes the time master (SYNC, one period at a time, each answered by the emulator); in real time

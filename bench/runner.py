@@ -242,7 +242,8 @@ def _execute(name: str, procedure: Procedure, cfg: BenchConfig, phases: list[Any
     group = htf.PhaseGroup(main=phases, teardown=teardown).with_plugs(bench=plug_cls, operator=operator)
     test = htf.Test(group, test_name=name, test_description=procedure.summary, procedure=name,
                     level=cfg.level, bench_config=config_to_dict(cfg))
-    test.configure(default_dut_id=f"{cfg.rig}-{cfg.level}")
+    # The record names the controller under test: an external one by its dut.name (docs/dut.md).
+    test.configure(default_dut_id=cfg.dut.name if cfg.dut.kind == "external" else f"{cfg.rig}-{cfg.level}")
     records: list[TestRecord] = []
     test.add_output_callbacks(records.append)      # (record.json is written last, below: it names what failed)
     keeper.watch(test)

@@ -1,0 +1,399 @@
+"""Who controls the tray on a CAN bench: the bench's own controller process, or an external device under test.
+
+``dut.kind`` names the host in :data:`CONTROLLER_HOSTS`; the orchestrator (:class:`bench.orchestrator.CanBench`)
+asks its host to start the controller, to run the bench to a time, whether the controller still answers,
+and to run the plant on without it.
+
+``bench``: the bench's controller process is the CAN time master (SYNC) and runs ``RUN_UNTIL`` requests.
+
+``external`` (``docs/dut.md``): any node on the bus that speaks ``drivers/tray.dbc``. The bench starts the
+emulator, the supervisor, telemetry and the recorder but no controller, and **the bench is the time master
+in both clocks**: it sends SYNC, the emulated sensor nodes answer with their samples, and the DUT answers
+the samples of each period with that period's COIL_CMD. In lockstep the bench sends the next SYNC once the
+DUT's COIL_CMD of this period is on the bus (at most ``dut.answer_timeout_s`` later); in real time it
+sends SYNC on absolute wall-clock deadlines, whatever the DUT does (a physical rig does not wait either).
+The bench writes ``DIR/controller.bin`` from what it sees on the bus (the DUT's commands and reported state,
+the gaps it was sent), so the procedures and the record work unchanged. A DUT without a heartbeat for
+``dut.lost_after_s`` (or, in real time, without a COIL_CMD that long) has stopped answering: the event says
+so, the rows say ``FAULT`` from then on, and the plant runs on without it: the coil drivers' command
+watchdogs (10 ms, then a 400 A/s ramp) de-energise the coils and the tray lands on its pads.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import threading
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import replace
+from types import MappingProxyType
+from typing import TYPE_CHECKING, Any, Protocol
+
+import can
+import numpy as np
+
+from bench.framelog import FrameLog
+from bench.records import CONTROLLER_ROW, RowWriter
+from controller.statemachine import State
+from drivers.codec import FrameError
+from drivers.frames import (
+    SYNC_MODULO,
+    CoilCommand,
+    ControllerStatus,
+    GapSample,
+    NodeId,
+    PositionSample,
+    Side,
+    Sync,
+)
+from drivers.transport import open_bus
+
+if TYPE_CHECKING:
+    from bench.orchestrator import CanBench
+
+ROW_FLUSH_PERIODS = 100        # real time: the rows reach controller.bin at least this often
+
+
+class ControllerHost(Protocol):
+    """What the orchestrator asks of whoever controls the tray."""
+
+    #: the bench processes that publish rows on the telemetry plane (and send an end of stream)
+    publishers: tuple[str, ...]
+    #: heartbeats the bench's start waits for with the emulated nodes'
+    expected_at_start: frozenset[NodeId]
+
+    def spawn(self) -> None: ...
+    def wait_up(self) -> None: ...
+    def run_until(self, t_end: float, progress: Callable[[float], None] | None) -> None: ...
+    def alive(self) -> bool: ...
+    def run_without(self, duration_s: float) -> None: ...
+    def fault(self) -> str | None: ...
+    def stop(self) -> None: ...
+
+
+class BenchControllerHost:
+    """``dut.kind = "bench"``: the bench's controller process (the SYNC master; see controller/process.py)."""
+
+    expected_at_start = frozenset({NodeId.CONTROLLER})
+
+    def __init__(self, bench: CanBench) -> None:
+        self.bench = bench
+        self.publishers = ("plant", "controller") if bench.cfg.level == "sil" else ("controller",)
+
+    def spawn(self) -> None:
+        self.bench._spawn_controller()
+
+    def wait_up(self) -> None:
+        return None
+
+    def run_until(self, t_end: float, progress: Callable[[float], None] | None) -> None:
+        self.bench._run_until_by_requests(t_end, progress)
+
+    def alive(self) -> bool:
+        return self.bench._controller_process_alive()
+
+    def run_without(self, duration_s: float) -> None:
+        self.bench._sync_plant_alone(duration_s)
+
+    def fault(self) -> str | None:
+        return None
+
+    def stop(self) -> None:
+        return None
+
+
+class DutLost(RuntimeError):
+    """The external controller stopped answering (the message names it, says since when and what is missing)."""
+
+
+class ExternalController:
+    """``dut.kind = "external"``: the bench is the time master; the DUT is a node on the bus (docs/dut.md)."""
+
+    publishers = ("plant",)
+    expected_at_start: frozenset[NodeId] = frozenset()
+
+    def __init__(self, bench: CanBench) -> None:
+        self.bench = bench
+        self.dut = bench.cfg.dut
+        self.period_s = bench.period_s
+        self.n = 0                               # the next period's index
+        self.state = State.IDLE                  # as the DUT last reported it (CONTROLLER_STATUS)
+        self.lost: str | None = None
+        self.answered = 0
+        self.missed = 0
+        self._bus: can.BusABC | None = None
+        self._rows: RowWriter | None = None
+        self._frames: FrameLog | None = None
+        self._last_sync_wall: float | None = None
+        self._last_cmd_wall: float | None = None
+        self._thread: threading.Thread | None = None
+        self._thread_stop = threading.Event()
+        self._thread_error: BaseException | None = None
+        self._lock = threading.Lock()
+
+    @property
+    def label(self) -> str:
+        return f"external controller {self.dut.name!r}"
+
+    # --- start ---------------------------------------------------------------------------------------
+    def spawn(self) -> None:
+        return None           # (nothing to start: the DUT is on the bus by itself)
+
+    def wait_up(self) -> None:
+        """After the emulated nodes are up: the DUT's heartbeat within ``dut.heartbeat_timeout_s``."""
+        from bench.orchestrator import BenchStartError, WATCH_PERIOD_S
+
+        bench = self.bench
+        deadline = time.monotonic() + self.dut.heartbeat_timeout_s
+        while NodeId.CONTROLLER not in bench._seen:
+            bench.check_alive()
+            if time.monotonic() > deadline:
+                raise BenchStartError(
+                    f"no heartbeat from the {self.label} within dut.heartbeat_timeout_s = "
+                    f"{self.dut.heartbeat_timeout_s:g} s: expected HEARTBEAT_CONTROLLER (id 0x701, 10 Hz) on "
+                    f"bus {bench.cfg.bus.interface} {bench.cfg.bus.channel or '(no channel)'}; is the controller "
+                    f"running and connected to it? (the contract: docs/dut.md)")
+            bench._beat.wait(WATCH_PERIOD_S)
+        beat = bench._beats.get(NodeId.CONTROLLER)
+        codec = bench.codec
+        periodic = frozenset(codec.frame_ids[name] for name in ("SYNC", "GAP_LEFT", "GAP_RIGHT", "POSITION",
+                                                                   "COIL_CMD"))
+        self._bus = open_bus(replace(bench._bus_config(), accept_ids=tuple(sorted(
+            periodic | {codec.frame_ids["CONTROLLER_STATUS"]}))))
+        self._rows = RowWriter(bench.out_dir / "controller.bin", CONTROLLER_ROW)
+        self._frames = FrameLog(bench.out_dir / "frames.bin")
+        bench.event(f"controller under test: {self.label}, heartbeat state "
+                    f"{beat[0].name if beat is not None else '?'}; the bench is the time master (SYNC)")
+
+    # --- liveness ------------------------------------------------------------------------------------
+    def alive(self) -> bool:
+        return self.lost is None
+
+    def fault(self) -> str | None:
+        return self.lost
+
+    def _heartbeat_age_s(self, now: float) -> float:
+        seen = self.bench._seen.get(NodeId.CONTROLLER)
+        return math.inf if seen is None else now - seen
+
+    def _declare_lost(self, why: str) -> None:
+        if self.lost is not None:
+            return
+        self.lost = (f"{self.label} stopped answering at bench time {self.n * self.period_s:.3f} s: {why}; "
+                     f"the coil drivers' command watchdogs de-energise the coils and the tray lands on its pads")
+        self.bench.event(self.lost, t=self.n * self.period_s, kind="fault")
+
+    # --- one period --------------------------------------------------------------------------------
+    def _send_sync(self) -> float:
+        assert self._bus is not None
+        msg = self.bench.codec.encode(Sync(counter=self.n % SYNC_MODULO, period_us=round(self.period_s * 1e6)))
+        msg.timestamp = time.time()
+        self._bus.send(msg)
+        if self._frames is not None:
+            self._frames.add(msg, rx=False)
+        return time.monotonic()
+
+    def _take(self, msg: can.Message, counter: int, got: dict[str, Any]) -> None:
+        if self._frames is not None and msg.arbitration_id != self.bench.codec.frame_ids["CONTROLLER_STATUS"]:
+            self._frames.add(msg, rx=True)
+        try:
+            value = self.bench.codec.decode(msg)
+        except FrameError:
+            return
+        if isinstance(value, GapSample) and value.counter == counter:
+            got["left" if value.side is Side.LEFT else "right"] = value
+        elif isinstance(value, PositionSample) and value.counter == counter:
+            got["pos"] = value
+        elif isinstance(value, CoilCommand) and value.counter == counter:
+            got.setdefault("cmd", (value, time.monotonic()))
+        elif isinstance(value, ControllerStatus):
+            with contextlib.suppress(ValueError):
+                self.state = State(value.state)
+
+    def _record(self, n: int, got: dict[str, Any], sync_wall: float) -> None:
+        """Period ``n``'s row of controller.bin: what the bus said of the DUT in it."""
+        cmd = got.get("cmd")
+        if cmd is None:
+            self.missed += 1
+        else:
+            self.answered += 1
+            self._last_cmd_wall = cmd[1]
+        rows = self._rows
+        if rows is None:
+            return
+        r = rows.row()
+        r["n"] = n
+        r["t"] = n * self.period_s
+        r["state"] = int(State.FAULT if self.lost is not None else self.state)
+        r["estimate"] = math.nan
+        r["z_ref"] = math.nan
+        r["virtual"] = math.nan
+        r["cpu_s"] = math.nan
+        gaps = [g if g is not None else math.nan
+                for side in ("left", "right")
+                for g in (got[side].gaps_m if side in got else (None,) * 10)]
+        r["gap_meas"] = gaps
+        r["active"] = np.isfinite(gaps)
+        if cmd is None:
+            r["current_cmd"] = math.nan
+            r["missing"] = 1
+            r["latency_s"] = math.nan
+        else:
+            value, arrived = cmd
+            r["current_cmd"] = value.currents_a if value.enable else (0.0,) * 20
+            r["missing"] = 0
+            r["latency_s"] = arrived - sync_wall
+        last = self._last_sync_wall
+        r["period_s"] = sync_wall - last if last is not None else math.nan
+        self._last_sync_wall = sync_wall
+
+    def _lockstep_period(self) -> None:
+        """SYNC; the emulator's samples; the DUT's COIL_CMD of this period (unless it is lost)."""
+        assert self._bus is not None
+        counter = self.n % SYNC_MODULO
+        sync_wall = self._send_sync()
+        got: dict[str, Any] = {}
+        waiting_for_dut = self.lost is None
+        timeout = self.dut.answer_timeout_s if waiting_for_dut else self.bench.cfg.bus.step_timeout_s
+        deadline = sync_wall + timeout
+        while True:
+            done = "cmd" in got if waiting_for_dut else {"left", "right"} <= got.keys()
+            remaining = deadline - time.monotonic()
+            if done or remaining <= 0:
+                break
+            msg = self._bus.recv(timeout=remaining)
+            if msg is not None:
+                self._take(msg, counter, got)
+        if waiting_for_dut and "cmd" not in got:
+            age = self._heartbeat_age_s(time.monotonic())
+            if age > self.dut.lost_after_s:
+                self._declare_lost(f"no COIL_CMD for SYNC {counter} within dut.answer_timeout_s = "
+                                   f"{self.dut.answer_timeout_s:g} s and no heartbeat for {age:.2f} s "
+                                   f"(dut.lost_after_s = {self.dut.lost_after_s:g} s)")
+        elif not waiting_for_dut and not {"left", "right"} <= got.keys():
+            from bench.orchestrator import BenchError
+
+            raise BenchError(f"the emulator did not answer SYNC {counter} within bus.step_timeout_s = "
+                             f"{self.bench.cfg.bus.step_timeout_s:g} s")
+        self._record(self.n, got, sync_wall)
+        self.n += 1
+
+    # --- bench operations --------------------------------------------------------------------------
+    def run_until(self, t_end: float, progress: Callable[[float], None] | None) -> None:
+        target = round(t_end / self.period_s)
+        runner = self._run_realtime if self.bench.cfg.bus.clock == "realtime" else self._run_lockstep
+        runner(target, progress)
+        self.bench.n = max(self.bench.n, self.n if self.bench.cfg.bus.clock == "lockstep" else target)
+        self._flush()
+
+    def _run_lockstep(self, target: int, progress: Callable[[float], None] | None) -> None:
+        chunk = max(1, round(0.5 / self.period_s))
+        while self.n < target:
+            self.bench.check_alive()
+            for _ in range(min(chunk, target - self.n)):
+                self._lockstep_period()
+            self.bench.n = self.n
+            if progress is not None:
+                progress(self.n * self.period_s)
+
+    def _run_realtime(self, target: int, progress: Callable[[float], None] | None) -> None:
+        from bench.orchestrator import REQUEST_TIMEOUT_S, BenchError
+
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._pace, name="dut-time-master", daemon=True)
+            self._thread.start()
+        budget = (target - self.n) * self.period_s * 2 + REQUEST_TIMEOUT_S
+        deadline = time.monotonic() + budget
+        while self.n < target:
+            self.bench.check_alive()
+            if self._thread_error is not None:
+                raise BenchError(f"the bench's time master failed: {type(self._thread_error).__name__}: "
+                                 f"{self._thread_error}") from self._thread_error
+            if time.monotonic() > deadline:
+                raise BenchError(f"real time: period {target} not reached within {budget:.1f} s")
+            time.sleep(0.01)
+            if progress is not None:
+                progress(self.n * self.period_s)
+
+    def _pace(self) -> None:
+        """Real time: SYNC on absolute wall-clock deadlines; each period's row when the next SYNC is due."""
+        assert self._bus is not None
+        try:
+            next_wall = time.monotonic()
+            spin_s = self.bench.cfg.rt.spin_s
+            got: dict[str, Any] = {}
+            sync_wall: float | None = None
+            while not self._thread_stop.is_set():
+                now = time.monotonic()
+                if now < next_wall:
+                    wait = next_wall - now - spin_s
+                    msg = self._bus.recv(timeout=wait) if wait > 0 else self._bus.recv(timeout=0)
+                    if msg is not None and sync_wall is not None:
+                        self._take(msg, (self.n - 1) % SYNC_MODULO, got)
+                    continue
+                if sync_wall is not None:
+                    self._close_realtime_period(got, sync_wall, now)
+                    got = {}
+                with self._lock:
+                    sync_wall = self._send_sync()
+                    self.n += 1
+                next_wall += self.period_s
+                if time.monotonic() > next_wall:        # overran a whole period: skip, do not burst
+                    next_wall = time.monotonic() + self.period_s
+                if self.n % ROW_FLUSH_PERIODS == 0:
+                    self._flush()
+        except BaseException as exc:  # reported to the bench by run_until, never silent
+            self._thread_error = exc
+
+    def _close_realtime_period(self, got: dict[str, Any], sync_wall: float, now: float) -> None:
+        """The period whose SYNC went out at ``sync_wall`` (index n - 1) is over: its row; the DUT's liveness."""
+        self._record(self.n - 1, got, sync_wall)
+        if self.lost is None:
+            since_cmd = now - (self._last_cmd_wall if self._last_cmd_wall is not None else sync_wall)
+            age = self._heartbeat_age_s(now)
+            if since_cmd > self.dut.lost_after_s or age > self.dut.lost_after_s:
+                self._declare_lost(f"no COIL_CMD for {since_cmd:.2f} s, no heartbeat for {age:.2f} s "
+                                   f"(dut.lost_after_s = {self.dut.lost_after_s:g} s)")
+
+    def run_without(self, duration_s: float) -> None:
+        """The DUT is gone: the plant runs on (the bench keeps sending SYNC), its watchdogs land the tray."""
+        self.run_until(self.n * self.period_s + duration_s, None)
+
+    def _flush(self) -> None:
+        if self._rows is not None:
+            self._rows.flush()
+        if self._frames is not None:
+            self._frames.flush()
+
+    def stop(self) -> None:
+        self._thread_stop.set()
+        if self._thread is not None:
+            self._thread.join(2.0)
+            self._thread = None
+        if self._rows is not None:
+            self._rows.close()
+            self._rows = None
+        if self._frames is not None:
+            self._frames.close()
+            self._frames = None
+        if self._bus is not None:
+            with contextlib.suppress(Exception):
+                self._bus.shutdown()
+            self._bus = None
+        self.bench.event(f"{self.label}: {self.answered} periods answered, {self.missed} without a COIL_CMD"
+                         + (f"; {self.lost}" if self.lost else ""))
+
+
+#: ``dut.kind`` -> who controls the tray (see the module's docstring).
+CONTROLLER_HOSTS: Mapping[str, Callable[[CanBench], ControllerHost]] = MappingProxyType({
+    "bench": BenchControllerHost,
+    "external": ExternalController,
+})
+
+
+def controller_host(kind: str, bench: CanBench) -> ControllerHost:
+    make = CONTROLLER_HOSTS.get(kind)
+    if make is None:
+        raise ValueError(f"dut.kind = {kind!r}: expected one of {', '.join(CONTROLLER_HOSTS)}")
+    return make(bench)
