@@ -122,6 +122,7 @@ class ExternalController:
         self.lost: str | None = None
         self.answered = 0
         self.missed = 0
+        self.late = 0
         self._bus: can.BusABC | None = None
         self._rows: RowWriter | None = None
         self._frames: FrameLog | None = None
@@ -205,8 +206,13 @@ class ExternalController:
             got["left" if value.side is Side.LEFT else "right"] = value
         elif isinstance(value, PositionSample) and value.counter == counter:
             got["pos"] = value
-        elif isinstance(value, CoilCommand) and value.counter == counter:
-            got.setdefault("cmd", (value, time.monotonic()))
+        elif isinstance(value, CoilCommand):
+            now = time.monotonic()
+            self._last_cmd_wall = now           # (alive, even if late: a late one is a missed deadline)
+            if value.counter == counter:
+                got.setdefault("cmd", (value, now))
+            else:
+                self.late += 1
         elif isinstance(value, ControllerStatus):
             with contextlib.suppress(ValueError):
                 self.state = State(value.state)
@@ -218,7 +224,6 @@ class ExternalController:
             self.missed += 1
         else:
             self.answered += 1
-            self._last_cmd_wall = cmd[1]
         rows = self._rows
         if rows is None:
             return
@@ -381,7 +386,8 @@ class ExternalController:
             with contextlib.suppress(Exception):
                 self._bus.shutdown()
             self._bus = None
-        self.bench.event(f"{self.label}: {self.answered} periods answered, {self.missed} without a COIL_CMD"
+        self.bench.event(f"{self.label}: {self.answered} periods answered in time, {self.missed} without "
+                         f"their COIL_CMD ({self.late} COIL_CMD came after their period)"
                          + (f"; {self.lost}" if self.lost else ""))
 
 
