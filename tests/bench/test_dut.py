@@ -1,0 +1,215 @@
+"""An external device under test (``dut.kind = "external"``, docs/dut.md): a controller written against the
+DBC alone (tests/dut_pd.py, another process) levitates and lands the tray at ``sil``, judged by the
+levitation procedure; one that stops answering mid-hover is caught and the coil drivers' watchdogs land the
+tray; the configuration is refused at the edge where there is no bus; the contract's tables are the DBC's.
+"""
+
+from __future__ import annotations
+
+import ast
+import contextlib
+import json
+import math
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bench import dut_doc
+from bench.config import ConfigError, load_config
+from bench.orchestrator import BenchStartError, CanBench
+from bench.records import CONTROLLER_ROW, PLANT_ROW, read_rows
+from bench.runner import RunResult, run_procedure
+from drivers.hub import CanHub
+
+ROOT = Path(__file__).resolve().parents[2]
+DUT = ROOT / "tests" / "dut_pd.py"
+DBC = ROOT / "drivers" / "tray.dbc"
+NAME = "pd-dut-py"
+SHORT = ["levitation.lift_s=0.2", "levitation.hold_s=0.5", "telemetry.enabled=false"]
+PROJECT_PACKAGES = {"bench", "controller", "drivers", "plantsim", "procedures", "tests"}
+
+
+@contextlib.contextmanager
+def external_dut(log: Path, *args: str) -> Iterator[str]:
+    """A hub and the DUT process on it (both ended by their own PIDs); yields the hub's URL."""
+    with CanHub() as hub, log.open("wb") as out:
+        proc = subprocess.Popen([sys.executable, str(DUT), "--dbc", str(DBC), "--interface", "remote",
+                                 "--channel", hub.url, *args], stdout=out, stderr=subprocess.STDOUT)
+        try:
+            yield hub.url
+        finally:
+            if proc.poll() is None:
+                proc.terminate()
+            try:
+                proc.wait(5)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(5)
+
+
+def _run(tmp: Path, url: str, *extra: str) -> RunResult:
+    return run_procedure("levitation", tmp / "run", progress=False, figures=False, overrides=[
+        "dut.kind=external", f"dut.name={NAME}", "bus.interface=remote", f"bus.channel={url}", *SHORT, *extra])
+
+
+def _measurements(out: Path) -> tuple[dict[str, object], dict[str, str], dict[str, object]]:
+    record = json.loads((out / "record.json").read_text())
+    values = {n: m.get("measured_value") for ph in record["phases"] for n, m in ph["measurements"].items()}
+    outcomes = {n: m.get("outcome") for ph in record["phases"] for n, m in ph["measurements"].items()}
+    return values, outcomes, record
+
+
+def _assert_names_the_dut(out: Path, record: dict[str, object]) -> None:
+    assert record["dut_id"] == NAME
+    meta = record["metadata"]
+    assert isinstance(meta, dict)
+    assert meta["bench_config"]["dut"]["kind"] == "external"
+    events = [e["event"] for e in json.loads((out / "events.json").read_text())]
+    assert any(e.startswith(f"controller under test: external controller {NAME!r}") for e in events), events
+    assert not (out / "controller.log").exists()          # the bench started no controller of its own
+
+
+def test_dut_levitates_and_lands_in_lockstep(tmp_path: Path) -> None:
+    with external_dut(tmp_path / "dut.log") as url:
+        res = _run(tmp_path, url)
+    values, outcomes, record = _measurements(res.out_dir)
+    assert res.outcome == "PASS", {n: (values[n], o) for n, o in outcomes.items() if o != "PASS"}
+    _assert_names_the_dut(res.out_dir, record)
+    assert values["fault"] == "none" and values["landed"] is True
+    assert values["deadline_misses"] == 0          # lockstep: every period answered
+    # the bench's record of the DUT is the bus's: every period's COIL_CMD, the DUT's own states in order
+    ctrl = read_rows(res.out_dir / "controller.bin", CONTROLLER_ROW)
+    assert np.all(np.diff(ctrl["n"]) == 1) and np.all(ctrl["missing"] == 0)
+    states = [int(s) for i, s in enumerate(ctrl["state"]) if i == 0 or s != ctrl["state"][i - 1]]
+    assert states == [0, 1, 2, 4, 0]               # IDLE LIFTING LEVITATING LANDING IDLE
+    # and the COIL_CMD frames in can.log are the DUT's (the bench sent none)
+    log = (res.out_dir / "can.log").read_text()
+    assert " 100#" in log or " 100##" in log
+
+
+def test_dut_levitates_and_lands_in_real_time(tmp_path: Path) -> None:
+    """Real time on a loaded 2-core machine: the bench paces SYNC at 1 kHz and the DUT, another Python
+    process, answers through the hub. The limits of the procedure are judged and recorded; what this test
+    requires is that the DUT lifted the tray off its pads, hovered at the nominal gap and landed it (the
+    loop's own jitter here is the machine's, reported in loop_timing)."""
+    with external_dut(tmp_path / "dut.log") as url:
+        res = _run(tmp_path, url, "bus.clock=realtime", "dut.lost_after_s=2.0")
+    values, outcomes, record = _measurements(res.out_dir)
+    assert res.outcome in ("PASS", "FAIL"), outcomes
+    _assert_names_the_dut(res.out_dir, record)
+    assert values["fault"] == "none", values["fault"]
+    assert values["landed"] is True
+    assert abs(float(values["hover_gap_mm"]) - 5.0) < 0.25, values          # levitated at 5 mm (not on the pads)
+    ctrl = read_rows(res.out_dir / "controller.bin", CONTROLLER_ROW)
+    assert np.count_nonzero(ctrl["missing"] == 0) > 0.5 * ctrl.shape[0]      # it answered most periods in time
+    assert 2 in set(int(s) for s in ctrl["state"])                            # LEVITATING
+
+
+def test_dut_that_stops_mid_hover_is_caught_and_the_watchdogs_land_the_tray(tmp_path: Path) -> None:
+    """The DUT stops answering at 2.0 s (hovering since 1.7 s): the bench records it by name, runs the plant
+    on, the coil drivers' watchdogs ramp the coils to zero and the tray lands on its pads."""
+    die_s = 2.0
+    with external_dut(tmp_path / "dut.log", "--die-after-s", str(die_s)) as url:
+        res = _run(tmp_path, url)
+    values, outcomes, record = _measurements(res.out_dir)
+    assert res.outcome == "FAIL"                       # the DUT failed: the procedure says so, it is no bench error
+    _assert_names_the_dut(res.out_dir, record)
+    fault = str(values["fault"])
+    assert fault.startswith(f"external controller {NAME!r} stopped answering at bench time"), fault
+    t_lost = float(fault.split("bench time ")[1].split(" s")[0])
+    assert die_s <= t_lost < die_s + 0.05
+    assert "watchdogs" in str(values["teardown"]) and values["landed"] is False
+    plant = read_rows(res.out_dir / "plant.bin", PLANT_ROW)
+    t, setpoint, z = plant["t"], plant["setpoint"], plant["pose"][:, 0]
+    hovering = (t > die_s - 0.25) & (t < die_s)
+    assert np.nanmax(setpoint[hovering]) > 1.0         # it was carrying the tray
+    # 10 ms watchdog, then 400 A/s from at most 8 A: de-energised 30 ms after the last command at the latest
+    off = t >= die_s + 0.03 + 1e-9
+    assert np.all(setpoint[off] == 0.0), float(np.max(setpoint[off]))
+    z_end = float(z[-1])
+    assert z_end < float(np.mean(z[hovering])) - 4e-3, z_end            # dropped ~5 mm onto the pads
+    assert abs(float(np.mean(z[-100:])) - z_end) < 1e-4                # and lies there
+    ctrl = read_rows(res.out_dir / "controller.bin", CONTROLLER_ROW)
+    assert int(ctrl["state"][-1]) == 5                                   # FAULT: the bench's view from then on
+    assert math.isnan(float(ctrl["current_cmd"][-1][0]))                 # no command came
+
+
+def test_bench_start_names_a_dut_that_never_comes_up(tmp_path: Path) -> None:
+    with CanHub() as hub:
+        cfg = load_config(overrides=["dut.kind=external", "dut.name=ghost", "bus.interface=remote",
+                                     f"bus.channel={hub.url}", "telemetry.enabled=false",
+                                     "dut.heartbeat_timeout_s=0.5"])
+        with pytest.raises(BenchStartError) as err, CanBench(cfg, tmp_path / "run"):
+            pass
+    msg = str(err.value)
+    assert "no heartbeat from the external controller 'ghost' within dut.heartbeat_timeout_s = 0.5 s" in msg
+    assert "HEARTBEAT_CONTROLLER" in msg and hub.url in msg
+
+
+@pytest.mark.parametrize(("overrides", "expected"), [
+    (["level=mil", "dut.name=x"], "dut.kind = 'external' with level = 'mil': refused: level 'mil' runs everything "
+                                  "in one process: there is no bus"),
+    (["level=hil", "dut.name=x"], "with level = 'hil': refused"),
+    (["bus.interface=virtual", "dut.name=x"], "with bus.interface = 'virtual': refused"),
+    ([], "dut.name = '': dut.kind = 'external' needs the controller's identity"),
+    (["dut.name=has space"], "dut.name = 'has space': expected 1-64 letters"),
+])
+def test_external_configuration_is_checked_at_the_edge(overrides: list[str], expected: str) -> None:
+    with pytest.raises(ConfigError) as err:
+        load_config(overrides=["dut.kind=external", *overrides])
+    assert expected in str(err.value)
+
+
+def test_cli_refuses_external_at_mil_with_exit_2_and_writes_nothing(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    r = subprocess.run([sys.executable, "-m", "bench.cli", "run", "levitation", "--out", str(out), "--quiet",
+                        "--set", "level=mil", "--set", "dut.kind=external", "--set", "dut.name=x"],
+                       capture_output=True, text=True, timeout=120, cwd=ROOT, check=False)
+    assert r.returncode == 2, r.stderr
+    assert "level 'mil' runs everything in one process: there is no bus" in r.stderr
+    assert not out.exists()
+
+
+def test_dut_script_imports_nothing_of_the_project() -> None:
+    """tests/dut_pd.py is what any DUT would be: the DBC, python-can, cantools, the standard library."""
+    tree = ast.parse(DUT.read_text())
+    imported: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            imported |= {a.name.split(".")[0] for a in node.names}
+        elif isinstance(node, ast.ImportFrom):
+            assert node.level == 0, "relative import"
+            imported.add((node.module or "").split(".")[0])
+        elif isinstance(node, ast.Call) and isinstance(node.func, ast.Name | ast.Attribute):
+            called = node.func.id if isinstance(node.func, ast.Name) else node.func.attr
+            assert called not in ("__import__", "import_module", "exec", "eval"), f"dynamic import: {called}"
+    assert imported, "no imports found"
+    foreign = imported - {"can", "cantools"} - set(sys.stdlib_module_names)
+    assert not foreign, f"tests/dut_pd.py imports {sorted(foreign)}: only python-can, cantools and the stdlib"
+    assert not imported & PROJECT_PACKAGES
+    assert "sys.path" not in DUT.read_text()
+
+
+def test_contract_tables_are_the_dbc() -> None:
+    doc = (ROOT / "docs" / "dut.md").read_text()
+    assert dut_doc.generated_part(doc) == dut_doc.render(), "docs/dut.md is stale: run python -m bench.dut_doc"
+    db = dut_doc.load_dbc()
+    for m in db.messages:                               # every frame is in the table with its id
+        assert f"| {m.name} | 0x{m.frame_id:03X} | {m.length} |" in doc
+
+
+def test_contract_tables_catch_a_changed_dbc(tmp_path: Path) -> None:
+    """The drift check can fail: a DBC with one signal moved renders different tables."""
+    changed = tmp_path / "tray.dbc"
+    changed.write_text(DBC.read_text().replace(" SG_ enable : 16|1@1+", " SG_ enable : 17|1@1+"))
+    assert dut_doc.render(dut_doc.load_dbc(changed)) != dut_doc.render()
+    added = tmp_path / "added.dbc"
+    added.write_text(DBC.read_text().replace("BO_ 1793 HEARTBEAT_CONTROLLER", "BO_ 1800 NEW_FRAME: 1 CONTROLLER\n"
+                                             " SG_ x : 0|8@1+ (1,0) [0|255] \"\" SUPERVISOR\n\nBO_ 1793 "
+                                             "HEARTBEAT_CONTROLLER"))
+    with pytest.raises(dut_doc.DocError, match="NEW_FRAME"):
+        dut_doc.render(dut_doc.load_dbc(added))
