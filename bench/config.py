@@ -168,8 +168,8 @@ class DutSection:
         "external: the controller's identity, recorded as the record's dut_id (letters, digits, . _ - :)")})
     heartbeat_timeout_s: float = field(default=10.0, metadata=_rng(0.1, 600.0, doc=(
         "external: the bench's start waits this long for HEARTBEAT_CONTROLLER")))
-    answer_timeout_s: float = field(default=0.5, metadata=_rng(0.001, 60.0, doc=(
-        "external, lockstep: wall time the bench waits for a period's COIL_CMD")))
+    answer_timeout_s: float = field(default=2.0, metadata=_rng(0.001, 60.0, doc=(
+        "external, lockstep: wall time the bench waits for a period's COIL_CMD (then: a missed period)")))
     lost_after_s: float = field(default=0.5, metadata=_rng(0.05, 60.0, doc=(
         "external: no heartbeat (or, in real time, no COIL_CMD) for this long = stopped answering")))
 

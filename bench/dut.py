@@ -22,6 +22,7 @@ watchdogs (10 ms, then a 400 A/s ramp) de-energise the coils and the tray lands 
 from __future__ import annotations
 
 import contextlib
+import gc
 import math
 import threading
 import time
@@ -79,7 +80,7 @@ class BenchControllerHost:
 
     def __init__(self, bench: CanBench) -> None:
         self.bench = bench
-        self.publishers = ("plant", "controller") if bench.cfg.level == "sil" else ("controller",)
+        self.publishers: tuple[str, ...] = ("plant", "controller") if bench.cfg.level == "sil" else ("controller",)
 
     def spawn(self) -> None:
         self.bench._spawn_controller()
@@ -110,7 +111,7 @@ class DutLost(RuntimeError):
 class ExternalController:
     """``dut.kind = "external"``: the bench is the time master; the DUT is a node on the bus (docs/dut.md)."""
 
-    publishers = ("plant",)
+    publishers: tuple[str, ...] = ("plant",)
     expected_at_start: frozenset[NodeId] = frozenset()
 
     def __init__(self, bench: CanBench) -> None:
@@ -131,7 +132,7 @@ class ExternalController:
         self._thread: threading.Thread | None = None
         self._thread_stop = threading.Event()
         self._thread_error: BaseException | None = None
-        self._lock = threading.Lock()
+        self._gc_was_enabled = True
 
     @property
     def label(self) -> str:
@@ -143,7 +144,7 @@ class ExternalController:
 
     def wait_up(self) -> None:
         """After the emulated nodes are up: the DUT's heartbeat within ``dut.heartbeat_timeout_s``."""
-        from bench.orchestrator import BenchStartError, WATCH_PERIOD_S
+        from bench.orchestrator import WATCH_PERIOD_S, BenchStartError
 
         bench = self.bench
         deadline = time.monotonic() + self.dut.heartbeat_timeout_s
@@ -324,7 +325,17 @@ class ExternalController:
     def _pace(self) -> None:
         """Real time: SYNC on absolute wall-clock deadlines; each period's row when the next SYNC is due."""
         assert self._bus is not None
+        # (the collector's pauses in this process would be the loop's: off while pacing, see stop)
+        self._gc_was_enabled = gc.isenabled()
+        gc.disable()
         try:
+            # The controller's scheduling (rt.*: SCHED_FIFO, its CPU) for this thread, as the bench's own
+            # controller process has it: the time master is the loop here.
+            from bench.rt import apply_policy
+
+            policy = apply_policy(self.bench.cfg, "controller")
+            if policy is not None:
+                self.bench.event(f"real-time scheduling: the time master thread: {policy.note}")
             next_wall = time.monotonic()
             spin_s = self.bench.cfg.rt.spin_s
             got: dict[str, Any] = {}
@@ -340,9 +351,8 @@ class ExternalController:
                 if sync_wall is not None:
                     self._close_realtime_period(got, sync_wall, now)
                     got = {}
-                with self._lock:
-                    sync_wall = self._send_sync()
-                    self.n += 1
+                sync_wall = self._send_sync()
+                self.n += 1
                 next_wall += self.period_s
                 if time.monotonic() > next_wall:        # overran a whole period: skip, do not burst
                     next_wall = time.monotonic() + self.period_s
@@ -376,6 +386,8 @@ class ExternalController:
         if self._thread is not None:
             self._thread.join(2.0)
             self._thread = None
+            if self._gc_was_enabled:
+                gc.enable()
         if self._rows is not None:
             self._rows.close()
             self._rows = None

@@ -22,10 +22,12 @@ bench's watchdog test.
 from __future__ import annotations
 
 import argparse
+import gc
 import math
 import os
 import sys
 import time
+from collections.abc import Mapping
 
 import can
 import cantools
@@ -41,11 +43,11 @@ class PdDut:
         self.db = db
         self.args = args
         self.msg = {m.name: m for m in db.messages}
-        bench = self.msg["BENCH_CMD"].get_signal_by_name("command").choices or {}
+        bench: Mapping[int, object] = self.msg["BENCH_CMD"].get_signal_by_name("command").choices or {}
         self.command = {str(name): int(value) for value, name in bench.items()}
-        states = self.msg["CONTROLLER_STATUS"].get_signal_by_name("state").choices or {}
+        states: Mapping[int, object] = self.msg["CONTROLLER_STATUS"].get_signal_by_name("state").choices or {}
         self.state_code = {str(name): int(value) for value, name in states.items()}
-        beat = self.msg["HEARTBEAT_CONTROLLER"].get_signal_by_name("state").choices or {}
+        beat: Mapping[int, object] = self.msg["HEARTBEAT_CONTROLLER"].get_signal_by_name("state").choices or {}
         self.node_state = {str(name): int(value) for value, name in beat.items()}
         self.ids = {m.frame_id: m for m in db.messages}
         self.n_magnets = sum(1 for s in self.msg["COIL_CMD"].signals if s.name.startswith("current_"))
@@ -238,12 +240,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--kd", type=float, default=10.0, help="A s/m")
     p.add_argument("--cutoff-hz", type=float, default=150.0, help="derivative low-pass")
     p.add_argument("--current-max-a", type=float, default=8.0)
+    p.add_argument("--sched-fifo", type=int, default=0, help="SCHED_FIFO priority (0: the default policy)")
     p.add_argument("--die-after-s", type=float, default=None, help="stop answering at this bench time")
     args = p.parse_args(argv)
     db = cantools.database.load_file(args.dbc)
     assert isinstance(db, cantools.database.can.Database)
     bus = can.Bus(interface=args.interface, channel=args.channel, fd=True, receive_own_messages=False)
     print(f"dut: up on {args.interface} {args.channel}", file=sys.stderr, flush=True)
+    if args.sched_fifo:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.sched_fifo))
+        except (OSError, AttributeError) as exc:
+            print(f"dut: SCHED_FIFO refused ({exc}); the default policy", file=sys.stderr, flush=True)
+    gc.collect()
+    gc.freeze()
+    gc.disable()          # (a control loop: no collector pauses; the per-period work makes no cycles)
     try:
         return PdDut(db, args).run(bus)
     finally:

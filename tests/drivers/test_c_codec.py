@@ -17,6 +17,7 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
+from typing import cast
 
 import cantools
 import pytest
@@ -54,7 +55,8 @@ def _harness(db: cantools.database.can.Database) -> str:
                        f"{read_phys}{pack}            break;\n        }}\n")
         d_cases.append(f"        case {m.frame_id}: {{\n            struct {name}_t s;\n"
                        f"            if ({name}_unpack(&s, buf, len) != 0) {{ printf(\"ERR unpack\\n\"); break; }}\n"
-                       f'            printf("R");\n{print_raw}            printf("\\n");\n            break;\n        }}\n')
+                       f'            printf("R");\n{print_raw}'
+                       f'            printf("\\n");\n            break;\n        }}\n')
     return f"""#include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -154,7 +156,8 @@ def test_c_frames_equal_cantools_and_the_project_codec_for_every_message(c_codec
     # reads the C frame back to the same value
     canonical = [codec.encode_data(codec.decode_data(m.frame_id, want))[1] for (m, _), want in
                  zip(cases, expected, strict=True)]
-    raws = [m.decode(data, scaling=False, decode_choices=False) for (m, _), data in zip(cases, canonical, strict=True)]
+    raws = [cast(dict[str, int], m.decode(data, scaling=False, decode_choices=False))
+            for (m, _), data in zip(cases, canonical, strict=True)]
     packed = _run(c_codec, [f"E {m.frame_id} " + " ".join(str(raw[s.name]) for s in m.signals)
                             for (m, _), raw in zip(cases, raws, strict=True)])
     for (m, _), got, data in zip(cases, packed, canonical, strict=True):
@@ -175,5 +178,6 @@ def test_generated_encode_truncates_where_python_rounds(c_codec: Path) -> None:
     (got,) = _run(c_codec, [line])
     python = m.encode(phys, strict=True)
     assert got != f"H {python.hex()}"
-    c_raw = m.decode(bytes.fromhex(got[2:]), scaling=False)["current_00"]
-    assert (c_raw, m.decode(python, scaling=False)["current_00"]) == (raw - 1, raw)
+    c_raw = cast(dict[str, int], m.decode(bytes.fromhex(got[2:]), scaling=False))["current_00"]
+    py_raw = cast(dict[str, int], m.decode(python, scaling=False))["current_00"]
+    assert (c_raw, py_raw) == (raw - 1, raw)
