@@ -288,7 +288,6 @@ class BenchConfig:
                                                       "select it themselves)"})
     bus: BusSection = field(default_factory=BusSection)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
-    dut: DutSection = field(default_factory=DutSection)
     control: ControlConfig = field(default_factory=ControlConfig)
     tray: TrayConfig = field(default_factory=TrayConfig)
     load: LoadConfig = field(default_factory=LoadConfig)
@@ -300,6 +299,7 @@ class BenchConfig:
     telemetry: TelemetryConfig = field(default_factory=TelemetryConfig)
     rt: RealtimeSection = field(default_factory=RealtimeSection)
     ems: EmsConfig = field(default_factory=EmsConfig)
+    dut: DutSection = field(default_factory=DutSection)
 
 
 # --------------------------------------------------------------------------------------------------
