@@ -54,6 +54,7 @@ if TYPE_CHECKING:
     from bench.orchestrator import CanBench
 
 ROW_FLUSH_PERIODS = 100        # real time: the rows reach controller.bin at least this often
+OPEN_PERIODS = 20              # real time: a COIL_CMD up to this many periods late is still its period's
 
 
 class ControllerHost(Protocol):
@@ -196,33 +197,40 @@ class ExternalController:
             self._frames.add(msg, rx=False)
         return time.monotonic()
 
-    def _take(self, msg: can.Message, counter: int, got: dict[str, Any]) -> None:
+    def _take(self, msg: can.Message, period: Callable[[int], dict[str, Any] | None]) -> None:
+        """A frame from the bus into the open period of its SYNC counter (``period(counter)``, None: none)."""
         if self._frames is not None and msg.arbitration_id != self.bench.codec.frame_ids["CONTROLLER_STATUS"]:
             self._frames.add(msg, rx=True)
         try:
             value = self.bench.codec.decode(msg)
         except FrameError:
             return
-        if isinstance(value, GapSample) and value.counter == counter:
-            got["left" if value.side is Side.LEFT else "right"] = value
-        elif isinstance(value, PositionSample) and value.counter == counter:
-            got["pos"] = value
-        elif isinstance(value, CoilCommand):
-            now = time.monotonic()
-            self._last_cmd_wall = now           # (alive, even if late: a late one is a missed deadline)
-            if value.counter == counter:
-                got.setdefault("cmd", (value, now))
-            else:
-                self.late += 1
-        elif isinstance(value, ControllerStatus):
+        if isinstance(value, ControllerStatus):
             with contextlib.suppress(ValueError):
                 self.state = State(value.state)
+            return
+        if isinstance(value, CoilCommand):
+            self._last_cmd_wall = time.monotonic()     # (alive, even if late)
+        if not isinstance(value, GapSample | PositionSample | CoilCommand):
+            return
+        got = period(value.counter)
+        if got is None:
+            return
+        if isinstance(value, GapSample):
+            got["left" if value.side is Side.LEFT else "right"] = value
+        elif isinstance(value, PositionSample):
+            got["pos"] = value
+        else:
+            got.setdefault("cmd", (value, self._last_cmd_wall))
 
-    def _record(self, n: int, got: dict[str, Any], sync_wall: float) -> None:
-        """Period ``n``'s row of controller.bin: what the bus said of the DUT in it."""
+    def _record(self, n: int, got: dict[str, Any], sync_wall: float, deadline_s: float = math.inf) -> None:
+        """Period ``n``'s row of controller.bin: what the bus said of the DUT in it. A COIL_CMD later than
+        ``deadline_s`` after SYNC (real time: one period) is a missed deadline; its latency is recorded."""
         cmd = got.get("cmd")
-        if cmd is None:
+        late = cmd is not None and cmd[1] - sync_wall > deadline_s
+        if cmd is None or late:
             self.missed += 1
+            self.late += late
         else:
             self.answered += 1
         rows = self._rows
@@ -248,7 +256,7 @@ class ExternalController:
         else:
             value, arrived = cmd
             r["current_cmd"] = value.currents_a if value.enable else (0.0,) * 20
-            r["missing"] = 0
+            r["missing"] = int(late)
             r["latency_s"] = arrived - sync_wall
         last = self._last_sync_wall
         r["period_s"] = sync_wall - last if last is not None else math.nan
@@ -270,7 +278,7 @@ class ExternalController:
                 break
             msg = self._bus.recv(timeout=remaining)
             if msg is not None:
-                self._take(msg, counter, got)
+                self._take(msg, lambda c: got if c == counter else None)
         if waiting_for_dut and "cmd" not in got:
             age = self._heartbeat_age_s(time.monotonic())
             if age > self.dut.lost_after_s:
@@ -337,21 +345,27 @@ class ExternalController:
             if policy is not None:
                 self.bench.event(f"real-time scheduling: the time master thread: {policy.note}")
             next_wall = time.monotonic()
+            if self._last_cmd_wall is None:
+                self._last_cmd_wall = next_wall     # (a DUT that never answers is lost after lost_after_s)
             spin_s = self.bench.cfg.rt.spin_s
-            got: dict[str, Any] = {}
-            sync_wall: float | None = None
+            # The periods still open (a late COIL_CMD is still its period's, up to OPEN_PERIODS later):
+            # counter -> (n, SYNC wall time, what came); each closes (its row) in order, once answered or old.
+            open_periods: dict[int, tuple[int, float, dict[str, Any]]] = {}
+
+            def period(counter: int) -> dict[str, Any] | None:
+                entry = open_periods.get(counter)
+                return entry[2] if entry is not None else None
+
             while not self._thread_stop.is_set():
                 now = time.monotonic()
                 if now < next_wall:
                     wait = next_wall - now - spin_s
                     msg = self._bus.recv(timeout=wait) if wait > 0 else self._bus.recv(timeout=0)
-                    if msg is not None and sync_wall is not None:
-                        self._take(msg, (self.n - 1) % SYNC_MODULO, got)
+                    if msg is not None:
+                        self._take(msg, period)
                     continue
-                if sync_wall is not None:
-                    self._close_realtime_period(got, sync_wall, now)
-                    got = {}
-                sync_wall = self._send_sync()
+                self._close_realtime_periods(open_periods, now)
+                open_periods[self.n % SYNC_MODULO] = (self.n, self._send_sync(), {})
                 self.n += 1
                 next_wall += self.period_s
                 if time.monotonic() > next_wall:        # overran a whole period: skip, do not burst
@@ -361,11 +375,17 @@ class ExternalController:
         except BaseException as exc:  # reported to the bench by run_until, never silent
             self._thread_error = exc
 
-    def _close_realtime_period(self, got: dict[str, Any], sync_wall: float, now: float) -> None:
-        """The period whose SYNC went out at ``sync_wall`` (index n - 1) is over: its row; the DUT's liveness."""
-        self._record(self.n - 1, got, sync_wall)
+    def _close_realtime_periods(self, open_periods: dict[int, tuple[int, float, dict[str, Any]]], now: float) -> None:
+        """The rows of the oldest open periods that are answered or too old; the DUT's liveness."""
+        while open_periods:
+            counter = min(open_periods, key=lambda c: open_periods[c][0])
+            n, sync_wall, got = open_periods[counter]
+            if "cmd" not in got and n > self.n - OPEN_PERIODS:
+                break
+            del open_periods[counter]
+            self._record(n, got, sync_wall, deadline_s=self.period_s)
         if self.lost is None:
-            since_cmd = now - (self._last_cmd_wall if self._last_cmd_wall is not None else sync_wall)
+            since_cmd = now - (self._last_cmd_wall if self._last_cmd_wall is not None else now)
             age = self._heartbeat_age_s(now)
             if since_cmd > self.dut.lost_after_s or age > self.dut.lost_after_s:
                 self._declare_lost(f"no COIL_CMD for {since_cmd:.2f} s, no heartbeat for {age:.2f} s "
@@ -382,6 +402,9 @@ class ExternalController:
             self._frames.flush()
 
     def stop(self) -> None:
+        """End of the run (the bench's STOP went out): the pacing ends, the record closes (once)."""
+        if self._thread_stop.is_set():
+            return
         self._thread_stop.set()
         if self._thread is not None:
             self._thread.join(2.0)

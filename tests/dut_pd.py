@@ -106,9 +106,9 @@ class PdDut:
         return 1.0 - min(1.0, max(0.0, (t - self.since_s - a.lift_s) / a.coil_off_s))
 
     # --- frames ------------------------------------------------------------------------------------
-    def send(self, bus: can.BusABC, name: str, signals: dict[str, float]) -> None:
+    def send(self, bus: can.BusABC, name: str, signals: dict[str, float], *, strict: bool = True) -> None:
         m = self.msg[name]
-        data = m.encode(signals, strict=True)
+        data = m.encode(signals, strict=strict)
         bus.send(can.Message(arbitration_id=m.frame_id, data=data, is_extended_id=False, is_fd=bool(m.is_fd),
                              bitrate_switch=bool(m.is_fd)))
 
@@ -199,8 +199,9 @@ class PdDut:
         else:
             self.was_active = [False] * self.n_magnets
             self.d = [0.0] * self.n_magnets
+        # (strict range checks cost more than the rest of the period's work; the currents are clamped above)
         self.send(bus, "COIL_CMD", {"counter": counter, "enable": 1 if energised else 0,
-                                    **{f"current_{k:02d}": currents[k] for k in range(self.n_magnets)}})
+                                    **{f"current_{k:02d}": currents[k] for k in range(self.n_magnets)}}, strict=False)
 
     # --- the loop -----------------------------------------------------------------------------------
     def run(self, bus: can.BusABC) -> int:

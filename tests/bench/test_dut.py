@@ -75,8 +75,9 @@ def _assert_names_the_dut(out: Path, record: dict[str, Any]) -> None:
 
 
 def test_dut_levitates_and_lands_in_lockstep(tmp_path: Path) -> None:
+    """As a user runs it: the default configuration (telemetry, the recorder, the command plane on)."""
     with external_dut(tmp_path / "dut.log") as url:
-        res = _run(tmp_path, url)
+        res = _run(tmp_path, url, "telemetry.enabled=true")
     values, outcomes, record = _measurements(res.out_dir)
     assert res.outcome == "PASS", {n: (values[n], o) for n, o in outcomes.items() if o != "PASS"}
     _assert_names_the_dut(res.out_dir, record)
@@ -89,7 +90,8 @@ def test_dut_levitates_and_lands_in_lockstep(tmp_path: Path) -> None:
     assert states == [0, 1, 2, 4, 0]               # IDLE LIFTING LEVITATING LANDING IDLE
     # and the COIL_CMD frames in can.log are the DUT's (the bench sent none)
     log = (res.out_dir / "can.log").read_text()
-    assert " 100#" in log or " 100##" in log
+    assert " 100##" in log
+    assert (res.out_dir / "telemetry.rrd").stat().st_size > 0         # the recorder ran without a controller process
 
 
 def test_dut_levitates_and_lands_in_real_time(tmp_path: Path) -> None:
