@@ -20,9 +20,10 @@ import numpy as np
 import pytest
 
 from bench import dut_doc
-from bench.config import ConfigError, load_config
+from bench.config import BenchConfig, ConfigError, load_config
 from bench.orchestrator import BenchStartError, CanBench
 from bench.records import CONTROLLER_ROW, PLANT_ROW, read_rows
+from bench.rt import apply_policy
 from bench.runner import RunResult, run_procedure
 from drivers.hub import CanHub
 
@@ -35,9 +36,12 @@ PROJECT_PACKAGES = {"bench", "controller", "drivers", "plantsim", "procedures", 
 
 
 @contextlib.contextmanager
-def external_dut(log: Path, *args: str) -> Iterator[str]:
-    """A hub and the DUT process on it (both ended by their own PIDs); yields the hub's URL."""
+def external_dut(log: Path, *args: str, policy: BenchConfig | None = None) -> Iterator[str]:
+    """A hub and the DUT process on it (both ended by their own PIDs); yields the hub's URL. ``policy``: the
+    hub gets the scheduling the bench gives its own embedded hub (real time: SCHED_FIFO, bench/rt.py)."""
     with CanHub() as hub, log.open("wb") as out:
+        if policy is not None:
+            apply_policy(policy, "hub", pid=hub.pid)
         proc = subprocess.Popen([sys.executable, str(DUT), "--dbc", str(DBC), "--interface", "remote",
                                  "--channel", hub.url, *args], stdout=out, stderr=subprocess.STDOUT)
         try:
@@ -97,12 +101,14 @@ def test_dut_levitates_and_lands_in_lockstep(tmp_path: Path) -> None:
 def test_dut_levitates_and_lands_in_real_time(tmp_path: Path) -> None:
     """Real time: the bench paces SYNC on the wall clock (SCHED_FIFO, as for its own controller) and the DUT,
     another Python process behind python-can-remote's stock client, answers through the hub. On this
-    loaded 2-core machine the chain SYNC -> emulator -> hub -> DUT -> hub takes about a period (the bench's
-    own controller misses ~10 % of its deadlines here), so the procedure's physics limits are judged and
-    recorded but not required; required is the mechanics: real-time pacing, the DUT in the loop through
-    its whole state machine (lift, hover, land), the tray off its pads and back on them, coils off."""
-    with external_dut(tmp_path / "dut.log", "--sched-fifo", "50") as url:
-        res = _run(tmp_path, url, "bus.clock=realtime", "dut.lost_after_s=2.0")
+    loaded 2-core machine the chain SYNC -> emulator -> hub -> DUT -> hub takes a little more than a period
+    (measured p50 1.2-1.5 ms; the bench's own controller misses ~10 % of its deadlines here), so the
+    procedure's limits are judged and recorded but not all required; required: real-time pacing, the DUT in
+    the loop through its whole state machine, the tray lifted off its pads, hovering near the nominal gap,
+    and landed (IDLE, on the pads, coils off)."""
+    realtime = ["bus.clock=realtime", "dut.lost_after_s=2.0"]
+    with external_dut(tmp_path / "dut.log", "--sched-fifo", "50", policy=load_config(overrides=realtime)) as url:
+        res = _run(tmp_path, url, *realtime)
     values, outcomes, record = _measurements(res.out_dir)
     assert res.outcome in ("PASS", "FAIL"), outcomes          # ran to the end, judged (no bench error)
     _assert_names_the_dut(res.out_dir, record)
@@ -120,6 +126,7 @@ def test_dut_levitates_and_lands_in_real_time(tmp_path: Path) -> None:
     plant = read_rows(res.out_dir / "plant.bin", PLANT_ROW)
     z = plant["pose"][:, 0]
     assert float(np.max(z)) > float(z[0]) + 2e-3             # lifted off its pads (they hold it 5 mm low)
+    assert abs(float(values["hover_gap_mm"]) - 5.0) < 1.0, values   # hovered near 5 mm (pads: 10, magnets: 0)
     assert values["landed"] is True                          # and back on them, IDLE, coils off
 
 
