@@ -54,6 +54,7 @@ if TYPE_CHECKING:
     from bench.orchestrator import CanBench
 
 ROW_FLUSH_PERIODS = 100        # real time: the rows reach controller.bin at least this often
+LOCKSTEP_LOST_PERIODS = 3      # lockstep: this many periods in a row without a COIL_CMD = stopped answering
 OPEN_PERIODS = 20              # real time: a COIL_CMD up to this many periods late is still its period's
 
 
@@ -125,6 +126,7 @@ class ExternalController:
         self.answered = 0
         self.missed = 0
         self.late = 0
+        self._unanswered = 0                     # lockstep: periods in a row without the DUT's COIL_CMD
         self._bus: can.BusABC | None = None
         self._rows: RowWriter | None = None
         self._frames: FrameLog | None = None
@@ -280,11 +282,18 @@ class ExternalController:
             if msg is not None:
                 self._take(msg, lambda c: got if c == counter else None)
         if waiting_for_dut and "cmd" not in got:
+            self._unanswered += 1
             age = self._heartbeat_age_s(time.monotonic())
             if age > self.dut.lost_after_s:
                 self._declare_lost(f"no COIL_CMD for SYNC {counter} within dut.answer_timeout_s = "
                                    f"{self.dut.answer_timeout_s:g} s and no heartbeat for {age:.2f} s "
                                    f"(dut.lost_after_s = {self.dut.lost_after_s:g} s)")
+            elif self._unanswered >= LOCKSTEP_LOST_PERIODS:
+                self._declare_lost(f"no COIL_CMD for {self._unanswered} periods in a row (SYNC {counter}), each "
+                                   f"waited dut.answer_timeout_s = {self.dut.answer_timeout_s:g} s; its heartbeat "
+                                   f"still comes")
+        elif waiting_for_dut:
+            self._unanswered = 0
         elif not waiting_for_dut and not {"left", "right"} <= got.keys():
             from bench.orchestrator import BenchError
 

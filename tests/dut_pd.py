@@ -15,8 +15,8 @@ and at 10 Hz, and HEARTBEAT_CONTROLLER at 10 Hz. STOP: coils off, and exit.
 
     python tests/dut_pd.py --dbc drivers/tray.dbc --interface remote --channel ws://127.0.0.1:PORT/
 
-``--die-after-s T``: at bench time T it stops answering altogether (no frame at all, then it exits): the
-bench's watchdog test.
+``--die-after-s T``: at bench time T it stops answering altogether (no frame at all, then it exits);
+``--mute-after-s T``: it stops sending COIL_CMD but goes on heartbeating: the bench's watchdog tests.
 """
 
 from __future__ import annotations
@@ -169,6 +169,8 @@ class PdDut:
         if a.die_after_s is not None and t >= a.die_after_s:
             print(f"dut: dying at bench time {t:.3f} s (--die-after-s)", file=sys.stderr, flush=True)
             os._exit(0)
+        if a.mute_after_s is not None and t >= a.mute_after_s:
+            return                   # (alive, heartbeats and all, but no more commands)
         self.counter = counter
         self.advance_state(bus, t)
         gaps: list[float | None] = []
@@ -243,6 +245,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--current-max-a", type=float, default=8.0)
     p.add_argument("--sched-fifo", type=int, default=0, help="SCHED_FIFO priority (0: the default policy)")
     p.add_argument("--die-after-s", type=float, default=None, help="stop answering at this bench time")
+    p.add_argument("--mute-after-s", type=float, default=None, help="stop sending COIL_CMD at this bench time "
+                   "(heartbeats go on)")
     args = p.parse_args(argv)
     db = cantools.database.load_file(args.dbc)
     assert isinstance(db, cantools.database.can.Database)

@@ -159,6 +159,19 @@ def test_dut_that_stops_mid_hover_is_caught_and_the_watchdogs_land_the_tray(tmp_
     assert math.isnan(float(ctrl["current_cmd"][-1][0]))                 # no command came
 
 
+def test_dut_that_heartbeats_but_stops_commanding_is_caught_in_lockstep(tmp_path: Path) -> None:
+    """Alive (its heartbeat comes) but no COIL_CMD: three periods in a row without one is stopped answering."""
+    with external_dut(tmp_path / "dut.log", "--mute-after-s", "2.0") as url:
+        res = _run(tmp_path, url, "dut.answer_timeout_s=0.2")
+    values, _, _ = _measurements(res.out_dir)
+    assert res.outcome == "FAIL"
+    fault = str(values["fault"])
+    assert f"external controller {NAME!r} stopped answering" in fault
+    assert "no COIL_CMD for 3 periods in a row" in fault and "its heartbeat still comes" in fault, fault
+    plant = read_rows(res.out_dir / "plant.bin", PLANT_ROW)
+    assert np.all(plant["setpoint"][plant["t"] >= 2.0 + 0.03 + 1e-9] == 0.0)    # the watchdogs: coils off
+
+
 def test_bench_start_names_a_dut_that_never_comes_up(tmp_path: Path) -> None:
     with CanHub() as hub:
         cfg = load_config(overrides=["dut.kind=external", "dut.name=ghost", "bus.interface=remote",
