@@ -357,7 +357,8 @@ class _FakeBench:
     def __getattr__(self, name: str) -> object:
         def call(*a: object, **k: object) -> object:
             self.calls.append((name, a))
-            return _FakeAck()            # (levitate, land and pose reply with the acknowledged state)
+            # (levitate, land and pose reply with the acknowledged state; a waited-for landing says so)
+            return {"landed": True} if name == "finish_landing" else _FakeAck()
         return call
 
 

@@ -221,7 +221,9 @@ within = [0.0, 30.0]
 [vary."control.rate_hz"]
 loguniform = [500.0, 2000.0]
 """
-    plans, _ = plan(spec_of(text.replace("runs = 3", "runs = 40")))
+    # (slow rates with delay are unstable: the planning refuses them like `run` does, unless allowed)
+    allowed = text.replace('level = "mil"', 'level = "mil"\n"control.allow_unstable" = true')
+    plans, _ = plan(spec_of(allowed.replace("runs = 3", "runs = 40")))
     vals = [p.values for p in plans]
     assert {v["control.delay_samples"] for v in vals} == {0, 1, 2}
     assert all(isinstance(v["control.delay_samples"], int) for v in vals)
@@ -229,6 +231,13 @@ loguniform = [500.0, 2000.0]
     assert set(kinds) == {"proposed", "pd"} and kinds.count("proposed") > kinds.count("pd")
     assert all(0.0 <= v["load.mass_kg"] <= 30.0 for v in vals)
     assert all(500.0 <= v["control.rate_hz"] <= 2000.0 for v in vals)
+
+
+def test_planning_refuses_an_unstable_run_naming_it_and_the_stability_check() -> None:
+    text = GOOD + '[vary."control.rate_hz"]\nvalues = [1000.0, 500.0]\n'
+    with pytest.raises(SpecError, match=r"run 3 \(.*control\.rate_hz=500.*refusing to lift: control\.rate_hz = 500 "
+                                        r"with 1 sample of delay: closed-loop spectral radius 1\.0\d\d > 1"):
+        plan(spec_of(text))
 
 
 def test_linspace_and_derive() -> None:

@@ -36,16 +36,18 @@ PROJECT_PACKAGES = {"bench", "controller", "drivers", "plantsim", "procedures", 
 
 
 @contextlib.contextmanager
-def external_dut(log: Path, *args: str, policy: BenchConfig | None = None) -> Iterator[str]:
-    """A hub and the DUT process on it (both ended by their own PIDs); yields the hub's URL. ``policy``: the
-    hub gets the scheduling the bench gives its own embedded hub (real time: SCHED_FIFO, bench/rt.py)."""
+def external_dut(log: Path, *args: str, policy: BenchConfig | None = None) -> Iterator[CanHub]:
+    """A hub and the DUT process on it (both ended by their own PIDs); yields the hub (the DUT connects with
+    its token in the URL, as a plain python-can ``remote`` client does; the bench reads it from the hub's
+    token file). ``policy``: the hub gets the scheduling the bench gives its own embedded hub (real time:
+    SCHED_FIFO, bench/rt.py)."""
     with CanHub() as hub, log.open("wb") as out:
         if policy is not None:
             apply_policy(policy, "hub", pid=hub.pid)
         proc = subprocess.Popen([sys.executable, str(DUT), "--dbc", str(DBC), "--interface", "remote",
-                                 "--channel", hub.url, *args], stdout=out, stderr=subprocess.STDOUT)
+                                 "--channel", hub.client_url, *args], stdout=out, stderr=subprocess.STDOUT)
         try:
-            yield hub.url
+            yield hub
         finally:
             if proc.poll() is None:
                 proc.terminate()
@@ -56,9 +58,10 @@ def external_dut(log: Path, *args: str, policy: BenchConfig | None = None) -> It
                 proc.wait(5)
 
 
-def _run(tmp: Path, url: str, *extra: str) -> RunResult:
+def _run(tmp: Path, hub: CanHub, *extra: str) -> RunResult:
     return run_procedure("levitation", tmp / "run", progress=False, figures=False, overrides=[
-        "dut.kind=external", f"dut.name={NAME}", "bus.interface=remote", f"bus.channel={url}", *SHORT, *extra])
+        "dut.kind=external", f"dut.name={NAME}", "bus.interface=remote", f"bus.channel={hub.url}",
+        f"bus.hub_token_file={hub.token_file}", *SHORT, *extra])
 
 
 def _measurements(out: Path) -> tuple[dict[str, Any], dict[str, str], dict[str, Any]]:
@@ -80,8 +83,8 @@ def _assert_names_the_dut(out: Path, record: dict[str, Any]) -> None:
 
 def test_dut_levitates_and_lands_in_lockstep(tmp_path: Path) -> None:
     """As a user runs it: the default configuration (telemetry, the recorder, the command plane on)."""
-    with external_dut(tmp_path / "dut.log") as url:
-        res = _run(tmp_path, url, "telemetry.enabled=true")
+    with external_dut(tmp_path / "dut.log") as hub:
+        res = _run(tmp_path, hub, "telemetry.enabled=true")
     values, outcomes, record = _measurements(res.out_dir)
     assert res.outcome == "PASS", {n: (values[n], o) for n, o in outcomes.items() if o != "PASS"}
     _assert_names_the_dut(res.out_dir, record)
@@ -107,8 +110,8 @@ def test_dut_levitates_and_lands_in_real_time(tmp_path: Path) -> None:
     the loop through its whole state machine, the tray lifted off its pads, hovering near the nominal gap,
     and landed (IDLE, on the pads, coils off)."""
     realtime = ["bus.clock=realtime", "dut.lost_after_s=2.0"]
-    with external_dut(tmp_path / "dut.log", "--sched-fifo", "50", policy=load_config(overrides=realtime)) as url:
-        res = _run(tmp_path, url, *realtime)
+    with external_dut(tmp_path / "dut.log", "--sched-fifo", "50", policy=load_config(overrides=realtime)) as hub:
+        res = _run(tmp_path, hub, *realtime)
     values, outcomes, record = _measurements(res.out_dir)
     assert res.outcome in ("PASS", "FAIL"), outcomes          # ran to the end, judged (no bench error)
     _assert_names_the_dut(res.out_dir, record)
@@ -134,8 +137,8 @@ def test_dut_that_stops_mid_hover_is_caught_and_the_watchdogs_land_the_tray(tmp_
     """The DUT stops answering at 2.0 s (hovering since 1.7 s): the bench records it by name, runs the plant
     on, the coil drivers' watchdogs ramp the coils to zero and the tray lands on its pads."""
     die_s = 2.0
-    with external_dut(tmp_path / "dut.log", "--die-after-s", str(die_s)) as url:
-        res = _run(tmp_path, url, "dut.answer_timeout_s=0.5")
+    with external_dut(tmp_path / "dut.log", "--die-after-s", str(die_s)) as hub:
+        res = _run(tmp_path, hub, "dut.answer_timeout_s=0.5")
     values, _, record = _measurements(res.out_dir)
     assert res.outcome == "FAIL"                       # the DUT failed: the procedure says so, it is no bench error
     _assert_names_the_dut(res.out_dir, record)
@@ -161,8 +164,8 @@ def test_dut_that_stops_mid_hover_is_caught_and_the_watchdogs_land_the_tray(tmp_
 
 def test_dut_that_heartbeats_but_stops_commanding_is_caught_in_lockstep(tmp_path: Path) -> None:
     """Alive (its heartbeat comes) but no COIL_CMD: three periods in a row without one is stopped answering."""
-    with external_dut(tmp_path / "dut.log", "--mute-after-s", "2.0") as url:
-        res = _run(tmp_path, url, "dut.answer_timeout_s=0.2")
+    with external_dut(tmp_path / "dut.log", "--mute-after-s", "2.0") as hub:
+        res = _run(tmp_path, hub, "dut.answer_timeout_s=0.2")
     values, _, _ = _measurements(res.out_dir)
     assert res.outcome == "FAIL"
     fault = str(values["fault"])
@@ -175,7 +178,8 @@ def test_dut_that_heartbeats_but_stops_commanding_is_caught_in_lockstep(tmp_path
 def test_bench_start_names_a_dut_that_never_comes_up(tmp_path: Path) -> None:
     with CanHub() as hub:
         cfg = load_config(overrides=["dut.kind=external", "dut.name=ghost", "bus.interface=remote",
-                                     f"bus.channel={hub.url}", "telemetry.enabled=false",
+                                     f"bus.channel={hub.url}", f"bus.hub_token_file={hub.token_file}",
+                                     "telemetry.enabled=false",
                                      "dut.heartbeat_timeout_s=0.5"])
         with pytest.raises(BenchStartError) as err, CanBench(cfg, tmp_path / "run"):
             pass
