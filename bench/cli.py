@@ -471,6 +471,18 @@ def _plane(args: argparse.Namespace) -> tuple[TelemetryConfig, str] | None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """The ``maglev-bench`` command. A reader that goes away (``maglev-bench list | head``) ends it
+    quietly, as for any Unix filter, instead of with a BrokenPipeError traceback."""
+    try:
+        return _main(argv)
+    except BrokenPipeError:
+        # (Python flushes stdout again at exit: point it at /dev/null so that flush cannot fail too)
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 1
+
+
+def _main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     # OpenHTF parses sys.argv itself when it is imported (its --config-file/--config-value flags), and
     # argparse's abbreviations would take our --config for one of them and exit: hide our arguments.

@@ -160,3 +160,19 @@ def test_the_teardown_limit_fails_only_a_tray_it_had_to_drop() -> None:
     assert limit("the controller is gone; the tray landed on the coil drivers' watchdogs")
     assert not limit("coils de-energised: the landing did not reach IDLE within 2.20 s (state LANDING)")
     assert not limit(None)
+
+
+def test_a_reader_that_goes_away_ends_the_command_without_a_traceback() -> None:
+    """`maglev-bench list | head -1`: the pipe closes after the first line; no BrokenPipeError traceback."""
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-m", "bench.cli", "list", "--all-keys"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE)
+    assert proc.stdout is not None and proc.stderr is not None
+    first = proc.stdout.readline()
+    proc.stdout.close()                       # the reader goes away
+    err = proc.stderr.read().decode()
+    proc.wait(60)
+    assert first.strip() == b"levitation"
+    assert "Traceback" not in err and "BrokenPipeError" not in err, err
