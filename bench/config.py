@@ -27,6 +27,7 @@ from urllib.parse import urlsplit
 from plantsim.clock import OverrunPolicy
 
 ControllerKind = Literal["pd", "proposed", "pose", "pose-qp", "local-integrators"]
+"""The shipped controller kinds (``controller.kind`` also takes a plugin law: controller.laws)."""
 Level = Literal["mil", "sil", "hil"]
 Interface = Literal["remote", "virtual", "socketcan", "udp_multicast"]
 Clock = Literal["lockstep", "realtime"]
@@ -51,9 +52,12 @@ def _rng(lo: float | None = None, hi: float | None = None, *, lo_open: bool = Fa
 class ControllerConfig:
     """Which control law runs and its gains (SPEC section 2, Controllers)."""
 
-    kind: ControllerKind = field(default="proposed",
-                                 metadata={"doc": "pd | proposed | pose | pose-qp (pose loops on an allocation "
-                                                  "within the coil limits) | local-integrators"})
+    kind: str = field(default="proposed",
+                      metadata={"check": "control_law",
+                                "doc": "pd | proposed | pose | pose-qp (pose loops on an allocation within the "
+                                       "coil limits) | local-integrators; or a control law from another "
+                                       "package: an entry point of group maglev_bench.control_laws, or "
+                                       "'package.module:Class' (docs/control-laws.md)"})
     kp_a_per_m: float = field(default=1500.0,
                               metadata=_rng(0.0, 1e5, lo_open=True, doc="PD proportional gain"))
     kd_a_s_per_m: float = field(default=10.0, metadata=_rng(0.0, 1e3, doc="PD derivative gain"))
@@ -423,12 +427,19 @@ def _dut_name(value: str) -> str | None:
     return "expected 1-64 letters, digits, '.', '_', '-' or ':' starting with a letter or digit (e.g. 'stm32-pd-v1')"
 
 
+def _control_law(value: str) -> str | None:
+    from controller.laws import kind_problem    # (light: no numba; a plugin law is imported to check it)
+
+    return kind_problem(value)
+
+
 #: The checks a string field can name in its metadata (``"check": NAME``).
 CHECKS: Mapping[str, Check] = MappingProxyType({
     "ip_address": Check(_ip_address),
     "readable_file": Check(_readable_file, environment=True),
     "rerun_url": Check(_rerun_url),
     "dut_name": Check(_dut_name),
+    "control_law": Check(_control_law),
 })
 
 

@@ -76,9 +76,12 @@ def loop_spec(cfg: BenchConfig, params: ControllerParams | None = None,
     """The configured loop about hover at x_cg = 0 (where every procedure lifts)."""
     from controller.stability import LoopSpec
 
+    from controller.laws import model_kind
+
     if params is None:
         params = controller_params(cfg, plant_params(cfg), checks=False)
-    return LoopSpec(controller=params, plant=plant_model(cfg, load))
+    # a plugin law (controller.laws) is modelled as the shipped kind it names (its model_kind, default pd)
+    return LoopSpec(controller=replace(params, kind=model_kind(params.kind)), plant=plant_model(cfg, load))
 
 
 def lift_refusal(cfg: BenchConfig, params: ControllerParams | None = None,

@@ -255,7 +255,7 @@ def _execute(name: str, procedure: Procedure, cfg: BenchConfig, phases: list[Any
     teardown = [safe_end, save_timeline] if cfg.rig == "tray" else [save_timeline]
     group = htf.PhaseGroup(main=phases, teardown=teardown).with_plugs(bench=plug_cls, operator=operator)
     test = htf.Test(group, test_name=name, test_description=procedure.summary, procedure=name,
-                    level=cfg.level, bench_config=config_to_dict(cfg))
+                    level=cfg.level, bench_config=config_to_dict(cfg), controller_under_test=_controller_under_test(cfg))
     # The record names the controller under test: an external one by its dut.name (docs/dut.md).
     test.configure(default_dut_id=cfg.dut.name if cfg.dut.kind == "external" else f"{cfg.rig}-{cfg.level}")
     records: list[TestRecord] = []
@@ -335,6 +335,16 @@ def _execute(name: str, procedure: Procedure, cfg: BenchConfig, phases: list[Any
             result.provisional_writes = list(keeper.writes)
             if record is not None and record.outcome is not None:
                 result.outcome = record.outcome.name
+
+
+def _controller_under_test(cfg: BenchConfig) -> dict[str, Any]:
+    """The record's ``controller_under_test``: the kind, and for a plugin law (controller.laws) its
+    ``module:Class``, distribution and version; an external DUT by its ``dut.name``."""
+    if cfg.dut.kind == "external":
+        return {"kind": "external", "plugin": False, "dut_name": cfg.dut.name}
+    from controller.laws import describe
+
+    return describe(cfg.controller.kind)
 
 
 def _whole_or_nothing(target: Path, write: Callable[[Path], object]) -> None:

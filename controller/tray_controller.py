@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
-from controller import kernels
+from controller import kernels, laws
 from controller.active_set import EdgeRule, initial_active, update_active
 from controller.allocation import bias_currents, nominal_forces, qp_bias_currents, uniform_bias_current
 from controller.kalman import KalmanTuning, TrayKalman
@@ -142,7 +142,9 @@ class ControllerParams:
 
     def __post_init__(self) -> None:
         if self.kind not in CONTROLLER_KINDS:
-            raise ControllerError(f"controller kind {self.kind!r} is unknown; expected one of {CONTROLLER_KINDS}")
+            problem = laws.kind_problem(self.kind)    # a plugin law (controller.laws), loadable here
+            if problem is not None:
+                raise ControllerError(f"controller kind {self.kind!r}: {problem}")
         if not self.dt > 0:
             raise ControllerError(f"dt={self.dt!r} must be > 0 s")
         if self.delay_samples < 0:
@@ -185,6 +187,15 @@ class _Applied:
     active: BoolArray
 
 
+def _law_setup(params: ControllerParams) -> laws.LawSetup:
+    m = params.model
+    return laws.LawSetup(n_magnets=len(m.magnet_x_m), magnet_x_m=tuple(m.magnet_x_m), magnet_y_m=tuple(m.magnet_y_m),
+                         dt_s=params.dt, mass_kg=m.mass_kg, k_mag=m.k_mag, gap_nom_m=m.gap_nom_m,
+                         gap_landed_m=m.gap_landed_m, current_max_a=m.current_max_a,
+                         kp_a_per_m=params.pd.kp_a_per_m, kd_a_s_per_m=params.pd.kd_a_s_per_m,
+                         derivative_cutoff_hz=params.pd.derivative_cutoff_hz, delay_samples=params.delay_samples)
+
+
 class TrayController:
     """Runs one control period per :meth:`step`."""
 
@@ -200,13 +211,18 @@ class TrayController:
         self._n = n
         self._weight_n = m.mass_kg * GRAVITY_M_S2
         self.supervisor = Supervisor(params.supervisor)
-        self.spec = KINDS[params.kind]
+        # A plugin law (controller.laws): the bench's machinery as for pd (its uniform bias is the
+        # estimator's operating point and the feed-forward of a magnet on a predicted gap), its commands the law's.
+        self.law_ref = None if params.kind in KINDS else laws.resolve(params.kind)
+        self.law = None if self.law_ref is None else self.law_ref.factory(_law_setup(params))
+        self.spec = KINDS[params.kind] if self.law_ref is None else KindSpec(kernels.ALLOC_UNIFORM)
+        self._law_on = False                  # the law has been reset for a lift and not yet stopped
         qp = self.spec.allocation == kernels.ALLOC_QP
         self.pose = PoseIntegrators(wrench_clamps(params.pose) if qp else params.pose, self._weight_n / 4)
         self.local = LocalIntegrators(params.ki_local_a_per_m_s, n, m.current_max_a)
         self.kalman = TrayKalman(dt=params.dt, tuning=params.kalman, mass_matrix=m.mass_matrix(),
                                  k_mag=m.k_mag, gap_nom_m=m.gap_nom_m, reference=reference)
-        self.pose_enabled = self.spec.pose_loops
+        self.pose_enabled = self.spec.pose_loops or (self.law_ref is not None and self.law_ref.pose_control)
         self._active: BoolArray | None = None
         zero = _Applied(np.zeros(n), np.zeros(n), np.zeros(n, dtype=bool))
         self._pending: list[_Applied] = [zero] * params.delay_samples
@@ -262,6 +278,9 @@ class TrayController:
         self.pose.reset()
         self.local.reset()
         self._qp[:] = 0.0
+        if self.law is not None:
+            self.law.reset(t, "lift")
+            self._law_on = True
 
     def land(self, t: float) -> None:
         self.supervisor.land(t)
@@ -271,7 +290,11 @@ class TrayController:
 
     def set_pose_control(self, on: bool) -> None:
         """Pose loops on or off; off resets their integrators (SPEC)."""
-        if on and not self.spec.pose_loops:
+        if on and self.law_ref is not None:
+            if not self.law_ref.pose_control:
+                raise ControllerError(f"pose control: the control law {self.law_ref.target} does not take it "
+                                      "(its class has no pose_control = True, docs/control-laws.md)")
+        elif on and not self.spec.pose_loops:
             raise ControllerError(f"pose control needs a controller kind with pose loops {POSE_KINDS}, this one "
                                   f"is {self.params.kind!r} (start the bench with --set controller.kind=pose)")
         if not on:
@@ -285,13 +308,13 @@ class TrayController:
     # --- the control period ----------------------------------------------------------------------------
     def step(self, frame: SensorFrame) -> ControlOutput:
         """One control period for the sensor frame (bench time [s], gaps [m], x_cg [m]): the commands."""
-        if self.reference:
+        if self.reference and self.law is None:
             return self._step_reference(frame)
         return self._step_kernels(frame.t, frame.gap_m, frame.x_m, frame.x_valid)
 
     def step_values(self, t: float, gap_m: FloatArray, x_m: float, x_valid: bool = True) -> ControlOutput:
         """:meth:`step` for the fields of a :class:`SensorFrame` (t [s], gap_m [m], x_m [m]), without one."""
-        if self.reference:
+        if self.reference and self.law is None:
             return self._step_reference(SensorFrame(t=t, gap_m=gap_m, x_m=x_m, x_valid=x_valid))
         return self._step_kernels(t, gap_m, x_m, x_valid)
 
@@ -332,7 +355,7 @@ class TrayController:
             holding = state is State.LEVITATING or state is State.TRAVELLING
 
         virtual = self._base_virtual
-        if levitated and self.pose_enabled:
+        if levitated and self.pose_enabled and self.law is None:
             if holding:
                 virtual = self.pose.step(heave_error_m=(m.gap_nom_m - gap_ref) - estimate[0],
                                          roll_error_rad=-estimate[2], pitch_error_rad=-estimate[4], dt=p.dt)
@@ -343,6 +366,12 @@ class TrayController:
             fw[kernels.F_LOCAL] = self.local.step(fw[kernels.F_ERROR], bw[kernels.B_ACTIVE], p.dt)
         if not levitated and kf.initialized:
             kf.initialized = False     # the loop is off (FAULT, IDLE): no model to predict with, no estimate
+        if self.law is not None:
+            self._act_law(t, levitated, on_virtual, kf.initialized, n_active, gap_ref, x_cg, x_valid, estimate)
+            self._periods += 1
+            return ControlOutput(current_cmd_a=fw[kernels.F_COMMAND].copy(), bias_current_a=fw[kernels.F_BIAS].copy(),
+                                 active=bw[kernels.B_ACTIVE].copy(), gap_ref_m=gap_ref, estimate=estimate,
+                                 virtual=virtual, state=sup.state, fault_reason=sup.fault_reason)
         self.qp_iterations = kernels.act_period(
             self.spec.allocation, levitated, on_virtual, local, kf.initialized, n_active, virtual.force_n,
             virtual.pitch_force_n, virtual.roll_split, gap_ref, sup.coil_scale(t) if levitated else 0.0, fw, bw,
@@ -351,6 +380,67 @@ class TrayController:
         return ControlOutput(current_cmd_a=fw[kernels.F_COMMAND].copy(), bias_current_a=fw[kernels.F_BIAS].copy(),
                              active=bw[kernels.B_ACTIVE].copy(), gap_ref_m=gap_ref, estimate=estimate,
                              virtual=virtual, state=state, fault_reason=sup.fault_reason)
+
+    def _act_law(self, t: float, levitated: bool, on_virtual: bool, kf_on: bool, n_active: int, gap_ref: float,
+                 x_cg: float, x_valid: bool, estimate: FloatArray) -> None:
+        """The acting half of a period for a plugin law (controller.laws): as kernels.act_period for
+        ``pd``, with the law's currents in place of bias + PD. The bench keeps its own: the uniform bias
+        (the estimator's operating point; a magnet on a predicted gap gets its force-neutral share of it,
+        not the law's command), the PD's derivative filter (the trip's closing speed), the coil scale of
+        the landing ramp, 0 A on inactive magnets, the current limits, the delay line and the predict."""
+        p, m, sup, kf = self.params, self.params.model, self.supervisor, self.kalman
+        fw, bw, pv = self._fw, self._bw, self._pv
+        active = bw[kernels.B_ACTIVE]
+        bias, command = fw[kernels.F_BIAS], fw[kernels.F_COMMAND]
+        share = gap_ref * math.sqrt(self._weight_n / (n_active * m.k_mag)) if n_active > 0 else 0.0
+        np.copyto(bias, np.where(active, share, 0.0))
+        kernels.pd_step(fw[kernels.F_ERROR], active if levitated else bw[kernels.B_NONE], fw[kernels.F_PD_E_PREV],
+                        fw[kernels.F_PD_D], bw[kernels.B_PD_WAS_ACTIVE], pv[kernels.P_PD_BETA], pv[kernels.P_PD_DT],
+                        pv[kernels.P_KP], pv[kernels.P_KD], fw[kernels.F_FEEDBACK])
+        out = None
+        if levitated and self.law is not None:
+            virtual = bw[kernels.B_VIRTUAL] if on_virtual else bw[kernels.B_NONE]
+            valid = active & bw[kernels.B_MEASURED] & ~virtual
+            inp = laws.LawInput(t=t, dt=p.dt, gap_m=np.where(valid, fw[kernels.F_GAP], np.nan), valid=valid,
+                                active=active.copy(), x_m=x_cg, x_valid=x_valid, state=sup.state, gap_ref_m=gap_ref,
+                                pose_control=self.pose_enabled, estimate=estimate.copy())
+            try:
+                out = np.asarray(self.law.step(inp), dtype=np.float64)
+                why = (f"returned shape {out.shape}, expected ({self._n},) currents [A]" if out.shape != (self._n,)
+                       else "returned a non-finite current" if not np.all(np.isfinite(out)) else None)
+            except Exception as exc:      # the law is the user's: any error of it is a fault, not a crash
+                why = f"raised {type(exc).__name__}: {exc}"
+            if why is not None:
+                sup.fault(t, f"control law {self.law_ref.target if self.law_ref else '?'} {why}")
+                out = None
+        if out is not None:
+            scale = sup.coil_scale(t)
+            np.copyto(command, np.where(active, np.clip(out * scale, 0.0, m.current_max_a), 0.0))
+            if on_virtual:
+                on_est = active & bw[kernels.B_VIRTUAL]
+                command[on_est] = np.minimum(bias[on_est] * scale * (fw[kernels.F_GAP][on_est] / gap_ref),
+                                             m.current_max_a)
+        else:
+            command[:] = 0.0
+        if self._law_on and (out is None or sup.state not in LEVITATED):
+            self._law_on = False
+            if self.law is not None:
+                self.law.reset(t, "fault" if sup.state is State.FAULT else "land")
+        # the delay line of applied commands and the predict with the one that acts next (as act_period)
+        depth = self._line.shape[0]
+        slot = self._periods % depth if depth else 0
+        if depth == 0:
+            a_cmd, a_bias, a_active = command, bias, active
+        else:
+            a_cmd, a_bias = self._line[slot, kernels.L_COMMAND], self._line[slot, kernels.L_BIAS]
+            a_active = self._line_active[slot]
+        if kf_on and kf.initialized and a_active.any():
+            kernels.kf_predict(kf.x, kf.P, fw[kernels.F_DX], fw[kernels.F_MY], a_bias, a_cmd, a_active, gap_ref,
+                               pv[kernels.P_GAP_NOM], pv[kernels.P_K_MAG], kf.mass_matrix_inv, pv[kernels.P_DT], kf.q)
+        if depth:
+            self._line[slot, kernels.L_COMMAND] = command
+            self._line[slot, kernels.L_BIAS] = bias
+            self._line_active[slot] = active
 
     def _step_reference(self, frame: SensorFrame) -> ControlOutput:
         """The control period in numpy/filterpy: the readable definition the kernel path is tested against."""

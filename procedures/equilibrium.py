@@ -54,6 +54,7 @@ from controller.allocation import (
     wrench_rows,
 )
 from controller.kalman import TrayKalman
+from controller.laws import model_kind
 from controller.pose import PoseGains, wrench_clamps
 from controller.tray_controller import KINDS
 from plantsim.sensors import SensorBank
@@ -142,8 +143,9 @@ def case_from_config(cfg: BenchConfig, *, x_cg_m: float = 0.0, bias_known: bool 
     active = initial_active(params.edge, mx, x_cg_m) if active is None else np.asarray(active, dtype=bool)
     known = cfg.level != "hil" if bias_known is None else bias_known
     bias = SensorBank(sensor_params(cfg)).gap_bias_m if known else np.zeros(mx.shape[0])
-    pose = wrench_clamps(params.pose) if KINDS[cfg.controller.kind].allocation == kernels.ALLOC_QP else params.pose
-    return StaticCase(kind=cfg.controller.kind, magnets=np.flatnonzero(active), dx=mx[active] - x_cg_m,
+    kind = model_kind(cfg.controller.kind)      # (a plugin law: the shipped kind it is modelled as)
+    pose = wrench_clamps(params.pose) if KINDS[kind].allocation == kernels.ALLOC_QP else params.pose
+    return StaticCase(kind=kind, magnets=np.flatnonzero(active), dx=mx[active] - x_cg_m,
                       dy=my[active], bias_m=bias[active], wrench_n=plant.gravity_wrench(),
                       model_weight_n=cfg.tray.mass_kg * GRAVITY_M_S2, k_mag=plant.k_mag,
                       gap_nom_m=plant.gap_nom_m, gap_ref_m=plant.gap_nom_m, min_force_gap_m=plant.min_force_gap_m,

@@ -1,0 +1,1 @@
+"""A toy tray control law for maglev-bench (docs/control-laws.md)."""
