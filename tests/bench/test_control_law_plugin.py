@@ -12,6 +12,7 @@ import json
 import os
 import subprocess
 import sys
+import tomllib
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -28,9 +29,12 @@ TARGET = "toy_law.pd:DecentralisedPd"
 SHORT = ["levitation.hold_s=1.0"]
 
 
+def _project() -> dict[str, Any]:
+    return tomllib.loads((TOY / "pyproject.toml").read_text())["project"]  # type: ignore[no-any-return]
+
+
 def _version() -> str:
-    text = (TOY / "pyproject.toml").read_text()
-    return text.split('version = "', 1)[1].split('"', 1)[0]
+    return str(_project()["version"])
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -41,8 +45,9 @@ def toy_law(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
     info.mkdir()
     (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: toy-law\nVersion: {_version()}\n")
     (info / "top_level.txt").write_text("toy_law\n")
-    entry = (TOY / "pyproject.toml").read_text().split('[project.entry-points."maglev_bench.control_laws"]', 1)[1]
-    (info / "entry_points.txt").write_text(f"[{laws.ENTRY_POINT_GROUP}]\n{entry.strip()}\n")
+    eps = _project()["entry-points"][laws.ENTRY_POINT_GROUP]
+    (info / "entry_points.txt").write_text(f"[{laws.ENTRY_POINT_GROUP}]\n"
+                                           + "".join(f"{k} = {v}\n" for k, v in eps.items()))
     paths = [str(TOY), str(site)]
     mp = pytest.MonkeyPatch()
     for p in reversed(paths):
