@@ -428,7 +428,7 @@ def _dut_name(value: str) -> str | None:
 
 
 def _control_law(value: str) -> str | None:
-    from controller.laws import kind_problem    # (light: no numba; a plugin law is imported to check it)
+    from controller.laws import kind_problem  # (light: no numba; a plugin law is imported to check it)
 
     return kind_problem(value)
 

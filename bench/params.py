@@ -74,9 +74,8 @@ def plant_model(cfg: BenchConfig, load: tuple[float, float, float] | None = None
 def loop_spec(cfg: BenchConfig, params: ControllerParams | None = None,
               load: tuple[float, float, float] | None = None) -> LoopSpec:
     """The configured loop about hover at x_cg = 0 (where every procedure lifts)."""
-    from controller.stability import LoopSpec
-
     from controller.laws import model_kind
+    from controller.stability import LoopSpec
 
     if params is None:
         params = controller_params(cfg, plant_params(cfg), checks=False)

@@ -30,7 +30,7 @@ SHORT = ["levitation.hold_s=1.0"]
 
 
 def _project() -> dict[str, Any]:
-    return tomllib.loads((TOY / "pyproject.toml").read_text())["project"]  # type: ignore[no-any-return]
+    return tomllib.loads((TOY / "pyproject.toml").read_text())["project"]
 
 
 def _version() -> str:
@@ -64,7 +64,7 @@ def toy_law(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
 def test_shipped_kinds_are_the_controllers_registry() -> None:
     from controller.tray_controller import KINDS
 
-    assert laws.SHIPPED_KINDS == tuple(KINDS)
+    assert tuple(KINDS) == laws.SHIPPED_KINDS
 
 
 def test_resolved_by_entry_point_and_by_target() -> None:
@@ -101,7 +101,7 @@ def test_bad_kind_exits_2_and_writes_nothing(tmp_path: Path) -> None:
 
 
 def _record(result: RunResult) -> dict[str, Any]:
-    return json.loads((result.out_dir / "record.json").read_text())  # type: ignore[no-any-return]
+    return json.loads((result.out_dir / "record.json").read_text())
 
 
 def _failed(result: RunResult) -> set[str]:

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import pytest
@@ -26,7 +26,7 @@ class Recording:
 
     fail_at = np.inf
     nan_at = np.inf
-    calls: list[tuple[str, float]] = []
+    calls: ClassVar[list[tuple[str, float]]] = []
 
     def __init__(self, setup: LawSetup) -> None:
         self.setup = setup
@@ -59,7 +59,8 @@ class Nan(Recording):
 
 
 def _bench(kind: str) -> MilBench:
-    return MilBench(load_config(overrides=["level=mil", f"controller.kind={kind}", "controller.lift_duration_s=0.5"]), capacity_s=5.0)
+    cfg = load_config(overrides=["level=mil", f"controller.kind={kind}", "controller.lift_duration_s=0.5"])
+    return MilBench(cfg, capacity_s=5.0)
 
 
 def test_lifecycle_lift_then_land() -> None:
