@@ -2,7 +2,8 @@
 
 Every field carries its unit in its name (SI unless the name says ``_mm``, ``_um``, ``_ms``) and its
 valid range in the field metadata (``lo``/``hi``, inclusive unless ``lo_open``/``hi_open``) or its
-allowed choices (``Literal`` type); a string field may name a ``check`` (:data:`CHECKS`: an IP address,
+allowed choices (``Literal`` type; with a ``check`` too, a value the check accepts: a plugin control law); a
+string field may name a ``check`` (:data:`CHECKS`: an IP address,
 a readable file, a Rerun URL) that its value must pass. Checks of the machine (a file exists) run with the
 rest of the validation unless ``load_config(check_environment=False)`` (a replay of an old run's
 configuration). Configs are frozen: build a new one with :func:`load_config`.
@@ -52,12 +53,11 @@ def _rng(lo: float | None = None, hi: float | None = None, *, lo_open: bool = Fa
 class ControllerConfig:
     """Which control law runs and its gains (SPEC section 2, Controllers)."""
 
-    kind: str = field(default="proposed",
-                      metadata={"check": "control_law",
-                                "doc": "pd | proposed | pose | pose-qp (pose loops on an allocation within the "
-                                       "coil limits) | local-integrators; or a control law from another "
-                                       "package: an entry point of group maglev_bench.control_laws, or "
-                                       "'package.module:Class' (docs/control-laws.md)"})
+    kind: ControllerKind = field(default="proposed", metadata={
+        "check": "control_law",        # (besides the shipped choices: a plugin law, controller.laws)
+        "doc": "pd | proposed | pose | pose-qp (pose loops on an allocation within the coil limits) | "
+               "local-integrators; or a control law from another package: an entry point of group "
+               "maglev_bench.control_laws, or 'package.module:Class' (docs/control-laws.md)"})
     kp_a_per_m: float = field(default=1500.0,
                               metadata=_rng(0.0, 1e5, lo_open=True, doc="PD proportional gain"))
     kd_a_s_per_m: float = field(default=10.0, metadata=_rng(0.0, 1e3, doc="PD derivative gain"))
@@ -537,7 +537,8 @@ class _Leaf:
         """What a valid value looks like, e.g. ``float in (0, 100000] A/m`` or ``one of 'pd', 'pose'``."""
         choices = self.choices
         if choices is not None:
-            return "one of " + ", ".join(repr(c) for c in choices)
+            more = ", or a control law (docs/control-laws.md)" if self.check == "control_law" else ""
+            return "one of " + ", ".join(repr(c) for c in choices) + more
         text = self.type.__name__
         if self.pattern is not None:
             return f"{self.doc or 'a string'} (matching {self.pattern!r})"
@@ -601,6 +602,10 @@ def _check_leaf(leaf: _Leaf, value: Any) -> tuple[Any, str | None]:
     if choices is not None:
         if isinstance(value, str) and value in choices:
             return value, None
+        if isinstance(value, str) and leaf.check is not None and not CHECKS[leaf.check].environment:
+            # choices open to more (controller.kind: a plugin law), which the check accepts or explains
+            wrong = CHECKS[leaf.check].test(value)
+            return (value, None) if wrong is None else (None, wrong)
         hint = ""
         if isinstance(value, str):
             close = difflib.get_close_matches(value, [str(c) for c in choices], n=1)

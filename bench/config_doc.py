@@ -85,7 +85,8 @@ def type_text(leaf: _Leaf) -> str:
     """What a valid value is, for people: ``number in (0, 100000] A/m``, ``integer in [0, 10] samples``,
     ``one of: pd, proposed``, ``true or false``, ``text``."""
     if leaf.choices is not None:
-        return "one of: " + ", ".join(str(c) for c in leaf.choices)
+        more = ", or a control law from another package" if leaf.check == "control_law" else ""
+        return "one of: " + ", ".join(str(c) for c in leaf.choices) + more
     if leaf.type is bool:
         return "true or false"
     if leaf.type is str:

@@ -24,6 +24,7 @@ with :func:`kind_problem` at the edge.
 
 from __future__ import annotations
 
+import difflib
 import importlib
 import importlib.metadata as md
 import re
@@ -128,9 +129,12 @@ def known_kinds() -> tuple[str, ...]:
     return (*SHIPPED_KINDS, *sorted(n for n in _entry_points() if n not in SHIPPED_KINDS))
 
 
-def _expected() -> str:
-    return (f"one of {', '.join(known_kinds())} (entry points of group {ENTRY_POINT_GROUP!r}), "
-            "or 'package.module:Class' importable from the Python path")
+def _expected(kind: str = "") -> str:
+    known = known_kinds()
+    close = difflib.get_close_matches(kind, known, n=1) if kind else []
+    hint = f"; did you mean {close[0]!r}?" if close else ""
+    return (f"one of {', '.join(repr(k) for k in known)} (the shipped kinds, then the entry points of group "
+            f"{ENTRY_POINT_GROUP!r}), or 'package.module:Class' importable from the Python path{hint}")
 
 
 def _distribution_of(module: str) -> tuple[str | None, str | None]:
@@ -183,7 +187,7 @@ def resolve(kind: str) -> LawRef:
             raise LawError(f"controller.kind {kind!r}: {exc}; expected {_expected()}") from exc
         dist, version = _distribution_of(kind.split(":")[0])
     else:
-        raise LawError(f"controller.kind {kind!r} is unknown; expected {_expected()}")
+        raise LawError(f"controller.kind {kind!r} is unknown; expected {_expected(kind)}")
     missing = [name for name in ("reset", "step") if not callable(getattr(obj, name, None))]
     if not callable(obj) or missing:
         raise LawError(f"controller.kind {kind!r}: {target} is not a control law (a class with reset(t, why) and "

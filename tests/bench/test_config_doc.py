@@ -47,7 +47,8 @@ def test_types_read_as_words_not_regular_expressions() -> None:
     assert pattern_text(r"127\.0\.0\.1|::1|localhost|[0-9.]{7,15}").startswith("127.0.0.1, or ::1, or localhost")
     leaves = {leaf.key: leaf for leaf in _leaves(_schema())}
     assert type_text(leaves["controller.kp_a_per_m"]) == "number in (0, 100000] A/m"
-    assert type_text(leaves["controller.kind"]) == "one of: pd, proposed, pose, local-integrators"
+    assert type_text(leaves["controller.kind"]) == ("one of: pd, proposed, pose, pose-qp, local-integrators, or a "
+                                                    "control law from another package")
     assert type_text(leaves["control.delay_samples"]) == "integer in [0, 10] samples"
 
 

@@ -78,7 +78,8 @@ def test_resolved_by_entry_point_and_by_target() -> None:
 
 
 @pytest.mark.parametrize(("kind", "fragment"), [
-    ("pdd", "is unknown; expected one of pd, proposed, pose, pose-qp, local-integrators, toy-pd"),
+    ("pdd", "is unknown; expected one of 'pd', 'proposed', 'pose', 'pose-qp', 'local-integrators', 'toy-pd'"),
+    ("toy_pd", "did you mean 'toy-pd'?"),
     ("toy_law.nowhere:Law", "cannot import module 'toy_law.nowhere'"),
     ("toy_law.pd:Missing", "has no attribute 'Missing'"),
     ("toy_law:__doc__", "is not a control law"),
