@@ -149,3 +149,4 @@ def test_plugin_law_sil_equals_mil_exactly(tmp_path: Path, mil_runs: dict[str, R
     assert sil.trace.length == n
     for name in ("z", "roll", "pitch", "current", "current_cmd", "gap_meas", "force"):
         np.testing.assert_array_equal(getattr(sil.trace, name)[:n], getattr(mil.trace, name)[:n], err_msg=name)
+
