@@ -150,3 +150,35 @@ def test_plugin_law_sil_equals_mil_exactly(tmp_path: Path, mil_runs: dict[str, R
     for name in ("z", "roll", "pitch", "current", "current_cmd", "gap_meas", "force"):
         np.testing.assert_array_equal(getattr(sil.trace, name)[:n], getattr(mil.trace, name)[:n], err_msg=name)
 
+
+
+def test_plugin_law_runs_at_hil(tmp_path: Path) -> None:
+    """level hil against a stand-in for the rig (a hub and a plant-emulator process this test starts, as
+    test_sil's hil test): the bench's controller child finds the law (PYTHONPATH) and runs it in real time.
+    Real time on this 2-core machine cannot hold the loop, so this checks the mechanics and the record."""
+    from bench.config import config_to_dict
+    from drivers.hub import CanHub
+
+    with CanHub() as hub:
+        rig_cfg = load_config(overrides=["bus.clock=realtime", "telemetry.enabled=false"])
+        rig_dir = tmp_path / "rig"
+        rig_dir.mkdir()
+        (rig_dir / "config.json").write_text(json.dumps(
+            {**config_to_dict(rig_cfg), "bus": {"interface": "remote", "channel": hub.url, "clock": "realtime",
+                                                "hub_token_file": hub.token_file}}))
+        with (rig_dir / "rig.log").open("wb") as log:
+            rig = subprocess.Popen([sys.executable, "-m", "plantsim.process", "--config",
+                                    str(rig_dir / "config.json"), "--out", str(rig_dir)], stdout=log,
+                                   stderr=subprocess.STDOUT)
+        try:
+            res = run_procedure("levitation", tmp_path / "hil", progress=False, figures=False,
+                                overrides=["level=hil", "bus.interface=remote", f"bus.channel={hub.url}",
+                                           f"bus.hub_token_file={hub.token_file}", "bus.clock=realtime",
+                                           "controller.kind=toy-pd", *SHORT])
+        finally:
+            rig.terminate()
+            rig.wait(10)
+    logs = (rig_dir / "rig.log").read_text()[-1500:]
+    assert res.outcome in ("PASS", "FAIL"), logs
+    assert _record(res)["metadata"]["controller_under_test"]["target"] == TARGET
+    assert res.trace is not None and res.trace.length > 2000 and float(np.max(res.trace.current_cmd)) > 0
