@@ -2,7 +2,8 @@
 
 Every field carries its unit in its name (SI unless the name says ``_mm``, ``_um``, ``_ms``) and its
 valid range in the field metadata (``lo``/``hi``, inclusive unless ``lo_open``/``hi_open``) or its
-allowed choices (``Literal`` type); a string field may name a ``check`` (:data:`CHECKS`: an IP address,
+allowed choices (``Literal`` type; with a ``check`` too, a value the check accepts: a plugin control law); a
+string field may name a ``check`` (:data:`CHECKS`: an IP address,
 a readable file, a Rerun URL) that its value must pass. Checks of the machine (a file exists) run with the
 rest of the validation unless ``load_config(check_environment=False)`` (a replay of an old run's
 configuration). Configs are frozen: build a new one with :func:`load_config`.
@@ -27,6 +28,7 @@ from urllib.parse import urlsplit
 from plantsim.clock import OverrunPolicy
 
 ControllerKind = Literal["pd", "proposed", "pose", "pose-qp", "local-integrators"]
+"""The shipped controller kinds (``controller.kind`` also takes a plugin law: controller.laws)."""
 Level = Literal["mil", "sil", "hil"]
 Interface = Literal["remote", "virtual", "socketcan", "udp_multicast"]
 Clock = Literal["lockstep", "realtime"]
@@ -51,9 +53,11 @@ def _rng(lo: float | None = None, hi: float | None = None, *, lo_open: bool = Fa
 class ControllerConfig:
     """Which control law runs and its gains (SPEC section 2, Controllers)."""
 
-    kind: ControllerKind = field(default="proposed",
-                                 metadata={"doc": "pd | proposed | pose | pose-qp (pose loops on an allocation "
-                                                  "within the coil limits) | local-integrators"})
+    kind: ControllerKind = field(default="proposed", metadata={
+        "check": "control_law",        # (besides the shipped choices: a plugin law, controller.laws)
+        "doc": "pd | proposed | pose | pose-qp (pose loops on an allocation within the coil limits) | "
+               "local-integrators; or a control law from another package: an entry point of group "
+               "maglev_bench.control_laws, or 'package.module:Class' (docs/control-laws.md)"})
     kp_a_per_m: float = field(default=1500.0,
                               metadata=_rng(0.0, 1e5, lo_open=True, doc="PD proportional gain"))
     kd_a_s_per_m: float = field(default=10.0, metadata=_rng(0.0, 1e3, doc="PD derivative gain"))
@@ -423,12 +427,19 @@ def _dut_name(value: str) -> str | None:
     return "expected 1-64 letters, digits, '.', '_', '-' or ':' starting with a letter or digit (e.g. 'stm32-pd-v1')"
 
 
+def _control_law(value: str) -> str | None:
+    from controller.laws import kind_problem  # (light: no numba; a plugin law is imported to check it)
+
+    return kind_problem(value)
+
+
 #: The checks a string field can name in its metadata (``"check": NAME``).
 CHECKS: Mapping[str, Check] = MappingProxyType({
     "ip_address": Check(_ip_address),
     "readable_file": Check(_readable_file, environment=True),
     "rerun_url": Check(_rerun_url),
     "dut_name": Check(_dut_name),
+    "control_law": Check(_control_law),
 })
 
 
@@ -526,7 +537,8 @@ class _Leaf:
         """What a valid value looks like, e.g. ``float in (0, 100000] A/m`` or ``one of 'pd', 'pose'``."""
         choices = self.choices
         if choices is not None:
-            return "one of " + ", ".join(repr(c) for c in choices)
+            more = ", or a control law (docs/control-laws.md)" if self.check == "control_law" else ""
+            return "one of " + ", ".join(repr(c) for c in choices) + more
         text = self.type.__name__
         if self.pattern is not None:
             return f"{self.doc or 'a string'} (matching {self.pattern!r})"
@@ -590,6 +602,10 @@ def _check_leaf(leaf: _Leaf, value: Any) -> tuple[Any, str | None]:
     if choices is not None:
         if isinstance(value, str) and value in choices:
             return value, None
+        if isinstance(value, str) and leaf.check is not None and not CHECKS[leaf.check].environment:
+            # choices open to more (controller.kind: a plugin law), which the check accepts or explains
+            wrong = CHECKS[leaf.check].test(value)
+            return (value, None) if wrong is None else (None, wrong)
         hint = ""
         if isinstance(value, str):
             close = difflib.get_close_matches(value, [str(c) for c in choices], n=1)
