@@ -801,7 +801,7 @@ def load_config(path: str | os.PathLike[str] | None = None, overrides: Sequence[
     if col.problems:
         raise ConfigError(col.problems)
     cfg: BenchConfig = _build(BenchConfig, schema, col.values)
-    problems = [*_cross_field_problems(cfg, col.sources), *_security_problems(cfg)]
+    problems = [*_cross_field_problems(cfg, col.sources), *_security_problems(cfg, check_environment)]
     if problems:
         raise ConfigError(problems)
     return cfg
@@ -859,17 +859,18 @@ def _secret_file_problem(key: str, path: str) -> str | None:
     return None
 
 
-def _security_problems(cfg: BenchConfig) -> list[str]:
-    """What the telemetry and bus keys say together (README "Security"): files that must exist (and be
-    private), and combinations the bench would only fail on later or, worse, accept without the protection
-    they seem to promise."""
+def _security_problems(cfg: BenchConfig, check_environment: bool = True) -> list[str]:
+    """What the telemetry and bus keys say together (docs/telemetry.md "Security"): files that must exist
+    (and be private; asked of the machine, so only with ``check_environment``: a replay of an old run reads
+    a configuration whose per-run hub token is long gone), and combinations the bench would only fail on
+    later or, worse, accept without the protection they seem to promise."""
     t, problems = cfg.telemetry, []
-    secrets = [("telemetry.auth_password_file", t.auth_password_file),
+    secrets = [] if not check_environment else [("telemetry.auth_password_file", t.auth_password_file),
                ("telemetry.auth_dictionary_file", t.auth_dictionary_file), ("telemetry.tls_key_file", t.tls_key_file),
                ("bus.hub_token_file", cfg.bus.hub_token_file)]
     problems += [p for key, path in secrets if path and (p := _secret_file_problem(key, path)) is not None]
     for key, path in (("telemetry.tls_root_ca_file", t.tls_root_ca_file), ("telemetry.tls_cert_file", t.tls_cert_file)):
-        if path and not os.path.isfile(path):
+        if path and check_environment and not os.path.isfile(path):
             problems.append(f"{key} = {path!r}: no such file: expected a PEM certificate")
     if t.auth_user and not t.auth_password_file:
         problems.append(f"telemetry.auth_user = {t.auth_user!r}: expected telemetry.auth_password_file too (the file "

@@ -145,20 +145,25 @@ def test_hil_runs_only_the_controller_and_asks_the_operator(tmp_path: Path) -> N
 
     asked: list[str] = []
     operator = type("RecordingOperator", (AutoOperator,), {"confirm": lambda self, msg: asked.append(msg)})
-    schedule = ["eccentric.lift_s=0.2", "eccentric.pose_on_s=2.9", "eccentric.pose_off_s=9.0",
-                "eccentric.land_s=9.5", "eccentric.end_s=12.0"]
+    # (the shortest schedule eccentric-load accepts: 12 s for the pose loops to converge, a 5 s residual window)
+    schedule = ["eccentric.lift_s=0.2", "eccentric.pose_on_s=2.9", "eccentric.pose_off_s=20.0",
+                "eccentric.land_s=21.5", "eccentric.end_s=24.0"]
     with CanHub() as hub:
-        rig_cfg = load_config(overrides=["bus.clock=realtime", "load.mass_kg=10", "load.x_m=0.25", "load.y_m=0.25"])
+        # (the stand-in hardware publishes no telemetry: the bench's plane is the bench's, not the rig's)
+        rig_cfg = load_config(overrides=["bus.clock=realtime", "load.mass_kg=10", "load.x_m=0.25", "load.y_m=0.25",
+                                         "telemetry.enabled=false"])
         rig_dir = tmp_path / "rig"
         rig_dir.mkdir()
         (rig_dir / "config.json").write_text(json.dumps(
-            {**config_to_dict(rig_cfg), "bus": {"interface": "remote", "channel": hub.url, "clock": "realtime"}}))
+            {**config_to_dict(rig_cfg), "bus": {"interface": "remote", "channel": hub.url, "clock": "realtime",
+                                                "hub_token_file": hub.token_file}}))
         rig = subprocess.Popen([sys.executable, "-m", "plantsim.process", "--config", str(rig_dir / "config.json"),
                                 "--out", str(rig_dir)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
             res = run_procedure("eccentric-load", tmp_path / "hil", progress=False, figures=False,
                                 overrides=["level=hil", "bus.interface=remote", f"bus.channel={hub.url}",
-                                           "bus.clock=realtime", *schedule], operator=operator)
+                                           f"bus.hub_token_file={hub.token_file}", "bus.clock=realtime", *schedule],
+                                operator=operator)
         finally:
             rig.terminate()
             rig.wait(10)
