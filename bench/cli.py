@@ -145,7 +145,7 @@ def _parser() -> argparse.ArgumentParser:
     perf.add_argument("--procedure", action="append", help="only these procedures (repeatable)")
     perf.add_argument("--profile", action="store_true", help="also print where the time goes (cProfile)")
     perf.add_argument("--transports", action="store_true",
-                      help="also the bare transports' periods/s (python -m drivers.transport_bench --quick)")
+                      help="also the bare transports' periods/s (python -m bench.perf_transport --quick)")
     perf.add_argument("--level", action="append", choices=["mil", "sil-virtual", "sil-hub"],
                       help="only these levels (repeatable; default all)")
     perf.add_argument("--realtime", action="store_true",

@@ -76,7 +76,8 @@ class ControllerHost(Protocol):
 
 
 class BenchControllerHost:
-    """``dut.kind = "bench"``: the bench's controller process (the SYNC master; see controller/process.py)."""
+    """``dut.kind = "bench"``: the bench's controller process (the SYNC master; see
+    bench/hosts/controller_process.py)."""
 
     expected_at_start = frozenset({NodeId.CONTROLLER})
 

@@ -52,7 +52,7 @@ from drivers.ems_codec import (
     VoltageCommand,
 )
 from drivers.frames import SYNC_MODULO, NodeState, Sync
-from drivers.hub import CanHub
+from drivers.hub import CanHub, python_argv
 from drivers.transport import BusConfig, open_bus
 from plantsim.ems import EmsScenario
 from plantsim.ems_emulator import EmsEmulator, EmsTruth
@@ -313,7 +313,7 @@ class EmsCanSession:
         if self.cfg.bus.interface == "virtual":
             self._start_threads()
         else:
-            py = [sys.executable, "-m", "bench.ems_can"]
+            py = python_argv("-m", "bench.ems_can")
             for role in ("plant", "controller"):
                 self._children.append(_Child(f"ems-{role}", [*py, role, "--spec", str(spec), "--out",
                                                             str(self.out_dir)], self.out_dir / f"ems_{role}.log"))

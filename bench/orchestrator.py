@@ -26,7 +26,6 @@ import os
 import queue
 import signal
 import subprocess
-import sys
 import threading
 import time
 import uuid
@@ -41,6 +40,8 @@ import can
 from bench.config import BenchConfig, config_to_dict
 from bench.dut import controller_host
 from bench.framelog import merge_into_candump
+from bench.hosts.controller_process import PERIODIC_FRAMES, ControllerLoop
+from bench.hosts.plant_process import EmulatorHost
 from bench.records import (
     CONTROLLER_ROW,
     PLANT_ROW,
@@ -57,7 +58,6 @@ from bench.rt import apply_policy
 from bench.telemetry import ProcessTelemetry, Telemetry, TelemetryError, endpoint, free_port, port_free
 from bench.telemetry_schema import event as telemetry_event
 from bench.trace import Trace
-from controller.process import PERIODIC_FRAMES, ControllerLoop
 from controller.statemachine import State
 from drivers.codec import FrameError, TrayCodec
 from drivers.frames import (
@@ -77,10 +77,9 @@ from drivers.frames import (
     Side,
     Sync,
 )
-from drivers.hub import CanHub, ChildSpawner
+from drivers.hub import CanHub, ChildSpawner, python_argv
 from drivers.nodes import counter_age
 from drivers.transport import BusConfig, open_bus
-from plantsim.process import EmulatorHost
 
 START_TIMEOUT_S = 60.0             # a cold start compiles the numba kernels; a loaded machine is slow
 NODE_STATUS_WALL_S = 0.5           # telemetry: node status (heartbeats, measured currents) at 2 Hz
@@ -295,9 +294,9 @@ class CanBench:
         # (the recorder's once config.json is written, the nodes' once the recorder listens). The nodes
         # before the recorder: their imports are the longer ones.
         if bus_cfg.interface != "virtual":
-            py = [sys.executable, "-m"]
+            py = python_argv("-m")
             if self.cfg.level == "sil":
-                self._children.append(self._spawn("plant-emulator", [*py, "plantsim.process", "--config",
+                self._children.append(self._spawn("plant-emulator", [*py, "bench.hosts.plant_process", "--config",
                                                                      str(config_path), "--out", str(self.out_dir)],
                                                   self.out_dir / "plant.log"))
             self.host.spawn()
@@ -355,8 +354,8 @@ class CanBench:
     def _spawn_controller(self) -> None:
         """The bench's controller process (``dut.kind = "bench"``)."""
         config_path = self.out_dir / "config.json"
-        self._children.append(self._spawn("controller", [sys.executable, "-m", "controller.process", "--config",
-                                                         str(config_path), "--out", str(self.out_dir)],
+        self._children.append(self._spawn("controller", [*python_argv("-m", "bench.hosts.controller_process"),
+                                                         "--config", str(config_path), "--out", str(self.out_dir)],
                                           self.out_dir / "controller.log"))
 
     def _start_telemetry(self, config_path: Path) -> None:
@@ -386,7 +385,7 @@ class CanBench:
     def _spawn_recorder(self, config_path: Path) -> None:
         from bench.recorder import analytics_off_env
 
-        self._recorder = self._spawn("recorder", [sys.executable, "-m", "bench.recorder", "--config",
+        self._recorder = self._spawn("recorder", [*python_argv("-m", "bench.recorder"), "--config",
                                                   str(config_path), "--out", str(self.out_dir)],
                                      self.out_dir / "recorder.log", env=analytics_off_env())
 

@@ -203,7 +203,8 @@ def scheduling_probe(seconds: float = 10.0, period_s: float = 1e-3) -> str:
     """How late this machine wakes a SCHED_FIFO thread that does nothing but sleep to 1 ms deadlines, one
     probe process per CPU at once (a small cyclictest): what no bench code can do better than."""
     import subprocess
-    import sys
+
+    from drivers.hub import python_argv
 
     code = f"""
 import os, time, json
@@ -228,7 +229,7 @@ print(json.dumps({{"fifo": fifo, "late": late}}))
 
     procs = []
     for cpu in sorted(os.sched_getaffinity(0)):
-        procs.append(subprocess.Popen([sys.executable, "-c", f"import os; os.sched_setaffinity(0, {{{cpu}}})\n{code}"],
+        procs.append(subprocess.Popen([*python_argv("-c"), f"import os; os.sched_setaffinity(0, {{{cpu}}})\n{code}"],
                                       stdout=subprocess.PIPE, text=True))
     lines = []
     for cpu, proc in zip(sorted(os.sched_getaffinity(0)), procs, strict=True):
@@ -334,7 +335,7 @@ def main(*, repeats: int = 3, only: Sequence[str] | None = None, profile: bool =
               " inflates the absolute figures, the shares are what matter)")
         print(format_table(profile_components(), ("component", "s", "of MIL loop")))
     if transports:
-        from drivers.transport_bench import main as transport_main
+        from bench.perf_transport import main as transport_main
 
         print("\nbare transports (SYNC, samples, command per period; no computation)", flush=True)
         transport_main(["--quick"])

@@ -31,6 +31,7 @@ from typing import Any
 from bench.campaign import EMBEDDED_DASK_CONFIG, CampaignOutcome, run_campaign, write_parquet
 from bench.campaign_expr import parse_expr
 from bench.campaign_spec import parse_spec, plan
+from drivers.hub import python_argv
 
 BASE = ("level=mil", "levitation.hold_s=0.5")
 
@@ -163,7 +164,7 @@ def worker_cpu_per_run(config: dict[str, Any], overrides: Sequence[str], repeats
 def cold_import_s() -> float:
     """Seconds a fresh interpreter takes to import the worker module (what a cold worker pays per process)."""
     code = "import time; t=time.perf_counter(); import bench.campaign_worker; print(time.perf_counter()-t)"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=300)
+    out = subprocess.run([*python_argv("-c", code)], capture_output=True, text=True, check=True, timeout=300)
     return float(out.stdout.strip().splitlines()[-1])
 
 

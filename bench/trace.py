@@ -29,7 +29,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 import numpy.typing as npt
 
-N_MAGNETS = 20
+from plantsim.tray import N_MAGNETS  # (the tray model owns the magnet count; re-exported here)
 
 FloatArray = npt.NDArray[np.float64]
 

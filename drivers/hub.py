@@ -61,6 +61,13 @@ HOST = "127.0.0.1"
 HUB_SERVERS = {"fast": "drivers.fast_hub", "can-remote": "drivers.can_remote_hub"}
 
 
+def python_argv(*args: str) -> list[str]:
+    """``[sys.executable, "-P", *args]``: a child Python with the safe import path (``-P``: neither its working
+    directory nor a script's folder goes first on ``sys.path``), so a ``controller/`` or ``bench/`` folder where
+    the user runs the bench cannot shadow the installed package. Every child Python the bench starts uses it."""
+    return [sys.executable, "-P", *args]
+
+
 class HubError(BusError, RuntimeError):
     """The hub could not be started (the message quotes the end of the server's log)."""
 
@@ -221,7 +228,7 @@ class CanHub:
 
     def command(self, port: int) -> list[str]:
         return [
-            sys.executable, "-m", HUB_SERVERS[self.server],
+            *python_argv("-m", HUB_SERVERS[self.server]),
             "--interface", "virtual", "--channel", self.channel,
             "-H", HOST, "-p", str(port), "--token-file", self.token_file,
         ]  # fmt: skip

@@ -408,10 +408,10 @@ def test_bad_frames_are_counted_and_ignored_by_both_loops(tmp_path: Path) -> Non
     """Unknown id, wrong length, out-of-range enum and a stale counter: the loops count them, log the first
     ones and go on."""
     from bench.config import load_config as lc
-    from controller.process import ControllerLoop
+    from bench.hosts.controller_process import ControllerLoop
+    from bench.hosts.plant_process import EmulatorHost
     from drivers.codec import TrayCodec
     from drivers.frames import GapSample, Side
-    from plantsim.process import EmulatorHost
 
     cfg = lc(overrides=["level=sil", "bus.interface=virtual"])
     bus = can.Bus(interface="virtual", channel=f"bad-{tmp_path.name}", receive_own_messages=False)

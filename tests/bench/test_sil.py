@@ -153,8 +153,9 @@ def test_hil_runs_only_the_controller_and_asks_the_operator(tmp_path: Path) -> N
         rig_dir.mkdir()
         (rig_dir / "config.json").write_text(json.dumps(
             {**config_to_dict(rig_cfg), "bus": {"interface": "remote", "channel": hub.url, "clock": "realtime"}}))
-        rig = subprocess.Popen([sys.executable, "-m", "plantsim.process", "--config", str(rig_dir / "config.json"),
-                                "--out", str(rig_dir)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        rig = subprocess.Popen([sys.executable, "-P", "-m", "bench.hosts.plant_process",
+                                "--config", str(rig_dir / "config.json"), "--out", str(rig_dir)],
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
             res = run_procedure("eccentric-load", tmp_path / "hil", progress=False, figures=False,
                                 overrides=["level=hil", "bus.interface=remote", f"bus.channel={hub.url}",

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 
-@pytest.mark.parametrize("module", ["controller.process", "plantsim.process", "bench.recorder"])
+@pytest.mark.parametrize("module", ["bench.hosts.controller_process", "bench.hosts.plant_process", "bench.recorder"])
 def test_end_of_input_before_the_go_ends_the_process_without_doing_anything(module: str, tmp_path: Path) -> None:
     # The configuration does not exist yet (the orchestrator writes it before the go): never read.
     proc = subprocess.run([sys.executable, "-m", module, "--config", str(tmp_path / "config.json"), "--out",

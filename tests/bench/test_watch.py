@@ -29,7 +29,7 @@ def test_cmd_and_watch_do_not_import_the_bench() -> None:
     """`cmd`'s reply took about 2.5 s, most of it importing the bench's own modules (the orchestrator,
     the controller's compiled kernels) that a client never uses."""
     code = ("import sys; from bench import interactive, watch_view; "
-            "print(sorted(m for m in ('bench.orchestrator', 'controller.kernels', 'plantsim.process') "
+            "print(sorted(m for m in ('bench.orchestrator', 'controller.kernels', 'bench.hosts.plant_process') "
             "if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, timeout=120)
     assert out.returncode == 0, out.stderr

@@ -242,7 +242,7 @@ def test_udp_multicast_two_processes_in_a_namespace(netns: str) -> None:
 
 
 def test_transport_bench_runs_on_virtual(capsys: pytest.CaptureFixture[str]) -> None:
-    from drivers import transport_bench
+    from bench import perf_transport as transport_bench
 
     assert transport_bench.main(["--quick", "--only", "virtual"]) == 0
     out = capsys.readouterr().out

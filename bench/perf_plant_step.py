@@ -1,6 +1,6 @@
 """Benchmark (not a test): the plant emulator's cost per control period, and the MIL loop's.
 
-``python -m plantsim.bench_step [--seconds S] [--rounds N] [--mil]``
+``python -m bench.perf_plant_step [--seconds S] [--rounds N] [--mil]``
 
 A MIL run (level ``mil``, controller kind ``pose``) lifts the tray at 0.2 s, switches pose control on at
 2.5 s and hovers; its commands (the trace's ``current_cmd``, exact: they are quantised floats) are then
@@ -111,7 +111,7 @@ def _stats(ns: list[int]) -> tuple[float, float]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m plantsim.bench_step", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m bench.perf_plant_step", description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=3.0, help="hover timed per round [bench s] (default 3)")
     ap.add_argument("--rounds", type=int, default=5, help="rounds (default 5)")
     ap.add_argument("--mil", action="store_true", help="also time whole MIL periods")

@@ -1,6 +1,6 @@
 """Benchmark (not a test): wall time of one control period of the tray controller core.
 
-``python -m controller.bench_step [--periods N] [--repeats R] [--kind pose] [--load M,X,Y]`` synthesises a
+``python -m bench.perf_controller_step [--periods N] [--repeats R] [--kind pose] [--load M,X,Y]`` synthesises a
 sample sequence once (the plant emulator closed around a controller: lift, a 10 kg eccentric load or
 ``--load``, pose control on, hover; the trip level relaxed to 5 mm so a heavy load lifts), then replays
 it open loop into fresh controllers, the kernel path (default) and the ``reference=True`` path, and

@@ -5,7 +5,7 @@ protocol (``drivers/tray.dbc``). Lockstep: one period of physics per SYNC, the c
 sample n applied over [t_(n+d), t_(n+d+1)]. Real-time: physics follows the wall clock and each command is
 applied when it arrives.
 
-Run as ``python -m plantsim.process --config RUN/config.json --out RUN`` (the orchestrator does).
+Run as ``python -m bench.hosts.plant_process --config RUN/config.json --out RUN`` (the orchestrator does).
 """
 
 from __future__ import annotations
@@ -26,7 +26,6 @@ from bench.node_main import node_main
 from bench.params import emulator_params
 from bench.records import PLANT_ROW, RowWriter, atomic_write_json, write_counts, write_cpu_report
 from bench.telemetry import ProcessTelemetry
-from bench.trace import N_MAGNETS
 from drivers.codec import FrameError, FrameValueError, TrayCodec
 from drivers.frames import (
     SYNC_MODULO,
@@ -44,6 +43,7 @@ from drivers.nodes import counter_age
 from drivers.transport import send_all
 from plantsim.clock import Overrun, PlantClock
 from plantsim.emulator import TrayEmulator, Truth
+from plantsim.tray import N_MAGNETS
 
 HEARTBEAT_WALL_S = 0.1
 STATUS_PERIOD_S = 0.1
@@ -282,7 +282,7 @@ class EmulatorHost:
 
 
 def main(argv: list[str] | None = None) -> int:
-    return node_main(argv, prog="python -m plantsim.process", record="plant.bin", telemetry_kind="plant",
+    return node_main(argv, prog="python -m bench.hosts.plant_process", record="plant.bin", telemetry_kind="plant",
                      build=lambda cfg, bus, codec, out, tel: EmulatorHost(cfg, bus, codec, out, cfg.bus.clock, tel))
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""Benchmark of the CAN transports: ``python -m drivers.transport_bench [--quick]``.
+"""Benchmark of the CAN transports: ``python -m bench.perf_transport [--quick]``.
 
 For each transport available here it measures, between two endpoints A and B (two threads for
 ``virtual``, two processes otherwise):
@@ -40,6 +40,7 @@ from typing import Any, Protocol
 
 import can
 
+from drivers.hub import python_argv
 from drivers.transport import BusConfig, drain, open_bus
 
 REPO = Path(__file__).resolve().parents[1]
@@ -333,9 +334,7 @@ def run_threads(cfg_a: BusConfig, cfg_b: BusConfig, sizes: Sizes) -> dict[str, A
 
 def _child_cmd(role: str, cfg: BusConfig, extra: list[str]) -> list[str]:
     return [
-        sys.executable,
-        "-m",
-        "drivers.transport_bench",
+        *python_argv("-m", "bench.perf_transport"),
         "--role",
         role,
         "--config",
@@ -424,7 +423,7 @@ def netns() -> Iterator[str]:
 
 
 def run_in_netns(ns: str, cfg: BusConfig, sizes: Sizes) -> dict[str, Any]:
-    """A (and its child B) inside namespace ``ns``: ``ip netns exec NS python -m drivers.transport_bench``."""
+    """A (and its child B) inside namespace ``ns``: ``ip netns exec NS python -m bench.perf_transport``."""
     sizes_arg = json.dumps(asdict(sizes))
     cmd = ["ip", "netns", "exec", ns, *_child_cmd("initiator", cfg, ["--sizes", sizes_arg])]
     with _child(cmd, stdin=False) as proc:
@@ -493,7 +492,7 @@ def _fmt(name: str, r: dict[str, Any]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m drivers.transport_bench", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m bench.perf_transport", description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="fewer frames (a few seconds in all)")
     p.add_argument(
         "--only",

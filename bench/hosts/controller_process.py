@@ -13,7 +13,7 @@ one).
 Real-time: SYNC is paced on absolute wall-clock deadlines; samples must arrive within 80 % of a period,
 else the freshest earlier sample of that node (at most two periods old) stands in and the miss is counted.
 
-Run as ``python -m controller.process --config RUN/config.json --out RUN`` (the orchestrator does).
+Run as ``python -m bench.hosts.controller_process --config RUN/config.json --out RUN`` (the orchestrator does).
 """
 
 from __future__ import annotations
@@ -408,7 +408,7 @@ class ControllerLoop:
 
 
 def main(argv: list[str] | None = None) -> int:
-    return node_main(argv, prog="python -m controller.process", record="controller.bin",
+    return node_main(argv, prog="python -m bench.hosts.controller_process", record="controller.bin",
                      telemetry_kind="controller", build=ControllerLoop)
 
 if __name__ == "__main__":
