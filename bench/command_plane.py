@@ -28,9 +28,10 @@ import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 from bench.config import TelemetryConfig
+from bench.errors import BenchError
 from bench.telemetry import (
     USERNAME,
     CommandRefused,
@@ -44,7 +45,27 @@ from bench.telemetry import (
 from bench.telemetry_schema import PayloadError, decode_json, encode_json, schema_document
 
 if TYPE_CHECKING:
-    from bench.orchestrator import CanBench
+    from drivers.frames import ControllerStatus
+
+
+class CommandableBench(Protocol):
+    """What the command plane needs from a bench (:class:`bench.orchestrator.CanBench` is one): its time and
+    status, and the operations a command carries out. The plane names no orchestrator, so the orchestrator
+    can import the plane without a circle."""
+
+    @property
+    def now(self) -> float: ...
+    def status(self) -> dict[str, Any]: ...
+    def event(self, label: str, t: float | None = None, kind: str = "info") -> None: ...
+    def levitate(self, *, source: str = "") -> ControllerStatus: ...
+    def land(self, *, source: str = "") -> ControllerStatus: ...
+    def finish_landing(self, step_s: float = 0.1) -> dict[str, Any]: ...
+    def set_pose_control(self, on: bool, *, source: str = "") -> ControllerStatus: ...
+    def move(self, distance_m: float, duration_s: float, start_s: float | None = None, *, source: str = "") -> None:
+        ...
+    def set_load(self, mass_kg: float, x_m: float, y_m: float, *, source: str = "") -> None: ...
+    def inject_fault(self, fault: str, channel: int = 0, value: int = 0, *, source: str = "") -> None: ...
+    def run_until(self, t_end: float) -> None: ...
 
 FAULT_KINDS = ("sensor-lost", "sensor-stuck", "sensor-noisy", "sensor-bias", "coil-trip", "coil-stuck", "encoder-lost",
                "frame-drop", "frame-delay", "frame-corrupt", "bus-silent", "clear")
@@ -320,11 +341,11 @@ def command_key(node_topic: str) -> tuple[str, str]:
 
 
 class CommandServer:
-    """Serves a running CanBench's commands on its Zenoh session. Every bench operation runs under one
-    lock, so commands and any pacing thread never interleave on the bench; :meth:`quiesce` closes the
-    plane to commands and takes the bench (a tear-down that must land the tray)."""
+    """Serves a running bench's commands (a :class:`CommandableBench`) on its Zenoh session. Every bench
+    operation runs under one lock, so commands and any pacing thread never interleave on the bench;
+    :meth:`quiesce` closes the plane to commands and takes the bench (a tear-down that must land the tray)."""
 
-    def __init__(self, bench: CanBench, telemetry: Telemetry, log_path: Path | None = None) -> None:
+    def __init__(self, bench: CommandableBench, telemetry: Telemetry, log_path: Path | None = None) -> None:
         self.bench = bench
         self.lock = threading.RLock()
         self.handled = 0
@@ -384,8 +405,6 @@ class CommandServer:
                 before = self.bench.status()["state"]
                 extra = self.execute(cmd, sender)
         except Exception as exc:  # every failure is a reply naming it; the bench goes on
-            from bench.orchestrator import BenchError
-
             self.refused += 1
             if not isinstance(exc, CommandError | BenchError):
                 exc = RuntimeError(f"{type(exc).__name__}: {exc}")

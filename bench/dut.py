@@ -296,7 +296,7 @@ class ExternalController:
         elif waiting_for_dut:
             self._unanswered = 0
         elif not waiting_for_dut and not {"left", "right"} <= got.keys():
-            from bench.orchestrator import BenchError
+            from bench.errors import BenchError
 
             raise BenchError(f"the emulator did not answer SYNC {counter} within bus.step_timeout_s = "
                              f"{self.bench.cfg.bus.step_timeout_s:g} s")
@@ -322,7 +322,8 @@ class ExternalController:
                 progress(self.n * self.period_s)
 
     def _run_realtime(self, target: int, progress: Callable[[float], None] | None) -> None:
-        from bench.orchestrator import REQUEST_TIMEOUT_S, BenchError
+        from bench.errors import BenchError
+        from bench.orchestrator import REQUEST_TIMEOUT_S
 
         if self._thread is None:
             self._thread = threading.Thread(target=self._pace, name="dut-time-master", daemon=True)

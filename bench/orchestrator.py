@@ -39,6 +39,7 @@ import can
 
 from bench.config import BenchConfig, config_to_dict
 from bench.dut import controller_host
+from bench.errors import BenchError
 from bench.framelog import merge_into_candump
 from bench.hosts.controller_process import PERIODIC_FRAMES, ControllerLoop
 from bench.hosts.plant_process import EmulatorHost
@@ -94,10 +95,6 @@ STOP_GRACE_S = 0.1                 # after STOP without a controller process of 
 # end of stream unconfirmed.
 STOP_EXIT_WAIT_S = 3.0
 READER_WAKE_S = 0.02               # the supervisor's reader checks for the stop this often (when no frame comes)
-
-
-class BenchError(RuntimeError):
-    """The CAN bench could not do what was asked (the message says what and why)."""
 
 
 class BenchStartError(BenchError):
