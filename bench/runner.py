@@ -58,6 +58,7 @@ from bench.trace import Trace
 from procedures import Procedure, get_procedure
 from procedures.common import ProcedureError, make_loop_timing_phase, make_stability_phase
 from procedures.plug import DE_ENERGISED, BenchPlug, ConsoleOperator, OperatorPlug, make_plug
+from procedures.rig_plug import RigPlug
 
 
 @dataclass
@@ -240,13 +241,14 @@ def _execute(name: str, procedure: Procedure, cfg: BenchConfig, phases: list[Any
         test.measurements.teardown = outcome
         test.logger.info("tear-down: %s", outcome)
 
-    @htf.plug(bench=BenchPlug)
-    def save_timeline(test: Any, bench: BenchPlug) -> None:
+    @htf.plug(bench=RigPlug)
+    def save_timeline(test: Any, bench: RigPlug) -> None:
         """Teardown: the run's events and signals go to the run directory even if a phase failed."""
         rig_saver = getattr(bench, "save_timeline", None)
         if rig_saver is not None:      # a rig with its own trace layout (EMS)
             save(out / "trace.npz", lambda: rig_saver(out, test))
             return
+        assert isinstance(bench, BenchPlug), type(bench)    # (the tray's plugs)
         saved_rows.append(bench.trace.length)
         save(out / "trace.npz", lambda: _save_trace(out / "trace.npz", bench.trace))
         save(out / "events.json", lambda: _save_events(out / "events.json", bench.events))

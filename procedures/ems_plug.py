@@ -9,6 +9,7 @@ at ``mil`` (:meth:`EmsBenchPlug.simulate_mil`).
 
 from __future__ import annotations
 
+import abc
 import json
 from collections.abc import Callable
 from pathlib import Path
@@ -22,11 +23,11 @@ from bench.ems_can import simulate_sil
 from controller.ems import DesignKind
 from drivers.hub import CanHub
 from plantsim.ems import EmsScenario
-from procedures.plug import BenchPlug, ProgressFn
+from procedures.rig_plug import ProgressFn, RigPlug
 
 
-class EmsBenchPlug(BenchPlug):
-    """What an EMS procedure may ask of the bench (the tray's interface is not available here)."""
+class EmsBenchPlug(RigPlug, abc.ABC):
+    """What an EMS procedure may ask of the bench: runs of a design in a scenario (the level's :meth:`_simulate`)."""
 
     auto_placeholder = True
     out_dir: Path
@@ -48,8 +49,9 @@ class EmsBenchPlug(BenchPlug):
     def mark(self, label: str) -> None:
         self._events.append((round(self._bench_s, 6), label))
 
+    @abc.abstractmethod
     def _simulate(self, cfg: BenchConfig, design: DesignKind, scenario: EmsScenario, label: str) -> EmsTrace:
-        raise NotImplementedError
+        """One run at this plug's level."""
 
     def simulate(self, design: DesignKind, scenario: EmsScenario, tag: str, *, cfg: BenchConfig | None = None
                  ) -> EmsTrace:

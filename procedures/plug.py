@@ -11,6 +11,7 @@ tear-down calls it again (a no-op by then) before it stops the processes.
 
 from __future__ import annotations
 
+import abc
 import contextlib
 import threading
 from collections.abc import Callable
@@ -29,8 +30,8 @@ from bench.telemetry import TelemetryError
 from bench.trace import Trace
 from controller.statemachine import LEVITATED, State, SupervisorParams
 from procedures.analysis import loop_statistics, switch_events
+from procedures.rig_plug import ProgressFn, RigPlug
 
-ProgressFn = Callable[[float, str], None]
 WATCHDOG_LANDING_S = 1.0   # 10 ms watchdog + a ramp from 8 A at 400 A/s + the fall and bounce, with margin
 SAFE_END_STEP_S = 0.25     # bench seconds per step while a tear-down landing waits for IDLE
 SAFE_END_WAIT_S = 30.0     # wall seconds a tear-down waits for an aborted phase to let go of the bench
@@ -47,85 +48,75 @@ class SafeEndError(RuntimeError):
     """A tear-down landing that could not complete (the message says why; the coils were de-energised)."""
 
 
-class BenchPlug(base_plugs.BasePlug):
-    """Interface of a bench for procedures. Times are bench time [s]."""
+class BenchPlug(RigPlug):
+    """The tray rig's bench for procedures (MIL in-process, or the CAN levels). Times are bench time [s]."""
 
     auto_placeholder = True
-    config: BenchConfig
-    progress: ProgressFn | None = None
 
     @property
-    def now(self) -> float:
-        raise NotImplementedError
+    @abc.abstractmethod
+    def now(self) -> float: ...
 
     @property
-    def state(self) -> State:
-        raise NotImplementedError
+    @abc.abstractmethod
+    def state(self) -> State: ...
 
     @property
-    def fault_reason(self) -> str | None:
-        raise NotImplementedError
+    @abc.abstractmethod
+    def fault_reason(self) -> str | None: ...
 
     @property
+    @abc.abstractmethod
     def trace(self) -> Trace:
         """The run so far (filled rows)."""
-        raise NotImplementedError
 
-    @property
-    def events(self) -> list[tuple[float, str]]:
-        raise NotImplementedError
+    @abc.abstractmethod
+    def run_until(self, t: float) -> None: ...
 
-    def run_until(self, t: float) -> None:
-        raise NotImplementedError
+    @abc.abstractmethod
+    def levitate(self) -> None: ...
 
-    def levitate(self) -> None:
-        raise NotImplementedError
+    @abc.abstractmethod
+    def land(self) -> None: ...
 
-    def land(self) -> None:
-        raise NotImplementedError
+    @abc.abstractmethod
+    def move(self, distance_m: float, duration_s: float, start_s: float | None = None) -> Move: ...
 
-    def move(self, distance_m: float, duration_s: float, start_s: float | None = None) -> Move:
-        raise NotImplementedError
-
-    def set_pose_control(self, on: bool) -> None:
-        raise NotImplementedError
-
-    def mark(self, label: str) -> None:
-        """Put a labelled event on the run's timeline (phase boundaries and the like)."""
-        raise NotImplementedError
+    @abc.abstractmethod
+    def set_pose_control(self, on: bool) -> None: ...
 
     def loop_stats(self) -> dict[str, float]:
         """CAN levels: the controller loop's period and latency statistics (see procedures.common)."""
-        raise NotImplementedError
+        raise BenchError(f"loop statistics: there is no controller process at level {self.config.level!r}")
 
+    @abc.abstractmethod
     def inject(self, fault: str, channel: int = 0, value: int = 0) -> None:
         """Fault insertion in the emulated nodes (``bench.command_plane.FAULT_KINDS``)."""
-        raise NotImplementedError
 
     def kill(self, process: str) -> float:
         """CAN levels: SIGKILL one bench process; the seconds until the supervisor noticed."""
         raise BenchError(f"kill {process}: there are no bench processes at level {self.config.level!r}")
 
+    @abc.abstractmethod
     def record_complete(self) -> bool:
         """Every period so far is in the record (readable), and so is the injected fault."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def safe_end(self) -> str:
         """Bring the bench to a safe state, whatever the procedure left: a levitated tray (LIFTING,
         LEVITATING, TRAVELLING or LANDING) lands under control, the controller running until IDLE within
         :func:`landing_timeout_s`; if it cannot, the coils are de-energised. Every step is an event
         ("tear-down: ..."); returns the outcome in one line. Safe to call again (then nothing to do)."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def _note(self, label: str) -> None:
         """An event on the run's timeline from the tear-down (never through the command plane)."""
-        raise NotImplementedError
 
-    def _land_now(self) -> None:
-        raise NotImplementedError
+    @abc.abstractmethod
+    def _land_now(self) -> None: ...
 
-    def _advance(self, t: float) -> None:
-        raise NotImplementedError
+    @abc.abstractmethod
+    def _advance(self, t: float) -> None: ...
 
     def _land_under_control(self) -> str:
         """The landing itself (the caller holds the bench). SafeEndError if it did not reach IDLE."""
@@ -555,7 +546,7 @@ class AutoOperator(OperatorPlug):
 
 
 def make_plug(cfg: BenchConfig, *, capacity_s: float, out_dir: Path, progress: ProgressFn | None = None,
-              on_create: Callable[[Any], None] | None = None) -> type[BenchPlug]:
+              on_create: Callable[[Any], None] | None = None) -> type[RigPlug]:
     """A concrete plug class for this run's rig, level and configuration (OpenHTF instantiates it)."""
     if cfg.rig == "ems":
         from procedures.ems_plug import make_ems_plug

@@ -165,3 +165,15 @@ def test_local_integrators_drift_apart(tmp_path: Path) -> None:
     last = lev & (tr.t >= 16.5) & (tr.t < 17.0)
     assert np.any(np.where(tr.active[last], tr.current[last], np.inf) < 0.01)  # some at 0 A
     assert np.ptp(tr.z[lev & (tr.t > 3.0)]) < 50e-6                           # the pose hardly moves
+
+
+def test_every_concrete_plug_implements_its_rig_plug_whole() -> None:
+    """The tray's and the EMS rig's plugs derive from procedures.rig_plug.RigPlug, not from each other: every
+    concrete plug class is instantiable (no abstract method left), and an EMS plug has no tray methods."""
+    from procedures.ems_plug import EmsBenchPlug, MilEmsPlug, SilEmsPlug
+    from procedures.plug import BenchPlug, CanBenchPlug, MilBenchPlug
+    from procedures.rig_plug import RigPlug
+
+    for cls in (MilBenchPlug, CanBenchPlug, MilEmsPlug, SilEmsPlug):
+        assert issubclass(cls, RigPlug) and not cls.__abstractmethods__, (cls, sorted(cls.__abstractmethods__))
+    assert not issubclass(EmsBenchPlug, BenchPlug) and not hasattr(EmsBenchPlug, "levitate")
