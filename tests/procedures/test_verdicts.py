@@ -1,6 +1,6 @@
 """Verdicts off the default path (issue 13): the procedures at mil over random configurations inside the
 declared ranges. One or two derandomized draws each (the suite's budget: under a minute on an idle core);
-``python -m procedures.sweep`` runs the campaigns.
+``python -m bench.sweep`` runs the campaigns.
 
 The instability trip explains the tilt of any load up to controller.trip_load_kg (30 kg) anywhere on the
 tray (its envelope comes from the model), so every load of the declared ranges lifts; travel refuses a load

@@ -1,7 +1,7 @@
 """Measurement script (not a campaign runner): a procedure over random configurations at ``mil``, one after
 the other in this process, and the count of outcomes with the measurements that failed.
 
-    python -m procedures.sweep eccentric-load --runs 100 --seed 1 --kind pose [--set KEY=VALUE ...]
+    python -m bench.sweep eccentric-load --runs 100 --seed 1 --kind pose [--set KEY=VALUE ...]
         [--vary load.mass_kg=0:30 --vary load.x_m=-0.5:0.5 ...] [--json OUT.json]
 
 Each run's varied values are drawn uniformly from the given ranges (default, by procedure: the keys of
@@ -67,7 +67,7 @@ def measured(record: dict[str, Any]) -> dict[str, Any]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m procedures.sweep", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m bench.sweep", description=__doc__.split("\n\n")[0])
     ap.add_argument("procedure")
     ap.add_argument("--runs", type=int, default=20)
     ap.add_argument("--seed", type=int, default=1)
