@@ -167,7 +167,7 @@ def test_plugin_law_runs_at_hil(tmp_path: Path) -> None:
             {**config_to_dict(rig_cfg), "bus": {"interface": "remote", "channel": hub.url, "clock": "realtime",
                                                 "hub_token_file": hub.token_file}}))
         with (rig_dir / "rig.log").open("wb") as log:
-            rig = subprocess.Popen([sys.executable, "-m", "plantsim.process", "--config",
+            rig = subprocess.Popen([sys.executable, "-P", "-m", "bench.hosts.plant_process", "--config",
                                     str(rig_dir / "config.json"), "--out", str(rig_dir)], stdout=log,
                                    stderr=subprocess.STDOUT)
         try:
