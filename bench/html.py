@@ -33,6 +33,7 @@ table.compact { width: auto; min-width: 40%; }
 th, td { border-bottom: 1px solid var(--line); padding: 4px 8px; text-align: left; vertical-align: top; }
 th { background: #f6f8fa; position: sticky; top: 0; }
 td.num { text-align: right; font-variant-numeric: tabular-nums; white-space: nowrap; }
+td.text { max-width: 32em; overflow-wrap: anywhere; }
 tr.fail td { background: #ffebe9; }
 tr.other td { background: #fff8c5; }
 .badge { display: inline-block; padding: 1px 8px; border-radius: 10px; color: #fff; font-weight: 600;
@@ -89,9 +90,15 @@ def section(anchor: str, title: str, *parts: object) -> Raw:
     return Raw(f'<section id="{esc(anchor)}"><h2>{esc(title)}</h2>\n{body}\n</section>')
 
 
+LONG_CELL = 32
+"""A numeric column's cell longer than this [characters] is a text: it wraps (see :func:`table`)."""
+
+
 def table(header: Sequence[str], rows: Iterable[Sequence[object]], *, row_classes: Iterable[str] | None = None,
           numeric: Iterable[int] = (), table_id: str | None = None, compact: bool = False) -> Raw:
-    """A table; ``numeric`` column indices are right-aligned; ``row_classes`` one class per row ("" none);
+    """A table; ``numeric`` column indices are right-aligned and kept on one line, unless a cell holds a
+    text longer than :data:`LONG_CELL` characters (a measured cause, a message), which wraps left-aligned
+    instead of pushing every other column off the page; ``row_classes`` one class per row ("" none);
     ``compact``: as wide as its content, not the page."""
     nums = set(numeric)
     classes = list(row_classes) if row_classes is not None else None
@@ -99,8 +106,8 @@ def table(header: Sequence[str], rows: Iterable[Sequence[object]], *, row_classe
     body = []
     for i, row in enumerate(rows):
         cls = classes[i] if classes is not None and i < len(classes) else ""
-        cells = "".join(f'<td class="num">{esc(c)}</td>' if j in nums else f"<td>{esc(c)}</td>"
-                        for j, c in enumerate(row))
+        cells = "".join(f'<td class="{"text" if len(str(c)) > LONG_CELL else "num"}">{esc(c)}</td>' if j in nums
+                        else f"<td>{esc(c)}</td>" for j, c in enumerate(row))
         body.append(f'<tr class="{esc(cls)}">{cells}</tr>' if cls else f"<tr>{cells}</tr>")
     ident = f' id="{esc(table_id)}"' if table_id else ""
     ident += ' class="compact"' if compact else ""

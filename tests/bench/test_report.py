@@ -35,7 +35,8 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, RunResult]:
                               progress=False),
         # 500 Hz with one sample of delay goes unstable: the controller trips, the run fails
         "fail": run_procedure("levitation", tmp / "fail", overrides=["level=mil", "levitation.hold_s=0.5",
-                                                                      "control.rate_hz=500"], progress=False),
+                                                                      "control.rate_hz=500",
+                                                                      "control.allow_unstable=true"], progress=False),
     }
 
 
@@ -120,7 +121,21 @@ def test_the_report_loads_in_a_real_browser(runs: dict[str, RunResult], tmp_path
             pngs = sorted(p.name for p in (result.out_dir / "figures").glob("*.png"))
             assert sorted(src.removeprefix("figures/") for src, _, _ in images) == pngs
             assert all(w > 0 and h > 0 for _, w, h in images), images
+            # (a long text in the value column, e.g. a fault's cause, wraps: no column is pushed off the page)
+            assert page.evaluate("document.querySelector('#verdict-table').scrollWidth <= "
+                                 "document.querySelector('#verdict-table').parentElement.clientWidth + 1")
             badge = page.evaluate("getComputedStyle(document.querySelector('h1 .badge')).backgroundColor")
             assert badge == ("rgb(26, 127, 55)" if result.outcome == "PASS" else "rgb(207, 34, 46)")
             page.screenshot(shots / f"report-{key}.png")
             assert (shots / f"report-{key}.png").stat().st_size > 20_000
+
+
+def test_a_long_text_in_a_numeric_column_wraps_instead_of_widening_the_table() -> None:
+    """A measured cause of 190 characters sat in the right-aligned, unwrapped value column and pushed the
+    limits, margins and outcomes off the page (fault-coil-trip's report)."""
+    from bench.html import LONG_CELL, table
+
+    cause = "gap error +2.67 mm at left magnet #4: roll error -3.36 mrad beyond 3.17 mrad, the instability limit"
+    html = str(table(("measurement", "value"), [("cause", cause), ("peak_current_a", "2.601 A")], numeric=[1]))
+    assert len(cause) > LONG_CELL
+    assert f'<td class="text">{cause}</td>' in html and '<td class="num">2.601 A</td>' in html
