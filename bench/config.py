@@ -340,6 +340,8 @@ class EmsConfig:
     roa_max_mm: float = field(default=10.0, metadata=_rng(0.0, 10.9, doc="region of attraction: highest offset"))
     roa_step_mm: float = field(default=1.0, metadata=_rng(0.1, 20.0, doc="region of attraction: grid step"))
     roa_run_s: float = field(default=1.0, metadata=_rng(0.05, 10.0, doc="region of attraction: run per point"))
+    release_offset_mm: float = field(default=6.0, metadata=_rng(-27.0, 10.9, doc=(
+        "ems-release: the initial offset from z0 the magnet is released at (negative: nearer the rail)")))
 
 
 @dataclass(frozen=True)

@@ -14,6 +14,7 @@ from procedures import (
     ems_initial_gap,
     ems_mass_step,
     ems_rail_bump,
+    ems_release,
     fault_bus_silent,
     fault_coil_trip,
     fault_controller_crash,
@@ -48,7 +49,7 @@ def _from_module(module: Any) -> Procedure:
 
 PROCEDURES: Mapping[str, Procedure] = MappingProxyType(
     {p.name: p for p in map(_from_module, (levitation, travel, eccentric_load, ems_initial_gap, ems_mass_step,
-                                         ems_rail_bump, ems_compare, fault_sensor_loss, fault_coil_trip,
+                                         ems_rail_bump, ems_compare, ems_release, fault_sensor_loss, fault_coil_trip,
                                          fault_controller_crash, fault_bus_silent, fault_injection))})
 
 
