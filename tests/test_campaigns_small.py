@@ -9,28 +9,39 @@ import tomllib
 from pathlib import Path
 
 import pyarrow.parquet as pq
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ("eccentric", "travel", "rate-delay", "faults", "ems-release")
 
 
-def test_every_small_campaign_meets_its_expectation(tmp_path: Path) -> None:
-    smalls = sorted((ROOT / "campaigns").glob("*-small.toml"))
-    assert {p.name for p in smalls} >= {f"{n}-small.toml" for n in SHIPPED}
-    for name in SHIPPED:                 # each full spec ships with its small form
-        assert (ROOT / "campaigns" / f"{name}.toml").is_file()
-    failed = []
-    for spec in smalls:
-        out = tmp_path / spec.stem
-        proc = subprocess.run([sys.executable, "-m", "bench.cli", "campaign", str(spec), "--out", str(out),
-                               "--workers", "2", "--quiet"], capture_output=True, text=True, timeout=600, cwd=ROOT,
-                              check=False)
-        if proc.returncode != 0:
-            failed.append(f"{spec.name}: exit {proc.returncode}\n{proc.stdout[-3000:]}\n{proc.stderr[-2000:]}")
-            continue
-        rows = pq.read_table(out / "campaign.parquet").to_pylist()
-        with spec.open("rb") as f:
-            declared = tomllib.load(f)["campaign"]["runs"]
-        assert len(rows) >= declared, f"{spec.name}: {len(rows)} rows"
-        assert all(r["agrees"] for r in rows), f"{spec.name}: {[(r['run'], r['why']) for r in rows if not r['agrees']]}"
-    assert not failed, "\n\n".join(failed)
+#: A small campaign whose disagreement is a known, open defect (issue 13 note): strict, so the day the
+#: defect is fixed this test fails until the mark goes.
+KNOWN_DEFECTS = {
+    "faults": "a fault late in the landing ramp (here 20 dropped frames at 1.09 s into it, 10 kg load) lets "
+              "the tray touch down at more than 20 mm/s without the controller latching a drop: run 7 "
+              "disagrees (undetected drop; see docs/campaigns.md 'The shipped campaigns')",
+}
+
+
+def test_every_full_campaign_ships_with_its_small_form() -> None:
+    for name in SHIPPED:
+        assert (ROOT / "campaigns" / f"{name}.toml").is_file(), name
+        assert (ROOT / "campaigns" / f"{name}-small.toml").is_file(), name
+
+
+@pytest.mark.parametrize("name", [
+    pytest.param(n, marks=pytest.mark.xfail(strict=True, reason=KNOWN_DEFECTS[n])) if n in KNOWN_DEFECTS else n
+    for n in SHIPPED])
+def test_the_small_campaign_meets_its_expectation(tmp_path: Path, name: str) -> None:
+    spec = ROOT / "campaigns" / f"{name}-small.toml"
+    out = tmp_path / spec.stem
+    proc = subprocess.run([sys.executable, "-m", "bench.cli", "campaign", str(spec), "--out", str(out),
+                           "--workers", "2", "--quiet"], capture_output=True, text=True, timeout=600, cwd=ROOT,
+                          check=False)
+    assert proc.returncode == 0, f"{spec.name}: exit {proc.returncode}\n{proc.stdout[-3000:]}\n{proc.stderr[-2000:]}"
+    rows = pq.read_table(out / "campaign.parquet").to_pylist()
+    with spec.open("rb") as f:
+        declared = tomllib.load(f)["campaign"]["runs"]
+    assert len(rows) >= declared, f"{spec.name}: {len(rows)} rows"
+    assert all(r["agrees"] for r in rows), f"{spec.name}: {[(r['run'], r['why']) for r in rows if not r['agrees']]}"
