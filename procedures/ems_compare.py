@@ -62,18 +62,26 @@ def roa_boundary(captured: Callable[[float], bool], sign: float, start_mm: float
     evaluated offset -> captured). NaN if ``start_mm`` itself is not captured."""
     seen: dict[float, bool] = {}
 
+    def at(x: float) -> float:
+        """Offsets on a 1 nm grid: what is evaluated, stored and returned is one and the same number (a
+        walk of 18 steps of 0.1 from -0.2 gives -2.0000000000000013, evaluated as -2.0 but returned as
+        itself: just outside a boundary at -2.0)."""
+        return round(x, 6)
+
     def ok(x: float) -> bool:
-        key = round(x, 6)
+        key = at(x)
         if key not in seen:
             seen[key] = captured(key)
         return seen[key]
+
+    start_mm, edge_mm, stop_mm = at(start_mm), at(edge_mm), at(stop_mm)
 
     if not ok(start_mm):
         return float("nan"), False, seen
     inside, x = start_mm, start_mm
     limit = edge_mm
     while True:
-        nxt = x + sign * step_mm
+        nxt = at(x + sign * step_mm)
         if sign * (nxt - limit) > 0:
             if limit == stop_mm:
                 if sign * (x - stop_mm) < 0 and ok(stop_mm):
@@ -94,7 +102,7 @@ def roa_boundary(captured: Callable[[float], bool], sign: float, start_mm: float
     if outside is None:
         return inside, False, seen
     while abs(outside - inside) > resolution_mm:
-        mid = 0.5 * (inside + outside)
+        mid = at(0.5 * (inside + outside))
         if ok(mid):
             inside = mid
         else:

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import math
 
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from procedures.ems_compare import ROA_RESOLUTION_MM, roa_boundary
@@ -14,6 +14,8 @@ STOP_LO, STOP_HI = -27.03, 10.97
 
 
 @settings(max_examples=30, deadline=None)
+@example(lo=-2.0, hi=1.0, step=0.1, edge_lo=-1.0, edge_hi=1.0)     # (a walk's float sum just past the boundary)
+@example(lo=-25.0, hi=1.0, step=0.1, edge_lo=-25.0, edge_hi=1.0)   # (a long walk in small steps)
 @given(lo=st.floats(-30.0, -0.25), hi=st.floats(0.25, 12.0), step=st.floats(0.1, 20.0),
        edge_lo=st.floats(-27.0, -0.2), edge_hi=st.floats(0.2, 10.9))
 def test_boundary_within_resolution_of_the_true_one_and_never_the_grid_edge(
@@ -30,7 +32,10 @@ def test_boundary_within_resolution_of_the_true_one_and_never_the_grid_edge(
         assert captured(bound)
         assert 0 <= sign * (true - bound) <= ROA_RESOLUTION_MM + 1e-9, (true, bound)
         assert not captured(bound + sign * (ROA_RESOLUTION_MM + 1e-6))
-        assert len(seen) < 250
+        # (a walk in ``step`` from the start to the boundary (on past the edge while captured), one step
+        # beyond, then a bisection of that step to the resolution)
+        walk = math.ceil(abs(bound - sign * 0.2) / step) + 2
+        assert len(seen) <= walk + math.ceil(math.log2(max(step, ROA_RESOLUTION_MM) / ROA_RESOLUTION_MM)) + 2
 
 
 def test_not_captured_at_the_start_is_nan() -> None:
