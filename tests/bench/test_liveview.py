@@ -167,10 +167,18 @@ def test_the_served_viewer_loads_in_a_browser_and_shows_the_recording(tmp_path: 
             assert title.encode() in state, title
         assert b"Tray over the track" in state and b"Events" in state
         saved = tmp_path / "from-browser.rrd"
-        saved.write_bytes(bytes(b.evaluate("Array.from(window._handle.save_recording())", timeout_s=120)))
+        paths = [path for ents in ENTITIES.values() for path, *_ in ents]
+        # (the time cursor follows the first entity to arrive: the others may still be on their way; what
+        # the viewer holds is read back until every entity is whole, or the deadline says it never will be)
+        deadline = time.monotonic() + 120
+        while True:
+            saved.write_bytes(bytes(b.evaluate("Array.from(window._handle.save_recording())", timeout_s=120)))
+            counts = read_recording_counts(saved)
+            if all(counts.get(p) == 1500 for p in paths) or time.monotonic() > deadline:
+                break
+            time.sleep(2.0)
         time.sleep(2.0)                                    # (let it draw a few frames after ingesting)
         shot = b.screenshot(tmp_path / "viewer.png", full_page=False)
-    counts = read_recording_counts(saved)
     for ents in ENTITIES.values():
         for path, *_ in ents:
             assert counts.get(path) == 1500, path
