@@ -41,6 +41,7 @@ from typing import Any, TextIO
 
 from bench.campaign_spec import CampaignSpec, Keep, RunPlan, SpecError, load_spec, plan
 from bench.config import BenchConfig
+from bench.stop_signal import StopSignal, note_from_handler
 
 EXIT_OK, EXIT_DISAGREE, EXIT_SPEC = 0, 1, 2
 CAMPAIGN_JSON = "campaign.json"
@@ -362,20 +363,19 @@ class _Interrupt:
     """First Ctrl-C: submit no more runs, let those in flight finish. Second: stop now."""
 
     def __init__(self, stream: TextIO) -> None:
-        self.stop = threading.Event()
-        self.now = threading.Event()
+        self.stop = StopSignal()     # (set in a signal handler: lock-free, see bench.stop_signal)
+        self.now = StopSignal()
         self.stream = stream
         self.in_flight: Callable[[], int] = lambda: 0
 
     def __call__(self, signum: int, frame: Any) -> None:
         if not self.stop.is_set():
             self.stop.set()
-            print(f"\n[campaign] Ctrl-C: no new runs; waiting for the {self.in_flight()} in flight "
-                  f"(Ctrl-C again stops them now; a re-run with the same --out resumes)", file=self.stream,
-                  flush=True)
+            note_from_handler(self.stream, f"\n[campaign] Ctrl-C: no new runs; waiting for the {self.in_flight()} "
+                              "in flight (Ctrl-C again stops them now; a re-run with the same --out resumes)\n")
         else:
             self.now.set()
-            print("\n[campaign] Ctrl-C again: stopping the workers now", file=self.stream, flush=True)
+            note_from_handler(self.stream, "\n[campaign] Ctrl-C again: stopping the workers now\n")
 
     @contextlib.contextmanager
     def installed(self) -> Iterator[None]:

@@ -32,6 +32,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 from bench.config import TelemetryConfig
 from bench.errors import BenchError
+from bench.stop_signal import StopFlag
 from bench.telemetry import (
     USERNAME,
     CommandRefused,
@@ -350,7 +351,7 @@ class CommandServer:
         self.lock = threading.RLock()
         self.handled = 0
         self.refused = 0
-        self._shutdown: threading.Event | None = None
+        self._shutdown: StopFlag | None = None
         self._closed: str | None = None
         tcfg = telemetry.cfg
         self.verified = authenticates(tcfg)     # the key's user is checked by the endpoint's access control
@@ -362,7 +363,7 @@ class CommandServer:
         telemetry.serve("bench/schema", lambda *_: (True, encode_json(schema_document())), blocking=False)
         telemetry.serve("bench/access/**", self._on_access, blocking=False)
 
-    def allow_shutdown(self, stop: threading.Event) -> None:
+    def allow_shutdown(self, stop: StopFlag) -> None:
         """``shutdown`` sets ``stop`` (only ``maglev-bench up`` offers it; a procedure run refuses it)."""
         self._shutdown = stop
 

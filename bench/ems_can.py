@@ -21,7 +21,6 @@ import argparse
 import contextlib
 import json
 import queue
-import signal
 import sys
 import threading
 import time
@@ -29,7 +28,7 @@ import uuid
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, replace
 from pathlib import Path
-from types import FrameType, TracebackType
+from types import TracebackType
 from typing import Any
 
 import can
@@ -39,6 +38,7 @@ from bench.config import BenchConfig, config_to_dict, load_config
 from bench.ems_bench import EmsTrace, ems_controller_params, ems_emulator_params
 from bench.orchestrator import BenchError, BenchProcessError, BenchStartError, _Child
 from bench.records import RowWriter, atomic_write_json, read_rows
+from bench.stop_signal import StopFlag, StopSignal, stop_on
 from controller.ems import DesignKind, EmsController
 from controller.ems_node import EmsControllerNode
 from drivers.codec import FrameError
@@ -124,7 +124,7 @@ class EmsPlantHost:
         self.bus.send(self.codec.encode(EmsStatus(EmsNode.DRIVER, NodeState.OPERATIONAL,
                                                   int(self.emulator.fault_bits), seq, n)))
 
-    def run(self, stop: threading.Event) -> None:
+    def run(self, stop: StopFlag) -> None:
         try:
             while not stop.is_set():
                 msg = self.bus.recv(timeout=0.02)
@@ -209,7 +209,7 @@ class EmsControllerLoop:
         self.bus.send(self.codec.encode(EmsStatus(EmsNode.CONTROLLER, NodeState.OPERATIONAL, 0,
                                                   int(time.monotonic() * 10), self.n)))
 
-    def run(self, stop: threading.Event) -> None:
+    def run(self, stop: StopFlag) -> None:
         try:
             while not stop.is_set() and not self._stop_requested:
                 now = time.monotonic()
@@ -445,12 +445,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = ap.parse_args(argv)
     spec: dict[str, Any] = json.loads(args.spec.read_text())
     cfg = load_config(base=spec["config"])
-    stop = threading.Event()
-
-    def on_term(signum: int, frame: FrameType | None) -> None:
-        stop.set()
-
-    signal.signal(signal.SIGTERM, on_term)
+    stop = StopSignal()
+    stop_on(stop)
     bus = open_bus(BusConfig(interface=cfg.bus.interface, channel=cfg.bus.channel, token_file=cfg.bus.hub_token_file))
     try:
         if args.role == "plant":

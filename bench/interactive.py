@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING, Any, TextIO
 from bench.command_plane import BenchClient, CommandError, parse_command
 from bench.config import BenchConfig, TelemetryConfig
 from bench.records import atomic_write_json, claim_run_dir
+from bench.stop_signal import StopFlag, StopSignal, stop_on
 from bench.telemetry import AuthRefused, CommandRefused, NoBench, Telemetry, TelemetryError, endpoint
 
 if TYPE_CHECKING:
@@ -34,7 +35,7 @@ GONE_CHECK_S = 1.0
 
 
 def up(cfg: BenchConfig, out_dir: Path | str, *, pace: str = "realtime", stream: TextIO | None = None,
-       ready: threading.Event | None = None, stop: threading.Event | None = None) -> int:
+       ready: threading.Event | None = None, stop: StopFlag | None = None) -> int:
     """Run a bench until stopped (see the module docstring). ``ready``/``stop`` let a test drive it."""
     # (imported here: the bench's modules take seconds to import, which `cmd` and `watch` do not need)
     from bench.orchestrator import BenchError, CanBench
@@ -46,9 +47,10 @@ def up(cfg: BenchConfig, out_dir: Path | str, *, pace: str = "realtime", stream:
         raise BenchError("up needs the telemetry plane for its commands: set telemetry.enabled=true")
     if pace not in ("realtime", "manual"):
         raise BenchError(f"pace {pace!r}: expected 'realtime' or 'manual'")
-    stop = stop if stop is not None else threading.Event()
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    if stop is None:
+        own_stop = StopSignal()          # SIGTERM lands the tray and stops the bench, as Ctrl-C does
+        stop_on(own_stop)
+        stop = own_stop
     run_dir = claim_run_dir(out_dir, {"command": "up"})
     bench = CanBench(cfg, run_dir)
     main_thread = threading.current_thread() is threading.main_thread()

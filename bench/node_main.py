@@ -5,8 +5,6 @@ from __future__ import annotations
 import argparse
 import gc
 import json
-import signal
-import threading
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Protocol
@@ -16,13 +14,14 @@ import can
 from bench.config import BenchConfig, load_config
 from bench.rt import apply_policy
 from bench.startup import add_wait_go, wait_for_go
+from bench.stop_signal import StopFlag, StopSignal, stop_on
 from bench.telemetry import ProcessTelemetry, RowKind, Telemetry, TelemetryError, endpoint
 from drivers.codec import TrayCodec
 from drivers.transport import BusConfig, open_bus
 
 
 class Servable(Protocol):
-    def run(self, stop: threading.Event) -> None: ...
+    def run(self, stop: StopFlag) -> None: ...
 
 
 def node_main(argv: Sequence[str] | None, *, prog: str, record: str, telemetry_kind: RowKind,
@@ -57,8 +56,8 @@ def node_main(argv: Sequence[str] | None, *, prog: str, record: str, telemetry_k
         telemetry = ProcessTelemetry(session, telemetry_kind)
     bus = open_bus(BusConfig(interface=cfg.bus.interface, channel=cfg.bus.channel, token_file=cfg.bus.hub_token_file))
     try:
-        stop = threading.Event()
-        signal.signal(signal.SIGTERM, lambda *_: stop.set())   # the orchestrator's stop: finish cleanly
+        stop = StopSignal()
+        stop_on(stop)          # SIGTERM, the orchestrator's stop (or the parent-death signal): finish cleanly
         node = build(cfg, bus, codec, args.out, telemetry)
         policy = apply_policy(cfg, "controller" if telemetry_kind == "controller" else "plant")
         if policy is not None:

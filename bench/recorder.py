@@ -21,7 +21,6 @@ import json
 import math
 import os
 import queue
-import signal
 import socket
 import subprocess
 import sys
@@ -41,6 +40,7 @@ from bench.config import BenchConfig, TelemetryConfig, load_config
 from bench.params import plant_params
 from bench.records import write_cpu_report
 from bench.startup import add_wait_go, wait_for_go
+from bench.stop_signal import StopFlag, StopSignal, stop_on
 from bench.telemetry_schema import BATCH_TOPICS, PayloadError, decode_batch, decode_json, encode_json
 from bench.trace import N_MAGNETS
 from controller.statemachine import State
@@ -614,7 +614,7 @@ class Recorder:
         return True, encode_json({"ok": True, "samples": self.recording.samples, "missing_eos": missing,
                                   "bad_payloads": self.bad_payloads, "path": str(self.recording.path)})
 
-    def run(self, stop: threading.Event) -> None:
+    def run(self, stop: StopFlag) -> None:
         try:
             while not (stop.is_set() or self._finish.is_set()):
                 self._finish.wait(FLUSH_S)      # (a finish request ends the wait at once)
@@ -672,8 +672,8 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     cfg = load_config(base=json.loads(args.config.read_text()))
     tc = cfg.telemetry
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    stop = StopSignal()
+    stop_on(stop)
     recorder = Recorder(cfg, args.out, endpoint(tc.listen_host, tc.listen_port))
     with contextlib.suppress(KeyboardInterrupt):
         recorder.run(stop)

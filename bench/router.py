@@ -14,12 +14,11 @@ router that listens beyond loopback must authenticate. It runs until SIGTERM or 
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
-import threading
 from collections.abc import Sequence
 
 from bench.config import ConfigError, load_config
+from bench.stop_signal import StopSignal, stop_on
 from bench.telemetry import LOOPBACK_HOSTS, Telemetry, TelemetryError, authenticates
 
 EXIT_OK, EXIT_USAGE = 0, 2
@@ -53,8 +52,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if why is not None:
         print(f"bench.router: {why}", file=sys.stderr)
         return EXIT_USAGE
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    stop = StopSignal()
+    stop_on(stop)
     try:
         router = Telemetry(tcfg, "router", args.listen, "router", announce=False)
     except TelemetryError as exc:

@@ -54,6 +54,7 @@ from bench.records import (
     release_reserve,
 )
 from bench.report import REPORT_NAME
+from bench.stop_signal import note_from_handler
 from bench.trace import Trace
 from procedures import Procedure, get_procedure
 from procedures.common import ProcedureError, make_loop_timing_phase, make_stability_phase
@@ -512,8 +513,8 @@ def _one_ctrl_c(name: str) -> Callable[[], None]:
         for sig in ABORT_SIGNALS:
             signal.signal(sig, signal.SIG_IGN)
         what = "Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name
-        print(f"\n[{name}] {what}: aborting; the tray lands and the record is written (further Ctrl-C are "
-              f"ignored until then)", file=sys.stderr, flush=True)
+        note_from_handler(sys.stderr, f"\n[{name}] {what}: aborting; the tray lands and the record is written "
+                          "(further Ctrl-C are ignored until then)\n")
         htf.Test.handle_sig_int(signal.SIGINT, frame)
 
     for sig in ABORT_SIGNALS:

@@ -22,7 +22,6 @@ import contextlib
 import gc
 import json
 import sys
-import threading
 import time
 from collections import deque
 from pathlib import Path
@@ -34,6 +33,7 @@ from bench.framelog import FrameLog
 from bench.node_main import node_main
 from bench.params import controller_params, plant_params
 from bench.records import CONTROLLER_ROW, RowWriter, write_counts, write_cpu_report
+from bench.stop_signal import StopFlag
 from bench.telemetry import ProcessTelemetry
 from controller.node import ControllerNode
 from controller.statemachine import State, TransitionError
@@ -337,7 +337,7 @@ class ControllerLoop:
             msg = self._recv(0)
         self._apply_requests()
 
-    def run(self, stop: threading.Event) -> None:
+    def run(self, stop: StopFlag) -> None:
         next_wall = time.monotonic()
         spin_s = self.cfg.rt.spin_s
         # (A bench process runs this with automatic garbage collection off, see bench/node_main.py; the

@@ -14,7 +14,6 @@ import contextlib
 import gc
 import math
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -25,6 +24,7 @@ from bench.config import BenchConfig
 from bench.node_main import node_main
 from bench.params import emulator_params
 from bench.records import PLANT_ROW, RowWriter, atomic_write_json, write_counts, write_cpu_report
+from bench.stop_signal import StopFlag
 from bench.telemetry import ProcessTelemetry
 from drivers.codec import FrameError, FrameValueError, TrayCodec
 from drivers.frames import (
@@ -243,7 +243,7 @@ class EmulatorHost:
         for node, state, fault in states:
             self.bus.send(self.codec.encode(Heartbeat(node, state, fault, seq)))
 
-    def run(self, stop: threading.Event) -> None:
+    def run(self, stop: StopFlag) -> None:
         """Serve until ``stop`` is set; flushes the record on the way out. (A bench process runs this with
         automatic garbage collection off, see bench/node_main.py; the young generation is collected when
         idle.)"""

@@ -10,6 +10,7 @@ into the final record (outcome KILLED) from the rows the processes wrote.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -95,6 +96,13 @@ def test_a_killed_orchestrator_leaves_no_process_and_a_record_that_says_so(tmp_p
         owner = read_owner(out)
         registered = owner.get("processes") or {}
         assert owner["pid"] == proc.pid and {"plant-emulator", "controller", "recorder", "hub"} <= set(registered)
+        # More SIGTERMs on top of the parent-death one, as a user's `kill` (or a second stop) sends them: a
+        # handler signalled inside its own stop once hung the plant emulator for ever (bench.stop_signal)
+        for _ in range(3):
+            for p in registered.values():
+                if process_alive(p["pid"], p["start_ticks"]):
+                    with contextlib.suppress(ProcessLookupError):
+                        os.kill(p["pid"], signal.SIGTERM)
         deadline = time.monotonic() + SURVIVOR_WAIT_S
         while True:
             alive = {n: p["pid"] for n, p in registered.items() if process_alive(p["pid"], p["start_ticks"])}
