@@ -59,7 +59,7 @@ CAMPAIGN_KEYS = ("procedure", "runs", "seed", "seed_key", "keep", "workers", "sc
 TOP_KEYS = ("campaign", "set", "vary", "derive", "expect")
 EXPECT_KEYS = ("outcome", "reason", "measurements", "case")
 CASE_KEYS = ("when", "outcome", "reason", "measurements")
-CHECK_KEYS = ("min", "max", "equals")
+CHECK_KEYS = ("min", "max", "equals", "one_of")
 KEEP_MODES = ("disagreeing", "all", "none")
 MAX_RUNS = 100_000
 MAX_PROBLEMS = 12
@@ -280,12 +280,14 @@ def _vary_tables(data: Mapping[str, Any], prefix: str, problems: list[str]) -> l
 
 @dataclass(frozen=True)
 class Check:
-    """A measurement within bounds: ``min``/``max`` (numbers or expressions), or ``equals`` a value."""
+    """A measurement within bounds: ``min``/``max`` (numbers or expressions), ``equals`` a value, or
+    ``one_of`` a list of values."""
 
     name: str
     lo: float | Expr | None = None
     hi: float | Expr | None = None
     equals: Any = None
+    one_of: tuple[Any, ...] | None = None
 
     def exprs(self) -> list[Expr]:
         return [b for b in (self.lo, self.hi) if isinstance(b, Expr)]
@@ -297,6 +299,9 @@ class Check:
             return f"{self.name} not measured"
         if self.equals is not None:
             return None if value == self.equals else f"{self.name} = {_fmt(value)}, expected {self.equals!r}"
+        if self.one_of is not None:
+            return None if value in self.one_of else (f"{self.name} = {_fmt(value)}, expected one of "
+                                                      f"{', '.join(repr(v) for v in self.one_of)}")
         if not _is_num(value) and not (isinstance(value, float) and math.isinf(value)):
             return f"{self.name} = {value!r} is not a number"
         lo = self.lo.evaluate(env) if isinstance(self.lo, Expr) else self.lo
@@ -310,6 +315,8 @@ class Check:
     def describe(self) -> str:
         if self.equals is not None:
             return f"{self.name} == {self.equals!r}"
+        if self.one_of is not None:
+            return f"{self.name} in [{', '.join(repr(v) for v in self.one_of)}]"
         if self.lo is not None and self.hi is not None:
             return f"{_fmt(self.lo)} <= {self.name} <= {_fmt(self.hi)}"
         return f"{self.name} >= {_fmt(self.lo)}" if self.lo is not None else f"{self.name} <= {_fmt(self.hi)}"
@@ -418,11 +425,18 @@ def _parse_checks(table: Any, where: str, problems: list[str]) -> tuple[Check, .
             else:
                 problems.append(f"{w}.{k} = {b!r}: expected a number or an expression string")
                 bounds.append(None)
-        if "equals" in spec and ("min" in spec or "max" in spec):
-            problems.append(f"{w}: 'equals' excludes 'min'/'max'")
+        exclusive = [k for k in ("equals", "one_of") if k in spec]
+        if exclusive and ("min" in spec or "max" in spec or len(exclusive) > 1):
+            others = ", ".join(repr(k) for k in CHECK_KEYS if k != exclusive[0])
+            problems.append(f"{w}: '{exclusive[0]}' excludes {others}")
+        one_of = spec.get("one_of")
+        if one_of is not None and (not isinstance(one_of, list) or not one_of):
+            problems.append(f"{w}.one_of = {one_of!r}: expected a non-empty list of values")
+            one_of = None
         if not any(k in spec for k in CHECK_KEYS):
-            problems.append(f"{w}: expected min, max or equals")
-        checks.append(Check(name, bounds[0], bounds[1], spec.get("equals")))
+            problems.append(f"{w}: expected min, max, equals or one_of")
+        checks.append(Check(name, bounds[0], bounds[1], spec.get("equals"),
+                            tuple(one_of) if one_of is not None else None))
     return tuple(checks)
 
 

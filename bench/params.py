@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 from typing import TYPE_CHECKING
 
@@ -111,6 +112,27 @@ def lift_refusal(cfg: BenchConfig, params: ControllerParams | None = None,
     return (f"refusing to lift: {why}; {', '.join(hints)} (set control.allow_unstable = true to lift anyway)")
 
 
+#: The landing ramp's drop detection at the least [m/s]: two measured gaps opening faster than this are a
+#: fall, not a landing. Measured at MIL (default noise): a controlled landing opens a gap at 5.5 mm/s bare,
+#: 14 mm/s at most with 30 kg at (0.3, 0.3) m; a driver side tripping 1.15 s into the 1.5 s ramp (0.48 mm
+#: above the pads) opens its gaps at 20, 40, 56, 75, 95 mm/s in the five periods before its touch-down.
+DROP_SPEED_FLOOR_M_S = 0.04
+#: Standard deviations of the PD's filtered derivative that sensor noise alone puts on a gap's speed.
+DROP_SPEED_NOISE_SIGMAS = 6.0
+
+
+def drop_speed(cfg: BenchConfig) -> float:
+    """The landing ramp's drop speed [m/s]: ``DROP_SPEED_FLOOR_M_S``, or ``DROP_SPEED_NOISE_SIGMAS`` times
+    the noise of the PD's filtered derivative where the gap sensors are noisier. The filter
+    d_k = (1 - beta) d_k-1 + beta (n_k - n_k-1) / dt driven by white noise n of rms s has the impulse
+    response beta / dt (1, -beta, -beta (1 - beta), ...), whose squares sum to 2 / (2 - beta): rms
+    (s / dt) beta sqrt(2 / (2 - beta)), exactly (1.5 mm/s at 2 um, 1 kHz and 150 Hz; 73 mm/s at 100 um)."""
+    dt = 1.0 / cfg.control.rate_hz
+    beta = -math.expm1(-2 * math.pi * cfg.controller.derivative_cutoff_hz * dt)
+    sigma = cfg.sensors.noise_um * 1e-6 / dt * beta * math.sqrt(2 / (2 - beta))
+    return max(DROP_SPEED_FLOOR_M_S, DROP_SPEED_NOISE_SIGMAS * sigma)
+
+
 def trip_envelope(cfg: BenchConfig, params: ControllerParams | None = None) -> TripEnvelope:
     """The instability trip's envelope from the model (``controller.stability.error_envelope``): the pose
     errors a load up to ``controller.trip_load_kg`` anywhere on the tray and the ramps cause about hover,
@@ -134,13 +156,14 @@ def trip_envelope(cfg: BenchConfig, params: ControllerParams | None = None) -> T
                                      gap_ref_m=plant.gap_nom_m, ramp_s=c.lift_duration_s)
                       for x in (0.0, pitch / 4, pitch / 2)], axis=0)
     except StabilityError:          # (no hover point even without a load: the lift is refused anyway)
-        return TripEnvelope(min_gap_m=c.trip_min_gap_m, reaction_s=reaction, load_mass_kg=c.trip_load_kg)
+        return TripEnvelope(min_gap_m=c.trip_min_gap_m, reaction_s=reaction, drop_speed_m_s=drop_speed(cfg),
+                            load_mass_kg=c.trip_load_kg)
     b = (cfg.sensors.bias_um + 5 * cfg.sensors.noise_um) * 1e-6
     dx = np.array([-0.375, -0.125, 0.125, 0.375]) * plant.length_m
     sensor = np.array([b, b / max(abs(y) for y in plant.magnet_y_m), b * np.sum(np.abs(dx)) / np.sum(dx**2)])
     heave, roll, pitch = (env * c.trip_margin + sensor).tolist()
     return TripEnvelope(heave_m=heave, roll_rad=roll, pitch_rad=pitch, min_gap_m=c.trip_min_gap_m,
-                        reaction_s=reaction, load_mass_kg=c.trip_load_kg)
+                        reaction_s=reaction, drop_speed_m_s=drop_speed(cfg), load_mass_kg=c.trip_load_kg)
 
 
 def emulator_params(cfg: BenchConfig) -> EmulatorParams:

@@ -492,12 +492,13 @@ def worst_error(error: np.ndarray, active: np.ndarray) -> int:
 # The controller's per-magnet state lives in two arrays it owns, one row per quantity (index = magnet):
 # ``fw`` (float64) and ``bw`` (boolean). The rows, and the entries of the parameter vector ``pv``:
 (F_MX, F_MY, F_SIDE, F_GAP, F_DX, F_DZ, F_ERROR, F_BIAS, F_FEEDBACK, F_COMMAND, F_GATE, F_LOCAL, F_PD_E_PREV,
- F_PD_D) = range(14)
-N_FROWS = 14
+ F_PD_D, F_FB_HELD) = range(15)
+N_FROWS = 15
 """fw rows: magnet x [m], magnet y [m], side (+1 left, -1 right), the period's working gap [m] (NaN =
 no reading), dx = x_k - x_cg [m], dz = gap_nom - gap [m], gap error [m], bias current [A], feedback
 current [A], coil command [A], the plausibility gate's leaky count [-], the local integrators' current [A]
-(an input, used only with ``local``), the PD's previous error [m] and filtered derivative [m/s]."""
+(an input, used only with ``local``), the PD's previous error [m] and filtered derivative [m/s], the
+feedback current [A] of the magnet's last measured period (what a magnet on a predicted gap holds)."""
 B_GEOMETRIC, B_ACTIVE, B_MEASURED, B_VIRTUAL, B_MASKED, B_NEWLY, B_NONE, B_PD_WAS_ACTIVE = range(8)
 N_BROWS = 8
 """bw rows: under the tray (edge hysteresis), active (geometric with a reading), measured (active on a
@@ -673,12 +674,12 @@ def gate_sensors(gap: np.ndarray, dx: np.ndarray, dy: np.ndarray, gate: np.ndarr
     return worst if flag else -1
 
 
-@njit("Tuple((int64, float64, int64, int64, int64, boolean, int64, int64))(float64[::1], float64, boolean, boolean, "
-      "boolean, float64, float64[:, ::1], boolean[:, ::1], float64[::1], float64[::1], float64[:, ::1])",
-      cache=True, nogil=True)
+@njit("Tuple((int64, float64, int64, int64, int64, boolean, int64, int64, boolean))(float64[::1], float64, boolean, "
+      "boolean, boolean, boolean, float64, float64[:, ::1], boolean[:, ::1], float64[::1], float64[::1], "
+      "float64[:, ::1])", cache=True, nogil=True)
 def sense_period(gap_in: np.ndarray, x_cg: float, kf_on: bool, levitated: bool, has_prev: bool,
-                 gap_ref: float, fw: np.ndarray, bw: np.ndarray, pv: np.ndarray, x: np.ndarray,
-                 P: np.ndarray) -> tuple[int, float, int, int, int, bool, int, int]:
+                 ride_through: bool, gap_ref: float, fw: np.ndarray, bw: np.ndarray, pv: np.ndarray,
+                 x: np.ndarray, P: np.ndarray) -> tuple[int, float, int, int, int, bool, int, int, bool]:
     """The sensing half of a control period, in place on the controller's rows ``fw``/``bw`` (see
     F_*/B_*) and the Kalman state (x, P), as the reference path of
     :meth:`controller.tray_controller.TrayController.step`:
@@ -687,7 +688,9 @@ def sense_period(gap_in: np.ndarray, x_cg: float, kf_on: bool, levitated: bool, 
     the tray ``levitated``, a virtual gap (the prior's surface height) for a magnet under the tray
     (|dx| below the edge rule's off threshold, pv[P_VIRTUAL_HALF]) without a reading; the active set at
     x_cg [m] (edge hysteresis, :func:`active_set`); virtual gaps dropped again unless the real ones pin
-    the estimate (:func:`pose_observable`; in every levitated state, ramps included); the plausibility
+    the estimate (:func:`pose_observable`; in every levitated state, ramps included) or the controller
+    rides a short outage through on the prediction (``ride_through``: a whole side's sample frame missing
+    for a few periods must not switch that side off); the plausibility
     gate (:func:`gate_sensors`, levitated only; masks latch in B_MASKED): a sensor masked now, and this
     period's outlier, run on the predicted gap too while the rest pin the estimate (a masked one is
     dropped otherwise, an outlier stays measured); the Kalman update with the measured ones
@@ -696,7 +699,8 @@ def sense_period(gap_in: np.ndarray, x_cg: float, kf_on: bool, levitated: bool, 
     Returns (readings under the tray before the virtual/gate steps and the sum of their gaps [m] (for the
     last-gap memory), final active count, measured count, sensors masked now, virtual gaps in use, index
     of the largest measured |error| (:func:`worst_error`), readings of magnets outside the active set
-    (the plate is over them: one entering or leaving at the edge, between the on and off thresholds))."""
+    (the plate is over them: one entering or leaving at the edge, between the on and off thresholds),
+    whether virtual gaps were needed that the measured ones do not pin (kept only with ``ride_through``))."""
     n_all = gap_in.shape[0]
     gap, dx, dz, error = fw[F_GAP], fw[F_DX], fw[F_DZ], fw[F_ERROR]
     mx, my = fw[F_MX], fw[F_MY]
@@ -723,9 +727,11 @@ def sense_period(gap_in: np.ndarray, x_cg: float, kf_on: bool, levitated: bool, 
             n_measured += 1
         elif not active[k] and not masked[k] and math.isfinite(gap_in[k]):
             n_edge += 1
-    if n_virtual and not pose_observable(measured, dx, my, pv[P_MIN_EST]):
+    unpinned = n_virtual > 0 and not pose_observable(measured, dx, my, pv[P_MIN_EST])
+    if unpinned and not ride_through:
         # predicted gaps only while the real ones pin the estimate (in every levitated state: on the lift
-        # and landing ramps too, so the active set does not change when a ramp starts)
+        # and landing ramps too, so the active set does not change when a ramp starts), or for the
+        # ride-through of a short outage
         for k in range(n_all):
             if virtual[k]:
                 if active[k]:
@@ -768,7 +774,8 @@ def sense_period(gap_in: np.ndarray, x_cg: float, kf_on: bool, levitated: bool, 
         error[k] = gap[k] - gap_ref
     if levitated and n_measured >= 3 and kf_on:
         kf_update(x, P, dz, dx, my, measured, pv[P_R_VAR])
-    return n_first, gap_sum, n_active, n_measured, n_newly, n_virtual > 0, worst_error(error, measured), n_edge
+    return (n_first, gap_sum, n_active, n_measured, n_newly, n_virtual > 0, worst_error(error, measured), n_edge,
+            unpinned)
 
 
 @njit("int64(int64, boolean, boolean, boolean, boolean, int64, float64, float64, float64, float64, float64, "
@@ -788,7 +795,8 @@ def act_period(allocation: int, levitated: bool, on_virtual: bool, local: bool, 
     pv[P_QP_HEADROOM], warm-started from and updating the state block ``qp`` (N_QP_STATE)); the PD
     (:func:`pd_step`, state in rows F_PD_*, B_PD_WAS_ACTIVE; with every magnet inactive unless
     ``levitated``) plus F_LOCAL if ``local``; the clipped commands at coil scale ``scale``
-    (:func:`command_currents`), a magnet on a virtual gap (``on_virtual``) at its scaled bias only; 0 A
+    (:func:`command_currents`), a magnet on a virtual gap (``on_virtual``) at its scaled bias plus its held
+    feedback (F_FB_HELD, the PD running on measured magnets only, B_MEASURED); 0 A
     unless levitated. Then the delay line of applied commands (D = line.shape[0] slots of [command, bias]
     (rows L_*) and line_active; slot ``period`` mod D holds the oldest, written D periods ago; D = 0: no
     delay) and, with ``kf_on``, the Kalman predict with the command that acts over the next period
@@ -813,22 +821,35 @@ def act_period(allocation: int, levitated: bool, on_virtual: bool, local: bool, 
         triangular_bias(dx, fw[F_SIDE], active, force_n, pitch_force_n, roll_split, pv[P_LENGTH], gap_ref,
                         pv[P_K_MAG], bias)
     i_max = pv[P_I_MAX]
+    held = fw[F_FB_HELD]
     if levitated:
-        pd_step(fw[F_ERROR], active, fw[F_PD_E_PREV], fw[F_PD_D], bw[B_PD_WAS_ACTIVE], pv[P_PD_BETA], pv[P_PD_DT],
-                pv[P_KP], pv[P_KD], feedback)
+        # The PD on real readings only: a magnet on a predicted gap restarts its derivative when its reading
+        # returns (no step from the prediction to the reading, in the command or in the trip's speed).
+        measured = bw[B_MEASURED]
+        pd_step(fw[F_ERROR], measured, fw[F_PD_E_PREV], fw[F_PD_D], bw[B_PD_WAS_ACTIVE], pv[P_PD_BETA],
+                pv[P_PD_DT], pv[P_KP], pv[P_KD], feedback)
         if local:
             lc = fw[F_LOCAL]
             for k in range(n_all):
                 feedback[k] = feedback[k] + lc[k]
+        for k in range(n_all):
+            if measured[k]:
+                held[k] = feedback[k]
+            elif not active[k]:
+                held[k] = 0.0
         command_currents(bias, feedback, scale, active, i_max, command)
         if on_virtual:
-            # a magnet on a predicted gap: its share's current at that gap (force-neutral feed-forward)
+            # A magnet on a predicted gap: its share's current at that gap plus the feedback of its last
+            # reading, held (the load's share it carried: without it a side whose sample frame was lost
+            # sank onto its pads in 18 ms), no feedback on the prediction.
             virtual, gap = bw[B_VIRTUAL], fw[F_GAP]
             for k in range(n_all):
                 if active[k] and virtual[k]:
-                    v = bias[k] * scale * (gap[k] / gap_ref)
-                    command[k] = v if v < i_max else i_max
+                    v = (bias[k] + held[k]) * scale * (gap[k] / gap_ref)
+                    command[k] = 0.0 if v < 0.0 else (v if v < i_max else i_max)
     else:
+        for k in range(n_all):
+            held[k] = 0.0
         pd_step(fw[F_ERROR], bw[B_NONE], fw[F_PD_E_PREV], fw[F_PD_D], bw[B_PD_WAS_ACTIVE], pv[P_PD_BETA],
                 pv[P_PD_DT], pv[P_KP], pv[P_KD], feedback)
         for k in range(n_all):

@@ -101,11 +101,13 @@ class TripEnvelope:
     distance at its closing speed: reaction, then gravity alone; see kernels.stopping_gap)."""
     reaction_s: float = 2.5e-3
     """Command delay plus coil decay [s] before switching off takes effect."""
-    drop_speed_m_s: float = 0.1
-    """On the landing ramp (where a tray resting on its pads is explained): a measured gap error
-    opening faster than this [m/s] is the tray falling, not landing under control (measured at MIL: at
-    most 5.5 mm/s bare, 8.8 mm/s with 30 kg at a corner, 18 mm/s for the just unstable two-sample delay;
-    a side whose coils went off passes 100 mm/s ~10 ms after and reaches the pads at ~350 mm/s)."""
+    drop_speed_m_s: float = 0.04
+    """On the landing ramp (where a tray resting on its pads is explained): two measured gap errors
+    opening faster than this [m/s] are the tray falling, not landing under control (measured at MIL: at
+    most 5.5 mm/s bare, 14 mm/s with 30 kg at (0.3, 0.3) m, 18 mm/s for the just unstable two-sample
+    delay; a side whose driver trips 0.48 mm above the pads passes 40 mm/s 3 ms after, 3 ms before its
+    touch-down at 108 mm/s, where 100 mm/s saw it only after). ``bench.params.drop_speed`` raises it
+    above the sensors' noise."""
     load_mass_kg: float = 0.0
     """The heaviest load the envelope was computed for [kg] (for the message)."""
 
@@ -231,6 +233,7 @@ class TrayController:
         self.masked: set[int] = set()         # sensors the plausibility gate took out (until next levitate)
         self._x_invalid_since: float | None = None
         self._few_since: float | None = None
+        self._unpinned_since: float | None = None   # first period on predicted gaps the measured do not pin
         # The kernel path's per-magnet state (rows F_*/B_* of controller.kernels, see there): allocated
         # once, updated in place every period by kernels.sense_period and kernels.act_period.
         self._fw = np.zeros((kernels.N_FROWS, n))
@@ -333,8 +336,11 @@ class TrayController:
         holding = state is State.LEVITATING or state is State.TRAVELLING
         gap_ref = sup.gap_reference(t)
         has_prev = self._active is not None
-        n_first, gap_sum, n_active, n_measured, n_newly, on_virtual, worst, n_edge = kernels.sense_period(
-            gap_in, x_cg, kf.initialized, levitated, has_prev, gap_ref, fw, bw, self._pv, kf.x, kf.P)
+        ride_through = self._riding_through(t, levitated)
+        (n_first, gap_sum, n_active, n_measured, n_newly, on_virtual, worst, n_edge,
+         unpinned) = kernels.sense_period(gap_in, x_cg, kf.initialized, levitated, has_prev, ride_through, gap_ref,
+                                          fw, bw, self._pv, kf.x, kf.P)
+        self._note_unpinned(t, unpinned)
         if not has_prev:
             self._active = bw[kernels.B_GEOMETRIC]
         if n_first:
@@ -394,9 +400,10 @@ class TrayController:
         bias, command = fw[kernels.F_BIAS], fw[kernels.F_COMMAND]
         share = gap_ref * math.sqrt(self._weight_n / (n_active * m.k_mag)) if n_active > 0 else 0.0
         np.copyto(bias, np.where(active, share, 0.0))
-        kernels.pd_step(fw[kernels.F_ERROR], active if levitated else bw[kernels.B_NONE], fw[kernels.F_PD_E_PREV],
-                        fw[kernels.F_PD_D], bw[kernels.B_PD_WAS_ACTIVE], pv[kernels.P_PD_BETA], pv[kernels.P_PD_DT],
-                        pv[kernels.P_KP], pv[kernels.P_KD], fw[kernels.F_FEEDBACK])
+        on_reading = bw[kernels.B_MEASURED] if levitated else bw[kernels.B_NONE]   # (the PD on real readings)
+        kernels.pd_step(fw[kernels.F_ERROR], on_reading, fw[kernels.F_PD_E_PREV], fw[kernels.F_PD_D],
+                        bw[kernels.B_PD_WAS_ACTIVE], pv[kernels.P_PD_BETA], pv[kernels.P_PD_DT], pv[kernels.P_KP],
+                        pv[kernels.P_KD], fw[kernels.F_FEEDBACK])
         out = None
         if levitated and self.law is not None:
             virtual = bw[kernels.B_VIRTUAL] if on_virtual else bw[kernels.B_NONE]
@@ -470,16 +477,21 @@ class TrayController:
 
         levitated = sup.state in LEVITATED
         measured, n_measured = active, n_active
+        ride_through = self._riding_through(frame.t, levitated)
+        unpinned = False
         if virtual_gap is not None:
             measured = active & ~virtual_gap
             n_measured = int(np.count_nonzero(measured))
-            if not kernels.pose_observable(measured, dx, self._my, p.min_estimator_sensors):
+            unpinned = not kernels.pose_observable(measured, dx, self._my, p.min_estimator_sensors)
+            if unpinned and not ride_through:
                 # Predicted gaps only while the real ones pin the estimate (heave, roll and pitch observable),
-                # in every levitated state: a ramp that starts must not change the active set.
+                # in every levitated state (a ramp that starts must not change the active set), or for the
+                # ride-through of a short outage (see _riding_through).
                 n_active -= int(np.count_nonzero(active & virtual_gap))
                 active = measured
                 gap = np.where(virtual_gap, np.nan, gap)
                 virtual_gap = None
+        self._note_unpinned(frame.t, unpinned)
         if levitated and self.kalman.initialized and n_measured:
             newly, suspect = self._gate_sensors(gap, dx, measured)
             out_now = np.flatnonzero(np.isin(np.arange(self._n), newly) | (np.arange(self._n) == suspect))
@@ -541,21 +553,26 @@ class TrayController:
                                 roll_split=virtual.roll_split, length_m=m.length_m)
             bias = np.where(active, bias_currents(fn, gap_ref, m.k_mag), 0.0)
 
+        held = self._fw[kernels.F_FB_HELD]
         if levitated:
-            feedback = self.pd.step_reference(error, active)
+            # the PD on real readings only (a magnet on a predicted gap restarts its derivative on return)
+            feedback = self.pd.step_reference(error, measured)
             if self.spec.local_integrators and sup.state in (State.LEVITATING, State.TRAVELLING):
                 feedback = feedback + self.local.step(error, active, p.dt)
+            held[:] = np.where(measured, feedback, np.where(active, held, 0.0))
             raw = (bias + feedback) * sup.coil_scale(t)
             command = np.where(active, np.clip(raw, 0.0, m.current_max_a), 0.0)
             if virtual_gap is not None:
-                # A magnet on a predicted gap gets its feed-forward share only, at that gap (the current that
-                # makes its nominal force there: neither stiffness nor the negative stiffness of a fixed
-                # current), and no feedback on an estimate, so an estimator that drifts cannot pull the tray up.
+                # A magnet on a predicted gap gets its share's current at that gap (the current that makes its
+                # nominal force there: neither stiffness nor the negative stiffness of a fixed current) plus
+                # the feedback of its last reading, held (the load's share it carried), and no feedback on
+                # an estimate, so an estimator that drifts cannot pull the tray up.
                 on_estimate = active & virtual_gap
-                command[on_estimate] = np.minimum(bias[on_estimate] * sup.coil_scale(t) * (gap[on_estimate] / gap_ref),
-                                                  m.current_max_a)
+                command[on_estimate] = np.clip((bias[on_estimate] + held[on_estimate]) * sup.coil_scale(t)
+                                               * (gap[on_estimate] / gap_ref), 0.0, m.current_max_a)
         else:
             self.pd.step_reference(error, np.zeros(self._n, dtype=bool))
+            held[:] = 0.0
             command = np.zeros(self._n)
             self.kalman.initialized = False    # the loop is off (FAULT, IDLE): no estimate until the next lift
 
@@ -591,6 +608,23 @@ class TrayController:
             return
         self.kalman.predict_about(dx=dx, dy=self._my, bias_currents_a=applied.bias, command_a=applied.command,
                                   gap0_m=gap_ref, active=applied.active)
+
+    def _riding_through(self, t: float, levitated: bool) -> bool:
+        """Whether magnets without a reading may stay on the predicted gap at bench time t [s] although the
+        measured ones do not pin the estimate (a whole side's sample frame missing: roll unobservable): for
+        ``sensor_grace_s`` from the first such period, the time the controller rides a short outage
+        through before it acts on too few sensors (``_check_faults``). Switching that side off instead
+        dropped it: 20 lost frames of one side's gaps, at hover, dropped the tray at 445 mm/s."""
+        if not levitated:
+            self._unpinned_since = None
+            return False
+        return self._unpinned_since is None or t - self._unpinned_since < self.params.sensor_grace_s
+
+    def _note_unpinned(self, t: float, unpinned: bool) -> None:
+        if not unpinned:
+            self._unpinned_since = None
+        elif self._unpinned_since is None:
+            self._unpinned_since = t
 
     def _virtual_sensors(self, gap: FloatArray, x_cg: float) -> tuple[FloatArray, BoolArray | None]:
         """A magnet well under the tray whose sensor reads nothing (lost, masked, its frame missing) keeps
@@ -700,12 +734,15 @@ class TrayController:
             # unstable loop opens gaps this fast too: the envelope and the floor name it an instability.)
             e_prev = np.where(bw[kernels.B_PD_WAS_ACTIVE], fw[kernels.F_PD_E_PREV], error)
             d = fw[kernels.F_PD_D] + self.pd.beta * ((error - e_prev) / p.dt - fw[kernels.F_PD_D])
+            # Two gaps, not one: a side that falls opens all its gaps together, one sensor's glitch one.
             opening = np.where(measured, d, -np.inf)
-            fast = int(np.argmax(opening))
-            if opening[fast] > trip.drop_speed_m_s:
-                self.supervisor.fault(t, f"dropping: the gap at {named(fast)} opens at {opening[fast] * 1e3:.0f} "
-                                         f"mm/s on the landing ramp, faster than the "
-                                         f"{trip.drop_speed_m_s * 1e3:.0f} mm/s of a controlled landing")
+            order = np.argsort(opening)
+            fast, second = int(order[-1]), int(order[-2])
+            if opening[second] > trip.drop_speed_m_s:
+                self.supervisor.fault(t, f"dropping: the gaps at {named(fast)} and {named(second)} open at "
+                                         f"{opening[fast] * 1e3:.0f} and {opening[second] * 1e3:.0f} mm/s on the "
+                                         f"landing ramp, faster than the {trip.drop_speed_m_s * 1e3:.0f} mm/s of "
+                                         f"a controlled landing")
                 return
         pose = self._pose_error
         if not kernels.plane_fit(np.ascontiguousarray(-error), measured, dx, self._my, pose):
