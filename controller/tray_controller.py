@@ -107,7 +107,12 @@ class TripEnvelope:
     most 5.5 mm/s bare, 14 mm/s with 30 kg at (0.3, 0.3) m, 18 mm/s for the just unstable two-sample
     delay; a side whose driver trips 0.48 mm above the pads passes 40 mm/s 3 ms after, 3 ms before its
     touch-down at 108 mm/s, where 100 mm/s saw it only after). ``bench.params.drop_speed`` raises it
-    above the sensors' noise."""
+    above the sensors' noise. Higher up the limit is the speed a fall reaches over the height left to
+    the pads, sqrt(2 g h), up to ``drop_speed_high_m_s``."""
+    drop_speed_high_m_s: float = 0.1
+    """The landing ramp's drop speed [m/s] well above the pads (where a side that sags and is caught, as
+    after 18 ms without its gap frame and 20 kg on it, passes 40 mm/s; a side whose coils went off
+    passes 100 mm/s ~10 ms after and reaches the pads at ~350 mm/s)."""
     load_mass_kg: float = 0.0
     """The heaviest load the envelope was computed for [kg] (for the message)."""
 
@@ -734,15 +739,21 @@ class TrayController:
             # unstable loop opens gaps this fast too: the envelope and the floor name it an instability.)
             e_prev = np.where(bw[kernels.B_PD_WAS_ACTIVE], fw[kernels.F_PD_E_PREV], error)
             d = fw[kernels.F_PD_D] + self.pd.beta * ((error - e_prev) / p.dt - fw[kernels.F_PD_D])
+            # The speed a fall reaches over the height left to the pads: near them (a driver tripping late
+            # in the ramp) a fall touches down before it could pass the 100 mm/s that names a fall higher
+            # up, where a sag the loop recovers (a side's frames lost for 18 ms, 20 kg) passes 40 mm/s.
             # Two gaps, not one: a side that falls opens all its gaps together, one sensor's glitch one.
-            opening = np.where(measured, d, -np.inf)
-            order = np.argsort(opening)
+            left_m = np.maximum(p.model.gap_landed_m - gap, 0.0)
+            limit = np.maximum(trip.drop_speed_m_s, np.minimum(trip.drop_speed_high_m_s,
+                                                               np.sqrt(2.0 * GRAVITY_M_S2 * left_m)))
+            excess = np.where(measured, d - limit, -np.inf)
+            order = np.argsort(excess)
             fast, second = int(order[-1]), int(order[-2])
-            if opening[second] > trip.drop_speed_m_s:
+            if excess[second] > 0.0:
                 self.supervisor.fault(t, f"dropping: the gaps at {named(fast)} and {named(second)} open at "
-                                         f"{opening[fast] * 1e3:.0f} and {opening[second] * 1e3:.0f} mm/s on the "
-                                         f"landing ramp, faster than the {trip.drop_speed_m_s * 1e3:.0f} mm/s of "
-                                         f"a controlled landing")
+                                         f"{d[fast] * 1e3:.0f} and {d[second] * 1e3:.0f} mm/s on the landing "
+                                         f"ramp, {left_m[second] * 1e3:.2f} mm above the pads, faster than the "
+                                         f"{limit[second] * 1e3:.0f} mm/s of a controlled landing there")
                 return
         pose = self._pose_error
         if not kernels.plane_fit(np.ascontiguousarray(-error), measured, dx, self._my, pose):

@@ -15,13 +15,10 @@ ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ("eccentric", "travel", "rate-delay", "faults", "ems-release")
 
 
-#: A small campaign whose disagreement is a known, open defect (issue 13 note): strict, so the day the
-#: defect is fixed this test fails until the mark goes.
-KNOWN_DEFECTS = {
-    "faults": "a fault late in the landing ramp (here 20 dropped frames at 1.09 s into it, 10 kg load) lets "
-              "the tray touch down at more than 20 mm/s without the controller latching a drop: run 7 "
-              "disagrees (undetected drop; see docs/campaigns.md 'The shipped campaigns')",
-}
+#: A small campaign whose disagreement is a known, open defect: strict, so the day the defect is fixed
+#: this test fails until the mark goes. (None open: faults' run 7, an undetected drop late in the landing
+#: ramp, is fixed.)
+KNOWN_DEFECTS: dict[str, str] = {}
 
 
 def test_every_full_campaign_ships_with_its_small_form() -> None:

@@ -138,6 +138,10 @@ BAD_SPECS = [
     ("a default case not last", GOOD.replace('[expect]\noutcome = "PASS"',
                                              '[[expect.case]]\noutcome = "PASS"\n[[expect.case]]\nwhen = "true"\n'
                                              'outcome = "FAIL"'), "put it last"),
+    ("one_of not a list", GOOD + '[expect.measurements]\nhover_gap_mm = {one_of = "held"}\n',
+     "hover_gap_mm.one_of = 'held': expected a non-empty list of values"),
+    ("one_of with a bound", GOOD + '[expect.measurements]\nhover_gap_mm = {one_of = [5.0], max = 6}\n',
+     "'one_of' excludes 'min', 'max', 'equals'"),
     ("TOML syntax", "[campaign\n", "TOML syntax error"),
 ]
 
@@ -345,3 +349,17 @@ def test_shipped_campaigns_are_valid(path: Path) -> None:
 
     plans, _ = plan(load_spec(path))
     assert plans
+
+
+def test_one_of_accepts_exactly_the_listed_values() -> None:
+    """The fault campaigns' form: a sensing-side fault's response is held or landed, never dropped."""
+    text = GOOD.replace('[expect]\noutcome = "PASS"', """
+[expect]
+outcome = "PASS"
+measurements.hover_gap_mm = { one_of = [4.5, 5.0] }
+""")
+    expect = spec_of(text).expect
+    assert expect.judge({"hover_gap_mm": 5.0}, "PASS", "").agrees
+    j = expect.judge({"hover_gap_mm": 5.5}, "PASS", "")
+    assert not j.agrees and "hover_gap_mm = 5.5, expected one of 4.5, 5.0" in j.why
+    assert "hover_gap_mm in [4.5, 5.0]" in j.expected

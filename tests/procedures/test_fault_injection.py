@@ -50,6 +50,33 @@ def test_one_lost_sensor_during_the_landing_is_held(tmp_path: Path) -> None:
     assert outcome == "PASS"
 
 
+@pytest.mark.parametrize("side, state, at_s, load_kg", [
+    (0, "hover", 0.5, 10.0),       # dropped the tray at 445 mm/s (the side's magnets switched off)
+    (1, "landing", 1.09, 10.0),    # touched down at 74 mm/s, then a 'drop' seen in the reading's return
+    (0, "landing", 0.85, 0.0),
+])
+def test_twenty_lost_frames_of_one_sides_gaps_are_ridden_through(tmp_path: Path, side: int, state: str, at_s: float,
+                                                                  load_kg: float) -> None:
+    """A whole side's gap frame missing for 20 periods (roll unobservable from the other side alone): its
+    magnets stay on the predicted gap with their last feedback, and the loop holds or lands the tray."""
+    outcome, m = run(tmp_path, "fault.kind=frame-drop", f"fault.channel={side}", "fault.value=20",
+                     f"fault.state={state}", f"fault.at_s={at_s}", f"load.mass_kg={load_kg}", "load.x_m=0.25",
+                     "load.y_m=0.25", "fault.hold_s=0.3", "fault.observe_s=2.0")
+    assert m["response"] == ("held" if state == "hover" else "landed") and m["cause"] == "none", m
+    assert m["landing_speed_mm_s"] <= 20.0 and m["landed"] and m["min_gap_mm"] > 1.0
+    assert outcome == "PASS"
+
+
+def test_a_driver_tripping_late_in_the_landing_ramp_is_recognised_as_a_drop(tmp_path: Path) -> None:
+    """0.48 mm above the pads the side falls for 8 ms and touches down at ~110 mm/s: the controller must
+    say it dropped (its gaps opened faster than a controlled landing), not that it landed."""
+    outcome, m = run(tmp_path, "fault.kind=coil-trip", "fault.channel=0", "fault.state=landing", "fault.at_s=1.145",
+                     "fault.hold_s=0.3", "fault.observe_s=2.0")
+    assert m["response"] == "dropped" and m["cause"].startswith("dropping: the gaps at left magnet"), m
+    assert 20.0 < m["landing_speed_mm_s"] < fault_injection.faults.drop_speed_limit_mm_s(load_config())
+    assert m["landing_speed_ok"] and m["landed"] and outcome == "PASS"
+
+
 @pytest.mark.parametrize("sets, message", [
     (("fault.state=travel", "fault.at_s=7.0"), "inside the move"),
     (("fault.state=landing", "fault.at_s=1.5"), "inside the landing ramp"),
