@@ -67,6 +67,9 @@ class ControllerConfig:
     ki_roll_per_rad_s: float = field(default=484.0, metadata=_rng(0.0, 1e6, doc="pose: roll integral gain"))
     ki_pitch_n_per_rad_s: float = field(default=3.84e4,
                                         metadata=_rng(0.0, 1e8, doc="pose: pitch integral gain"))
+    pose_release_s: float = field(default=0.5, metadata=_rng(0.0, 10.0, doc=(
+        "pose control off: the virtual inputs ramp from the pose loops' last output to the plain allocation's "
+        "over this long (bumpless; 0 steps them)")))
     ki_local_a_per_m_s: float = field(default=3.0e4,
                                       metadata=_rng(0.0, 1e8, doc="per-magnet integrator gain"))
     alpha_max: float = field(default=0.5, metadata=_rng(0.0, 0.9, doc=(

@@ -51,6 +51,7 @@ def controller_params(cfg: BenchConfig, plant: TrayParams, *, checks: bool = Tru
         kalman=KalmanTuning(cfg.estimator.r_um * 1e-6, cfg.estimator.observer_hz),
         supervisor=SupervisorParams(gap_nom_m=plant.gap_nom_m, ramp_s=c.lift_duration_s),
         qp_headroom_a=c.qp_headroom_a,
+        pose_release_s=c.pose_release_s,
     )
     if not checks:
         return params

@@ -75,6 +75,11 @@ class PoseIntegrators:
     def value(self) -> VirtualInputs:
         return VirtualInputs(self._force, self._pitch_force, self._roll_split)
 
+    def start_from(self, value: VirtualInputs) -> None:
+        """Integrators at ``value`` (bumpless: pose control back on while its release still ramps)."""
+        self._force, self._pitch_force, self._roll_split = value.force_n, value.pitch_force_n, value.roll_split
+
+
     def step(self, *, heave_error_m: float, roll_error_rad: float, pitch_error_rad: float,
              dt: float) -> VirtualInputs:
         """Integrate the errors (reference minus estimate) over dt [s] and clamp."""
@@ -109,3 +114,10 @@ class LocalIntegrators:
         e = np.where(active, error_m, 0.0)
         self.value = np.where(active, np.clip(self.value + self.ki * e * dt, -self.limit_a, self.limit_a), 0.0)
         return self.value.copy()
+
+
+def blend(a: VirtualInputs, b: VirtualInputs, f: float) -> VirtualInputs:
+    """(1 - f) a + f b, for f in [0, 1]."""
+    return VirtualInputs(a.force_n + f * (b.force_n - a.force_n),
+                         a.pitch_force_n + f * (b.pitch_force_n - a.pitch_force_n),
+                         a.roll_split + f * (b.roll_split - a.roll_split))

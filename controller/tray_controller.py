@@ -24,7 +24,7 @@ from controller.active_set import EdgeRule, initial_active, update_active
 from controller.allocation import bias_currents, nominal_forces, qp_bias_currents, uniform_bias_current
 from controller.kalman import KalmanTuning, TrayKalman
 from controller.pd import GapPd, PdGains
-from controller.pose import LocalIntegrators, PoseGains, PoseIntegrators, VirtualInputs, wrench_clamps
+from controller.pose import LocalIntegrators, PoseGains, PoseIntegrators, VirtualInputs, blend, wrench_clamps
 from controller.statemachine import LEVITATED, State, Supervisor, SupervisorParams
 
 FloatArray = npt.NDArray[np.float64]
@@ -146,6 +146,7 @@ class ControllerParams:
     sensor_gate_decay: float = 0.25    # the count falls by this per plausible reading
     encoder_timeout_s: float = 0.1     # position invalid this long: controlled landing
     sensor_grace_s: float = 0.02       # too few sensors this long before the controller acts on it
+    pose_release_s: float = 0.5        # pose control off: virtual inputs ramp to the plain ones this long [s]
 
     def __post_init__(self) -> None:
         if self.kind not in CONTROLLER_KINDS:
@@ -273,6 +274,8 @@ class TrayController:
         self._pose_error = np.zeros(3)                          # (the trip's plane fit, scratch)
         self._stop = np.zeros(2)                                # (the trip's stopping gap and speed, scratch)
         self._base_virtual = VirtualInputs(self._weight_n / 4)  # (immutable: shared by every period)
+        self._release: tuple[float | None, VirtualInputs] | None = None   # pose control's release: (t0, from)
+        self._last_t = 0.0                                                 # the last period's bench time [s]
 
     # --- operator commands (explicit time) -------------------------------------------------------------
     def levitate(self, t: float) -> None:
@@ -305,9 +308,33 @@ class TrayController:
         elif on and not self.spec.pose_loops:
             raise ControllerError(f"pose control needs a controller kind with pose loops {POSE_KINDS}, this one "
                                   f"is {self.params.kind!r} (start the bench with --set controller.kind=pose)")
-        if not on:
+        if not on and self.pose_enabled:
+            # Bumpless: the virtual inputs ramp from the loops' last output to the plain allocation's over
+            # pose_release_s (from the next period). A step there swung a 27 kg load levelled at a corner
+            # through the trip on its way to the tilted equilibrium, and dropped the tray.
+            release = self._released(self._last_t)
+            self._release = (None, release if release is not None else self.pose.value)
             self.pose.reset()
+        elif on and not self.pose_enabled:
+            released = self._released(self._last_t)
+            if released is not None:
+                self.pose.start_from(released)   # back on while releasing: from where the ramp is
+            self._release = None
         self.pose_enabled = on
+
+    def _released(self, t: float) -> VirtualInputs | None:
+        """The virtual inputs of pose control's release at bench time t [s], or None (no release on)."""
+        if self._release is None or self.params.pose_release_s <= 0.0:
+            return None
+        t0, start = self._release
+        if t0 is None:
+            self._release = (t, start)
+            t0 = t
+        f = (t - t0) / self.params.pose_release_s
+        if f >= 1.0:
+            self._release = None
+            return None
+        return blend(start, self._base_virtual, max(0.0, f))
 
     @property
     def state(self) -> State:
@@ -336,6 +363,7 @@ class TrayController:
         if gap_in.shape != (self._n,):
             raise ControllerError(f"gap_m must hold {self._n} readings, got shape {gap_in.shape}")
         sup.advance(t)
+        self._last_t = t
         state = sup.state
         levitated = state in LEVITATED
         holding = state is State.LEVITATING or state is State.TRAVELLING
@@ -372,6 +400,10 @@ class TrayController:
                                          roll_error_rad=-estimate[2], pitch_error_rad=-estimate[4], dt=p.dt)
             elif state is State.LANDING:
                 virtual = self.pose.value  # held, not integrated, while the reference ramps down
+        elif self._release is not None:
+            released = self._released(t) if levitated else None
+            self._release = self._release if released is not None else None
+            virtual = released if released is not None else virtual
         local = levitated and holding and self.spec.local_integrators
         if local:
             fw[kernels.F_LOCAL] = self.local.step(fw[kernels.F_ERROR], bw[kernels.B_ACTIVE], p.dt)
@@ -459,6 +491,7 @@ class TrayController:
         p, m, t = self.params, self.params.model, frame.t
         sup = self.supervisor
         sup.advance(t)
+        self._last_t = t
         x_cg = frame.x_m
         # The geometric set (with edge hysteresis) is kept apart from sensor validity, so a magnet whose
         # reading drops out for a sample comes back as soon as it reads again.
@@ -543,6 +576,10 @@ class TrayController:
                                          pitch_error_rad=-estimate[4], dt=p.dt)
             elif sup.state is State.LANDING:
                 virtual = self.pose.value  # held, not integrated, while the reference ramps down
+        elif self._release is not None:
+            released = self._released(frame.t) if levitated else None
+            self._release = self._release if released is not None else None
+            virtual = released if released is not None else virtual
         allocation = self.spec.allocation
         if allocation == kernels.ALLOC_UNIFORM:
             bias = np.where(active, uniform_bias_current(self._weight_n, n_active, gap_ref, m.k_mag), 0.0)

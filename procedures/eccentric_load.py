@@ -148,7 +148,9 @@ def phases(cfg: BenchConfig) -> list[Any]:
                           (f"eccentric.pose_off_s - {RESIDUAL_WINDOW_S:g} s (residual window)",
                            ec.pose_off_s - RESIDUAL_WINDOW_S + 1e-9),
                           ("eccentric.pose_off_s", ec.pose_off_s + 1e-9),
-                          ("eccentric.land_s - 1 s", ec.land_s - AVERAGE_S + 1e-9),
+                          ("eccentric.pose_off_s + controller.pose_release_s (released)",
+                           ec.pose_off_s + cfg.controller.pose_release_s + 2e-9),
+                          ("eccentric.land_s - 1 s", ec.land_s - AVERAGE_S + 3e-9),
                           ("eccentric.land_s", ec.land_s + 2e-9),
                           ("eccentric.end_s", ec.end_s + 2e-9)])
     try:

@@ -139,7 +139,9 @@ def test_pd_kernel_equals_the_numpy_step() -> None:
 def test_controller_fast_and_reference_give_the_same_commands(kind: str, load: tuple[float, float, float]) -> None:
     """The whole controller both ways on the same frames: the plant is closed around the fast one, the
     reference controller reads the same samples. Lift, pose control on an eccentric load, a travel with
-    actuator switching: every period's active set and state are identical, commands agree to 1e-9 A."""
+    actuator switching, pose control's release during it, a side's gap frame lost for 20 periods (the
+    hold, the ride-through, the readings' return): every period's active set and state are identical,
+    commands agree to 1e-9 A."""
     cfg = load_config(overrides=[f"controller.kind={kind}"])
     emu = TrayEmulator(emulator_params(cfg))
     emu.on_load_command(LoadCommand(*load))
@@ -159,7 +161,12 @@ def test_controller_fast_and_reference_give_the_same_commands(kind: str, load: t
             emu.profile.add(t, 1.2, 0.3)
             for node in (fast, ref):
                 node.controller.travel(t, until_s=t + 1.2)
+        if n == 3000 and kind in ("pose", "pose-qp"):   # the release ramp, during the move
+            for node in (fast, ref):
+                node.controller.set_pose_control(False)
         left, right, pos = emu.on_sync(n)
+        if 3300 <= n < 3320:      # a side's gap frame lost for 20 periods: held, then the ride-through
+            left = None
         cmd = fast.step(n, t, left, right, pos)
         ref.step(n, t, left, right, pos)
         a, b = fast.last_output, ref.last_output

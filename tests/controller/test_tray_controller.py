@@ -141,6 +141,40 @@ def test_pose_kind_starts_with_pose_control_and_off_resets_it() -> None:
     assert ctrl.pose_enabled
 
 
+@pytest.mark.parametrize("release_s", [0.0, 0.05, 0.5])
+def test_pose_control_off_ramps_the_virtual_inputs_to_the_plain_ones(release_s: float) -> None:
+    """Bumpless: from the loops' last output to the plain allocation's, linearly over pose_release_s (a
+    step swung a 27 kg load levelled at a corner through the trip); back on mid-ramp, from the ramp."""
+    ctrl, k = _levitated("pose", pose_release_s=release_s)
+    ctrl.pose.step(heave_error_m=2e-5, roll_error_rad=1e-3, pitch_error_rad=-1e-3, dt=0.5)
+    start = ctrl.pose.value
+    base = WEIGHT / 4
+    ctrl.set_pose_control(False)
+    n = round(release_s / DT)
+    for j in range(n + 3):
+        v = _step(ctrl, k + j, GAP_NOM).virtual
+        f = min(1.0, j * DT / release_s) if release_s > 0 else 1.0
+        assert v.force_n == pytest.approx(start.force_n + f * (base - start.force_n), rel=1e-12, abs=1e-9)
+        assert v.roll_split == pytest.approx(start.roll_split * (1 - f), abs=1e-12)
+        assert v.pitch_force_n == pytest.approx(start.pitch_force_n * (1 - f), abs=1e-9)
+    if release_s < 0.5:
+        return
+    k += n + 3
+    ctrl.set_pose_control(True)
+    ctrl.set_pose_control(False)
+    half = round(n / 2)
+    mid = [_step(ctrl, k + j, GAP_NOM).virtual for j in range(half + 1)][-1]
+    assert mid.force_n == pytest.approx(base, rel=1e-9)        # (the loops had nothing left to release)
+    ctrl2, k2 = _levitated("pose", pose_release_s=release_s)
+    ctrl2.pose.step(heave_error_m=0.0, roll_error_rad=1e-3, pitch_error_rad=0.0, dt=0.5)
+    first = ctrl2.pose.value
+    ctrl2.set_pose_control(False)
+    ramp = [_step(ctrl2, k2 + j, GAP_NOM).virtual for j in range(half + 1)][-1]
+    ctrl2.set_pose_control(True)                               # back on half-way: from the ramp's value
+    assert ctrl2.pose.value.roll_split == pytest.approx(ramp.roll_split, abs=1e-12)
+    assert 0 < ramp.roll_split < first.roll_split
+
+
 # --------------------------------------------------------------------------------------------------
 # levitating at the nominal gap: commands are the bias currents
 # --------------------------------------------------------------------------------------------------
