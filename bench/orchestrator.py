@@ -51,6 +51,7 @@ from bench.records import (
     free_bytes,
     landing_room_bytes,
     merge_trace,
+    read_events,
     read_last_row,
     read_rows,
     register_process,
@@ -825,17 +826,7 @@ class CanBench:
 
     def controller_events(self) -> list[tuple[float, str]]:
         """The controller's events so far (``DIR/controller_events.jsonl``; a torn last line is skipped)."""
-        path = self.out_dir / "controller_events.jsonl"
-        if not path.exists():
-            return []
-        out = []
-        for line in path.read_text().splitlines():
-            try:
-                e = json.loads(line)
-                out.append((float(e["t_s"]), str(e["event"])))
-            except (ValueError, KeyError, TypeError):
-                continue
-        return out
+        return read_events(self.out_dir / "controller_events.jsonl")
 
     def fault_reason(self) -> str | None:
         """The controller's latched fault (a drop, ``state FAULT``, or a controlled fault landing, ``state

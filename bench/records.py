@@ -167,6 +167,23 @@ def write_counts(out_dir: Path | None, name: str, counts: Mapping[str, Any]) -> 
         atomic_write_json(out_dir / f"{name}_frames.json", dict(counts), indent=None)
 
 
+def read_events(path: Path) -> list[tuple[float, str]]:
+    """(t_s, event) of every whole line of a ``*_events.jsonl`` file (none if it is missing; a torn or
+    malformed line, as a killed writer leaves, is skipped)."""
+    try:
+        text = path.read_text(errors="replace")
+    except FileNotFoundError:
+        return []
+    out: list[tuple[float, str]] = []
+    for line in text.splitlines():
+        try:
+            e = json.loads(line)
+            out.append((float(e["t_s"]), str(e["event"])))
+        except (ValueError, KeyError, TypeError):
+            continue
+    return out
+
+
 def read_rows(path: Path, dtype: np.dtype) -> npt.NDArray[np.void]:
     """Every complete row in the file (an empty array if it does not exist yet)."""
     if not path.exists():

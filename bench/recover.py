@@ -29,6 +29,7 @@ from bench.records import (
     describe_write_error,
     merge_trace,
     process_alive,
+    read_events,
     read_owner,
     read_rows,
     release_reserve,
@@ -76,17 +77,7 @@ def survivors(run_dir: Path) -> list[str]:
 
 
 def _controller_events(run_dir: Path) -> list[tuple[float, str]]:
-    path = run_dir / "controller_events.jsonl"
-    out: list[tuple[float, str]] = []
-    if not path.exists():
-        return out
-    for line in path.read_text(errors="replace").splitlines():
-        try:
-            e = json.loads(line)
-            out.append((float(e["t_s"]), str(e["event"])))
-        except (ValueError, KeyError, TypeError):
-            continue
-    return out
+    return read_events(run_dir / "controller_events.jsonl")
 
 
 def recover(run_dir: Path) -> Recovered:

@@ -35,7 +35,6 @@ import contextlib
 import hashlib
 import hmac
 import json
-import os
 import selectors
 import socket
 import struct
@@ -46,6 +45,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from drivers.hub_token import TokenFileError, read_token_file
 from drivers.ws_frames import parse_frame
 
 TEXT, BINARY, CLOSE, PING, PONG = 0x1, 0x2, 0x8, 0x9, 0xA
@@ -108,15 +108,9 @@ def _frame(opcode: int, data: bytes | bytearray) -> bytes:
 def read_token(path: str) -> str:
     """The hub's token: the first line of ``path``, a file only its owner may read (SystemExit otherwise)."""
     try:
-        mode = os.stat(path).st_mode
-        token = Path(path).read_text().partition("\n")[0].strip()
-    except OSError as exc:
-        raise SystemExit(f"--token-file {path}: cannot read it ({exc.strerror})") from None
-    if mode & 0o077:
-        raise SystemExit(f"--token-file {path}: other users may read it (mode {mode & 0o777:04o}): expected 0600")
-    if len(token) < 16 or not token.isprintable() or "/" in token or " " in token:
-        raise SystemExit(f"--token-file {path}: expected one line of at least 16 URL-safe characters")
-    return token
+        return read_token_file(path)
+    except TokenFileError as exc:
+        raise SystemExit(f"--token-file {path}: {exc}") from None
 
 
 def peer_uid(address: tuple[str, int]) -> int | None:

@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import contextlib
 import functools
-import os
 import socket
 import time
 from collections.abc import Callable, Sequence
@@ -40,6 +39,8 @@ from typing import Any
 import can
 from can.bus import CanProtocol
 from can.typechecking import CanFilter
+
+from drivers.hub_token import TokenFileError, read_token_file
 
 __all__ = [
     "TRANSPORTS",
@@ -292,14 +293,9 @@ def _open_remote(cfg: BusConfig) -> can.BusABC:
 
 def _read_token(path: str) -> str:
     try:
-        mode = os.stat(path).st_mode
-        token = Path(path).read_text().partition("\n")[0].strip()
-    except OSError as exc:
-        raise TransportError(f"the CAN hub's token file {path!r}: cannot read it ({exc.strerror})") from None
-    if mode & 0o077:
-        raise TransportError(f"the CAN hub's token file {path!r}: other users may read it (mode "
-                             f"{mode & 0o777:04o}): expected 0600")
-    return token
+        return read_token_file(path)
+    except TokenFileError as exc:
+        raise TransportError(f"the CAN hub's token file {path!r}: {exc}") from None
 
 
 # ------------------------------------------------------------------------------------------- socketcan
