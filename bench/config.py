@@ -207,7 +207,9 @@ class BusSection:
     """The CAN transport and the clock of the CAN levels (``sil``, ``hil``)."""
 
     interface: Interface = field(default="remote", metadata={
-        "doc": "remote (embedded hub) | virtual (one process) | socketcan | udp_multicast (tests)"})
+        "check": "can_interface",      # (besides the bench's own transports: any python-can interface)
+        "doc": "remote (embedded hub) | virtual (one process) | socketcan | udp_multicast (tests) | any python-can "
+               "interface: pcan, kvaser, vector, slcan, socketcand, gs_usb, ..."})
     channel: str = field(default="", metadata={"doc": "hub URL (empty: the bench starts one), vcan0, ..."})
     clock: Clock = field(default="lockstep", metadata={"doc": "lockstep (deterministic) | realtime"})
     hub_server: HubServer = field(default="fast", metadata={
@@ -216,6 +218,15 @@ class BusSection:
         "doc": "remote: file holding the hub's client token (mode 0600); the bench writes it for its embedded hub, "
                "set it for a hub of your own in bus.channel"})
     step_timeout_s: float = field(default=2.0, metadata=_rng(0.01, 60.0, doc="lockstep: max wait for a frame"))
+    fd: bool = field(default=True, metadata={"doc": "CAN FD (python-can interfaces: passed to can.Bus)"})
+    bitrate: int = field(default=1_000_000, metadata=_rng(10_000, 1_000_000, doc=(
+        "python-can interfaces: the nominal bitrate [bit/s], passed to can.Bus")))
+    data_bitrate: int = field(default=5_000_000, metadata=_rng(10_000, 12_000_000, doc=(
+        "python-can interfaces: the CAN FD data bitrate [bit/s], passed to can.Bus")))
+    timing: str = field(default="", metadata={"check": "can_timing", "doc": (
+        "python-can interfaces: bit timing, f_clock=..,brp=..,tseg1=..,tseg2=..,sjw=.. (CAN 2.0) or f_clock, "
+        "nom_brp, nom_tseg1, nom_tseg2, nom_sjw, data_brp, data_tseg1, data_tseg2, data_sjw (CAN FD); empty: the "
+        "bitrates")})
 
 
 @dataclass(frozen=True)
@@ -432,6 +443,27 @@ def _dut_name(value: str) -> str | None:
     return "expected 1-64 letters, digits, '.', '_', '-' or ':' starting with a letter or digit (e.g. 'stm32-pd-v1')"
 
 
+def _can_interface(value: str) -> str | None:
+    from drivers.transport import python_can_interfaces  # (python-can's list: only off the bench's own)
+
+    if value in python_can_interfaces():
+        return None
+    return (f"expected remote, virtual, socketcan, udp_multicast or a python-can interface "
+            f"({', '.join(python_can_interfaces())})")
+
+
+def _can_timing(value: str) -> str | None:
+    if not value:
+        return None
+    from drivers.transport import parse_timing
+
+    try:
+        parse_timing(value)
+    except ValueError as exc:
+        return str(exc)
+    return None
+
+
 def _control_law(value: str) -> str | None:
     from controller.laws import kind_problem  # (light: no numba; a plugin law is imported to check it)
 
@@ -445,6 +477,8 @@ CHECKS: Mapping[str, Check] = MappingProxyType({
     "rerun_url": Check(_rerun_url),
     "dut_name": Check(_dut_name),
     "control_law": Check(_control_law),
+    "can_interface": Check(_can_interface),
+    "can_timing": Check(_can_timing),
 })
 
 

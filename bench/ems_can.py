@@ -37,6 +37,7 @@ import numpy as np
 from bench.config import BenchConfig, config_to_dict, load_config
 from bench.ems_bench import EmsTrace, ems_controller_params, ems_emulator_params
 from bench.orchestrator import BenchError, BenchProcessError, BenchStartError, _Child
+from bench.params import bus_config
 from bench.records import RowWriter, atomic_write_json, read_rows
 from bench.stop_signal import StopFlag, StopSignal, stop_on
 from controller.ems import DesignKind, EmsController
@@ -326,8 +327,7 @@ class EmsCanSession:
             time.sleep(0.01)
 
     def _bus_config(self) -> BusConfig:
-        return BusConfig(interface=self.cfg.bus.interface, channel=self.cfg.bus.channel,
-                         token_file=self.cfg.bus.hub_token_file)
+        return bus_config(self.cfg)
 
     def _start_threads(self) -> None:
         def spawn(name: str, target: Callable[[], None]) -> None:
@@ -447,7 +447,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     cfg = load_config(base=spec["config"])
     stop = StopSignal()
     stop_on(stop)
-    bus = open_bus(BusConfig(interface=cfg.bus.interface, channel=cfg.bus.channel, token_file=cfg.bus.hub_token_file))
+    bus = open_bus(bus_config(cfg))
     try:
         if args.role == "plant":
             EmsPlantHost(cfg, EmsScenario(**spec["scenario"]), bus, EmsCodec(), args.out).run(stop)

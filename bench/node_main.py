@@ -12,12 +12,13 @@ from typing import Protocol
 import can
 
 from bench.config import BenchConfig, load_config
+from bench.params import bus_config
 from bench.rt import apply_policy
 from bench.startup import add_wait_go, wait_for_go
 from bench.stop_signal import StopFlag, StopSignal, stop_on
 from bench.telemetry import ProcessTelemetry, RowKind, Telemetry, TelemetryError, endpoint
 from drivers.codec import TrayCodec
-from drivers.transport import BusConfig, open_bus
+from drivers.transport import open_bus
 
 
 class Servable(Protocol):
@@ -54,7 +55,7 @@ def node_main(argv: Sequence[str] | None, *, prog: str, record: str, telemetry_k
         except TelemetryError as exc:
             raise SystemExit(f"{prog}: {exc}") from None
         telemetry = ProcessTelemetry(session, telemetry_kind)
-    bus = open_bus(BusConfig(interface=cfg.bus.interface, channel=cfg.bus.channel, token_file=cfg.bus.hub_token_file))
+    bus = open_bus(bus_config(cfg))
     try:
         stop = StopSignal()
         stop_on(stop)          # SIGTERM, the orchestrator's stop (or the parent-death signal): finish cleanly

@@ -43,6 +43,7 @@ from bench.errors import BenchError
 from bench.framelog import merge_into_candump
 from bench.hosts.controller_process import PERIODIC_FRAMES, ControllerLoop
 from bench.hosts.plant_process import EmulatorHost
+from bench.params import bus_config
 from bench.records import (
     CONTROLLER_ROW,
     PLANT_ROW,
@@ -476,8 +477,7 @@ class CanBench:
             self._recorder = None
 
     def _bus_config(self) -> BusConfig:
-        return BusConfig(interface=self.cfg.bus.interface, channel=self.cfg.bus.channel,
-                         token_file=self.cfg.bus.hub_token_file)
+        return bus_config(self.cfg)
 
     def _start_threads(self) -> None:
         def spawn(name: str, target: Callable[[], None]) -> None:

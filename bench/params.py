@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import replace
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -16,6 +16,7 @@ if TYPE_CHECKING:
     # take a second to load), the controller no emulator.
     from controller.stability import LoopSpec, PlantModel
     from controller.tray_controller import ControllerParams, TripEnvelope
+    from drivers.transport import BusConfig
     from plantsim.emulator import EmulatorParams
     from plantsim.sensors import SensorParams
 
@@ -111,6 +112,16 @@ def lift_refusal(cfg: BenchConfig, params: ControllerParams | None = None,
         if radius_of(zero) < 1.0:
             hints.append("or with control.delay_samples = 0")
     return (f"refusing to lift: {why}; {', '.join(hints)} (set control.allow_unstable = true to lift anyway)")
+
+
+def bus_config(cfg: BenchConfig, **overrides: Any) -> BusConfig:
+    """The transport of ``bus.*`` as ``drivers.transport`` opens it (the hub's token file; for the
+    python-can interfaces the bitrates, FD and timing)."""
+    from drivers.transport import BusConfig
+
+    b = cfg.bus
+    return BusConfig(**{"interface": b.interface, "channel": b.channel, "token_file": b.hub_token_file, "fd": b.fd,
+                        "bitrate": b.bitrate, "data_bitrate": b.data_bitrate, "timing": b.timing, **overrides})
 
 
 #: The landing ramp's drop detection at the least [m/s]: two measured gaps opening faster than this are a

@@ -21,6 +21,11 @@ Registered transports (see ``TRANSPORTS``; ``register_transport`` adds one):
   optionally with a port: ``239.74.163.2`` or ``239.74.163.2:43113``. Inside the namespace run
   ``ip link set lo up`` and ``ip route add 224.0.0.0/4 dev lo`` first.
 
+Any other python-can interface (``pcan``, ``kvaser``, ``vector``, ``slcan``, ``socketcand``, ``gs_usb``, ...:
+``python_can_interfaces()``) opens through ``can.Bus`` with the channel, ``bitrate``, ``fd``,
+``data_bitrate`` and, where given, the bit ``timing`` (``parse_timing``: ``f_clock=..,brp=..,tseg1=..,...``
+for CAN 2.0, the ``nom_*``/``data_*`` fields for CAN FD) passed through.
+
 Every failure to open a bus raises ``TransportError`` (a ``ValueError``) naming the transport, the channel
 and the cause.
 """
@@ -51,6 +56,8 @@ __all__ = [
     "drain",
     "known_transports",
     "open_bus",
+    "parse_timing",
+    "python_can_interfaces",
     "register_transport",
     "send_all",
 ]
@@ -80,6 +87,8 @@ class BusConfig:
     accept_ids: tuple[int, ...] = ()
     #: ``remote``: the file holding the hub's token (mode 0600; empty: a hub without one).
     token_file: str = ""
+    #: Any other python-can interface: the bit timing (``parse_timing``; empty: the bitrates alone).
+    timing: str = ""
 
     def can_filters(self) -> list[CanFilter] | None:
         return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in self.accept_ids] or None
@@ -105,12 +114,60 @@ def known_transports() -> list[str]:
     return sorted(TRANSPORTS)
 
 
+def python_can_interfaces() -> list[str]:
+    """The interfaces python-can knows (``can.interfaces.VALID_INTERFACES``): the bench opens those it has
+    no transport of its own for through ``can.Bus``."""
+    from can.interfaces import VALID_INTERFACES
+
+    return sorted(VALID_INTERFACES)
+
+
+TIMING_FIELDS = (("f_clock", "brp", "tseg1", "tseg2", "sjw"),
+                 ("f_clock", "nom_brp", "nom_tseg1", "nom_tseg2", "nom_sjw", "data_brp", "data_tseg1", "data_tseg2",
+                  "data_sjw"))
+"""The fields of a bit timing: CAN 2.0 (``can.BitTiming``), CAN FD (``can.BitTimingFd``)."""
+
+
+def parse_timing(text: str) -> can.BitTiming | can.BitTimingFd:
+    """``"f_clock=8000000,brp=1,tseg1=5,tseg2=2,sjw=1"`` (CAN 2.0) or the CAN FD fields (``TIMING_FIELDS``),
+    integers, as python-can's timing object; ValueError naming what is wrong."""
+    fields: dict[str, int] = {}
+    for part in (p.strip() for p in text.split(",") if p.strip()):
+        key, eq, value = part.partition("=")
+        try:
+            fields[key.strip()] = int(value)
+        except ValueError:
+            raise ValueError(f"{part!r}: expected name=integer") from None
+        if not eq:
+            raise ValueError(f"{part!r}: expected name=integer")
+    for names, kind in zip(TIMING_FIELDS, (can.BitTiming, can.BitTimingFd), strict=True):
+        if set(fields) == set(names):
+            try:
+                return kind(**fields)
+            except ValueError as exc:
+                raise ValueError(f"not a valid {kind.__name__}: {exc}") from None
+    raise ValueError(f"fields {', '.join(sorted(fields)) or '(none)'}: expected exactly {', '.join(TIMING_FIELDS[0])} "
+                     f"(CAN 2.0) or {', '.join(TIMING_FIELDS[1])} (CAN FD)")
+
+
+def _open_python_can(cfg: BusConfig) -> can.BusABC:
+    """Any python-can interface the bench has no transport of its own for, through ``can.Bus``."""
+    kwargs: dict[str, Any] = {"bitrate": cfg.bitrate, "fd": cfg.fd, "data_bitrate": cfg.data_bitrate,
+                              "receive_own_messages": cfg.receive_own_messages}
+    if cfg.timing:
+        kwargs["timing"] = parse_timing(cfg.timing)
+    return can.Bus(interface=cfg.interface, channel=cfg.channel or None, **kwargs)
+
+
 def open_bus(cfg: BusConfig) -> can.BusABC:
     """Open the bus ``cfg`` describes. Raises ``TransportError`` on any failure."""
     opener = TRANSPORTS.get(cfg.interface)
+    if opener is None and cfg.interface in python_can_interfaces():
+        opener = _open_python_can
     if opener is None:
         raise TransportError(
-            f"unknown CAN transport {cfg.interface!r}; known transports: {', '.join(known_transports())}"
+            f"unknown CAN transport {cfg.interface!r}; known transports: {', '.join(known_transports())}, or a "
+            f"python-can interface: {', '.join(i for i in python_can_interfaces() if i not in TRANSPORTS)}"
         )
     try:
         bus = opener(cfg)

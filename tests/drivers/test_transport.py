@@ -247,3 +247,61 @@ def test_transport_bench_runs_on_virtual(capsys: pytest.CaptureFixture[str]) -> 
     assert transport_bench.main(["--quick", "--only", "virtual"]) == 0
     out = capsys.readouterr().out
     assert "frames/s one way" in out and "periods/s" in out and "FAILED" not in out
+
+
+# --- any python-can interface, by configuration -------------------------------------------------------
+
+
+def test_a_python_can_interface_opens_through_can_bus_with_the_bitrates_and_timing() -> None:
+    """The generic path (``can.Bus`` with channel, bitrate, fd, data_bitrate, timing), exercised with
+    python-can's own virtual interface (the hardware ones need their adapters)."""
+    from drivers.transport import _open_python_can
+
+    channel = f"generic-{uuid.uuid4().hex}"
+    timing = ("f_clock=80000000,nom_brp=1,nom_tseg1=119,nom_tseg2=40,nom_sjw=40,data_brp=1,data_tseg1=11,"
+              "data_tseg2=4,data_sjw=4")
+    a = _open_python_can(BusConfig(interface="virtual", channel=channel, timing=timing))
+    b = _open_python_can(BusConfig(interface="virtual", channel=channel, bitrate=500_000, fd=False))
+    try:
+        a.send(can.Message(arbitration_id=0x123, data=b"\x01\x02", is_extended_id=False))
+        got = b.recv(2.0)
+        assert got is not None and got.arbitration_id == 0x123 and bytes(got.data) == b"\x01\x02"
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+def test_a_python_can_interface_without_its_adapter_fails_naming_it() -> None:
+    with pytest.raises(TransportError, match=r"cannot open CAN transport 'pcan' on channel 'PCAN_USBBUS1'"):
+        open_bus(BusConfig(interface="pcan", channel="PCAN_USBBUS1"))
+
+
+def test_an_unknown_interface_lists_the_bench_transports_and_python_cans() -> None:
+    with pytest.raises(TransportError, match=r"unknown CAN transport 'pcann'.*python-can interface: .*pcan"):
+        open_bus(BusConfig(interface="pcann"))
+
+
+@pytest.mark.parametrize("text, message", [
+    ("f_clock=8000000,brp=1,tseg1=5", "expected exactly f_clock, brp, tseg1, tseg2, sjw"),
+    ("f_clock=8000000,brp=x,tseg1=5,tseg2=2,sjw=1", "'brp=x': expected name=integer"),
+    ("f_clock=8000000,brp=1,tseg1=5,tseg2=2,sjw=9", "not a valid BitTiming"),
+])
+def test_a_bad_timing_names_what_is_wrong(text: str, message: str) -> None:
+    from drivers.transport import parse_timing
+
+    with pytest.raises(ValueError, match=re.escape(message)):
+        parse_timing(text)
+
+
+def test_the_configuration_takes_any_python_can_interface_and_checks_its_timing() -> None:
+    from bench.config import ConfigError, load_config
+    from bench.params import bus_config
+
+    cfg = load_config(overrides=["bus.interface=kvaser", 'bus.channel="0"', "bus.bitrate=500000", "bus.fd=false",
+                                 "bus.timing=f_clock=8000000,brp=1,tseg1=5,tseg2=2,sjw=1"])
+    bc = bus_config(cfg)
+    assert (bc.interface, bc.channel, bc.bitrate, bc.fd) == ("kvaser", "0", 500_000, False) and bc.timing
+    with pytest.raises(ConfigError, match=r"bus.interface = 'kvasr'.*did you mean|bus.interface = 'kvasr'.*kvaser"):
+        load_config(overrides=["bus.interface=kvasr"])
+    with pytest.raises(ConfigError, match=r"bus.timing = 'f_clock=1': fields f_clock: expected exactly"):
+        load_config(overrides=["bus.timing=f_clock=1"])
