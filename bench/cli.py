@@ -16,7 +16,7 @@ import os
 import re
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -49,9 +49,33 @@ def positive_int(text: str) -> int:
     return value
 
 
+class _Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose help may name things known only to a module that is imported when the help is
+    shown (``help_of``: returns (the epilog, {argument dest: its help})): ``cmd``'s lists the command plane's
+    verbs, and importing the plane (Zenoh) to build the parser would slow every command down."""
+
+    def __init__(self, *args: Any, help_of: Callable[[], tuple[str, dict[str, str]]] | None = None,
+                 **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self._help_of = help_of
+
+    def format_help(self) -> str:
+        if self._help_of is not None:
+            self.epilog, helps = self._help_of()
+            for action in self._actions:
+                action.help = helps.get(action.dest, action.help)
+        return super().format_help()
+
+
+def _cmd_help() -> tuple[str, dict[str, str]]:
+    from bench.command_plane import COMMANDS, usage_text
+
+    return usage_text(), {"verb": "status | schema | " + " | ".join(COMMANDS) + " (arguments below)"}
+
+
 def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="maglev-bench", description="Maglev hardware-in-the-loop test bench.")
-    sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    ap = _Parser(prog="maglev-bench", description="Maglev hardware-in-the-loop test bench.")
+    sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=_Parser)
     ls = sub.add_parser("list", help="procedures and their parameters")
     ls.add_argument("--all-keys", action="store_true", help="also list every configuration key")
     cf = sub.add_parser("config", help="write a commented example TOML of every configuration key")
@@ -92,11 +116,9 @@ def _parser() -> argparse.ArgumentParser:
     vw.add_argument("--duration", type=float, help="stop after this many seconds (default: Ctrl-C)")
     for name, text in (("cmd", "send a command to a running bench"), ("watch", "show a running bench's values")):
         if name == "cmd":
-            from bench.command_plane import COMMANDS, usage_text
-
-            p = sub.add_parser(name, help=text, description=text, epilog=usage_text(),
+            p = sub.add_parser(name, help=text, description=text, help_of=_cmd_help,
                                formatter_class=argparse.RawDescriptionHelpFormatter)
-            p.add_argument("verb", help="status | schema | " + " | ".join(COMMANDS) + " (arguments below)")
+            p.add_argument("verb", help="the verb (arguments below)")
             p.add_argument("args", nargs="*", metavar="KEY=VALUE", help="arguments, e.g. distance_m=0.5 duration_s=6")
             p.add_argument("--timeout", type=positive_number, default=60.0, help="seconds to wait for the reply")
         else:

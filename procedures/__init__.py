@@ -1,56 +1,152 @@
-"""Scripted procedures (OpenHTF tests) that reproduce the papers' scenarios, looked up by name."""
+"""Scripted procedures (OpenHTF tests) that reproduce the papers' scenarios, looked up by name.
+
+Every procedure is declared here by name with what describing it takes (its summary, default values and
+the keys it reads) and the module that builds its phases; that module (with OpenHTF, the controller's
+compiled kernels, SciPy) is imported only when a run asks for its phases, its duration or its summary
+table, so ``maglev-bench list`` or ``config --dump`` import none of them (python-can's backends by name).
+"""
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
-from types import MappingProxyType
-from typing import Any
+from dataclasses import dataclass, field
+from types import MappingProxyType, ModuleType
+from typing import TYPE_CHECKING, Any
 
-from bench.config import BenchConfig
-from procedures import (
-    eccentric_load,
-    ems_compare,
-    ems_initial_gap,
-    ems_mass_step,
-    ems_rail_bump,
-    ems_release,
-    fault_bus_silent,
-    fault_coil_trip,
-    fault_controller_crash,
-    fault_injection,
-    fault_sensor_loss,
-    levitation,
-    travel,
-)
+if TYPE_CHECKING:
+    from bench.config import BenchConfig
+
+SummaryTable = Callable[[Mapping[str, Any]], "tuple[tuple[str, ...], list[tuple[str, ...]]] | None"]
 
 
 @dataclass(frozen=True)
 class Procedure:
-    """A named procedure: its phases for a config, its default config values, and the keys it reads."""
+    """A named procedure: its summary, its default config values, the keys it reads, its rig, and the
+    module (imported on first use) whose ``phases(cfg)``, ``duration_s(cfg)`` and optional
+    ``summary_table(values)`` it offers."""
 
     name: str
+    module: str
     summary: str
-    defaults: Mapping[str, Any]
     keys: tuple[str, ...]
-    phases: Callable[[BenchConfig], list[Any]]
-    duration_s: Callable[[BenchConfig], float]
+    defaults: Mapping[str, Any] = field(default_factory=dict)
     rig: str = "tray"
-    summary_table: Callable[[Mapping[str, Any]], tuple[tuple[str, ...], list[tuple[str, ...]]] | None] | None = None
-    """Measured values by name -> (header, rows) of the procedure's own summary (the console and the run
-    report show it instead of, resp. above, every measurement), or None."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "defaults", MappingProxyType(dict(self.defaults)))
+
+    def implementation(self) -> ModuleType:
+        """The procedure's module (imported now if it was not yet)."""
+        return importlib.import_module(self.module)
+
+    def phases(self, cfg: BenchConfig) -> list[Any]:
+        """The OpenHTF phases of a run with ``cfg`` (ProcedureError when the configuration does not fit)."""
+        result: list[Any] = self.implementation().phases(cfg)
+        return result
+
+    def duration_s(self, cfg: BenchConfig) -> float:
+        """Bench time the run with ``cfg`` takes [s]."""
+        return float(self.implementation().duration_s(cfg))
+
+    @property
+    def summary_table(self) -> SummaryTable | None:
+        """Measured values by name -> (header, rows) of the procedure's own summary (the console and the run
+        report show it instead of, resp. above, every measurement), or None."""
+        table: SummaryTable | None = getattr(self.implementation(), "summary_table", None)
+        return table
 
 
-def _from_module(module: Any) -> Procedure:
-    return Procedure(name=module.NAME, summary=module.SUMMARY, defaults=MappingProxyType(dict(module.DEFAULTS)),
-                     keys=tuple(module.KEYS), phases=module.phases, duration_s=module.duration_s,
-                     rig=getattr(module, "RIG", "tray"), summary_table=getattr(module, "summary_table", None))
-
-
-PROCEDURES: Mapping[str, Procedure] = MappingProxyType(
-    {p.name: p for p in map(_from_module, (levitation, travel, eccentric_load, ems_initial_gap, ems_mass_step,
-                                         ems_rail_bump, ems_compare, ems_release, fault_sensor_loss, fault_coil_trip,
-                                         fault_controller_crash, fault_bus_silent, fault_injection))})
+PROCEDURES: Mapping[str, Procedure] = MappingProxyType({p.name: p for p in (
+    Procedure(
+        name="levitation", module="procedures.levitation",
+        summary="S1: lift 10 mm -> 5 mm on a 1.5 s cosine ramp, hover, land",
+        keys=("levitation.lift_s", "levitation.hold_s", "levitation.settle_band_um", "controller.kind",
+              "controller.lift_duration_s"),
+    ),
+    Procedure(
+        name="travel", module="procedures.travel",
+        summary="S2: 0.5 m minimum-jerk move (3.09 s + 6.43 s), two actuator switchings",
+        keys=("travel.distance_m", "travel.start_s", "travel.duration_s", "travel.lift_s", "travel.settle_after_s",
+              "travel.pose_control", "travel.max_speed_m_s", "travel.max_accel_m_s2", "controller.kind",
+              "load.mass_kg", "load.x_m", "load.y_m"),
+    ),
+    Procedure(
+        name="eccentric-load", module="procedures.eccentric_load",
+        summary="S3: 10 kg at (+0.25, +0.25) m; pose control off (tilted), on at 9 s (levels), off at 38 s",
+        defaults={"controller.kind": "pose", "load.mass_kg": 10.0, "load.x_m": 0.25, "load.y_m": 0.25},
+        keys=("load.mass_kg", "load.x_m", "load.y_m", "eccentric.lift_s", "eccentric.pose_on_s",
+              "eccentric.pose_off_s", "eccentric.land_s", "eccentric.end_s", "controller.kind", "sensors.seed"),
+    ),
+    Procedure(
+        name="ems-initial-gap", module="procedures.ems_initial_gap",
+        summary="EMS: released at z0 + 0.2 mm, +6 mm, -6 mm (and +-6 mm with a 42 V supply)",
+        defaults={"rig": "ems"},
+        keys=("ems.design", "ems.supply_limited", "ems.supply_v", "ems.run_s", "ems.settle_band_um",
+              "ems.pole_radius_rad_per_s"),
+        rig="ems",
+    ),
+    Procedure(
+        name="ems-mass-step", module="procedures.ems_mass_step",
+        summary="EMS: mass 4.39 -> 6.43 kg; offset kept (non-integral) or removed (integral); again at 42 V",
+        defaults={"rig": "ems"},
+        keys=("ems.design", "ems.mass_kg", "ems.mass_after_kg", "ems.mass_step_s", "ems.supply_limited",
+              "ems.run_s"),
+        rig="ems",
+    ),
+    Procedure(
+        name="ems-rail-bump", module="procedures.ems_rail_bump",
+        summary="EMS: 0.5 mm rail bump between 0.20 s and 0.24 s",
+        defaults={"rig": "ems"},
+        keys=("ems.design", "ems.bump_mm", "ems.bump_start_s", "ems.bump_end_s", "ems.supply_limited", "ems.run_s"),
+        rig="ems",
+    ),
+    Procedure(
+        name="ems-compare", module="procedures.ems_compare",
+        summary="EMS: all designs side by side (offsets, mass step, rail bump, 42 V) + region of attraction",
+        defaults={"rig": "ems", "level": "mil"},
+        keys=("ems.supply_v", "ems.pole_radius_rad_per_s", "ems.roa_min_mm", "ems.roa_max_mm", "ems.roa_step_mm",
+              "ems.roa_run_s", "ems.run_s"),
+        rig="ems",
+    ),
+    Procedure(
+        name="ems-release", module="procedures.ems_release",
+        summary="EMS: released at z0 + ems.release_offset_mm (design, supply), and that design's region of attraction",
+        defaults={"rig": "ems", "level": "mil"},
+        keys=("ems.release_offset_mm", "ems.design", "ems.supply_limited", "ems.supply_v",
+              "ems.pole_radius_rad_per_s", "ems.roa_min_mm", "ems.roa_max_mm", "ems.roa_step_mm", "ems.roa_run_s"),
+        rig="ems",
+    ),
+    Procedure(
+        name="fault-sensor-loss", module="procedures.fault_sensor_loss",
+        summary="loss test: 3 of the 8 gap sensors under the tray lost at 3 s -> controlled landing",
+        keys=("controller.kind",),
+    ),
+    Procedure(
+        name="fault-coil-trip", module="procedures.fault_coil_trip",
+        summary="loss test: the left coil driver trips at 3 s -> the controller drops the tray onto its pads",
+        keys=("controller.kind",),
+    ),
+    Procedure(
+        name="fault-controller-crash", module="procedures.fault_controller_crash",
+        summary="loss test: the controller process is killed at 3 s (sil) -> watchdog landing",
+        keys=("controller.kind",),
+    ),
+    Procedure(
+        name="fault-bus-silent", module="procedures.fault_bus_silent",
+        summary="loss test: the nodes go silent for 100 ms at 3 s -> no samples, the controller drops the tray",
+        defaults={"bus.step_timeout_s": 0.05},
+        keys=("controller.kind", "bus.step_timeout_s"),
+    ),
+    Procedure(
+        name="fault-injection", module="procedures.fault_injection",
+        summary="any fault (fault.kind/channel/value) at fault.at_s into hover, travel or landing; safety invariants",
+        defaults={"bus.step_timeout_s": 0.05},
+        keys=("fault.kind", "fault.channel", "fault.value", "fault.state", "fault.at_s", "fault.hold_s",
+              "fault.observe_s", "travel.distance_m", "travel.duration_s", "load.mass_kg", "load.x_m", "load.y_m",
+              "controller.kind"),
+    ),
+)})
 
 
 class UnknownProcedureError(KeyError):

@@ -47,10 +47,6 @@ from procedures.common import ProcedureError, check_schedule, make_land_phase
 from procedures.plug import BenchPlug, OperatorPlug
 
 NAME = "eccentric-load"
-SUMMARY = "S3: 10 kg at (+0.25, +0.25) m; pose control off (tilted), on at 9 s (levels), off at 38 s"
-DEFAULTS: dict[str, Any] = {"controller.kind": "pose", "load.mass_kg": 10.0, "load.x_m": 0.25, "load.y_m": 0.25}
-KEYS = ("load.mass_kg", "load.x_m", "load.y_m", "eccentric.lift_s", "eccentric.pose_on_s", "eccentric.pose_off_s",
-        "eccentric.land_s", "eccentric.end_s", "controller.kind", "sensors.seed")
 TILT_TOLERANCE = 0.02
 TILT_FLOOR_UM, TILT_FLOOR_URAD = 1.0, 2.0
 RESIDUAL_TOLERANCE = 0.01

@@ -39,11 +39,6 @@ from procedures.ems_common import roa_captured
 from procedures.ems_plug import EmsBenchPlug
 
 NAME = "ems-compare"
-SUMMARY = "EMS: all designs side by side (offsets, mass step, rail bump, 42 V) + region of attraction"
-RIG = "ems"
-DEFAULTS: dict[str, Any] = {"rig": "ems", "level": "mil"}
-KEYS = ("ems.supply_v", "ems.pole_radius_rad_per_s", "ems.roa_min_mm", "ems.roa_max_mm", "ems.roa_step_mm",
-        "ems.roa_run_s", "ems.run_s")
 SMALL_OFFSET_MM = 0.2
 ROA_RESOLUTION_MM = 0.1
 

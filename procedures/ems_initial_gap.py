@@ -18,11 +18,6 @@ from procedures.ems_common import OFFSET_FIELDS, fill, metrics, offset_measureme
 from procedures.ems_plug import EmsBenchPlug
 
 NAME = "ems-initial-gap"
-SUMMARY = "EMS: released at z0 + 0.2 mm, +6 mm, -6 mm (and +-6 mm with a 42 V supply)"
-RIG = "ems"
-DEFAULTS: dict[str, Any] = {"rig": "ems"}
-KEYS = ("ems.design", "ems.supply_limited", "ems.supply_v", "ems.run_s", "ems.settle_band_um",
-        "ems.pole_radius_rad_per_s")
 OFFSETS_M = (0.2e-3, 6e-3, -6e-3)
 LIMITED_OFFSETS_M = (6e-3, -6e-3)
 PAPER_SUPPLY_V = 42.0

@@ -16,10 +16,6 @@ from procedures.ems_common import MASS_FIELDS, fill, mass_measurements, metrics
 from procedures.ems_plug import EmsBenchPlug
 
 NAME = "ems-mass-step"
-SUMMARY = "EMS: mass 4.39 -> 6.43 kg; offset kept (non-integral) or removed (integral); again at 42 V"
-RIG = "ems"
-DEFAULTS: dict[str, Any] = {"rig": "ems"}
-KEYS = ("ems.design", "ems.mass_kg", "ems.mass_after_kg", "ems.mass_step_s", "ems.supply_limited", "ems.run_s")
 PAPER_SUPPLY_V = 42.0
 
 

@@ -18,10 +18,6 @@ from procedures.ems_common import BUMP_FIELDS, bump_measurements, fill, metrics
 from procedures.ems_plug import EmsBenchPlug
 
 NAME = "ems-rail-bump"
-SUMMARY = "EMS: 0.5 mm rail bump between 0.20 s and 0.24 s"
-RIG = "ems"
-DEFAULTS: dict[str, Any] = {"rig": "ems"}
-KEYS = ("ems.design", "ems.bump_mm", "ems.bump_start_s", "ems.bump_end_s", "ems.supply_limited", "ems.run_s")
 
 
 def duration_s(cfg: BenchConfig) -> float:

@@ -31,11 +31,6 @@ from procedures.ems_compare import SMALL_OFFSET_MM, physical_range_mm, roa_bound
 from procedures.ems_plug import EmsBenchPlug
 
 NAME = "ems-release"
-SUMMARY = "EMS: released at z0 + ems.release_offset_mm (design, supply), and that design's region of attraction"
-RIG = "ems"
-DEFAULTS: dict[str, Any] = {"rig": "ems", "level": "mil"}
-KEYS = ("ems.release_offset_mm", "ems.design", "ems.supply_limited", "ems.supply_v", "ems.pole_radius_rad_per_s",
-        "ems.roa_min_mm", "ems.roa_max_mm", "ems.roa_step_mm", "ems.roa_run_s")
 
 
 def duration_s(cfg: BenchConfig) -> float:

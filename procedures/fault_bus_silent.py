@@ -14,9 +14,6 @@ from procedures import faults
 from procedures.plug import BenchPlug
 
 NAME = "fault-bus-silent"
-SUMMARY = "loss test: the nodes go silent for 100 ms at 3 s -> no samples, the controller drops the tray"
-DEFAULTS: dict[str, Any] = {"bus.step_timeout_s": 0.05}
-KEYS = ("controller.kind", "bus.step_timeout_s")
 SILENT_MS = 100
 duration_s = faults.duration_s
 

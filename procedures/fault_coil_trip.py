@@ -14,9 +14,6 @@ from procedures import faults
 from procedures.plug import BenchPlug
 
 NAME = "fault-coil-trip"
-SUMMARY = "loss test: the left coil driver trips at 3 s -> the controller drops the tray onto its pads"
-DEFAULTS: dict[str, Any] = {}
-KEYS = ("controller.kind",)
 duration_s = faults.duration_s
 
 

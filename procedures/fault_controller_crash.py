@@ -13,9 +13,6 @@ from procedures import faults
 from procedures.plug import BenchPlug
 
 NAME = "fault-controller-crash"
-SUMMARY = "loss test: the controller process is killed at 3 s (sil) -> watchdog landing"
-DEFAULTS: dict[str, Any] = {}
-KEYS = ("controller.kind",)
 duration_s = faults.duration_s
 
 

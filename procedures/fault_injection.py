@@ -54,10 +54,6 @@ from procedures.common import (
 from procedures.plug import BenchPlug
 
 NAME = "fault-injection"
-SUMMARY = "any fault (fault.kind/channel/value) at fault.at_s into hover, travel or landing; safety invariants"
-DEFAULTS: dict[str, Any] = {"bus.step_timeout_s": 0.05}
-KEYS = ("fault.kind", "fault.channel", "fault.value", "fault.state", "fault.at_s", "fault.hold_s", "fault.observe_s",
-        "travel.distance_m", "travel.duration_s", "load.mass_kg", "load.x_m", "load.y_m", "controller.kind")
 LIFT_S = 0.5
 LEAD_S = 0.5          # travel, landing: the move or the landing starts this long after the lift ramp
 SAFE_CURRENT_A = 0.05

@@ -22,9 +22,6 @@ from procedures import faults
 from procedures.plug import BenchPlug
 
 NAME = "fault-sensor-loss"
-SUMMARY = "loss test: 3 of the 8 gap sensors under the tray lost at 3 s -> controlled landing"
-DEFAULTS: dict[str, Any] = {}
-KEYS = ("controller.kind",)
 LOST = (0, 3, 10)
 duration_s = faults.duration_s
 

@@ -26,10 +26,6 @@ from procedures.common import ProcedureError, check_schedule, make_land_phase
 from procedures.plug import BenchPlug
 
 NAME = "levitation"
-SUMMARY = "S1: lift 10 mm -> 5 mm on a 1.5 s cosine ramp, hover, land"
-DEFAULTS: dict[str, Any] = {}
-KEYS = ("levitation.lift_s", "levitation.hold_s", "levitation.settle_band_um", "controller.kind",
-        "controller.lift_duration_s")
 OVERSHOOT_LIMIT_UM = 50.0
 PEAK_CURRENT_MARGIN = 0.16
 HOVER_GAP_BAND_MM = 0.05

@@ -79,11 +79,6 @@ from procedures.common import MIN_SAFE_GAP_MM, ProcedureError, check_schedule, m
 from procedures.plug import BenchPlug
 
 NAME = "travel"
-SUMMARY = "S2: 0.5 m minimum-jerk move (3.09 s + 6.43 s), two actuator switchings"
-DEFAULTS: dict[str, Any] = {}
-KEYS = ("travel.distance_m", "travel.start_s", "travel.duration_s", "travel.lift_s", "travel.settle_after_s",
-        "travel.pose_control", "travel.max_speed_m_s", "travel.max_accel_m_s2", "controller.kind", "load.mass_kg",
-        "load.x_m", "load.y_m")
 PEAK_PITCH_LIMIT_MRAD = 0.1
 PEAK_ROLL_LIMIT_MRAD = 0.1
 PEAK_HEAVE_LIMIT_UM = 20.0
