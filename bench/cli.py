@@ -9,6 +9,7 @@ endpoint, 3 the endpoint refused the session (authentication: no, wrong or unkno
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import logging
 import math
@@ -494,7 +495,11 @@ def _plane(args: argparse.Namespace) -> tuple[TelemetryConfig, str] | None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """The ``maglev-bench`` command. A reader that goes away (``maglev-bench list | head``) ends it
-    quietly, as for any Unix filter, instead of with a BrokenPipeError traceback."""
+    quietly, as for any Unix filter, instead of with a BrokenPipeError traceback.
+
+    Called as the program (``argv`` None: the console script, ``python -m bench.cli``), the process ends
+    right after: the objects it holds are frozen out of the garbage collector first, which spares the
+    interpreter's collections at exit a walk over every one of them (1.0-1.4 s after a run, measured)."""
     try:
         return _main(argv)
     except BrokenPipeError:
@@ -502,6 +507,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
         return 1
+    finally:
+        if argv is None:
+            gc.freeze()
 
 
 def _main(argv: Sequence[str] | None = None) -> int:

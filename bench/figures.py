@@ -60,13 +60,17 @@ from bench.figure_check import EVENT_STRIP_GID
 from bench.trace import N_MAGNETS, FloatArray, Trace
 from controller.statemachine import LEVITATED, State
 
-__all__ = ["COLUMNS", "ENVELOPE", "FIGURE_NAMES", "VIRTUAL_INPUT_CONTROLLERS", "EventStrip", "build_figures",
-           "decimate", "freeze_layout", "new_figure", "new_time_figure", "robust_limits", "write_figures"]
+__all__ = ["COLUMNS", "ENVELOPE", "FIGURE_NAMES", "SAVE_OPTIONS", "VIRTUAL_INPUT_CONTROLLERS", "EventStrip",
+           "build_figures", "decimate", "freeze_layout", "new_figure", "new_time_figure", "robust_limits",
+           "write_figures"]
 
 FIGSIZE = (8.0, 6.0)
 DPI = 150
 COLUMNS = int(FIGSIZE[0] * DPI)
 """Pixel columns of a figure: lines are decimated to a min/max pair per column."""
+SAVE_OPTIONS: dict[str, Any] = {"dpi": DPI, "pil_kwargs": {"compress_level": 1}}
+"""How a figure is saved: zlib level 1 encodes a figure's PNG in about 0.6 times the time of the default
+level 6 for 1.15 times the bytes (the same pixels)."""
 
 FIGURE_NAMES = ("pose", "lift_landing", "gaps", "currents", "forces", "virtual_inputs", "travel")
 
@@ -109,7 +113,7 @@ def write_figures(trace: Trace, out_dir: Path, *, title: str, events: Sequence[t
     for name, fig in build_figures(trace, title=title, events=events, controller_kind=controller_kind):
         out_dir.mkdir(parents=True, exist_ok=True)
         path = out_dir / f"{name}.png"
-        fig.savefig(path, dpi=DPI)
+        fig.savefig(path, **SAVE_OPTIONS)
         paths.append(path)
         fig.clear()
     return paths

@@ -27,7 +27,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.repeats < 1:
         print(f"--repeats must be >= 1, got {args.repeats}", file=sys.stderr)
         return 2
-    from bench.figures import DPI, build_figures
+    from bench.figures import SAVE_OPTIONS, build_figures
     from bench.runner import run_procedure
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -48,7 +48,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 except StopIteration:
                     break
                 w1, c1 = time.perf_counter(), time.process_time()
-                fig.savefig(Path(tmp) / f"{name}.png", dpi=DPI)
+                fig.savefig(Path(tmp) / f"{name}.png", **SAVE_OPTIONS)
                 w2, c2 = time.perf_counter(), time.process_time()
                 fig.clear()
                 per.setdefault(name, []).append((w1 - w0, c1 - c0, w2 - w1, c2 - c1))
