@@ -163,7 +163,7 @@ def _parser() -> argparse.ArgumentParser:
     bl.add_argument("--rate-hz", type=positive_number, default=1000.0)
     bl.add_argument("--bitrate", type=positive_number, default=1e6)
     bl.add_argument("--data-bitrate", type=positive_number, default=5e6)
-    perf = sub.add_parser("perf", help="benchmark: model-in-the-loop speed per procedure")
+    perf = sub.add_parser("perf", help="benchmark: model-in-the-loop speed per procedure, and the whole command")
     perf.add_argument("--repeats", type=positive_int, default=3, help="runs per procedure (median reported)")
     perf.add_argument("--procedure", action="append", help="only these procedures (repeatable)")
     perf.add_argument("--profile", action="store_true", help="also print where the time goes (cProfile)")
@@ -177,6 +177,7 @@ def _parser() -> argparse.ArgumentParser:
     perf.add_argument("--hold-s", type=positive_number, default=60.0, help="--realtime: hover time (default 60 s)")
     perf.add_argument("--set", dest="extra", action="append", default=[], metavar="KEY=VALUE",
                       help="--realtime: extra configuration overrides for those runs")
+    perf.add_argument("--json", type=Path, metavar="FILE", help="also write every figure to FILE (JSON)")
     return ap
 
 
@@ -580,7 +581,7 @@ def _main(argv: Sequence[str] | None = None) -> int:
             return EXIT_USAGE
         return perf_main(repeats=args.repeats, only=args.procedure, profile=args.profile, transports=args.transports,
                          levels=args.level or (() if args.realtime else ("mil", "sil-virtual", "sil-hub")),
-                         realtime=args.realtime, hold_s=args.hold_s, extra=args.extra)
+                         realtime=args.realtime, hold_s=args.hold_s, extra=args.extra, json_path=args.json)
     return EXIT_USAGE
 
 

@@ -2,8 +2,11 @@
 
 Each procedure runs whole (OpenHTF included, figures excluded) ``repeats`` times at each level (MIL,
 SIL over the in-process virtual bus, SIL over the embedded hub); the median and the spread are printed,
-with the controller process's CPU per period by stage for the CAN levels. ``--profile`` adds where the
-MIL loop spends its time, by component.
+with the controller process's CPU per period by stage for the CAN levels. At MIL the whole command a user
+runs is measured beside it (``maglev-bench run NAME --set level=mil --quiet``, with its figures and with
+``--no-figures``, in a fresh process: start-up, imports, numba's cache, the run, the records, the figures,
+the report and the exit), as wall seconds and simulated s per wall s. ``--profile`` adds where the MIL loop
+spends its time, by component; ``--json FILE`` writes every figure printed.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -78,6 +82,52 @@ def measure(name: str, repeats: int, level: str = "mil") -> Measured:
         if level == "mil":
             cpu_speeds.append(bench_s / cpu_s)
     return Measured(bench_s, speeds, cpu_speeds, cpu, latency)  # type: ignore[arg-type]
+
+
+@dataclass
+class CommandMeasured:
+    """The whole ``maglev-bench run`` command, ``repeats`` times with its figures and without [wall s]."""
+
+    bench_s: float
+    with_figures_s: list[float]
+    no_figures_s: list[float]
+
+    @property
+    def figures_share_s(self) -> float:
+        """What the figures add to the command: the difference of the medians [s]."""
+        return statistics.median(self.with_figures_s) - statistics.median(self.no_figures_s)
+
+
+def run_command(name: str, out: Path, *, figures: bool, sets: Sequence[str] = ()) -> tuple[float, float]:
+    """``maglev-bench run NAME --set level=mil --quiet --out OUT [--no-figures]`` (and ``--set`` each of
+    ``sets``) in a fresh process: (its wall time [s], the bench time of its trace [s]). RuntimeError when it
+    did not finish (exit 2 or worse)."""
+    import subprocess
+    import sys
+
+    argv = [sys.executable, "-m", "bench.cli", "run", name, "--set", "level=mil", "--quiet", "--out", str(out),
+            *(a for kv in sets for a in ("--set", kv))]
+    t0 = time.perf_counter()
+    done = subprocess.run([*argv, *(() if figures else ("--no-figures",))], capture_output=True, text=True,
+                          check=False)
+    wall = time.perf_counter() - t0
+    if done.returncode not in (0, 1):
+        raise RuntimeError(f"{' '.join(argv)}: exit {done.returncode}: {done.stderr[-2000:]}")
+    with np.load(out / "trace.npz") as z:
+        return wall, float(np.nanmax(z["t"]))
+
+
+def measure_command(name: str, repeats: int) -> CommandMeasured:
+    """The whole command with and without figures, taking turns, ``repeats`` times each."""
+    withf: list[float] = []
+    without: list[float] = []
+    bench_s = 0.0
+    for _ in range(repeats):
+        for figures, sink in ((True, withf), (False, without)):
+            with tempfile.TemporaryDirectory() as tmp:
+                wall, bench_s = run_command(name, Path(tmp) / "run", figures=figures)
+            sink.append(wall)
+    return CommandMeasured(bench_s, withf, without)
 
 
 REALTIME_RATES_HZ = (1000.0, 2000.0)
@@ -244,7 +294,7 @@ print(json.dumps({{"fifo": fifo, "late": late}}))
 
 
 def realtime_table(repeats: int, hold_s: float, rates: Sequence[float] = REALTIME_RATES_HZ,
-                   extra: Sequence[str] = ()) -> str:
+                   extra: Sequence[str] = (), report: dict[str, Any] | None = None) -> str:
     rows = []
     for rate in rates:
         for telemetry in (False, True):
@@ -274,10 +324,10 @@ def realtime_table(repeats: int, hold_s: float, rates: Sequence[float] = REALTIM
                 f"{sum(r.held for r in runs)}/{len(runs)}", f"{med([r.steal_s for r in runs]):.2f}",
                 f"{med([r.overruns for r in runs]):.0f} / {med([r.paused_s for r in runs]):.3f}",
                 ",".join(r.outcome for r in runs)))
-    table = format_table(rows, ("rate Hz", "recorder", "period p50/p99/p99.9/max ms",
-                                "latency p50/p99/p99.9/max ms", "missed", "ctrl cpu us dec/ctl/send",
-                                "proc cpu us/period ctrl/plant", "held", "steal s", "emulator overruns / paused s",
-                                "outcomes"))
+    table = _table(report if report is not None else {}, "realtime", rows, (
+        "rate Hz", "recorder", "period p50/p99/p99.9/max ms", "latency p50/p99/p99.9/max ms", "missed",
+        "ctrl cpu us dec/ctl/send", "proc cpu us/period ctrl/plant", "held", "steal s",
+        "emulator overruns / paused s", "outcomes"))
     return (f"real time over the hub, levitation with a {hold_s:g} s hover, medians of {repeats} runs (statistics "
             f"over the hover)\n{table}")
 
@@ -302,38 +352,81 @@ def profile_components(bench_s: float = 12.0) -> list[tuple[str, str, str]]:
     return rows
 
 
+def _table(report: dict[str, Any], key: str, rows: Sequence[Sequence[str]], header: Sequence[str]) -> str:
+    """``rows`` as a text table, and into ``report[key]`` as a list of {column: cell}."""
+    report[key] = [dict(zip(header, row, strict=True)) for row in rows]
+    return format_table([tuple(row) for row in rows], tuple(header))
+
+
 def main(*, repeats: int = 3, only: Sequence[str] | None = None, profile: bool = False,
          levels: Sequence[str] = tuple(LEVELS), transports: bool = False, realtime: bool = False,
-         hold_s: float = 60.0, extra: Sequence[str] = ()) -> int:
+         hold_s: float = 60.0, extra: Sequence[str] = (), json_path: Path | None = None) -> int:
+    """Measure and print; with ``json_path`` also write every figure there (JSON: the printed tables by
+    name, as lists of {column: cell}, and the raw wall times and speeds of every run)."""
+    report: dict[str, Any] = {"repeats": repeats, "load_average_1min_at_start": os.getloadavg()[0]}
+    try:
+        return _main(report, repeats=repeats, only=only, profile=profile, levels=levels, transports=transports,
+                     realtime=realtime, hold_s=hold_s, extra=extra)
+    finally:
+        if json_path is not None:
+            import json
+
+            json_path.write_text(json.dumps(report, indent=1) + "\n")
+            print(f"\nwrote {json_path}")
+
+
+def _main(report: dict[str, Any], *, repeats: int, only: Sequence[str] | None, profile: bool,
+          levels: Sequence[str], transports: bool, realtime: bool, hold_s: float, extra: Sequence[str]) -> int:
     if realtime:
         print(scheduling_probe(), flush=True)
-        print(realtime_table(repeats, hold_s, extra=extra))
+        print(realtime_table(repeats, hold_s, extra=extra, report=report))
         if not levels:
             return 0
     names = list(only) if only else list(PROCEDURES)
-    rows, cpu_rows = [], []
+    rows, cpu_rows, command_rows = [], [], []
+    raw: list[dict[str, Any]] = report.setdefault("runs", [])
     for level in levels:
         for name in names:
             m = measure(name, repeats, level)
             med = statistics.median(m.speeds)
             rows.append((level, name, f"{m.bench_s:.1f}", f"{med:.2f}", f"{min(m.speeds):.2f}..{max(m.speeds):.2f}",
                          f"{statistics.median(m.cpu_speeds):.2f}" if m.cpu_speeds else "-", str(repeats)))
+            raw.append({"level": level, "procedure": name, "bench_s": m.bench_s, "speeds_x": m.speeds,
+                        "cpu_speeds_x": m.cpu_speeds})
             print(f"measured {level} {name}: median {med:.2f}x real time", flush=True)
             if m.cpu_ms is not None and m.latency_ms is not None:
                 cpu_rows.append((level, name, *(f"{x * 1e3:.0f}" for x in m.cpu_ms),
                                  f"{m.latency_ms[0]:.3f}", f"{m.latency_ms[1]:.3f}"))
+            if level == "mil":
+                c = measure_command(name, repeats)
+                w, n = statistics.median(c.with_figures_s), statistics.median(c.no_figures_s)
+                command_rows.append((name, f"{c.bench_s:.1f}", f"{med:.2f}", f"{w:.2f}", f"{c.bench_s / w:.2f}",
+                                     f"{min(c.with_figures_s):.2f}..{max(c.with_figures_s):.2f}", f"{n:.2f}",
+                                     f"{c.bench_s / n:.2f}", f"{c.figures_share_s:.2f}", str(repeats)))
+                raw.append({"level": "mil", "procedure": name, "command": True, "bench_s": c.bench_s,
+                            "with_figures_wall_s": c.with_figures_s, "no_figures_wall_s": c.no_figures_s})
+                print(f"measured the whole command {name}: median {w:.2f} s with figures ({c.bench_s / w:.2f}x), "
+                      f"{n:.2f} s without ({c.bench_s / n:.2f}x)", flush=True)
     print()
     print("lockstep speed (simulated seconds per wall second; whole procedure incl. OpenHTF, no figures; mil also per"
           " CPU second of its one process: close to the wall figure when the run is bound by computation)")
-    print(format_table(rows, ("level", "procedure", "bench s", "median x", "range x", "median x per CPU s", "runs")))
+    print(_table(report, "lockstep", rows, ("level", "procedure", "bench s", "median x", "range x",
+                                            "median x per CPU s", "runs")))
+    if command_rows:
+        print("\nthe whole command at mil (`maglev-bench run NAME --set level=mil --quiet [--no-figures]`, a fresh "
+              "process: start-up, imports, run, records, figures, report, exit; wall s, medians), beside the "
+              "procedure's lockstep speed")
+        print(_table(report, "whole_command", command_rows, (
+            "procedure", "bench s", "procedure x", "command s", "command x", "range s", "no-figures s",
+            "no-figures x", "figures' share s", "runs")))
     if cpu_rows:
         print("\ncontroller process CPU per period (median, us) and SYNC-to-command latency (ms), last run")
-        print(format_table(cpu_rows, ("level", "procedure", "decode", "estimate+control", "encode+send",
-                                      "latency p50", "latency p99")))
+        print(_table(report, "controller_cpu", cpu_rows, ("level", "procedure", "decode", "estimate+control",
+                                                          "encode+send", "latency p50", "latency p99")))
     if profile:
         print("\nwhere the time goes (cProfile cumulative over 11 s of pose-controlled hover; profiling"
               " inflates the absolute figures, the shares are what matter)")
-        print(format_table(profile_components(), ("component", "s", "of MIL loop")))
+        print(_table(report, "mil_profile", profile_components(), ("component", "s", "of MIL loop")))
     if transports:
         from bench.perf_transport import main as transport_main
 

@@ -3,6 +3,8 @@ decimated line reaches exactly the raw data's minimum and maximum, and no sample
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -61,7 +63,7 @@ def test_each_columns_min_and_max_are_the_raw_datas(case: tuple[np.ndarray, np.n
 @given(n=st.integers(100, 20_000), columns=st.integers(2, 1200), at=st.floats(0.0, 1.0),
        spike=st.floats(1.0, 1e3), noise=st.floats(0.0, 0.5))
 def test_a_single_sample_spike_survives(n: int, columns: int, at: float, spike: float, noise: float) -> None:
-    t = np.arange(n) * 1e-3
+    t: np.ndarray[Any, np.dtype[np.float64]] = np.arange(n, dtype=np.float64) * 1e-3
     y = np.sin(t * 7.0) * noise
     k = min(int(at * n), n - 1)
     for sign in (1.0, -1.0):
