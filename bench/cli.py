@@ -255,7 +255,6 @@ def viewer_overrides(viewer: Sequence[str] | None, linger_s: float | None = None
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from bench.figure_workers import default_workers
     from bench.liveview import hosted_viewer, linger
     from bench.recorder import ViewerError
     from bench.records import NoRoomError, RunDirError
@@ -269,8 +268,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         cfg = resolve_config(get_procedure(args.procedure), args.config, overrides)
         with hosted_viewer(cfg, overrides) as viewer:
             result = run_procedure(args.procedure, args.out, config_path=args.config, overrides=overrides,
-                                   progress=not args.quiet, figures=not args.no_figures,
-                                   figure_workers=default_workers())
+                                   progress=not args.quiet, figures=not args.no_figures)
             code = _print_result(args, result)
             linger(viewer, cfg, result.out_dir)
     except (ConfigError, ProcedureError, UnknownProcedureError, RunDirError, ViewerError) as exc:

@@ -28,7 +28,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, TYPE_CHECKING, Any, TextIO
+from typing import IO, Any, TextIO
 
 import numpy as np
 import openhtf as htf
@@ -60,9 +60,6 @@ from procedures import Procedure, get_procedure
 from procedures.common import ProcedureError, make_loop_timing_phase, make_stability_phase
 from procedures.plug import DE_ENERGISED, BenchPlug, ConsoleOperator, OperatorPlug, make_plug
 from procedures.rig_plug import RigPlug
-
-if TYPE_CHECKING:
-    from bench.figure_workers import FigureWorkers
 
 
 @dataclass
@@ -177,11 +174,10 @@ def run_procedure(name: str, out_dir: Path | str, *, config_path: str | None = N
                   progress: bool = True, figures: bool = True,
                   on_plug: Callable[[BenchPlug], None] | None = None,
                   operator: type[OperatorPlug] = ConsoleOperator,
-                  display: Progress | None = None, figure_workers: int = 0) -> RunResult:
+                  display: Progress | None = None) -> RunResult:
     """Run a procedure end to end. Bad names and config raise (UnknownProcedureError, ConfigError,
     ProcedureError) before anything is written. ``display``: the progress display to use (default: a
-    :class:`Progress` on stderr when ``progress``). ``figure_workers``: draw the tray's figures in that
-    many worker processes, started with the run (:mod:`bench.figure_workers`; 0: in this process)."""
+    :class:`Progress` on stderr when ``progress``)."""
     procedure = get_procedure(name)
     cfg = resolve_config(procedure, config_path, overrides)
     phases = check_run(procedure, cfg)
@@ -198,25 +194,18 @@ def run_procedure(name: str, out_dir: Path | str, *, config_path: str | None = N
     keeper.write("start-up")
     if display is None and progress:
         display = Progress(name, total_s)
-    workers = None
-    if figures and figure_workers > 0 and cfg.rig == "tray":
-        from bench.figure_workers import FigureWorkers
-
-        workers = FigureWorkers(figure_workers)
     try:
         return _execute(name, procedure, cfg, phases, total_s, out, plugs, keeper, progress=progress,
-                        figures=figures, on_plug=on_plug, operator=operator, display=display, workers=workers)
+                        figures=figures, on_plug=on_plug, operator=operator, display=display)
     finally:
         keeper.stop()
-        if workers is not None:
-            workers.close()
         release_reserve(out)
 
 
 def _execute(name: str, procedure: Procedure, cfg: BenchConfig, phases: list[Any], total_s: float, out: Path,
              plugs: list[BenchPlug], keeper: RecordKeeper, *, progress: bool, figures: bool,
              on_plug: Callable[[BenchPlug], None] | None, operator: type[OperatorPlug],
-             display: Progress | None, workers: FigureWorkers | None = None) -> RunResult:
+             display: Progress | None) -> RunResult:
     write_errors: list[str] = []
 
     def created(plug: BenchPlug) -> None:
@@ -308,14 +297,6 @@ def _execute(name: str, procedure: Procedure, cfg: BenchConfig, phases: list[Any
             save(out / "events.json", lambda: _save_events(out / "events.json", events))
             if trace is not None and trace.length != saved_rows[-1]:
                 save(out / "trace.npz", lambda: _save_trace(out / "trace.npz", trace))
-        title = f"{name} ({cfg.level}, {cfg.controller.kind})"
-        figure_events = [e for e in events if not e[1].startswith(("L#", "R#"))]
-        drawing = None
-        if workers is not None and trace is not None and trace.length >= 2 and (out / "trace.npz").is_file():
-            # (drawn from the trace file while the recording, the record and the report are written)
-            with contextlib.suppress(OSError):      # (no room for the staging directory: drawn here, below)
-                drawing = workers.draw(out / "trace.npz", trace, out / f".figures.drawing-{os.getpid()}",
-                                       title=title, events=figure_events, controller_kind=cfg.controller.kind)
         if cfg.level == "mil" and cfg.telemetry.enabled and cfg.telemetry.record and trace is not None \
                 and trace.length >= 2:
             # No processes at mil, so no live plane: the same recording, written from the trace.
@@ -326,17 +307,14 @@ def _execute(name: str, procedure: Procedure, cfg: BenchConfig, phases: list[Any
                 write_trace_recording(path, cfg, trace_batches(trace), events, recording_id=out.name))))
         t_fig = time.perf_counter()
         if figures and trace is not None and trace.length >= 2:
+            from bench.figures import write_figures
+
             if display is not None:
                 display.note("figures ...")
-            def draw_here(path: Path) -> object:
-                from bench.figures import write_figures
-
-                assert trace is not None
-                return write_figures(trace, path, title=title, events=figure_events,
-                                     controller_kind=cfg.controller.kind)
-
-            draw: Callable[[Path], object] = drawing.write if drawing is not None else draw_here
-            save(out / "figures", lambda: _whole_or_nothing(out / "figures", draw))
+            save(out / "figures", lambda: _whole_or_nothing(out / "figures", lambda path: write_figures(
+                trace, path, title=f"{name} ({cfg.level}, {cfg.controller.kind})",
+                events=[e for e in events if not e[1].startswith(("L#", "R#"))],
+                controller_kind=cfg.controller.kind)))
         result = RunResult(outcome=outcome, out_dir=out, record=record, trace=trace, events=events, wall_s=wall,
                            write_errors=write_errors)
         return result
