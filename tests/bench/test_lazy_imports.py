@@ -39,7 +39,7 @@ def test_every_registered_module_is_the_procedure_of_its_name() -> None:
     for name, proc in PROCEDURES.items():
         module = proc.implementation()
         assert module.__name__ == proc.module
-        assert module.NAME == name
+        assert name == module.NAME
         assert callable(module.phases) and callable(module.duration_s)
 
 
