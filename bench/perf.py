@@ -91,6 +91,8 @@ class CommandMeasured:
     bench_s: float
     with_figures_s: list[float]
     no_figures_s: list[float]
+    with_figures_cpu_s: list[float]
+    no_figures_cpu_s: list[float]
 
     @property
     def figures_share_s(self) -> float:
@@ -98,36 +100,38 @@ class CommandMeasured:
         return statistics.median(self.with_figures_s) - statistics.median(self.no_figures_s)
 
 
-def run_command(name: str, out: Path, *, figures: bool, sets: Sequence[str] = ()) -> tuple[float, float]:
+def run_command(name: str, out: Path, *, figures: bool, sets: Sequence[str] = ()) -> tuple[float, float, float]:
     """``maglev-bench run NAME --set level=mil --quiet --out OUT [--no-figures]`` (and ``--set`` each of
-    ``sets``) in a fresh process: (its wall time [s], the bench time of its trace [s]). RuntimeError when it
-    did not finish (exit 2 or worse)."""
+    ``sets``) in a fresh process: (its wall time [s], its CPU time (user and system) [s], the bench time of
+    its trace [s]). RuntimeError when it did not finish (exit 2 or worse)."""
+    import resource
     import subprocess
     import sys
 
     argv = [sys.executable, "-m", "bench.cli", "run", name, "--set", "level=mil", "--quiet", "--out", str(out),
             *(a for kv in sets for a in ("--set", kv))]
-    t0 = time.perf_counter()
+    r0, t0 = resource.getrusage(resource.RUSAGE_CHILDREN), time.perf_counter()
     done = subprocess.run([*argv, *(() if figures else ("--no-figures",))], capture_output=True, text=True,
                           check=False)
-    wall = time.perf_counter() - t0
+    wall, r1 = time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
     if done.returncode not in (0, 1):
         raise RuntimeError(f"{' '.join(argv)}: exit {done.returncode}: {done.stderr[-2000:]}")
     with np.load(out / "trace.npz") as z:
-        return wall, float(np.nanmax(z["t"]))
+        return wall, cpu, float(np.nanmax(z["t"]))
 
 
 def measure_command(name: str, repeats: int) -> CommandMeasured:
     """The whole command with and without figures, taking turns, ``repeats`` times each."""
-    withf: list[float] = []
-    without: list[float] = []
-    bench_s = 0.0
+    c = CommandMeasured(0.0, [], [], [], [])
     for _ in range(repeats):
-        for figures, sink in ((True, withf), (False, without)):
+        for figures, walls, cpus in ((True, c.with_figures_s, c.with_figures_cpu_s),
+                                     (False, c.no_figures_s, c.no_figures_cpu_s)):
             with tempfile.TemporaryDirectory() as tmp:
-                wall, bench_s = run_command(name, Path(tmp) / "run", figures=figures)
-            sink.append(wall)
-    return CommandMeasured(bench_s, withf, without)
+                wall, cpu, c.bench_s = run_command(name, Path(tmp) / "run", figures=figures)
+            walls.append(wall)
+            cpus.append(cpu)
+    return c
 
 
 REALTIME_RATES_HZ = (1000.0, 2000.0)
@@ -401,10 +405,13 @@ def _main(report: dict[str, Any], *, repeats: int, only: Sequence[str] | None, p
                 c = measure_command(name, repeats)
                 w, n = statistics.median(c.with_figures_s), statistics.median(c.no_figures_s)
                 command_rows.append((name, f"{c.bench_s:.1f}", f"{med:.2f}", f"{w:.2f}", f"{c.bench_s / w:.2f}",
-                                     f"{min(c.with_figures_s):.2f}..{max(c.with_figures_s):.2f}", f"{n:.2f}",
-                                     f"{c.bench_s / n:.2f}", f"{c.figures_share_s:.2f}", str(repeats)))
+                                     f"{min(c.with_figures_s):.2f}..{max(c.with_figures_s):.2f}",
+                                     f"{statistics.median(c.with_figures_cpu_s):.2f}", f"{n:.2f}",
+                                     f"{c.bench_s / n:.2f}", f"{statistics.median(c.no_figures_cpu_s):.2f}",
+                                     f"{c.figures_share_s:.2f}", str(repeats)))
                 raw.append({"level": "mil", "procedure": name, "command": True, "bench_s": c.bench_s,
-                            "with_figures_wall_s": c.with_figures_s, "no_figures_wall_s": c.no_figures_s})
+                            "with_figures_wall_s": c.with_figures_s, "no_figures_wall_s": c.no_figures_s,
+                            "with_figures_cpu_s": c.with_figures_cpu_s, "no_figures_cpu_s": c.no_figures_cpu_s})
                 print(f"measured the whole command {name}: median {w:.2f} s with figures ({c.bench_s / w:.2f}x), "
                       f"{n:.2f} s without ({c.bench_s / n:.2f}x)", flush=True)
     print()
@@ -414,11 +421,11 @@ def _main(report: dict[str, Any], *, repeats: int, only: Sequence[str] | None, p
                                             "median x per CPU s", "runs")))
     if command_rows:
         print("\nthe whole command at mil (`maglev-bench run NAME --set level=mil --quiet [--no-figures]`, a fresh "
-              "process: start-up, imports, run, records, figures, report, exit; wall s, medians), beside the "
-              "procedure's lockstep speed")
+              "process: start-up, imports, run, records, figures, report, exit; wall s, medians; CPU s: user and "
+              "system, steadier than the wall on a loaded machine), beside the procedure's lockstep speed")
         print(_table(report, "whole_command", command_rows, (
-            "procedure", "bench s", "procedure x", "command s", "command x", "range s", "no-figures s",
-            "no-figures x", "figures' share s", "runs")))
+            "procedure", "bench s", "procedure x", "command s", "command x", "range s", "CPU s", "no-figures s",
+            "no-figures x", "no-figures CPU s", "figures' share s", "runs")))
     if cpu_rows:
         print("\ncontroller process CPU per period (median, us) and SYNC-to-command latency (ms), last run")
         print(_table(report, "controller_cpu", cpu_rows, ("level", "procedure", "decode", "estimate+control",

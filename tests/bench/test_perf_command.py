@@ -13,11 +13,11 @@ from bench.perf import CommandMeasured, _table, run_command
 
 
 def test_the_whole_command_is_timed_with_the_bench_time_of_its_trace(tmp_path: Path) -> None:
-    wall, bench_s = run_command("levitation", tmp_path / "run", figures=True, sets=["levitation.hold_s=0.5"])
+    wall, cpu, bench_s = run_command("levitation", tmp_path / "run", figures=True, sets=["levitation.hold_s=0.5"])
     with np.load(tmp_path / "run" / "trace.npz") as z:
         assert bench_s == float(np.nanmax(z["t"])) > 0
     assert sorted(p.name for p in (tmp_path / "run" / "figures").iterdir())[:2] == ["currents.png", "forces.png"]
-    assert wall > 0
+    assert wall > 0 and cpu > 0
     record = json.loads((tmp_path / "run" / "record.json").read_text())
     # the command's wall time holds its own run's (its start-up and tail around it)
     assert wall > (record["end_time_millis"] - record["start_time_millis"]) / 1e3
@@ -26,7 +26,8 @@ def test_the_whole_command_is_timed_with_the_bench_time_of_its_trace(tmp_path: P
 
 
 def test_the_figures_share_and_the_json_tables() -> None:
-    c = CommandMeasured(bench_s=46.0, with_figures_s=[9.0, 8.0, 12.0], no_figures_s=[6.0, 7.0, 5.5])
+    c = CommandMeasured(bench_s=46.0, with_figures_s=[9.0, 8.0, 12.0], no_figures_s=[6.0, 7.0, 5.5],
+                        with_figures_cpu_s=[8.0, 8.0, 8.0], no_figures_cpu_s=[5.0, 5.0, 5.0])
     assert c.figures_share_s == pytest.approx(9.0 - 6.0)
     report: dict[str, object] = {}
     text = _table(report, "whole_command", [("eccentric-load", "46.0")], ("procedure", "bench s"))
