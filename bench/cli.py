@@ -9,6 +9,7 @@ endpoint, 3 the endpoint refused the session (authentication: no, wrong or unkno
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import logging
 import math
@@ -16,7 +17,7 @@ import os
 import re
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -49,9 +50,33 @@ def positive_int(text: str) -> int:
     return value
 
 
+class _Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose help may name things known only to a module that is imported when the help is
+    shown (``help_of``: returns (the epilog, {argument dest: its help})): ``cmd``'s lists the command plane's
+    verbs, and importing the plane (Zenoh) to build the parser would slow every command down."""
+
+    def __init__(self, *args: Any, help_of: Callable[[], tuple[str, dict[str, str]]] | None = None,
+                 **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self._help_of = help_of
+
+    def format_help(self) -> str:
+        if self._help_of is not None:
+            self.epilog, helps = self._help_of()
+            for action in self._actions:
+                action.help = helps.get(action.dest, action.help)
+        return super().format_help()
+
+
+def _cmd_help() -> tuple[str, dict[str, str]]:
+    from bench.command_plane import COMMANDS, usage_text
+
+    return usage_text(), {"verb": "status | schema | " + " | ".join(COMMANDS) + " (arguments below)"}
+
+
 def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="maglev-bench", description="Maglev hardware-in-the-loop test bench.")
-    sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    ap = _Parser(prog="maglev-bench", description="Maglev hardware-in-the-loop test bench.")
+    sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=_Parser)
     ls = sub.add_parser("list", help="procedures and their parameters")
     ls.add_argument("--all-keys", action="store_true", help="also list every configuration key")
     cf = sub.add_parser("config", help="write a commented example TOML of every configuration key")
@@ -92,11 +117,9 @@ def _parser() -> argparse.ArgumentParser:
     vw.add_argument("--duration", type=float, help="stop after this many seconds (default: Ctrl-C)")
     for name, text in (("cmd", "send a command to a running bench"), ("watch", "show a running bench's values")):
         if name == "cmd":
-            from bench.command_plane import COMMANDS, usage_text
-
-            p = sub.add_parser(name, help=text, description=text, epilog=usage_text(),
+            p = sub.add_parser(name, help=text, description=text, help_of=_cmd_help,
                                formatter_class=argparse.RawDescriptionHelpFormatter)
-            p.add_argument("verb", help="status | schema | " + " | ".join(COMMANDS) + " (arguments below)")
+            p.add_argument("verb", help="the verb (arguments below)")
             p.add_argument("args", nargs="*", metavar="KEY=VALUE", help="arguments, e.g. distance_m=0.5 duration_s=6")
             p.add_argument("--timeout", type=positive_number, default=60.0, help="seconds to wait for the reply")
         else:
@@ -140,7 +163,7 @@ def _parser() -> argparse.ArgumentParser:
     bl.add_argument("--rate-hz", type=positive_number, default=1000.0)
     bl.add_argument("--bitrate", type=positive_number, default=1e6)
     bl.add_argument("--data-bitrate", type=positive_number, default=5e6)
-    perf = sub.add_parser("perf", help="benchmark: model-in-the-loop speed per procedure")
+    perf = sub.add_parser("perf", help="benchmark: model-in-the-loop speed per procedure, and the whole command")
     perf.add_argument("--repeats", type=positive_int, default=3, help="runs per procedure (median reported)")
     perf.add_argument("--procedure", action="append", help="only these procedures (repeatable)")
     perf.add_argument("--profile", action="store_true", help="also print where the time goes (cProfile)")
@@ -154,6 +177,7 @@ def _parser() -> argparse.ArgumentParser:
     perf.add_argument("--hold-s", type=positive_number, default=60.0, help="--realtime: hover time (default 60 s)")
     perf.add_argument("--set", dest="extra", action="append", default=[], metavar="KEY=VALUE",
                       help="--realtime: extra configuration overrides for those runs")
+    perf.add_argument("--json", type=Path, metavar="FILE", help="also write every figure to FILE (JSON)")
     return ap
 
 
@@ -472,7 +496,11 @@ def _plane(args: argparse.Namespace) -> tuple[TelemetryConfig, str] | None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """The ``maglev-bench`` command. A reader that goes away (``maglev-bench list | head``) ends it
-    quietly, as for any Unix filter, instead of with a BrokenPipeError traceback."""
+    quietly, as for any Unix filter, instead of with a BrokenPipeError traceback.
+
+    Called as the program (``argv`` None: the console script, ``python -m bench.cli``), the process ends
+    right after: the objects it holds are frozen out of the garbage collector first, which spares the
+    interpreter's collections at exit a walk over every one of them (1.0-1.4 s after a run, measured)."""
     try:
         return _main(argv)
     except BrokenPipeError:
@@ -480,6 +508,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
         return 1
+    finally:
+        if argv is None:
+            gc.freeze()
 
 
 def _main(argv: Sequence[str] | None = None) -> int:
@@ -550,7 +581,7 @@ def _main(argv: Sequence[str] | None = None) -> int:
             return EXIT_USAGE
         return perf_main(repeats=args.repeats, only=args.procedure, profile=args.profile, transports=args.transports,
                          levels=args.level or (() if args.realtime else ("mil", "sil-virtual", "sil-hub")),
-                         realtime=args.realtime, hold_s=args.hold_s, extra=args.extra)
+                         realtime=args.realtime, hold_s=args.hold_s, extra=args.extra, json_path=args.json)
     return EXIT_USAGE
 
 
