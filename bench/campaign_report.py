@@ -333,17 +333,27 @@ def render(spec: CampaignSpec, rows: Sequence[Mapping[str, Any]], *, total: int,
         disagree = Raw("<p>None: every recorded run met its expectation.</p>")
     parts.append(section("disagreeing", f"Runs that disagree with [expect] ({len(bad)})", disagree))
     names = key_measurements(spec, rows)
-    expected = {_cell(r.get("expected")) for r in rows}
+    expected = list(dict.fromkeys(_cell(r.get("expected")) for r in rows))
     one_expected = len(expected) == 1          # (then said once above the table, not on every row)
+    # A few expectations (the cases of a spec): each named once above the table, the rows carry its label,
+    # so a long text does not wrap every row of a narrow column.
+    labels = {e: f"E{i + 1}" for i, e in enumerate(expected)} if 1 < len(expected) <= 9 else {}
     head = ["run", *value_keys, "outcome", *([] if one_expected else ["expected"]), "agrees", *names, "wall s",
             "run directory"]
     body = [[r["run"], *values(r), badge(str(r.get("outcome"))),
-             *([] if one_expected else [_cell(r.get("expected"))]), "yes" if r.get("agrees") else "NO",
+             *([] if one_expected else [labels.get(_cell(r.get("expected")), _cell(r.get("expected")))]),
+             "yes" if r.get("agrees") else "NO",
              *(_cell(r.get("measurements", {}).get(n)) for n in names), _cell(r.get("wall_s")),
              _link(out_dir, str(r.get("run_dir")))] for r in rows]
     first_num = 1 + len(value_keys) + (2 if one_expected else 3)
-    said_once = (Raw(f'<p class="meta">every run expected: <code>{esc(next(iter(expected)))}</code></p>')
-                 if one_expected and rows else Raw(""))
+    if one_expected and rows:
+        said_once = Raw(f'<p class="meta">every run expected: <code>{esc(expected[0])}</code></p>')
+    elif labels:
+        said_once = Raw('<p class="meta">expected:</p><ul class="meta">'
+                        + "".join(f"<li>{esc(label)}: <code>{esc(e)}</code></li>" for e, label in labels.items())
+                        + "</ul>")
+    else:
+        said_once = Raw("")
     parts.append(section("all-runs", f"All runs ({len(rows)})", said_once,
                          Raw("<details open><summary>table</summary>"),
                          _scroll(table(head, body, row_classes=["" if r.get("agrees") else "fail" for r in rows],

@@ -363,3 +363,22 @@ measurements.hover_gap_mm = { one_of = [4.5, 5.0] }
     j = expect.judge({"hover_gap_mm": 5.5}, "PASS", "")
     assert not j.agrees and "hover_gap_mm = 5.5, expected one of 4.5, 5.0" in j.why
     assert "hover_gap_mm in [4.5, 5.0]" in j.expected
+
+
+def test_the_report_names_a_few_expectations_once_and_labels_the_rows(tmp_path: Path) -> None:
+    """The cases' long texts go above the runs table (E1, E2, ...), not wrapped into every row."""
+    from html import escape
+
+    from bench.campaign_report import render
+
+    spec = spec_of(GOOD)
+    long_a, long_b = "PASS; min_gap_mm >= 1; landed == True", "PASS; response in ['held', 'landed']"
+    rows = [{"run": i, "outcome": "PASS", "expected": e, "agrees": True, "why": "", "wall_s": 1.0,
+             "run_dir": f"runs/{i:04d}", "measurements": {}, "values": {}}
+            for i, e in enumerate([long_a, long_b, long_a])]
+    html = render(spec, rows, total=3, interrupted=False, value_keys=[], out_dir=tmp_path)
+    runs = html[html.index('id="all-runs"'):]
+    assert runs.count(escape(long_a)) == 1 and runs.count(escape(long_b)) == 1
+    assert f"<li>E1: <code>{escape(long_a)}</code></li>" in runs
+    assert f"<li>E2: <code>{escape(long_b)}</code></li>" in runs
+    assert runs.count("<td>E1</td>") == 2 and runs.count("<td>E2</td>") == 1
