@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from bench.config import ConfigError, TelemetryConfig
+from bench.numba_cache import use_user_cache
 
 EXIT_PASS, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
 UP_PORT = 7457          # `maglev-bench up` listens here unless telemetry.listen_port says otherwise
@@ -514,6 +515,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _main(argv: Sequence[str] | None = None) -> int:
+    use_user_cache()               # (before anything imports numba: the kernels' cache in the user's cache dir)
     args = _parser().parse_args(argv)
     # OpenHTF parses sys.argv itself when it is imported (its --config-file/--config-value flags), and
     # argparse's abbreviations would take our --config for one of them and exit: hide our arguments.
