@@ -32,6 +32,44 @@ _PROC = Path("/proc")
 
 def pytest_configure(config: pytest.Config) -> None:
     config.addinivalue_line("markers", "leaks_ok: skip the leak check (child processes, non-daemon threads)")
+    # (pytest-xdist registers it; declared here too so that `-p no:xdist` runs without a warning)
+    config.addinivalue_line("markers", "xdist_group(name): run on one xdist worker with the rest of its group")
+
+
+#: The xdist group of the tests whose verdict depends on the wall clock (a real-time loop, a paced bench, a
+#: stopped process's gap): one worker runs them one after another, so two of them never share the cores.
+REALTIME = "realtime"
+
+
+def _group(item: pytest.Item) -> str | None:
+    mark = item.get_closest_marker("xdist_group")
+    if mark is None:
+        return None
+    return str(mark.args[0] if mark.args else mark.kwargs.get("name", "default"))
+
+
+@pytest.hookimpl(tryfirst=True)     # (before xdist's own hook, which reads the marks into the node ids)
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Under ``--dist loadgroup``: the tests of a module that share a module-scoped fixture of that module (a
+    run, a cluster, a compiled codec) go to one worker, so the fixture is built once rather than once per
+    worker. If one of them is in an explicit group (``realtime``), the module's sharers join that group."""
+    sharers: dict[str, list[pytest.Item]] = {}
+    for item in items:
+        info = getattr(item, "_fixtureinfo", None)
+        if info is None:
+            continue
+        module = item.nodeid.split("::", 1)[0]
+        for defs in info.name2fixturedefs.values():
+            if any(d.scope in ("module", "class", "package") and d.baseid.startswith(module) for d in defs):
+                sharers.setdefault(module, []).append(item)
+                break
+    for module, group in sharers.items():
+        explicit = {g for g in map(_group, group) if g is not None}
+        assert len(explicit) <= 1, f"{module}: tests sharing a module fixture are in xdist groups {explicit}"
+        name = explicit.pop() if explicit else module
+        for item in group:
+            if _group(item) is None:
+                item.add_marker(pytest.mark.xdist_group(name))
 
 
 def _stat_fields(pid: int) -> tuple[str, int] | None:

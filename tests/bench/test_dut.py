@@ -101,6 +101,7 @@ def test_dut_levitates_and_lands_in_lockstep(tmp_path: Path) -> None:
     assert (res.out_dir / "telemetry.rrd").stat().st_size > 0         # the recorder ran without a controller process
 
 
+@pytest.mark.xdist_group("realtime")   # (wall-clock verdicts: tests/conftest.py REALTIME)
 def test_dut_levitates_and_lands_in_real_time(tmp_path: Path) -> None:
     """Real time: the bench paces SYNC on the wall clock (SCHED_FIFO, as for its own controller) and the DUT,
     another Python process behind python-can-remote's stock client, answers through the hub. On this

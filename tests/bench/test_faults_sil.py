@@ -29,6 +29,7 @@ def _rrd_counts(path: Path) -> dict[str, int]:
         return read_recording_counts(path)
 
 
+@pytest.mark.xdist_group("realtime")   # (wall-clock verdicts: tests/conftest.py REALTIME)
 @pytest.mark.parametrize("victim", ["controller", "plant-emulator", "recorder", "hub"])
 def test_a_killed_process_is_noticed_and_the_record_stays_readable(tmp_path: Path, victim: str) -> None:
     cfg = load_config(overrides=["level=sil", "levitation.hold_s=1.0"])
@@ -86,6 +87,7 @@ def test_a_death_aborts_the_procedure_and_the_record_names_it(tmp_path: Path) ->
     assert read_rows(res.out_dir / "controller.bin", CONTROLLER_ROW).shape[0] > 0
 
 
+@pytest.mark.xdist_group("realtime")   # (wall-clock verdicts: tests/conftest.py REALTIME)
 def test_fault_controller_crash_lands_on_the_watchdogs(tmp_path: Path) -> None:
     res = run_procedure("fault-controller-crash", tmp_path / "crash", progress=False, figures=False)
     assert res.outcome == "PASS", res.record.outcome_details if res.record else None

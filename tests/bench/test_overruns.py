@@ -20,6 +20,7 @@ from bench.records import PLANT_ROW, read_rows
 STOPPED_S = 0.2
 
 
+@pytest.mark.xdist_group("realtime")   # (wall-clock verdicts: tests/conftest.py REALTIME)
 @pytest.mark.parametrize("policy", ["pause", "run-on"])
 def test_an_emulator_overrun_is_counted_and_the_policy_applied(tmp_path: Path, policy: str) -> None:
     cfg = load_config(overrides=["level=sil", "bus.clock=realtime", f"rt.emulator_overrun={policy}",

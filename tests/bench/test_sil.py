@@ -134,6 +134,7 @@ def test_sil_over_udp_multicast_inside_a_namespace(runs: dict[str, RunResult], t
     assert values == _values(runs["mil"])
 
 
+@pytest.mark.xdist_group("realtime")   # (wall-clock verdicts: tests/conftest.py REALTIME)
 def test_hil_runs_only_the_controller_and_asks_the_operator(tmp_path: Path) -> None:
     """level hil against a stand-in for real hardware: a hub and a plant-emulator process this test starts
     itself. The bench must start only the controller, wait for the rig's nodes, and turn the emulator's own

@@ -29,6 +29,7 @@ class Tty(io.StringIO):
         return True
 
 
+@pytest.mark.xdist_group("realtime")   # (wall-clock verdicts: tests/conftest.py REALTIME)
 def test_progress_in_a_log_is_a_line_per_wall_second_however_slowly_bench_time_moves() -> None:
     """(It was a line per max(5 s, total / 5) of *bench* time: at 0.75x real time, every 13 s.)"""
     clock, out = Clock(), io.StringIO()
@@ -44,6 +45,7 @@ def test_progress_in_a_log_is_a_line_per_wall_second_however_slowly_bench_time_m
     assert out.getvalue().splitlines()[-1].startswith("[eccentric-load] 4.1/46.0 s bench, LANDING")
 
 
+@pytest.mark.xdist_group("realtime")   # (wall-clock verdicts: tests/conftest.py REALTIME)
 def test_progress_on_a_terminal_redraws_one_line_in_place() -> None:
     clock, out = Clock(), Tty()
     p = Progress("travel", 13.0, stream=out, clock=clock)
@@ -74,6 +76,7 @@ def test_fail_is_red_on_a_terminal_and_plain_elsewhere(monkeypatch: pytest.Monke
     assert Paint.for_stream(Tty()).outcome("FAIL") == "FAIL"
 
 
+@pytest.mark.xdist_group("realtime")   # (wall-clock verdicts: tests/conftest.py REALTIME)
 def test_the_wall_time_printed_at_the_end_is_the_whole_commands(tmp_path: Path) -> None:
     """(It was the procedure's alone: fault-coil-trip at mil printed 0.9 s and took 15.2 s.)"""
     t0 = time.monotonic()
