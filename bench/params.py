@@ -111,6 +111,13 @@ def lift_refusal(cfg: BenchConfig, params: ControllerParams | None = None,
     return (f"refusing to lift: {why}; {', '.join(hints)} (set control.allow_unstable = true to lift anyway)")
 
 
+#: trip_envelope's results by what they depend on (the load is not among them: the envelope is about hover
+#: without one): a campaign plans hundreds of runs that differ only in their load or seed, and a process
+#: that runs many procedures builds the same controller each time. Every key is frozen (hashable) data.
+_TRIP_CACHE: dict[tuple[object, ...], TripEnvelope] = {}
+_TRIP_CACHE_MAX = 256
+
+
 def trip_envelope(cfg: BenchConfig, params: ControllerParams | None = None) -> TripEnvelope:
     """The instability trip's envelope from the model (``controller.stability.error_envelope``): the pose
     errors a load up to ``controller.trip_load_kg`` anywhere on the tray and the ramps cause about hover,
@@ -119,6 +126,19 @@ def trip_envelope(cfg: BenchConfig, params: ControllerParams | None = None) -> T
     through the readings (heave b, roll b / (W/2), pitch b sum|dx| / sum dx^2 for four magnets per side,
     with b = bias bound + 5 rms of noise); the gap floor ``controller.trip_min_gap_m`` with the reaction
     time (delay_samples + 1) periods + the coil's time constant."""
+    if params is None:
+        params = controller_params(cfg, plant_params(cfg), checks=False)
+    key = (params, cfg.tray, cfg.control, cfg.controller, cfg.sensors.bias_um, cfg.sensors.noise_um)
+    env = _TRIP_CACHE.get(key)
+    if env is None:
+        if len(_TRIP_CACHE) >= _TRIP_CACHE_MAX:
+            _TRIP_CACHE.clear()
+        env = _TRIP_CACHE[key] = _trip_envelope(cfg, params)
+    return env
+
+
+def _trip_envelope(cfg: BenchConfig, params: ControllerParams) -> TripEnvelope:
+    """trip_envelope, computed (it reads of ``cfg`` only what its cache key holds)."""
     from controller.stability import StabilityError, error_envelope
     from controller.tray_controller import TripEnvelope
 
