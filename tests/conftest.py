@@ -71,6 +71,22 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             if _group(item) is None:
                 item.add_marker(pytest.mark.xdist_group(name))
 
+    # The longest first (xdist hands the workers tests in this order: a long one last is the run's tail), then
+    # the realtime chain; the rest as collected. (Stable: a module's sharers stay together.)
+    def rank(item: pytest.Item) -> int:
+        for i, prefix in enumerate(LONGEST_FIRST):
+            if item.nodeid.startswith(prefix):
+                return i
+        return len(LONGEST_FIRST) + (0 if _group(item) == REALTIME else 1)
+
+    items.sort(key=rank)
+
+
+#: Tests measured at minutes each on CI's 2 cores (planning the full campaigns, the campaigns run end to end,
+#: the figure layout's runs).
+LONGEST_FIRST = ("tests/bench/test_campaign_spec.py::test_shipped_campaigns_are_valid", "tests/test_campaigns_small.py",
+                 "tests/bench/test_campaign.py", "tests/bench/test_figure_layout.py")
+
 
 def _stat_fields(pid: int) -> tuple[str, int] | None:
     """(state, ppid) of ``pid`` from /proc/PID/stat, or None if it is gone."""

@@ -41,7 +41,7 @@ def ready():
 while not ready():
     assert time.monotonic() < deadline, "the moment never came"
     time.sleep(0.005)
-with filler.open("wb") as f:
+with filler.open("wb", buffering=0) as f:   # (unbuffered: a write the disk refuses leaves nothing to flush at close)
     try:
         while True:
             st = os.statvfs(filler.parent)
