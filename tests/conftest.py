@@ -25,6 +25,13 @@ from pathlib import Path
 
 import pytest
 
+from bench.numba_cache import use_user_cache
+
+# The kernels' cache where the bench's own command puts it (bench/numba_cache.py), set before any test
+# module imports numba: the kernels this process compiles and those its `maglev-bench` children load are
+# one cache, compiled once per checkout.
+use_user_cache()
+
 LEAK_GRACE_S = 1.0
 _POLL_S = 0.02
 _PROC = Path("/proc")
@@ -32,6 +39,60 @@ _PROC = Path("/proc")
 
 def pytest_configure(config: pytest.Config) -> None:
     config.addinivalue_line("markers", "leaks_ok: skip the leak check (child processes, non-daemon threads)")
+    # (pytest-xdist registers it; declared here too so that `-p no:xdist` runs without a warning)
+    config.addinivalue_line("markers", "xdist_group(name): run on one xdist worker with the rest of its group")
+
+
+#: The xdist group of the tests whose verdict depends on the wall clock (a real-time loop, a paced bench, a
+#: stopped process's gap): one worker runs them one after another, so two of them never share the cores.
+REALTIME = "realtime"
+
+
+def _group(item: pytest.Item) -> str | None:
+    mark = item.get_closest_marker("xdist_group")
+    if mark is None:
+        return None
+    return str(mark.args[0] if mark.args else mark.kwargs.get("name", "default"))
+
+
+@pytest.hookimpl(tryfirst=True)     # (before xdist's own hook, which reads the marks into the node ids)
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Under ``--dist loadgroup``: the tests of a module that share a module-scoped fixture of that module (a
+    run, a cluster, a compiled codec) go to one worker, so the fixture is built once rather than once per
+    worker. If one of them is in an explicit group (``realtime``), the module's sharers join that group."""
+    sharers: dict[str, list[pytest.Item]] = {}
+    for item in items:
+        info = getattr(item, "_fixtureinfo", None)
+        if info is None:
+            continue
+        module = item.nodeid.split("::", 1)[0]
+        for defs in info.name2fixturedefs.values():
+            if any(d.scope in ("module", "class", "package") and d.baseid.startswith(module) for d in defs):
+                sharers.setdefault(module, []).append(item)
+                break
+    for module, group in sharers.items():
+        explicit = {g for g in map(_group, group) if g is not None}
+        assert len(explicit) <= 1, f"{module}: tests sharing a module fixture are in xdist groups {explicit}"
+        name = explicit.pop() if explicit else module
+        for item in group:
+            if _group(item) is None:
+                item.add_marker(pytest.mark.xdist_group(name))
+
+    # The longest first (xdist hands the workers tests in this order: a long one last is the run's tail), then
+    # the realtime chain; the rest as collected. (Stable: a module's sharers stay together.)
+    def rank(item: pytest.Item) -> int:
+        for i, prefix in enumerate(LONGEST_FIRST):
+            if item.nodeid.startswith(prefix):
+                return i
+        return len(LONGEST_FIRST) + (0 if _group(item) == REALTIME else 1)
+
+    items.sort(key=rank)
+
+
+#: Tests measured at minutes each on CI's 2 cores (planning the full campaigns, the campaigns run end to end,
+#: the figure layout's runs).
+LONGEST_FIRST = ("tests/bench/test_campaign_spec.py::test_shipped_campaigns_are_valid", "tests/test_campaigns_small.py",
+                 "tests/bench/test_campaign.py", "tests/bench/test_figure_layout.py")
 
 
 def _stat_fields(pid: int) -> tuple[str, int] | None:
