@@ -300,7 +300,8 @@ class TrayController:
         self.supervisor.travel(t, until_s)
 
     def set_pose_control(self, on: bool) -> None:
-        """Pose loops on or off; off resets their integrators (SPEC)."""
+        """Pose loops on or off; off resets their integrators, and the virtual inputs ramp from the loops'
+        last output to the plain allocation's over ``pose_release_s`` (bumpless; 0: a step)."""
         if on and self.law_ref is not None:
             if not self.law_ref.pose_control:
                 raise ControllerError(f"pose control: the control law {self.law_ref.target} does not take it "
