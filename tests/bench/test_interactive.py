@@ -129,7 +129,7 @@ def test_land_replies_once_down_and_never_ok_for_a_drop(tmp_path: Path) -> None:
             code = interactive.cmd(tc, ep, "land", [], 60.0, stream=out)
         assert code != interactive.EXIT_OK, out.getvalue()
         msg = err.getvalue()
-        assert "dropped the tray" in msg and "dropping: the gap at left magnet" in msg, msg
+        assert "dropped the tray" in msg and "dropping: the gaps at left magnet" in msg, msg
     finally:
         stop.set()
         th.join(60)

@@ -151,4 +151,4 @@ def test_a_drop_on_the_landing_ramp_is_a_fault_not_a_landing(side: int, name: st
     bench.run_until(t_trip + 0.1)
     fault = next(((t, e) for t, e in bench.events if e.startswith("state FAULT")), None)
     assert fault is not None, bench.events[-3:]
-    assert 0.0 <= fault[0] - t_trip < 0.02 and f"dropping: the gap at {name} magnet" in fault[1], fault
+    assert 0.0 <= fault[0] - t_trip < 0.02 and f"dropping: the gaps at {name} magnet" in fault[1], fault
