@@ -577,7 +577,7 @@ def load_spec(path: str | os.PathLike[str], cli_set: Sequence[str] = ()) -> Camp
 
 
 def parse_spec(data: Mapping[str, Any], cli_set: Sequence[str] = (), *, path: str = "<spec>") -> CampaignSpec:
-    from procedures import PROCEDURES
+    from procedures import PluginProcedureError, get_procedure, procedure_names
 
     problems: list[str] = []
     for k in data:
@@ -591,9 +591,15 @@ def parse_spec(data: Mapping[str, Any], cli_set: Sequence[str] = (), *, path: st
             problems.append(f"campaign.{k} = {camp[k]!r}: unknown key; expected {', '.join(CAMPAIGN_KEYS)}"
                             f"{_suggest(k, CAMPAIGN_KEYS)}")
     procedure = camp.get("procedure")
-    if not isinstance(procedure, str) or procedure not in PROCEDURES:
-        problems.append(f"campaign.procedure = {procedure!r}: expected one of {', '.join(PROCEDURES)}"
-                        f"{_suggest(str(procedure), list(PROCEDURES))}")
+    known = procedure_names()
+    if not isinstance(procedure, str) or procedure not in known:
+        problems.append(f"campaign.procedure = {procedure!r}: expected one of {', '.join(known)}"
+                        f"{_suggest(str(procedure), known)}")
+    else:
+        try:
+            get_procedure(procedure)
+        except PluginProcedureError as exc:
+            problems.append(f"campaign.procedure = {procedure!r}: {exc}")
 
     def integer(name: str, default: int | None, lo: int, hi: int) -> int | None:
         v = camp.get(name, default)

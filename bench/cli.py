@@ -187,11 +187,14 @@ def cmd_list(all_keys: bool) -> int:
     import textwrap
 
     from bench.config_doc import describe_text, key_lines, leaf_of, toml_value
-    from procedures import PROCEDURES
+    from procedures import known_procedures
 
     width = min(shutil.get_terminal_size((100, 24)).columns, 120)
-    for proc in PROCEDURES.values():
-        print(proc.name)
+    procedures, problems = known_procedures()
+    for proc in procedures.values():
+        origin = proc.source
+        print(proc.name if not origin["plugin"] else f"{proc.name}   (from {origin['distribution']} "
+              f"{origin['version']}: {origin['entry_point']})")
         print("\n".join(textwrap.wrap(proc.summary, width, initial_indent="  ", subsequent_indent="  ")))
         for key in proc.keys:
             leaf = leaf_of(key)
@@ -200,6 +203,8 @@ def cmd_list(all_keys: bool) -> int:
             if key not in proc.keys:
                 print(f"    {key} = {toml_value(value)}   (procedure default)")
         print()
+    for problem in problems:
+        print(f"maglev-bench: {problem}", file=sys.stderr)
     if all_keys:
         print("configuration keys (TOML tables, or --set TABLE.KEY=VALUE), with their defaults:\n")
         print(describe_text(width))

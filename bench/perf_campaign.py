@@ -2,15 +2,17 @@
 
     python -m bench.perf_campaign [--workers 2] [--runs 24] [--rounds 2] [--set KEY=VALUE ...]
 
-Each round measures, back to back: (1) a single warm run's wall time in this process (imports and one
-run first, then the median of ``--single`` runs), and (2) a campaign of ``--runs`` runs on an embedded
-cluster of ``--workers`` workers (lean mode, no figures). It prints the campaign's steady throughput
-(runs finished between the first run's start and the last run's end, from the journal's timestamps),
-the same including the cluster's start, the ratio to ``workers x`` the single speed, and where the rest
-goes: the runs' own wall time on the workers against the single run's (CPU contention: the campaign
-process, the scheduler and the nannies share the cores), the idle gap between a worker's consecutive
-runs (scheduling, result transfer, the client's loop and journal), each worker's warm-up, the parquet
-and report writing. Figures are printed, never asserted.
+Each round measures, back to back: (1) a single warm run's wall time in this process (imports and one run
+first, then the median of ``--single`` runs), and (2) a campaign of ``--runs`` runs on an embedded cluster
+of ``--workers`` workers (lean mode, no figures), and (3) the same warm runs in ``--workers`` plain
+processes at once, no Dask (what the machine gives when its cores work in parallel). It prints the
+campaign's steady throughput (runs finished between the first run's start and the last run's end, from the
+journal's timestamps), the same including the cluster's start, the ratio to ``workers x`` the single speed,
+and where the rest goes: the runs' own wall time on the workers against the single run's (CPU contention:
+the campaign process, the scheduler and the nannies share the cores), the idle gap between a worker's
+consecutive runs (scheduling, result transfer, the client's loop and journal), each worker's warm-up, the
+parquet and report writing, and the campaign's ratio to the machine's own parallel speed (3).
+Figures are printed, never asserted.
 """
 
 from __future__ import annotations
@@ -161,6 +163,24 @@ def worker_cpu_per_run(config: dict[str, Any], overrides: Sequence[str], repeats
     return statistics.median(cpus), (b - a) / 5.0
 
 
+def parallel_plain_runs(workers: int, overrides: Sequence[str], repeats: int) -> tuple[float, float]:
+    """(median wall, median CPU) seconds per run of ``workers`` plain processes (no Dask) each doing
+    ``repeats`` warm runs at the same time: what the machine itself gives when its cores work in parallel
+    (shared caches, memory bandwidth, the hypervisor), the ceiling any campaign engine can reach here."""
+    argv = python_argv("-m", "bench.perf_campaign", "--plain-child", str(repeats),
+                       *(a for o in overrides for a in ("--set", o)))
+    children = [subprocess.Popen(argv, stdout=subprocess.PIPE, text=True) for _ in range(workers)]
+    walls, cpus = [], []
+    for child in children:
+        out, _ = child.communicate(timeout=900)
+        if child.returncode != 0:
+            raise RuntimeError(f"plain child exited {child.returncode}")
+        result = json.loads(out.strip().splitlines()[-1])
+        walls += result["wall"]
+        cpus += result["cpu"]
+    return statistics.median(walls), statistics.median(cpus)
+
+
 def cold_import_s() -> float:
     """Seconds a fresh interpreter takes to import the worker module (what a cold worker pays per process)."""
     code = "import time; t=time.perf_counter(); import bench.campaign_worker; print(time.perf_counter()-t)"
@@ -178,7 +198,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--overheads", action="store_true",
                     help="also: the task function's CPU against run_procedure's (interleaved), and an idle "
                          "worker's CPU per second with Dask's defaults and with the campaign's settings")
+    ap.add_argument("--plain-child", type=int, default=0, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.plain_child:
+        walls, cpus = single_run_s(args.extra, args.plain_child)
+        print(json.dumps({"wall": walls, "cpu": cpus}))
+        return 0
     if args.overheads:
         direct, wrapped = task_wrapper_overhead([*BASE, *args.extra], max(3, args.single))
         print(f"CPU per run: run_procedure {direct:.3f} s, the campaign's task function {wrapped:.3f} s "
@@ -193,10 +218,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         single = statistics.median(singles)
         result, wall, out = campaign_round(args.workers, args.runs, k + 1, args.extra)
         singles_after, cpus_after = single_run_s(overrides, args.single)
+        plain_wall, plain_cpu = parallel_plain_runs(args.workers, overrides, args.single)
         figs = analyse(result, wall, out, statistics.median([*singles, *singles_after]),
                        statistics.median([*cpus, *cpus_after]), args.workers)
         print(f"round {k + 1}: single warm run {single:.3f} s before, {statistics.median(singles_after):.3f} s after; "
               f"load average {os.getloadavg()[0]:.1f}")
+        single_cpu = statistics.median([*cpus, *cpus_after])
+        figs |= {"plain_parallel_run_wall_s": plain_wall, "plain_parallel_run_cpu_s": plain_cpu,
+                 "machine_parallel_ratio": single_cpu / plain_cpu,
+                 "ratio_steady_to_machine": figs["ratio_steady"] * plain_cpu / single_cpu}
         for name, value in figs.items():
             print(f"  {name:32s} {value:10.3f}")
     return 0

@@ -259,7 +259,7 @@ def _execute(name: str, procedure: Procedure, cfg: BenchConfig, phases: list[Any
     group = htf.PhaseGroup(main=phases, teardown=teardown).with_plugs(bench=plug_cls, operator=operator)
     test = htf.Test(group, test_name=name, test_description=procedure.summary, procedure=name,
                     level=cfg.level, bench_config=config_to_dict(cfg),
-                    controller_under_test=_controller_under_test(cfg))
+                    controller_under_test=_controller_under_test(cfg), procedure_source=dict(procedure.source))
     # The record names the controller under test: an external one by its dut.name (docs/dut.md).
     test.configure(default_dut_id=cfg.dut.name if cfg.dut.kind == "external" else f"{cfg.rig}-{cfg.level}")
     records: list[TestRecord] = []

@@ -4,11 +4,18 @@ Every procedure is declared here by name with what describing it takes (its summ
 the keys it reads) and the module that builds its phases; that module (with OpenHTF, the controller's
 compiled kernels, SciPy) is imported only when a run asks for its phases, its duration or its summary
 table, so ``maglev-bench list`` or ``config --dump`` import none of them (python-can's backends by name).
+
+Other packages add procedures through the entry-point group :data:`ENTRY_POINT_GROUP`
+(``maglev_bench.procedures``): each entry point names a :class:`Procedure` object (``name =
+"package.module:OBJECT"``, the entry point's name equal to the procedure's), in a module light enough to
+import for ``maglev-bench list`` (its ``module`` field names the one with the phases). They are listed after
+the shipped ones, run, are judged and recorded as they are (docs/procedures.md, "Procedures of your own").
 """
 
 from __future__ import annotations
 
 import importlib
+import importlib.metadata as md
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType, ModuleType
@@ -32,9 +39,13 @@ class Procedure:
     keys: tuple[str, ...]
     defaults: Mapping[str, Any] = field(default_factory=dict)
     rig: str = "tray"
+    source: Mapping[str, Any] = field(default_factory=lambda: {"plugin": False})
+    """Where the procedure comes from, as the record names it: ``{"plugin": False}`` for the shipped ones;
+    for an entry point its ``entry_point`` (``group:name = value``), ``distribution`` and ``version``."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "defaults", MappingProxyType(dict(self.defaults)))
+        object.__setattr__(self, "source", MappingProxyType(dict(self.source)))
 
     def implementation(self) -> ModuleType:
         """The procedure's module (imported now if it was not yet)."""
@@ -149,6 +160,10 @@ PROCEDURES: Mapping[str, Procedure] = MappingProxyType({p.name: p for p in (
 )})
 
 
+ENTRY_POINT_GROUP = "maglev_bench.procedures"
+"""The entry-point group through which other packages add procedures."""
+
+
 class UnknownProcedureError(KeyError):
     """The name is not a known procedure (the message lists the known ones)."""
 
@@ -156,13 +171,79 @@ class UnknownProcedureError(KeyError):
         return str(self.args[0])
 
 
-def get_procedure(name: str) -> Procedure:
-    try:
-        return PROCEDURES[name]
-    except KeyError:
-        import difflib
+class PluginProcedureError(UnknownProcedureError):
+    """An entry point of :data:`ENTRY_POINT_GROUP` that does not give a usable procedure (the message names
+    the entry point, what it gave and what was expected)."""
 
-        close = difflib.get_close_matches(name, list(PROCEDURES), n=1)
-        hint = f"; did you mean {close[0]!r}?" if close else ""
-        raise UnknownProcedureError(
-            f"unknown procedure {name!r}: expected one of {', '.join(PROCEDURES)}{hint}") from None
+
+def _entry_points() -> dict[str, md.EntryPoint]:
+    return {ep.name: ep for ep in md.entry_points(group=ENTRY_POINT_GROUP)}
+
+
+def _load_entry_point(ep: md.EntryPoint) -> Procedure:
+    """The :class:`Procedure` an entry point names, checked: its name, its rig, its keys (configuration keys
+    of :mod:`bench.config`), and a module that provides ``phases`` and ``duration_s``."""
+    where = f"entry point {ep.name!r} = {ep.value!r} of group {ENTRY_POINT_GROUP!r}"
+    if ep.name in PROCEDURES:
+        raise PluginProcedureError(f"{where}: the name {ep.name!r} is a shipped procedure's; expected another name")
+    try:
+        obj = ep.load()
+    except Exception as exc:  # (any import error of the user's package is reported, not raised as is)
+        raise PluginProcedureError(f"{where}: cannot load it ({type(exc).__name__}: {exc})") from None
+    if not isinstance(obj, Procedure):
+        raise PluginProcedureError(f"{where}: it gives {obj!r:.60} ({type(obj).__name__}), expected a "
+                                   "procedures.Procedure")
+    if obj.name != ep.name:
+        raise PluginProcedureError(f"{where}: the procedure is named {obj.name!r}; expected the entry point's "
+                                   f"name {ep.name!r}")
+    from bench.config_doc import leaf_of
+
+    rigs = {p.rig for p in PROCEDURES.values()}
+    if obj.rig not in rigs:
+        raise PluginProcedureError(f"{where}: rig = {obj.rig!r}; expected one of {', '.join(map(repr, sorted(rigs)))}")
+    for key in (*obj.keys, *obj.defaults):
+        try:
+            leaf_of(key)
+        except KeyError:
+            raise PluginProcedureError(f"{where}: {key!r} is not a configuration key (see `maglev-bench list "
+                                       "--all-keys`)") from None
+    dist = ep.dist
+    source = {"plugin": True, "entry_point": f"{ENTRY_POINT_GROUP}:{ep.name} = {ep.value}",
+              "distribution": dist.name if dist is not None else None,
+              "version": dist.version if dist is not None else None}
+    return Procedure(name=obj.name, module=obj.module, summary=obj.summary, keys=obj.keys,
+                     defaults=dict(obj.defaults), rig=obj.rig, source=source)
+
+
+def known_procedures() -> tuple[Mapping[str, Procedure], list[str]]:
+    """(every procedure by name: the shipped ones, then those of the entry points, the problems of the
+    entry points that do not give a usable procedure, one message each)."""
+    found: dict[str, Procedure] = dict(PROCEDURES)
+    problems: list[str] = []
+    for name, ep in sorted(_entry_points().items()):
+        try:
+            found[name] = _load_entry_point(ep)
+        except PluginProcedureError as exc:
+            problems.append(str(exc))
+    return MappingProxyType(found), problems
+
+
+def procedure_names() -> list[str]:
+    """The names of the shipped procedures, then those the entry points add."""
+    return [*PROCEDURES, *sorted(n for n in _entry_points() if n not in PROCEDURES)]
+
+
+def get_procedure(name: str) -> Procedure:
+    """The procedure of that name: a shipped one, or one an entry point of :data:`ENTRY_POINT_GROUP` adds
+    (UnknownProcedureError listing the known names; PluginProcedureError for a broken entry point)."""
+    if name in PROCEDURES:
+        return PROCEDURES[name]
+    eps = _entry_points()
+    if name in eps:
+        return _load_entry_point(eps[name])
+    import difflib
+
+    known = procedure_names()
+    close = difflib.get_close_matches(name, known, n=1)
+    hint = f"; did you mean {close[0]!r}?" if close else ""
+    raise UnknownProcedureError(f"unknown procedure {name!r}: expected one of {', '.join(known)}{hint}") from None

@@ -9,10 +9,8 @@ entry point, top_level.txt) go on sys.path and on PYTHONPATH (which the bench's 
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
-import tomllib
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -23,42 +21,22 @@ import pytest
 from bench.config import ConfigError, load_config
 from bench.runner import RunResult, run_procedure
 from controller import laws
+from tests.plugin_site import plugin_on_path, project_of
 
 TOY = Path(__file__).resolve().parents[1] / "data" / "toy_law"
 TARGET = "toy_law.pd:DecentralisedPd"
 SHORT = ["levitation.hold_s=1.0"]
 
 
-def _project() -> dict[str, Any]:
-    return tomllib.loads((TOY / "pyproject.toml").read_text())["project"]
-
-
 def _version() -> str:
-    return str(_project()["version"])
+    return str(project_of(TOY)["version"])
 
 
 @pytest.fixture(scope="module", autouse=True)
 def toy_law(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
     """The toy package importable and its distribution (entry point ``toy-pd``) visible, here and in children."""
-    site = tmp_path_factory.mktemp("site")
-    info = site / f"toy_law-{_version()}.dist-info"
-    info.mkdir()
-    (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: toy-law\nVersion: {_version()}\n")
-    (info / "top_level.txt").write_text("toy_law\n")
-    eps = _project()["entry-points"][laws.ENTRY_POINT_GROUP]
-    (info / "entry_points.txt").write_text(f"[{laws.ENTRY_POINT_GROUP}]\n"
-                                           + "".join(f"{k} = {v}\n" for k, v in eps.items()))
-    paths = [str(TOY), str(site)]
-    mp = pytest.MonkeyPatch()
-    for p in reversed(paths):
-        mp.syspath_prepend(p)
-    mp.setenv("PYTHONPATH", os.pathsep.join([*paths, *filter(None, [os.environ.get("PYTHONPATH")])]))
-    try:
+    with plugin_on_path(TOY, tmp_path_factory.mktemp("site")) as site:
         yield site
-    finally:
-        mp.undo()
-        sys.modules.pop("toy_law.pd", None)
-        sys.modules.pop("toy_law", None)
 
 
 def test_shipped_kinds_are_the_controllers_registry() -> None:
