@@ -3,8 +3,8 @@
 ``python -m bench.perf_controller_step [--periods N] [--repeats R] [--kind pose] [--load M,X,Y]`` synthesises a
 sample sequence once (the plant emulator closed around a controller: lift, a 10 kg eccentric load or
 ``--load``, pose control on, hover; the trip level relaxed to 5 mm so a heavy load lifts), then replays
-it open loop into fresh controllers, the kernel path (default) and the ``reference=True`` path, and
-prints the median and p90 in microseconds of
+it open loop into fresh controllers, the kernel path (:class:`TrayController`) and the numpy/filterpy
+reference (:class:`ReferenceTrayController`), and prints the median and p90 in microseconds of
 
 * :meth:`controller.tray_controller.TrayController.step` (one :class:`SensorFrame` in, commands out), and
 * :meth:`controller.node.ControllerNode.step` (frame values in, a quantised :class:`CoilCommand` out),
@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from controller.node import ControllerNode
-from controller.tray_controller import ControllerParams, SensorFrame, TrayController
+from controller.tray_controller import ControllerParams, ReferenceTrayController, SensorFrame, TrayController
 from drivers.frames import GapSample, LoadCommand, PositionSample
 from drivers.nodes import gaps_from_samples
 
@@ -80,9 +80,9 @@ def _operate(ctrl: TrayController, n: int, t: float, pose: bool) -> None:
         ctrl.set_pose_control(True)
 
 
-def time_core(rec: Recording, *, reference: bool) -> list[float]:
-    """Microseconds per TrayController.step over the timed periods."""
-    ctrl = TrayController(rec.params, reference=reference)
+def time_core(rec: Recording, controller: type[TrayController]) -> list[float]:
+    """Microseconds per ``controller.step`` (TrayController or ReferenceTrayController) over the timed periods."""
+    ctrl = controller(rec.params)
     out: list[float] = []
     clock = time.perf_counter_ns
     for n, frame in enumerate(rec.frames):
@@ -95,9 +95,9 @@ def time_core(rec: Recording, *, reference: bool) -> list[float]:
     return out
 
 
-def time_node(rec: Recording, *, reference: bool) -> list[float]:
-    """Microseconds per ControllerNode.step over the timed periods."""
-    node = ControllerNode(TrayController(rec.params, reference=reference))
+def time_node(rec: Recording, controller: type[TrayController]) -> list[float]:
+    """Microseconds per ControllerNode.step around a ``controller`` over the timed periods."""
+    node = ControllerNode(controller(rec.params))
     out: list[float] = []
     clock = time.perf_counter_ns
     for n, t, left, right, pos in rec.samples:
@@ -129,17 +129,18 @@ def main(argv: Sequence[str] | None = None) -> None:
     except ValueError:
         ap.error(f"--load {args.load!r}: expected MASS,X,Y (three numbers)")
     rec = record(args.kind, periods=args.periods, load=(mass, x, y))
-    paths = [False] if args.no_reference else [False, True]
-    results: dict[tuple[str, bool], list[float]] = {}
+    paths: list[type[TrayController]] = [TrayController] if args.no_reference else [TrayController,
+                                                                                     ReferenceTrayController]
+    results: dict[tuple[str, type[TrayController]], list[float]] = {}
     for _ in range(args.repeats):
-        for reference in paths:
-            results.setdefault(("core", reference), []).extend(time_core(rec, reference=reference))
-            results.setdefault(("node", reference), []).extend(time_node(rec, reference=reference))
+        for controller in paths:
+            results.setdefault(("core", controller), []).extend(time_core(rec, controller))
+            results.setdefault(("node", controller), []).extend(time_node(rec, controller))
     print(f"{args.kind}: {args.periods} periods of hover x {args.repeats} repeats (pose control "
           f"{'on' if rec.pose else 'off'}, 10 kg eccentric load)")
-    for (what, reference), us in results.items():
+    for (what, controller), us in results.items():
         name = {"core": "TrayController.step", "node": "ControllerNode.step"}[what]
-        print(f"  {name:20s} {'reference' if reference else 'kernel   '}  {_stats(us)}")
+        print(f"  {name:20s} {'reference' if controller is ReferenceTrayController else 'kernel   '}  {_stats(us)}")
 
 
 if __name__ == "__main__":

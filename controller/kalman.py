@@ -7,12 +7,12 @@ W_k = [1, dy_k, -dx_k]; then M [dz, p, q]'' = sum a_k W_k^T W_k ([dz, p, q] - po
 where pose0 = (gap_nom - gap0, 0, 0). The model is discretised exactly (zero-order hold) by a truncated
 series of the augmented matrix exponential.
 
-Two implementations of predict and update, selected per filter: the compiled kernels of
-:mod:`controller.kernels` (default; one call each per period), and the readable reference
-(``reference=True``): :func:`linear_model`, :func:`discretize` and filterpy's ``KalmanFilter``. They agree to
-rounding (tested). The model changes every period (the measured x_cg moves the lever arms by its noise,
-the pose loops and the lift ramp move the bias point), so a cache of discretisations would never hit;
-the kernel rebuilds and discretises it in a few microseconds instead.
+Two implementations of predict and update, one class each: :class:`TrayKalman`, the compiled kernels of
+:mod:`controller.kernels` (one call each per period), and its subclass :class:`ReferenceTrayKalman`, the
+readable reference: :func:`linear_model`, :func:`discretize` and filterpy's ``KalmanFilter``. They agree to
+rounding (tested, ``tests/controller/test_kernels.py``). The model changes every period (the measured x_cg
+moves the lever arms by its noise, the pose loops and the lift ramp move the bias point), so a cache of
+discretisations would never hit; the kernel rebuilds and discretises it in a few microseconds instead.
 """
 
 from __future__ import annotations
@@ -115,14 +115,13 @@ class KalmanTuning:
 
 
 class TrayKalman:
-    """The estimator: one predict and one update per control period, with the model rebuilt each time."""
+    """The estimator: one predict and one update per control period, with the model rebuilt each time
+    (the compiled kernels; :class:`ReferenceTrayKalman` is the same filter in numpy/filterpy)."""
 
     def __init__(self, *, dt: float, tuning: KalmanTuning, mass_matrix: FloatArray, k_mag: float,
-                 gap_nom_m: float, lever_sums: tuple[float, float, float] = (8.0, 2.0, 0.625),
-                 reference: bool = False) -> None:
+                 gap_nom_m: float, lever_sums: tuple[float, float, float] = (8.0, 2.0, 0.625)) -> None:
         """``lever_sums`` are sum(1), sum(dy^2), sum(dx^2) over a typical active set: they scale the
-        white-acceleration noise so that heave, roll and pitch all get about ``observer_hz``.
-        ``reference`` selects the numpy/filterpy implementation instead of the compiled kernels."""
+        white-acceleration noise so that heave, roll and pitch all get about ``observer_hz``."""
         self.dt = dt
         self.k_mag = k_mag
         self.gap_nom_m = gap_nom_m
@@ -132,7 +131,6 @@ class TrayKalman:
         omega = 2 * math.pi * tuning.observer_hz
         psd = np.array([omega**4 * self._r_var * dt / s for s in lever_sums])
         self._q = np.ascontiguousarray(white_acceleration_q(dt, psd))
-        self.reference = reference
         self.x: FloatArray = np.zeros(N_STATE)
         """Estimate [dz, dz', p, p', q, q'] (SI), updated in place."""
         self.P: FloatArray = np.zeros((N_STATE, N_STATE))
@@ -169,17 +167,37 @@ class TrayKalman:
         (gap0, bias currents) of the active magnets at offsets (dx, dy) [m]. With ``active`` the arrays
         are of every magnet and only the active ones count; without it, they are the active ones'."""
         on = np.ones(dx.shape[0], dtype=bool) if active is None else active
-        if self.reference:
-            model = linear_model(dx=dx[on], dy=dy[on], bias_currents_a=bias_currents_a[on], gap0_m=gap0_m,
-                                 gap_nom_m=self.gap_nom_m, k_mag=self.k_mag, mass_matrix_inv=self.mass_matrix_inv)
-            self.predict(model, command_a[on] - bias_currents_a[on])
-            return
         kernels.kf_predict(self.x, self.P, _c(dx), _c(dy), _c(bias_currents_a), _c(command_a), _b(on),
                            float(gap0_m), self.gap_nom_m, self.k_mag, self.mass_matrix_inv, self.dt, self._q)
 
+    def update(self, dz_meas: FloatArray, dx: FloatArray, dy: FloatArray, active: BoolArray | None = None) -> None:
+        """Correct with the measured dz_k [m] of the active magnets at offsets (dx, dy) [m] (with
+        ``active``: arrays of every magnet, of which only the active ones count)."""
+        on = np.ones(dz_meas.shape[0], dtype=bool) if active is None else active
+        kernels.kf_update(self.x, self.P, _c(dz_meas), _c(dx), _c(dy), _b(on), self._r_var)
+
+
+class ReferenceTrayKalman(TrayKalman):
+    """:class:`TrayKalman` in numpy/filterpy: the readable definition its kernels are tested against
+    (:func:`linear_model`, :func:`discretize`, filterpy's ``predict`` and ``update``), and the filter of
+    :class:`controller.tray_controller.ReferenceTrayController`.
+
+    A subclass in this module, next to the model functions it is written in: the state, reset and tuning
+    are the compiled filter's own, only predict and update differ, so each class has one implementation
+    and no flag. filterpy is imported on the first predict or update (see :meth:`_filterpy`)."""
+
+    def predict_about(self, *, dx: FloatArray, dy: FloatArray, bias_currents_a: FloatArray,
+                      command_a: FloatArray, gap0_m: float, active: BoolArray | None = None) -> None:
+        """:meth:`TrayKalman.predict_about` (same arguments and units) as :func:`linear_model` of the active
+        magnets and :meth:`predict`."""
+        on = np.ones(dx.shape[0], dtype=bool) if active is None else active
+        model = linear_model(dx=dx[on], dy=dy[on], bias_currents_a=bias_currents_a[on], gap0_m=gap0_m,
+                             gap_nom_m=self.gap_nom_m, k_mag=self.k_mag, mass_matrix_inv=self.mass_matrix_inv)
+        self.predict(model, command_a[on] - bias_currents_a[on])
+
     def predict(self, model: LinearModel, u: FloatArray) -> None:
-        """Propagate one period with the input u [A] that acts over it (offset c folded into B): the
-        reference implementation (:func:`discretize`, filterpy's ``predict``)."""
+        """Propagate one period with the input u [A] that acts over it (offset c folded into B):
+        :func:`discretize`, filterpy's ``predict``."""
         n_in = model.b.shape[1]
         b_aug = np.empty((N_STATE, n_in + 1))
         b_aug[:, :n_in] = model.b
@@ -193,12 +211,9 @@ class TrayKalman:
         self._take(kf)
 
     def update(self, dz_meas: FloatArray, dx: FloatArray, dy: FloatArray, active: BoolArray | None = None) -> None:
-        """Correct with the measured dz_k [m] of the active magnets at offsets (dx, dy) [m] (with
-        ``active``: arrays of every magnet, of which only the active ones count)."""
+        """:meth:`TrayKalman.update` (same arguments and units) with :func:`measurement_matrix` and
+        filterpy's ``update``."""
         on = np.ones(dz_meas.shape[0], dtype=bool) if active is None else active
-        if not self.reference:
-            kernels.kf_update(self.x, self.P, _c(dz_meas), _c(dx), _c(dy), _b(on), self._r_var)
-            return
         z = dz_meas[on]
         h = measurement_matrix(dx[on], dy[on])
         r = np.eye(z.shape[0]) * self._r_var

@@ -7,7 +7,9 @@ The readable definitions stay in numpy: :func:`controller.kalman.linear_model`,
 :func:`controller.allocation.nominal_forces` and :func:`controller.allocation.bias_currents`, and
 :meth:`controller.pd.GapPd.step_reference`. These kernels compute the same expressions element by
 element; ``tests/controller/test_kernels.py`` holds each to its reference (1e-12 relative, the rounding
-of a different summation order), and a closed-loop test runs the whole controller both ways.
+of a different summation order), and closed-loop tests run the whole controller both ways
+(:class:`controller.tray_controller.TrayController` against its numpy/filterpy definition,
+:class:`controller.tray_controller.ReferenceTrayController`).
 
 Why compiled: each period's work is a few hundred numpy calls on arrays of 3 to 20 elements, so the
 cost was call overhead (about 1 us a call), not arithmetic. Compiled eagerly at import for the
@@ -610,9 +612,10 @@ def stopping_gap(gap: np.ndarray, error: np.ndarray, on: np.ndarray, e_prev: np.
       "float64[::1])", cache=True, nogil=True)
 def gate_sensors(gap: np.ndarray, dx: np.ndarray, dy: np.ndarray, gate: np.ndarray, measured: np.ndarray,
                  newly: np.ndarray, pv: np.ndarray, fit: np.ndarray) -> int:
-    """The sensor plausibility gate of :meth:`controller.tray_controller.TrayController._gate_sensors`:
-    the least-squares plane dz = c0 + c1 dy - c2 dx through the measured readings (3x3 normal equations,
-    Gaussian elimination with partial pivoting), the leaky count ``gate`` of the worst-fitting one up by
+    """The sensor plausibility gate of
+    :meth:`controller.tray_controller.ReferenceTrayController._gate_sensors`: the least-squares plane
+    dz = c0 + c1 dy - c2 dx through the measured readings (3x3 normal equations, Gaussian elimination
+    with partial pivoting), the leaky count ``gate`` of the worst-fitting one up by
     1 if it is off by more than pv[P_GATE_M] [m], every other one down by pv[P_GATE_DECAY] (floored at 0);
     ``newly`` marks the sensors whose count reaches pv[P_GATE_COUNT]. Nothing with fewer than
     pv[P_MIN_VALID] readings. ``fit`` (length 3) receives the plane's coefficients (scratch). Returns the
@@ -681,8 +684,8 @@ def sense_period(gap_in: np.ndarray, x_cg: float, kf_on: bool, levitated: bool, 
                  ride_through: bool, gap_ref: float, fw: np.ndarray, bw: np.ndarray, pv: np.ndarray,
                  x: np.ndarray, P: np.ndarray) -> tuple[int, float, int, int, int, bool, int, int, bool]:
     """The sensing half of a control period, in place on the controller's rows ``fw``/``bw`` (see
-    F_*/B_*) and the Kalman state (x, P), as the reference path of
-    :meth:`controller.tray_controller.TrayController.step`:
+    F_*/B_*) and the Kalman state (x, P), as the reference controller's period
+    (:meth:`controller.tray_controller.ReferenceTrayController.step`) does it:
 
     readings ``gap_in`` [m] with the masked sensors taken out; with the filter running (``kf_on``) and
     the tray ``levitated``, a virtual gap (the prior's surface height) for a magnet under the tray
@@ -786,8 +789,8 @@ def act_period(allocation: int, levitated: bool, on_virtual: bool, local: bool, 
                fw: np.ndarray, bw: np.ndarray, pv: np.ndarray, line: np.ndarray, line_active: np.ndarray,
                period: int, x: np.ndarray, P: np.ndarray, m_inv: np.ndarray, Q: np.ndarray,
                qp: np.ndarray) -> int:
-    """The acting half of a control period, after :func:`sense_period` (same rows), as the reference path
-    of :meth:`controller.tray_controller.TrayController.step`:
+    """The acting half of a control period, after :func:`sense_period` (same rows), as the reference
+    controller's period (:meth:`controller.tray_controller.ReferenceTrayController.step`) does it:
 
     bias currents on the active magnets (``allocation`` ALLOC_UNIFORM: controller (a)'s one current for
     n_active magnets; ALLOC_FAMILY: :func:`triangular_bias` for the virtual inputs F [N], F_q [N], alpha;

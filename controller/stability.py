@@ -269,11 +269,11 @@ def _steady_kalman_gain(spec: LoopSpec, eq_bias: FloatArray, dx: FloatArray, dy:
         FloatArray, FloatArray, FloatArray]:
     """The controller's own filter model about its bias point (A_d, B_d) and the gain it converges to
     (its covariance recursion iterated from its reset covariance)."""
-    from controller.kalman import TrayKalman, discretize, linear_model, measurement_matrix
+    from controller.kalman import ReferenceTrayKalman, discretize, linear_model, measurement_matrix
 
     c = spec.controller
-    kf = TrayKalman(dt=c.dt, tuning=c.kalman, mass_matrix=c.model.mass_matrix(), k_mag=c.model.k_mag,
-                    gap_nom_m=c.model.gap_nom_m, reference=True)
+    kf = ReferenceTrayKalman(dt=c.dt, tuning=c.kalman, mass_matrix=c.model.mass_matrix(), k_mag=c.model.k_mag,
+                             gap_nom_m=c.model.gap_nom_m)
     model = linear_model(dx=dx, dy=dy, bias_currents_a=eq_bias, gap0_m=spec.gap_ref,
                          gap_nom_m=c.model.gap_nom_m, k_mag=c.model.k_mag, mass_matrix_inv=kf.mass_matrix_inv)
     ad, bd = discretize(model.a, model.b, c.dt)

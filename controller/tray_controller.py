@@ -7,14 +7,18 @@ The per-magnet work of a period (virtual sensors, active set, plausibility gate,
 currents, PD, command limits, the delay line of applied commands, Kalman predict) runs in two compiled
 calls of :mod:`controller.kernels` (``sense_period``, ``act_period``) on state arrays the controller
 allocates once; what is scalar or rare (supervisor, pose integrators, fault decisions and their messages,
-operator commands) stays here. ``TrayController(params, reference=True)`` runs the readable numpy/filterpy
-definition instead (:meth:`TrayController._step_reference`; tested to give the same commands to rounding).
+operator commands) stays here. :class:`ReferenceTrayController` (a subclass, below) is the readable
+numpy/filterpy definition of the same period (its :meth:`~ReferenceTrayController.step`, with
+:class:`controller.kalman.ReferenceTrayKalman`): the oracle the kernel path is tested against
+(``tests/controller/test_kernels.py``: the same commands to rounding), and what ``bench/perf_controller_step.py``
+times the kernels against.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 import numpy.typing as npt
@@ -22,7 +26,7 @@ import numpy.typing as npt
 from controller import kernels, laws
 from controller.active_set import EdgeRule, initial_active, update_active
 from controller.allocation import bias_currents, nominal_forces, qp_bias_currents, uniform_bias_current
-from controller.kalman import KalmanTuning, TrayKalman
+from controller.kalman import KalmanTuning, ReferenceTrayKalman, TrayKalman
 from controller.pd import GapPd, PdGains
 from controller.pose import LocalIntegrators, PoseGains, PoseIntegrators, VirtualInputs, blend, wrench_clamps
 from controller.statemachine import LEVITATED, State, Supervisor, SupervisorParams
@@ -205,12 +209,14 @@ def _law_setup(params: ControllerParams) -> laws.LawSetup:
 
 
 class TrayController:
-    """Runs one control period per :meth:`step`."""
+    """Runs one control period per :meth:`step`, in the compiled kernels (:class:`ReferenceTrayController`
+    is the same controller in numpy/filterpy)."""
 
-    def __init__(self, params: ControllerParams, *, reference: bool = False) -> None:
-        """``reference``: the numpy/filterpy implementations instead of the compiled kernels."""
+    _kalman_type: ClassVar[type[TrayKalman]] = TrayKalman
+    """The estimator's class (:class:`ReferenceTrayController` runs the numpy/filterpy one)."""
+
+    def __init__(self, params: ControllerParams) -> None:
         self.params = params
-        self.reference = reference
         m = params.model
         self._mx = np.asarray(m.magnet_x_m, dtype=float)
         self._my = np.asarray(m.magnet_y_m, dtype=float)
@@ -228,12 +234,10 @@ class TrayController:
         qp = self.spec.allocation == kernels.ALLOC_QP
         self.pose = PoseIntegrators(wrench_clamps(params.pose) if qp else params.pose, self._weight_n / 4)
         self.local = LocalIntegrators(params.ki_local_a_per_m_s, n, m.current_max_a)
-        self.kalman = TrayKalman(dt=params.dt, tuning=params.kalman, mass_matrix=m.mass_matrix(),
-                                 k_mag=m.k_mag, gap_nom_m=m.gap_nom_m, reference=reference)
+        self.kalman = self._kalman_type(dt=params.dt, tuning=params.kalman, mass_matrix=m.mass_matrix(),
+                                        k_mag=m.k_mag, gap_nom_m=m.gap_nom_m)
         self.pose_enabled = self.spec.pose_loops or (self.law_ref is not None and self.law_ref.pose_control)
         self._active: BoolArray | None = None
-        zero = _Applied(np.zeros(n), np.zeros(n), np.zeros(n, dtype=bool))
-        self._pending: list[_Applied] = [zero] * params.delay_samples
         self._last_gap_m = m.gap_landed_m
         self._move_request: tuple[float, float] | None = None
         self.masked: set[int] = set()         # sensors the plausibility gate took out (until next levitate)
@@ -264,7 +268,7 @@ class TrayController:
         self.qp_iterations = 0                      # Newton iterations of the last period's QP
         pv[kernels.P_MIN_EST] = params.min_estimator_sensors
         d = params.delay_samples
-        self._line = np.zeros((d, 2, n))                        # the delay line of _pending: [command, bias]
+        self._line = np.zeros((d, 2, n))                        # the delay line of applied commands: [command, bias]
         self._line_active = np.zeros((d, n), dtype=bool)        # ... and active of each slot
         self._periods = 0                                       # kernel periods stepped (slot period % d)
         # the estimate while the loop is off (see _rest_estimate): the tray on its pads until a reading says
@@ -344,18 +348,14 @@ class TrayController:
     # --- the control period ----------------------------------------------------------------------------
     def step(self, frame: SensorFrame) -> ControlOutput:
         """One control period for the sensor frame (bench time [s], gaps [m], x_cg [m]): the commands."""
-        if self.reference and self.law is None:
-            return self._step_reference(frame)
         return self._step_kernels(frame.t, frame.gap_m, frame.x_m, frame.x_valid)
 
     def step_values(self, t: float, gap_m: FloatArray, x_m: float, x_valid: bool = True) -> ControlOutput:
         """:meth:`step` for the fields of a :class:`SensorFrame` (t [s], gap_m [m], x_m [m]), without one."""
-        if self.reference and self.law is None:
-            return self._step_reference(SensorFrame(t=t, gap_m=gap_m, x_m=x_m, x_valid=x_valid))
         return self._step_kernels(t, gap_m, x_m, x_valid)
 
     def _step_kernels(self, t: float, gap_m: FloatArray, x_cg: float, x_valid: bool) -> ControlOutput:
-        """The period as :meth:`_step_reference` defines it, with the per-magnet work in two compiled
+        """The period as :meth:`ReferenceTrayController.step` defines it, with the per-magnet work in two compiled
         calls on the controller's own state arrays (:func:`controller.kernels.sense_period` and
         :func:`controller.kernels.act_period`); here only what is scalar or rare."""
         p, m, sup, kf = self.params, self.params.model, self.supervisor, self.kalman
@@ -486,6 +486,178 @@ class TrayController:
             self._line[slot, kernels.L_COMMAND] = command
             self._line[slot, kernels.L_BIAS] = bias
             self._line_active[slot] = active
+
+    def _rest_estimate(self, gap_m: FloatArray, x_cg: float) -> FloatArray:
+        """The estimate while the Kalman filter is off (IDLE, FAULT: no loop, so no model to predict with;
+        predicting on regardless diverged to 1e6 m and then NaN): the pose the valid readings say (their
+        least-squares plane, at rest: rates 0), else the last such pose (the tray on its pads before the
+        first reading). Finite whatever the readings (NaN, inf, a lost position: the last pose)."""
+        gap = np.asarray(gap_m, dtype=np.float64)
+        on = np.isfinite(gap)
+        if self.masked:
+            on[list(self.masked)] = False
+        dz = np.where(on, self.params.model.gap_nom_m - np.where(on, gap, 0.0), 0.0)
+        fit = self._rest_fit
+        if math.isfinite(x_cg) and kernels.plane_fit(dz, on, np.ascontiguousarray(self._mx - x_cg), self._my, fit):
+            rest = self._rest
+            rest[:] = 0.0
+            rest[0], rest[2], rest[4] = fit
+        return self._rest.copy()
+
+    def _riding_through(self, t: float, levitated: bool) -> bool:
+        """Whether magnets without a reading may stay on the predicted gap at bench time t [s] although the
+        measured ones do not pin the estimate (a whole side's sample frame missing: roll unobservable): for
+        ``sensor_grace_s`` from the first such period, the time the controller rides a short outage
+        through before it acts on too few sensors (``_check_faults``). Switching that side off instead
+        dropped it: 20 lost frames of one side's gaps, at hover, dropped the tray at 445 mm/s."""
+        if not levitated:
+            self._unpinned_since = None
+            return False
+        return self._unpinned_since is None or t - self._unpinned_since < self.params.sensor_grace_s
+
+    def _note_unpinned(self, t: float, unpinned: bool) -> None:
+        if not unpinned:
+            self._unpinned_since = None
+        elif self._unpinned_since is None:
+            self._unpinned_since = t
+
+    def _check_position(self, t: float, x_valid: bool) -> None:
+        if x_valid:
+            self._x_invalid_since = None
+            return
+        if self._x_invalid_since is None:
+            self._x_invalid_since = t
+        elif t - self._x_invalid_since >= self.params.encoder_timeout_s:
+            self.supervisor.fault_land(t, f"position encoder invalid for {t - self._x_invalid_since:.3f} s: "
+                                          "landing on the ramp (x held at its last reading)")
+
+    def _check_faults(self, t: float, error: FloatArray, n_valid: int, measured: BoolArray, dx: FloatArray,
+                      worst: int, gap_ref: float, gap: FloatArray, n_edge: int = 0) -> None:
+        """Too few valid sensors (after a grace time): a controlled landing while the measured rows still
+        span heave, roll and pitch, else a fault. The count is of real readings of the plate: the measured
+        ones and those of the ``n_edge`` magnets entering or leaving at the plate's edge, outside the
+        active set (as the tray travels, the magnet leaving switches off 1 mm before its sensor loses the
+        plate and the one entering switches on 3 mm after its sensor finds it: without them a single lost
+        sensor made every switching a 'too few sensors' landing at a slow move). Then the instability trip
+        over the measured gaps only (a
+        predicted gap must never hide a real one closing; ``worst`` is the index of the largest measured
+        |error| [m]): a fault when the pose of the plane through them departs from the reference pose by
+        more than the trip envelope allows at this gap reference [m], or a gap [m] is below its floor."""
+        p = self.params
+        measured = np.ascontiguousarray(measured)
+        dx = np.ascontiguousarray(dx)
+        n_valid_m = n_valid
+        n_valid = n_valid + n_edge
+        if n_valid >= p.min_valid_sensors:
+            self._few_since = None
+        elif self._few_since is None or t - self._few_since < p.sensor_grace_s:
+            # (a few missing frames: the magnets run on predicted gaps meanwhile, see kernels.sense_period)
+            self._few_since = t if self._few_since is None else self._few_since
+        else:
+            reason = (f"only {n_valid} valid gap sensors under the tray, need at least {p.min_valid_sensors}")
+            # The estimator still sees heave, roll and pitch if the measured rows [1, dy, -dx] span 3 dims.
+            if kernels.pose_observable(measured, dx, self._my, p.min_estimator_sensors) and self.kalman.initialized:
+                self.supervisor.fault_land(t, reason + f" (>= {p.min_estimator_sensors} left: landing on the ramp)")
+            else:
+                self.supervisor.fault(t, reason)
+                return
+        if n_valid_m == 0:
+            return
+        named = self._magnet_name
+        trip = p.trip
+        fw, bw, stop = self._fw, self._bw, self._stop
+        low = kernels.stopping_gap(np.ascontiguousarray(gap), np.ascontiguousarray(error), measured,
+                                   fw[kernels.F_PD_E_PREV], fw[kernels.F_PD_D], bw[kernels.B_PD_WAS_ACTIVE],
+                                   self.pd.beta, p.dt, trip.reaction_s, GRAVITY_M_S2, stop)
+        if low >= 0 and stop[0] < trip.min_gap_m:
+            moving = (f" closing at {stop[1] * 1e3:.0f} mm/s: off now it would close to {stop[0] * 1e3:.2f} mm,"
+                      if stop[1] > 0 else "")
+            self.supervisor.fault(t, f"gap {gap[low] * 1e3:.2f} mm at {named(low)}{moving} below the "
+                                     f"{trip.min_gap_m * 1e3:.2f} mm instability limit (the magnet faces)")
+            return
+        if self.supervisor.state is State.LANDING:
+            # ... in position, not in speed (a coil driver tripping on the landing ramp dropped a side at
+            # 346 mm/s, unseen, and land replied 'landed'). (On the lift ramp the oscillation of an
+            # unstable loop opens gaps this fast too: the envelope and the floor name it an instability.)
+            e_prev = np.where(bw[kernels.B_PD_WAS_ACTIVE], fw[kernels.F_PD_E_PREV], error)
+            d = fw[kernels.F_PD_D] + self.pd.beta * ((error - e_prev) / p.dt - fw[kernels.F_PD_D])
+            # The speed a fall reaches over the height left to the pads: near them (a driver tripping late
+            # in the ramp) a fall touches down before it could pass the 100 mm/s that names a fall higher
+            # up, where a sag the loop recovers (a side's frames lost for 18 ms, 20 kg) passes 40 mm/s.
+            # Two gaps, not one: a side that falls opens all its gaps together, one sensor's glitch one.
+            left_m = np.maximum(p.model.gap_landed_m - gap, 0.0)
+            limit = np.maximum(trip.drop_speed_m_s, np.minimum(trip.drop_speed_high_m_s,
+                                                               np.sqrt(2.0 * GRAVITY_M_S2 * left_m)))
+            excess = np.where(measured, d - limit, -np.inf)
+            order = np.argsort(excess)
+            fast, second = int(order[-1]), int(order[-2])
+            if excess[second] > 0.0:
+                self.supervisor.fault(t, f"dropping: the gaps at {named(fast)} and {named(second)} open at "
+                                         f"{d[fast] * 1e3:.0f} and {d[second] * 1e3:.0f} mm/s on the landing "
+                                         f"ramp, {left_m[second] * 1e3:.2f} mm above the pads, faster than the "
+                                         f"{limit[second] * 1e3:.0f} mm/s of a controlled landing there")
+                return
+        pose = self._pose_error
+        if not kernels.plane_fit(np.ascontiguousarray(-error), measured, dx, self._my, pose):
+            return
+        lim = list(trip.limits(gap_ref, p.model.gap_nom_m))
+        down = lim[0]
+        if self.supervisor.state in (State.LIFTING, State.LANDING):
+            # on a ramp the tray may rest on (some of) its pads: a fall to them is explained
+            pads = max(0.0, p.model.gap_landed_m - gap_ref) + PAD_ALLOWANCE_M
+            down = max(down, pads)
+            lim[1] = max(lim[1], pads / (p.model.width_m / 2))
+            lim[2] = max(lim[2], pads / (p.model.length_m / 2))
+        over = [(pose[0] - lim[0]) / lim[0], (-pose[0] - down) / down,
+                (abs(pose[1]) - lim[1]) / lim[1], (abs(pose[2]) - lim[2]) / lim[2]]
+        axis = int(np.argmax(over))
+        if over[axis] <= 0:
+            return
+        what = [f"heave error {pose[0] * 1e3:+.2f} mm beyond {lim[0] * 1e3:.2f} mm",
+                f"heave error {pose[0] * 1e3:+.2f} mm beyond {-down * 1e3:.2f} mm",
+                f"roll error {pose[1] * 1e3:+.2f} mrad beyond {lim[1] * 1e3:.2f} mrad",
+                f"pitch error {pose[2] * 1e3:+.2f} mrad beyond {lim[2] * 1e3:.2f} mrad"][axis]
+        load = f"a load up to {trip.load_mass_kg:g} kg" if trip.load_mass_kg > 0 else "no load"
+        self.supervisor.fault(
+            t, f"gap error {error[worst] * 1e3:+.2f} mm at {named(worst)}: {what}, the instability limit (what "
+               f"the reference and {load} explain at the {gap_ref * 1e3:.2f} mm gap reference)")
+
+    def _magnet_name(self, k: int) -> str:
+        half = self._n // 2
+        return f"{'left' if k < half else 'right'} magnet #{k % half + 1}"
+
+
+class ReferenceTrayController(TrayController):
+    """:class:`TrayController` with the control period in numpy/filterpy (:meth:`step`, and the
+    :class:`controller.kalman.ReferenceTrayKalman` estimator): the readable definition the kernel path
+    is tested against, to rounding (docs/performance.md has both paths' times).
+
+    A subclass in this module rather than a module of its own: it shares the core's state (supervisor,
+    pose and local integrators, PD, masks, the rows ``_fw``/``_bw`` where both paths keep the held
+    feedback and the gate counts, the QP's warm start) and its scalar helpers (faults, the rest
+    estimate, the ride-through); only the per-magnet period differs, so each class holds one
+    implementation of it and the core no flag. A plugin law (``controller.laws``) runs the core's path
+    here too: the reference defines the built-in kinds' period only."""
+
+    _kalman_type = ReferenceTrayKalman
+
+    def __init__(self, params: ControllerParams) -> None:
+        super().__init__(params)
+        n = self._n
+        zero = _Applied(np.zeros(n), np.zeros(n), np.zeros(n, dtype=bool))
+        self._pending: list[_Applied] = [zero] * params.delay_samples   # the delay line of applied commands
+
+    def step(self, frame: SensorFrame) -> ControlOutput:
+        """One control period for the sensor frame (bench time [s], gaps [m], x_cg [m]): the commands."""
+        if self.law is not None:
+            return super().step(frame)
+        return self._step_reference(frame)
+
+    def step_values(self, t: float, gap_m: FloatArray, x_m: float, x_valid: bool = True) -> ControlOutput:
+        """:meth:`step` for the fields of a :class:`SensorFrame` (t [s], gap_m [m], x_m [m]), without one."""
+        if self.law is not None:
+            return super().step_values(t, gap_m, x_m, x_valid)
+        return self._step_reference(SensorFrame(t=t, gap_m=gap_m, x_m=x_m, x_valid=x_valid))
 
     def _step_reference(self, frame: SensorFrame) -> ControlOutput:
         """The control period in numpy/filterpy: the readable definition the kernel path is tested against."""
@@ -629,45 +801,11 @@ class TrayController:
                              estimate=estimate, virtual=virtual, state=sup.state,
                              fault_reason=sup.fault_reason)
 
-    def _rest_estimate(self, gap_m: FloatArray, x_cg: float) -> FloatArray:
-        """The estimate while the Kalman filter is off (IDLE, FAULT: no loop, so no model to predict with;
-        predicting on regardless diverged to 1e6 m and then NaN): the pose the valid readings say (their
-        least-squares plane, at rest: rates 0), else the last such pose (the tray on its pads before the
-        first reading). Finite whatever the readings (NaN, inf, a lost position: the last pose)."""
-        gap = np.asarray(gap_m, dtype=np.float64)
-        on = np.isfinite(gap)
-        if self.masked:
-            on[list(self.masked)] = False
-        dz = np.where(on, self.params.model.gap_nom_m - np.where(on, gap, 0.0), 0.0)
-        fit = self._rest_fit
-        if math.isfinite(x_cg) and kernels.plane_fit(dz, on, np.ascontiguousarray(self._mx - x_cg), self._my, fit):
-            rest = self._rest
-            rest[:] = 0.0
-            rest[0], rest[2], rest[4] = fit
-        return self._rest.copy()
-
     def _predict(self, applied: _Applied, dx: FloatArray, gap_ref: float) -> None:
         if not applied.active.any():
             return
         self.kalman.predict_about(dx=dx, dy=self._my, bias_currents_a=applied.bias, command_a=applied.command,
                                   gap0_m=gap_ref, active=applied.active)
-
-    def _riding_through(self, t: float, levitated: bool) -> bool:
-        """Whether magnets without a reading may stay on the predicted gap at bench time t [s] although the
-        measured ones do not pin the estimate (a whole side's sample frame missing: roll unobservable): for
-        ``sensor_grace_s`` from the first such period, the time the controller rides a short outage
-        through before it acts on too few sensors (``_check_faults``). Switching that side off instead
-        dropped it: 20 lost frames of one side's gaps, at hover, dropped the tray at 445 mm/s."""
-        if not levitated:
-            self._unpinned_since = None
-            return False
-        return self._unpinned_since is None or t - self._unpinned_since < self.params.sensor_grace_s
-
-    def _note_unpinned(self, t: float, unpinned: bool) -> None:
-        if not unpinned:
-            self._unpinned_since = None
-        elif self._unpinned_since is None:
-            self._unpinned_since = t
 
     def _virtual_sensors(self, gap: FloatArray, x_cg: float) -> tuple[FloatArray, BoolArray | None]:
         """A magnet well under the tray whose sensor reads nothing (lost, masked, its frame missing) keeps
@@ -716,108 +854,3 @@ class TrayController:
         newly = idx[self._gate[idx] >= p.sensor_gate_count]
         self.masked.update(int(k) for k in newly)
         return newly, (int(idx[worst]) if off[worst] else -1)
-
-    def _check_position(self, t: float, x_valid: bool) -> None:
-        if x_valid:
-            self._x_invalid_since = None
-            return
-        if self._x_invalid_since is None:
-            self._x_invalid_since = t
-        elif t - self._x_invalid_since >= self.params.encoder_timeout_s:
-            self.supervisor.fault_land(t, f"position encoder invalid for {t - self._x_invalid_since:.3f} s: "
-                                          "landing on the ramp (x held at its last reading)")
-
-    def _check_faults(self, t: float, error: FloatArray, n_valid: int, measured: BoolArray, dx: FloatArray,
-                      worst: int, gap_ref: float, gap: FloatArray, n_edge: int = 0) -> None:
-        """Too few valid sensors (after a grace time): a controlled landing while the measured rows still
-        span heave, roll and pitch, else a fault. The count is of real readings of the plate: the measured
-        ones and those of the ``n_edge`` magnets entering or leaving at the plate's edge, outside the
-        active set (as the tray travels, the magnet leaving switches off 1 mm before its sensor loses the
-        plate and the one entering switches on 3 mm after its sensor finds it: without them a single lost
-        sensor made every switching a 'too few sensors' landing at a slow move). Then the instability trip
-        over the measured gaps only (a
-        predicted gap must never hide a real one closing; ``worst`` is the index of the largest measured
-        |error| [m]): a fault when the pose of the plane through them departs from the reference pose by
-        more than the trip envelope allows at this gap reference [m], or a gap [m] is below its floor."""
-        p = self.params
-        measured = np.ascontiguousarray(measured)
-        dx = np.ascontiguousarray(dx)
-        n_valid_m = n_valid
-        n_valid = n_valid + n_edge
-        if n_valid >= p.min_valid_sensors:
-            self._few_since = None
-        elif self._few_since is None or t - self._few_since < p.sensor_grace_s:
-            # (a few missing frames: the magnets run on predicted gaps meanwhile, see _virtual_sensors)
-            self._few_since = t if self._few_since is None else self._few_since
-        else:
-            reason = (f"only {n_valid} valid gap sensors under the tray, need at least {p.min_valid_sensors}")
-            # The estimator still sees heave, roll and pitch if the measured rows [1, dy, -dx] span 3 dims.
-            if kernels.pose_observable(measured, dx, self._my, p.min_estimator_sensors) and self.kalman.initialized:
-                self.supervisor.fault_land(t, reason + f" (>= {p.min_estimator_sensors} left: landing on the ramp)")
-            else:
-                self.supervisor.fault(t, reason)
-                return
-        if n_valid_m == 0:
-            return
-        named = self._magnet_name
-        trip = p.trip
-        fw, bw, stop = self._fw, self._bw, self._stop
-        low = kernels.stopping_gap(np.ascontiguousarray(gap), np.ascontiguousarray(error), measured,
-                                   fw[kernels.F_PD_E_PREV], fw[kernels.F_PD_D], bw[kernels.B_PD_WAS_ACTIVE],
-                                   self.pd.beta, p.dt, trip.reaction_s, GRAVITY_M_S2, stop)
-        if low >= 0 and stop[0] < trip.min_gap_m:
-            moving = (f" closing at {stop[1] * 1e3:.0f} mm/s: off now it would close to {stop[0] * 1e3:.2f} mm,"
-                      if stop[1] > 0 else "")
-            self.supervisor.fault(t, f"gap {gap[low] * 1e3:.2f} mm at {named(low)}{moving} below the "
-                                     f"{trip.min_gap_m * 1e3:.2f} mm instability limit (the magnet faces)")
-            return
-        if self.supervisor.state is State.LANDING:
-            # ... in position, not in speed (a coil driver tripping on the landing ramp dropped a side at
-            # 346 mm/s, unseen, and land replied 'landed'). (On the lift ramp the oscillation of an
-            # unstable loop opens gaps this fast too: the envelope and the floor name it an instability.)
-            e_prev = np.where(bw[kernels.B_PD_WAS_ACTIVE], fw[kernels.F_PD_E_PREV], error)
-            d = fw[kernels.F_PD_D] + self.pd.beta * ((error - e_prev) / p.dt - fw[kernels.F_PD_D])
-            # The speed a fall reaches over the height left to the pads: near them (a driver tripping late
-            # in the ramp) a fall touches down before it could pass the 100 mm/s that names a fall higher
-            # up, where a sag the loop recovers (a side's frames lost for 18 ms, 20 kg) passes 40 mm/s.
-            # Two gaps, not one: a side that falls opens all its gaps together, one sensor's glitch one.
-            left_m = np.maximum(p.model.gap_landed_m - gap, 0.0)
-            limit = np.maximum(trip.drop_speed_m_s, np.minimum(trip.drop_speed_high_m_s,
-                                                               np.sqrt(2.0 * GRAVITY_M_S2 * left_m)))
-            excess = np.where(measured, d - limit, -np.inf)
-            order = np.argsort(excess)
-            fast, second = int(order[-1]), int(order[-2])
-            if excess[second] > 0.0:
-                self.supervisor.fault(t, f"dropping: the gaps at {named(fast)} and {named(second)} open at "
-                                         f"{d[fast] * 1e3:.0f} and {d[second] * 1e3:.0f} mm/s on the landing "
-                                         f"ramp, {left_m[second] * 1e3:.2f} mm above the pads, faster than the "
-                                         f"{limit[second] * 1e3:.0f} mm/s of a controlled landing there")
-                return
-        pose = self._pose_error
-        if not kernels.plane_fit(np.ascontiguousarray(-error), measured, dx, self._my, pose):
-            return
-        lim = list(trip.limits(gap_ref, p.model.gap_nom_m))
-        down = lim[0]
-        if self.supervisor.state in (State.LIFTING, State.LANDING):
-            # on a ramp the tray may rest on (some of) its pads: a fall to them is explained
-            pads = max(0.0, p.model.gap_landed_m - gap_ref) + PAD_ALLOWANCE_M
-            down = max(down, pads)
-            lim[1] = max(lim[1], pads / (p.model.width_m / 2))
-            lim[2] = max(lim[2], pads / (p.model.length_m / 2))
-        over = [(pose[0] - lim[0]) / lim[0], (-pose[0] - down) / down,
-                (abs(pose[1]) - lim[1]) / lim[1], (abs(pose[2]) - lim[2]) / lim[2]]
-        axis = int(np.argmax(over))
-        if over[axis] <= 0:
-            return
-        what = [f"heave error {pose[0] * 1e3:+.2f} mm beyond {lim[0] * 1e3:.2f} mm",
-                f"heave error {pose[0] * 1e3:+.2f} mm beyond {-down * 1e3:.2f} mm",
-                f"roll error {pose[1] * 1e3:+.2f} mrad beyond {lim[1] * 1e3:.2f} mrad",
-                f"pitch error {pose[2] * 1e3:+.2f} mrad beyond {lim[2] * 1e3:.2f} mrad"][axis]
-        load = f"a load up to {trip.load_mass_kg:g} kg" if trip.load_mass_kg > 0 else "no load"
-        self.supervisor.fault(
-            t, f"gap error {error[worst] * 1e3:+.2f} mm at {named(worst)}: {what}, the instability limit (what "
-               f"the reference and {load} explain at the {gap_ref * 1e3:.2f} mm gap reference)")
-
-    def _magnet_name(self, k: int) -> str:
-        half = self._n // 2
-        return f"{'left' if k < half else 'right'} magnet #{k % half + 1}"

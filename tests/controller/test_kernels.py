@@ -17,10 +17,17 @@ from bench.config import load_config
 from bench.params import controller_params, emulator_params, plant_params
 from controller import kernels
 from controller.allocation import bias_currents, nominal_forces
-from controller.kalman import KalmanTuning, TrayKalman, discretize, linear_model, measurement_matrix
+from controller.kalman import (
+    KalmanTuning,
+    ReferenceTrayKalman,
+    TrayKalman,
+    discretize,
+    linear_model,
+    measurement_matrix,
+)
 from controller.node import ControllerNode
 from controller.pd import GapPd, PdGains
-from controller.tray_controller import TrayController
+from controller.tray_controller import ReferenceTrayController, TrayController
 from drivers.frames import FaultInjection, FaultKind, LoadCommand
 from plantsim.emulator import TrayEmulator
 
@@ -86,8 +93,8 @@ def test_tray_kalman_fast_and_reference_agree_over_many_steps() -> None:
     """Alternating update/predict for 200 periods: the two implementations stay together (the filter is
     stable, so rounding differences do not grow)."""
     rng = np.random.default_rng(5)
-    fast, ref = (TrayKalman(dt=1e-3, tuning=KalmanTuning(), mass_matrix=M, k_mag=K_MAG, gap_nom_m=GAP_NOM,
-                            reference=r) for r in (False, True))
+    fast, ref = (cls(dt=1e-3, tuning=KalmanTuning(), mass_matrix=M, k_mag=K_MAG, gap_nom_m=GAP_NOM)
+                 for cls in (TrayKalman, ReferenceTrayKalman))
     dx = np.array([-0.375, -0.125, 0.125, 0.375] * 2) - 0.05
     z = rng.normal(0.0, 1e-4, 8)
     for kf in (fast, ref):
@@ -147,7 +154,7 @@ def test_controller_fast_and_reference_give_the_same_commands(kind: str, load: t
     emu.on_load_command(LoadCommand(*load))
     projected = 0
     params = controller_params(cfg, plant_params(cfg))
-    fast, ref = ControllerNode(TrayController(params)), ControllerNode(TrayController(params, reference=True))
+    fast, ref = ControllerNode(TrayController(params)), ControllerNode(ReferenceTrayController(params))
     dt = params.dt
     for n in range(round(4.0 / dt)):
         t = n * dt
@@ -238,7 +245,7 @@ def test_controller_fast_and_reference_agree_under_sensor_faults(fault: FaultInj
                                  "control.allow_unstable=true"])
     emu = TrayEmulator(emulator_params(cfg))
     params = controller_params(cfg, plant_params(cfg))
-    fast, ref = ControllerNode(TrayController(params)), ControllerNode(TrayController(params, reference=True))
+    fast, ref = ControllerNode(TrayController(params)), ControllerNode(ReferenceTrayController(params))
     dt = params.dt
     states = set()
     for n in range(round(4.4 / dt)):
