@@ -14,9 +14,10 @@ README = ROOT / "README.md"
 DOCS = sorted((ROOT / "docs").glob("*.md"))
 MAX_README_LINES = 320
 
-INSTALL_RUN = ("python3 -m venv .venv && .venv/bin/pip install -q . && "
+INSTALL_RUN = ("python3 -m venv .venv && .venv/bin/pip install -q -c constraints.txt . && "
                ".venv/bin/maglev-bench run eccentric-load --out runs/eccentric-load")
-INSTALL_TEST = "python3 -m venv .venv && .venv/bin/pip install -q -e '.[dev]' && .venv/bin/python -m pytest"
+INSTALL_TEST = ("python3 -m venv .venv && .venv/bin/pip install -q -c constraints.txt -e '.[dev]' && "
+                ".venv/bin/python -m pytest")
 
 # [text](target) and ![alt](target); a target ends at whitespace or ')' (an optional "title" follows)
 LINK = re.compile(r"!?\[[^\]]*\]\(\s*<?([^)\s>]+)>?(?:\s+\"[^\"]*\")?\s*\)")
