@@ -3,8 +3,9 @@
 Sections: the counts (outcome by agreement with ``[expect]``); verdict maps over the varied keys coloured
 by outcome (a strip for one key, a scatter for two, a pairs matrix for more; a run that disagrees with
 ``[expect]`` is ringed in black); histograms of the key measurements (those ``[expect]`` names, then those
-with limits) stacked by outcome, with the procedure's limits drawn (a shaded band where the limit depends
-on the configuration) and ``[expect]``'s bounds dashed; the runs that disagree, with their reasons, links
+with limits) stacked by outcome, with the procedure's limits drawn and ``[expect]``'s bounds dashed (a
+measurement whose limit depends on the configuration: each run's value against its own limits, which are then
+at 0 and 1); the runs that disagree, with their reasons, links
 to their run directories and their re-run commands; and every run in a table.
 """
 
@@ -196,48 +197,108 @@ def histograms(spec: CampaignSpec, rows: Sequence[Mapping[str, Any]]) -> str | N
     for ax in grid.flat[len(names):]:
         ax.axis("off")
     for ax, name in zip(grid.flat, names, strict=False):
-        vals = [(r.get("measurements", {}).get(name), str(r.get("outcome"))) for r in rows]
-        finite = [(float(v), o) for v, o in vals if _is_num(v) and math.isfinite(v)]
-        dropped = sum(1 for v, _ in vals if _is_num(v) and not math.isfinite(v))
-        limits = [r.get("limits", {}).get(name) for r in rows if r.get("limits", {}).get(name)]
-        lines = [(lim[side], "limit") for lim in limits for side in (0, 1)
-                 if lim[side] is not None and math.isfinite(lim[side])]
-        lines += [(b, "expect") for b in bounds.get(name, [])]
-        if finite:
-            data = np.array([v for v, _ in finite])
-            lo, hi = float(data.min()), float(data.max())
+        relative = _relative_to_limits(rows, name)
+        if relative is not None:
+            _relative_histogram(ax, name, *relative)
         else:
-            xs = [x for x, _ in lines] or [0.0]
-            lo, hi = min(xs), max(xs)
-        span = max(hi - lo, 1e-3 * max(abs(lo), abs(hi)), 1e-9)
-        view = [lo - 0.1 * span, hi + 0.1 * span]
-        near = [x for x, _ in lines if lo - 3 * span <= x <= hi + 3 * span]
-        view = [min([view[0], *(x - 0.05 * span for x in near)]), max([view[1], *(x + 0.05 * span for x in near)])]
-        if finite:
-            edges = np.linspace(lo, lo + span if hi == lo else hi, 21) if hi > lo else np.linspace(
-                lo - 0.5 * span, lo + 0.5 * span, 3)
-            groups = [[v for v, o in finite if o == out] for out in OUTCOME_COLOURS]
-            ax.hist(groups, bins=edges, stacked=True, color=list(OUTCOME_COLOURS.values()))
-        ax.set_xlim(*view)
-        off_scale: list[str] = []
-        for kind in ("limit", "expect"):
-            xs = sorted({x for x, k in lines if k == kind})
-            if not xs:
-                continue
-            colour, style = ("black", "-") if kind == "limit" else ("#1f77b4", "--")
-            inside = [x for x in xs if view[0] <= x <= view[1]]
-            if kind == "limit" and len(inside) > 1 and inside[-1] - inside[0] < 0.5 * span and \
-                    len({x for x, k in lines if k == kind}) > 2:
-                ax.axvspan(inside[0], inside[-1], color="black", alpha=0.12, lw=0)  # a limit that varies
-            for x in inside:
-                ax.axvline(x, color=colour, lw=1.5, ls=style)
-            off_scale += [f"{'<-' if x < view[0] else '->'} {kind} {x:.4g}" for x in xs if x not in inside]
-        title = name + (f" ({dropped} infinite not shown)" if dropped else "")
-        if off_scale:      # (in the title, outside the data: a note inside the axes would hide bars)
-            title += "\noff scale: " + ", ".join(dict.fromkeys(off_scale[:4]))
-        ax.set_title(title, fontsize=9)
+            _histogram(ax, name, rows, bounds.get(name, []))
         ax.tick_params(labelsize=7)
     return _png(fig)
+
+
+MANY_LIMITS = 4
+"""A measurement whose runs have more distinct limits than this is drawn against each run's own limits."""
+
+
+def _relative_to_limits(rows: Sequence[Mapping[str, Any]], name: str
+                        ) -> tuple[str, list[tuple[float, str]], int] | None:
+    """Where the runs' limits of ``name`` depend on the configuration (more than :data:`MANY_LIMITS`
+    distinct ones): (mode, (value relative to its run's limits, outcome) per run, runs left out), or None.
+    Mode ``"band"`` (limits on both sides): (v - low) / (high - low), 0 and 1 at the limits; ``"above"``
+    (an upper limit only): v - high, the limit at 0; ``"below"`` (a lower limit only): v - low."""
+    pairs = []
+    for r in rows:
+        lim, v = r.get("limits", {}).get(name), r.get("measurements", {}).get(name)
+        if lim and _is_num(v) and math.isfinite(v):
+            lo, hi = (x if x is not None and math.isfinite(x) else None for x in lim[:2])
+            pairs.append((float(v), lo, hi, str(r.get("outcome"))))
+    distinct = {(lo, hi) for _, lo, hi, _ in pairs}
+    if len(distinct) <= MANY_LIMITS:
+        return None
+    kinds = Counter("band" if lo is not None and hi is not None and hi > lo else
+                    "above" if hi is not None else "below" if lo is not None else "" for _, lo, hi, _ in pairs)
+    mode = kinds.most_common(1)[0][0]
+    out: list[tuple[float, str]] = []
+    for v, lo, hi, outcome in pairs:
+        if mode == "band" and lo is not None and hi is not None and hi > lo:
+            out.append(((v - lo) / (hi - lo), outcome))
+        elif mode == "above" and hi is not None and lo is None:
+            out.append((v - hi, outcome))
+        elif mode == "below" and lo is not None and hi is None:
+            out.append((v - lo, outcome))
+    return (mode, out, len(rows) - len(out)) if mode and out else None
+
+
+def _stacked(ax: Any, finite: Sequence[tuple[float, str]], lo: float, hi: float, span: float) -> None:
+    edges = np.linspace(lo, hi, 21) if hi > lo else np.linspace(lo - 0.5 * span, lo + 0.5 * span, 3)
+    groups = [[v for v, o in finite if o == out] for out in OUTCOME_COLOURS]
+    ax.hist(groups, bins=edges, stacked=True, color=list(OUTCOME_COLOURS.values()))
+
+
+def _relative_histogram(ax: Any, name: str, mode: str, values: Sequence[tuple[float, str]], left_out: int) -> None:
+    """A measurement judged against limits that differ from run to run: each run's value against its own
+    limits (:func:`_relative_to_limits`), the limits as black lines at 0 (and 1)."""
+    data = np.array([v for v, _ in values])
+    marks = [0.0, 1.0] if mode == "band" else [0.0]
+    lo, hi = min(float(data.min()), *marks), max(float(data.max()), *marks)
+    span = max(hi - lo, 1e-9)
+    # the bins over the values only (the view includes the limits): a narrow spread keeps its shape
+    _stacked(ax, values, float(data.min()), float(data.max()), max(float(np.ptp(data)), 1e-3 * span))
+    ax.set_xlim(lo - 0.08 * span, hi + 0.08 * span)
+    for x in marks:
+        ax.axvline(x, color="black", lw=1.5)
+    label = {"band": "(v - low) / (high - low) of its run's limits",
+             "above": "v - its run's upper limit", "below": "v - its run's lower limit"}[mode]
+    title = f"{name}\n{label}" + (f" ({left_out} runs without a value)" if left_out else "")
+    ax.set_title(title, fontsize=9)
+
+
+def _histogram(ax: Any, name: str, rows: Sequence[Mapping[str, Any]], expect_bounds: Sequence[float]) -> None:
+    """A measurement's values stacked by outcome, its few limits (black) and [expect]'s bounds (dashed)."""
+    vals = [(r.get("measurements", {}).get(name), str(r.get("outcome"))) for r in rows]
+    finite = [(float(v), o) for v, o in vals if _is_num(v) and math.isfinite(v)]
+    dropped = sum(1 for v, _ in vals if _is_num(v) and not math.isfinite(v))
+    limits = [r.get("limits", {}).get(name) for r in rows if r.get("limits", {}).get(name)]
+    lines = [(lim[side], "limit") for lim in limits for side in (0, 1)
+             if lim[side] is not None and math.isfinite(lim[side])]
+    lines += [(b, "expect") for b in expect_bounds]
+    if finite:
+        data = np.array([v for v, _ in finite])
+        lo, hi = float(data.min()), float(data.max())
+    else:
+        xs = [x for x, _ in lines] or [0.0]
+        lo, hi = min(xs), max(xs)
+    span = max(hi - lo, 1e-3 * max(abs(lo), abs(hi)), 1e-9)
+    view = [lo - 0.1 * span, hi + 0.1 * span]
+    near = [x for x, _ in lines if lo - 3 * span <= x <= hi + 3 * span]
+    view = [min([view[0], *(x - 0.05 * span for x in near)]), max([view[1], *(x + 0.05 * span for x in near)])]
+    if finite:
+        _stacked(ax, finite, lo, lo + span if hi == lo else hi, span)
+    ax.set_xlim(*view)
+    off_scale: list[str] = []
+    for kind in ("limit", "expect"):
+        xs = sorted({x for x, k in lines if k == kind})
+        if not xs:
+            continue
+        colour, style = ("black", "-") if kind == "limit" else ("#1f77b4", "--")
+        inside = [x for x in xs if view[0] <= x <= view[1]]
+        for x in inside:
+            ax.axvline(x, color=colour, lw=1.5, ls=style)
+        off_scale += [f"{'<-' if x < view[0] else '->'} {kind} {x:.4g}" for x in xs if x not in inside]
+    title = name + (f" ({dropped} infinite not shown)" if dropped else "")
+    if off_scale:      # (in the title, outside the data: a note inside the axes would hide bars)
+        title += "\noff scale: " + ", ".join(dict.fromkeys(off_scale[:4]))
+    ax.set_title(title, fontsize=9)
 
 
 def _cell(v: Any) -> str:
@@ -314,8 +375,8 @@ def render(spec: CampaignSpec, rows: Sequence[Mapping[str, Any]], *, total: int,
     hist = histograms(spec, rows)
     parts.append(section("measurements", "Key measurements",
                          _image("histograms", "histograms", hist, "stacked by outcome; the procedure's limits in "
-                                "black (shaded where they depend on the configuration), [expect] bounds dashed "
-                                "blue") if hist
+                                "black, [expect] bounds dashed blue; where a limit depends on the configuration, "
+                                "each run against its own limits (at 0 and 1)") if hist
                          else Raw("<p>No numeric measurements.</p>")))
     def values(r: Mapping[str, Any]) -> list[object]:
         return [_nowrap(_cell(r.get("values", {}).get(k))) for k in value_keys]

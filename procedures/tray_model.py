@@ -35,7 +35,7 @@ gate and predicted gaps of sensor faults (none in a travel run).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 import numpy.typing as npt
@@ -96,11 +96,25 @@ def simulate(cfg: BenchConfig, t: FloatArray, x_cg: FloatArray, active: BoolArra
     beta = -math.expm1(-2 * math.pi * params.pd.derivative_cutoff_hz * pd_dt)
     delay = params.delay_samples
 
+    # The bias currents depend only on (x_cg, the active set, the virtual inputs): remembered, they cost
+    # nothing while the tray hovers before and after the move (and through the whole run without pose loops
+    # at a fixed x). The case per set is case0's fields with the set's own: copied without dataclasses.replace
+    # (which re-runs the constructor: a third of the period's time here).
+    remembered: dict[tuple[float, bytes, bytes], FloatArray] = {}
+    base_fields = {f.name: getattr(case0, f.name) for f in fields(case0)}
+
     def bias_currents(x: float, mask: BoolArray, v: FloatArray) -> FloatArray:
+        key = (x, mask.tobytes(), v.tobytes())
+        hit = remembered.get(key)
+        if hit is not None:
+            return hit
         out = np.zeros(mx.shape[0])
         if mask.any():
-            case = replace(case0, magnets=np.flatnonzero(mask), dx=mx[mask] - x, dy=my[mask], bias_m=bias[mask])
+            case = object.__new__(type(case0))
+            vars(case).update(base_fields, magnets=np.flatnonzero(mask), dx=mx[mask] - x, dy=my[mask],
+                              bias_m=bias[mask])
             out[mask] = law(case, v)
+        remembered[key] = out
         return out
 
     # the initial state: at rest at the equilibrium, currents = the commands there

@@ -382,3 +382,22 @@ def test_the_report_names_a_few_expectations_once_and_labels_the_rows(tmp_path: 
     assert f"<li>E1: <code>{escape(long_a)}</code></li>" in runs
     assert f"<li>E2: <code>{escape(long_b)}</code></li>" in runs
     assert runs.count("<td>E1</td>") == 2 and runs.count("<td>E2</td>") == 1
+
+
+def test_a_limit_that_depends_on_the_configuration_is_drawn_against_each_runs_own_limits() -> None:
+    """400 runs with 400 different limits drew 800 black lines over the histogram (seen in the eccentric
+    report): with more than a few distinct limits each run is placed inside its own band instead."""
+    from bench.campaign_report import MANY_LIMITS, _relative_to_limits
+
+    band = [{"outcome": "PASS", "measurements": {"m": 10.0 + i}, "limits": {"m": [8.0 + i, 14.0 + i]}}
+            for i in range(MANY_LIMITS + 1)]
+    mode, values, left_out = _relative_to_limits(band, "m")  # type: ignore[misc]
+    assert mode == "band" and left_out == 0
+    assert [v for v, _ in values] == pytest.approx([2 / 6] * len(band))       # (v - low) / (high - low)
+    upper = [{"outcome": "FAIL" if i == 0 else "PASS", "measurements": {"m": 5.0}, "limits": {"m": [None, 4.0 + i]}}
+             for i in range(MANY_LIMITS + 1)]
+    mode, values, _ = _relative_to_limits([*upper, {"outcome": "ERROR", "measurements": {}}], "m")  # type: ignore[misc]
+    assert mode == "above" and values[0] == (1.0, "FAIL") and values[-1] == (5.0 - 4.0 - MANY_LIMITS, "PASS")
+    few = band[:MANY_LIMITS]                                # a handful of limits: drawn as lines as before
+    assert _relative_to_limits(few, "m") is None
+    assert _relative_to_limits([{"measurements": {"m": 1.0}, "limits": {}}] * 9, "m") is None
