@@ -28,6 +28,7 @@ import threading
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import replace
+from pathlib import Path
 from types import MappingProxyType
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -35,11 +36,13 @@ import can
 import numpy as np
 
 from bench.framelog import FrameLog
+from bench.params import bus_config
 from bench.records import CONTROLLER_ROW, RowWriter
 from controller.statemachine import State
-from drivers.codec import FrameError
+from drivers.codec import FrameError, TrayCodec
 from drivers.frames import (
     SYNC_MODULO,
+    BenchCommand,
     CoilCommand,
     ControllerStatus,
     GapSample,
@@ -48,14 +51,40 @@ from drivers.frames import (
     Side,
     Sync,
 )
+from drivers.hub import python_argv
+from drivers.nodes import counter_age
 from drivers.transport import open_bus
 
 if TYPE_CHECKING:
-    from bench.orchestrator import CanBench
+    from bench.config import BenchConfig
+    from bench.processes import ProcessSet
+    from bench.supervisor_node import SupervisorNode
 
 ROW_FLUSH_PERIODS = 100        # real time: the rows reach controller.bin at least this often
 LOCKSTEP_LOST_PERIODS = 3      # lockstep: this many periods in a row without a COIL_CMD = stopped answering
 OPEN_PERIODS = 20              # real time: a COIL_CMD up to this many periods late is still its period's
+MIN_LOCKSTEP_SPEED = 0.05      # x real time below which run_until is declared stuck
+
+
+class HostedBench(Protocol):
+    """What a controller host needs of the bench it runs on (:class:`bench.orchestrator.CanBench` is one):
+    its configuration (as started: the bus channel, the telemetry port), run directory, period [s], codec
+    and period index, its processes (:class:`bench.processes.ProcessSet`), its supervisor node on the bus
+    (:class:`bench.supervisor_node.SupervisorNode`), its events and its liveness check. No orchestrator is
+    named here, so the orchestrator can import the hosts without a circle."""
+
+    cfg: BenchConfig
+    out_dir: Path
+    period_s: float
+    codec: TrayCodec
+    n: int
+    procs: ProcessSet
+    node: SupervisorNode
+
+    @property
+    def now(self) -> float: ...
+    def event(self, label: str, t: float | None = None, kind: str = "info") -> None: ...
+    def check_alive(self) -> None: ...
 
 
 class ControllerHost(Protocol):
@@ -81,24 +110,87 @@ class BenchControllerHost:
 
     expected_at_start = frozenset({NodeId.CONTROLLER})
 
-    def __init__(self, bench: CanBench) -> None:
+    def __init__(self, bench: HostedBench) -> None:
         self.bench = bench
         self.publishers: tuple[str, ...] = ("plant", "controller") if bench.cfg.level == "sil" else ("controller",)
 
     def spawn(self) -> None:
-        self.bench._spawn_controller()
+        """The bench's controller process (it waits for its go, see ProcessSet.spawn)."""
+        bench = self.bench
+        config_path = bench.out_dir / "config.json"
+        bench.procs.children.append(bench.procs.spawn(
+            "controller", [*python_argv("-m", "bench.hosts.controller_process"), "--config", str(config_path),
+                           "--out", str(bench.out_dir)], bench.out_dir / "controller.log"))
 
     def wait_up(self) -> None:
         return None
 
     def run_until(self, t_end: float, progress: Callable[[float], None] | None) -> None:
-        self.bench._run_until_by_requests(t_end, progress)
+        """The bench's controller process runs to ``t_end`` (RUN_UNTIL requests, half a second each)."""
+        from bench.supervisor_node import REQUEST_TIMEOUT_S
+
+        bench = self.bench
+        target = round(t_end / bench.period_s)
+        if target <= bench.n:
+            return
+        chunk = max(1, round(0.5 / bench.period_s))
+        while bench.n < target:
+            step_to = min(target, bench.n + chunk)
+            budget = (step_to - bench.n) * bench.period_s / MIN_LOCKSTEP_SPEED + REQUEST_TIMEOUT_S
+            if bench.cfg.bus.clock == "realtime":
+                budget = (step_to - bench.n) * bench.period_s * 2 + REQUEST_TIMEOUT_S
+            start_n = bench.n
+            status = bench.node.request(BenchCommand.RUN_UNTIL, step_to, timeout_s=budget,
+                                        until=lambda s: counter_age(s.counter, step_to % SYNC_MODULO) >= 0)  # noqa: B023
+            bench.n = max(step_to, start_n + counter_age(status.counter, start_n % SYNC_MODULO))
+            if progress is not None:
+                progress(bench.now)
 
     def alive(self) -> bool:
-        return self.bench._controller_process_alive()
+        return self.bench.procs.alive("controller")
 
     def run_without(self, duration_s: float) -> None:
-        self.bench._sync_plant_alone(duration_s)
+        """After the controller died: keep the plant's time going so the coil drivers' watchdogs ramp the
+        currents to zero and the tray lands on its pads, as on a real bench. In lockstep the supervisor
+        becomes the time master (SYNC, one period at a time, each answered by the emulator); in real time
+        the emulator follows the wall clock by itself."""
+        from bench.errors import BenchError
+
+        bench = self.bench
+        if bench.cfg.bus.clock == "realtime":
+            time.sleep(duration_s)
+            return
+        # The supervisor's bus does not take the per-period frames: a connection of its own that does.
+        bus = open_bus(bus_config(bench.cfg))
+        node = bench.node
+        assert node.logger is not None
+        try:
+            for _ in range(round(duration_s / bench.period_s)):
+                for child in bench.procs.children:
+                    if child.name == "plant-emulator":
+                        child.check()
+                counter = bench.n % SYNC_MODULO
+                msg = bench.codec.encode(Sync(counter=counter, period_us=round(bench.period_s * 1e6)))
+                msg.timestamp = time.time()
+                bus.send(msg)
+                node.log_frame(msg)
+                deadline = time.monotonic() + bench.cfg.bus.step_timeout_s
+                while True:
+                    remaining = deadline - time.monotonic()
+                    if remaining <= 0:
+                        raise BenchError(f"the emulator did not answer SYNC {counter} without the controller")
+                    got = bus.recv(timeout=remaining)
+                    if got is None or got.arbitration_id not in node.periodic_ids:
+                        continue        # (the supervisor's own bus logs the rest)
+                    node.log_frame(got)
+                    with contextlib.suppress(FrameError):
+                        value = bench.codec.decode(got)
+                        if isinstance(value, GapSample) and value.counter == counter:
+                            break
+                bench.n += 1
+        finally:
+            bus.shutdown()
+        bench.event(f"controller gone: the supervisor ran the plant for {duration_s:.1f} s (coil watchdogs)")
 
     def fault(self) -> str | None:
         return None
@@ -117,7 +209,7 @@ class ExternalController:
     publishers: tuple[str, ...] = ("plant",)
     expected_at_start: frozenset[NodeId] = frozenset()
 
-    def __init__(self, bench: CanBench) -> None:
+    def __init__(self, bench: HostedBench) -> None:
         self.bench = bench
         self.dut = bench.cfg.dut
         self.period_s = bench.period_s
@@ -148,11 +240,12 @@ class ExternalController:
 
     def wait_up(self) -> None:
         """After the emulated nodes are up: the DUT's heartbeat within ``dut.heartbeat_timeout_s``."""
-        from bench.orchestrator import WATCH_PERIOD_S, BenchStartError
+        from bench.errors import BenchStartError
+        from bench.processes import WATCH_PERIOD_S
 
         bench = self.bench
         deadline = time.monotonic() + self.dut.heartbeat_timeout_s
-        while NodeId.CONTROLLER not in bench._seen:
+        while NodeId.CONTROLLER not in bench.node.seen:
             bench.check_alive()
             if time.monotonic() > deadline:
                 raise BenchStartError(
@@ -160,12 +253,12 @@ class ExternalController:
                     f"{self.dut.heartbeat_timeout_s:g} s: expected HEARTBEAT_CONTROLLER (id 0x701, 10 Hz) on "
                     f"bus {bench.cfg.bus.interface} {bench.cfg.bus.channel or '(no channel)'}; is the controller "
                     f"running and connected to it? (the contract: docs/dut.md)")
-            bench._beat.wait(WATCH_PERIOD_S)
-        beat = bench._beats.get(NodeId.CONTROLLER)
+            bench.node.beat.wait(WATCH_PERIOD_S)
+        beat = bench.node.beats.get(NodeId.CONTROLLER)
         codec = bench.codec
         periodic = frozenset(codec.frame_ids[name] for name in ("SYNC", "GAP_LEFT", "GAP_RIGHT", "POSITION",
                                                                    "COIL_CMD"))
-        self._bus = open_bus(replace(bench._bus_config(), accept_ids=tuple(sorted(
+        self._bus = open_bus(replace(bus_config(bench.cfg), accept_ids=tuple(sorted(
             periodic | {codec.frame_ids["CONTROLLER_STATUS"]}))))
         self._rows = RowWriter(bench.out_dir / "controller.bin", CONTROLLER_ROW)
         self._frames = FrameLog(bench.out_dir / "frames.bin")
@@ -180,7 +273,7 @@ class ExternalController:
         return self.lost
 
     def _heartbeat_age_s(self, now: float) -> float:
-        seen = self.bench._seen.get(NodeId.CONTROLLER)
+        seen = self.bench.node.seen.get(NodeId.CONTROLLER)
         return math.inf if seen is None else now - seen
 
     def _declare_lost(self, why: str) -> None:
@@ -323,7 +416,7 @@ class ExternalController:
 
     def _run_realtime(self, target: int, progress: Callable[[float], None] | None) -> None:
         from bench.errors import BenchError
-        from bench.orchestrator import REQUEST_TIMEOUT_S
+        from bench.supervisor_node import REQUEST_TIMEOUT_S
 
         if self._thread is None:
             self._thread = threading.Thread(target=self._pace, name="dut-time-master", daemon=True)
@@ -438,13 +531,13 @@ class ExternalController:
 
 
 #: ``dut.kind`` -> who controls the tray (see the module's docstring).
-CONTROLLER_HOSTS: Mapping[str, Callable[[CanBench], ControllerHost]] = MappingProxyType({
+CONTROLLER_HOSTS: Mapping[str, Callable[[HostedBench], ControllerHost]] = MappingProxyType({
     "bench": BenchControllerHost,
     "external": ExternalController,
 })
 
 
-def controller_host(kind: str, bench: CanBench) -> ControllerHost:
+def controller_host(kind: str, bench: HostedBench) -> ControllerHost:
     make = CONTROLLER_HOSTS.get(kind)
     if make is None:
         raise ValueError(f"dut.kind = {kind!r}: expected one of {', '.join(CONTROLLER_HOSTS)}")

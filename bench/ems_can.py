@@ -36,8 +36,9 @@ import numpy as np
 
 from bench.config import BenchConfig, config_to_dict, load_config
 from bench.ems_bench import EmsTrace, ems_controller_params, ems_emulator_params
-from bench.orchestrator import BenchError, BenchProcessError, BenchStartError, _Child
+from bench.errors import BenchError, BenchProcessError, BenchStartError
 from bench.params import bus_config
+from bench.processes import Child
 from bench.records import RowWriter, atomic_write_json, read_rows
 from bench.stop_signal import StopFlag, StopSignal, stop_on
 from controller.ems import DesignKind, EmsController
@@ -267,7 +268,7 @@ class EmsCanSession:
         self.period_s = 1.0 / cfg.control.rate_hz
         self._shared_hub = hub            # (a hub of the caller's, shared by its sessions; not stopped here)
         self._hub: CanHub | None = None
-        self._children: list[_Child] = []
+        self._children: list[Child] = []
         self._threads: list[threading.Thread] = []
         self._thread_errors: list[BaseException] = []
         self._stop_threads = threading.Event()
@@ -316,7 +317,7 @@ class EmsCanSession:
         else:
             py = python_argv("-m", "bench.ems_can")
             for role in ("plant", "controller"):
-                self._children.append(_Child(f"ems-{role}", [*py, role, "--spec", str(spec), "--out",
+                self._children.append(Child(f"ems-{role}", [*py, role, "--spec", str(spec), "--out",
                                                             str(self.out_dir)], self.out_dir / f"ems_{role}.log"))
         deadline = time.monotonic() + START_TIMEOUT_S
         while not {EmsNode.CONTROLLER, EmsNode.SENSOR, EmsNode.DRIVER} <= self._seen:

@@ -37,8 +37,8 @@ def test_a_killed_process_is_noticed_and_the_record_stays_readable(tmp_path: Pat
         bench.levitate()
         bench.run_until(1.5)
         time.sleep(0.4)                      # the recorder's flush period (0.25 s)
-        pid = bench._hub.pid if victim == "hub" else next(  # type: ignore[union-attr]
-            c.proc.pid for c in [*bench._children, bench._recorder] if c is not None and c.name == victim)
+        pid = bench.procs.hub.pid if victim == "hub" else next(  # type: ignore[union-attr]
+            c.proc.pid for c in [*bench.procs.children, bench.procs.recorder] if c is not None and c.name == victim)
         t0 = time.monotonic()
         os.kill(pid, signal.SIGKILL)        # from outside, as a crash would
         while victim not in bench.deaths:
@@ -73,7 +73,7 @@ def test_a_death_aborts_the_procedure_and_the_record_names_it(tmp_path: Path) ->
         def later() -> None:
             time.sleep(3.0)
             bench = plug.bench  # type: ignore[attr-defined]
-            for c in bench._children:
+            for c in bench.procs.children:
                 if c.name == "plant-emulator":
                     os.kill(c.proc.pid, signal.SIGKILL)
         threading.Thread(target=later, daemon=True).start()

@@ -27,7 +27,7 @@ def test_an_emulator_overrun_is_counted_and_the_policy_applied(tmp_path: Path, p
                                  "telemetry.enabled=false"])
     with CanBench(cfg, tmp_path) as bench:
         bench.run_until(0.3)
-        plant = next(c for c in bench._children if c.name == "plant-emulator")
+        plant = next(c for c in bench.procs.children if c.name == "plant-emulator")
         os.kill(plant.proc.pid, signal.SIGSTOP)
         try:
             time.sleep(STOPPED_S)

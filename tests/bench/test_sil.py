@@ -104,7 +104,7 @@ def test_a_killed_controller_is_noticed_and_named(tmp_path: Path) -> None:
         bench.run_until(0.2)
         bench.levitate()
         bench.run_until(2.0)                                    # lifted by 1.7 s
-        controller = next(c for c in bench._children if c.name == "controller")
+        controller = next(c for c in bench.procs.children if c.name == "controller")
         os.kill(controller.proc.pid, signal.SIGKILL)
         with pytest.raises(BenchProcessError, match=r"controller process \(pid \d+\) exited with code -9"):
             bench.run_until(5.0)
