@@ -240,7 +240,13 @@ def _relative_to_limits(rows: Sequence[Mapping[str, Any]], name: str
 
 
 def _stacked(ax: Any, finite: Sequence[tuple[float, str]], lo: float, hi: float, span: float) -> None:
-    edges = np.linspace(lo, hi, 21) if hi > lo else np.linspace(lo - 0.5 * span, lo + 0.5 * span, 3)
+    """The values stacked by outcome in 20 bins over lo..hi, or (lo..hi narrower than ``span``) in bins
+    centred on them ``span`` wide in all."""
+    if hi - lo >= span:
+        edges = np.linspace(lo, hi, 21)
+    else:
+        mid = 0.5 * (lo + hi)
+        edges = np.linspace(mid - 0.5 * span, mid + 0.5 * span, 21 if hi > lo else 3)
     groups = [[v for v, o in finite if o == out] for out in OUTCOME_COLOURS]
     ax.hist(groups, bins=edges, stacked=True, color=list(OUTCOME_COLOURS.values()))
 
@@ -253,7 +259,8 @@ def _relative_histogram(ax: Any, name: str, mode: str, values: Sequence[tuple[fl
     lo, hi = min(float(data.min()), *marks), max(float(data.max()), *marks)
     span = max(hi - lo, 1e-9)
     # the bins over the values only (the view includes the limits): a narrow spread keeps its shape
-    _stacked(ax, values, float(data.min()), float(data.max()), max(float(np.ptp(data)), 1e-3 * span))
+    # (at least 2 % of the view wide: values all alike would draw a bar too thin to see)
+    _stacked(ax, values, float(data.min()), float(data.max()), max(float(np.ptp(data)), 0.02 * span))
     ax.set_xlim(lo - 0.08 * span, hi + 0.08 * span)
     for x in marks:
         ax.axvline(x, color="black", lw=1.5)
