@@ -197,7 +197,8 @@ def histograms(spec: CampaignSpec, rows: Sequence[Mapping[str, Any]]) -> str | N
     for ax in grid.flat[len(names):]:
         ax.axis("off")
     for ax, name in zip(grid.flat, names, strict=False):
-        relative = _relative_to_limits(rows, name)
+        # (with [expect] bounds of its own the raw values are what the reader compares: no relative axis)
+        relative = None if bounds.get(name) else _relative_to_limits(rows, name)
         if relative is not None:
             _relative_histogram(ax, name, *relative)
         else:
@@ -293,15 +294,29 @@ def _histogram(ax: Any, name: str, rows: Sequence[Mapping[str, Any]], expect_bou
         _stacked(ax, finite, lo, lo + span if hi == lo else hi, span)
     ax.set_xlim(*view)
     off_scale: list[str] = []
+    varying = len({tuple(lim[:2]) for lim in limits}) > MANY_LIMITS
+    varying_notes: list[str] = []
     for kind in ("limit", "expect"):
         xs = sorted({x for x, k in lines if k == kind})
         if not xs:
             continue
         colour, style = ("black", "-") if kind == "limit" else ("#1f77b4", "--")
         inside = [x for x in xs if view[0] <= x <= view[1]]
-        for x in inside:
-            ax.axvline(x, color=colour, lw=1.5, ls=style)
+        if kind == "limit" and varying:   # one limit per run: the range each side's limits cover, shaded
+            for side in (0, 1):
+                sx = [lim[side] for lim in limits if lim[side] is not None and math.isfinite(lim[side])]
+                if sx and max(sx) >= view[0] and min(sx) <= view[1]:
+                    ax.axvspan(max(min(sx), view[0]), min(max(sx), view[1]), color="black", alpha=0.15, lw=0)
+                elif sx:
+                    varying_notes.append(f"{'<-' if max(sx) < view[0] else '->'} limits {min(sx):.4g} .. "
+                                         f"{max(sx):.4g}")
+        else:
+            for x in inside:
+                ax.axvline(x, color=colour, lw=1.5, ls=style)
         off_scale += [f"{'<-' if x < view[0] else '->'} {kind} {x:.4g}" for x in xs if x not in inside]
+    if varying:
+        off_scale = [o for o in off_scale if " limit " not in o] + varying_notes
+        name += "\n(one limit per run, from its configuration: their range shaded)"
     title = name + (f" ({dropped} infinite not shown)" if dropped else "")
     if off_scale:      # (in the title, outside the data: a note inside the axes would hide bars)
         title += "\noff scale: " + ", ".join(dict.fromkeys(off_scale[:4]))
@@ -383,7 +398,8 @@ def render(spec: CampaignSpec, rows: Sequence[Mapping[str, Any]], *, total: int,
     parts.append(section("measurements", "Key measurements",
                          _image("histograms", "histograms", hist, "stacked by outcome; the procedure's limits in "
                                 "black, [expect] bounds dashed blue; where a limit depends on the configuration, "
-                                "each run against its own limits (at 0 and 1)") if hist
+                                "each run against its own limits (at 0 and 1), or the range of the runs' limits "
+                                "shaded where [expect] bounds the same measurement") if hist
                          else Raw("<p>No numeric measurements.</p>")))
     def values(r: Mapping[str, Any]) -> list[object]:
         return [_nowrap(_cell(r.get("values", {}).get(k))) for k in value_keys]

@@ -401,3 +401,21 @@ def test_a_limit_that_depends_on_the_configuration_is_drawn_against_each_runs_ow
     few = band[:MANY_LIMITS]                                # a handful of limits: drawn as lines as before
     assert _relative_to_limits(few, "m") is None
     assert _relative_to_limits([{"measurements": {"m": 1.0}, "limits": {}}] * 9, "m") is None
+
+
+def test_varying_limits_next_to_expect_bounds_keep_the_raw_axis(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A measurement [expect] bounds (landing <= 20 mm/s) stays on its own axis, the runs' limits shaded or
+    named off scale; without such bounds the same rows are drawn against their own limits."""
+    import bench.campaign_report as report
+
+    text = GOOD.replace('[expect]\noutcome = "PASS"', '[expect]\noutcome = "PASS"\n'
+                        'measurements.hover_gap_mm = { max = 5.2 }\n')
+    rows = [{"outcome": "PASS", "measurements": {"hover_gap_mm": 5.0 + 0.01 * i, "other": 1.0 + i},
+             "limits": {"hover_gap_mm": [4.9 + 0.01 * i, 5.1 + 0.01 * i], "other": [0.5 + i, 1.5 + i]}}
+            for i in range(8)]
+    relative: list[str] = []
+    real = report._relative_histogram
+    monkeypatch.setattr(report, "_relative_histogram",
+                        lambda ax, name, *a: (relative.append(name), real(ax, name, *a))[1])
+    assert report.histograms(spec_of(text), rows)
+    assert relative == ["other"]
