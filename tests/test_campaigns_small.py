@@ -6,16 +6,16 @@ cluster serves one campaign after another: each embedded cluster would cost its 
 
 from __future__ import annotations
 
-import json
 import subprocess
 import sys
-import time
 import tomllib
 from collections.abc import Iterator
 from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
+
+from tests.dask_cluster import dask_cluster
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ("eccentric", "travel", "rate-delay", "faults", "ems-release")
@@ -30,37 +30,8 @@ KNOWN_DEFECTS: dict[str, str] = {}
 @pytest.fixture(scope="module")
 def scheduler(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     """The address of a Dask scheduler with two single-threaded workers (free ports), stopped by PID."""
-    dask = Path(sys.executable).with_name("dask")
-    sched_file = tmp_path_factory.mktemp("cluster") / "scheduler.json"
-    procs: list[subprocess.Popen[bytes]] = []
-    try:
-        procs.append(subprocess.Popen([str(dask), "scheduler", "--host", "127.0.0.1", "--port", "0",
-                                       "--no-dashboard", "--scheduler-file", str(sched_file)],
-                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT))
-        deadline = time.monotonic() + 60
-        while not sched_file.exists() and time.monotonic() < deadline:
-            assert procs[0].poll() is None, f"dask scheduler exited {procs[0].returncode}"
-            time.sleep(0.1)
-        address = json.loads(sched_file.read_text())["address"]
-        assert address.startswith("tcp://127.0.0.1:"), address
-        for _ in range(2):
-            procs.append(subprocess.Popen([str(dask), "worker", "--scheduler-file", str(sched_file), "--nthreads",
-                                           "1", "--no-nanny", "--no-dashboard", "--host", "127.0.0.1"],
-                                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT))
-        # (both workers in before the first campaign: it spreads its runs over the workers it finds)
-        subprocess.run([sys.executable, "-c", "import sys; from distributed import Client; "
-                        "c = Client(sys.argv[1], timeout='60s'); c.wait_for_workers(2, timeout=120); c.close()",
-                        address], check=True, timeout=180, cwd=ROOT, capture_output=True)
+    with dask_cluster(tmp_path_factory.mktemp("cluster"), workers=2) as address:
         yield address
-    finally:
-        for p in reversed(procs):
-            p.terminate()
-        for p in reversed(procs):
-            try:
-                p.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
 
 
 def test_every_full_campaign_ships_with_its_small_form() -> None:

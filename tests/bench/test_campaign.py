@@ -23,6 +23,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from tests.browser_cdp import Browser, need_chromium
+from tests.dask_cluster import dask_cluster
 
 ROOT = Path(__file__).resolve().parents[2]
 DISAGREE_SPEC = """
@@ -287,21 +288,7 @@ outcome = "PASS"
 def test_external_scheduler_runs_the_campaign_and_records_an_error_run(tmp_path: Path) -> None:
     """A scheduler and a worker started here on 127.0.0.1 (free ports), stopped by PID afterwards. The sil
     run cannot open its bus: an ERROR with its reason, which this spec expects (exit 0)."""
-    dask = Path(sys.executable).with_name("dask")
-    sched_file = tmp_path / "scheduler.json"
-    procs = []
-    try:
-        procs.append(subprocess.Popen([str(dask), "scheduler", "--host", "127.0.0.1", "--port", "0",
-                                       "--no-dashboard", "--scheduler-file", str(sched_file)],
-                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT))
-        deadline = time.monotonic() + 60
-        while not sched_file.exists() and time.monotonic() < deadline:
-            time.sleep(0.1)
-        address = json.loads(sched_file.read_text())["address"]
-        assert address.startswith("tcp://127.0.0.1:")
-        procs.append(subprocess.Popen([str(dask), "worker", "--scheduler-file", str(sched_file), "--nthreads", "1",
-                                       "--no-nanny", "--no-dashboard", "--host", "127.0.0.1"],
-                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT))
+    with dask_cluster(tmp_path, workers=1) as address:
         spec = tmp_path / "external.toml"
         spec.write_text(EXTERNAL_SPEC)
         out = tmp_path / "out"
@@ -311,12 +298,3 @@ def test_external_scheduler_runs_the_campaign_and_records_an_error_run(tmp_path:
         assert [(r["outcome"], r["agrees"]) for r in rows] == [("PASS", True), ("ERROR", True)]
         assert "no network interface 'vcan-campaign-none'" in rows[1]["reason"]
         assert {r["worker"] for r in rows} == {rows[0]["worker"]} and rows[0]["worker"].startswith("tcp://127.0.0.1:")
-    finally:
-        for p in reversed(procs):
-            p.terminate()
-        for p in reversed(procs):
-            try:
-                p.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()

@@ -1,0 +1,50 @@
+"""A Dask scheduler and single-threaded workers on 127.0.0.1 (free ports) started as processes of the `dask`
+command, as a user's own cluster would be, and stopped by PID afterwards (the tests' `--scheduler` path)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@contextmanager
+def dask_cluster(workdir: Path, workers: int) -> Iterator[str]:
+    """The scheduler's address (``tcp://127.0.0.1:PORT``) while the context lasts, with ``workers`` workers
+    connected before it is given (a campaign spreads its runs over the workers it finds)."""
+    dask = Path(sys.executable).with_name("dask")
+    sched_file = workdir / "scheduler.json"
+    procs: list[subprocess.Popen[bytes]] = []
+    try:
+        procs.append(subprocess.Popen([str(dask), "scheduler", "--host", "127.0.0.1", "--port", "0",
+                                       "--no-dashboard", "--scheduler-file", str(sched_file)],
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT))
+        deadline = time.monotonic() + 60
+        while not sched_file.exists() and time.monotonic() < deadline:
+            assert procs[0].poll() is None, f"dask scheduler exited {procs[0].returncode}"
+            time.sleep(0.1)
+        address = json.loads(sched_file.read_text())["address"]
+        assert address.startswith("tcp://127.0.0.1:"), address
+        for _ in range(workers):
+            procs.append(subprocess.Popen([str(dask), "worker", "--scheduler-file", str(sched_file), "--nthreads",
+                                           "1", "--no-nanny", "--no-dashboard", "--host", "127.0.0.1"],
+                                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT))
+        subprocess.run([sys.executable, "-c", "import sys; from distributed import Client; "
+                        "c = Client(sys.argv[1], timeout='60s'); c.wait_for_workers(int(sys.argv[2]), timeout=120); "
+                        "c.close()", address, str(workers)], check=True, timeout=180, cwd=ROOT, capture_output=True)
+        yield address
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in reversed(procs):
+            try:
+                p.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
