@@ -709,16 +709,18 @@ def parse_spec(data: Mapping[str, Any], cli_set: Sequence[str] = (), *, path: st
 
 def measurement_names(procedure_name: str, cfg: BenchConfig) -> tuple[set[str], set[str]]:
     """(names a run of the procedure measures, their ``phase.name`` forms), from its phases for ``cfg``."""
+    from bench.rigs import get_rig
     from bench.runner import check_run
     from procedures import get_procedure
     from procedures.common import make_loop_timing_phase
 
     procedure = get_procedure(procedure_name)
+    rig = get_rig(cfg.rig)
     phases = list(check_run(procedure, cfg))
-    if cfg.rig == "tray" and cfg.level != "mil" and not any(getattr(p, "name", "") == "loop_timing" for p in phases):
+    if rig.loop_timing and cfg.level != "mil" and not any(getattr(p, "name", "") == "loop_timing" for p in phases):
         phases.append(make_loop_timing_phase(cfg))
-    plain: set[str] = {"teardown"} if cfg.rig == "tray" else set()
-    dotted: set[str] = {"safe_end.teardown"} if cfg.rig == "tray" else set()
+    plain: set[str] = {"teardown"} if rig.safe_end else set()
+    dotted: set[str] = {"safe_end.teardown"} if rig.safe_end else set()
     for phase in phases:
         for m in getattr(phase, "measurements", []):
             plain.add(m.name)

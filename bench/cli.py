@@ -203,7 +203,19 @@ def cmd_list(all_keys: bool) -> int:
             if key not in proc.keys:
                 print(f"    {key} = {toml_value(value)}   (procedure default)")
         print()
-    for problem in problems:
+    from bench.rigs import known_rigs
+
+    rigs, rig_problems = known_rigs()
+    print("rigs (the rig key; a procedure selects its own):")
+    for rig in rigs.values():
+        origin = rig.source
+        print(f"  {rig.name}" + ("" if not origin["plugin"] else f"   (from {origin['distribution']} "
+                                 f"{origin['version']}: {origin['entry_point']})"))
+        print("\n".join(textwrap.wrap(f"{rig.summary}; levels {', '.join(rig.levels)}"
+                                      + (f"; {rig.dbc}" if rig.dbc else ""), width,
+                                      initial_indent="    ", subsequent_indent="    ")))
+    print()
+    for problem in [*problems, *rig_problems]:
         print(f"maglev-bench: {problem}", file=sys.stderr)
     if all_keys:
         print("configuration keys (TOML tables, or --set TABLE.KEY=VALUE), with their defaults:\n")

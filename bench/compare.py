@@ -106,10 +106,7 @@ def compare(dirs: Sequence[Path], out_dir: Path | str, *, figures: bool = True) 
         raise CompareError(str(exc)) from None
     result = Comparison(runs=runs, header=header, rows=rows, out_dir=out)
     if figures:
-        if runs[0].rig == "ems":
-            result.files += _ems_figures(runs, out)
-        else:
-            result.files += _tray_figures(runs, out)
+        result.files += _rig_figures(runs, out)
     result.files.append(_write_html(result))
     return result
 
@@ -199,7 +196,23 @@ def _load_tray(run: RunInfo) -> Any:
         return None
 
 
-def _tray_figures(runs: Sequence[RunInfo], out: Path) -> list[Path]:
+def _rig_figures(runs: Sequence[RunInfo], out: Path) -> list[Path]:
+    """The overlays of the first run's rig (its ``compare_figures`` hook, bench.rigs): none for a rig without
+    one, or one this bench does not know."""
+    from bench.rigs import RigError, get_rig, hook
+
+    try:
+        rig = get_rig(runs[0].rig)
+    except RigError:
+        return []
+    if rig.compare_figures is None:
+        return []
+    files: list[Path] = hook(rig.compare_figures)(runs, out)
+    return files
+
+
+def tray_figures(runs: Sequence[RunInfo], out: Path) -> list[Path]:
+    """The tray's overlay (:func:`pose_overlay`) as ``out/pose.png`` (none without traces)."""
     from bench.figures import DPI
 
     fig = pose_overlay(runs)
@@ -251,7 +264,8 @@ def pose_overlay(runs: Sequence[RunInfo]) -> Figure | None:
     return fig
 
 
-def _ems_figures(runs: Sequence[RunInfo], out: Path) -> list[Path]:
+def ems_figures(runs: Sequence[RunInfo], out: Path) -> list[Path]:
+    """The EMS runs' gaps overlaid, one ``out/<scenario>.png`` per scenario any run has."""
     from bench.ems_figures import DESIGN_STYLES, load_ems_run
     from bench.figures import DPI, decimate, freeze_layout, new_time_figure, robust_limits
 

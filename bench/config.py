@@ -36,6 +36,7 @@ HubServer = Literal["fast", "can-remote"]
 TelemetryMode = Literal["peer"]
 Viewer = Literal["none", "spawn", "serve", "connect"]
 Rig = Literal["tray", "ems"]
+"""The shipped rigs (``rig`` also takes a rig another package adds: bench.rigs)."""
 EmsDesign = Literal["fl", "linear", "fl-i", "linear-i", "pid"]
 EmsGains = Literal["butterworth", "explicit"]
 FaultKindName = Literal["sensor-lost", "sensor-stuck", "sensor-noisy", "sensor-bias", "coil-trip", "coil-stuck",
@@ -367,8 +368,10 @@ class BenchConfig:
     """The whole bench."""
 
     level: Level = field(default="sil", metadata={"doc": "mil (in-process) | sil (emulator over CAN) | hil"})
-    rig: Rig = field(default="tray", metadata={"doc": "tray (Ahn) | ems (Seo's single magnet; EMS procedures "
-                                                      "select it themselves)"})
+    rig: Rig = field(default="tray", metadata={
+        "check": "rig",                # (besides the shipped rigs: one an entry point adds, bench.rigs)
+        "doc": "tray (Ahn) | ems (Seo's single magnet; EMS procedures select it themselves); or a rig from "
+               "another package: an entry point of group maglev_bench.rigs (docs/architecture.md)"})
     bus: BusSection = field(default_factory=BusSection)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     control: ControlConfig = field(default_factory=ControlConfig)
@@ -470,6 +473,12 @@ def _control_law(value: str) -> str | None:
     return kind_problem(value)
 
 
+def _rig(value: str) -> str | None:
+    from bench.rigs import rig_problem  # (light: the registry; a plugin rig's light module is imported)
+
+    return rig_problem(value)
+
+
 #: The checks a string field can name in its metadata (``"check": NAME``).
 CHECKS: Mapping[str, Check] = MappingProxyType({
     "ip_address": Check(_ip_address),
@@ -477,6 +486,7 @@ CHECKS: Mapping[str, Check] = MappingProxyType({
     "rerun_url": Check(_rerun_url),
     "dut_name": Check(_dut_name),
     "control_law": Check(_control_law),
+    "rig": Check(_rig),
     "can_interface": Check(_can_interface),
     "can_timing": Check(_can_timing),
 })
@@ -576,7 +586,8 @@ class _Leaf:
         """What a valid value looks like, e.g. ``float in (0, 100000] A/m`` or ``one of 'pd', 'pose'``."""
         choices = self.choices
         if choices is not None:
-            more = ", or a control law (docs/control-laws.md)" if self.check == "control_law" else ""
+            more = {"control_law": ", or a control law (docs/control-laws.md)",
+                    "rig": ", or a rig an entry point adds (docs/architecture.md)"}.get(self.check or "", "")
             return "one of " + ", ".join(repr(c) for c in choices) + more
         text = self.type.__name__
         if self.pattern is not None:
@@ -867,13 +878,22 @@ def _dut_problems(cfg: BenchConfig, sources: Mapping[str, str]) -> list[str]:
                           "controller to join; expected level = 'sil' (the emulated rig on a CAN bus)",
         ("level", "hil"): "level 'hil' has no emulator and the bench would run nothing of the rig; expected "
                           "level = 'sil' (the emulated rig on a CAN bus, e.g. bus.interface = 'socketcan')",
-        ("rig", "ems"): "the external-controller contract (docs/dut.md) is the tray rig's; expected rig = 'tray'",
         ("bus.interface", "virtual"): "the 'virtual' bus lives inside the bench's process; expected remote, "
                                       "socketcan or udp_multicast, a bus another process or device can reach",
     }
-    values = {"level": cfg.level, "rig": cfg.rig, "bus.interface": cfg.bus.interface}
+    values = {"level": cfg.level, "bus.interface": cfg.bus.interface}
     out = [f"dut.kind = 'external' with {key} = {value!r}: refused: {why} ({src})"
            for (key, value), why in refusals.items() if values[key] == value]
+    from bench.rigs import RigError, get_rig
+
+    try:
+        external = get_rig(cfg.rig).external_dut
+    except RigError:                # (refused as an unknown rig already)
+        external = True
+    if not external:
+        out.insert(sum(1 for (key, value) in refusals if key == "level" and values[key] == value),
+                   f"dut.kind = 'external' with rig = {cfg.rig!r}: refused: the external-controller contract "
+                   f"(docs/dut.md) is the tray rig's; expected rig = 'tray' ({src})")
     if not cfg.dut.name:
         out.append(f"dut.name = '': dut.kind = 'external' needs the controller's identity (it names the controller "
                    f"under test in the record); expected e.g. dut.name = 'stm32-pd-v1' ({src})")

@@ -32,8 +32,8 @@ from bench.ems_bench import EmsTrace, ems_plant_params, with_supply
 from bench.figures import DPI, EventStrip, decimate, freeze_layout, new_figure, new_time_figure, robust_limits
 
 __all__ = ["DESIGN_STYLES", "Stops", "build_ems_figures", "build_roa_figure", "build_scenario_figure",
-           "hold_limits_mm", "load_ems_run", "scenario_title", "write_ems_figures", "write_roa_figure",
-           "write_scenario_figure"]
+           "hold_limits_mm", "load_ems_run", "report_captions", "scenario_title", "write_ems_figures",
+           "write_roa_figure", "write_scenario_figure"]
 
 Sweeps = Mapping[tuple[str, str], tuple[Sequence[float], Sequence[bool]]]
 
@@ -324,4 +324,21 @@ def hold_limits_mm(cfg: BenchConfig, supplies: Sequence[str]) -> dict[str, float
         if name.endswith("V"):
             c = with_supply(cfg, True, float(name[:-1]))
             out[name] = (ems_plant_params(c).max_hold_gap_m() - z0) * 1e3
+    return out
+
+
+def report_captions(cfg: Mapping[str, Any]) -> dict[str, str]:
+    """The EMS run report's figure captions by PNG stem (the EMS rig's ``captions`` hook, bench.rigs), from
+    the record's configuration (none when it no longer loads)."""
+    from bench.config import ConfigError, load_config
+
+    try:
+        c = load_config(base=cfg)
+    except ConfigError:
+        return {}
+    plant = ems_plant_params(c)
+    tags = ("p0p2mm", "p6mm", "m6mm", "p6mm_42v", "m6mm_42v", "mass", "mass_42v", "bump")
+    out = {t: scenario_title(t, z0_m=plant.gap_nom_m, mass_kg=plant.mass_kg, mass_after_kg=c.ems.mass_after_kg,
+                             bump_mm=c.ems.bump_mm) for t in tags}
+    out["region_of_attraction"] = "Region of attraction: the initial offsets each design captures, per supply"
     return out

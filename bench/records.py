@@ -413,8 +413,34 @@ SPACE_MARGIN = 1.1
 
 
 def estimate_run_bytes(*, level: str, rig: str, rate_hz: float, duration_s: float, figures: bool,
-                       telemetry_record: bool, ems_bytes_per_period: int = 200) -> SpaceEstimate:
-    """The run's expected size per artefact: periods = duration x rate, times the bytes each artefact
+                       telemetry_record: bool) -> SpaceEstimate:
+    """The run's expected size per artefact, as its rig estimates it (``bench.rigs.Rig.run_bytes``; by
+    default :func:`plain_run_bytes` with the rig's trace bytes per period)."""
+    from bench.rigs import get_rig, hook
+
+    r = get_rig(rig)
+    if r.run_bytes is not None:
+        est: SpaceEstimate = hook(r.run_bytes)(level=level, rate_hz=rate_hz, duration_s=duration_s,
+                                               figures=figures, telemetry_record=telemetry_record)
+        return est
+    return plain_run_bytes(rate_hz=rate_hz, duration_s=duration_s, figures=figures,
+                           bytes_per_period=r.trace_bytes_per_period)
+
+
+def plain_run_bytes(*, rate_hz: float, duration_s: float, figures: bool, bytes_per_period: int) -> SpaceEstimate:
+    """A rig that writes only its trace, events and figures: periods = duration x rate [Hz] + 1, times
+    ``bytes_per_period`` for trace.npz, plus the figures, the small files and the reserve."""
+    periods = math.ceil(duration_s * rate_hz) + 1
+    a: dict[str, int] = {"small files + reserve": SMALL_FILES_BYTES + RESERVE_BYTES}
+    if figures:
+        a["figures"] = FIGURES_BYTES
+    a["trace.npz"] = periods * bytes_per_period
+    return SpaceEstimate(a, periods)
+
+
+def tray_run_bytes(*, level: str, rate_hz: float, duration_s: float, figures: bool,
+                   telemetry_record: bool) -> SpaceEstimate:
+    """The tray's run's expected size per artefact: periods = duration x rate, times the bytes each artefact
     writes per period (rows: their dtype; trace.npz: the Trace row; can.log: the candump text of the
     per-period frames, merged from frames.bin at the end, both on the disk then; the Rerun recording and
     the figures as measured), plus the small files and the reserve."""
@@ -422,9 +448,6 @@ def estimate_run_bytes(*, level: str, rig: str, rate_hz: float, duration_s: floa
     a: dict[str, int] = {"small files + reserve": SMALL_FILES_BYTES + RESERVE_BYTES}
     if figures:
         a["figures"] = FIGURES_BYTES
-    if rig != "tray":
-        a["trace.npz"] = periods * ems_bytes_per_period
-        return SpaceEstimate(a, periods)
     a["trace.npz"] = periods * trace_row_bytes() + 10_000
     if telemetry_record and level in ("mil", "sil", "hil"):
         a["telemetry.rrd"] = periods * RRD_BYTES_PER_PERIOD[level]

@@ -104,13 +104,12 @@ def write_report(run_dir: Path) -> Path:
     name = meta.get("procedure") or meta.get("test_name") or run_dir.name
     outcome = str(record.get("outcome") or "NO RECORD")
     level = meta.get("level") or cfg.get("level", "?")
-    kind = (cfg.get("controller") or {}).get("kind", "")
     rig = cfg.get("rig", "tray")
     ms = measurements(record)
     events = [(float(e.get("t_s", math.nan)), str(e.get("event", ""))) for e in _json(run_dir / "events.json") or []]
     parts: list[object] = [
         Raw(f"<h1>{esc(name)} {badge(outcome).html}</h1>"),
-        Raw(f'<p class="meta">{esc(_subtitle(record, rig, level, kind, run_dir))}</p>'),
+        Raw(f'<p class="meta">{esc(_subtitle(record, rig, level, cfg, run_dir))}</p>'),
         Raw('<nav><a href="#verdict">verdict</a><a href="#figures">figures</a><a href="#timeline">timeline</a>'
             '<a href="#timing">loop timing</a><a href="#configuration">configuration</a>'
             '<a href="#files">files</a></nav>'),
@@ -142,9 +141,13 @@ def write_report(run_dir: Path) -> Path:
 # --------------------------------------------------------------------------------------------- sections
 
 
-def _subtitle(record: Mapping[str, Any], rig: str, level: str, kind: str, run_dir: Path) -> str:
+def _subtitle(record: Mapping[str, Any], rig: str, level: str, cfg: Mapping[str, Any], run_dir: Path) -> str:
     bits = [f"rig {rig}", f"level {level}"]
-    if kind and rig == "tray":
+    r = _rig(rig)
+    kind: Any = cfg
+    for part in (r.controller_key.split(".") if r is not None and r.controller_key else ["?"]):
+        kind = kind.get(part, "") if isinstance(kind, Mapping) else ""
+    if kind:                        # (the rig's controller_key: the tray's controller.kind)
         bits.append(f"controller {kind}")
     start, end = record.get("start_time_millis"), record.get("end_time_millis")
     if isinstance(start, int | float):
@@ -201,6 +204,26 @@ def _summary_table(name: str, ms: Sequence[Measurement]) -> Raw | None:
     return table(header, rows, numeric=range(1, len(header)), table_id="summary-table")
 
 
+def _rig(name: str) -> Any:
+    """The rig of a record (bench.rigs), or None for one this bench does not know (a plugin gone)."""
+    from bench.rigs import RigError, get_rig
+
+    try:
+        return get_rig(name)
+    except RigError:
+        return None
+
+
+def _rig_captions(rig: str, cfg: Mapping[str, Any]) -> dict[str, str]:
+    """The rig's figure captions by PNG stem (its ``captions`` hook), or none."""
+    r = _rig(rig)
+    if r is None or r.captions is None:
+        return {}
+    from bench.rigs import hook
+
+    return dict(hook(r.captions)(cfg))
+
+
 def _figures(run_dir: Path, rig: str, cfg: Mapping[str, Any]) -> Raw:
     fig_dir = run_dir / "figures"
     pngs = sorted(fig_dir.glob("*.png")) if fig_dir.is_dir() else []
@@ -208,26 +231,9 @@ def _figures(run_dir: Path, rig: str, cfg: Mapping[str, Any]) -> Raw:
         return Raw('<p class="muted">no figures (run with figures on, i.e. without --no-figures).</p>')
     rank = {n: i for i, n in enumerate(_ORDER)}
     pngs.sort(key=lambda p: (p.stem == "region_of_attraction", rank.get(p.stem, len(rank)), p.stem))
-    captions = _ems_captions(cfg) if rig == "ems" else {}
+    captions = _rig_captions(rig, cfg)
     items = [figure(f"figures/{p.name}", captions.get(p.stem) or TRAY_CAPTIONS.get(p.stem) or p.stem) for p in pngs]
     return Raw('<div class="figures">' + "".join(i.html for i in items) + "</div>")
-
-
-def _ems_captions(cfg: Mapping[str, Any]) -> dict[str, str]:
-    from bench.config import ConfigError, load_config
-    from bench.ems_bench import ems_plant_params
-    from bench.ems_figures import scenario_title
-
-    try:
-        c = load_config(base=cfg)
-    except ConfigError:
-        return {}
-    plant = ems_plant_params(c)
-    tags = ("p0p2mm", "p6mm", "m6mm", "p6mm_42v", "m6mm_42v", "mass", "mass_42v", "bump")
-    out = {t: scenario_title(t, z0_m=plant.gap_nom_m, mass_kg=plant.mass_kg, mass_after_kg=c.ems.mass_after_kg,
-                             bump_mm=c.ems.bump_mm) for t in tags}
-    out["region_of_attraction"] = "Region of attraction: the initial offsets each design captures, per supply"
-    return out
 
 
 def _timeline(events: Sequence[tuple[float, str]]) -> Raw:

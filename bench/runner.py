@@ -39,7 +39,6 @@ from openhtf.util import data as htf_data
 
 from bench.config import BenchConfig, config_to_dict, load_config
 from bench.junit import write_junit
-from bench.orchestrator import low_water_bytes
 from bench.params import lift_refusal
 from bench.records import (
     atomic_write,
@@ -54,6 +53,8 @@ from bench.records import (
     release_reserve,
 )
 from bench.report import REPORT_NAME
+from bench.rigs import Rig, RigError, get_rig
+from bench.rigs import hook as rig_hook
 from bench.stop_signal import note_from_handler
 from bench.trace import Trace
 from procedures import Procedure, get_procedure
@@ -96,8 +97,10 @@ def check_run(procedure: Procedure, cfg: BenchConfig) -> list[Any]:
     if cfg.rig != procedure.rig:
         raise ProcedureError(f"procedure {name!r} runs on rig {procedure.rig!r}, but the configuration selects "
                              f"rig={cfg.rig!r} (leave rig unset: the procedure selects its own)")
-    if cfg.rig == "ems" and cfg.level not in ("mil", "sil"):
-        raise ProcedureError(f"the EMS rig runs at levels 'mil' and 'sil', not {cfg.level!r}")
+    rig = _rig_of(cfg)
+    wrong_level = rig.level_problem(cfg.level)
+    if wrong_level is not None:
+        raise ProcedureError(wrong_level)
     if cfg.level == "hil":
         if cfg.bus.clock != "realtime":
             raise ProcedureError("level 'hil' drives real hardware, which runs in real time: set bus.clock=realtime")
@@ -105,14 +108,28 @@ def check_run(procedure: Procedure, cfg: BenchConfig) -> list[Any]:
             raise ProcedureError("level 'hil' needs the real bus in bus.channel (e.g. bus.interface=socketcan "
                                  "bus.channel=can0); the bench starts only the controller on it")
     phases = procedure.phases(cfg)          # validates the schedule before any output exists
-    if cfg.rig == "tray":
+    if rig.stability_phase:
         refusal = None if cfg.control.allow_unstable else lift_refusal(cfg)
         if refusal is not None:             # (the controller would refuse the lift: say so before anything runs)
             raise ProcedureError(refusal)
         phases = [make_stability_phase(cfg), *phases]
-    if cfg.level != "mil" and cfg.rig == "tray":
+    if cfg.level != "mil" and rig.loop_timing:
         phases = [*phases, make_loop_timing_phase(cfg)]
     return phases
+
+
+def _rig_of(cfg: BenchConfig) -> Rig:
+    """The configuration's rig (bench.rigs; ProcedureError for one that is gone or broken since the check)."""
+    try:
+        return get_rig(cfg.rig)
+    except RigError as exc:
+        raise ProcedureError(str(exc)) from None
+
+
+def _keep_bytes(cfg: BenchConfig) -> int:
+    """The free space [bytes] a run keeps besides its estimate: the rig's ``keep_bytes`` at the CAN levels."""
+    hook_name = _rig_of(cfg).keep_bytes
+    return int(rig_hook(hook_name)(cfg)) if cfg.level != "mil" and hook_name is not None else 0
 
 
 class Progress:
@@ -186,7 +203,7 @@ def run_procedure(name: str, out_dir: Path | str, *, config_path: str | None = N
     check_room(requested, estimate_run_bytes(              # NoRoomError: nothing written
         level=cfg.level, rig=cfg.rig, rate_hz=cfg.control.rate_hz, duration_s=total_s, figures=figures,
         telemetry_record=cfg.telemetry.enabled and cfg.telemetry.record),
-        keep_bytes=low_water_bytes(cfg) if cfg.level != "mil" and cfg.rig == "tray" else 0)
+        keep_bytes=_keep_bytes(cfg))
     out = claim_run_dir(requested, {"procedure": name, "level": cfg.level})
     make_reserve(out)
     plugs: list[BenchPlug] = []
@@ -255,7 +272,7 @@ def _execute(name: str, procedure: Procedure, cfg: BenchConfig, phases: list[Any
         save(out / "events.json", lambda: _save_events(out / "events.json", bench.events))
         test.attach("events.json", json.dumps(bench.events), "application/json")
 
-    teardown = [safe_end, save_timeline] if cfg.rig == "tray" else [save_timeline]
+    teardown = [safe_end, save_timeline] if _rig_of(cfg).safe_end else [save_timeline]
     group = htf.PhaseGroup(main=phases, teardown=teardown).with_plugs(bench=plug_cls, operator=operator)
     test = htf.Test(group, test_name=name, test_description=procedure.summary, procedure=name,
                     level=cfg.level, bench_config=config_to_dict(cfg),

@@ -197,10 +197,11 @@ def _load_entry_point(ep: md.EntryPoint) -> Procedure:
         raise PluginProcedureError(f"{where}: the procedure is named {obj.name!r}; expected the entry point's "
                                    f"name {ep.name!r}")
     from bench.config_doc import leaf_of
+    from bench.rigs import rig_problem
 
-    rigs = {p.rig for p in PROCEDURES.values()}
-    if obj.rig not in rigs:
-        raise PluginProcedureError(f"{where}: rig = {obj.rig!r}; expected one of {', '.join(map(repr, sorted(rigs)))}")
+    wrong_rig = rig_problem(obj.rig)
+    if wrong_rig is not None:
+        raise PluginProcedureError(f"{where}: rig = {obj.rig!r}: {wrong_rig}")
     for key in (*obj.keys, *obj.defaults):
         try:
             leaf_of(key)

@@ -128,7 +128,9 @@ class SilEmsPlug(EmsBenchPlug):
 
 
 def make_ems_plug(cfg: BenchConfig, *, out_dir: Path, progress: ProgressFn | None = None,
-                  on_create: Callable[[Any], None] | None = None) -> type[EmsBenchPlug]:
+                  on_create: Callable[[Any], None] | None = None, capacity_s: float = 0.0) -> type[EmsBenchPlug]:
+    """The EMS rig's plug class at the configured level (its ``plug`` hook, bench.rigs; ``capacity_s`` is
+    unused: each run keeps its own trace)."""
     common = {"config": cfg, "out_dir": out_dir, "progress": staticmethod(progress) if progress else None,
               "on_create": staticmethod(on_create) if on_create else None}
     if cfg.level == "mil":

@@ -547,11 +547,19 @@ class AutoOperator(OperatorPlug):
 
 def make_plug(cfg: BenchConfig, *, capacity_s: float, out_dir: Path, progress: ProgressFn | None = None,
               on_create: Callable[[Any], None] | None = None) -> type[RigPlug]:
-    """A concrete plug class for this run's rig, level and configuration (OpenHTF instantiates it)."""
-    if cfg.rig == "ems":
-        from procedures.ems_plug import make_ems_plug
+    """A concrete plug class for this run's rig, level and configuration (OpenHTF instantiates it): the
+    rig's ``plug`` hook (bench.rigs)."""
+    from bench.rigs import get_rig
 
-        return make_ems_plug(cfg, out_dir=out_dir, progress=progress, on_create=on_create)
+    plug: type[RigPlug] = get_rig(cfg.rig).make_plug(cfg, capacity_s=capacity_s, out_dir=out_dir,
+                                                      progress=progress, on_create=on_create)
+    return plug
+
+
+def make_tray_plug(cfg: BenchConfig, *, capacity_s: float, out_dir: Path, progress: ProgressFn | None = None,
+                   on_create: Callable[[Any], None] | None = None) -> type[RigPlug]:
+    """The tray rig's plug class: in-process at ``mil`` (a trace of ``capacity_s`` of bench time [s]), the
+    CAN bench at ``sil`` and ``hil`` (the tray's ``plug`` hook, bench.rigs)."""
     common = {"config": cfg, "progress": staticmethod(progress) if progress else None,
               "on_create": staticmethod(on_create) if on_create else None}
     if cfg.level == "mil":
