@@ -142,3 +142,15 @@ def test_list_shows_the_toy_rig_and_its_procedure(tmp_path: Path) -> None:
     assert "\n  tray\n" in rigs_part and "\n  ems\n" in rigs_part
     assert "\n  toy   (from toy-rig 0.1.0: maglev_bench.rigs:toy = toy_rig:TOY)\n" in rigs_part
     assert "entry point 'not-a-rig'" in res.stderr
+
+
+@pytest.mark.parametrize("rig", ["ems", "toy"])
+def test_an_external_controller_is_refused_on_a_rig_without_the_contract(rig: str) -> None:
+    with pytest.raises(ConfigError) as err:
+        load_config(overrides=[f"rig={rig}", "dut.kind=external", "dut.name=x", "level=mil"])
+    problems = err.value.args[0] if isinstance(err.value.args[0], list) else str(err.value).splitlines()
+    assert [p.split(":")[0] for p in problems][:2] == ["dut.kind = 'external' with level = 'mil'",
+                                                       f"dut.kind = 'external' with rig = '{rig}'"], problems
+    assert "the external-controller contract (docs/dut.md) is the tray rig's; expected rig = 'tray'" \
+        in str(err.value)
+    load_config(overrides=["dut.kind=external", "dut.name=x", "level=sil", "bus.interface=remote"])   # the tray's
