@@ -52,7 +52,7 @@ def _rng(lo: float | None = None, hi: float | None = None, *, lo_open: bool = Fa
 
 @dataclass(frozen=True)
 class ControllerConfig:
-    """Which control law runs and its gains (SPEC section 2, Controllers)."""
+    """Which control law runs and its gains (docs/physics.md section 1, Controllers)."""
 
     kind: ControllerKind = field(default="proposed", metadata={
         "check": "control_law",        # (besides the shipped choices: a plugin law, controller.laws)
@@ -104,7 +104,7 @@ class ControlConfig:
 
 @dataclass(frozen=True)
 class TrayConfig:
-    """The levitated tray (SPEC Table 1)."""
+    """The levitated tray (docs/physics.md section 1, Parameters)."""
 
     mass_kg: float = field(default=60.0, metadata=_rng(1.0, 500.0, doc="tray mass"))
     k_mag_n_m2_per_a2: float = field(default=0.41e-3, metadata=_rng(0.0, 1.0, lo_open=True, doc="K_mag"))
@@ -141,7 +141,7 @@ class EstimatorConfig:
 
 @dataclass(frozen=True)
 class TravelConfig:
-    """Minimum-jerk move of the tray centre (SPEC S2)."""
+    """Minimum-jerk move of the tray centre (S2 of docs/physics.md, Scenarios)."""
 
     distance_m: float = field(default=0.5, metadata=_rng(-0.125, 1.625, doc=(
         "move length from x_cg = 0; the track span where every position within L/2 of the tray centre has a "
@@ -161,7 +161,7 @@ class TravelConfig:
 
 @dataclass(frozen=True)
 class LevitationConfig:
-    """Schedule of the levitation procedure (SPEC S1)."""
+    """Schedule of the levitation procedure (S1 of docs/physics.md, Scenarios)."""
 
     lift_s: float = field(default=1.0, metadata=_rng(0.0, 600.0, doc="lift command time (bench time)"))
     hold_s: float = field(default=3.0, metadata=_rng(0.5, 600.0, doc="hover time after the lift ramp"))
@@ -170,7 +170,7 @@ class LevitationConfig:
 
 @dataclass(frozen=True)
 class EccentricConfig:
-    """Schedule of the eccentric-load procedure (SPEC S3); the load itself is [load]."""
+    """Schedule of the eccentric-load procedure (S3 of docs/physics.md, Scenarios); the load itself is [load]."""
 
     lift_s: float = field(default=2.0, metadata=_rng(0.0, 600.0, doc="lift command time"))
     pose_on_s: float = field(default=9.0, metadata=_rng(0.0, 600.0, doc="pose control on"))
@@ -272,7 +272,7 @@ class RealtimeSection:
 
 @dataclass(frozen=True)
 class TelemetryConfig:
-    """Zenoh telemetry and command plane, and the Rerun recorder (SPEC section 5; README "Telemetry")."""
+    """Zenoh telemetry and command plane, and the Rerun recorder (docs/telemetry.md; README "Telemetry")."""
 
     enabled: bool = field(default=True, metadata={
         "doc": "CAN levels: publish telemetry, serve commands over Zenoh, record DIR/telemetry.rrd"})
@@ -327,7 +327,7 @@ class TelemetryConfig:
 
 @dataclass(frozen=True)
 class EmsConfig:
-    """The single EMS magnet rig (SPEC section 3): plant, design and scenario values."""
+    """The single EMS magnet rig (docs/physics.md section 2): plant, design and scenario values."""
 
     design: EmsDesign = field(default="fl", metadata={
         "doc": "fl (feedback linearization) | linear (same law linearised at z0, I0) | fl-i | linear-i "

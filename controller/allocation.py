@@ -1,4 +1,4 @@
-"""Position-based force allocation (SPEC section 2, controllers b and c; paper eq. 2, 5, 8, 11-15).
+"""Position-based force allocation (docs/physics.md section 1, controllers b and c; paper eq. 2, 5, 8, 11-15).
 
 Pure functions of the magnet offsets dx_k = x_k - x_cg. With magnets every L/4 and the triangular share
 of half-width L/2, each side's shares sum to 2 and their first moment is zero for every x_cg, so:

@@ -1,4 +1,4 @@
-"""Control laws of the single EMS magnet (SPEC section 3): pure cores, stepped with explicit measurements.
+"""Control laws of the single EMS magnet (docs/physics.md section 2): pure cores, stepped with explicit measurements.
 
 Designs (``DESIGNS``), all commanding the coil voltage from the measured gap z and current i:
 

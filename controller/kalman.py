@@ -1,4 +1,4 @@
-"""Kalman-filter pose estimator of the tray (SPEC section 2, eq. 16-26 corrected), re-linearised each step.
+"""Kalman-filter pose estimator of the tray (docs/physics.md section 1, eq. 16-26 corrected), re-linearised each step.
 
 State X = [dz, dz', p, p', q, q'] (heave, roll, pitch and rates); measurements dz_k = gap_nom - gap_k of
 the active magnets; inputs u_k = i_cmd,k - i_bias,k. About the bias point (gap0, i_k0) each active magnet

@@ -1,4 +1,4 @@
-"""Integral pose control on the virtual inputs F, F_q, alpha (SPEC controller c, paper eq. 11-15).
+"""Integral pose control on the virtual inputs F, F_q, alpha (docs/physics.md section 1, controller c, paper eq. 11-15).
 
 Each virtual input integrates its pose error; the clamps are applied to the integrator state itself, so
 the integrators cannot wind up past their limits (clamping anti-windup). Switching pose control off

@@ -4,7 +4,7 @@ Any state may go to ``FAULT``, which de-energises the coils (the tray drops onto
 only safe action for a loop that has gone unstable) and then settles to ``IDLE`` with the fault latched.
 A fault the loop can still ride out (too few gap sensors for the pose loops but enough for the estimator,
 the position encoder lost) takes the *controlled* path instead: :meth:`Supervisor.fault_land` latches
-the reason and lands on the normal cosine ramp (SPEC: ``fault -> landing``).
+the reason and lands on the normal cosine ramp (``fault -> landing``).
 The supervisor also generates the gap reference: cosine ramps for lift and landing.
 """
 

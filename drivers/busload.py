@@ -33,7 +33,7 @@ bit-rate switch every bit is at the nominal rate. For 48 bytes: 33 nominal + 519
 1 + 5 Mbit/s.
 
 ``python -m drivers.busload [--rate-hz 1000] [--bitrate 1e6] [--data-bitrate 5e6]`` prints the table for
-the layout in ``tray.dbc`` and, for comparison, the classic-CAN layout (the SPEC's 8-byte frames).
+the layout in ``tray.dbc`` and, for comparison, the classic-CAN layout (8-byte frames).
 """
 
 from __future__ import annotations
@@ -227,7 +227,7 @@ def on_demand_frames(db: Database | str | Path | None = None) -> list[str]:
 
 
 def classic_layout(low_rate: Sequence[FrameSpec] = ()) -> list[FrameSpec]:
-    """The classic-CAN layout the SPEC rules out: every per-period frame at most 8 bytes, each sample and
+    """The classic-CAN layout the bench does not use: every per-period frame at most 8 bytes, each sample and
     command frame carrying the 16-bit SYNC counter and three 16-bit values (densest packing that keeps the
     counter), so 20 gaps and 20 currents take 7 + 7 frames; plus a 4-byte SYNC and an 8-byte POSITION."""
     per_frame = 3

@@ -1,4 +1,4 @@
-"""Physics of the single EMS magnet (SPEC section 3), as pure functions and a small stepped plant.
+"""Physics of the single EMS magnet (docs/physics.md section 2), as pure functions and a small stepped plant.
 
 Vertical axis positive downward. The rail surface sits at depth ``d(t)`` (the rail profile; a bump toward
 the magnet is d > 0), the magnet at depth ``h``; the gap is z = h - d. The magnet pulls the mass up:
@@ -37,7 +37,7 @@ EDGE_TOL_S = 1e-9   # scenario edges at sample instants are not missed by float 
 
 @dataclass(frozen=True)
 class EmsParams:
-    """Physical parameters of the EMS rig (SPEC section 3). SI units throughout."""
+    """Physical parameters of the EMS rig (docs/physics.md section 2). SI units throughout."""
 
     mass_kg: float = 4.39
     resistance_ohm: float = 7.0

@@ -1,4 +1,4 @@
-"""Physics of the passive maglev tray (SPEC section 2), as pure functions and a small stepped plant.
+"""Physics of the passive maglev tray (docs/physics.md section 1), as pure functions and a small stepped plant.
 
 Frame: x travel, y left, z up. The tray pose about its geometric centre O is heave ``z`` (0 where every
 gap is the nominal gap), roll ``p`` (left side up is positive) and pitch ``q`` (front, +x, down is
@@ -36,7 +36,7 @@ def magnet_positions(
 
 @dataclass(frozen=True)
 class TrayParams:
-    """Physical parameters of the tray rig (SPEC Table 1). SI units throughout."""
+    """Physical parameters of the tray rig (docs/physics.md section 1, Parameters). SI units throughout."""
 
     mass_kg: float = 60.0
     length_m: float = 1.0

@@ -1,4 +1,4 @@
-"""Eccentric load (SPEC S3, paper Fig. 11): a point load off-centre, pose control off, on, off.
+"""Eccentric load (S3 of docs/physics.md, paper Fig. 11): a point load off-centre, pose control off, on, off.
 
 Every theory value is the static equilibrium of this configuration (:mod:`procedures.equilibrium`: the
 plant's magnets and gravity closed by the controller's own allocation, PD and pose loops, with the seeded

@@ -1,4 +1,4 @@
-"""Loss tests (SPEC S2 "Loss tests"): lift, hover, inject one fault, and measure how the bench ends.
+"""Loss tests (docs/physics.md, Scenarios: "Loss tests"): lift, hover, inject one fault, and measure how the bench ends.
 
 Every fault procedure injects its fault after the lift and records, from the truth of the run:
 * ``landing_speed_mm_s``: the largest downward speed of any of the four pad corners within 0.5 mm above

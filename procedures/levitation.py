@@ -1,4 +1,4 @@
-"""Levitation (SPEC S1): lift from the pads to 5 mm on a cosine ramp, hover, land.
+"""Levitation (S1 of docs/physics.md): lift from the pads to 5 mm on a cosine ramp, hover, land.
 
 Limits: settled within the ramp time (the tray tracks the reference to within ``settle_band_um`` by the
 end of the 1.5 s ramp), overshoot under 50 um, and the safe end of every procedure. With a load on the
@@ -9,7 +9,7 @@ configuration (:mod:`procedures.equilibrium`; with the pose loops of a pose kind
   um, are in the prediction; the band is the old one around 5 mm);
 * ``peak_current_a``: lift-off from the landed gap needs, on each magnet, the force it carries at hover at
   the landed gap: i = gap_landed sqrt(f_k / K) (5.2 A for the bare tray's inner magnets); allowed 16 %
-  more for the ramp's acceleration and the PD's lag (6.0 A for the bare tray, the SPEC's figure).
+  more for the ramp's acceleration and the PD's lag (6.0 A for the bare tray, the paper's figure).
 """
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
-"""Travel (SPEC S2, paper Fig. 2, 4 and 9): a minimum-jerk move with actuator switchings, with or without a
-load on the tray, with pose control off (the paper's travel) or on (``travel.pose_control``).
+"""Travel (S2 of docs/physics.md, paper Fig. 2, 4 and 9): a minimum-jerk move with actuator switchings, with or
+without a load on the tray, with pose control off (the paper's travel) or on (``travel.pose_control``).
 
 What the verdict judges, and why (issue 13). A tray that carries an eccentric load without pose loops
 hovers tilted, and along a move its static pose changes with the active set and *jumps* at each handover:

@@ -100,3 +100,17 @@ def test_no_reference_outside_the_repository(doc: Path) -> None:
     text = doc.read_text(encoding="utf-8")
     for needle in ("../shared", "/work/shared", "SPEC.md"):
         assert needle not in text, f"{doc.relative_to(ROOT)} refers to {needle!r}, which users do not have"
+
+
+SOURCES = sorted(p for pkg in ("bench", "controller", "plantsim", "drivers", "procedures")
+                 for p in (ROOT / pkg).rglob("*.py"))
+SPEC_CITATION = re.compile(r"\bSPEC(?:'s)?\b(?! ?\.toml| ?=)")
+
+
+def test_the_code_cites_the_repositorys_docs_not_a_spec_users_do_not_have() -> None:
+    """Docstrings cite docs/physics.md (the corrected equations), not the project-internal SPEC; the word in
+    ``campaign SPEC.toml`` (a command's argument) is not a citation."""
+    cited = [f"{p.relative_to(ROOT)}:{n}" for p in SOURCES
+             for n, line in enumerate(p.read_text(encoding="utf-8").splitlines(), 1)
+             if SPEC_CITATION.search(line)]
+    assert not cited, cited
