@@ -122,7 +122,8 @@ def hook(target: str) -> Callable[..., Any]:
 RIGS: Mapping[str, Rig] = MappingProxyType({r.name: r for r in (
     Rig(
         name="tray", title="tray", levels=LEVELS, dbc="drivers/tray.dbc",
-        summary="Ahn's tray: two magnets, eight gap sensors, an encoder (procedures levitation, travel, ...)",
+        summary=("Ahn's over-actuated tray: 60 kg, 1 m x 1 m, over 20 fixed magnets in two rows of 10 (8 under it "
+                 "at a time), a gap sensor at each magnet, a position encoder (procedures levitation, travel, ...)"),
         plug="procedures.plug:make_tray_plug", stability_phase=True, safe_end=True, loop_timing=True,
         keep_bytes="bench.orchestrator:low_water_bytes", run_bytes="bench.records:tray_run_bytes",
         controller_key="controller.kind", compare_figures="bench.compare:tray_figures", external_dut=True,
