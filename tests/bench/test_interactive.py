@@ -15,27 +15,15 @@ from bench.cli import main as cli_main
 from bench.config import load_config
 from bench.orchestrator import BenchError
 from bench.telemetry import endpoint, free_port
+from tests.up_bench import up_in_thread
 
 
 def test_up_cmd_and_watch(tmp_path: Path) -> None:
     port = free_port()
     cfg = load_config(overrides=["level=sil", "controller.kind=pose", f"telemetry.listen_port={port}"])
     ep = endpoint("127.0.0.1", port)
-    ready, stop = threading.Event(), threading.Event()
-    banner = io.StringIO()
-    errors: list[BaseException] = []
-
-    def serve() -> None:
-        try:
-            interactive.up(cfg, tmp_path / "up", stream=banner, ready=ready, stop=stop)
-        except BaseException as exc:
-            errors.append(exc)
-
-    th = threading.Thread(target=serve, name="up")
-    th.start()
-    try:
-        assert ready.wait(60), errors
-        assert f"endpoint {ep}" in banner.getvalue()
+    with up_in_thread(cfg, tmp_path / "up") as up:
+        assert f"endpoint {ep}" in up.banner.getvalue()
         out = io.StringIO()
         assert interactive.cmd(cfg.telemetry, ep, "levitate", [], 30.0, stream=out) == interactive.EXIT_OK
         lifted = json.loads(out.getvalue())
@@ -57,13 +45,10 @@ def test_up_cmd_and_watch(tmp_path: Path) -> None:
         assert interactive.cmd(cfg.telemetry, ep, "levitate", [], 10.0) == interactive.EXIT_REFUSED
         assert cli_main(["cmd", "pose", "on=true", "--endpoint", ep]) == 0
         assert cli_main(["cmd", "shutdown", "--endpoint", ep]) == 0
-        th.join(60)
-        assert not th.is_alive()
-    finally:
-        stop.set()
-        th.join(60)
-    assert not errors, errors
-    assert "stopped" in banner.getvalue()
+        up.thread.join(60)
+        assert not up.thread.is_alive()
+    assert not up.errors, up.errors
+    assert "stopped" in up.banner.getvalue()
     events = [json.loads(line)["event"] for line in (tmp_path / "up" / "controller_events.jsonl").read_text()
               .splitlines()]
     assert "state LANDING" in events and events[-1] == "state IDLE"      # shutdown landed the tray first
@@ -99,19 +84,7 @@ def test_land_replies_once_down_and_never_ok_for_a_drop(tmp_path: Path) -> None:
     port = free_port()
     cfg = load_config(overrides=["level=sil", f"telemetry.listen_port={port}"])
     ep, tc = endpoint("127.0.0.1", port), cfg.telemetry
-    ready, stop = threading.Event(), threading.Event()
-    errors: list[BaseException] = []
-
-    def serve() -> None:
-        try:
-            interactive.up(cfg, tmp_path / "up", pace="manual", stream=io.StringIO(), ready=ready, stop=stop)
-        except BaseException as exc:
-            errors.append(exc)
-
-    th = threading.Thread(target=serve, name="up")
-    th.start()
-    try:
-        assert ready.wait(60), errors
+    with up_in_thread(cfg, tmp_path / "up", pace="manual") as up:
         assert interactive.cmd(tc, ep, "levitate", [], 30.0) == interactive.EXIT_OK
         assert interactive.cmd(tc, ep, "run-until", ["t_s=2"], 60.0) == interactive.EXIT_OK
         assert interactive.cmd(tc, ep, "inject", ["fault=sensor-lost", "channel=3"], 30.0) == interactive.EXIT_OK
@@ -130,7 +103,4 @@ def test_land_replies_once_down_and_never_ok_for_a_drop(tmp_path: Path) -> None:
         assert code != interactive.EXIT_OK, out.getvalue()
         msg = err.getvalue()
         assert "dropped the tray" in msg and "dropping: the gaps at left magnet" in msg, msg
-    finally:
-        stop.set()
-        th.join(60)
-    assert not errors, errors
+    assert not up.errors, up.errors
