@@ -905,17 +905,10 @@ _LOOPBACK = ("127.0.0.1", "::1", "localhost")
 
 def _secret_file_problem(key: str, path: str) -> str | None:
     """A secret (password, dictionary, token, private key) must exist and be readable by its owner only."""
-    unreadable = _readable_file(path)
-    if unreadable is not None:
-        return f"{key} = {path!r}: {unreadable}"
-    try:
-        mode = os.stat(Path(path).expanduser()).st_mode
-    except OSError as exc:
-        return f"{key} = {path!r}: {exc.strerror or exc}: expected the path of a readable file"
-    if mode & 0o077:
-        return (f"{key} = {path!r}: other users may read it (mode {mode & 0o777:04o}): expected a file only its "
-                f"owner can read (chmod 600 {path})")
-    return None
+    from drivers.hub_token import private_file_problem
+
+    problem = _readable_file(path) or private_file_problem(path)
+    return None if problem is None else f"{key} = {path!r}: {problem}"
 
 
 def _security_problems(cfg: BenchConfig, check_environment: bool = True) -> list[str]:

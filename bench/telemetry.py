@@ -17,17 +17,14 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
 import queue
 import re
 import socket
-import stat
 import sys
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from types import TracebackType
 from typing import Any, Literal
 
@@ -100,15 +97,12 @@ LOOPBACK_HOSTS = ("127.0.0.1", "::1", "localhost")
 
 def read_secret(path: str, key: str) -> str:
     """The first line of a secret file (a password, a token); refused when other users may read it."""
+    from drivers.hub_token import PrivateFileError, read_private_file
+
     try:
-        mode = os.stat(path).st_mode
-        text = Path(path).read_text()
-    except OSError as exc:
-        raise TelemetryError(f"{key} = {path!r}: cannot read it ({exc.strerror})") from None
-    if mode & 0o077:
-        raise TelemetryError(f"{key} = {path!r}: other users may read it (mode {stat.S_IMODE(mode):04o}); "
-                             f"expected a file only its owner can read: chmod 600 {path}")
-    return text.strip()
+        return read_private_file(path).strip()
+    except PrivateFileError as exc:
+        raise TelemetryError(f"{key} = {path!r}: {exc}") from None
 
 
 def dictionary_users(path: str) -> list[str]:

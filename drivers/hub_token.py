@@ -1,5 +1,6 @@
-"""The CAN hub's token file, read the one way the hub and its clients both need (stdlib only: the hub
-process imports it before anything else)."""
+"""Secret files read the one way every reader needs (stdlib only: the hub process imports it before anything
+else): a file only its owner may read (:func:`read_private_file`: the Zenoh password and dictionary, the TLS
+key, the hub token), and the CAN hub's token file (:func:`read_token_file`)."""
 
 from __future__ import annotations
 
@@ -7,20 +8,41 @@ import os
 from pathlib import Path
 
 
-class TokenFileError(ValueError):
-    """What is wrong with a token file (the caller names the file and its role)."""
+class PrivateFileError(ValueError):
+    """What is wrong with a secret file (the caller names the file and its role)."""
+
+
+TokenFileError = PrivateFileError
+"""What is wrong with a token file (the name the hub and its clients catch)."""
+
+
+def private_file_problem(path: str) -> str | None:
+    """Why ``path`` is not a file only its owner may read, or None."""
+    try:
+        mode = os.stat(Path(path).expanduser()).st_mode
+    except OSError as exc:
+        return f"cannot read it ({exc.strerror})"
+    if mode & 0o077:
+        return (f"other users may read it (mode {mode & 0o777:04o}): expected a file only its owner can read "
+                f"(chmod 600 {path})")
+    return None
+
+
+def read_private_file(path: str) -> str:
+    """The text of ``path``, a file only its owner may read (PrivateFileError naming what is wrong)."""
+    problem = private_file_problem(path)
+    if problem is None:
+        try:
+            return Path(path).expanduser().read_text()
+        except OSError as exc:
+            problem = f"cannot read it ({exc.strerror})"
+    raise PrivateFileError(problem)
 
 
 def read_token_file(path: str) -> str:
     """The token: the first line of ``path``, a file only its owner may read, of at least 16 URL-safe
     characters (TokenFileError naming what is wrong otherwise)."""
-    try:
-        mode = os.stat(path).st_mode
-        token = Path(path).read_text().partition("\n")[0].strip()
-    except OSError as exc:
-        raise TokenFileError(f"cannot read it ({exc.strerror})") from None
-    if mode & 0o077:
-        raise TokenFileError(f"other users may read it (mode {mode & 0o777:04o}): expected 0600")
+    token = read_private_file(path).partition("\n")[0].strip()
     if len(token) < 16 or not token.isprintable() or "/" in token or " " in token:
         raise TokenFileError("expected one line of at least 16 URL-safe characters")
     return token
