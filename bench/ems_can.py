@@ -12,6 +12,12 @@ that starts them, runs one scenario and collects the trace.
   the in-process ``virtual`` bus, logs every frame to ``DIR/can.log`` and merges the per-period rows the two
   wrote (``DIR/ems_plant.bin``, ``DIR/ems_controller.bin``) into an :class:`~bench.ems_bench.EmsTrace`.
 
+With ``telemetry.enabled`` the session is the hub of its own Zenoh plane (``bench.telemetry``), as the tray's
+orchestrator is: both nodes publish their rows as the EMS batch topics (``plant/magnet``,
+``controller/magnet``, ``controller/loop``; ``bench.telemetry_schema.EMS_BATCH_TOPICS``) with an end of
+stream, and with ``telemetry.record`` the recorder process (:class:`bench.recording.Recording`, the EMS
+rig's layout ``bench.recorder.EMS_LAYOUT``) writes ``DIR/telemetry.rrd`` and ``DIR/recording.json``.
+
 Process entry: ``python -m bench.ems_can {plant,controller} --spec DIR/session.json --out DIR``.
 """
 
@@ -38,9 +44,13 @@ from bench.config import BenchConfig, config_to_dict, load_config
 from bench.ems_bench import EmsTrace, ems_controller_params, ems_emulator_params
 from bench.errors import BenchError, BenchProcessError, BenchStartError
 from bench.params import bus_config
-from bench.processes import Child
+from bench.processes import Child, ProcessSet
+from bench.recording import Recording
 from bench.records import RowWriter, atomic_write_json, read_rows
 from bench.stop_signal import StopFlag, StopSignal, stop_on
+from bench.telemetry import ProcessTelemetry, Telemetry, TelemetryError, endpoint, free_port, port_free
+from bench.telemetry_schema import ems_controller_batches, ems_plant_batches
+from bench.telemetry_schema import event as telemetry_event
 from controller.ems import DesignKind, EmsController
 from controller.ems_node import EmsControllerNode
 from drivers.codec import FrameError
@@ -68,19 +78,24 @@ EMS_PLANT_ROW = np.dtype([("n", "<i8"), ("t", "<f8"), ("gap", "<f8"), ("vel", "<
                           ("rail", "<f8")])
 EMS_CONTROLLER_ROW = np.dtype([("n", "<i8"), ("t", "<f8"), ("gap_meas", "<f8"), ("current_meas", "<f8"),
                                ("voltage_cmd", "<f8"), ("u", "<f8"), ("y3", "<f8"), ("vel_hat", "<f8"),
-                               ("integral", "<f8"), ("missing", "<f8"), ("latency_s", "<f8")])
+                               ("integral", "<f8"), ("missing", "<f8"), ("latency_s", "<f8"), ("period_s", "<f8")])
+"""``latency_s``: wall time from the period's SYNC to its command [s]; ``period_s``: wall time from the previous
+period's SYNC to this one's [s] (NaN for the first period)."""
+PUBLISHERS = {"plant": "ems-plant", "controller": "ems-controller"}   # telemetry node -> its process
 
 
 class EmsPlantHost:
     """Receives SYNC and voltage commands, drives the emulator, sends samples and node status."""
 
     def __init__(self, cfg: BenchConfig, scenario: EmsScenario, bus: can.BusABC, codec: EmsCodec,
-                 out_dir: Path | None) -> None:
+                 out_dir: Path | None, telemetry: ProcessTelemetry | None = None) -> None:
         self.cfg = cfg
         self.bus = bus
         self.codec = codec
         self.emulator = EmsEmulator(ems_emulator_params(cfg, scenario))
-        self.rows = RowWriter(out_dir / "ems_plant.bin", EMS_PLANT_ROW) if out_dir is not None else None
+        self.telemetry = telemetry        # (publishes every flushed block of rows; closed when the host stops)
+        self.rows = RowWriter(out_dir / "ems_plant.bin", EMS_PLANT_ROW, tap=telemetry.rows if telemetry else None
+                              ) if out_dir is not None else None
         self._awaiting = False
         self._last_status = -1e9
         self.frame_errors = 0
@@ -138,19 +153,24 @@ class EmsPlantHost:
         finally:
             if self.rows is not None:
                 self.rows.close()
+            if self.telemetry is not None:
+                self.telemetry.close()      # (its end of stream, after the last rows)
 
 
 class EmsControllerLoop:
     """SYNC master and control loop (lockstep); ``run`` serves until STOP or the stop event."""
 
     def __init__(self, cfg: BenchConfig, design: DesignKind, bus: can.BusABC, codec: EmsCodec,
-                 out_dir: Path | None) -> None:
+                 out_dir: Path | None, telemetry: ProcessTelemetry | None = None) -> None:
         self.cfg = cfg
         self.bus = bus
         self.codec = codec
         self.period_s = 1.0 / cfg.control.rate_hz
         self.node = EmsControllerNode(EmsController(ems_controller_params(cfg, design)))
-        self.rows = RowWriter(out_dir / "ems_controller.bin", EMS_CONTROLLER_ROW) if out_dir is not None else None
+        self.telemetry = telemetry        # (publishes every flushed block of rows; closed when the loop stops)
+        self.rows = RowWriter(out_dir / "ems_controller.bin", EMS_CONTROLLER_ROW,
+                              tap=telemetry.rows if telemetry else None) if out_dir is not None else None
+        self._last_sync_wall = float("nan")
         self.n = 0
         self.target_n = 0
         self.deadline_misses = 0
@@ -191,10 +211,11 @@ class EmsControllerLoop:
                 sample = got
         cmd = self.node.step(counter, sample)
         self.bus.send(self.codec.encode(cmd))
-        self._record(cmd, time.monotonic() - sync_wall)
+        self._record(cmd, time.monotonic() - sync_wall, sync_wall - self._last_sync_wall)
+        self._last_sync_wall = sync_wall
         self.n += 1
 
-    def _record(self, cmd: VoltageCommand, latency_s: float) -> None:
+    def _record(self, cmd: VoltageCommand, latency_s: float, period_s: float) -> None:
         if self.rows is None:
             return
         out, s = self.node.last_output, self.node.last_sample
@@ -206,6 +227,7 @@ class EmsControllerLoop:
         r["missing"] = 0.0 if s is not None else 1.0
         r["voltage_cmd"], r["u"], r["y3"] = cmd.voltage_v, out.u, out.y3_m_s2
         r["vel_hat"], r["integral"], r["latency_s"] = out.y2_m_s, out.integral_m_s, latency_s
+        r["period_s"] = period_s
 
     def send_status(self) -> None:
         self.bus.send(self.codec.encode(EmsStatus(EmsNode.CONTROLLER, NodeState.OPERATIONAL, 0,
@@ -237,6 +259,8 @@ class EmsControllerLoop:
                 self.bus.send(self.codec.encode(VoltageCommand(self.n % SYNC_MODULO, 0.0, enable=False)))
             if self.rows is not None:
                 self.rows.close()
+            if self.telemetry is not None:
+                self.telemetry.close()      # (its end of stream, after the last rows)
 
 
 def merge_ems_rows(plant: np.ndarray, ctrl: np.ndarray) -> EmsTrace:
@@ -279,7 +303,14 @@ class EmsCanSession:
         self._reader_stop = threading.Event()
         self._seen: set[EmsNode] = set()
         self._periods: queue.Queue[int] = queue.Queue()
+        self._done = 0                    # periods the controller reported done
         self.latency_s: np.ndarray = np.zeros(0)
+        self.controller_rows: np.ndarray = np.zeros(0, dtype=EMS_CONTROLLER_ROW)   # (after run)
+        self.telemetry: Telemetry | None = None      # the session's plane (telemetry.enabled)
+        self.write_errors: list[str] = []
+        self.procs = ProcessSet(out_dir, lambda: self._done * self.period_s, lambda *_, **__: None)
+        self.recording = Recording(out_dir, self.procs, self.write_errors, processes=PUBLISHERS,
+                                   rows=(("ems_plant.bin", EMS_PLANT_ROW), ("ems_controller.bin", EMS_CONTROLLER_ROW)))
 
     def __enter__(self) -> EmsCanSession:
         try:
@@ -295,6 +326,10 @@ class EmsCanSession:
 
     def start(self) -> None:
         self.out_dir.mkdir(parents=True, exist_ok=True)
+        tc = self.cfg.telemetry
+        config_path = self.out_dir / "config.json"
+        if tc.enabled and tc.record:
+            self.recording.spawn(config_path)    # (it imports Rerun while the rest comes up)
         channel, token_file = self.cfg.bus.channel, self.cfg.bus.hub_token_file
         if self.cfg.bus.interface == "remote" and not channel:
             hub = self._shared_hub
@@ -305,9 +340,12 @@ class EmsCanSession:
         elif self.cfg.bus.interface == "virtual":
             channel = channel or f"maglev-ems-{uuid.uuid4().hex[:12]}"
         self.cfg = replace(self.cfg, bus=replace(self.cfg.bus, channel=channel, hub_token_file=token_file))
+        if tc.enabled:
+            self._start_telemetry()
         spec = self.out_dir / "session.json"
         atomic_write_json(spec, {"config": config_to_dict(self.cfg), "design": self.design,
                                  "scenario": asdict(self.scenario)})
+        atomic_write_json(config_path, config_to_dict(self.cfg))    # (what the recorder reads)
         self._bus = open_bus(self._bus_config())
         self._logger = can.Logger(str(self.out_dir / "can.log"))
         self._reader = threading.Thread(target=self._read, name="ems-supervisor", daemon=True)
@@ -319,6 +357,9 @@ class EmsCanSession:
             for role in ("plant", "controller"):
                 self._children.append(Child(f"ems-{role}", [*py, role, "--spec", str(spec), "--out",
                                                             str(self.out_dir)], self.out_dir / f"ems_{role}.log"))
+        if self.procs.recorder is not None:
+            assert self.telemetry is not None
+            self.recording.wait_up(self.telemetry)   # (before the first period: every row is recorded)
         deadline = time.monotonic() + START_TIMEOUT_S
         while not {EmsNode.CONTROLLER, EmsNode.SENSOR, EmsNode.DRIVER} <= self._seen:
             self.check_alive()
@@ -326,6 +367,32 @@ class EmsCanSession:
                 raise BenchStartError(f"no status within {START_TIMEOUT_S} s from the EMS nodes "
                                       f"(seen: {sorted(n.name for n in self._seen)})")
             time.sleep(0.01)
+        if self.telemetry is not None:
+            try:
+                self.telemetry.wait_alive(set(PUBLISHERS), START_TIMEOUT_S)
+            except TelemetryError as exc:
+                raise BenchStartError(str(exc)) from None
+            with contextlib.suppress(Exception):
+                self.telemetry.put_json("bench/events", telemetry_event(
+                    0.0, "bench", "info", f"EMS session {self.out_dir.name}: design {self.design}"))
+
+    def _start_telemetry(self) -> None:
+        """The session's plane: it listens on a free port (or the configured one), the nodes are its clients;
+        ``DIR/telemetry.json`` says where."""
+        tc = self.cfg.telemetry
+        port = tc.listen_port or free_port(tc.listen_host)
+        if not port_free(tc.listen_host, port):
+            raise BenchStartError(f"telemetry.listen_port = {port}: {tc.listen_host}:{port} is in use (another "
+                                  f"bench?); choose another port, or 0 for any free one")
+        self.cfg = replace(self.cfg, telemetry=replace(tc, listen_port=port))
+        tc = self.cfg.telemetry
+        try:
+            self.telemetry = Telemetry(tc, "bench", endpoint(tc.listen_host, port), "bench")
+        except TelemetryError as exc:
+            raise BenchStartError(str(exc)) from None
+        atomic_write_json(self.out_dir / "telemetry.json", {
+            "endpoint": endpoint(tc.listen_host, port), "bench_id": tc.bench_id,
+            "keys": f"maglev/{tc.bench_id}/<node>/<topic>", "recording": "telemetry.rrd" if tc.record else None})
 
     def _bus_config(self) -> BusConfig:
         return bus_config(self.cfg)
@@ -343,14 +410,16 @@ class EmsCanSession:
 
         plant_bus, ctrl_bus = open_bus(self._bus_config()), open_bus(self._bus_config())
         self._local_buses += [plant_bus, ctrl_bus]
-        host = EmsPlantHost(self.cfg, self.scenario, plant_bus, EmsCodec(), self.out_dir)
-        loop = EmsControllerLoop(self.cfg, self.design, ctrl_bus, EmsCodec(), self.out_dir)
+        host = EmsPlantHost(self.cfg, self.scenario, plant_bus, EmsCodec(), self.out_dir,
+                            process_telemetry(self.cfg, "plant"))
+        loop = EmsControllerLoop(self.cfg, self.design, ctrl_bus, EmsCodec(), self.out_dir,
+                                 process_telemetry(self.cfg, "controller"))
         spawn("ems-plant", lambda: host.run(self._stop_threads))
         spawn("ems-controller", lambda: loop.run(self._stop_threads))
 
     def check_alive(self) -> None:
         for child in self._children:
-            child.check()
+            child.check()      # (not the recorder: its death loses only the recording, recording.json says so)
         if self._thread_errors:
             exc = self._thread_errors[0]
             raise BenchProcessError(f"an EMS bench thread failed: {type(exc).__name__}: {exc}") from exc
@@ -376,6 +445,7 @@ class EmsCanSession:
             if isinstance(value, EmsStatus):
                 self._seen.add(value.node)
                 if value.node is EmsNode.CONTROLLER:
+                    self._done = max(self._done, value.periods)
                     self._periods.put(value.periods)
 
     def run(self) -> EmsTrace:
@@ -393,8 +463,10 @@ class EmsCanSession:
             with contextlib.suppress(queue.Empty):
                 done = max(done, self._periods.get(timeout=0.05))
         self._shutdown_nodes()
+        self._finish_telemetry()
         plant = read_rows(self.out_dir / "ems_plant.bin", EMS_PLANT_ROW)
         ctrl = read_rows(self.out_dir / "ems_controller.bin", EMS_CONTROLLER_ROW)
+        self.controller_rows = np.array(ctrl)
         self.latency_s = np.array(ctrl["latency_s"])
         return merge_ems_rows(plant, ctrl)
 
@@ -409,11 +481,25 @@ class EmsCanSession:
             th.join(3.0)
         self._threads.clear()
         for child in reversed(self._children):
-            child.stop()
+            self.procs.exit_codes[child.name] = child.stop()
         self._children.clear()
+
+    def _finish_telemetry(self) -> None:
+        """After the nodes stopped: the recorder takes their ends of stream and closes the .rrd
+        (``DIR/recording.json`` says what it holds), then the plane closes. Safe to call twice."""
+        try:
+            if self.procs.recorder is not None:
+                self.recording.finish(self.telemetry, list(PUBLISHERS), None)
+        finally:
+            self.procs.reap_recorder()
+            if self.telemetry is not None:
+                self.telemetry.close()
+                self.telemetry = None
+            self.procs.close_hub()       # (no hub of its own: the spawner the recorder was started with)
 
     def stop(self) -> None:
         self._shutdown_nodes()
+        self._finish_telemetry()
         self._reader_stop.set()
         if self._reader is not None:
             self._reader.join(2.0)
@@ -432,6 +518,18 @@ class EmsCanSession:
             self._hub = None
 
 
+def process_telemetry(cfg: BenchConfig, kind: str) -> ProcessTelemetry | None:
+    """A node's publisher of its rows (``kind``: ``plant`` or ``controller``) on the session's plane, with
+    ``telemetry.enabled`` (else None)."""
+    if not cfg.telemetry.enabled:
+        return None
+    tc = cfg.telemetry
+    session = Telemetry(tc, "process", endpoint(tc.listen_host, tc.listen_port), kind)
+    if kind == "plant":
+        return ProcessTelemetry(session, "plant", ems_plant_batches)
+    return ProcessTelemetry(session, "controller", ems_controller_batches)
+
+
 def simulate_sil(cfg: BenchConfig, design: DesignKind, scenario: EmsScenario, out_dir: Path,
                  hub: CanHub | None = None) -> EmsTrace:
     with EmsCanSession(cfg, design, scenario, out_dir, hub) as session:
@@ -448,16 +546,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     cfg = load_config(base=spec["config"])
     stop = StopSignal()
     stop_on(stop)
+    try:
+        telemetry = process_telemetry(cfg, args.role)
+    except TelemetryError as exc:
+        raise SystemExit(f"python -m bench.ems_can {args.role}: {exc}") from None
     bus = open_bus(bus_config(cfg))
     try:
         if args.role == "plant":
-            EmsPlantHost(cfg, EmsScenario(**spec["scenario"]), bus, EmsCodec(), args.out).run(stop)
+            EmsPlantHost(cfg, EmsScenario(**spec["scenario"]), bus, EmsCodec(), args.out, telemetry).run(stop)
         else:
-            EmsControllerLoop(cfg, spec["design"], bus, EmsCodec(), args.out).run(stop)
+            EmsControllerLoop(cfg, spec["design"], bus, EmsCodec(), args.out, telemetry).run(stop)
     except KeyboardInterrupt:
         pass
     finally:
         bus.shutdown()
+        if telemetry is not None:
+            telemetry.close()       # (idempotent: normally the host or the loop closed it)
     return 0
 
 

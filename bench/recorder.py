@@ -27,7 +27,8 @@ import sys
 import threading
 import time
 import uuid
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -41,7 +42,14 @@ from bench.params import plant_params
 from bench.records import write_cpu_report
 from bench.startup import add_wait_go, wait_for_go
 from bench.stop_signal import StopFlag, StopSignal, stop_on
-from bench.telemetry_schema import BATCH_TOPICS, PayloadError, decode_batch, decode_json, encode_json
+from bench.telemetry_schema import (
+    BATCH_TOPICS,
+    EMS_BATCH_TOPICS,
+    PayloadError,
+    decode_batch,
+    decode_json,
+    encode_json,
+)
 from bench.trace import N_MAGNETS
 from controller.statemachine import State
 
@@ -215,6 +223,105 @@ def blueprint(window_s: float | None = None) -> rrb.Blueprint:
         collapse_panels=True)
 
 
+# --- the EMS rig (bench.ems_can): one magnet under a rail ----------------------------------------------
+EMS_ENTITIES: Mapping[str, Sequence[tuple[str, int, int, float]]] = {
+    "plant/magnet": [("plant/gap_mm", 1, 2, 1e3), ("plant/vel_mm_s", 2, 3, 1e3), ("plant/flux_mwb", 3, 4, 1e3),
+                     ("plant/current_a", 4, 5, 1.0), ("plant/force_n", 5, 6, 1.0), ("plant/voltage_v", 6, 7, 1.0),
+                     ("plant/mass_kg", 7, 8, 1.0), ("plant/rail_mm", 8, 9, 1e3)],
+    "controller/magnet": [("controller/gap_meas_mm", 1, 2, 1e3), ("controller/current_meas_a", 2, 3, 1.0),
+                          ("controller/voltage_cmd_v", 3, 4, 1.0), ("controller/u_m_s3", 4, 5, 1.0),
+                          ("controller/y3_m_s2", 5, 6, 1.0), ("controller/vel_hat_mm_s", 6, 7, 1e3),
+                          ("controller/integral_mm_s", 7, 8, 1e3)],
+    "controller/loop": [("controller/timing/period_ms", 1, 2, 1e3), ("controller/timing/latency_ms", 2, 3, 1e3),
+                        ("controller/timing/missing_samples", 3, 4, 1.0)],
+}
+EMS_SERIES: Mapping[str, tuple[tuple[str, ...], float]] = {
+    "plant/gap_mm": (("true gap [mm]",), 1.5),
+    "plant/vel_mm_s": (("true velocity [mm/s]",), 1.5),
+    "plant/flux_mwb": (("flux [mWb]",), 1.5),
+    "plant/current_a": (("true current [A]",), 1.5),
+    "plant/force_n": (("magnet force [N]",), 1.5),
+    "plant/voltage_v": (("applied voltage [V]",), 1.5),
+    "plant/mass_kg": (("suspended mass [kg]",), 1.5),
+    "plant/rail_mm": (("rail position [mm]",), 1.5),
+    "controller/gap_meas_mm": (("measured gap [mm]",), 1.0),
+    "controller/current_meas_a": (("measured current [A]",), 1.0),
+    "controller/voltage_cmd_v": (("voltage command [V]",), 1.0),
+    "controller/u_m_s3": (("chain input u [m/s^3]",), 1.0),
+    "controller/y3_m_s2": (("acceleration estimate y3 [m/s^2]",), 1.0),
+    "controller/vel_hat_mm_s": (("velocity estimate [mm/s]",), 1.0),
+    "controller/integral_mm_s": (("integral state [mm/s]",), 1.0),
+    "controller/timing/period_ms": (("loop period [ms]",), 1.0),
+    "controller/timing/latency_ms": (("SYNC-to-command latency [ms]",), 1.0),
+    "controller/timing/missing_samples": (("sample missing at the deadline [count]",), 1.0),
+}
+EMS_PLOT_VIEWS: Sequence[tuple[str, tuple[str, ...], str | None]] = (
+    ("Gap [mm] (true, measured)", ("plant/gap_mm", "controller/gap_meas_mm"), "RightTop"),
+    ("Current [A] (true, measured)", ("plant/current_a", "controller/current_meas_a"), "RightTop"),
+    ("Voltage [V] (commanded, applied)", ("controller/voltage_cmd_v", "plant/voltage_v"), "RightTop"),
+    ("Velocity [mm/s] (true, estimate)", ("plant/vel_mm_s", "controller/vel_hat_mm_s"), "RightTop"),
+    ("Magnet force [N]", ("plant/force_n",), "RightTop"),
+    ("Flux [mWb]", ("plant/flux_mwb",), "RightTop"),
+    ("Suspended mass [kg]", ("plant/mass_kg",), "RightTop"),
+    ("Rail position [mm]", ("plant/rail_mm",), "RightTop"),
+    ("Loop period, latency [ms]", ("controller/timing/period_ms", "controller/timing/latency_ms"), "LeftTop"),
+)
+
+
+def ems_blueprint(window_s: float | None = None) -> rrb.Blueprint:
+    """The EMS rig's view: gap, current, voltage, velocity, force, flux, the load and the rail, and the
+    loop's timing, one unit per plot (``window_s`` as in :func:`blueprint`)."""
+    window = None if window_s is None else rrb.VisibleTimeRange(
+        TIMELINE, start=rrb.TimeRangeBoundary.cursor_relative(seconds=-window_s),
+        end=rrb.TimeRangeBoundary.cursor_relative())
+    views = [rrb.TimeSeriesView(name=title, contents=list(paths), time_ranges=window,
+                                plot_legend=rrb.PlotLegend(getattr(rrb.Corner2D, corner or "RightTop")))
+             for title, paths, corner in EMS_PLOT_VIEWS]
+    return rrb.Blueprint(rrb.Grid(*views, grid_columns=3), collapse_panels=True)
+
+
+@dataclass(frozen=True)
+class RecorderLayout:
+    """What the recorder makes of one rig's telemetry: its batch topics (topic -> columns, for decoding),
+    their entity paths (topic -> [(path, first column, last column (exclusive), scale)]), the series names
+    (with units) of each path, the blueprint (``window_s`` -> blueprint), whether it draws the tray's 3D scene,
+    and the topic whose rows count the periods recorded (the recorder's CPU report). A rig names its layout
+    with ``bench.rigs.Rig.telemetry`` (a hook ``() -> RecorderLayout``)."""
+
+    topics: Mapping[str, tuple[str, ...]]
+    entities: Mapping[str, Sequence[tuple[str, int, int, float]]]
+    series: Mapping[str, tuple[tuple[str, ...], float]]
+    blueprint: Callable[[float | None], rrb.Blueprint]
+    scene: bool
+    period_topic: str
+
+
+TRAY_LAYOUT = RecorderLayout(topics=BATCH_TOPICS, entities=ENTITIES, series=SERIES, blueprint=blueprint,
+                             scene=True, period_topic="controller/command")
+EMS_LAYOUT = RecorderLayout(topics=EMS_BATCH_TOPICS, entities=EMS_ENTITIES, series=EMS_SERIES,
+                            blueprint=ems_blueprint, scene=False, period_topic="controller/magnet")
+
+
+def tray_layout() -> RecorderLayout:
+    """The tray rig's layout (its ``telemetry`` hook)."""
+    return TRAY_LAYOUT
+
+
+def ems_layout() -> RecorderLayout:
+    """The EMS rig's layout (its ``telemetry`` hook)."""
+    return EMS_LAYOUT
+
+
+def layout_of(cfg: BenchConfig) -> RecorderLayout:
+    """The layout the configuration's rig names (``bench.rigs.Rig.telemetry``)."""
+    from bench.rigs import get_rig, hook
+
+    # (no isinstance check: run as ``python -m bench.recorder`` this module is ``__main__``, the hook's is
+    # ``bench.recorder``, and their classes differ)
+    layout: RecorderLayout = hook(get_rig(cfg.rig).telemetry)()
+    return layout
+
+
 class RerunRecording:
     """One run's Rerun recording: the file sink (every sample), plus an optional live viewer.
 
@@ -223,11 +330,13 @@ class RerunRecording:
     sample of each 1/rate interval of bench time) and the 3D scene, events and node status as recorded:
     a viewer that ingests every 1 kHz period of 170 series falls minutes behind (see
     ``tests/perf_liveview.py``), one that gets 50 of them a second keeps up. ``telemetry.rrd`` keeps every
-    period."""
+    period. ``layout``: the rig's topics, entities and blueprint (default: the tray's)."""
 
     def __init__(self, path: Path, cfg: BenchConfig, *, recording_id: str, viewer: str = "none",
-                 viewer_url: str = "", viewer_port: int = 9876, web_viewer_port: int = 9090) -> None:
+                 viewer_url: str = "", viewer_port: int = 9876, web_viewer_port: int = 9090,
+                 layout: RecorderLayout | None = None) -> None:
         self.path = path
+        self.layout = layout if layout is not None else TRAY_LAYOUT
         self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
         self.rec.set_sinks(rr.FileSink(str(path)))
         self.live: rr.RecordingStream | None = None
@@ -257,15 +366,27 @@ class RerunRecording:
         self._pose_pending: list[FloatMatrix] = []
         self._current_pending: list[FloatMatrix] = []
         self._static(self.rec, cfg)
-        self.rec.send_blueprint(blueprint())
+        self.rec.send_blueprint(self.layout.blueprint(None))
         if self.live is not None:
             self._static(self.live, cfg)
-            self.live.send_blueprint(blueprint(LIVE_WINDOW_S))
+            self.live.send_blueprint(self.layout.blueprint(LIVE_WINDOW_S))
 
     def _streams(self) -> list[rr.RecordingStream]:
         return [self.rec] if self.live is None else [self.rec, self.live]
 
     def _static(self, rec: rr.RecordingStream, cfg: BenchConfig) -> None:
+        if self.layout.scene:
+            self._world(rec, cfg)
+        colors = _side_colors()
+        for path, (names, width) in self.layout.series.items():
+            if len(names) == N_MAGNETS:
+                rec.log(path, rr.SeriesLines(names=list(names), colors=colors, widths=[width] * N_MAGNETS),
+                        static=True)
+            else:
+                rec.log(path, rr.SeriesLines(names=list(names), widths=[width] * len(names)), static=True)
+
+    def _world(self, rec: rr.RecordingStream, cfg: BenchConfig) -> None:
+        """The tray's static 3D scene: the track's magnets and the tray."""
         p = plant_params(cfg)
         self._gap_nom_m = p.gap_nom_m
         rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
@@ -278,27 +399,22 @@ class RerunRecording:
         rec.log("world/tray", rr.Boxes3D(centers=[[0.0, 0.0, 0.0]],
                                          half_sizes=[[p.length_m / 2, p.width_m / 2, 0.004 * VERTICAL_EXAGGERATION]],
                                          colors=[[60, 130, 200]], fill_mode="solid"), static=True)
-        colors = _side_colors()
-        for path, (names, width) in SERIES.items():
-            if len(names) == N_MAGNETS:
-                rec.log(path, rr.SeriesLines(names=list(names), colors=colors, widths=[width] * N_MAGNETS),
-                        static=True)
-            else:
-                rec.log(path, rr.SeriesLines(names=list(names), widths=[width] * len(names)), static=True)
 
     # --- data --------------------------------------------------------------------------------------------
     def batch(self, topic: str, m: FloatMatrix) -> None:
         """One topic's matrix (column 0 = t_s) as columns of its entities: every row to the file, the rows
         at ``viewer_rate_hz`` to the live viewer."""
-        ents = ENTITIES.get(topic)
+        ents = self.layout.entities.get(topic)
         if ents is None or m.shape[0] == 0:
             return
-        self._send_scalars(self.rec, topic, m, self.samples)
+        self._send_scalars(self.rec, ents, m, self.samples)
         if self.live is not None:
             pick = _decimate(m[:, 0], self._live_next_s.get(topic, 0.0), self._live_every_s)
             if pick.size:
                 self._live_next_s[topic] = _next_slot(float(m[pick[-1], 0]), self._live_every_s)
-                self._send_scalars(self.live, topic, m[pick], self.live_samples)
+                self._send_scalars(self.live, ents, m[pick], self.live_samples)
+        if not self.layout.scene:
+            return
         if topic == "plant/pose":
             self._pose_pending.append(m)
         elif topic == "plant/current":
@@ -306,9 +422,10 @@ class RerunRecording:
         self._scene()
 
     @staticmethod
-    def _send_scalars(rec: rr.RecordingStream, topic: str, m: FloatMatrix, counts: dict[str, int]) -> None:
+    def _send_scalars(rec: rr.RecordingStream, ents: Sequence[tuple[str, int, int, float]], m: FloatMatrix,
+                      counts: dict[str, int]) -> None:
         t = rr.TimeColumn(TIMELINE, duration=m[:, 0])
-        for path, c0, c1, scale in ENTITIES[topic]:
+        for path, c0, c1, scale in ents:
             values = m[:, c0:c1] * scale if scale != 1.0 else m[:, c0:c1]
             if c1 - c0 == 1:
                 values = values[:, 0]
@@ -577,16 +694,18 @@ def read_recording_counts(path: Path, *, static: bool = False) -> dict[str, int]
 # --- the recorder process ----------------------------------------------------------------------------
 
 class Recorder:
-    """Subscribes to the bench's topics and writes them to a :class:`RerunRecording` in batches."""
+    """Subscribes to the bench's topics and writes them to a :class:`RerunRecording` in batches (the
+    topics and entities of the configuration's rig: :func:`layout_of`)."""
 
     def __init__(self, cfg: BenchConfig, out_dir: Path, bench_endpoint: str) -> None:
         from bench.telemetry import Telemetry
 
         tc: TelemetryConfig = cfg.telemetry
         self.cfg = cfg
+        self.layout = layout_of(cfg)
         self.recording = RerunRecording(out_dir / "telemetry.rrd", cfg, recording_id=out_dir.name,
                                         viewer=tc.viewer, viewer_url=tc.viewer_url, viewer_port=tc.viewer_port,
-                                        web_viewer_port=tc.web_viewer_port)
+                                        web_viewer_port=tc.web_viewer_port, layout=self.layout)
         self._inbox: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
         self.eos: dict[str, dict[str, int]] = {}
         self.received: dict[str, int] = {}
@@ -637,8 +756,8 @@ class Recorder:
                 break
             self.received[topic] = self.received.get(topic, 0) + 1
             try:
-                if topic in BATCH_TOPICS:
-                    batches.setdefault(topic, []).append(decode_batch(payload, len(BATCH_TOPICS[topic])))
+                if topic in self.layout.topics:
+                    batches.setdefault(topic, []).append(decode_batch(payload, len(self.layout.topics[topic])))
                 elif topic.endswith("/events"):
                     events.setdefault(topic.split("/", 1)[0], []).append(decode_json(payload))
                 elif topic == "nodes/status":
@@ -650,7 +769,7 @@ class Recorder:
         for topic, ms in batches.items():
             m = np.concatenate(ms)
             self.recording.batch(topic, m)
-            if topic == "controller/command":
+            if topic == self.layout.period_topic:
                 if self.cpu_at_first_batch is None:
                     self.cpu_at_first_batch = time.process_time()
                 self.periods_recorded += m.shape[0]

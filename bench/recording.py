@@ -12,8 +12,11 @@ from __future__ import annotations
 
 import signal
 import time
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from bench.errors import BenchStartError
 from bench.processes import START_TIMEOUT_S, ProcessSet
@@ -22,17 +25,25 @@ from bench.telemetry import Telemetry
 from drivers.hub import python_argv
 
 RECORDER_FINISH_S = 15.0           # the recorder's finish (ends of stream, the .rrd closed) at most this long
+TRAY_PROCESSES: Mapping[str, str] = {"plant": "plant-emulator", "controller": "controller"}
+TRAY_ROWS: Sequence[tuple[str, np.dtype]] = (("plant.bin", PLANT_ROW), ("controller.bin", CONTROLLER_ROW))
 
 
 class Recording:
     """The recorder process of one run (held in ``procs.recorder``, watched with the others) and what its
     recording holds (:attr:`result`, also written to ``DIR/recording.json``). ``write_errors`` is the bench's
-    list of records the disk refused (appended to)."""
+    list of records the disk refused (appended to). ``processes``: publisher (telemetry node) -> the name of
+    its process in ``procs.exit_codes``; ``rows``: the rows files (name in ``out_dir``, dtype) that remain the
+    record of truth (defaults: the tray's; the EMS session names its own)."""
 
-    def __init__(self, out_dir: Path, procs: ProcessSet, write_errors: list[str]) -> None:
+    def __init__(self, out_dir: Path, procs: ProcessSet, write_errors: list[str], *,
+                 processes: Mapping[str, str] = TRAY_PROCESSES,
+                 rows: Sequence[tuple[str, np.dtype]] = TRAY_ROWS) -> None:
         self.out_dir = out_dir
         self.procs = procs
         self.write_errors = write_errors
+        self.processes = processes
+        self.rows = rows
         self.result: dict[str, Any] = {}     # the recorder's finish reply (samples per entity, ...)
 
     @property
@@ -41,8 +52,9 @@ class Recording:
         death = self.procs.deaths.get("recorder")
         if death is None:
             return None
+        names = ", ".join(name for name, _ in self.rows)
         return (f"{death.detail} at bench time {death.t_s:.3f} s: telemetry.rrd ends there, the rows files "
-                f"(plant.bin, controller.bin) hold the whole run")
+                f"({names}) hold the whole run")
 
     def spawn(self, config_path: Path) -> None:
         """The recorder process, started at once; it waits for its go to read ``config_path``."""
@@ -88,7 +100,7 @@ class Recording:
             self._write(self._lost_recording())
             return
         # Only a process that ended cleanly sent its end of stream: a killed one is not waited for.
-        process_of = {"plant": "plant-emulator", "controller": "controller"}
+        process_of = self.processes
         # (SIGTERM is the bench's own stop: such a process may well have sent its end of stream first)
         exit_codes = self.procs.exit_codes
         clean = [p for p in publishers if exit_codes.get(process_of[p], 0) in (0, -signal.SIGTERM)]
@@ -129,7 +141,7 @@ class Recording:
             out["samples"] = {}
             out["samples_from"] = f"telemetry.rrd unreadable: {type(exc).__name__}: {exc}"
         out["rows"] = {name: int(read_rows(self.out_dir / name, dtype).shape[0])
-                       for name, dtype in (("plant.bin", PLANT_ROW), ("controller.bin", CONTROLLER_ROW))}
+                       for name, dtype in self.rows}
         return out
 
     def _write(self, recording: dict[str, Any]) -> None:

@@ -68,6 +68,9 @@ class Rig:
     compare`` draws for runs of this rig (None: none)."""
     external_dut: bool = False
     """An external controller (``dut.kind = 'external'``, docs/dut.md) may take part."""
+    telemetry: str = "bench.recorder:tray_layout"
+    """``() -> bench.recorder.RecorderLayout``: what the recorder process makes of the rig's telemetry topics
+    at the CAN levels (their entity paths, series names with units, the blueprint); default: the tray's."""
     dbc: str = ""
     """The CAN database its nodes speak (a path in the repository or the rig's package), for the listing."""
     source: Mapping[str, Any] = field(default_factory=lambda: {"plugin": False})
@@ -130,8 +133,9 @@ RIGS: Mapping[str, Rig] = MappingProxyType({r.name: r for r in (
     Rig(
         name="ems", title="EMS", levels=("mil", "sil"), dbc="drivers/ems.dbc",
         summary="Seo's single EMS magnet under a rail (the ems-* procedures select it themselves)",
-        plug="procedures.ems_plug:make_ems_plug", trace_bytes_per_period=200,
+        plug="procedures.ems_plug:make_ems_plug", trace_bytes_per_period=200, loop_timing=True,
         captions="bench.ems_figures:report_captions", compare_figures="bench.compare:ems_figures",
+        telemetry="bench.recorder:ems_layout",
     ),
 )})
 """The shipped rigs by name."""

@@ -516,7 +516,8 @@ class _Joiner:
 # --- a process's telemetry: row blocks and events, published by a thread off the control loop ----------
 
 RowKind = Literal["plant", "controller"]
-_BATCHERS: Mapping[str, Callable[[npt.NDArray[np.void]], dict[str, npt.NDArray[np.float64]]]] = {
+Batcher = Callable[[npt.NDArray[np.void]], dict[str, npt.NDArray[np.float64]]]
+_BATCHERS: Mapping[str, Batcher] = {
     "plant": plant_batches, "controller": controller_batches}
 
 
@@ -526,10 +527,12 @@ class ProcessTelemetry:
     every ``telemetry.batch_s`` and publishes. ``close`` drains the queue, sends ``<node>/eos`` with the
     row counts, and closes the session."""
 
-    def __init__(self, telemetry: Telemetry, kind: RowKind) -> None:
+    def __init__(self, telemetry: Telemetry, kind: RowKind, batcher: Batcher | None = None) -> None:
+        """``batcher``: rows -> the topics' matrices (default: the tray's for ``kind``; the EMS rig's processes
+        name theirs, ``bench.telemetry_schema.ems_plant_batches`` and ``ems_controller_batches``)."""
         self.telemetry = telemetry
         self.kind = kind
-        self._batcher = _BATCHERS[kind]
+        self._batcher = batcher if batcher is not None else _BATCHERS[kind]
         self._queue: queue.SimpleQueue[tuple[str, Any] | None] = queue.SimpleQueue()
         self.rows_published: dict[str, int] = {}
         self.errors: list[str] = []

@@ -55,6 +55,14 @@ BATCH_TOPICS: Mapping[str, tuple[str, ...]] = {
     "controller/timing": ("t_s", "period_s", "latency_s", "missing_samples", "cpu_decode_s", "cpu_control_s",
                           "cpu_send_s"),
 }
+# The EMS rig's (bench.ems_can; docs/telemetry.md "The EMS rig"): one magnet, so one column per signal.
+EMS_BATCH_TOPICS: Mapping[str, tuple[str, ...]] = {
+    "plant/magnet": ("t_s", "gap_m", "vel_m_s", "flux_wb", "current_a", "force_n", "voltage_v", "mass_kg",
+                     "rail_m"),
+    "controller/magnet": ("t_s", "gap_meas_m", "current_meas_a", "voltage_cmd_v", "u_m_s3", "y3_m_s2",
+                          "vel_hat_m_s", "integral_m_s"),
+    "controller/loop": ("t_s", "period_s", "latency_s", "missing_samples"),
+}
 # node/topic -> what the JSON object holds.
 JSON_TOPICS: Mapping[str, str] = {
     "bench/events": '{"t_s": float, "source": "bench", "kind": "command|phase|fault|info", "text": str}',
@@ -136,7 +144,8 @@ def schema_document() -> dict[str, Any]:
     """What ``maglev/<bench-id>/bench/schema`` serves."""
     return {"key": f"{PREFIX}/<bench-id>/<node>/<topic>",
             "batch": {"header": "struct <4sHHI: magic b'MGT1', n_cols, 0, n_rows; then float64 LE row-major",
-                      "topics": {k: list(v) for k, v in BATCH_TOPICS.items()}},
+                      "topics": {k: list(v) for k, v in BATCH_TOPICS.items()},
+                      "ems_topics": {k: list(v) for k, v in EMS_BATCH_TOPICS.items()}},
             "json": dict(JSON_TOPICS)}
 
 
@@ -171,6 +180,22 @@ def controller_batches(rows: npt.NDArray[np.void]) -> dict[str, FloatMatrix]:
         "controller/active": _stack(t, rows["active"]),
         "controller/state": _stack(t, rows["state"]),
         "controller/timing": _stack(t, rows["period_s"], rows["latency_s"], rows["missing"], rows["cpu_s"]),
+    }
+
+
+def ems_plant_batches(rows: npt.NDArray[np.void]) -> dict[str, FloatMatrix]:
+    """The EMS emulator's rows (``bench.ems_can.EMS_PLANT_ROW``) as its topic's matrix."""
+    return {"plant/magnet": _stack(*(rows[n] for n in ("t", "gap", "vel", "flux", "current", "force", "voltage",
+                                                       "mass", "rail")))}
+
+
+def ems_controller_batches(rows: npt.NDArray[np.void]) -> dict[str, FloatMatrix]:
+    """The EMS controller loop's rows (``bench.ems_can.EMS_CONTROLLER_ROW``) as its topics' matrices."""
+    t = rows["t"]
+    return {
+        "controller/magnet": _stack(t, *(rows[n] for n in ("gap_meas", "current_meas", "voltage_cmd", "u", "y3",
+                                                            "vel_hat", "integral"))),
+        "controller/loop": _stack(t, rows["period_s"], rows["latency_s"], rows["missing"]),
     }
 
 

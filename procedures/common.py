@@ -15,6 +15,7 @@ from bench.params import plant_params
 from bench.trace import Trace
 from controller.statemachine import State
 from procedures.plug import BenchPlug
+from procedures.rig_plug import RigPlug
 
 LANDED_TOLERANCE_M = 0.3e-3
 MIN_SAFE_GAP_MM = 1.0
@@ -192,8 +193,8 @@ def make_loop_timing_phase(cfg: BenchConfig) -> Any:
         f"p99 sensor-to-command latency below one period ({1e3 / cfg.control.rate_hz:.3g} ms)")] if realtime else []
 
     @htf.measures(*[htf.Measurement(n).with_units(ms if n.endswith("_ms") else units.NONE) for n in names], *extra)
-    @htf.plug(bench=BenchPlug)
-    def loop_timing(test: Any, bench: BenchPlug) -> None:
+    @htf.plug(bench=RigPlug)
+    def loop_timing(test: Any, bench: RigPlug) -> None:
         """Lockstep waits for every frame, so its latency is wall time per period, not a deadline."""
         stats = bench.loop_stats()
         for n in names:

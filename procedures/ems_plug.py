@@ -19,7 +19,7 @@ import numpy as np
 
 from bench.config import BenchConfig
 from bench.ems_bench import EmsTrace, simulate_mil
-from bench.ems_can import simulate_sil
+from bench.ems_can import EMS_CONTROLLER_ROW, EmsCanSession
 from controller.ems import DesignKind
 from drivers.hub import CanHub
 from plantsim.ems import EmsScenario
@@ -115,11 +115,23 @@ class SilEmsPlug(EmsBenchPlug):
         self._hub: CanHub | None = None
         if self.config.bus.interface == "remote" and not self.config.bus.channel:
             self._hub = CanHub(log_path=self.out_dir / "hub.log").start()
+        self._controller_rows: list[np.ndarray] = []     # every session's EMS_CONTROLLER_ROW rows
         super().__init__()
 
     def _simulate(self, cfg: BenchConfig, design: DesignKind, scenario: EmsScenario, label: str) -> EmsTrace:
         d = self.out_dir / "sessions" / f"{len(self.runs):02d}-{label.replace('/', '-')}"
-        return simulate_sil(cfg, design, scenario, d, hub=self._hub)
+        with EmsCanSession(cfg, design, scenario, d, hub=self._hub) as session:
+            trace = session.run()
+        self._controller_rows.append(session.controller_rows)
+        return trace
+
+    def loop_stats(self) -> dict[str, float]:
+        """The controller loop's period and latency over every session of the run (each session's first
+        period has no period: NaN, left out of the percentiles)."""
+        from procedures.analysis import loop_statistics
+
+        rows = np.concatenate(self._controller_rows) if self._controller_rows else np.zeros(0, EMS_CONTROLLER_ROW)
+        return loop_statistics(rows["period_s"], rows["latency_s"], rows["missing"])
 
     def tearDown(self) -> None:
         if self._hub is not None:

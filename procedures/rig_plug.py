@@ -33,3 +33,8 @@ class RigPlug(base_plugs.BasePlug, abc.ABC):
     @abc.abstractmethod
     def mark(self, label: str) -> None:
         """Put a labelled event on the run's timeline (phase boundaries and the like)."""
+
+    def loop_stats(self) -> dict[str, float]:
+        """CAN levels: the controller loop's period and latency statistics over the run
+        (``procedures.analysis.loop_statistics``; the phase ``procedures.common.make_loop_timing_phase``)."""
+        raise NotImplementedError(f"{type(self).__name__}: no loop statistics at level {self.config.level!r}")

@@ -19,9 +19,10 @@ from procedures.common import ProcedureError
 SHORT = ["ems.run_s=0.5"]
 
 
-def _values(result: RunResult) -> dict[str, Any]:
+def _values(result: RunResult, *, skip: tuple[str, ...] = ()) -> dict[str, Any]:
     record = json.loads((result.out_dir / "record.json").read_text())
-    return {n: m.get("measured_value") for ph in record["phases"] for n, m in ph["measurements"].items()}
+    return {n: m.get("measured_value") for ph in record["phases"] if ph["name"] not in skip
+            for n, m in ph["measurements"].items()}
 
 
 def test_mil_equals_sil_over_the_hub_processes(tmp_path: Path) -> None:
@@ -42,7 +43,11 @@ def test_initial_gap_mil_and_sil_virtual_identical(tmp_path: Path) -> None:
     sil = run_procedure("ems-initial-gap", tmp_path / "sil", overrides=[*SHORT, "level=sil",
                                                                          "bus.interface=virtual"], progress=False)
     assert mil.outcome == sil.outcome == "PASS"
-    assert _values(mil) == _values(sil)
+    # (the CAN level adds the loop-timing phase, over every session: wall-clock figures, not physics)
+    assert _values(mil) == _values(sil, skip=("loop_timing",))
+    timing = _values(sil)
+    assert timing["periods"] == sum(1 for _ in (sil.out_dir / "sessions").iterdir()) * 500
+    assert timing["deadline_misses"] == 0 and timing["latency_p50_ms"] > 0 and timing["loop_period_p50_ms"] > 0
     v = _values(mil)
     assert v["fl_p6mm_42v_captured"] is False and v["fl_p6mm_captured"] is True
     for out in (mil.out_dir, sil.out_dir):

@@ -43,7 +43,9 @@ def test_the_shipped_rigs_by_name() -> None:
     tray, ems = rigs.get_rig("tray"), rigs.get_rig("ems")
     assert tray.levels == ("mil", "sil", "hil") and ems.levels == ("mil", "sil")
     assert tray.stability_phase and tray.safe_end and tray.loop_timing and tray.external_dut
-    assert not (ems.stability_phase or ems.safe_end or ems.loop_timing or ems.external_dut)
+    assert not (ems.stability_phase or ems.safe_end or ems.external_dut)
+    assert ems.loop_timing      # (its sil sessions' controller loop records period and latency)
+    assert (tray.telemetry, ems.telemetry) == ("bench.recorder:tray_layout", "bench.recorder:ems_layout")
     assert ems.level_problem("hil") == "the EMS rig runs at levels 'mil' and 'sil', not 'hil'"
     assert tray.level_problem("hil") is None
     assert rigs.rig_names()[:2] == ["tray", "ems"]
