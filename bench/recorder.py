@@ -294,12 +294,32 @@ class RecorderLayout:
     blueprint: Callable[[float | None], rrb.Blueprint]
     scene: bool
     period_topic: str
+    views: Sequence[tuple[str, tuple[str, ...], str | None]] = ()
+    """The blueprint's plots (title, paths, legend corner): the series of one plot get distinct colours."""
 
 
 TRAY_LAYOUT = RecorderLayout(topics=BATCH_TOPICS, entities=ENTITIES, series=SERIES, blueprint=blueprint,
-                             scene=True, period_topic="controller/command")
+                             scene=True, period_topic="controller/command", views=PLOT_VIEWS)
 EMS_LAYOUT = RecorderLayout(topics=EMS_BATCH_TOPICS, entities=EMS_ENTITIES, series=EMS_SERIES,
-                            blueprint=ems_blueprint, scene=False, period_topic="controller/magnet")
+                            blueprint=ems_blueprint, scene=False, period_topic="controller/magnet",
+                            views=EMS_PLOT_VIEWS)
+
+# matplotlib's first five: truth blue, the controller's view orange, as the PNG figures draw them
+SERIES_PALETTE = ((31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189))
+
+
+def series_colours(layout: RecorderLayout) -> dict[str, tuple[int, int, int]]:
+    """A colour for each one-series path: within every plot its series in palette order (a path in two plots
+    keeps its first), so no two lines of a plot share a colour (Rerun's own pick by path can)."""
+    out: dict[str, tuple[int, int, int]] = {}
+    for _, paths, _ in layout.views:
+        single = [p for p in paths if len(layout.series.get(p, ((), 0.0))[0]) == 1]
+        taken = {out[p] for p in single if p in out}
+        free = [c for c in SERIES_PALETTE if c not in taken]
+        for p in single:
+            if p not in out:
+                out[p] = free.pop(0) if free else SERIES_PALETTE[len(out) % len(SERIES_PALETTE)]
+    return out
 
 
 def tray_layout() -> RecorderLayout:
@@ -378,9 +398,13 @@ class RerunRecording:
         if self.layout.scene:
             self._world(rec, cfg)
         colors = _side_colors()
+        singles = series_colours(self.layout)
         for path, (names, width) in self.layout.series.items():
             if len(names) == N_MAGNETS:
                 rec.log(path, rr.SeriesLines(names=list(names), colors=colors, widths=[width] * N_MAGNETS),
+                        static=True)
+            elif path in singles:
+                rec.log(path, rr.SeriesLines(names=list(names), colors=[list(singles[path])], widths=[width]),
                         static=True)
             else:
                 rec.log(path, rr.SeriesLines(names=list(names), widths=[width] * len(names)), static=True)

@@ -252,3 +252,18 @@ def test_a_served_viewer_keeps_serving_after_the_run(tmp_path: Path) -> None:
     assert proc.returncode == 0 and "viewer stopped" in rest
     assert time.monotonic() - t_after >= 4.0
     assert not _listeners({grpc, web})
+
+
+@pytest.mark.parametrize("layout", ["tray", "ems"])
+def test_no_two_lines_of_a_plot_share_a_colour(layout: str) -> None:
+    """Rerun colours a series by its path when told nothing: the EMS loop plot drew its period and its
+    latency in the same magenta. Every one-series path gets a colour, distinct within each plot."""
+    from bench.recorder import ems_layout, series_colours, tray_layout
+
+    lay = {"tray": tray_layout, "ems": ems_layout}[layout]()
+    colours = series_colours(lay)
+    assert lay.views
+    for title, paths, _ in lay.views:
+        single = [p for p in paths if len(lay.series[p][0]) == 1]
+        assert all(p in colours for p in single), title
+        assert len({colours[p] for p in single}) == len(single), (title, {p: colours[p] for p in single})
