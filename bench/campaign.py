@@ -41,6 +41,7 @@ from typing import Any, TextIO
 
 from bench.campaign_spec import CampaignSpec, Keep, RunPlan, SpecError, load_spec, plan
 from bench.config import BenchConfig
+from bench.records import atomic_write
 from bench.stop_signal import StopSignal, note_from_handler
 
 EXIT_OK, EXIT_DISAGREE, EXIT_SPEC = 0, 1, 2
@@ -69,22 +70,6 @@ class CampaignError(RuntimeError):
 # --------------------------------------------------------------------------------------------------
 # Files: atomic writes, the journal
 # --------------------------------------------------------------------------------------------------
-
-
-def atomic_write(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` so a reader sees the old file or the new one, never a torn one."""
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{threading.get_ident()}")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-    with contextlib.suppress(OSError):
-        fd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
 
 
 class Journal:
@@ -273,21 +258,9 @@ def _plan_record(spec: CampaignSpec, plans: Sequence[RunPlan], out: Path, width:
             "description": spec.description, "spec": spec.source, "cli_set": list(spec.cli_set),
             "seed": spec.seed, "runs_per_point": spec.runs, "grid": spec.grid_size, "total_runs": len(plans),
             "varied": list(spec.varied_keys), "derived": [k for k, _ in spec.derive],
-            "expect": [_case_text(c) for c in spec.expect.cases],
+            "expect": [c.describe() for c in spec.expect.cases],
             "plan": [{"run": p.index, "values": dict(p.values), "seed": p.seed,
                       "rerun": rerun_command(spec.procedure, out, p, width)} for p in plans]}
-
-
-def _case_text(case: Any) -> str:
-    parts = []
-    if case.when is not None:
-        parts.append(f"when {case.when.source}")
-    if case.outcome is not None:
-        parts.append(f"outcome {case.outcome.source}")
-    if case.reason is not None:
-        parts.append(f"reason contains {case.reason!r}")
-    parts += [c.describe() for c in case.checks]
-    return ", ".join(parts)
 
 
 def prepare_out_dir(out: Path, spec: CampaignSpec) -> bool:

@@ -354,7 +354,6 @@ def _scroll(inner: Raw) -> Raw:
 
 def render(spec: CampaignSpec, rows: Sequence[Mapping[str, Any]], *, total: int, interrupted: bool,
            value_keys: Sequence[str], out_dir: Path) -> str:
-    from bench.campaign import _case_text
 
     rows = sorted(rows, key=lambda r: r["run"])
     counts = Counter((str(r.get("outcome")), bool(r.get("agrees"))) for r in rows)
@@ -386,7 +385,7 @@ def render(spec: CampaignSpec, rows: Sequence[Mapping[str, Any]], *, total: int,
                          table(["outcome", "agrees with [expect]", "disagrees", "total"], count_rows,
                                numeric=(1, 2, 3), table_id="counts", compact=True)))
     parts.append(section("expect", "Expectation",
-                         Raw("<ul>" + "".join(f"<li><code>{esc(_case_text(c))}</code></li>" for c in spec.expect.cases)
+                         Raw("<ul>" + "".join(f"<li><code>{esc(c.describe())}</code></li>" for c in spec.expect.cases)
                              + "</ul>")))
     varied = [a.key for a in spec.axes]
     fig = verdict_map(rows, varied)
@@ -449,7 +448,7 @@ def render(spec: CampaignSpec, rows: Sequence[Mapping[str, Any]], *, total: int,
 
 def write_report(path: Path, *, spec: CampaignSpec, rows: Sequence[Mapping[str, Any]], total: int,
                  interrupted: bool, value_keys: Sequence[str]) -> None:
-    from bench.campaign import atomic_write
+    from bench.records import atomic_write
 
     text = render(spec, rows, total=total, interrupted=interrupted, value_keys=value_keys, out_dir=path.parent)
     atomic_write(path, text.encode())

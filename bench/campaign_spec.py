@@ -340,6 +340,18 @@ class Case:
     def exprs(self) -> list[Expr]:
         return [e for e in (self.when, self.outcome) if e is not None] + [e for c in self.checks for e in c.exprs()]
 
+    def describe(self) -> str:
+        """The case in one line, as the spec says it ("when ..., outcome ..., reason contains ..., checks")."""
+        parts = []
+        if self.when is not None:
+            parts.append(f"when {self.when.source}")
+        if self.outcome is not None:
+            parts.append(f"outcome {self.outcome.source}")
+        if self.reason is not None:
+            parts.append(f"reason contains {self.reason!r}")
+        parts += [c.describe() for c in self.checks]
+        return ", ".join(parts)
+
 
 @dataclass(frozen=True)
 class Judgement:
