@@ -48,7 +48,13 @@ from bench.processes import Child, ProcessSet
 from bench.recording import Recording
 from bench.records import RowWriter, atomic_write_json, read_rows
 from bench.stop_signal import StopFlag, StopSignal, stop_on
-from bench.telemetry import ProcessTelemetry, Telemetry, TelemetryError, endpoint, free_port, port_free
+from bench.telemetry import (
+    ProcessTelemetry,
+    Telemetry,
+    TelemetryError,
+    endpoint,
+    open_bench_plane,
+)
 from bench.telemetry_schema import ems_controller_batches, ems_plant_batches
 from bench.telemetry_schema import event as telemetry_event
 from controller.ems import DesignKind, EmsController
@@ -380,16 +386,9 @@ class EmsCanSession:
         """The session's plane: it listens on a free port (or the configured one), the nodes are its clients;
         ``DIR/telemetry.json`` says where."""
         tc = self.cfg.telemetry
-        port = tc.listen_port or free_port(tc.listen_host)
-        if not port_free(tc.listen_host, port):
-            raise BenchStartError(f"telemetry.listen_port = {port}: {tc.listen_host}:{port} is in use (another "
-                                  f"bench?); choose another port, or 0 for any free one")
-        self.cfg = replace(self.cfg, telemetry=replace(tc, listen_port=port))
-        tc = self.cfg.telemetry
-        try:
-            self.telemetry = Telemetry(tc, "bench", endpoint(tc.listen_host, port), "bench")
-        except TelemetryError as exc:
-            raise BenchStartError(str(exc)) from None
+        tc, self.telemetry = open_bench_plane(tc)
+        self.cfg = replace(self.cfg, telemetry=tc)
+        port = tc.listen_port
         atomic_write_json(self.out_dir / "telemetry.json", {
             "endpoint": endpoint(tc.listen_host, port), "bench_id": tc.bench_id,
             "keys": f"maglev/{tc.bench_id}/<node>/<topic>", "recording": "telemetry.rrd" if tc.record else None})

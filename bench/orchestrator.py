@@ -70,7 +70,13 @@ from bench.records import (
 from bench.rt import apply_policy
 from bench.supervisor_node import REQUEST_TIMEOUT_S as REQUEST_TIMEOUT_S
 from bench.supervisor_node import SupervisorNode
-from bench.telemetry import ProcessTelemetry, Telemetry, TelemetryError, endpoint, free_port, port_free
+from bench.telemetry import (
+    ProcessTelemetry,
+    Telemetry,
+    TelemetryError,
+    endpoint,
+    open_bench_plane,
+)
 from bench.telemetry_schema import event as telemetry_event
 from bench.trace import Trace
 from controller.statemachine import State
@@ -224,16 +230,9 @@ class CanBench:
 
     def _start_telemetry(self, config_path: Path) -> None:
         tc = self.cfg.telemetry
-        port = tc.listen_port or free_port(tc.listen_host)
-        if not port_free(tc.listen_host, port):
-            raise BenchStartError(f"telemetry.listen_port = {port}: {tc.listen_host}:{port} is in use (another "
-                                  f"bench?); choose another port, or 0 for any free one")
-        self.cfg = replace(self.cfg, telemetry=replace(tc, listen_port=port))
-        tc = self.cfg.telemetry
-        try:
-            self.telemetry = Telemetry(tc, "bench", endpoint(tc.listen_host, port), "bench")
-        except TelemetryError as exc:
-            raise BenchStartError(str(exc)) from None
+        tc, self.telemetry = open_bench_plane(tc)
+        self.cfg = replace(self.cfg, telemetry=tc)
+        port = tc.listen_port
         viewer = None
         if tc.record and tc.viewer in ("spawn", "serve"):
             viewer = f"rerun+http://127.0.0.1:{tc.viewer_port}/proxy"

@@ -258,6 +258,25 @@ def zenoh_config(tcfg: TelemetryConfig, role: Role, bench_endpoint: str) -> zeno
     return conf
 
 
+def open_bench_plane(tcfg: TelemetryConfig) -> tuple[TelemetryConfig, Telemetry]:
+    """The bench's own plane: its port (``listen_port``, or a free one for 0) checked free, the bench's
+    session listening there; (the configuration with the port chosen, the session). BenchStartError naming
+    the port in use, or what Zenoh refused."""
+    from dataclasses import replace
+
+    from bench.errors import BenchStartError
+
+    port = tcfg.listen_port or free_port(tcfg.listen_host)
+    if not port_free(tcfg.listen_host, port):
+        raise BenchStartError(f"telemetry.listen_port = {port}: {tcfg.listen_host}:{port} is in use (another "
+                              f"bench?); choose another port, or 0 for any free one")
+    tcfg = replace(tcfg, listen_port=port)
+    try:
+        return tcfg, Telemetry(tcfg, "bench", endpoint(tcfg.listen_host, port), "bench")
+    except TelemetryError as exc:
+        raise BenchStartError(str(exc)) from None
+
+
 def reachable(ep: str, timeout_s: float = 1.0) -> bool:
     """Whether something accepts TCP connections at a ``tcp/`` or ``tls/`` endpoint."""
     proto, _, address = ep.partition("/")
