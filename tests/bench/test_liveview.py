@@ -168,13 +168,15 @@ def test_the_served_viewer_loads_in_a_browser_and_shows_the_recording(tmp_path: 
         assert b"Tray over the track" in state and b"Events" in state
         saved = tmp_path / "from-browser.rrd"
         paths = [path for ents in ENTITIES.values() for path, *_ in ents]
-        # (the time cursor follows the first entity to arrive: the others may still be on their way; what
-        # the viewer holds is read back until every entity is whole, or the deadline says it never will be)
+        wanted = {**{p: 1500 for p in paths}, "events/bench": 1, "events/controller": 1}
+        # (the time cursor follows the first entity to arrive: the others, the event log among them, may
+        # still be on their way; what the viewer holds is read back until every entity is whole, or the
+        # deadline says it never will be)
         deadline = time.monotonic() + 120
         while True:
             saved.write_bytes(bytes(b.evaluate("Array.from(window._handle.save_recording())", timeout_s=120)))
             counts = read_recording_counts(saved)
-            if all(counts.get(p) == 1500 for p in paths) or time.monotonic() > deadline:
+            if all(counts.get(p) == n for p, n in wanted.items()) or time.monotonic() > deadline:
                 break
             time.sleep(2.0)
         time.sleep(2.0)                                    # (let it draw a few frames after ingesting)
@@ -182,7 +184,7 @@ def test_the_served_viewer_loads_in_a_browser_and_shows_the_recording(tmp_path: 
     for ents in ENTITIES.values():
         for path, *_ in ents:
             assert counts.get(path) == 1500, path
-    assert counts["events/bench"] == counts["events/controller"] == 1
+    assert counts.get("events/bench") == counts.get("events/controller") == 1, counts
     import matplotlib.image as mpimg
 
     img = mpimg.imread(shot)[..., :3]
