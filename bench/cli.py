@@ -51,6 +51,19 @@ def positive_int(text: str) -> int:
     return value
 
 
+def render_workers(text: str) -> int | None:
+    """An argparse type: ``auto`` (None) or an integer from 0 to 8 (processes that draw a mil run's figures)."""
+    if text == "auto":
+        return None
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected 'auto' or an integer from 0 to 8") from None
+    if not 0 <= value <= 8:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected 'auto' or an integer from 0 to 8")
+    return value
+
+
 class _Parser(argparse.ArgumentParser):
     """An ArgumentParser whose help may name things known only to a module that is imported when the help is
     shown (``help_of``: returns (the epilog, {argument dest: its help})): ``cmd``'s lists the command plane's
@@ -92,6 +105,9 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                      help="override one configuration value (repeatable), e.g. --set controller.kind=pd")
     run.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    run.add_argument("--render-workers", type=render_workers, default=None, metavar="N",
+                     help="at mil: processes started with the run that draw its figures and write its "
+                          "recording at the end (default auto: 2 when a core is idle, else 0: this process)")
     run.add_argument("--quiet", action="store_true", help="no progress display")
     run.add_argument("--viewer", nargs="+", metavar=("MODE", "URL"),
                      help="live Rerun viewer: spawn (native) | serve (gRPC + web viewer on 127.0.0.1) | connect URL")
@@ -273,9 +289,10 @@ def viewer_overrides(viewer: Sequence[str] | None, linger_s: float | None = None
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    from bench.errors import ViewerError
     from bench.liveview import hosted_viewer, linger
-    from bench.recorder import ViewerError
     from bench.records import NoRoomError, RunDirError
+    from bench.render_pool import auto_render_workers
     from bench.runner import resolve_config, run_procedure
     from procedures import UnknownProcedureError, get_procedure
     from procedures.common import ProcedureError
@@ -286,7 +303,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         cfg = resolve_config(get_procedure(args.procedure), args.config, overrides)
         with hosted_viewer(cfg, overrides) as viewer:
             result = run_procedure(args.procedure, args.out, config_path=args.config, overrides=overrides,
-                                   progress=not args.quiet, figures=not args.no_figures)
+                                   progress=not args.quiet, figures=not args.no_figures,
+                                   render_workers=auto_render_workers() if args.render_workers is None
+                                   else args.render_workers)
             code = _print_result(args, result)
             linger(viewer, cfg, result.out_dir)
     except (ConfigError, ProcedureError, UnknownProcedureError, RunDirError, ViewerError) as exc:
@@ -450,10 +469,10 @@ def cmd_recover(run_dir: Path) -> int:
 
 def cmd_up(args: argparse.Namespace) -> int:
     from bench.config import load_config
+    from bench.errors import ViewerError
     from bench.interactive import up
     from bench.liveview import hosted_viewer, linger
     from bench.orchestrator import BenchError
-    from bench.recorder import ViewerError
     from bench.records import RunDirError
 
     try:

@@ -24,3 +24,8 @@ class BenchRefused(BenchError):
 class DiskFullError(BenchError):
     """The disk of the run directory is (nearly) full: the procedure is aborted while the landing and the
     final records still fit (the message says how much room is left and how much they need)."""
+
+
+class ViewerError(RuntimeError):
+    """The Rerun viewer could not be started (the message says why); :mod:`bench.recorder` raises it (here so
+    that a command can name it without importing Rerun)."""

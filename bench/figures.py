@@ -100,8 +100,9 @@ _MAX_LABEL = 46
 
 
 def write_figures(trace: Trace, out_dir: Path, *, title: str, events: Sequence[tuple[float, str]] = (),
-                  controller_kind: str | None = None) -> list[Path]:
-    """Write the run's figures as PNGs into ``out_dir`` (created if needed) and return their paths.
+                  controller_kind: str | None = None, only: Collection[str] | None = None) -> list[Path]:
+    """Write the run's figures as PNGs into ``out_dir`` (created if needed) and return their paths
+    (``only``: just those of these names the run has, see :func:`build_figures`).
 
     ``events`` are ``(time [s], label)`` pairs drawn as labelled vertical lines on every time figure;
     events outside a figure's time window are not drawn. Each figure's title is ``f"{title}: {what}"``.
@@ -110,7 +111,8 @@ def write_figures(trace: Trace, out_dir: Path, *, title: str, events: Sequence[t
     """
     out_dir = Path(out_dir)
     paths: list[Path] = []
-    for name, fig in build_figures(trace, title=title, events=events, controller_kind=controller_kind):
+    for name, fig in build_figures(trace, title=title, events=events, controller_kind=controller_kind,
+                                   only=only):
         out_dir.mkdir(parents=True, exist_ok=True)
         path = out_dir / f"{name}.png"
         fig.savefig(path, **SAVE_OPTIONS)

@@ -33,13 +33,13 @@ def hosted_viewer(cfg: BenchConfig, overrides: list[str],
                   stream: TextIO | None = None) -> Iterator[ServedViewer | None]:
     """For ``telemetry.viewer = "serve"`` at a CAN level: host the viewer here for the bench's lifetime and
     append the overrides that point the recorder at it; else nothing. Yields the viewer (or None)."""
-    from bench.recorder import ServedViewer
-
     out = stream if stream is not None else sys.stdout
     tc = cfg.telemetry
     if tc.viewer != "serve" or cfg.level == "mil" or not (tc.enabled and tc.record):
         yield None
         return
+    from bench.recorder import ServedViewer  # (Rerun: imported only when a viewer is served)
+
     with ServedViewer(tc.viewer_port, tc.web_viewer_port) as viewer:
         overrides += ["telemetry.viewer=connect", f"telemetry.viewer_url={viewer.grpc_url}"]
         print(f"live viewer: {viewer.web_url}", file=out, flush=True)
@@ -50,8 +50,6 @@ def linger(viewer: ServedViewer | None, cfg: BenchConfig, run_dir: Path | None, 
     """After the bench stopped: keep ``viewer`` serving for
     ``telemetry.viewer_linger_s`` (-1: until Ctrl-C). At ``mil`` with ``viewer = "serve"`` there was no
     live viewer: serve the run's finished recording instead."""
-    from bench.recorder import ServedViewer, ViewerError
-
     out = stream if stream is not None else sys.stdout
     tc = cfg.telemetry
     seconds = tc.viewer_linger_s
@@ -62,6 +60,9 @@ def linger(viewer: ServedViewer | None, cfg: BenchConfig, run_dir: Path | None, 
         rrd = run_dir / "telemetry.rrd" if run_dir is not None else None
         if tc.viewer != "serve" or cfg.level != "mil" or rrd is None or not rrd.is_file():
             return
+        from bench.errors import ViewerError
+        from bench.recorder import ServedViewer  # (Rerun: only to serve the recording)
+
         try:
             own = ServedViewer(tc.viewer_port, tc.web_viewer_port, [rrd])
         except ViewerError as exc:
@@ -96,7 +97,8 @@ def recording_path(target: Path) -> Path:
 def view(target: Path, grpc_port: int, web_port: int, duration_s: float | None = None,
          stream: TextIO | None = None) -> int:
     """Serve a recorded run on 127.0.0.1 (web viewer and gRPC) until Ctrl-C or ``duration_s``."""
-    from bench.recorder import ServedViewer, ViewerError
+    from bench.errors import ViewerError
+    from bench.recorder import ServedViewer
 
     out = stream if stream is not None else sys.stdout
     try:

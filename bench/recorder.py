@@ -38,6 +38,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from bench.config import BenchConfig, TelemetryConfig, load_config
+from bench.errors import ViewerError
 from bench.params import plant_params
 from bench.records import write_cpu_report
 from bench.startup import add_wait_go, wait_for_go
@@ -555,10 +556,6 @@ def _wait_port(host: str, port: int, timeout_s: float, proc: subprocess.Popen[by
                               f"{host}:{port} (is the port in use?)")
         time.sleep(0.1)
     raise ViewerError(f"the Rerun viewer did not listen on {host}:{port} within {timeout_s:.0f} s")
-
-
-class ViewerError(RuntimeError):
-    """The Rerun viewer could not be started (the message says why)."""
 
 
 class ServedViewer:

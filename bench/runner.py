@@ -52,6 +52,7 @@ from bench.records import (
     make_reserve,
     release_reserve,
 )
+from bench.render_pool import make_renderer, run_jobs
 from bench.report import REPORT_NAME
 from bench.rigs import Rig, RigError, get_rig
 from bench.rigs import hook as rig_hook
@@ -191,10 +192,12 @@ def run_procedure(name: str, out_dir: Path | str, *, config_path: str | None = N
                   progress: bool = True, figures: bool = True,
                   on_plug: Callable[[BenchPlug], None] | None = None,
                   operator: type[OperatorPlug] = ConsoleOperator,
-                  display: Progress | None = None) -> RunResult:
+                  display: Progress | None = None, render_workers: int = 0) -> RunResult:
     """Run a procedure end to end. Bad names and config raise (UnknownProcedureError, ConfigError,
     ProcedureError) before anything is written. ``display``: the progress display to use (default: a
-    :class:`Progress` on stderr when ``progress``)."""
+    :class:`Progress` on stderr when ``progress``). ``render_workers``: at ``mil``, processes started with
+    the run that draw its figures and write its recording at the end (:mod:`bench.render_pool`; 0: this
+    process draws them)."""
     procedure = get_procedure(name)
     cfg = resolve_config(procedure, config_path, overrides)
     phases = check_run(procedure, cfg)
@@ -213,7 +216,8 @@ def run_procedure(name: str, out_dir: Path | str, *, config_path: str | None = N
         display = Progress(name, total_s)
     try:
         return _execute(name, procedure, cfg, phases, total_s, out, plugs, keeper, progress=progress,
-                        figures=figures, on_plug=on_plug, operator=operator, display=display)
+                        figures=figures, on_plug=on_plug, operator=operator, display=display,
+                        render_workers=render_workers)
     finally:
         keeper.stop()
         release_reserve(out)
@@ -222,7 +226,7 @@ def run_procedure(name: str, out_dir: Path | str, *, config_path: str | None = N
 def _execute(name: str, procedure: Procedure, cfg: BenchConfig, phases: list[Any], total_s: float, out: Path,
              plugs: list[BenchPlug], keeper: RecordKeeper, *, progress: bool, figures: bool,
              on_plug: Callable[[BenchPlug], None] | None, operator: type[OperatorPlug],
-             display: Progress | None) -> RunResult:
+             display: Progress | None, render_workers: int = 0) -> RunResult:
     write_errors: list[str] = []
 
     def created(plug: BenchPlug) -> None:
@@ -239,6 +243,10 @@ def _execute(name: str, procedure: Procedure, cfg: BenchConfig, phases: list[Any
             on_plug(plug)
 
     plug_cls = make_plug(cfg, capacity_s=total_s + 1.0, out_dir=out, progress=display, on_create=created)
+    mil_recording = cfg.level == "mil" and cfg.telemetry.enabled and cfg.telemetry.record
+    # The runner draws the run's figures and writes its mil recording (a rig whose plug has neither): at
+    # mil, helper processes started now import what that takes while the run goes on (bench.render_pool).
+    runner_draws = not hasattr(plug_cls, "write_figures") and (figures or mil_recording)
 
     saved_rows: list[int] = []      # the trace length save_timeline wrote
 
@@ -287,6 +295,7 @@ def _execute(name: str, procedure: Procedure, cfg: BenchConfig, phases: list[Any
     record: TestRecord | None = None
     result: RunResult | None = None
     t_fig = time.perf_counter()
+    renderer = make_renderer(render_workers if runner_draws and cfg.level == "mil" else 0)
     try:
         # On Ctrl-C OpenHTF aborts the phases, runs the tear-down (the plug lands) and writes the record.
         with contextlib.suppress(KeyboardInterrupt):
@@ -314,28 +323,26 @@ def _execute(name: str, procedure: Procedure, cfg: BenchConfig, phases: list[Any
             save(out / "events.json", lambda: _save_events(out / "events.json", events))
             if trace is not None and trace.length != saved_rows[-1]:
                 save(out / "trace.npz", lambda: _save_trace(out / "trace.npz", trace))
-        if cfg.level == "mil" and cfg.telemetry.enabled and cfg.telemetry.record and trace is not None \
-                and trace.length >= 2:
+        jobs: list[Callable[[], None]] = []
+        if mil_recording and trace is not None and trace.length >= 2:
             # No processes at mil, so no live plane: the same recording, written from the trace.
-            from bench.recorder import write_trace_recording
-            from bench.telemetry_schema import trace_batches
-
-            save(out / "telemetry.rrd", lambda: _whole_or_nothing(out / "telemetry.rrd", lambda path: (
-                write_trace_recording(path, cfg, trace_batches(trace), events, recording_id=out.name))))
+            jobs.append(lambda: save(out / "telemetry.rrd", lambda: _whole_or_nothing(
+                out / "telemetry.rrd", lambda path: renderer.recording(path, cfg, trace, events, out.name))))
         t_fig = time.perf_counter()
         if figures and trace is not None and trace.length >= 2:
-            from bench.figures import write_figures
-
             if display is not None:
                 display.note("figures ...")
-            save(out / "figures", lambda: _whole_or_nothing(out / "figures", lambda path: write_figures(
-                trace, path, title=f"{name} ({cfg.level}, {cfg.controller.kind})",
-                events=[e for e in events if not e[1].startswith(("L#", "R#"))],
-                controller_kind=cfg.controller.kind)))
+            jobs.append(lambda: save(out / "figures", lambda: _whole_or_nothing(
+                out / "figures", lambda path: renderer.figures(
+                    trace, path, title=f"{name} ({cfg.level}, {cfg.controller.kind})",
+                    events=[e for e in events if not e[1].startswith(("L#", "R#"))],
+                    controller_kind=cfg.controller.kind))))
+        run_jobs(renderer, jobs)
         result = RunResult(outcome=outcome, out_dir=out, record=record, trace=trace, events=events, wall_s=wall,
                            write_errors=write_errors)
         return result
     finally:
+        renderer.close()
         restore_sigint()
         keeper.stop()
         bench_errors = list(getattr(getattr(plugs[0], "bench", None), "write_errors", []) if plugs else [])
