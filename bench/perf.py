@@ -28,6 +28,7 @@ import numpy as np
 from bench.config import load_config
 from bench.mil import MilBench
 from bench.records import CONTROLLER_ROW, PLANT_ROW, read_rows
+from bench.rt import steal_seconds
 from bench.runner import format_table, run_procedure
 from procedures import PROCEDURES, get_procedure
 
@@ -212,16 +213,6 @@ def measure_realtime_once(rate_hz: float, telemetry: bool, hold_s: float, extra:
         "ERROR (" + " ".join("; ".join(d.description for d in result.record.outcome_details).split())[-160:] + ")")
 
 
-def steal_seconds() -> float:
-    """CPU time [s] the hypervisor has taken from this machine so far (``steal`` of /proc/stat, all CPUs;
-    NaN where there is no such figure)."""
-    try:
-        fields = Path("/proc/stat").read_text().split("\n", 1)[0].split()
-        return int(fields[8]) / os.sysconf("SC_CLK_TCK")
-    except (OSError, IndexError, ValueError):
-        return math.nan
-
-
 LOSS_LOOKBACK_S = 0.2
 
 
@@ -255,45 +246,10 @@ def _median_us(v: np.ndarray) -> float:
 
 def scheduling_probe(seconds: float = 10.0, period_s: float = 1e-3) -> str:
     """How late this machine wakes a SCHED_FIFO thread that does nothing but sleep to 1 ms deadlines, one
-    probe process per CPU at once (a small cyclictest): what no bench code can do better than."""
-    import subprocess
+    probe process per CPU at once (:func:`bench.rt.scheduling_probe`): what no bench code can do better than."""
+    from bench.rt import scheduling_probe as probe
 
-    from drivers.hub import python_argv
-
-    code = f"""
-import os, time, json
-try:
-    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50)); fifo = True
-except OSError:
-    fifo = False
-late, nxt, end = [], time.monotonic(), time.monotonic() + {seconds}
-while True:
-    nxt += {period_s}
-    d = nxt - time.monotonic()
-    if d > 0:
-        time.sleep(d)
-    now = time.monotonic()
-    late.append(now - nxt)
-    if now > end:
-        break
-    nxt = max(nxt, now - {period_s} / 2)
-print(json.dumps({{"fifo": fifo, "late": late}}))
-"""
-    import json
-
-    procs = []
-    for cpu in sorted(os.sched_getaffinity(0)):
-        procs.append(subprocess.Popen([*python_argv("-c"), f"import os; os.sched_setaffinity(0, {{{cpu}}})\n{code}"],
-                                      stdout=subprocess.PIPE, text=True))
-    lines = []
-    for cpu, proc in zip(sorted(os.sched_getaffinity(0)), procs, strict=True):
-        out, _ = proc.communicate(timeout=seconds + 30)
-        r = json.loads(out)
-        late = np.asarray(r["late"]) * 1e3
-        q = np.percentile(late, [50.0, 99.0, 99.9, 100.0])
-        lines.append(f"CPU {cpu} ({'SCHED_FIFO' if r['fifo'] else 'SCHED_OTHER: FIFO refused'}): wake-up late by "
-                     f"p50/p99/p99.9/max {q[0]:.3f}/{q[1]:.3f}/{q[2]:.3f}/{q[3]:.1f} ms, "
-                     f"{int(np.count_nonzero(late > 10.0))} times over 10 ms in {seconds:g} s")
+    lines = [p.describe() for p in probe(seconds, period_s, priority=50)]
     return "scheduling probe (a SCHED_FIFO thread sleeping to 1 ms deadlines, one per CPU)\n" + "\n".join(lines)
 
 

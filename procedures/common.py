@@ -12,6 +12,7 @@ from openhtf.util import units
 
 from bench.config import BenchConfig
 from bench.params import plant_params
+from bench.rt import scheduling_probe, steal_seconds
 from bench.trace import Trace
 from controller.statemachine import State
 from procedures.plug import BenchPlug
@@ -181,6 +182,10 @@ def record_safe_end(test: Any, bench: BenchPlug) -> None:
     test.measurements.fault = bench.fault_reason or "none"
 
 
+MACHINE_PROBE_S = 2.0
+"""Real-time runs: how long the loop-timing phase probes the machine's wake-ups (bench.rt.scheduling_probe)."""
+
+
 def make_loop_timing_phase(cfg: BenchConfig) -> Any:
     """CAN levels: the controller loop's timing over the run, recorded as measured (no pass/fail limit:
     what a machine can hold is a property of the machine; the procedure's limits judge the physics)."""
@@ -189,18 +194,36 @@ def make_loop_timing_phase(cfg: BenchConfig) -> Any:
     ms = units.MILLISECOND
 
     realtime = cfg.bus.clock == "realtime"
+    period_s = 1.0 / cfg.control.rate_hz
     extra = [htf.Measurement("latency_under_one_period").doc(
-        f"p99 sensor-to-command latency below one period ({1e3 / cfg.control.rate_hz:.3g} ms)")] if realtime else []
+        f"p99 sensor-to-command latency below one period ({period_s * 1e3:.3g} ms)"),
+        htf.Measurement("machine_wakeup_late_p99_ms").with_units(ms).doc(
+            f"the machine beside the result: how late it woke a bare sleeper ({MACHINE_PROBE_S:g} s of "
+            f"{period_s * 1e3:.3g} ms deadlines per CPU, SCHED_FIFO below the loops where permitted, the bench "
+            "idling on its pads), p99 of the worst CPU"),
+        htf.Measurement("machine_wakeup_late_max_ms").with_units(ms).doc("the same probe: its latest wake-up"),
+        htf.Measurement("machine_probe").doc("the same probe, per CPU"),
+        htf.Measurement("steal_s").with_units(units.SECOND).doc(
+            "CPU time the hypervisor took from this machine during the run (all CPUs; NaN: not reported)"),
+    ] if realtime else []
+    steal0 = steal_seconds()        # (the phases are made as the run starts)
 
     @htf.measures(*[htf.Measurement(n).with_units(ms if n.endswith("_ms") else units.NONE) for n in names], *extra)
     @htf.plug(bench=RigPlug)
     def loop_timing(test: Any, bench: RigPlug) -> None:
-        """Lockstep waits for every frame, so its latency is wall time per period, not a deadline."""
+        """Lockstep waits for every frame, so its latency is wall time per period, not a deadline. In real
+        time the record also says what the machine did (a result is read with its machine): the steal over
+        the run and a scheduling probe, taken now (bench.rt.scheduling_probe)."""
         stats = bench.loop_stats()
         for n in names:
             setattr(test.measurements, n, int(stats[n]) if n in ("periods", "deadline_misses") else stats[n])
         if realtime:
-            test.measurements.latency_under_one_period = bool(stats["latency_p99_ms"] < 1e3 / cfg.control.rate_hz)
+            test.measurements.latency_under_one_period = bool(stats["latency_p99_ms"] < period_s * 1e3)
+            test.measurements.steal_s = steal_seconds() - steal0
+            probes = scheduling_probe(MACHINE_PROBE_S, period_s, priority=max(1, cfg.rt.priority - 2))
+            test.measurements.machine_wakeup_late_p99_ms = max(p.late_s[1] for p in probes) * 1e3
+            test.measurements.machine_wakeup_late_max_ms = max(p.late_s[3] for p in probes) * 1e3
+            test.measurements.machine_probe = "; ".join(p.describe() for p in probes)
 
     return loop_timing
 

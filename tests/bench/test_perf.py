@@ -6,8 +6,9 @@ import math
 
 import numpy as np
 
-from bench.perf import loss_context, steal_seconds
+from bench.perf import loss_context
 from bench.records import CONTROLLER_ROW, PLANT_ROW
+from bench.rt import steal_seconds
 
 
 def _rows(n: int, period_s: float) -> tuple[np.ndarray, np.ndarray]:

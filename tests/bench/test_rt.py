@@ -7,6 +7,7 @@ import subprocess
 from pathlib import Path
 
 import can
+import pytest
 
 from bench.config import load_config
 from bench.framelog import FrameLog, merge_into_candump
@@ -60,3 +61,20 @@ def test_frame_log_merges_into_the_candump_log_by_time(tmp_path: Path) -> None:
         assert (got.arbitration_id, bytes(got.data), got.is_fd, got.bitrate_switch) == \
             (want.arbitration_id, bytes(want.data), True, want.bitrate_switch)
     assert [m.is_rx for m in (back[0], back[2], back[3])] == [False, True, False]
+
+
+def test_the_scheduling_probe_counts_every_wake_up_of_every_cpu() -> None:
+    """The probe beside every real-time result (bench.rt.scheduling_probe): one sleeper per CPU, a wake-up
+    per period, lateness as measured (never negative: a sleep returns at its deadline or after it)."""
+    from bench.rt import scheduling_probe
+
+    cpus = tuple(sorted(os.sched_getaffinity(0)))
+    probes = scheduling_probe(0.3, 1e-3, priority=1)
+    assert [p.cpu for p in probes] == list(cpus)
+    for p in probes:
+        assert 290 <= p.wakeups <= 302, p           # (0.3 s of 1 ms periods, a late one may skip a deadline)
+        p50, p99, p999, mx = p.late_s
+        assert 0.0 <= p50 <= p99 <= p999 <= mx < 1.0, p
+        assert f"CPU {p.cpu} (" in p.describe()
+    with pytest.raises(ValueError, match="positive"):
+        scheduling_probe(0.0)

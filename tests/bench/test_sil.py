@@ -176,6 +176,13 @@ def test_hil_runs_only_the_controller_and_asks_the_operator(tmp_path: Path) -> N
     assert not (out / "plant.bin").exists()
     assert res.trace is not None and res.trace.length > 5000   # the controller's view is the record
     assert (rig_dir / "plant.bin").stat().st_size > 0          # the "hardware" did run
+    # A real-time result is read with its machine: the steal over the run and a scheduling probe per CPU.
+    record = json.loads((out / "record.json").read_text())
+    timing = {k: m["measured_value"] for ph in record["phases"] for k, m in ph["measurements"].items()}
+    cpus = sorted(os.sched_getaffinity(0))
+    assert all(f"CPU {c} (" in timing["machine_probe"] for c in cpus), timing["machine_probe"]
+    assert 0.0 <= timing["machine_wakeup_late_p99_ms"] <= timing["machine_wakeup_late_max_ms"]
+    assert timing["steal_s"] is None or timing["steal_s"] >= 0.0     # (NaN is written as null)
 
 
 def test_hil_needs_realtime_and_a_bus(tmp_path: Path) -> None:
