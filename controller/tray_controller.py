@@ -17,6 +17,7 @@ times the kernels against.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import ClassVar
 
@@ -66,6 +67,18 @@ POSE_KINDS = tuple(k for k, spec in KINDS.items() if spec.pose_loops)
 
 class ControllerError(ValueError):
     """Bad controller parameters or inputs (the message says what was expected)."""
+
+
+def first_argmax(values: Sequence[float]) -> int:
+    """``int(np.argmax(values))`` for a short list of floats, without building an array (a period's hot
+    path): the index of the first NaN if there is one (numpy's rule), else of the first largest value."""
+    best = 0
+    for i, v in enumerate(values):
+        if v != v:                 # NaN
+            return i
+        if v > values[best]:
+            best = i
+    return best
 
 
 @dataclass(frozen=True)
@@ -610,7 +623,7 @@ class TrayController:
             lim[2] = max(lim[2], pads / (p.model.length_m / 2))
         over = [(pose[0] - lim[0]) / lim[0], (-pose[0] - down) / down,
                 (abs(pose[1]) - lim[1]) / lim[1], (abs(pose[2]) - lim[2]) / lim[2]]
-        axis = int(np.argmax(over))
+        axis = first_argmax(over)
         if over[axis] <= 0:
             return
         what = [f"heave error {pose[0] * 1e3:+.2f} mm beyond {lim[0] * 1e3:.2f} mm",
