@@ -31,7 +31,7 @@ import sys
 import threading
 import time
 import uuid
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import asdict, replace
 from pathlib import Path
 from types import TracebackType
@@ -299,8 +299,6 @@ class EmsCanSession:
         self._shared_hub = hub            # (a hub of the caller's, shared by its sessions; not stopped here)
         self._hub: CanHub | None = None
         self._children: list[Child] = []
-        self._threads: list[threading.Thread] = []
-        self._thread_errors: list[BaseException] = []
         self._stop_threads = threading.Event()
         self._local_buses: list[can.BusABC] = []
         self._bus: can.BusABC | None = None
@@ -397,30 +395,22 @@ class EmsCanSession:
         return bus_config(self.cfg)
 
     def _start_threads(self) -> None:
-        def spawn(name: str, target: Callable[[], None]) -> None:
-            def body() -> None:
-                try:
-                    target()
-                except BaseException as exc:  # reported to the session, never silent
-                    self._thread_errors.append(exc)
-            th = threading.Thread(target=body, name=name, daemon=True)
-            th.start()
-            self._threads.append(th)
-
+        """``bus.interface = "virtual"``: the plant and the controller as threads of this process (their
+        failures kept by the process set, raised by :meth:`check_alive`)."""
         plant_bus, ctrl_bus = open_bus(self._bus_config()), open_bus(self._bus_config())
         self._local_buses += [plant_bus, ctrl_bus]
         host = EmsPlantHost(self.cfg, self.scenario, plant_bus, EmsCodec(), self.out_dir,
                             process_telemetry(self.cfg, "plant"))
         loop = EmsControllerLoop(self.cfg, self.design, ctrl_bus, EmsCodec(), self.out_dir,
                                  process_telemetry(self.cfg, "controller"))
-        spawn("ems-plant", lambda: host.run(self._stop_threads))
-        spawn("ems-controller", lambda: loop.run(self._stop_threads))
+        self.procs.start_thread("ems-plant", lambda: host.run(self._stop_threads))
+        self.procs.start_thread("ems-controller", lambda: loop.run(self._stop_threads))
 
     def check_alive(self) -> None:
         for child in self._children:
             child.check()      # (not the recorder: its death loses only the recording, recording.json says so)
-        if self._thread_errors:
-            exc = self._thread_errors[0]
+        if self.procs.thread_errors:
+            exc = self.procs.thread_errors[0]
             raise BenchProcessError(f"an EMS bench thread failed: {type(exc).__name__}: {exc}") from exc
         if self._hub is not None and not self._hub.alive():
             raise BenchProcessError("the CAN hub process died")
@@ -471,14 +461,14 @@ class EmsCanSession:
 
     def _shutdown_nodes(self) -> None:
         """STOP to the controller (output off), then the plant; their rows are complete once they exit."""
-        if self._bus is not None and (self._children or self._threads):
+        if self._bus is not None and (self._children or self.procs.threads):
             with contextlib.suppress(Exception):
                 self._bus.send(self.codec.encode(EmsBenchRequest(EmsBenchCommand.STOP)))
             time.sleep(0.05)
         self._stop_threads.set()
-        for th in self._threads:
+        for th in self.procs.threads:
             th.join(3.0)
-        self._threads.clear()
+        self.procs.threads.clear()
         for child in reversed(self._children):
             self.procs.exit_codes[child.name] = child.stop()
         self._children.clear()

@@ -129,7 +129,6 @@ class CanBench:
         self.codec = TrayCodec()
         self.n = 0
         self.events: list[tuple[float, str]] = []
-        self.stop_reason: str | None = None
         self.telemetry: Telemetry | None = None
         self.commands: Any = None           # bench.command_plane.CommandServer while telemetry is on
         self.disk_full: str | None = None        # the free-space watch tripped (see low_water_bytes)
