@@ -24,6 +24,8 @@ from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Any
 
+from bench.plugins import entry_points, load_plugin, where
+
 LEVELS = ("mil", "sil", "hil")
 """Every level the bench knows (``bench.config.Level``)."""
 
@@ -146,31 +148,19 @@ ENTRY_POINT_GROUP = "maglev_bench.rigs"
 
 
 def _entry_points() -> dict[str, md.EntryPoint]:
-    return {ep.name: ep for ep in md.entry_points(group=ENTRY_POINT_GROUP)}
+    return entry_points(ENTRY_POINT_GROUP)
 
 
 def _load_entry_point(ep: md.EntryPoint) -> Rig:
     """The :class:`Rig` an entry point names, checked: its name, its levels, that it names a plug."""
-    where = f"entry point {ep.name!r} = {ep.value!r} of group {ENTRY_POINT_GROUP!r}"
-    if ep.name in RIGS:
-        raise RigError(f"{where}: the name {ep.name!r} is a shipped rig's; expected another name")
-    try:
-        obj = ep.load()
-    except Exception as exc:  # (any import error of the user's package is reported, not raised as is)
-        raise RigError(f"{where}: cannot load it ({type(exc).__name__}: {exc})") from None
-    if not isinstance(obj, Rig):
-        raise RigError(f"{where}: it gives {obj!r:.60} ({type(obj).__name__}), expected a bench.rigs.Rig")
-    if obj.name != ep.name:
-        raise RigError(f"{where}: the rig is named {obj.name!r}; expected the entry point's name {ep.name!r}")
+    obj, source = load_plugin(ep, ENTRY_POINT_GROUP, shipped=RIGS, expected=Rig, what="a bench.rigs.Rig",
+                              error=RigError)
+    at = where(ep, ENTRY_POINT_GROUP)
     bad = [level for level in obj.levels if level not in LEVELS]
     if not obj.levels or bad:
-        raise RigError(f"{where}: levels = {obj.levels!r}; expected some of {', '.join(map(repr, LEVELS))}")
+        raise RigError(f"{at}: levels = {obj.levels!r}; expected some of {', '.join(map(repr, LEVELS))}")
     if ":" not in obj.plug:
-        raise RigError(f"{where}: plug = {obj.plug!r}; expected 'package.module:make_plug'")
-    dist = ep.dist
-    source = {"plugin": True, "entry_point": f"{ENTRY_POINT_GROUP}:{ep.name} = {ep.value}",
-              "distribution": dist.name if dist is not None else None,
-              "version": dist.version if dist is not None else None}
+        raise RigError(f"{at}: plug = {obj.plug!r}; expected 'package.module:make_plug'")
     from dataclasses import replace
 
     return replace(obj, source=source)
@@ -187,10 +177,6 @@ def known_rigs() -> tuple[Mapping[str, Rig], list[str]]:
     found: dict[str, Rig] = dict(RIGS)
     problems: list[str] = []
     for name, ep in sorted(_entry_points().items()):
-        if name in RIGS:
-            problems.append(f"entry point {name!r} = {ep.value!r} of group {ENTRY_POINT_GROUP!r}: the name "
-                            f"{name!r} is a shipped rig's; expected another name")
-            continue
         try:
             found[name] = _load_entry_point(ep)
         except RigError as exc:

@@ -177,41 +177,31 @@ class PluginProcedureError(UnknownProcedureError):
 
 
 def _entry_points() -> dict[str, md.EntryPoint]:
-    return {ep.name: ep for ep in md.entry_points(group=ENTRY_POINT_GROUP)}
+    from bench.plugins import entry_points
+
+    return entry_points(ENTRY_POINT_GROUP)
 
 
 def _load_entry_point(ep: md.EntryPoint) -> Procedure:
     """The :class:`Procedure` an entry point names, checked: its name, its rig, its keys (configuration keys
     of :mod:`bench.config`), and a module that provides ``phases`` and ``duration_s``."""
-    where = f"entry point {ep.name!r} = {ep.value!r} of group {ENTRY_POINT_GROUP!r}"
-    if ep.name in PROCEDURES:
-        raise PluginProcedureError(f"{where}: the name {ep.name!r} is a shipped procedure's; expected another name")
-    try:
-        obj = ep.load()
-    except Exception as exc:  # (any import error of the user's package is reported, not raised as is)
-        raise PluginProcedureError(f"{where}: cannot load it ({type(exc).__name__}: {exc})") from None
-    if not isinstance(obj, Procedure):
-        raise PluginProcedureError(f"{where}: it gives {obj!r:.60} ({type(obj).__name__}), expected a "
-                                   "procedures.Procedure")
-    if obj.name != ep.name:
-        raise PluginProcedureError(f"{where}: the procedure is named {obj.name!r}; expected the entry point's "
-                                   f"name {ep.name!r}")
+    from bench.plugins import load_plugin, where
+
+    obj, source = load_plugin(ep, ENTRY_POINT_GROUP, shipped=PROCEDURES, expected=Procedure,
+                              what="a procedures.Procedure", error=PluginProcedureError)
+    at = where(ep, ENTRY_POINT_GROUP)
     from bench.config_doc import leaf_of
     from bench.rigs import rig_problem
 
     wrong_rig = rig_problem(obj.rig)
     if wrong_rig is not None:
-        raise PluginProcedureError(f"{where}: rig = {obj.rig!r}: {wrong_rig}")
+        raise PluginProcedureError(f"{at}: rig = {obj.rig!r}: {wrong_rig}")
     for key in (*obj.keys, *obj.defaults):
         try:
             leaf_of(key)
         except KeyError:
-            raise PluginProcedureError(f"{where}: {key!r} is not a configuration key (see `maglev-bench list "
+            raise PluginProcedureError(f"{at}: {key!r} is not a configuration key (see `maglev-bench list "
                                        "--all-keys`)") from None
-    dist = ep.dist
-    source = {"plugin": True, "entry_point": f"{ENTRY_POINT_GROUP}:{ep.name} = {ep.value}",
-              "distribution": dist.name if dist is not None else None,
-              "version": dist.version if dist is not None else None}
     return Procedure(name=obj.name, module=obj.module, summary=obj.summary, keys=obj.keys,
                      defaults=dict(obj.defaults), rig=obj.rig, source=source)
 
