@@ -149,6 +149,38 @@ class ChildSpawner:
             self._thread.join(5.0)
 
 
+TOKEN_DIR_PREFIX = "maglev-hub-"
+"""A hub's private token directory: ``<tmp>/maglev-hub-<PID of the process that started it>-<random>``."""
+
+
+def remove_stale_token_dirs(tmp: str | None = None) -> list[Path]:
+    """Remove the token directories (this user's, :data:`TOKEN_DIR_PREFIX`) whose starting process is gone:
+    a SIGKILLed orchestrator cannot remove its own, and its hub dies with it, so the next hub started on this
+    machine does. Returns what was removed. A directory whose process is alive, or not this user's, or not
+    named as this module names them, is left alone."""
+    base = Path(tmp if tmp is not None else tempfile.gettempdir())
+    removed: list[Path] = []
+    try:
+        entries = list(base.glob(f"{TOKEN_DIR_PREFIX}*-*"))
+    except OSError:
+        return removed
+    me = os.getuid()
+    for path in entries:
+        pid_text = path.name[len(TOKEN_DIR_PREFIX):].split("-", 1)[0]
+        if not pid_text.isdigit():
+            continue
+        try:
+            if path.stat().st_uid != me or not path.is_dir():
+                continue
+            os.kill(int(pid_text), 0)
+        except ProcessLookupError:
+            shutil.rmtree(path, ignore_errors=True)
+            removed.append(path)
+        except OSError:      # (alive but not ours to signal, or gone meanwhile: leave it)
+            continue
+    return removed
+
+
 class CanHub:
     """python-can-remote's server as a child process on a free 127.0.0.1 port.
 
@@ -276,7 +308,9 @@ class CanHub:
         raise last
 
     def _write_token(self) -> None:
-        self._token_dir = Path(tempfile.mkdtemp(prefix="maglev-hub-"))     # (mode 0700)
+        remove_stale_token_dirs()
+        # (mode 0700; named by this process, so that a later start can tell it stale once this one is gone)
+        self._token_dir = Path(tempfile.mkdtemp(prefix=f"{TOKEN_DIR_PREFIX}{os.getpid()}-"))
         fd = os.open(self._token_dir / "token", os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
         with os.fdopen(fd, "w") as f:
             f.write(self._token + "\n")

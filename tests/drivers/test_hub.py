@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import textwrap
 import time
 from collections.abc import Iterator
@@ -403,3 +405,48 @@ def test_the_hub_refuses_to_start_with_a_readable_token_file(tmp_path: Path) -> 
                               capture_output=True, text=True, cwd=REPO, timeout=60,
                               env=dict(os.environ, PYTHONPATH=str(REPO)))
         assert proc.returncode != 0 and "other users may read it" in proc.stderr, (module, proc.stderr)
+
+
+def test_a_killed_starter_s_token_directory_goes_with_the_next_hub(tmp_path: Path) -> None:
+    """A SIGKILLed orchestrator cannot clean up: its hub dies with it (the parent-death signal) and its token
+    directory, named by its PID, is removed by the next hub started on this machine."""
+    script = tmp_path / "starter.py"
+    script.write_text(textwrap.dedent("""
+        import time
+        from drivers.hub import CanHub
+        hub = CanHub().start()
+        print(hub.pid, hub.token_file, flush=True)
+        time.sleep(600)
+    """))
+    starter = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True,
+                               cwd=Path(__file__).resolve().parents[2])
+    try:
+        assert starter.stdout is not None
+        pid_text, token_file = starter.stdout.readline().split()
+    finally:
+        starter.kill()
+        starter.wait(10)
+    hub_pid, token_dir = int(pid_text), Path(token_file).parent
+    assert token_dir.name.startswith(f"maglev-hub-{starter.pid}-")
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline and _running(hub_pid):
+        time.sleep(0.05)
+    assert not _running(hub_pid), f"the hub (pid {hub_pid}) outlived its killed starter"
+    alive = Path(tempfile.mkdtemp(prefix=f"maglev-hub-{os.getpid()}-"))     # (a live starter's: kept)
+    other = Path(tempfile.mkdtemp(prefix="maglev-hub-notapid-"))             # (not named by a PID: kept)
+    try:
+        with CanHub() as hub:
+            assert Path(hub.token_file).exists()
+            assert not token_dir.exists(), f"{token_dir} left behind"
+            assert alive.exists() and other.exists()
+    finally:
+        shutil.rmtree(alive, ignore_errors=True)
+        shutil.rmtree(other, ignore_errors=True)
+
+
+def _running(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
