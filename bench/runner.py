@@ -76,7 +76,7 @@ class RunResult:
     wall_s: float = 0.0
     """Wall time of the procedure itself (OpenHTF's execution) [s]."""
     figures_s: float = 0.0
-    """Wall time of the figures and the report [s]."""
+    """Wall time of the figures, the report and (at mil, written beside the figures) the recording [s]."""
     write_errors: list[str] = field(default_factory=list)   # records the disk refused (record.json says so)
     record_written: bool = True
     provisional_writes: list[tuple[str, float]] = field(default_factory=list)  # (what ran, wall s of the write)
