@@ -32,7 +32,8 @@ from procedures import get_procedure
 
 # Artefacts a lean run does not keep (everything a report of the run would be drawn from; record.json,
 # junit.xml, events.json and the process logs stay).
-HEAVY_ARTEFACTS = ("trace.npz", "telemetry.rrd", "plant.bin", "controller.bin", "frames.bin", "can.log")
+HEAVY_ARTEFACTS = ("trace.parquet", "trace.npz", "telemetry.rrd", "plant.bin", "controller.bin", "frames.bin",
+                   "can.blf", "can.log")
 # Campaign-only overrides for a lean run: they change what is written, never what is measured.
 LEAN_OVERRIDES = ("telemetry.record=false",)
 WARM_PLUGIN = "maglev-bench-warm"

@@ -106,10 +106,12 @@ def _parser() -> argparse.ArgumentParser:
                      help="realtime: bench time follows the wall clock; manual: only `cmd run-until` advances it")
     upp.add_argument("--viewer", nargs="+", metavar=("MODE", "URL"), help="as for run")
     upp.add_argument("--viewer-linger", type=float, metavar="S", help="as for run")
-    ex = sub.add_parser("export", help="a run's trace (every control period) as CSV or Parquet, units in names")
-    ex.add_argument("dir", type=Path, help="run directory (holding trace.npz)")
-    ex.add_argument("--format", required=True, choices=["csv", "parquet"], help="csv | parquet")
-    ex.add_argument("-o", "--output", type=Path, help="file to write (default DIR/trace.csv or DIR/trace.parquet)")
+    ex = sub.add_parser("export", help="a run's trace (every control period) as CSV or Parquet, units in names, "
+                                       "or as a full-rate Rerun recording")
+    ex.add_argument("dir", type=Path, help="run directory (holding trace.parquet)")
+    ex.add_argument("--format", required=True, choices=["csv", "parquet", "rrd"], help="csv | parquet | rrd")
+    ex.add_argument("-o", "--output", type=Path, help="file to write (default DIR/trace.csv, "
+                                                     "DIR/trace-export.parquet or DIR/telemetry-full.rrd)")
     vw = sub.add_parser("view", help="serve a recorded run's telemetry.rrd on 127.0.0.1 (web viewer and gRPC)")
     vw.add_argument("dir", type=Path, help="run directory (or an .rrd file)")
     vw.add_argument("--port", type=int, default=None, help="gRPC port (default telemetry.viewer_port, 9876)")
@@ -157,7 +159,8 @@ def _parser() -> argparse.ArgumentParser:
                     help="where to write compare.html and the figures (default runs/compare, never overwritten)")
     cp.add_argument("--no-figures", action="store_true", help="only the table")
     rp = sub.add_parser("replay", help="feed a recorded run's sensor frames to a fresh controller, compare commands")
-    rp.add_argument("log", type=Path, help="DIR/can.log of a sil run (its config.json must be beside it)")
+    rp.add_argument("log", type=Path, help="DIR/can.blf (or DIR/can.log, candump) of a sil run (its config.json "
+                                          "must be beside it)")
     rc = sub.add_parser("recover", help="the final record of a run whose orchestrator was killed")
     rc.add_argument("dir", type=Path, help="the run directory (its record.json says INCOMPLETE)")
     bl = sub.add_parser("busload", help="bus load of the CAN layout at a rate and bitrate")

@@ -183,17 +183,15 @@ def _label(runs: Sequence[RunInfo]) -> None:
 
 def _load_tray(run: RunInfo) -> Any:
     from bench.trace import Trace
+    from bench.trace_file import TraceFileError, has_trace, load_trace
 
-    path = run.path / "trace.npz"
-    if not path.is_file():
+    if not has_trace(run.path):
         return None
-    with np.load(path) as z:
-        arrays = {k: z[k] for k in z.files if k != "length"}
-    n = int(np.isfinite(arrays["t"]).sum()) if "t" in arrays else 0
     try:
-        return Trace(**arrays, length=n)
-    except TypeError:           # a trace of another layout: no overlay for it
+        trace: Trace = load_trace(run.path)
+    except TraceFileError:      # a trace of another layout (the EMS rig's trace.npz): no overlay for it
         return None
+    return trace
 
 
 def _rig_figures(runs: Sequence[RunInfo], out: Path) -> list[Path]:

@@ -43,6 +43,7 @@ FaultKindName = Literal["sensor-lost", "sensor-stuck", "sensor-noisy", "sensor-b
                         "encoder-lost", "frame-drop", "frame-delay", "frame-corrupt", "bus-silent"]
 FaultState = Literal["hover", "travel", "landing"]
 DutKind = Literal["bench", "external"]
+BusLog = Literal["blf", "candump", "none"]
 
 
 def _rng(lo: float | None = None, hi: float | None = None, *, lo_open: bool = False,
@@ -213,6 +214,9 @@ class BusSection:
                "interface: pcan, kvaser, vector, slcan, socketcand, gs_usb, ..."})
     channel: str = field(default="", metadata={"doc": "hub URL (empty: the bench starts one), vcan0, ..."})
     clock: Clock = field(default="lockstep", metadata={"doc": "lockstep (deterministic) | realtime"})
+    log: BusLog = field(default="blf", metadata={"doc": (
+        "the run's CAN log, every frame of the bus: blf (DIR/can.blf, compressed) | candump (DIR/can.log, text) "
+        "| none; maglev-bench replay reads either")})
     hub_server: HubServer = field(default="fast", metadata={
         "doc": "embedded hub: fast (one-thread server of python-can-remote's protocol) | can-remote (its own)"})
     hub_token_file: str = field(default="", metadata={
@@ -300,7 +304,11 @@ class TelemetryConfig:
     web_viewer_port: int = field(default=9090, metadata=_rng(1, 65535, doc="viewer=serve: the web viewer's port"))
     scene_rate_hz: float = field(default=50.0, metadata=_rng(1.0, 1000.0, doc="3D view update rate"))
     viewer_rate_hz: float = field(default=50.0, metadata=_rng(1.0, 1000.0, doc=(
-        "live viewer: scalar samples per second it gets (telemetry.rrd keeps every period)")))
+        "live viewer: scalar samples per second it gets")))
+    record_rate_hz: float = field(default=100.0, metadata=_rng(1.0, 100000.0, doc=(
+        "DIR/telemetry.rrd: scalar samples per second of the per-period signals (at or above the control rate: "
+        "every period; events, status, loop timing and the scene stay whole; trace.parquet keeps every "
+        "period, `maglev-bench export DIR --format rrd` makes a full-rate recording of it)")))
     viewer_linger_s: float = field(default=-1.0, metadata=_rng(-1.0, 86400.0, doc=(
         "`run`/`up --viewer serve`: keep serving this long after the bench stopped (-1: until Ctrl-C, 0: stop "
         "with it)")))

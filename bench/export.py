@@ -1,16 +1,23 @@
-"""``maglev-bench export DIR --format csv|parquet``: a run's trace (``DIR/trace.npz``) as a table.
+"""``maglev-bench export DIR --format csv|parquet|rrd``: a run's trace (``DIR/trace.parquet``) as a table,
+or as a full-rate Rerun recording.
 
 One row per control period; one column per signal, per magnet for the 20-magnet signals. Column names say
 the signal and its unit (SI; the project's suffixes: ``_s``, ``_m``, ``_rad``, ``_a``, ``_n``; ``_1`` for a
 dimensionless value; flags 0/1, the state as its code): ``t_s``, ``heave_m``, ``gap_L1_m`` .. ``gap_R10_m``
-(magnets 1-10 of the left side, then of the right side, as ``bench/trace.py`` indexes them 0-19).
-Parquet keeps each column's unit and meaning in its field metadata (``unit``, ``meaning``); CSV has one
-header row, floats written with 17 significant digits (they read back bit for bit), NaN as ``nan``.
+(magnets 1-10 of the left side, then of the right side, as ``bench/trace.py`` indexes them 0-19), the names
+trace.parquet uses (:mod:`bench.trace_file`). Parquet keeps each column's unit and meaning in its field
+metadata (``unit``, ``meaning``); CSV has one header row, floats written with 17 significant digits (they
+read back bit for bit), NaN as ``nan``. The export holds the trace's signals only, as plain columns (the
+run's own trace.parquet also holds the processes' rows, some stored as differences): ``DIR/trace.csv``,
+``DIR/trace-export.parquet``. ``rrd``: every period of every signal as ``DIR/telemetry-full.rrd`` (the
+run's telemetry.rrd keeps the scalars at ``telemetry.record_rate_hz``), with the run's events.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import json
 import math
 import os
 from collections.abc import Iterator
@@ -20,34 +27,15 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from bench.trace import N_MAGNETS
+from bench.trace_file import COLUMNS as SIGNALS
+from bench.trace_file import MAGNETS, TraceFileError, load_trace
 
-FORMATS = ("csv", "parquet")
-MAGNETS = [f"{'L' if k < 10 else 'R'}{k % 10 + 1}" for k in range(N_MAGNETS)]
+FORMATS = ("csv", "parquet", "rrd")
+DEFAULT_NAMES = {"csv": "trace.csv", "parquet": "trace-export.parquet", "rrd": "telemetry-full.rrd"}
+__all__ = ["COLUMNS", "FORMATS", "MAGNETS", "ExportError", "columns", "export", "read_back"]
 
-# trace.npz key -> (column name before the unit, unit suffix, meaning)
-COLUMNS: dict[str, tuple[str, str, str]] = {
-    "t": ("t", "s", "bench time"),
-    "x_cg": ("x_cg", "m", "true tray-centre travel position"),
-    "z": ("heave", "m", "true heave (0 = nominal gap)"),
-    "roll": ("roll", "rad", "true roll p"),
-    "pitch": ("pitch", "rad", "true pitch q"),
-    "z_hat": ("heave_estimate", "m", "Kalman-filter heave estimate"),
-    "roll_hat": ("roll_estimate", "rad", "Kalman-filter roll estimate"),
-    "pitch_hat": ("pitch_estimate", "rad", "Kalman-filter pitch estimate"),
-    "z_ref": ("heave_reference", "m", "heave reference"),
-    "gap": ("gap", "m", "true gap under the magnet (NaN where uncovered)"),
-    "gap_meas": ("gap_sensor", "m", "gap-sensor reading (NaN where invalid)"),
-    "current": ("current", "a", "actual coil current"),
-    "current_cmd": ("current_setpoint", "a", "commanded coil current"),
-    "force": ("force", "n", "magnet force on the tray"),
-    "active": ("active", "1", "magnet in the controller's active set (0/1)"),
-    "virt_f": ("virtual_force", "n", "virtual input F (total lift)"),
-    "virt_fq": ("virtual_pitch_force", "n", "virtual input F_q (pitch pair)"),
-    "virt_alpha": ("virtual_roll_split", "1", "virtual input alpha (roll split)"),
-    "state": ("state", "code", "controller state (0 IDLE, 1 LIFTING, 2 LEVITATING, 3 TRAVELLING, 4 LANDING, "
-                              "5 FAULT)"),
-}
+# Trace field -> (column name before the unit, unit suffix, meaning)
+COLUMNS: dict[str, tuple[str, str, str]] = {k: (s.name, s.unit, s.meaning) for k, s in SIGNALS.items()}
 
 
 class ExportError(ValueError):
@@ -58,7 +46,7 @@ def columns(trace: dict[str, npt.NDArray[Any]]) -> Iterator[tuple[str, str, str,
     """(column name, unit, meaning, values) for every signal of a trace, magnets expanded."""
     missing = sorted(set(COLUMNS) - set(trace))
     if missing:
-        raise ExportError(f"trace.npz lacks {', '.join(missing)}: expected every signal of bench/trace.py")
+        raise ExportError(f"the trace lacks {', '.join(missing)}: expected every signal of bench/trace.py")
     for key, (name, unit, meaning) in COLUMNS.items():
         values = trace[key]
         if values.ndim == 2:
@@ -68,17 +56,12 @@ def columns(trace: dict[str, npt.NDArray[Any]]) -> Iterator[tuple[str, str, str,
             yield f"{name}_{unit}", unit, meaning, values
 
 
-def load_trace(run_dir: Path) -> dict[str, npt.NDArray[Any]]:
-    path = run_dir / "trace.npz"
-    if not run_dir.is_dir():
-        raise ExportError(f"{run_dir}: not a directory (expected a run directory holding trace.npz)")
-    if not path.is_file():
-        raise ExportError(f"{run_dir}: no trace.npz in it (expected the directory of a finished run)")
+def _trace_arrays(run_dir: Path) -> dict[str, npt.NDArray[Any]]:
     try:
-        with np.load(path) as npz:
-            return {k: npz[k] for k in npz.files}
-    except (OSError, ValueError) as exc:
-        raise ExportError(f"{path}: not a readable trace ({exc})") from None
+        tr = load_trace(run_dir)
+    except TraceFileError as exc:
+        raise ExportError(str(exc)) from None
+    return {k: v for k, v in vars(tr).items() if isinstance(v, np.ndarray)}
 
 
 def _cell(v: Any) -> str:
@@ -95,15 +78,18 @@ def export(run_dir: Path, fmt: str, output: Path | None = None) -> Path:
     written then: the table goes to a temporary name first and is renamed when complete)."""
     if fmt not in FORMATS:
         raise ExportError(f"format {fmt!r}: expected one of {', '.join(FORMATS)}")
-    cols = list(columns(load_trace(run_dir)))
-    out = output if output is not None else run_dir / f"trace.{fmt}"
+    arrays = _trace_arrays(run_dir)
+    cols = list(columns(arrays))
+    out = output if output is not None else run_dir / DEFAULT_NAMES[fmt]
     if out.exists():
         raise ExportError(f"{out} exists: expected a new file (nothing written; -o names another)")
     if not out.parent.is_dir():
         raise ExportError(f"{out.parent}: no such directory")
     tmp = out.with_name(f".{out.name}.partial")
     try:
-        if fmt == "csv":
+        if fmt == "rrd":
+            _write_rrd(run_dir, tmp, arrays)
+        elif fmt == "csv":
             with tmp.open("w", newline="") as f:
                 w = csv.writer(f)
                 w.writerow([c[0] for c in cols])
@@ -122,6 +108,31 @@ def export(run_dir: Path, fmt: str, output: Path | None = None) -> Path:
         tmp.unlink(missing_ok=True)
         raise
     return out
+
+
+def _write_rrd(run_dir: Path, path: Path, arrays: dict[str, npt.NDArray[Any]]) -> None:
+    """Every period of the trace as the run's recording layout (bench.recorder.write_trace_recording), with
+    the run's configuration (record.json's bench_config) and events (events.json)."""
+    from bench.config import ConfigError, load_config
+    from bench.recorder import write_trace_recording
+    from bench.telemetry_schema import trace_batches
+    from bench.trace import Trace
+
+    raw: dict[str, Any] = {}
+    with contextlib.suppress(OSError, ValueError, AttributeError):
+        raw = json.loads((run_dir / "record.json").read_text()).get("metadata", {}).get("bench_config") or {}
+    try:
+        cfg = load_config(base=raw if isinstance(raw, dict) else None, check_environment=False)
+    except ConfigError:          # (a record of another version of the bench: the recording's defaults)
+        cfg = load_config(check_environment=False)
+    events: list[tuple[float, str]] = []
+    with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
+        events = [(float(e["t_s"]), str(e["event"])) for e in json.loads((run_dir / "events.json").read_text())]
+    n = int(arrays["t"].shape[0])
+    trace = Trace(**arrays, length=n)
+    if n < 2:
+        raise ExportError(f"{run_dir}: the trace holds {n} period(s); expected at least 2 for a recording")
+    write_trace_recording(path, cfg, trace_batches(trace), events, recording_id=run_dir.name, full_rate=True)
 
 
 def read_back(path: Path) -> dict[str, npt.NDArray[Any]]:

@@ -46,7 +46,7 @@ from bench.errors import BenchProcessError as BenchProcessError
 from bench.errors import BenchRefused as BenchRefused
 from bench.errors import BenchStartError as BenchStartError
 from bench.errors import DiskFullError as DiskFullError
-from bench.framelog import merge_into_candump
+from bench.framelog import BLF_NAME, CANDUMP_NAME, finish_bus_log
 from bench.hosts.controller_process import ControllerLoop
 from bench.hosts.plant_process import EmulatorHost
 from bench.params import bus_config
@@ -110,7 +110,8 @@ def low_water_bytes(cfg: BenchConfig) -> int:
     supervisor aborts the procedure (DiskFullError) so that the tray lands while that still fits."""
     return landing_room_bytes(rate_hz=cfg.control.rate_hz, landing_s=cfg.controller.lift_duration_s + 2.0,
                               plant_rows=cfg.level == "sil",
-                              telemetry_record=cfg.telemetry.enabled and cfg.telemetry.record)
+                              telemetry_record=cfg.telemetry.enabled and cfg.telemetry.record,
+                              record_rate_hz=cfg.telemetry.record_rate_hz)
 
 
 class CanBench:
@@ -335,11 +336,12 @@ class CanBench:
         if self.disk_full is not None or self.write_errors:
             self._count_lost_rows()
         if self.node.close_log():
+            target = self.out_dir / (BLF_NAME if self.cfg.bus.log == "blf" else CANDUMP_NAME)
             try:
-                merge_into_candump(self.out_dir / "can.log", self.out_dir / "frames.bin")
+                finish_bus_log(self.out_dir, self.cfg.bus.log)
             except OSError as exc:   # both files stay as they were: the frames are all in them
-                self.write_errors.append(describe_write_error(self.out_dir / "can.log", exc)
-                                         + "; the per-period frames stay in frames.bin")
+                self.write_errors.append(describe_write_error(target, exc)
+                                         + "; the frames stay in can.log and frames.bin")
 
     def _count_lost_rows(self) -> None:
         """After a full disk: the periods each process ran but could not write (its loop went on)."""

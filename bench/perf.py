@@ -27,8 +27,8 @@ import numpy as np
 
 from bench.config import load_config
 from bench.mil import MilBench
-from bench.records import CONTROLLER_ROW, PLANT_ROW, read_rows
 from bench.runner import format_table, run_procedure
+from bench.trace_file import load_trace, run_rows
 from procedures import PROCEDURES, get_procedure
 
 COMPONENTS = {
@@ -72,7 +72,7 @@ def measure(name: str, repeats: int, level: str = "mil") -> Measured:
             result = run_procedure(name, Path(tmp) / "run", overrides=LEVELS[level], progress=False, figures=False)
             wall, cpu_s = time.perf_counter() - t0, time.process_time() - c0
             if level != "mil":
-                rows = read_rows(result.out_dir / "controller.bin", CONTROLLER_ROW)
+                rows = run_rows(result.out_dir, "controller")
                 cpu = tuple(float(np.median(rows["cpu_s"][:, k])) * 1e3 for k in range(3))
                 lat = rows["latency_s"][np.isfinite(rows["latency_s"])] * 1e3
                 latency = (float(np.percentile(lat, 50)), float(np.percentile(lat, 99)))
@@ -117,8 +117,7 @@ def run_command(name: str, out: Path, *, figures: bool, sets: Sequence[str] = ()
     cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
     if done.returncode not in (0, 1):
         raise RuntimeError(f"{' '.join(argv)}: exit {done.returncode}: {done.stderr[-2000:]}")
-    with np.load(out / "trace.npz") as z:
-        return wall, cpu, float(np.nanmax(z["t"]))
+    return wall, cpu, float(np.nanmax(load_trace(out).t))
 
 
 def measure_command(name: str, repeats: int) -> CommandMeasured:
@@ -177,8 +176,8 @@ def measure_realtime_once(rate_hz: float, telemetry: bool, hold_s: float, extra:
     with tempfile.TemporaryDirectory() as tmp:
         result = run_procedure("levitation", Path(tmp) / "run", overrides=overrides, progress=False, figures=False)
         steal = steal_seconds() - steal0
-        rows = read_rows(result.out_dir / "controller.bin", CONTROLLER_ROW)
-        plant_rows = read_rows(result.out_dir / "plant.bin", PLANT_ROW)
+        rows = run_rows(result.out_dir, "controller")
+        plant_rows = run_rows(result.out_dir, "plant")
         cpu_files = {name: json.loads(p.read_text()) for name in ("controller", "plant")
                      if (p := result.out_dir / f"{name}_cpu.json").exists()}
         overrun_file = result.out_dir / "plant_overruns.json"

@@ -22,9 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.records import CONTROLLER_ROW, read_rows
 from bench.runner import format_table, run_procedure
 from bench.telemetry import free_port
+from bench.trace_file import run_rows
 
 SETUPS = {
     "off": ["telemetry.enabled=false"],
@@ -62,7 +62,7 @@ def measure_once(setup: str, hold_s: float, clock: str) -> dict[str, float]:
             "level=sil", "bus.interface=remote", f"bus.clock={clock}", f"levitation.hold_s={hold_s}",
             "telemetry.listen_port=0", *extra])
         wall = time.perf_counter() - t0
-        rows = read_rows(result.out_dir / "controller.bin", CONTROLLER_ROW)
+        rows = run_rows(result.out_dir, "controller")
         stage_us = rows["cpu_s"].sum(axis=1) * 1e6
         values = {
             "controller CPU us/period": _cpu_per_period_us(result.out_dir, "controller"),

@@ -54,6 +54,7 @@ from bench.trace import N_MAGNETS
 from controller.statemachine import State
 
 FLUSH_S = 0.25
+FILE_CHUNK_ROWS = 1000
 LIVE_FLUSH_S = 2.0
 LIVE_WINDOW_S = 30.0      # the live viewer's plots: the last 30 s of bench time
 TIMELINE = "bench_time"
@@ -342,6 +343,13 @@ def layout_of(cfg: BenchConfig) -> RecorderLayout:
     return layout
 
 
+#: Topics telemetry.record_rate_hz decimates keeping every peak: the loop's timing (an overrun is one period;
+#: each recorded sample is the maximum over its interval).
+PEAK_TOPICS = frozenset({"controller/timing", "controller/loop"})
+#: Step signals: every change is kept (with the row before it), whatever the rate.
+STEP_TOPICS = frozenset({"controller/state", "controller/active"})
+
+
 class RerunRecording:
     """One run's Rerun recording: the file sink (every sample), plus an optional live viewer.
 
@@ -349,13 +357,28 @@ class RerunRecording:
     viewer shows one recording) with the scalars decimated to ``telemetry.viewer_rate_hz`` (the first
     sample of each 1/rate interval of bench time) and the 3D scene, events and node status as recorded:
     a viewer that ingests every 1 kHz period of 170 series falls minutes behind (see
-    ``tests/perf_liveview.py``), one that gets 50 of them a second keeps up. ``telemetry.rrd`` keeps every
-    period. ``layout``: the rig's topics, entities and blueprint (default: the tray's)."""
+    ``tests/perf_liveview.py``), one that gets 50 of them a second keeps up. ``telemetry.rrd`` keeps the
+    scalars at ``telemetry.record_rate_hz`` (100 Hz by default, on the same grid of bench time; every period
+    when it is at or above the control rate, or with ``full_rate``): trace.parquet is the run's full-rate
+    copy of them. The loop's timing keeps each interval's peak (:data:`PEAK_TOPICS`), the state and the
+    active set every change (:data:`STEP_TOPICS`); the events, the nodes' status and the scene are recorded
+    whole. ``layout``: the rig's topics, entities and blueprint (default:
+    the tray's)."""
 
     def __init__(self, path: Path, cfg: BenchConfig, *, recording_id: str, viewer: str = "none",
                  viewer_url: str = "", viewer_port: int = 9876, web_viewer_port: int = 9090,
-                 layout: RecorderLayout | None = None) -> None:
+                 layout: RecorderLayout | None = None, full_rate: bool = False) -> None:
         self.path = path
+        rate = cfg.telemetry.record_rate_hz
+        #: scalar samples per second in the file (None: every period)
+        self.record_rate_hz: float | None = None if full_rate or rate >= cfg.control.rate_hz else rate
+        self._record_every_s = None if self.record_rate_hz is None else 1.0 / self.record_rate_hz
+        self._record_next_s: dict[str, float] = {}
+        self._file_pending: dict[str, list[FloatMatrix]] = {}
+        self._last_step: dict[str, FloatMatrix] = {}
+        #: rows of a topic held before they go to the file as one chunk (about a second of bench time at
+        #: the control rate, 10 s at 100 Hz; a recorder killed loses those, trace.parquet has them)
+        self.file_chunk_rows = FILE_CHUNK_ROWS
         self.layout = layout if layout is not None else TRAY_LAYOUT
         self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
         self.rec.set_sinks(rr.FileSink(str(path)))
@@ -390,6 +413,41 @@ class RerunRecording:
         if self.live is not None:
             self._static(self.live, cfg)
             self.live.send_blueprint(self.layout.blueprint(LIVE_WINDOW_S))
+
+    def _decimated(self, topic: str, m: FloatMatrix, every_s: float) -> FloatMatrix:
+        """The rows of a batch the file keeps at ``record_rate_hz``: the first of each interval (as the live
+        viewer's); for :data:`PEAK_TOPICS` each interval's maximum of every column (at the time of its first
+        row: an overrun or a late command still shows); for :data:`STEP_TOPICS` also every change and the
+        row before it (the steps drawn where they happened)."""
+        if topic in PEAK_TOPICS:
+            slot = np.floor(m[:, 0] / every_s + 1e-6)
+            starts = np.flatnonzero(np.concatenate([[True], slot[1:] != slot[:-1]]))
+            peaks = np.fmax.reduceat(m, starts, axis=0)       # (NaN only where the interval has no value)
+            peaks[:, 0] = m[starts, 0]
+            return peaks
+        pick = _decimate(m[:, 0], self._record_next_s.get(topic, 0.0), every_s)
+        if pick.size:
+            self._record_next_s[topic] = _next_slot(float(m[pick[-1], 0]), every_s)
+        if topic in STEP_TOPICS:
+            prev = self._last_step.get(topic)
+            values = m[:, 1:]
+            before = np.vstack([values[:1] if prev is None else prev[None, :], values[:-1]])
+            changed = np.flatnonzero(np.any((values != before) & ~(np.isnan(values) & np.isnan(before)), axis=1))
+            pick = np.union1d(pick, np.union1d(changed, changed[changed > 0] - 1)).astype(np.intp)
+            self._last_step[topic] = values[-1].copy()
+        return m[pick]
+
+    def _flush_file(self, topic: str) -> None:
+        """The rows of ``topic`` held for the file, sent as one chunk per entity (Rerun's per-chunk overhead,
+        about a kilobyte, is what a 100 Hz recording would otherwise be made of)."""
+        pending = self._file_pending.pop(topic, [])
+        if pending:
+            self._send_scalars(self.rec, self.layout.entities[topic], np.concatenate(pending), self.samples)
+
+    def flush_file(self) -> None:
+        """Everything held for the file, sent (at the end, or before a reader needs it)."""
+        for topic in list(self._file_pending):
+            self._flush_file(topic)
 
     def _streams(self) -> list[rr.RecordingStream]:
         return [self.rec] if self.live is None else [self.rec, self.live]
@@ -431,7 +489,12 @@ class RerunRecording:
         ents = self.layout.entities.get(topic)
         if ents is None or m.shape[0] == 0:
             return
-        self._send_scalars(self.rec, ents, m, self.samples)
+        m_file = m if self._record_every_s is None else self._decimated(topic, m, self._record_every_s)
+        if m_file.shape[0]:
+            pending = self._file_pending.setdefault(topic, [])
+            pending.append(m_file)
+            if sum(p.shape[0] for p in pending) >= self.file_chunk_rows:
+                self._flush_file(topic)
         if self.live is not None:
             pick = _decimate(m[:, 0], self._live_next_s.get(topic, 0.0), self._live_every_s)
             if pick.size:
@@ -518,6 +581,8 @@ class RerunRecording:
     def close(self, keep_viewer: bool = False) -> None:
         """Flush and close the file and the live stream (and the viewer this recording started for
         ``serve``; a spawned native window stays open for the operator with ``keep_viewer``)."""
+        with contextlib.suppress(Exception):
+            self.flush_file()
         with contextlib.suppress(Exception):
             self.rec.flush()
         with contextlib.suppress(Exception):
@@ -685,10 +750,12 @@ def _current_colors(current_a: FloatMatrix, max_a: float = 8.0) -> npt.NDArray[n
 
 
 def write_trace_recording(path: Path, cfg: BenchConfig, batches: Mapping[str, FloatMatrix],
-                          events: Sequence[tuple[float, str]], recording_id: str) -> dict[str, int]:
-    """``mil``: the run's trace as the same recording (no processes, so no live plane); returns the sample
-    count per entity."""
-    rec = RerunRecording(path, cfg, recording_id=recording_id)
+                          events: Sequence[tuple[float, str]], recording_id: str,
+                          full_rate: bool = False) -> dict[str, int]:
+    """``mil``: the run's trace as the same recording (no processes, so no live plane; the scalars at
+    ``telemetry.record_rate_hz``, or every period with ``full_rate``: ``maglev-bench export --format rrd``);
+    returns the sample count per entity."""
+    rec = RerunRecording(path, cfg, recording_id=recording_id, full_rate=full_rate)
     try:
         for topic, m in batches.items():
             rec.batch(topic, m)
@@ -754,7 +821,8 @@ class Recorder:
         missing = [p for p in publishers if p not in self.eos]
         self._finish.set()
         self._finished.wait(10.0)
-        return True, encode_json({"ok": True, "samples": self.recording.samples, "missing_eos": missing,
+        return True, encode_json({"ok": True, "samples": self.recording.samples,
+                                  "record_rate_hz": self.recording.record_rate_hz, "missing_eos": missing,
                                   "bad_payloads": self.bad_payloads, "path": str(self.recording.path)})
 
     def run(self, stop: StopFlag) -> None:

@@ -5,7 +5,7 @@
   crash) sees every complete row written so far; a torn last row is ignored. A failed write (a full disk)
   never stops the writer's loop: the file is cut back to its last whole row, the rows are counted as lost
   (:class:`Appender`), and later rows are written once there is room again.
-- **Whole files** (record.json, junit.xml, events.json, trace.npz, recording.json, ...) are written by
+- **Whole files** (record.json, junit.xml, events.json, trace.parquet, recording.json, ...) are written by
   :func:`atomic_write` only: a temporary file beside the target, fsync, rename, fsync of the directory, so
   a reader sees the old file or the new one, never a torn one, whatever kills the writer.
 - **The run directory** is claimed atomically (:func:`claim_run_dir`: ``mkdir``, then an ``O_EXCL``
@@ -396,9 +396,16 @@ class SpaceEstimate:
         return ", ".join(f"{name} {size / 1e6:.1f} MB" for name, size in parts if size >= 50_000)
 
 
-#: Measured bytes per control period of the Rerun recording (``python -m bench.space_bench``): the live
-#: plane at the CAN levels (loop timing, node status, position), the trace's batches at mil.
-RRD_BYTES_PER_PERIOD = {"mil": 650, "sil": 900, "hil": 900}
+#: Measured bytes per control period of the Rerun recording (``python -m bench.space_bench``) when it keeps
+#: every period (telemetry.record_rate_hz at or above the control rate): the live plane at the CAN levels, the
+#: trace's batches at mil; and what it holds whatever the rate (the scene at scene_rate_hz, the events, the
+#: nodes' status). At a record rate r below the control rate f the scalars take r/f of the difference.
+RRD_BYTES_PER_PERIOD = {"mil": 470, "sil": 760, "hil": 760}
+RRD_FIXED_BYTES_PER_PERIOD = 25
+#: Measured bytes per control period of trace.parquet (bench.trace_file: zstd, lossless; at the CAN levels
+#: with every field of the journals), the 45 s eccentric-load run: 216 at mil, 237 at sil (hil, not measured
+#: here: as sil).
+PARQUET_BYTES_PER_PERIOD = {"mil": 230, "sil": 250, "hil": 250}
 #: The figures (PNG) and the small files (logs, JSON, the final records beside the reserve), measured.
 FIGURES_BYTES = 1_200_000
 SMALL_FILES_BYTES = 300_000
@@ -409,19 +416,33 @@ SUPERVISED_CANLOG_BYTES_PER_S = 8_000
 PERIODIC_FRAME_BYTES = (4, 32, 32, 8, 48)      # data lengths, see drivers/tray.dbc (tested)
 CANDUMP_LINE_OVERHEAD = 35
 FRAME_RECORD_BYTES = 80                         # bench.framelog.FRAME_RECORD.size
+#: Measured bytes per control period of can.blf (python-can's BLFWriter, zlib): the five frames of a period,
+#: 79 for the 45 s eccentric-load run (the supervisor's frames included).
+BLF_BYTES_PER_PERIOD = 85
 SPACE_MARGIN = 1.1
 
 
 def estimate_run_bytes(*, level: str, rig: str, rate_hz: float, duration_s: float, figures: bool,
-                       telemetry_record: bool) -> SpaceEstimate:
+                       telemetry_record: bool, record_rate_hz: float | None = None,
+                       can_log: str = "blf") -> SpaceEstimate:
     """The run's expected size per artefact, as its rig estimates it (``bench.rigs.Rig.run_bytes``; by
-    default :func:`plain_run_bytes` with the rig's trace bytes per period)."""
+    default :func:`plain_run_bytes` with the rig's trace bytes per period). ``record_rate_hz``
+    (telemetry.record_rate_hz; None: every period) and ``can_log`` (bus.log) go to a hook that takes them."""
+    import inspect
+
     from bench.rigs import get_rig, hook
 
     r = get_rig(rig)
     if r.run_bytes is not None:
-        est: SpaceEstimate = hook(r.run_bytes)(level=level, rate_hz=rate_hz, duration_s=duration_s,
-                                               figures=figures, telemetry_record=telemetry_record)
+        fn = hook(r.run_bytes)
+        extra: dict[str, Any] = {}
+        params = inspect.signature(fn).parameters
+        if "record_rate_hz" in params:
+            extra["record_rate_hz"] = record_rate_hz
+        if "can_log" in params:
+            extra["can_log"] = can_log
+        est: SpaceEstimate = fn(level=level, rate_hz=rate_hz, duration_s=duration_s, figures=figures,
+                                telemetry_record=telemetry_record, **extra)
         return est
     return plain_run_bytes(rate_hz=rate_hz, duration_s=duration_s, figures=figures,
                            bytes_per_period=r.trace_bytes_per_period)
@@ -438,27 +459,49 @@ def plain_run_bytes(*, rate_hz: float, duration_s: float, figures: bool, bytes_p
     return SpaceEstimate(a, periods)
 
 
+def rrd_bytes_per_period(level: str, rate_hz: float, record_rate_hz: float | None) -> float:
+    """The Rerun recording's bytes per control period at ``record_rate_hz`` (None: every period)."""
+    full = RRD_BYTES_PER_PERIOD[level]
+    share = 1.0 if record_rate_hz is None else min(1.0, record_rate_hz / rate_hz)
+    return RRD_FIXED_BYTES_PER_PERIOD + (full - RRD_FIXED_BYTES_PER_PERIOD) * share
+
+
 def tray_run_bytes(*, level: str, rate_hz: float, duration_s: float, figures: bool,
-                   telemetry_record: bool) -> SpaceEstimate:
-    """The tray's run's expected size per artefact: periods = duration x rate, times the bytes each artefact
-    writes per period (rows: their dtype; trace.npz: the Trace row; can.log: the candump text of the
-    per-period frames, merged from frames.bin at the end, both on the disk then; the Rerun recording and
-    the figures as measured), plus the small files and the reserve."""
+                   telemetry_record: bool, record_rate_hz: float | None = None,
+                   can_log: str = "blf") -> SpaceEstimate:
+    """The tray's run's expected size per artefact at its peak: periods = duration x rate, times the bytes
+    each artefact writes per period. At the CAN levels that peak is the end of the run, when everything
+    exists at once: the journals (plant.bin, controller.bin: their dtype) and frames.bin (its records)
+    while trace.parquet (measured bytes per period) and the CAN log (can.blf: measured; can.log: the
+    candump text of the per-period frames) are written from them, before they are removed; the Rerun
+    recording at its rate and the figures as measured, plus the small files and the reserve. (``record_rate_hz``
+    None: the configuration's default, 100 Hz.)"""
     periods = math.ceil(duration_s * rate_hz) + 1
     a: dict[str, int] = {"small files + reserve": SMALL_FILES_BYTES + RESERVE_BYTES}
     if figures:
         a["figures"] = FIGURES_BYTES
-    a["trace.npz"] = periods * trace_row_bytes() + 10_000
+    a["trace.parquet"] = periods * PARQUET_BYTES_PER_PERIOD.get(level, PARQUET_BYTES_PER_PERIOD["mil"]) + 10_000
     if telemetry_record and level in ("mil", "sil", "hil"):
-        a["telemetry.rrd"] = periods * RRD_BYTES_PER_PERIOD[level]
+        a["telemetry.rrd"] = int(periods * rrd_bytes_per_period(
+            level, rate_hz, DEFAULT_RECORD_RATE_HZ if record_rate_hz is None else record_rate_hz))
     if level in ("sil", "hil"):
         if level == "sil":
             a["plant.bin"] = periods * PLANT_ROW.itemsize
         a["controller.bin"] = periods * CONTROLLER_ROW.itemsize
         a["frames.bin"] = periods * FRAME_RECORD_BYTES * len(PERIODIC_FRAME_BYTES)
-        a["can.log"] = (periods * sum(CANDUMP_LINE_OVERHEAD + 2 * n for n in PERIODIC_FRAME_BYTES)
-                        + int(duration_s * SUPERVISED_CANLOG_BYTES_PER_S))
+        supervisor = int(duration_s * SUPERVISED_CANLOG_BYTES_PER_S)     # its candump text, merged at the end
+        if can_log == "candump":
+            a["can.log"] = periods * sum(CANDUMP_LINE_OVERHEAD + 2 * n for n in PERIODIC_FRAME_BYTES) + supervisor
+        elif can_log == "blf":
+            a["can.blf"] = periods * BLF_BYTES_PER_PERIOD
+            a["can.log (the supervisor's, until merged)"] = supervisor
+        else:
+            a["can.log (the supervisor's, until removed)"] = supervisor
     return SpaceEstimate(a, periods)
+
+
+#: telemetry.record_rate_hz's default (bench.config; here for the estimate without a configuration)
+DEFAULT_RECORD_RATE_HZ = 100.0
 
 
 def trace_row_bytes() -> int:
@@ -467,12 +510,13 @@ def trace_row_bytes() -> int:
     return sum(v.nbytes for v in vars(tr).values() if isinstance(v, np.ndarray))
 
 
-def landing_room_bytes(*, rate_hz: float, landing_s: float, plant_rows: bool, telemetry_record: bool) -> int:
+def landing_room_bytes(*, rate_hz: float, landing_s: float, plant_rows: bool, telemetry_record: bool,
+                       record_rate_hz: float | None = None) -> int:
     """What the processes of a CAN level write during a landing of ``landing_s`` (rows, frames, the
     recording) plus the small final files: the room the supervisor keeps (below it, it aborts)."""
     per_period = (CONTROLLER_ROW.itemsize + (PLANT_ROW.itemsize if plant_rows else 0)
                   + FRAME_RECORD_BYTES * len(PERIODIC_FRAME_BYTES)
-                  + (RRD_BYTES_PER_PERIOD["sil"] if telemetry_record else 0))
+                  + (rrd_bytes_per_period("sil", rate_hz, record_rate_hz) if telemetry_record else 0))
     return int(landing_s * rate_hz * per_period) + SMALL_FILES_BYTES
 
 

@@ -5,9 +5,10 @@ if the orchestrator dies (SIGKILL, a crash of the machine's session) it stays so
 no process of the run is left (the orchestrator and every process it registered in
 ``DIR/orchestrator.json``, by PID and start time), then writes what the run left as its final record:
 the per-period rows (``plant.bin``, ``controller.bin``: written incrementally, so everything up to the
-kill) as ``trace.npz``, the controller's events as ``events.json``, the frames merged into ``can.log``,
-and ``record.json`` with outcome ``KILLED``, the phases the provisional record holds, and what is known of
-the end (the last period, bench time and state each process recorded). At ``mil`` the signals lived in
+kill) as ``trace.parquet`` (every field of them: the journals are then removed, as the runner does,
+:func:`bench.trace_file.finalize_records`), the controller's events as ``events.json``, the frames merged
+into ``can.log``, and ``record.json`` with outcome ``KILLED``, the phases the provisional record holds, and
+what is known of the end (the last period, bench time and state each process recorded). At ``mil`` the signals lived in
 the orchestrator's memory: the record says that nothing of them remains.
 """
 
@@ -21,17 +22,13 @@ from pathlib import Path
 from typing import Any
 
 from bench.records import (
-    CONTROLLER_ROW,
     OWNER_NAME,
-    PLANT_ROW,
     atomic_write,
     atomic_write_json,
     describe_write_error,
-    merge_trace,
     process_alive,
     read_events,
     read_owner,
-    read_rows,
     release_reserve,
 )
 
@@ -103,8 +100,10 @@ def recover(run_dir: Path) -> Recovered:
     pid = owner.get("pid", provisional.get("orchestrator_pid", "?"))
     result = Recovered(run_dir, "KILLED", "")
 
-    plant = read_rows(run_dir / "plant.bin", PLANT_ROW)
-    ctrl = read_rows(run_dir / "controller.bin", CONTROLLER_ROW)
+    from bench.trace_file import TRACE_FILE, finalize_records, run_rows
+
+    # (the journals, or the rows trace.parquet holds if the run got as far as removing them)
+    plant, ctrl = run_rows(run_dir, "plant"), run_rows(run_dir, "controller")
     result.rows = {"plant.bin": int(plant.shape[0]), "controller.bin": int(ctrl.shape[0])}
     known = []
     if ctrl.shape[0]:
@@ -130,21 +129,18 @@ def recover(run_dir: Path) -> Recovered:
             result.write_errors.append(describe_write_error(run_dir / name, exc))
 
     if ctrl.shape[0]:
-        import numpy as np
-
-        trace = merge_trace(plant, ctrl, keep_plant_tail=True)
-        view = trace.view()
-        arrays: dict[str, Any] = {k: v for k, v in vars(view).items() if isinstance(v, np.ndarray)}
-        save("trace.npz", lambda: atomic_write(run_dir / "trace.npz", lambda f: np.savez(f, **arrays),
-                                               reserve=False))
+        level = str((record.get("metadata") or {}).get("level", owner.get("level", "?")))
+        save(TRACE_FILE, lambda: finalize_records(run_dir, meta={"level": level, "recovered": "yes"}))
     events = [*_controller_events(run_dir), (float(ctrl["t"][-1]) if ctrl.shape[0] else 0.0,
                                              f"orchestrator killed while {running!r} ran (recovered)")]
     save("events.json", lambda: atomic_write_json(run_dir / "events.json",
                                                   [{"t_s": round(t, 6), "event": e} for t, e in events], reserve=True))
     if (run_dir / "frames.bin").exists():
-        from bench.framelog import merge_into_candump
+        from bench.framelog import BLF_NAME, BUS_LOG_FORMATS, CANDUMP_NAME, finish_bus_log
 
-        save("can.log", lambda: merge_into_candump(run_dir / "can.log", run_dir / "frames.bin"))
+        bus = ((record.get("metadata") or {}).get("bench_config") or {}).get("bus") or {}
+        fmt = bus.get("log", "blf") if isinstance(bus, dict) and bus.get("log") in BUS_LOG_FORMATS else "blf"
+        save(BLF_NAME if fmt == "blf" else CANDUMP_NAME, lambda: finish_bus_log(run_dir, fmt))
     now_ms = int(time.time() * 1000)
     final = {**record, "outcome": "KILLED", "end_time_millis": now_ms,
              "outcome_details": [{"code": "KILLED", "description": result.description}],

@@ -1,19 +1,22 @@
 """Replay a recorded run's sensor frames into a fresh controller and compare its commands with the record.
 
-A regression check for controller changes: ``maglev-bench replay DIR/can.log`` reads the run's
+A regression check for controller changes: ``maglev-bench replay DIR/can.blf`` reads the run's
 configuration (``DIR/config.json``), walks the log in order, hands the controller the bench requests and
 moves exactly where they arrived between periods, and the samples of every SYNC period; each command it
 computes is compared with the COIL_CMD the recorded controller sent for that period.
 
-A log that holds fewer periods than the run recorded (``DIR/controller.bin`` beside it has one row per
-period the controller ran; without it, a log that does not end with the bench's STOP) is **partial**:
-its comparison says nothing about the periods it lacks, so it is reported as such, never as identical.
-A log that is not candump text, or a configuration that is not the run's JSON, is refused naming the line
+A log that holds fewer periods than the run recorded (``DIR/controller.bin`` beside it, or the rows
+``DIR/trace.parquet`` holds once the journal went, has one row per period the controller ran; without
+them, a log that does not end with the bench's STOP) is **partial**: its comparison says nothing about
+the periods it lacks, so it is reported as such, never as identical.
+The log is BLF (``DIR/can.blf``, ``bus.log = "blf"``, the default) or candump text (``DIR/can.log``). A log
+that is neither, or a configuration that is not the run's JSON, is refused naming the line
 or the position and what was expected.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -25,6 +28,7 @@ from can.io import CanutilsLogReader
 from bench.config import BenchConfig, ConfigError, load_config
 from bench.params import controller_params, plant_params
 from bench.records import CONTROLLER_ROW, read_rows
+from bench.trace_file import TRACE_FILE, TraceFileError, run_rows
 from controller.node import ControllerNode
 from controller.statemachine import TransitionError
 from controller.tray_controller import ControllerError, TrayController
@@ -59,6 +63,7 @@ class ReplayResult:
     expected_periods: int | None = None     # the periods the run recorded (controller.bin), if known
     stopped: bool = False                   # the log holds the bench's STOP (the end of a run)
     torn: bool = False                      # its last line has no end of line: the log was cut there
+    blf: bool = False                       # the log is BLF (torn: shorter than its header says)
 
     @property
     def partial(self) -> bool:
@@ -74,15 +79,16 @@ class ReplayResult:
         return self.compared > 0 and self.mismatches == 0 and not self.partial
 
     def describe_partial(self) -> str:
-        torn = "its last line is torn (no end of line): it was cut there; " if self.torn else ""
+        torn = ("" if not self.torn else "it is shorter than its BLF header says: it was cut there; " if self.blf
+                else "its last line is torn (no end of line): it was cut there; ")
         return torn + self._describe_periods()
 
     def _describe_periods(self) -> str:
         if self.expected_periods is not None:
             return (f"the log holds {self.periods} of the {self.expected_periods} periods the run recorded "
-                    f"(controller.bin): truncated or cut short")
-        return "the log does not end with the bench's STOP (and there is no controller.bin beside it to count the " \
-               "run's periods): it may be cut short"
+                    f"(its controller rows): truncated or cut short")
+        return "the log does not end with the bench's STOP (and there are no controller rows beside it to count " \
+               "the run's periods): it may be cut short"
 
 
 class _Lines:
@@ -113,7 +119,45 @@ class _Lines:
         self._file.close()
 
 
+def _blf_frames(path: Path, codec: TrayCodec, result: ReplayResult) -> Iterator[object]:
+    """The frames of a BLF log (bus.log = "blf"); one cut short (a container torn) counts as torn."""
+    import struct
+    import zlib
+
+    import can
+
+    try:
+        reader = can.BLFReader(str(path))
+    except can.io.blf.BLFParseError as exc:
+        raise ReplayError(f"{path}: not a BLF log ({exc}); expected DIR/can.blf as the bench writes it") from None
+    except OSError as exc:
+        raise ReplayError(f"cannot read {path}: {exc.strerror or exc}") from None
+    result.blf = True
+    with contextlib.suppress(OSError):
+        # (python-can's reader stops quietly at a cut container: the header's size says the file is short)
+        result.torn = path.stat().st_size < int(getattr(reader, "file_size", 0))
+    messages = iter(reader)
+    try:
+        while True:
+            try:
+                msg = next(messages)
+            except StopIteration:
+                return
+            except (struct.error, zlib.error, can.io.blf.BLFParseError, EOFError):
+                result.torn = True
+                return
+            try:
+                yield codec.decode(msg)
+            except FrameError:
+                result.undecodable += 1
+    finally:
+        reader.stop()
+
+
 def _frames(path: Path, codec: TrayCodec, result: ReplayResult) -> Iterator[object]:
+    if path.suffix.lower() == ".blf":
+        yield from _blf_frames(path, codec, result)
+        return
     try:
         lines = _Lines(path)
     except OSError as exc:
@@ -161,9 +205,9 @@ def _load_run_config(config_path: Path) -> BenchConfig:
 
 
 def replay(log_path: Path, config_path: Path | None = None) -> ReplayResult:
-    """Replay ``log_path`` (candump format) against a fresh controller built from the run's config."""
+    """Replay ``log_path`` (BLF or candump, by its suffix) against a fresh controller built from the run's config."""
     if not log_path.is_file():
-        raise ReplayError(f"{log_path} is not a file (expected DIR/can.log of a sil run)")
+        raise ReplayError(f"{log_path} is not a file (expected DIR/can.log or DIR/can.blf of a sil run)")
     config_path = config_path or log_path.with_name("config.json")
     if not config_path.is_file():
         raise ReplayError(f"{config_path} not found: the replay needs the run's configuration beside its log")
@@ -221,6 +265,9 @@ def replay(log_path: Path, config_path: Path | None = None) -> ReplayResult:
     rows = log_path.with_name("controller.bin")
     if rows.is_file():
         result.expected_periods = int(read_rows(rows, CONTROLLER_ROW).shape[0])
+    elif log_path.with_name(TRACE_FILE).is_file():      # (the journal went once trace.parquet held its rows)
+        with contextlib.suppress(TraceFileError):
+            result.expected_periods = int(run_rows(log_path.parent, "controller").shape[0])
     return result
 
 

@@ -1,7 +1,8 @@
 """Run one procedure: build the OpenHTF test, execute it on the configured bench, write the run directory.
 
-``DIR/record.json`` (OpenHTF's JSON record), ``DIR/junit.xml``, ``DIR/trace.npz`` (every per-period
-signal), ``DIR/events.json``, ``DIR/figures/*.png``, ``DIR/telemetry.rrd`` (the Rerun recording: from
+``DIR/record.json`` (OpenHTF's JSON record), ``DIR/junit.xml``, ``DIR/trace.parquet`` (every per-period
+signal, and at the CAN levels every field of the processes' rows: :mod:`bench.trace_file`),
+``DIR/events.json``, ``DIR/figures/*.png``, ``DIR/telemetry.rrd`` (the Rerun recording: from
 the live plane at the CAN levels, from the trace at mil) and ``DIR/report.html`` (:mod:`bench.report`:
 the verdict, the figures, the timeline, links to the rest).
 
@@ -28,9 +29,8 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any, TextIO
+from typing import Any, TextIO
 
-import numpy as np
 import openhtf as htf
 from openhtf.core.test_record import Outcome as HtfOutcome
 from openhtf.core.test_record import OutcomeDetails, TestRecord
@@ -57,6 +57,7 @@ from bench.rigs import Rig, RigError, get_rig
 from bench.rigs import hook as rig_hook
 from bench.stop_signal import note_from_handler
 from bench.trace import Trace
+from bench.trace_file import TRACE_FILE
 from procedures import Procedure, get_procedure
 from procedures.common import ProcedureError, make_loop_timing_phase, make_stability_phase
 from procedures.plug import DE_ENERGISED, BenchPlug, ConsoleOperator, OperatorPlug, make_plug
@@ -202,7 +203,8 @@ def run_procedure(name: str, out_dir: Path | str, *, config_path: str | None = N
     requested = check_out_path(out_dir)                     # RunDirError: nothing written
     check_room(requested, estimate_run_bytes(              # NoRoomError: nothing written
         level=cfg.level, rig=cfg.rig, rate_hz=cfg.control.rate_hz, duration_s=total_s, figures=figures,
-        telemetry_record=cfg.telemetry.enabled and cfg.telemetry.record),
+        telemetry_record=cfg.telemetry.enabled and cfg.telemetry.record,
+        record_rate_hz=cfg.telemetry.record_rate_hz, can_log=cfg.bus.log),
         keep_bytes=_keep_bytes(cfg))
     out = claim_run_dir(requested, {"procedure": name, "level": cfg.level})
     make_reserve(out)
@@ -264,11 +266,11 @@ def _execute(name: str, procedure: Procedure, cfg: BenchConfig, phases: list[Any
         """Teardown: the run's events and signals go to the run directory even if a phase failed."""
         rig_saver = getattr(bench, "save_timeline", None)
         if rig_saver is not None:      # a rig with its own trace layout (EMS)
-            save(out / "trace.npz", lambda: rig_saver(out, test))
+            save(out / "trace.npz", lambda: rig_saver(out, test))      # (the EMS rig's layout: tag -> design)
             return
         assert isinstance(bench, BenchPlug), type(bench)    # (the tray's plugs)
         saved_rows.append(bench.trace.length)
-        save(out / "trace.npz", lambda: _save_trace(out / "trace.npz", bench.trace))
+        save(out / TRACE_FILE, lambda: _save_trace(out, cfg, bench.trace))
         save(out / "events.json", lambda: _save_events(out / "events.json", bench.events))
         test.attach("events.json", json.dumps(bench.events), "application/json")
 
@@ -312,8 +314,12 @@ def _execute(name: str, procedure: Procedure, cfg: BenchConfig, phases: list[Any
         if plugs and saved_rows:
             # After the plug's tear-down (the processes stopped): whatever came after save_timeline too.
             save(out / "events.json", lambda: _save_events(out / "events.json", events))
-            if trace is not None and trace.length != saved_rows[-1]:
-                save(out / "trace.npz", lambda: _save_trace(out / "trace.npz", trace))
+            if cfg.level != "mil":
+                # The processes stopped: the journals' every row in trace.parquet, then the journals go
+                # (each only if the file read back reproduces it byte for byte; after a write error all stay).
+                save(out / TRACE_FILE, lambda: _finalize_journals(out, cfg, remove=not write_errors))
+            elif trace is not None and trace.length != saved_rows[-1]:
+                save(out / TRACE_FILE, lambda: _save_trace(out, cfg, trace))
         if cfg.level == "mil" and cfg.telemetry.enabled and cfg.telemetry.record and trace is not None \
                 and trace.length >= 2:
             # No processes at mil, so no live plane: the same recording, written from the trace.
@@ -570,18 +576,26 @@ class LandedOrNothingToLand:
         return "the tear-down did not have to de-energise a levitated tray"
 
 
-def _save_trace(path: Path, trace: Trace) -> None:
-    """Every per-period signal, uncompressed (about 1 MB per simulated second at 1 kHz). Deflate took
-    about 0.9 s for a 45 s procedure against 0.03 s (measured), more than a tenth of a MIL run; the
-    other records of a run (plant.bin, controller.bin, can.log) are uncompressed too."""
-    arrays: dict[str, Any] = {k: v for k, v in vars(trace).items() if isinstance(v, np.ndarray)}
+def _trace_meta(cfg: BenchConfig) -> dict[str, str]:
+    return {"level": cfg.level, "rate_hz": repr(cfg.control.rate_hz), "rig": cfg.rig}
 
-    def write(f: IO[bytes]) -> None:
-        np.savez(f, **arrays)
 
-    # (no space reserve: it is kept for the small final records; a trace that does not fit is named in the
-    # record, and the rows files it comes from remain)
-    atomic_write(path, write, reserve=False)
+def _save_trace(out: Path, cfg: BenchConfig, trace: Trace) -> None:
+    """``DIR/trace.parquet`` (bench.trace_file) at mil: the trace in memory. At the CAN levels nothing yet:
+    the journals are the run's record until the processes stopped, then :func:`_finalize_journals` writes
+    the file from them (one copy on the disk at a time beside them, as the space estimate counts). No space
+    reserve: it is kept for the small final records; a trace that does not fit is named in the
+    record, and the journals it comes from remain."""
+    from bench.trace_file import Records, write_trace_file
+
+    if cfg.level == "mil":
+        write_trace_file(out / TRACE_FILE, Records(trace, meta=_trace_meta(cfg)))
+
+
+def _finalize_journals(out: Path, cfg: BenchConfig, *, remove: bool) -> None:
+    from bench.trace_file import finalize_records
+
+    finalize_records(out, meta=_trace_meta(cfg), remove=remove)
 
 
 def measurement_rows(record: TestRecord) -> list[tuple[str, str, str, str, str]]:

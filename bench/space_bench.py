@@ -3,12 +3,12 @@ record costs.
 
     python -m bench.space_bench [--procedure NAME ...] [--level mil|sil ...] [--out DIR]
 
-For each procedure and level: one run (figures on, as `maglev-bench run` does by default), then per
-artefact the estimate (:func:`bench.records.estimate_run_bytes`) beside the size on the disk at the end
-(``frames.bin`` is merged into can.log and removed when the bench stops: its estimate is part of the peak,
-not of the end), the whole directory, and the wall time of each provisional ``record.json`` write (at
-start-up, at each phase start and end, every 2 s between; temporary file, fsync, rename, fsync of the
-directory).
+For each procedure and level: one run (figures on, as `maglev-bench run` does by default), then per artefact
+the estimate (:func:`bench.records.estimate_run_bytes`) beside the size on the disk at the end
+(``frames.bin`` is merged into the CAN log and the journals into trace.parquet, then removed, when the bench
+stops: their estimates are part of the peak, not of the end), the whole directory, and the wall time of each
+provisional ``record.json`` write (at start-up, at each phase start and end, every 2 s between; temporary
+file, fsync, rename, fsync of the directory).
 """
 
 from __future__ import annotations
@@ -36,7 +36,8 @@ def measure(procedure: str, level: str, root: Path) -> None:
     cfg = load_config(overrides=[f"level={level}"], base=dict(proc.defaults))
     est = estimate_run_bytes(level=cfg.level, rig=cfg.rig, rate_hz=cfg.control.rate_hz,
                              duration_s=proc.duration_s(cfg), figures=True,
-                             telemetry_record=cfg.telemetry.enabled and cfg.telemetry.record)
+                             telemetry_record=cfg.telemetry.enabled and cfg.telemetry.record,
+                             record_rate_hz=cfg.telemetry.record_rate_hz, can_log=cfg.bus.log)
     res = run_procedure(procedure, root / f"{procedure}-{level}", overrides=[f"level={level}"], progress=False)
     out = res.out_dir
     total = _size(out)
@@ -48,7 +49,8 @@ def measure(procedure: str, level: str, root: Path) -> None:
         actual = _size(out / name) if name not in ("small files + reserve",) else None
         if actual is not None:
             small -= actual
-        shown = "(merged)" if name == "frames.bin" else ("" if actual is None else f"{actual / 1e6:.3f}")
+        merged = name in ("frames.bin", "plant.bin", "controller.bin") or name.startswith("can.log (")
+        shown = "(merged)" if merged and not actual else ("" if actual is None else f"{actual / 1e6:.3f}")
         print(f"  {name:<24} {size / 1e6:>12.3f} {shown:>10}")
     print(f"  {'the other files':<24} {'':>12} {small / 1e6:>10.3f}")
     writes = [s for _, s in res.provisional_writes]

@@ -71,6 +71,24 @@ def _write(name: str, data: bytes, *, with_config: bool = True) -> Setup:
     return setup
 
 
+def _blf_run(*, cut: bool) -> Setup:
+    """The reference run's log as BLF (bench.framelog.write_blf, as bus.log = "blf" writes it), its rows and
+    config; ``cut``: the file's first half only (a copy that stopped)."""
+    def setup(ws: Path, run: Path) -> None:
+        import can
+
+        from bench.framelog import write_blf
+
+        (ws / "r").mkdir()
+        write_blf(ws / "r" / "can.blf", list(can.LogReader(str(run / "can.log"))))
+        if cut:
+            data = (ws / "r" / "can.blf").read_bytes()
+            (ws / "r" / "can.blf").write_bytes(data[: len(data) // 2])
+        for name in ("config.json", "trace.parquet"):
+            shutil.copy(run / name, ws / "r" / name)
+    return setup
+
+
 def _half_log(name: str, data: bytes) -> bytes:
     """The first half of the log's lines (whole lines)."""
     return data[: data.index(b"\n", len(data) // 2) + 1] if name == "can.log" else data
@@ -158,11 +176,16 @@ CASES = [
     Case("replay-no-config", ("replay", "{ws}/r/can.log"), ("config.json not found", "needs the run's config"),
          setup=_write("can.log", b"(1.0) vcan0 010#00000000\n", with_config=False)),
     Case("replay-half", ("replay", "{ws}/r/can.log"), ("PARTIAL", "of the 5500 periods the run recorded"),
-         code=1, stream="stdout", setup=_copy_run("can.log", "config.json", "controller.bin", transform=_half_log)),
+         code=1, stream="stdout", setup=_copy_run("can.log", "config.json", "trace.parquet", transform=_half_log)),
     Case("replay-half-no-rows", ("replay", "{ws}/r/can.log"), ("PARTIAL", "does not end with the bench's STOP"),
          code=1, stream="stdout", setup=_copy_run("can.log", "config.json", transform=_half_log)),
     Case("replay-torn", ("replay", "{ws}/r/can.log"), ("PARTIAL", "its last line is torn", "of the 5500 periods"),
-         code=1, stream="stdout", setup=_copy_run("can.log", "config.json", "controller.bin", transform=_torn_log)),
+         code=1, stream="stdout", setup=_copy_run("can.log", "config.json", "trace.parquet", transform=_torn_log)),
+    Case("replay-blf-torn", ("replay", "{ws}/r/can.blf"), ("PARTIAL", "shorter than its BLF header says",
+                                                           "of the 5500 periods"),
+         code=1, stream="stdout", setup=_blf_run(cut=True)),
+    Case("replay-blf-garbage", ("replay", "{ws}/r/can.blf"), ("not a BLF log", "expected DIR/can.blf"),
+         setup=_write("can.blf", b"hello there" * 50)),
     Case("replay-garbage", ("replay", "{ws}/r/can.log"), ("line 2", "'hello there'", "expected '(timestamp) "
                                                           "channel ID#DATA"),
          setup=_write("can.log", b"(1.0) vcan0 010#00000000 R\nhello there\n")),
@@ -260,17 +283,19 @@ def reference_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
     res = run_procedure("levitation", tmp_path_factory.mktemp("ref") / "run", progress=False, figures=False,
                         overrides=["level=sil", "bus.interface=virtual", "telemetry.enabled=false",
-                                   "levitation.hold_s=0.5"])
-    assert res.outcome == "PASS" and (res.out_dir / "controller.bin").exists()
+                                   "levitation.hold_s=0.5", "bus.log=candump"])
+    # (the journals went once trace.parquet held their rows: replay counts the periods from it)
+    assert res.outcome == "PASS" and (res.out_dir / "trace.parquet").exists()
+    assert not (res.out_dir / "controller.bin").exists()
     return res.out_dir
 
 
 def test_bad_input_catalogue(tmp_path: Path, reference_run: Path) -> None:
     """Each case: its exit status, a message naming the value and what was expected, no traceback, and
     nothing written (its workspace and any tree it names unchanged; the run it would have made absent)."""
-    from bench.records import CONTROLLER_ROW, read_rows
+    from bench.trace_file import run_rows
 
-    periods = read_rows(reference_run / "controller.bin", CONTROLLER_ROW).shape[0]
+    periods = run_rows(reference_run, "controller").shape[0]
     assert periods == 5500, periods    # the replay-half case names it
     work = []
     for case in CASES:

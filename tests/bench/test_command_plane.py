@@ -16,8 +16,8 @@ from hypothesis import strategies as st
 from bench.command_plane import COMMANDS, BenchClient, CommandError, parse_command
 from bench.config import load_config
 from bench.orchestrator import CanBench
-from bench.records import CONTROLLER_ROW, PLANT_ROW, read_rows
 from bench.telemetry import CommandRefused, NoBench, port_free
+from bench.trace_file import run_rows
 
 
 def test_valid_commands_parse() -> None:
@@ -127,8 +127,8 @@ def test_commands_over_the_plane_drive_the_bench(bench: CanBench) -> None:
             assert client.status()["t_s"] == pytest.approx(2.5)
         finally:
             bench.commands.lock.release()
-    rows = read_rows(bench.out_dir / "controller.bin", CONTROLLER_ROW)
-    plant = read_rows(bench.out_dir / "plant.bin", PLANT_ROW)
+    rows = run_rows(bench.out_dir, "controller")
+    plant = run_rows(bench.out_dir, "plant")
     late = rows["t"] > 2.1
     assert np.isnan(rows["gap_meas"][late, 3]).all() and np.isfinite(rows["gap_meas"][late, 2]).all()
     assert np.isnan(plant["gap_sample"][plant["t"] > 2.1, 3]).all()

@@ -21,7 +21,8 @@ import numpy as np
 
 from bench.config import load_config
 from bench.orchestrator import low_water_bytes
-from bench.records import CONTROLLER_ROW, PLANT_ROW, SPACE_MARGIN, estimate_run_bytes, read_rows
+from bench.records import SPACE_MARGIN, estimate_run_bytes
+from bench.trace_file import run_rows
 from controller.statemachine import State
 from procedures import get_procedure
 from procedures.common import CONTROLLED_LANDING_SPEED_MM_S
@@ -165,8 +166,8 @@ def test_a_disk_filled_mid_run_at_sil_aborts_while_the_landing_still_fits(
     """Another writer leaves less than the low-water mark: the supervisor aborts, the tray lands under
     control (the plant's own rows show the touch-down), and every row of the run is in the record."""
     run, _, _ = _sil_fill(small_disk, lambda low_water: int(low_water * 0.8))
-    plant = read_rows(run / "plant.bin", PLANT_ROW)
-    ctrl = read_rows(run / "controller.bin", CONTROLLER_ROW)
+    plant = run_rows(run, "plant")
+    ctrl = run_rows(run, "controller")
     assert np.all(np.diff(plant["n"]) == 1) and np.all(np.diff(ctrl["n"]) == 1)     # nothing lost
     states = ctrl["state"][np.r_[0, np.flatnonzero(np.diff(ctrl["state"])) + 1]]
     assert [State(int(s)) for s in states[-3:]] == [State.LEVITATING, State.LANDING, State.IDLE]

@@ -22,9 +22,9 @@ import pytest
 from bench import dut_doc
 from bench.config import BenchConfig, ConfigError, load_config
 from bench.orchestrator import BenchStartError, CanBench
-from bench.records import CONTROLLER_ROW, PLANT_ROW, read_rows
 from bench.rt import apply_policy
 from bench.runner import RunResult, run_procedure
+from bench.trace_file import run_rows
 from drivers.hub import CanHub
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -91,7 +91,7 @@ def test_dut_levitates_and_lands_in_lockstep(tmp_path: Path) -> None:
     assert values["fault"] == "none" and values["landed"] is True
     assert values["deadline_misses"] == 0          # lockstep: every period answered
     # the bench's record of the DUT is the bus's: every period's COIL_CMD, the DUT's own states in order
-    ctrl = read_rows(res.out_dir / "controller.bin", CONTROLLER_ROW)
+    ctrl = run_rows(res.out_dir, "controller")
     assert np.all(np.diff(ctrl["n"]) == 1) and np.all(ctrl["missing"] == 0)
     states = [int(s) for i, s in enumerate(ctrl["state"]) if i == 0 or s != ctrl["state"][i - 1]]
     assert states == [0, 1, 2, 4, 0]               # IDLE LIFTING LEVITATING LANDING IDLE
@@ -119,7 +119,7 @@ def test_dut_levitates_and_lands_in_real_time(tmp_path: Path) -> None:
     assert values["fault"] == "none", values["fault"]        # it never stopped answering
     period_ms = 1e3 / load_config(overrides=SHORT).control.rate_hz
     assert abs(float(values["loop_period_p50_ms"]) - period_ms) < 0.1 * period_ms    # SYNC paced in real time
-    ctrl = read_rows(res.out_dir / "controller.bin", CONTROLLER_ROW)
+    ctrl = run_rows(res.out_dir, "controller")
     states = [int(s) for i, s in enumerate(ctrl["state"]) if i == 0 or s != ctrl["state"][i - 1]]
     assert states == [0, 1, 2, 4, 0], states                 # IDLE LIFTING LEVITATING LANDING IDLE, reported
     sync = cmd = 0
@@ -127,7 +127,7 @@ def test_dut_levitates_and_lands_in_real_time(tmp_path: Path) -> None:
         sync += " 010##" in line
         cmd += " 100##" in line
     assert cmd > 0.5 * sync, (cmd, sync)                     # the DUT answered (in time or late)
-    plant = read_rows(res.out_dir / "plant.bin", PLANT_ROW)
+    plant = run_rows(res.out_dir, "plant")
     z = plant["pose"][:, 0]
     assert float(np.max(z)) > float(z[0]) + 2e-3             # lifted off its pads (they hold it 5 mm low)
     assert abs(float(values["hover_gap_mm"]) - 5.0) < 1.0, values   # hovered near 5 mm (pads: 10, magnets: 0)
@@ -148,7 +148,7 @@ def test_dut_that_stops_mid_hover_is_caught_and_the_watchdogs_land_the_tray(tmp_
     t_lost = float(fault.split("bench time ")[1].split(" s")[0])
     assert die_s <= t_lost < die_s + 0.05
     assert "watchdogs" in str(values["teardown"]) and values["landed"] is False
-    plant = read_rows(res.out_dir / "plant.bin", PLANT_ROW)
+    plant = run_rows(res.out_dir, "plant")
     t, setpoint, z = plant["t"], plant["setpoint"], plant["pose"][:, 0]
     hovering = (t > die_s - 0.25) & (t < die_s)
     assert np.nanmax(setpoint[hovering]) > 1.0         # it was carrying the tray
@@ -158,7 +158,7 @@ def test_dut_that_stops_mid_hover_is_caught_and_the_watchdogs_land_the_tray(tmp_
     z_end = float(z[-1])
     assert z_end < float(np.mean(z[hovering])) - 4e-3, z_end            # dropped ~5 mm onto the pads
     assert abs(float(np.mean(z[-100:])) - z_end) < 1e-4                # and lies there
-    ctrl = read_rows(res.out_dir / "controller.bin", CONTROLLER_ROW)
+    ctrl = run_rows(res.out_dir, "controller")
     assert int(ctrl["state"][-1]) == 5                                   # FAULT: the bench's view from then on
     assert math.isnan(float(ctrl["current_cmd"][-1][0]))                 # no command came
 
@@ -172,7 +172,7 @@ def test_dut_that_heartbeats_but_stops_commanding_is_caught_in_lockstep(tmp_path
     fault = str(values["fault"])
     assert f"external controller {NAME!r} stopped answering" in fault
     assert "no COIL_CMD for 3 periods in a row" in fault and "its heartbeat still comes" in fault, fault
-    plant = read_rows(res.out_dir / "plant.bin", PLANT_ROW)
+    plant = run_rows(res.out_dir, "plant")
     assert np.all(plant["setpoint"][plant["t"] >= 2.0 + 0.03 + 1e-9] == 0.0)    # the watchdogs: coils off
 
 

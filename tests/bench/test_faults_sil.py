@@ -17,8 +17,8 @@ import pytest
 from bench.config import load_config
 from bench.orchestrator import WATCH_PERIOD_S, BenchProcessError, CanBench
 from bench.recorder import read_recording_counts
-from bench.records import CONTROLLER_ROW, PLANT_ROW, read_rows
 from bench.runner import run_procedure
+from bench.trace_file import run_rows
 
 DETECTION_LIMIT_S = 0.25   # WATCH_PERIOD_S = 20 ms polling, plus the load of a shared 2-core machine
 
@@ -55,8 +55,8 @@ def test_a_killed_process_is_noticed_and_the_record_stays_readable(tmp_path: Pat
             with pytest.raises(BenchProcessError, match=victim.replace("plant-emulator", "plant-emulator process")
                                .replace("hub", "hub process")):
                 bench.check_alive()
-    plant = read_rows(tmp_path / "plant.bin", PLANT_ROW)
-    ctrl = read_rows(tmp_path / "controller.bin", CONTROLLER_ROW)
+    plant = run_rows(tmp_path, "plant")
+    ctrl = run_rows(tmp_path, "controller")
     assert plant.shape[0] >= 1400 and ctrl.shape[0] >= 1400     # everything up to the crash (1.5 s)
     assert (plant["n"][1:] - plant["n"][:-1] == 1).all()
     counts = _rrd_counts(tmp_path / "telemetry.rrd")
@@ -84,7 +84,7 @@ def test_a_death_aborts_the_procedure_and_the_record_names_it(tmp_path: Path) ->
     record = json.loads((res.out_dir / "record.json").read_text())
     text = json.dumps(record["outcome_details"]) + json.dumps(record["phases"])
     assert "plant-emulator process" in text and "-9" in text
-    assert read_rows(res.out_dir / "controller.bin", CONTROLLER_ROW).shape[0] > 0
+    assert run_rows(res.out_dir, "controller").shape[0] > 0
 
 
 @pytest.mark.xdist_group("realtime")   # (wall-clock verdicts: tests/conftest.py REALTIME)
@@ -151,4 +151,4 @@ def test_a_recorder_death_still_leaves_recording_json_with_what_the_file_holds(t
     assert "recorder process" in recording["error"] and "telemetry.rrd ends there" in recording["error"]
     assert recording["samples"].get("plant/pose/heave_mm", 0) >= 1000, recording
     assert recording["samples"] == _rrd_counts(res.out_dir / "telemetry.rrd")
-    assert recording["rows"]["controller.bin"] == read_rows(res.out_dir / "controller.bin", CONTROLLER_ROW).shape[0]
+    assert recording["rows"]["controller.bin"] == run_rows(res.out_dir, "controller").shape[0]

@@ -15,7 +15,7 @@ import pytest
 
 from bench.config import load_config
 from bench.orchestrator import CanBench
-from bench.records import PLANT_ROW, read_rows
+from bench.trace_file import run_rows
 
 STOPPED_S = 0.2
 
@@ -41,7 +41,7 @@ def test_an_emulator_overrun_is_counted_and_the_policy_applied(tmp_path: Path, p
     # the overrun and the first after it. (Other steps between rows may be long too: a controller the
     # host did not schedule sends no SYNC while the plant runs on.)
     stop = next(o for o in report["first"] if o["gap_s"] >= STOPPED_S * 0.95)
-    t = read_rows(tmp_path / "plant.bin", PLANT_ROW)["t"]
+    t = run_rows(tmp_path, "plant")["t"]
     after = int(np.searchsorted(t, stop["t_s"] - 1e-6))   # (the report rounds to 1 us)
     assert 1 <= after < t.shape[0], (after, stop)
     step_s = float(t[after] - t[after - 1])

@@ -22,7 +22,8 @@ from pathlib import Path
 
 import pytest
 
-from bench.records import process_alive, read_owner
+from bench.records import CONTROLLER_ROW, PLANT_ROW, process_alive, read_owner, read_rows
+from bench.trace_file import run_rows
 
 SURVIVOR_WAIT_S = 10.0
 
@@ -116,6 +117,9 @@ def test_a_killed_orchestrator_leaves_no_process_and_a_record_that_says_so(tmp_p
         assert record["provisional"]["running"] == phase, record["provisional"]
         assert "if that process is gone the run was killed there" in record["outcome_details"][0]["description"]
 
+        journals = {n: read_rows(out / f"{n}.bin", dtype) for n, dtype in (("plant", PLANT_ROW),
+                                                                            ("controller", CONTROLLER_ROW))
+                    if (out / f"{n}.bin").exists()}
         rec = _recover(out)
         assert rec.returncode == 1 and "Traceback" not in rec.stderr, rec.stderr
         final = json.loads((out / "record.json").read_text())
@@ -125,7 +129,13 @@ def test_a_killed_orchestrator_leaves_no_process_and_a_record_that_says_so(tmp_p
         ET.parse(out / "junit.xml")
         if moment != "start-up":
             assert "the controller's last row: period" in description
-            assert (out / "trace.npz").exists() and not (out / "frames.bin").exists()
+            assert (out / "trace.parquet").exists() and not (out / "frames.bin").exists()
+            # a journal is removed only when trace.parquet holds its every row (read back byte for byte); one
+            # with rows the other process had not recorded (the kill cut them apart) stays
+            assert journals and "plant" in journals
+            assert not (out / "plant.bin").exists()
+            for n, rows in journals.items():
+                assert run_rows(out, n).tobytes() == rows.tobytes(), n
     finally:
         if proc.poll() is None:
             proc.kill()

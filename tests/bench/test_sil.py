@@ -20,9 +20,9 @@ import pytest
 
 from bench.config import load_config
 from bench.orchestrator import BenchProcessError, CanBench
-from bench.records import PLANT_ROW, read_rows
 from bench.replay import replay
 from bench.runner import RunResult, run_procedure
+from bench.trace_file import run_rows
 
 SHORT = ["levitation.hold_s=1.0"]
 TIMING = {"periods", "deadline_misses", "latency_under_one_period"}
@@ -111,7 +111,7 @@ def test_a_killed_controller_is_noticed_and_named(tmp_path: Path) -> None:
         levitated = bench.trace()
         assert levitated.length >= 2000 and abs(levitated.z[-1]) < 50e-6   # the record so far is readable, lifted
         bench.run_plant_without_controller(1.5)
-    plant = read_rows(tmp_path / "run" / "plant.bin", PLANT_ROW)
+    plant = run_rows(tmp_path / "run", "plant")
     # The coil drivers' watchdogs (10 ms, then 400 A/s) brought the currents to zero: the tray is on its pads.
     assert np.all(plant["current"][-1] < 1e-3)
     assert plant["pose"][-1, 0] == pytest.approx(-5.07e-3, abs=0.2e-3)

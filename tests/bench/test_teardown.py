@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.config import load_config
-from bench.records import CONTROLLER_ROW, PLANT_ROW, read_rows
+from bench.trace_file import run_rows
 from controller.statemachine import State
 from procedures.common import CONTROLLED_LANDING_SPEED_MM_S, pad_floor_z
 
@@ -68,7 +68,7 @@ def test_ctrl_c_at_sil_lands_the_tray_under_control_and_records_it(tmp_path: Pat
     assert teardown["measurements"]["teardown"]["measured_value"].startswith("landed under control")
 
     # The controller ran through a controlled landing (LANDING -> IDLE) and was stopped only then.
-    ctrl = read_rows(out / "controller.bin", CONTROLLER_ROW)
+    ctrl = run_rows(out, "controller")
     states = [State(int(s)) for s in ctrl["state"][np.r_[0, np.flatnonzero(np.diff(ctrl["state"])) + 1]]]
     assert states[-3:] == [State.LEVITATING, State.LANDING, State.IDLE], states
     t_landing = float(ctrl["t"][np.flatnonzero(ctrl["state"] == State.LANDING)[0]])
@@ -77,7 +77,7 @@ def test_ctrl_c_at_sil_lands_the_tray_under_control_and_records_it(tmp_path: Pat
 
     # The plant's truth: a touch-down at landing speed, not a drop (a fall of the 5 mm hover gap hits the
     # pads at sqrt(2 g h) = 313 mm/s), the tray on its pads and the coils off at the end.
-    plant = read_rows(out / "plant.bin", PLANT_ROW)
+    plant = run_rows(out, "plant")
     z = plant["pose"][:, 0]
     speed = touchdown_speed_mm_s(plant["t"], z, t_landing)
     assert speed <= CONTROLLED_LANDING_SPEED_MM_S < 0.1 * math.sqrt(2 * 9.81 * 5e-3) * 1e3, speed

@@ -21,8 +21,8 @@ import pytest
 import zenoh
 
 from bench.recorder import documented_entities, read_recording_counts
-from bench.records import CONTROLLER_ROW, PLANT_ROW, read_rows
 from bench.runner import RunResult, run_procedure
+from bench.trace_file import run_rows
 from procedures.plug import BenchPlug
 
 HOLD = ["levitation.hold_s=0.5", "telemetry.listen_port=0"]
@@ -86,8 +86,8 @@ def live(tmp_path_factory: pytest.TempPathFactory) -> tuple[RunResult, DocSubscr
 def test_an_independent_subscriber_receives_every_period(live: tuple[RunResult, DocSubscriber]) -> None:
     result, sub = live
     assert result.outcome == "PASS"
-    plant = read_rows(result.out_dir / "plant.bin", PLANT_ROW)
-    ctrl = read_rows(result.out_dir / "controller.bin", CONTROLLER_ROW)
+    plant = run_rows(result.out_dir, "plant")
+    ctrl = run_rows(result.out_dir, "controller")
     gaps = sub.matrix("plant/gap")
     assert gaps.shape == (plant.shape[0], 21)
     np.testing.assert_array_equal(gaps[:, 0], plant["t"])
@@ -128,7 +128,7 @@ def test_the_recording_holds_every_entity_with_every_sample(live: tuple[RunResul
     result, _ = live
     rrd = result.out_dir / "telemetry.rrd"
     counts = read_recording_counts(rrd)
-    n = read_rows(result.out_dir / "plant.bin", PLANT_ROW).shape[0]
+    n = run_rows(result.out_dir, "plant").shape[0]
     missing = set(documented_entities("sil")) - set(counts)
     assert not missing, f"entities missing from {rrd}: {sorted(missing)}"
     for path in documented_entities("sil"):
