@@ -54,7 +54,7 @@ from bench.trace import N_MAGNETS
 from controller.statemachine import State
 
 FLUSH_S = 0.25
-FILE_CHUNK_ROWS = 1000
+FILE_CHUNK_S = 2.0
 LIVE_FLUSH_S = 2.0
 LIVE_WINDOW_S = 30.0      # the live viewer's plots: the last 30 s of bench time
 TIMELINE = "bench_time"
@@ -376,9 +376,9 @@ class RerunRecording:
         self._record_next_s: dict[str, float] = {}
         self._file_pending: dict[str, list[FloatMatrix]] = {}
         self._last_step: dict[str, FloatMatrix] = {}
-        #: rows of a topic held before they go to the file as one chunk (about a second of bench time at
-        #: the control rate, 10 s at 100 Hz; a recorder killed loses those, trace.parquet has them)
-        self.file_chunk_rows = FILE_CHUNK_ROWS
+        #: bench time [s] of a topic's rows held before they go to the file as one chunk (a killed
+        #: recorder's file lacks at most that much; trace.parquet, or the journals, have it)
+        self.file_chunk_s = FILE_CHUNK_S
         self.layout = layout if layout is not None else TRAY_LAYOUT
         self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
         self.rec.set_sinks(rr.FileSink(str(path)))
@@ -493,7 +493,7 @@ class RerunRecording:
         if m_file.shape[0]:
             pending = self._file_pending.setdefault(topic, [])
             pending.append(m_file)
-            if sum(p.shape[0] for p in pending) >= self.file_chunk_rows:
+            if float(m_file[-1, 0]) - float(pending[0][0, 0]) >= self.file_chunk_s:
                 self._flush_file(topic)
         if self.live is not None:
             pick = _decimate(m[:, 0], self._live_next_s.get(topic, 0.0), self._live_every_s)

@@ -375,11 +375,12 @@ def load_trace(run_dir: Path) -> Trace:
             arrays = {k: z[k] for k in z.files if k != "length"}
     except (OSError, ValueError) as exc:
         raise TraceFileError(f"{path}: not a readable trace ({exc})") from None
-    n = int(np.isfinite(arrays["t"]).sum()) if "t" in arrays else 0
-    try:
-        return Trace(**{k: v[:n] for k, v in arrays.items()}, length=n)
-    except TypeError:
-        raise TraceFileError(f"{path}: not a trace of bench/trace.py (fields {sorted(arrays)})") from None
+    wanted = [f.name for f in fields(Trace) if f.name != "length"]
+    missing = [k for k in wanted if k not in arrays]
+    if missing:
+        raise TraceFileError(f"{path}: the trace lacks {', '.join(missing)}: expected every signal of bench/trace.py")
+    n = int(np.isfinite(arrays["t"]).sum())
+    return Trace(**{k: arrays[k][:n] for k in wanted}, length=n)
 
 
 def run_rows(run_dir: Path, which: str) -> npt.NDArray[np.void]:

@@ -190,12 +190,12 @@ def test_runs_that_disagree_exit_1_are_listed_and_keep_their_artefacts(disagree:
         assert r["rerun"] in res.stdout
         assert "expected FAIL, got PASS" in r["why"]
         assert r["kept"]
-        assert (Path(r["run_dir"]) / "trace.npz").exists()
+        assert (Path(r["run_dir"]) / "trace.parquet").exists()
         assert list((Path(r["run_dir"]) / "figures").glob("*.png"))
     for r in rows[:6]:
         assert not r["kept"]
         names = {p.name for p in Path(r["run_dir"]).iterdir()}
-        assert {"record.json", "junit.xml", "events.json"} <= names and "trace.npz" not in names
+        assert {"record.json", "junit.xml", "events.json"} <= names and "trace.parquet" not in names
     meta = json.loads((out / "campaign.json").read_text())
     assert meta["status"] == "complete" and meta["disagree"] == 2 and len(meta["plan"]) == N_RUNS
     assert len({r["worker"] for r in rows}) >= 2 and all(r["worker_run"] >= 1 for r in rows)

@@ -14,6 +14,7 @@ import pytest
 
 from bench.cli import main
 from bench.config import load_config
+from bench.trace_file import load_trace
 from controller.statemachine import State
 from procedures.common import CONTROLLED_LANDING_SPEED_MM_S, pad_floor_z
 
@@ -136,8 +137,8 @@ def test_ctrl_c_aborts_once_writes_the_record_and_exits(tmp_path: Path) -> None:
     assert record["outcome"] == "ABORTED"
     teardown = {ph["name"]: ph for ph in record["phases"]}["safe_end"]["measurements"]["teardown"]
     assert teardown["measured_value"].startswith("landed under control")
-    with np.load(out / "trace.npz") as tr:
-        t, z, state, current = tr["t"], tr["z"], tr["state"], tr["current"]
+    tr = load_trace(out)
+    t, z, state, current = tr.t, tr.z, tr.state, tr.current
     changes = state[np.r_[0, np.flatnonzero(np.diff(state)) + 1]].tolist()
     assert changes[-3:] == [State.LEVITATING, State.LANDING, State.IDLE], changes
     t_landing = float(t[np.flatnonzero(state == State.LANDING)[0]])

@@ -94,12 +94,13 @@ def _no_torn_files(run: Path) -> None:
 
 
 def test_a_run_that_cannot_fit_is_refused_before_anything_is_written(small_disk: Callable[[int], Path]) -> None:
-    """The issue's case: eccentric-load at mil (45 s: about 42 MB of trace.npz plus the .rrd) on 20 MB."""
-    disk = small_disk(20 * 1024 * 1024)
+    """The issue's case: eccentric-load at mil (45 s: about 10 MB of trace.parquet plus 3 MB of .rrd, the
+    figures and the reserve) on 12 MB."""
+    disk = small_disk(12 * 1024 * 1024)
     proc = _cli("run", "eccentric-load", "--out", str(disk / "run"), "--set", "level=mil", "--quiet")
     assert proc.returncode == 2, proc.stderr
     assert "Traceback" not in proc.stderr
-    assert "MB free on its filesystem, the run needs about" in proc.stderr and "trace.npz" in proc.stderr
+    assert "MB free on its filesystem, the run needs about" in proc.stderr and "trace.parquet" in proc.stderr
     assert str(disk / "run") in proc.stderr
     assert list(disk.iterdir()) == []
 
@@ -120,14 +121,14 @@ def test_a_disk_filled_by_another_writer_at_mil_gives_a_record_that_says_so(
         _reap(filler)
     assert proc.returncode == 1, proc.stderr
     assert "Traceback" not in proc.stderr and "Traceback" not in proc.stdout
-    assert "maglev-bench: trace.npz not written: No space left on device" in proc.stderr
+    assert "maglev-bench: trace.parquet not written: No space left on device" in proc.stderr
     assert "levitation: ERROR  (record in" in proc.stdout
     run = disk / "run"
     record = json.loads((run / "record.json").read_text())
     assert record["outcome"] == "ERROR"
     detail = {d["code"]: d["description"] for d in record["outcome_details"]}["RECORD_INCOMPLETE"]
-    assert "trace.npz not written" in detail
-    assert not (run / "trace.npz").exists()
+    assert "trace.parquet not written" in detail
+    assert not (run / "trace.parquet").exists()
     _no_torn_files(run)
     assert {"record.json", "junit.xml", "events.json"} <= {p.name for p in run.iterdir()}
 

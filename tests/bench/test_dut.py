@@ -16,6 +16,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import can
 import numpy as np
 import pytest
 
@@ -95,9 +96,8 @@ def test_dut_levitates_and_lands_in_lockstep(tmp_path: Path) -> None:
     assert np.all(np.diff(ctrl["n"]) == 1) and np.all(ctrl["missing"] == 0)
     states = [int(s) for i, s in enumerate(ctrl["state"]) if i == 0 or s != ctrl["state"][i - 1]]
     assert states == [0, 1, 2, 4, 0]               # IDLE LIFTING LEVITATING LANDING IDLE
-    # and the COIL_CMD frames in can.log are the DUT's (the bench sent none)
-    log = (res.out_dir / "can.log").read_text()
-    assert " 100##" in log
+    # and the COIL_CMD frames in the CAN log are the DUT's (the bench sent none)
+    assert any(m.arbitration_id == 0x100 for m in can.LogReader(str(res.out_dir / "can.blf")))
     assert (res.out_dir / "telemetry.rrd").stat().st_size > 0         # the recorder ran without a controller process
 
 
@@ -123,9 +123,9 @@ def test_dut_levitates_and_lands_in_real_time(tmp_path: Path) -> None:
     states = [int(s) for i, s in enumerate(ctrl["state"]) if i == 0 or s != ctrl["state"][i - 1]]
     assert states == [0, 1, 2, 4, 0], states                 # IDLE LIFTING LEVITATING LANDING IDLE, reported
     sync = cmd = 0
-    for line in (res.out_dir / "can.log").read_text().splitlines():
-        sync += " 010##" in line
-        cmd += " 100##" in line
+    for m in can.LogReader(str(res.out_dir / "can.blf")):
+        sync += m.arbitration_id == 0x010
+        cmd += m.arbitration_id == 0x100
     assert cmd > 0.5 * sync, (cmd, sync)                     # the DUT answered (in time or late)
     plant = run_rows(res.out_dir, "plant")
     z = plant["pose"][:, 0]

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import time
 import warnings
@@ -16,7 +17,7 @@ import pytest
 
 from bench.config import load_config
 from bench.orchestrator import WATCH_PERIOD_S, BenchProcessError, CanBench
-from bench.recorder import read_recording_counts
+from bench.recorder import FILE_CHUNK_S, read_recording_counts
 from bench.runner import run_procedure
 from bench.trace_file import run_rows
 
@@ -35,7 +36,9 @@ def test_a_killed_process_is_noticed_and_the_record_stays_readable(tmp_path: Pat
     cfg = load_config(overrides=["level=sil", "levitation.hold_s=1.0"])
     with CanBench(cfg, tmp_path) as bench:
         bench.levitate()
-        bench.run_until(1.5)
+        # (the recorder holds FILE_CHUNK_S of bench time before a chunk goes to the file: killed later)
+        t_kill = 1.5 + (FILE_CHUNK_S if victim == "recorder" else 0.0)
+        bench.run_until(t_kill)
         time.sleep(0.4)                      # the recorder's flush period (0.25 s)
         pid = bench.procs.hub.pid if victim == "hub" else next(  # type: ignore[union-attr]
             c.proc.pid for c in [*bench.procs.children, bench.procs.recorder] if c is not None and c.name == victim)
@@ -49,7 +52,7 @@ def test_a_killed_process_is_noticed_and_the_record_stays_readable(tmp_path: Pat
         assert WATCH_PERIOD_S <= 0.05
         if victim == "recorder":
             bench.check_alive()              # not a reason to abort: the rows files are the record
-            bench.run_until(2.0)
+            bench.run_until(t_kill + 0.5)
             assert bench.recorder_lost is not None and "telemetry.rrd ends there" in bench.recorder_lost
         else:
             with pytest.raises(BenchProcessError, match=victim.replace("plant-emulator", "plant-emulator process")
@@ -60,7 +63,10 @@ def test_a_killed_process_is_noticed_and_the_record_stays_readable(tmp_path: Pat
     assert plant.shape[0] >= 1400 and ctrl.shape[0] >= 1400     # everything up to the crash (1.5 s)
     assert (plant["n"][1:] - plant["n"][:-1] == 1).all()
     counts = _rrd_counts(tmp_path / "telemetry.rrd")
-    assert counts["plant/pose/heave_mm"] >= 1000, counts
+    # the recording at its rate up to the crash (a killed recorder's file lacks what it held for its next
+    # chunk, FILE_CHUNK_S of bench time at most; every other death leaves the recorder to close it whole)
+    expected = (t_kill - (FILE_CHUNK_S if victim == "recorder" else 0.0)) * cfg.telemetry.record_rate_hz * 0.9
+    assert counts.get("plant/pose/heave_mm", 0) >= expected, counts
     print(f"{victim}: detected after {detection * 1e3:.1f} ms")
 
 
@@ -149,6 +155,9 @@ def test_a_recorder_death_still_leaves_recording_json_with_what_the_file_holds(t
     recording = json.loads((res.out_dir / "recording.json").read_text())
     assert recording["ok"] is False
     assert "recorder process" in recording["error"] and "telemetry.rrd ends there" in recording["error"]
-    assert recording["samples"].get("plant/pose/heave_mm", 0) >= 1000, recording
+    t_death = float(re.search(r"at bench time ([0-9.]+) s: telemetry.rrd ends there", recording["error"])[1])
+    # at its rate up to the death, less the chunk it held (FILE_CHUNK_S of bench time at most)
+    rate = load_config().telemetry.record_rate_hz
+    assert recording["samples"].get("plant/pose/heave_mm", 0) >= (t_death - FILE_CHUNK_S) * rate * 0.9, recording
     assert recording["samples"] == _rrd_counts(res.out_dir / "telemetry.rrd")
     assert recording["rows"]["controller.bin"] == run_rows(res.out_dir, "controller").shape[0]

@@ -99,9 +99,10 @@ def _batches(n: int, dt: float = 1e-3) -> dict[str, np.ndarray]:
 
 def test_the_live_viewer_gets_the_decimated_stream_and_the_file_every_period(tmp_path: Path) -> None:
     """Through a served viewer, read back by a gRPC client of it (the viewer binary's --save): the live
-    stream carries telemetry.viewer_rate_hz samples a second, telemetry.rrd every period."""
+    stream carries telemetry.viewer_rate_hz samples a second, telemetry.rrd every period (record_rate_hz at
+    the control rate)."""
     n, rate = 2000, 50.0
-    cfg = load_config(overrides=[f"telemetry.viewer_rate_hz={rate}"])
+    cfg = load_config(overrides=[f"telemetry.viewer_rate_hz={rate}", "telemetry.record_rate_hz=1000"])
     saved = tmp_path / "live.rrd"
     with ServedViewer(free_port(), free_port()) as viewer:
         saver = subprocess.Popen([_rerun_cli(), "--bind", "127.0.0.1", "--port", str(free_port()), "--save",

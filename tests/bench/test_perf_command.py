@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 
 from bench.perf import CommandMeasured, _table, run_command
+from bench.trace_file import load_trace
 
 
 def test_the_whole_command_is_timed_with_the_bench_time_of_its_trace(tmp_path: Path) -> None:
     wall, cpu, bench_s = run_command("levitation", tmp_path / "run", figures=True, sets=["levitation.hold_s=0.5"])
-    with np.load(tmp_path / "run" / "trace.npz") as z:
-        assert bench_s == float(np.nanmax(z["t"])) > 0
+    assert bench_s == float(np.nanmax(load_trace(tmp_path / "run").t)) > 0
     assert sorted(p.name for p in (tmp_path / "run" / "figures").iterdir())[:2] == ["currents.png", "forces.png"]
     assert wall > 0 and cpu > 0
     record = json.loads((tmp_path / "run" / "record.json").read_text())

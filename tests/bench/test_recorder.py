@@ -36,7 +36,7 @@ def _tcp_listeners() -> set[tuple[str, int]]:
 
 
 def test_batches_become_entities_with_every_sample(tmp_path: Path) -> None:
-    cfg = load_config()
+    cfg = load_config(overrides=["telemetry.record_rate_hz=1000"])      # (at the control rate: every period)
     path = tmp_path / "t.rrd"
     rec = RerunRecording(path, cfg, recording_id="test")
     n = 250
@@ -54,6 +54,48 @@ def test_batches_become_entities_with_every_sample(tmp_path: Path) -> None:
     assert counts["events/bench"] == 1
     assert counts["world/tray"] == counts["world/magnets"] == 13      # 0.25 s at 50 Hz, from t = 0
     assert rec.samples["plant/gap_mm"] == n
+
+
+def test_the_file_keeps_the_record_rate_with_every_peak_and_every_step(tmp_path: Path) -> None:
+    """telemetry.record_rate_hz = 100 at 1 kHz: the first sample of each 10 ms of bench time (as the
+    count the rate implies, whatever the batches), the loop timing as each interval's maxima (a one-period
+    overrun is in the file), the state and the active set with every change."""
+    cfg = load_config(overrides=["telemetry.record_rate_hz=100"])
+    path = tmp_path / "t.rrd"
+    rec = RerunRecording(path, cfg, recording_id="test")
+    assert rec.record_rate_hz == 100.0
+    n = 1000
+    t = np.arange(n) * 1e-3
+    rng = np.random.default_rng(1)
+    period = np.full(n, 1e-3)
+    period[437] = 9e-3                              # one overrun, inside an interval (not its first period)
+    state = np.where(t < 0.3333, 1.0, 2.0)          # a transition inside an interval
+    data = {topic: np.column_stack([t, rng.normal(size=(n, len(cols) - 1))]) for topic, cols in BATCH_TOPICS.items()}
+    data["controller/timing"][:, 1] = period
+    data["controller/state"][:, 1] = state
+    data["controller/active"][:, 1:] = 1.0
+    for topic, m in data.items():
+        for chunk in np.array_split(m, 7):
+            rec.batch(topic, chunk)
+    rec.close()
+    counts = read_recording_counts(path)
+    implied = int(np.unique(np.floor(t / 0.01 + 1e-6)).size)        # 100 intervals
+    assert implied == 100
+    for topic, ents in ENTITIES.items():
+        for entity, *_ in ents:
+            if topic == "controller/timing":      # (a batch that splits an interval gives it two samples)
+                assert implied <= counts[entity] <= implied + 7, entity
+            elif topic == "controller/state":
+                assert counts[entity] == implied + 2, entity     # the change and the period before it
+            else:
+                assert counts[entity] == implied, entity
+    assert rec.samples["plant/gap_mm"] == implied
+    from rerun.chunk import RrdReader
+
+    values = [v for ch in RrdReader(str(path)).stream()
+              if ch.entity_path.lstrip("/") == "controller/timing/period_ms" and not ch.is_static
+              for row in ch.to_record_batch().column("Scalars:scalars").to_pylist() for v in row]
+    assert max(values) == pytest.approx(9.0) and min(values) == pytest.approx(1.0)     # the overrun, in ms
 
 
 def test_decimation_and_attitude_helpers() -> None:

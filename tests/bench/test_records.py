@@ -15,10 +15,13 @@ import pytest
 
 from bench.framelog import FRAME_RECORD
 from bench.records import (
+    BLF_BYTES_PER_PERIOD,
     CONTROLLER_ROW,
+    PARQUET_BYTES_PER_PERIOD,
     PERIODIC_FRAME_BYTES,
     PLANT_ROW,
     RESERVE_NAME,
+    RRD_FIXED_BYTES_PER_PERIOD,
     RowWriter,
     atomic_write,
     estimate_run_bytes,
@@ -28,6 +31,7 @@ from bench.records import (
     read_last_row,
     read_owner,
     read_rows,
+    rrd_bytes_per_period,
     trace_row_bytes,
 )
 from bench.trace import Trace
@@ -204,9 +208,22 @@ def test_the_estimate_is_what_a_run_writes_per_artefact() -> None:
     assert est.artefacts["frames.bin"] == periods * FRAME_RECORD.size * 5
     tr = Trace.allocate(3)
     assert trace_row_bytes() == sum(v.nbytes for v in vars(tr).values() if isinstance(v, np.ndarray)) // 3
+    # at the end all exist at once: the journals and frames.bin with trace.parquet and the CAN log made of them
+    assert est.artefacts["trace.parquet"] == periods * PARQUET_BYTES_PER_PERIOD["sil"] + 10_000
+    assert est.artefacts["can.blf"] == periods * BLF_BYTES_PER_PERIOD
+    assert "can.log" not in est.artefacts
+    # the recording at telemetry.record_rate_hz (100 Hz: a tenth of the scalars' full-rate bytes)
+    full = rrd_bytes_per_period("sil", 1000.0, None)
+    assert est.artefacts["telemetry.rrd"] == int(periods * rrd_bytes_per_period("sil", 1000.0, 100.0))
+    assert rrd_bytes_per_period("sil", 1000.0, 100.0) == pytest.approx(
+        RRD_FIXED_BYTES_PER_PERIOD + 0.1 * (full - RRD_FIXED_BYTES_PER_PERIOD))
+    every = estimate_run_bytes(level="sil", rig="tray", rate_hz=1000.0, duration_s=10.0, figures=True,
+                               telemetry_record=True, record_rate_hz=5000.0, can_log="candump")
+    assert every.artefacts["telemetry.rrd"] == periods * full and "can.blf" not in every.artefacts
+    assert every.artefacts["can.log"] > est.artefacts["can.blf"]
     mil = estimate_run_bytes(level="mil", rig="tray", rate_hz=1000.0, duration_s=10.0, figures=False,
                              telemetry_record=False)
-    assert set(mil.artefacts) == {"trace.npz", "small files + reserve"}
+    assert set(mil.artefacts) == {"trace.parquet", "small files + reserve"}
     from drivers.codec import TrayCodec
     from drivers.frames import CoilCommand, GapSample, PositionSample, Side, Sync
 

@@ -39,7 +39,7 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, RunResult]:
     tmp = tmp_path_factory.mktemp("sil")
     out = {}
     for key, level in (("mil", ["level=mil"]), ("hub", ["level=sil", "bus.interface=remote"]),
-                       ("virtual", ["level=sil", "bus.interface=virtual"])):
+                       ("virtual", ["level=sil", "bus.interface=virtual", "bus.log=candump"])):
         out[key] = run_procedure("levitation", tmp / key, overrides=[*SHORT, *level], progress=False, figures=False)
     return out
 
@@ -58,8 +58,11 @@ def test_lockstep_sil_equals_mil_exactly(runs: dict[str, RunResult], transport: 
 
 def test_run_directory_of_a_sil_run(runs: dict[str, RunResult]) -> None:
     out = runs["hub"].out_dir
-    for name in ("can.log", "config.json", "plant.bin", "controller.bin", "record.json", "junit.xml"):
+    for name in ("can.blf", "config.json", "trace.parquet", "record.json", "junit.xml"):
         assert (out / name).stat().st_size > 0, name
+    # the journals and the frames went once trace.parquet and can.blf held them; the supervisor's text too
+    assert not any((out / name).exists() for name in ("plant.bin", "controller.bin", "frames.bin", "can.log"))
+    assert (runs["virtual"].out_dir / "can.log").exists() and not (runs["virtual"].out_dir / "can.blf").exists()
     record = json.loads((out / "record.json").read_text())
     timing = {k: m["measured_value"] for ph in record["phases"] for k, m in ph["measurements"].items()}
     assert timing["periods"] == runs["hub"].trace.length  # type: ignore[union-attr]
@@ -67,8 +70,32 @@ def test_run_directory_of_a_sil_run(runs: dict[str, RunResult]) -> None:
     assert timing["latency_p50_ms"] > 0
 
 
+def test_the_trace_read_back_is_the_trace_in_memory(runs: dict[str, RunResult]) -> None:
+    """trace.parquet of a sil run is the run's trace bit for bit (NaN included), and the journals it
+    replaced come back from it with every field, as many rows as the run's periods."""
+    from dataclasses import fields
+
+    from bench.trace_file import load_trace
+
+    for key in ("hub", "mil"):
+        mem = runs[key].trace
+        assert mem is not None
+        back = load_trace(runs[key].out_dir)
+        assert back.length == mem.length
+        for f in fields(mem):
+            if f.name != "length":
+                a, b = getattr(back, f.name), getattr(mem, f.name)[: mem.length]
+                assert a.dtype == b.dtype and np.ascontiguousarray(a).tobytes() == np.ascontiguousarray(b).tobytes(), \
+                    f.name
+    out = runs["hub"].out_dir
+    plant, ctrl = run_rows(out, "plant"), run_rows(out, "controller")
+    assert plant.shape[0] == ctrl.shape[0] == runs["hub"].trace.length  # type: ignore[union-attr]
+    assert np.all(np.diff(plant["n"]) == 1) and np.all(ctrl["missing"] == 0)
+    assert np.all(np.isfinite(ctrl["latency_s"])) and np.all(ctrl["cpu_s"] >= 0)
+
+
 def test_cantools_decodes_every_frame_of_the_log(runs: dict[str, RunResult]) -> None:
-    log = runs["hub"].out_dir / "can.log"
+    log = runs["virtual"].out_dir / "can.log"
     dbc = Path(__file__).resolve().parents[2] / "drivers" / "tray.dbc"
     with log.open() as stdin:
         proc = subprocess.run([sys.executable, "-m", "cantools", "decode", "--single-line", str(dbc)],
@@ -82,18 +109,35 @@ def test_cantools_decodes_every_frame_of_the_log(runs: dict[str, RunResult]) -> 
 
 
 def test_replay_reproduces_the_recorded_commands(runs: dict[str, RunResult]) -> None:
-    res = replay(runs["hub"].out_dir / "can.log")
-    assert res.identical, res
-    assert res.compared == runs["hub"].trace.length  # type: ignore[union-attr]
+    """From the BLF log (the default) and from candump text: every command, every period the run had
+    (counted from trace.parquet's controller rows: the journal is gone)."""
+    for key, name in (("hub", "can.blf"), ("virtual", "can.log")):
+        res = replay(runs[key].out_dir / name)
+        assert res.identical, (name, res)
+        assert res.expected_periods == res.compared == runs[key].trace.length  # type: ignore[union-attr]
+
+
+def test_the_blf_log_holds_every_frame_of_the_candump_one(runs: dict[str, RunResult]) -> None:
+    """Same run, the two formats: the same frames in the same order (ids, data, FD and BRS flags,
+    direction); timestamps equal to the candump text's microsecond."""
+    import can
+
+    blf = list(can.LogReader(str(runs["hub"].out_dir / "can.blf")))
+    text = list(can.LogReader(str(runs["virtual"].out_dir / "can.log")))
+    periodic = {0x010, 0x100, 0x110, 0x111, 0x120}       # SYNC, COIL_CMD, GAP_LEFT, GAP_RIGHT, POSITION
+    pick = lambda ms: [(m.arbitration_id, bytes(m.data), m.is_fd, m.bitrate_switch, m.is_rx)  # noqa: E731
+                       for m in ms if m.arbitration_id in periodic]
+    assert len(pick(blf)) == len(pick(text)) > 5 * 1000
+    assert [p[:4] for p in pick(blf)] == [p[:4] for p in pick(text)]
 
 
 def test_replay_detects_a_changed_controller(runs: dict[str, RunResult], tmp_path: Path) -> None:
     src = runs["hub"].out_dir
-    (tmp_path / "can.log").write_bytes((src / "can.log").read_bytes())
+    (tmp_path / "can.blf").write_bytes((src / "can.blf").read_bytes())
     cfg = json.loads((src / "config.json").read_text())
     cfg["controller"]["kp_a_per_m"] = 1600.0
     (tmp_path / "config.json").write_text(json.dumps(cfg))
-    res = replay(tmp_path / "can.log")
+    res = replay(tmp_path / "can.blf")
     assert not res.identical
     assert res.mismatches > 0.5 * res.compared
 

@@ -1,5 +1,5 @@
 """Ctrl-C while the tray levitates at ``sil``: the tear-down lands it under control before the processes stop,
-and the run's record (events.json, record.json, plant.bin, controller.bin, can.log) says so.
+and the run's record (events.json, record.json, trace.parquet, can.blf) says so.
 
 The run is aborted the way an operator aborts it (SIGINT to ``maglev-bench run``, twice). OpenHTF gives an
 aborted phase ``cancel_timeout_s`` (2 s) to end and then runs the tear-down whether it has or not; the phase
@@ -92,7 +92,7 @@ def test_ctrl_c_at_sil_lands_the_tray_under_control_and_records_it(tmp_path: Pat
         "tear-down: landed under control")]
     assert order == sorted(order), events
     assert not any(e.startswith("process death") for e in events), events
-    assert (out / "can.log").stat().st_size > 0 and (out / "trace.npz").exists()
+    assert (out / "can.blf").stat().st_size > 0 and (out / "trace.parquet").exists()
 
 
 def test_sigterm_aborts_like_ctrl_c_the_tray_lands_and_the_record_is_written(tmp_path: Path) -> None:

@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from bench.config import load_config
 from bench.recorder import documented_entities, read_recording_counts
 from bench.runner import RunResult, run_procedure
 from bench.trace_file import run_rows
@@ -124,16 +125,30 @@ def test_events_status_and_end_of_stream_arrive_as_json(live: tuple[RunResult, D
     assert eos["controller/eos"]["controller/command"] == sub.matrix("controller/command").shape[0]
 
 
-def test_the_recording_holds_every_entity_with_every_sample(live: tuple[RunResult, DocSubscriber]) -> None:
+def _implied(t: np.ndarray, rate_hz: float) -> int:
+    """The samples telemetry.record_rate_hz implies for periods at times ``t``: one per 1/rate interval."""
+    return int(np.unique(np.floor(t * rate_hz + 1e-6)).size)
+
+
+def test_the_recording_holds_every_entity_at_its_rate(live: tuple[RunResult, DocSubscriber]) -> None:
+    """Every entity, each with the samples telemetry.record_rate_hz implies (the first of each interval;
+    the loop timing one per interval and batch at most, the state and the active set also every change);
+    recording.json says the rate."""
     result, _ = live
     rrd = result.out_dir / "telemetry.rrd"
     counts = read_recording_counts(rrd)
-    n = run_rows(result.out_dir, "plant").shape[0]
+    t = run_rows(result.out_dir, "plant")["t"]
+    n = t.shape[0]
+    rate = load_config().telemetry.record_rate_hz
+    implied = _implied(t, rate)
+    assert implied < n
     missing = set(documented_entities("sil")) - set(counts)
     assert not missing, f"entities missing from {rrd}: {sorted(missing)}"
     for path in documented_entities("sil"):
-        if path.startswith(("plant/", "sensors/", "controller/")):
-            assert counts[path] == n, path            # no decimation: every period
+        if path.startswith(("controller/timing", "controller/state", "controller/active")):
+            assert implied <= counts[path] <= 2 * implied, path
+        elif path.startswith(("plant/", "sensors/", "controller/")):
+            assert counts[path] == implied, path
     duration_s = n * 1e-3
     scene = round(duration_s * 50.0)                  # world/* decimated to telemetry.scene_rate_hz = 50
     assert abs(counts["world/tray"] - scene) <= 1 and abs(counts["world/magnets"] - scene) <= 1
@@ -142,7 +157,7 @@ def test_the_recording_holds_every_entity_with_every_sample(live: tuple[RunResul
     assert where["recording"] == "telemetry.rrd"
     summary = json.loads((result.out_dir / "recording.json").read_text())
     assert summary["ok"] and summary["missing_eos"] == [] and summary["bad_payloads"] == 0
-    assert summary["samples"]["plant/gap_mm"] == n
+    assert summary["samples"]["plant/gap_mm"] == implied and summary["record_rate_hz"] == rate
 
 
 def test_a_mil_run_records_the_same_entities_from_its_trace(tmp_path: Path) -> None:
@@ -151,7 +166,8 @@ def test_a_mil_run_records_the_same_entities_from_its_trace(tmp_path: Path) -> N
     counts = read_recording_counts(result.out_dir / "telemetry.rrd")
     assert result.trace is not None
     assert not set(documented_entities("mil")) - set(counts)
-    assert counts["plant/gap_mm"] == counts["controller/command_a"] == result.trace.length
+    implied = _implied(result.trace.t, load_config().telemetry.record_rate_hz)
+    assert counts["plant/gap_mm"] == counts["controller/command_a"] == implied < result.trace.length
 
 
 def test_a_session_with_callbacks_closes_and_the_interpreter_exits() -> None:

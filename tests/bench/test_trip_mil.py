@@ -17,6 +17,7 @@ from bench.config import load_config
 from bench.mil import MilBench
 from bench.params import loop_spec
 from bench.runner import run_procedure
+from bench.trace_file import load_trace
 from controller.stability import radius_of
 from controller.statemachine import State
 from drivers.frames import FaultInjection, FaultKind
@@ -101,8 +102,8 @@ def test_no_nan_or_inf_reaches_the_trace_after_a_fault(tmp_path: Path) -> None:
     pads."""
     res = run_procedure("fault-coil-trip", tmp_path / "r", overrides=["level=mil"], progress=False, figures=False)
     assert res.outcome == "PASS"
-    tr = np.load(res.out_dir / "trace.npz")
-    for name in tr.files:
+    tr = {k: v for k, v in vars(load_trace(res.out_dir)).items() if isinstance(v, np.ndarray)}
+    for name in tr:
         a = tr[name]
         if a.dtype.kind == "f" and name not in ("gap", "gap_meas"):
             assert np.all(np.isfinite(a)), name

@@ -54,7 +54,7 @@ def test_the_shipped_rigs_by_name() -> None:
                              telemetry_record=True)
     assert est.periods == 2001 and est.artefacts["trace.npz"] == 2001 * 200
     assert set(est.artefacts) == {"small files + reserve", "figures", "trace.npz"}
-    assert "can.log" in estimate_run_bytes(level="sil", rig="tray", rate_hz=1000.0, duration_s=2.0,
+    assert "can.blf" in estimate_run_bytes(level="sil", rig="tray", rate_hz=1000.0, duration_s=2.0,
                                            figures=False, telemetry_record=False).artefacts
 
 

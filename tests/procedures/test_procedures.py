@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from bench.runner import RunResult, run_procedure
+from bench.trace_file import load_trace
 from controller.statemachine import State
 from procedures.common import ProcedureError
 from procedures.travel import expected_switch_times
@@ -106,15 +107,14 @@ def test_eccentric_trace_shows_pose_control_window(runs: dict[str, RunResult]) -
 
 def test_run_directory_contents(runs: dict[str, RunResult]) -> None:
     out = runs["travel_b"].out_dir
-    for name in ("record.json", "junit.xml", "trace.npz", "events.json"):
+    for name in ("record.json", "junit.xml", "trace.parquet", "events.json"):
         assert (out / name).stat().st_size > 0, name
     suite = ET.parse(out / "junit.xml").getroot().find("testsuite")
     assert suite is not None and suite.get("failures") == "0" and int(suite.get("tests", "0")) >= 3
     failing = ET.parse(runs["travel_a"].out_dir / "junit.xml").getroot()
     messages = [f.get("message", "") for f in failing.iter("failure")]
     assert any("peak_pitch_mrad" in msg for msg in messages)
-    with np.load(out / "trace.npz") as data:
-        assert data["t"].shape[0] == runs["travel_b"].trace.length  # type: ignore[union-attr]
+    assert load_trace(out).length == runs["travel_b"].trace.length  # type: ignore[union-attr]
     record = json.loads((out / "record.json").read_text())
     assert record["metadata"]["bench_config"]["controller"]["kind"] == "proposed"
 
