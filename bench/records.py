@@ -399,9 +399,11 @@ class SpaceEstimate:
 #: Measured bytes per control period of the Rerun recording (``python -m bench.space_bench``) when it keeps
 #: every period (telemetry.record_rate_hz at or above the control rate): the live plane at the CAN levels, the
 #: trace's batches at mil; and what it holds whatever the rate (the scene at scene_rate_hz, the events, the
-#: nodes' status). At a record rate r below the control rate f the scalars take r/f of the difference.
+#: nodes' status). At a record rate r below the control rate f the scalars take r/f of the difference. And
+#: the bytes a recording has whatever its length (blueprint, static entities, the last chunks).
 RRD_BYTES_PER_PERIOD = {"mil": 470, "sil": 760, "hil": 760}
-RRD_FIXED_BYTES_PER_PERIOD = 25
+RRD_FIXED_BYTES_PER_PERIOD = 20
+RRD_STATIC_BYTES = 300_000
 #: Measured bytes per control period of trace.parquet (bench.trace_file: zstd, lossless; at the CAN levels
 #: with every field of the journals), the 45 s eccentric-load run: 216 at mil, 237 at sil (hil, not measured
 #: here: as sil).
@@ -483,7 +485,7 @@ def tray_run_bytes(*, level: str, rate_hz: float, duration_s: float, figures: bo
     a["trace.parquet"] = periods * PARQUET_BYTES_PER_PERIOD.get(level, PARQUET_BYTES_PER_PERIOD["mil"]) + 10_000
     if telemetry_record and level in ("mil", "sil", "hil"):
         a["telemetry.rrd"] = int(periods * rrd_bytes_per_period(
-            level, rate_hz, DEFAULT_RECORD_RATE_HZ if record_rate_hz is None else record_rate_hz))
+            level, rate_hz, DEFAULT_RECORD_RATE_HZ if record_rate_hz is None else record_rate_hz)) + RRD_STATIC_BYTES
     if level in ("sil", "hil"):
         if level == "sil":
             a["plant.bin"] = periods * PLANT_ROW.itemsize

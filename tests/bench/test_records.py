@@ -22,6 +22,7 @@ from bench.records import (
     PLANT_ROW,
     RESERVE_NAME,
     RRD_FIXED_BYTES_PER_PERIOD,
+    RRD_STATIC_BYTES,
     RowWriter,
     atomic_write,
     estimate_run_bytes,
@@ -214,12 +215,13 @@ def test_the_estimate_is_what_a_run_writes_per_artefact() -> None:
     assert "can.log" not in est.artefacts
     # the recording at telemetry.record_rate_hz (100 Hz: a tenth of the scalars' full-rate bytes)
     full = rrd_bytes_per_period("sil", 1000.0, None)
-    assert est.artefacts["telemetry.rrd"] == int(periods * rrd_bytes_per_period("sil", 1000.0, 100.0))
+    assert est.artefacts["telemetry.rrd"] == int(periods * rrd_bytes_per_period("sil", 1000.0, 100.0)) \
+        + RRD_STATIC_BYTES
     assert rrd_bytes_per_period("sil", 1000.0, 100.0) == pytest.approx(
         RRD_FIXED_BYTES_PER_PERIOD + 0.1 * (full - RRD_FIXED_BYTES_PER_PERIOD))
     every = estimate_run_bytes(level="sil", rig="tray", rate_hz=1000.0, duration_s=10.0, figures=True,
                                telemetry_record=True, record_rate_hz=5000.0, can_log="candump")
-    assert every.artefacts["telemetry.rrd"] == periods * full and "can.blf" not in every.artefacts
+    assert every.artefacts["telemetry.rrd"] == periods * full + RRD_STATIC_BYTES and "can.blf" not in every.artefacts
     assert every.artefacts["can.log"] > est.artefacts["can.blf"]
     mil = estimate_run_bytes(level="mil", rig="tray", rate_hz=1000.0, duration_s=10.0, figures=False,
                              telemetry_record=False)
