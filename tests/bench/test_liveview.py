@@ -132,7 +132,7 @@ def test_the_live_viewer_gets_the_decimated_stream_and_the_file_every_period(tmp
 
 
 def _recording(path: Path, n: int = 1500) -> None:
-    rec = RerunRecording(path, load_config(), recording_id="browser-test")
+    rec = RerunRecording(path, load_config(), recording_id="browser-test", full_rate=True)     # (every period)
     for topic, m in _batches(n).items():
         rec.batch(topic, m)
     rec.events("bench", [{"t_s": 0.5, "kind": "info", "text": "bench up: CONTROLLER, GAP_LEFT, GAP_RIGHT, "

@@ -116,4 +116,4 @@ def test_the_node_returns_the_acknowledging_status_and_raises_a_logged_refusal(t
         node.stop_reader()
         node.close_bus()
         node.close_log()
-    assert (tmp_path / "can.blf").stat().st_size > 0
+    assert (tmp_path / "can.log").stat().st_size > 0     # (the supervisor's own text; the bench merges it at the end)
