@@ -49,10 +49,13 @@ def test_each_rig_names_its_layout_and_the_ems_plots_say_their_units() -> None:
         assert m.shape == (3, len(EMS_BATCH_TOPICS[topic])), topic
 
 
-def _rows_per_entity(session: Path) -> dict[str, int]:
-    """What the rows files say each EMS entity must hold (one sample per row of its topic's process)."""
-    n = {"plant": read_rows(session / "ems_plant.bin", EMS_PLANT_ROW).shape[0],
-         "controller": read_rows(session / "ems_controller.bin", EMS_CONTROLLER_ROW).shape[0]}
+def _rows_per_entity(session: Path, rate_hz: float | None = None) -> dict[str, int]:
+    """What the rows files say each EMS entity must hold: one sample per row of its topic's process, or at
+    ``rate_hz`` (telemetry.record_rate_hz) one per 1/rate interval of the rows' bench time."""
+    t = {"plant": read_rows(session / "ems_plant.bin", EMS_PLANT_ROW)["t"],
+         "controller": read_rows(session / "ems_controller.bin", EMS_CONTROLLER_ROW)["t"]}
+    n = {k: v.shape[0] if rate_hz is None else int(np.unique(np.floor(v * rate_hz + 1e-6)).size)
+         for k, v in t.items()}
     return {path: int(n[topic.split("/")[0]]) for topic, ents in EMS_ENTITIES.items() for path, *_ in ents}
 
 
@@ -66,13 +69,18 @@ def test_an_ems_procedure_at_sil_records_every_session(tmp_path: Path) -> None:
     timing = next(ph["measurements"] for ph in record["phases"] if ph["name"] == "loop_timing")
     assert timing["periods"]["measured_value"] == 500 * len(sessions)
     assert timing["latency_p50_ms"]["measured_value"] > 0
+    rate = load_config().telemetry.record_rate_hz
     for session in sessions:
-        expected = _rows_per_entity(session)
-        assert set(expected.values()) == {500}, session.name
+        assert set(_rows_per_entity(session).values()) == {500}, session.name
+        expected = _rows_per_entity(session, rate)        # (the recording at telemetry.record_rate_hz)
+        assert set(expected.values()) == {50}, session.name
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             counts = read_recording_counts(session / "telemetry.rrd")
-        assert {p: c for p, c in counts.items() if p in expected} == expected, session.name
+        loop = {p for p, *_ in EMS_ENTITIES["controller/loop"]}      # (each interval's peaks: one per batch at most)
+        assert {p: c for p, c in counts.items() if p in expected and p not in loop} == \
+            {p: c for p, c in expected.items() if p not in loop}, session.name
+        assert all(expected[p] <= counts[p] <= 2 * expected[p] for p in loop), session.name
         assert counts["events/bench"] == 1
         recording = json.loads((session / "recording.json").read_text())
         assert recording["ok"] is True and recording["missing_eos"] == [] and recording["bad_payloads"] == 0
