@@ -401,8 +401,8 @@ class SpaceEstimate:
 #: trace's batches at mil; and what it holds whatever the rate (the scene at scene_rate_hz, the events, the
 #: nodes' status). At a record rate r below the control rate f the scalars take r/f of the difference. And
 #: the bytes a recording has whatever its length (blueprint, static entities, the last chunks).
-RRD_BYTES_PER_PERIOD = {"mil": 470, "sil": 760, "hil": 760}
-RRD_FIXED_BYTES_PER_PERIOD = 20
+RRD_BYTES_PER_PERIOD = {"mil": 470, "sil": 780, "hil": 780}
+RRD_FIXED_BYTES_PER_PERIOD = 25
 RRD_STATIC_BYTES = 300_000
 #: Measured bytes per control period of trace.parquet (bench.trace_file: zstd, lossless; at the CAN levels
 #: with every field of the journals), the 45 s eccentric-load run: 216 at mil, 237 at sil (hil, not measured
