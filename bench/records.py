@@ -4,7 +4,10 @@
   directory and flushes them in small batches, so a reader (the procedure's plug, or a post-mortem after a
   crash) sees every complete row written so far; a torn last row is ignored. A failed write (a full disk)
   never stops the writer's loop: the file is cut back to its last whole row, the rows are counted as lost
-  (:class:`Appender`), and later rows are written once there is room again.
+  (:class:`Appender`), and later rows are written once there is room again. These journals are the record
+  while the run goes; at its end they are written into ``DIR/trace.parquet`` with every field
+  (:mod:`bench.trace_file`) and removed once it reproduces them byte for byte (a run that died keeps them
+  for ``maglev-bench recover``).
 - **Whole files** (record.json, junit.xml, events.json, trace.parquet, recording.json, ...) are written by
   :func:`atomic_write` only: a temporary file beside the target, fsync, rename, fsync of the directory, so
   a reader sees the old file or the new one, never a torn one, whatever kills the writer.

@@ -179,3 +179,18 @@ def test_a_short_sil_run_writes_at_most_its_bytes_per_period(tmp_path: Path) -> 
     # (the recording's static part is not per period: a short run pays it over few periods)
     per_period = (sizes["trace.parquet"] + sizes["can.blf"] + sizes["telemetry.rrd"] - RRD_STATIC_BYTES) / n
     assert per_period < (20e6 - 0.9e6) / 45_001, (per_period, sizes)
+
+
+def test_a_hil_run_without_plant_rows(tmp_path: Path) -> None:
+    """hil: no emulator, no plant.bin; the trace is the controller's view and controller.bin comes back from
+    trace.parquet byte for byte (and goes)."""
+    _, ctrl = _journals(300)
+    d = tmp_path / "hil"
+    d.mkdir()
+    (d / "controller.bin").write_bytes(ctrl.tobytes())
+    done = finalize_records(d, meta={"level": "hil"})
+    assert done.removed == ["controller.bin"] and done.rows == 300
+    assert run_rows(d, "controller").tobytes() == ctrl.tobytes()
+    assert run_rows(d, "plant").shape[0] == 0
+    assert not any(f.name.startswith("applied_setpoint") for f in pq.read_schema(d / TRACE_FILE))
+    np.testing.assert_array_equal(load_trace(d).z, ctrl["estimate"][:, 0])
