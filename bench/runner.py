@@ -593,9 +593,14 @@ def _save_trace(out: Path, cfg: BenchConfig, trace: Trace) -> None:
 
 
 def _finalize_journals(out: Path, cfg: BenchConfig, *, remove: bool) -> None:
+    """trace.parquet from the journals, which go once it reproduces them (bench.trace_file.finalize_records).
+    Whatever fails, the journals stay and the record names it (an OSError to the caller's ``save``)."""
     from bench.trace_file import finalize_records
 
-    finalize_records(out, meta=_trace_meta(cfg), remove=remove)
+    try:
+        finalize_records(out, meta=_trace_meta(cfg), remove=remove)
+    except (ValueError, TypeError, AssertionError) as exc:      # (pyarrow's ArrowInvalid is a ValueError)
+        raise OSError(errno.EIO, f"{type(exc).__name__}: {exc}; the journals stay") from exc
 
 
 def measurement_rows(record: TestRecord) -> list[tuple[str, str, str, str, str]]:
