@@ -21,7 +21,8 @@ import numpy as np
 
 from bench.config import load_config
 from bench.orchestrator import low_water_bytes
-from bench.records import CONTROLLER_ROW, PLANT_ROW, SPACE_MARGIN, estimate_run_bytes, read_rows
+from bench.records import SPACE_MARGIN, estimate_run_bytes
+from bench.trace_file import run_rows
 from controller.statemachine import State
 from procedures import get_procedure
 from procedures.common import CONTROLLED_LANDING_SPEED_MM_S
@@ -93,12 +94,13 @@ def _no_torn_files(run: Path) -> None:
 
 
 def test_a_run_that_cannot_fit_is_refused_before_anything_is_written(small_disk: Callable[[int], Path]) -> None:
-    """The issue's case: eccentric-load at mil (45 s: about 42 MB of trace.npz plus the .rrd) on 20 MB."""
-    disk = small_disk(20 * 1024 * 1024)
+    """The issue's case: eccentric-load at mil (45 s: about 10 MB of trace.parquet plus 3 MB of .rrd, the
+    figures and the reserve) on 12 MB."""
+    disk = small_disk(12 * 1024 * 1024)
     proc = _cli("run", "eccentric-load", "--out", str(disk / "run"), "--set", "level=mil", "--quiet")
     assert proc.returncode == 2, proc.stderr
     assert "Traceback" not in proc.stderr
-    assert "MB free on its filesystem, the run needs about" in proc.stderr and "trace.npz" in proc.stderr
+    assert "MB free on its filesystem, the run needs about" in proc.stderr and "trace.parquet" in proc.stderr
     assert str(disk / "run") in proc.stderr
     assert list(disk.iterdir()) == []
 
@@ -119,14 +121,14 @@ def test_a_disk_filled_by_another_writer_at_mil_gives_a_record_that_says_so(
         _reap(filler)
     assert proc.returncode == 1, proc.stderr
     assert "Traceback" not in proc.stderr and "Traceback" not in proc.stdout
-    assert "maglev-bench: trace.npz not written: No space left on device" in proc.stderr
+    assert "maglev-bench: trace.parquet not written: No space left on device" in proc.stderr
     assert "levitation: ERROR  (record in" in proc.stdout
     run = disk / "run"
     record = json.loads((run / "record.json").read_text())
     assert record["outcome"] == "ERROR"
     detail = {d["code"]: d["description"] for d in record["outcome_details"]}["RECORD_INCOMPLETE"]
-    assert "trace.npz not written" in detail
-    assert not (run / "trace.npz").exists()
+    assert "trace.parquet not written" in detail
+    assert not (run / "trace.parquet").exists()
     _no_torn_files(run)
     assert {"record.json", "junit.xml", "events.json"} <= {p.name for p in run.iterdir()}
 
@@ -165,8 +167,8 @@ def test_a_disk_filled_mid_run_at_sil_aborts_while_the_landing_still_fits(
     """Another writer leaves less than the low-water mark: the supervisor aborts, the tray lands under
     control (the plant's own rows show the touch-down), and every row of the run is in the record."""
     run, _, _ = _sil_fill(small_disk, lambda low_water: int(low_water * 0.8))
-    plant = read_rows(run / "plant.bin", PLANT_ROW)
-    ctrl = read_rows(run / "controller.bin", CONTROLLER_ROW)
+    plant = run_rows(run, "plant")
+    ctrl = run_rows(run, "controller")
     assert np.all(np.diff(plant["n"]) == 1) and np.all(np.diff(ctrl["n"]) == 1)     # nothing lost
     states = ctrl["state"][np.r_[0, np.flatnonzero(np.diff(ctrl["state"])) + 1]]
     assert [State(int(s)) for s in states[-3:]] == [State.LEVITATING, State.LANDING, State.IDLE]
