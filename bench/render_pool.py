@@ -258,16 +258,17 @@ class PoolRenderer:
 
 def auto_render_workers(cpus: int | None = None, load: float | None = None) -> int:
     """``--render-workers auto``: two workers when this machine has a core the run does not need and nothing
-    else is using it (``cpus`` >= 2 and the 1-minute load average ``load`` <= cpus - 1.5), else none. The
-    workers' imports and warm-up cost about 2.5 s of CPU; on an idle core they hide behind the run, on a
-    busy machine they would slow the run itself (the figures are the same bytes either way)."""
+    else is using it (``cpus`` >= 2 and the 1-minute load average ``load`` <= cpus - 0.75: a run of its
+    own, or the previous one a moment ago, counts about 1), else none. The workers' imports and warm-up cost
+    about 2.5 s of CPU; on an idle core they hide behind the run, on a busy machine they would slow the run
+    itself (the figures are the same bytes either way)."""
     cpus = (os.cpu_count() or 1) if cpus is None else cpus
     if load is None:
         try:
             load = os.getloadavg()[0]
         except OSError:
             load = float(cpus)
-    return 2 if cpus >= 2 and load <= cpus - 1.5 else 0
+    return 2 if cpus >= 2 and load <= cpus - 0.75 else 0
 
 
 def make_renderer(workers: int) -> Renderer:
