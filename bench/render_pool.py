@@ -268,7 +268,7 @@ def auto_render_workers(cpus: int | None = None, load: float | None = None) -> i
             load = os.getloadavg()[0]
         except OSError:
             load = float(cpus)
-    return 2 if cpus >= 2 and load <= cpus - 0.75 else 0
+    return 2 if cpus >= 2 and load <= cpus - 0.5 else 0
 
 
 def make_renderer(workers: int) -> Renderer:

@@ -127,8 +127,8 @@ def _alive(pid: int) -> bool:
         return False
 
 
-@pytest.mark.parametrize(("cpus", "load", "workers"), [(1, 0.0, 0), (2, 0.2, 2), (2, 1.2, 2), (2, 1.3, 0),
-                                                     (2, 3.0, 0), (8, 7.2, 2), (8, 7.3, 0)])
+@pytest.mark.parametrize(("cpus", "load", "workers"), [(1, 0.0, 0), (2, 0.2, 2), (2, 1.5, 2), (2, 1.6, 0),
+                                                     (2, 3.0, 0), (8, 7.5, 2), (8, 7.6, 0)])
 def test_auto_takes_workers_only_when_a_core_is_idle(cpus: int, load: float, workers: int) -> None:
     assert auto_render_workers(cpus, load) == workers
 
