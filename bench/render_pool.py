@@ -258,7 +258,7 @@ class PoolRenderer:
 
 def auto_render_workers(cpus: int | None = None, load: float | None = None) -> int:
     """``--render-workers auto``: two workers when this machine has a core the run does not need and nothing
-    else is using it (``cpus`` >= 2 and the 1-minute load average ``load`` <= cpus - 0.75: a run of its
+    else is using it (``cpus`` >= 2 and the 1-minute load average ``load`` <= cpus - 0.5: a run of its
     own, or the previous one a moment ago, counts about 1), else none. The workers' imports and warm-up cost
     about 2.5 s of CPU; on an idle core they hide behind the run, on a busy machine they would slow the run
     itself (the figures are the same bytes either way)."""
