@@ -31,7 +31,7 @@ import json
 import math
 import os
 import tomllib
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal, get_args, get_origin
 
@@ -776,9 +776,15 @@ def _choice_type_ok(key: str, value: Any) -> bool:
     return get_origin(tp) is not Literal or value in get_args(tp)
 
 
-def plan(spec: CampaignSpec) -> tuple[list[RunPlan], list[BenchConfig]]:
+def run_count(spec: CampaignSpec) -> int:
+    """How many runs the campaign has: its grid's points times ``runs`` (random draws per point)."""
+    return math.prod(len(a.points()) for a in spec.axes if a.grid) * spec.runs
+
+
+def plan(spec: CampaignSpec, only: Collection[int] | None = None) -> tuple[list[RunPlan], list[BenchConfig]]:
     """Every run with its values, overrides and validated configuration (SpecError naming the run, key and
-    value if any run's configuration is invalid or its static expectation cannot be evaluated)."""
+    value if any run's configuration is invalid or its static expectation cannot be evaluated). ``only``:
+    just the runs of these indices, each with the same values and seed as in the whole plan."""
     from bench.runner import check_run, resolve_config
     from procedures import get_procedure
     from procedures.common import ProcedureError
@@ -796,6 +802,8 @@ def plan(spec: CampaignSpec) -> tuple[list[RunPlan], list[BenchConfig]]:
     problems: list[str] = []
     static_exprs = [e for e in spec.expect.exprs() if e.names <= set(config_keys())]
     for i in range(n):
+        if only is not None and i not in only:
+            continue
         draws_ss, seed_ss = children[i].spawn(2)
         rng = np.random.default_rng(draws_ss)
         values: dict[str, Any] = dict(zip((a.key for a in grid_axes), points[i // spec.runs], strict=True))

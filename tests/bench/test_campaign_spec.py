@@ -345,10 +345,32 @@ def test_journal_skips_a_torn_line_and_appends_on_a_fresh_one(tmp_path: Path) ->
 @pytest.mark.parametrize("path", sorted((Path(__file__).resolve().parents[2] / "campaigns").glob("*.toml")),
                          ids=lambda p: p.name)
 def test_shipped_campaigns_are_valid(path: Path) -> None:
-    from bench.campaign_spec import load_spec
+    """A shipped campaign's spec loads and its runs plan: every run of a campaign of up to PLANNED runs, else
+    every grid point's first and last draw and a stride through the rest (the same values and seeds as in
+    the whole plan, ``plan(spec, only=...)``). The whole plan of the large ones (travel's 100 runs plan the
+    move of each: about 1.5 s a run) is what `maglev-bench campaign` checks before its first run, naming
+    any run it refuses (exit 2); the full campaigns' results are in docs/campaigns.md."""
+    from bench.campaign_spec import load_spec, run_count
 
-    plans, _ = plan(load_spec(path))
-    assert plans
+    spec = load_spec(path)
+    n = run_count(spec)
+    per_point = spec.runs
+    ends = {i for p in range(n // per_point) for i in (p * per_point, (p + 1) * per_point - 1)}
+    chosen = set(range(n)) if n <= PLANNED else ends | set(range(0, n, max(1, n // PLANNED)))
+    plans, _ = plan(spec, only=chosen)
+    assert [p.index for p in plans] == sorted(chosen)
+
+
+PLANNED = 24
+"""test_shipped_campaigns_are_valid: campaigns of up to this many runs are planned whole."""
+
+
+def test_a_partial_plan_is_the_whole_plan_s_runs() -> None:
+    spec = spec_of(GOOD.replace("runs = 3", "runs = 7"))
+    whole, configs = plan(spec)
+    part, part_configs = plan(spec, only={0, 4, 6})
+    assert part == [whole[0], whole[4], whole[6]]
+    assert part_configs == [configs[0], configs[4], configs[6]]
 
 
 def test_one_of_accepts_exactly_the_listed_values() -> None:
