@@ -40,11 +40,14 @@ def dask_cluster(workdir: Path, workers: int) -> Iterator[str]:
                         "c.close()", address, str(workers)], check=True, timeout=180, cwd=ROOT, capture_output=True)
         yield address
     finally:
-        for p in reversed(procs):
-            p.terminate()
-        for p in reversed(procs):
-            try:
-                p.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
+        # The workers first, and waited for, then the scheduler: a worker closing while the scheduler is
+        # already gone waits out its connect timeout (30 s: the suite's 60 s tear-down of two workers).
+        for group in (procs[1:], procs[:1]):
+            for p in group:
+                p.terminate()
+            for p in group:
+                try:
+                    p.wait(timeout=30)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait()
