@@ -22,6 +22,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import can
 import numpy as np
 from can.io import CanutilsLogReader
 
@@ -124,8 +125,6 @@ def _blf_frames(path: Path, codec: TrayCodec, result: ReplayResult) -> Iterator[
     import struct
     import zlib
 
-    import can
-
     try:
         reader = can.BLFReader(str(path))
     except can.io.blf.BLFParseError as exc:
@@ -136,22 +135,25 @@ def _blf_frames(path: Path, codec: TrayCodec, result: ReplayResult) -> Iterator[
     with contextlib.suppress(OSError):
         # (python-can's reader stops quietly at a cut container: the header's size says the file is short)
         result.torn = path.stat().st_size < int(getattr(reader, "file_size", 0))
-    messages = iter(reader)
+    def messages() -> Iterator[can.Message]:
+        try:
+            yield from reader
+        except (struct.error, zlib.error, can.io.blf.BLFParseError, EOFError):
+            result.torn = True
+
     try:
-        while True:
-            try:
-                msg = next(messages)
-            except StopIteration:
-                return
-            except (struct.error, zlib.error, can.io.blf.BLFParseError, EOFError):
-                result.torn = True
-                return
-            try:
-                yield codec.decode(msg)
-            except FrameError:
-                result.undecodable += 1
+        yield from _decoded(messages(), codec, result)
     finally:
         reader.stop()
+
+
+def _decoded(messages: Iterator[can.Message], codec: TrayCodec, result: ReplayResult) -> Iterator[object]:
+    """Each log message decoded (those the codec refuses are counted in ``result.undecodable``)."""
+    for msg in messages:
+        try:
+            yield codec.decode(msg)
+        except FrameError:
+            result.undecodable += 1
 
 
 def _frames(path: Path, codec: TrayCodec, result: ReplayResult) -> Iterator[object]:
@@ -163,25 +165,21 @@ def _frames(path: Path, codec: TrayCodec, result: ReplayResult) -> Iterator[obje
     except OSError as exc:
         raise ReplayError(f"cannot read {path}: {exc.strerror or exc}") from None
     reader = CanutilsLogReader(lines)  # type: ignore[arg-type]
-    messages = iter(reader)
+
+    def messages() -> Iterator[can.Message]:
+        try:
+            yield from reader
+        except ReplayError:
+            raise
+        except (ValueError, IndexError, OverflowError) as exc:
+            raise ReplayError(f"{path} line {lines.lineno}: {lines.line.strip()[:60]!r} is not a candump line "
+                              f"({exc}); expected '(timestamp) channel ID#DATA [R|T]'") from None
+        except OSError as exc:
+            raise ReplayError(f"cannot read {path}: {exc.strerror or exc}") from None
+        result.torn = lines.torn
+
     try:
-        while True:
-            try:
-                msg = next(messages)
-            except StopIteration:
-                result.torn = lines.torn
-                return
-            except ReplayError:
-                raise
-            except (ValueError, IndexError, OverflowError) as exc:
-                raise ReplayError(f"{path} line {lines.lineno}: {lines.line.strip()[:60]!r} is not a candump line "
-                                  f"({exc}); expected '(timestamp) channel ID#DATA [R|T]'") from None
-            except OSError as exc:
-                raise ReplayError(f"cannot read {path}: {exc.strerror or exc}") from None
-            try:
-                yield codec.decode(msg)
-            except FrameError:
-                result.undecodable += 1
+        yield from _decoded(messages(), codec, result)
     finally:
         lines.close()
 
