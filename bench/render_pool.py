@@ -151,7 +151,9 @@ class _Worker:
     """One ``python -m bench.render_pool`` child and its job pipe (one job at a time)."""
 
     def __init__(self, log: IO[bytes] | int) -> None:
-        self.proc = subprocess.Popen([sys.executable, "-m", "bench.render_pool"], stdin=subprocess.PIPE,
+        from drivers.hub import python_argv  # (-P: a bench/ folder where the user works cannot shadow ours)
+
+        self.proc = subprocess.Popen(python_argv("-m", "bench.render_pool"), stdin=subprocess.PIPE,
                                      stdout=subprocess.PIPE, stderr=log)
 
     def call(self, name: str, *args: object) -> object:
