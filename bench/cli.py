@@ -395,19 +395,27 @@ class Paint:
 
 
 def command_wall_s() -> float:
-    """Wall time since this process started [s] (Linux: from /proc, so the interpreter's start-up and the
-    imports count; elsewhere since this module was imported)."""
+    """Wall time of this command so far [s]: since its process started (Linux: from /proc, so the interpreter's
+    start-up and the imports count), unless the process is older than its Python by more than
+    :data:`EXEC_SLACK_S`: a process that exec'd Python after other work (``bash -c "pip install ... &&
+    maglev-bench run ..."`` runs its last command in the shell's own process), whose age would count that
+    work; then (and where /proc is missing) since this module was imported (its own imports, about 0.1 s,
+    not counted)."""
+    since_top = time.monotonic() - _IMPORTED
     try:
         fields = Path(f"/proc/{os.getpid()}/stat").read_text().rsplit(")", 1)[1].split()
         start_ticks = int(fields[19])                 # field 22 of stat: start time since boot [ticks]
         uptime_s = float(Path("/proc/uptime").read_text().split()[0])
         age = uptime_s - start_ticks / os.sysconf("SC_CLK_TCK")
-        if 0 <= age < 1e7:
-            return age
+        if 0 <= age < since_top + EXEC_SLACK_S:
+            return max(age, since_top)
     except (OSError, ValueError, IndexError):
         pass
-    return time.monotonic() - _IMPORTED
+    return since_top
 
+
+EXEC_SLACK_S = 2.0
+"""The interpreter's start-up and this module's import take well under this (about 0.1 s)."""
 
 _IMPORTED = time.monotonic()
 

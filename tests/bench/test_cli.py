@@ -177,3 +177,19 @@ def test_a_reader_that_goes_away_ends_the_command_without_a_traceback() -> None:
     proc.wait(60)
     assert first.strip() == b"levitation"
     assert "Traceback" not in err and "BrokenPipeError" not in err, err
+
+
+def test_the_wall_a_command_prints_is_its_own_even_when_a_shell_ran_other_work_first() -> None:
+    """``bash -c "pip install ... && maglev-bench run ..."`` runs its last command in the shell's own process
+    (exec): that process's age counts the install. The command's printed wall must not (it said 131.5 s for
+    a 71 s command after the README's install); a plain start still counts the interpreter's start-up."""
+    import subprocess
+    import sys
+
+    code = "from bench.cli import command_wall_s; print(command_wall_s())"
+    execd = subprocess.run(["bash", "-c", f"sleep 3 && exec {sys.executable} -c '{code}'"], capture_output=True,
+                           text=True, timeout=60, check=True)
+    assert float(execd.stdout) < 2.0, execd.stdout
+    plain = subprocess.run([sys.executable, "-c", f"import time; time.sleep(0.5); {code}"], capture_output=True,
+                           text=True, timeout=60, check=True)
+    assert 0.5 <= float(plain.stdout) < 10.0, plain.stdout
