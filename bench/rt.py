@@ -136,14 +136,15 @@ def scheduling_probe(seconds: float = 2.0, period_s: float = 1e-3, priority: int
     better than. Each probe sleeps almost all the time (about 1 % of a CPU)."""
     import json
     import subprocess
-    import sys
 
     import numpy as np
 
     if seconds <= 0 or period_s <= 0:
         raise ValueError(f"a scheduling probe needs positive seconds and period, got {seconds}, {period_s}")
     chosen = tuple(sorted(os.sched_getaffinity(0))) if cpus is None else cpus
-    procs = [subprocess.Popen([sys.executable, "-c", _PROBE, str(cpu), repr(seconds), repr(period_s), str(priority)],
+    from drivers.hub import python_argv  # (-P: a json.py where the bench runs cannot shadow the stdlib's)
+
+    procs = [subprocess.Popen(python_argv("-c", _PROBE, str(cpu), repr(seconds), repr(period_s), str(priority)),
                               stdout=subprocess.PIPE, text=True) for cpu in chosen]
     out: list[CpuProbe] = []
     try:
