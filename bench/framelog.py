@@ -22,6 +22,7 @@ import contextlib
 import io
 import os
 import struct
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -66,11 +67,16 @@ class FrameLog:
         return self._out.report()
 
 
-def _candump_lines(path: Path) -> list[tuple[float, str]]:
+def _frame_records(path: Path) -> Iterator[tuple[float, int, int, int, bytes]]:
+    """The whole records of a frame log: (timestamp [s], id, length, flags, data); a torn last one ignored."""
     raw = path.read_bytes()
     size = FRAME_RECORD.size
+    return FRAME_RECORD.iter_unpack(raw[: len(raw) // size * size])
+
+
+def _candump_lines(path: Path) -> list[tuple[float, str]]:
     out = []
-    for ts, arb_id, length, flags, data in FRAME_RECORD.iter_unpack(raw[: len(raw) // size * size]):
+    for ts, arb_id, length, flags, data in _frame_records(path):
         ident = f"{arb_id:08X}" if arb_id > 0x7FF else f"{arb_id:03X}"
         body = ("#1" if flags & FLAG_BRS else "#0") if flags & FLAG_FD else ""   # candump's FD flags: BRS = 1
         out.append((ts, f"({ts:f}) {CANDUMP_CHANNEL} {ident}#{body}{data[:length].hex().upper()} "
@@ -104,12 +110,10 @@ def frame_messages(frames_path: Path) -> list[can.Message]:
     """The records of ``frames_path`` as python-can messages (a torn last record ignored)."""
     if not frames_path.exists():
         return []
-    raw = frames_path.read_bytes()
-    size = FRAME_RECORD.size
     return [can.Message(timestamp=ts, arbitration_id=arb_id, is_extended_id=arb_id > 0x7FF, data=data[:length],
                         is_fd=bool(flags & FLAG_FD), bitrate_switch=bool(flags & FLAG_BRS), is_rx=bool(flags & FLAG_RX),
                         channel=CANDUMP_CHANNEL)
-            for ts, arb_id, length, flags, data in FRAME_RECORD.iter_unpack(raw[: len(raw) // size * size])]
+            for ts, arb_id, length, flags, data in _frame_records(frames_path)]
 
 
 def _candump_messages(log_path: Path) -> list[can.Message]:
