@@ -488,7 +488,7 @@ def tray_run_bytes(*, level: str, rate_hz: float, duration_s: float, figures: bo
     a["trace.parquet"] = periods * PARQUET_BYTES_PER_PERIOD.get(level, PARQUET_BYTES_PER_PERIOD["mil"]) + 10_000
     if telemetry_record and level in ("mil", "sil", "hil"):
         a["telemetry.rrd"] = int(periods * rrd_bytes_per_period(
-            level, rate_hz, DEFAULT_RECORD_RATE_HZ if record_rate_hz is None else record_rate_hz)) + RRD_STATIC_BYTES
+            level, rate_hz, _default_record_rate_hz() if record_rate_hz is None else record_rate_hz)) + RRD_STATIC_BYTES
     if level in ("sil", "hil"):
         if level == "sil":
             a["plant.bin"] = periods * PLANT_ROW.itemsize
@@ -505,8 +505,11 @@ def tray_run_bytes(*, level: str, rate_hz: float, duration_s: float, figures: bo
     return SpaceEstimate(a, periods)
 
 
-#: telemetry.record_rate_hz's default (bench.config; here for the estimate without a configuration)
-DEFAULT_RECORD_RATE_HZ = 100.0
+def _default_record_rate_hz() -> float:
+    """telemetry.record_rate_hz's default (for an estimate asked without a configuration)."""
+    from bench.config import TelemetryConfig
+
+    return TelemetryConfig().record_rate_hz
 
 
 def trace_row_bytes() -> int:
