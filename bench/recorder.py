@@ -21,6 +21,7 @@ import json
 import math
 import os
 import queue
+import shutil
 import socket
 import subprocess
 import sys
@@ -215,7 +216,11 @@ def blueprint(window_s: float | None = None) -> rrb.Blueprint:
                      grid_columns=3)
     scene = rrb.Spatial3DView(
         name=f"Tray over the track (vertical x{VERTICAL_EXAGGERATION:g})", origin="world",
-        eye_controls=rrb.EyeControls3D(position=EYE_POSITION_M, look_target=EYE_TARGET_M, eye_up=(0.0, 0.0, 1.0)))
+        eye_controls=rrb.EyeControls3D(position=EYE_POSITION_M, look_target=EYE_TARGET_M, eye_up=(0.0, 0.0, 1.0)),
+        # No ground grid: the track's magnets are the reference the eye needs, and the grid's shader is
+        # the costliest thing in the viewer without a GPU (tests/perf_liveview.py: the web viewer on
+        # SwiftShader drew 0.8 frames/s of this view with it, 30 without, and fell a minute behind).
+        line_grid=rrb.LineGrid3D(visible=False))
     events = rrb.TextLogView(name="Events", origin="events",
                              columns=rrb.TextLogColumns(timeline_columns=[TIMELINE],
                                                         text_log_columns=["loglevel", "body"]))
@@ -380,6 +385,8 @@ class RerunRecording:
         #: bench time [s] of a topic's rows held before they go to the file as one chunk (a killed
         #: recorder's file lacks at most that much; trace.parquet, or the journals, have it)
         self.file_chunk_s = FILE_CHUNK_S
+        #: why the file was left as written, not compacted (None: compacted, or not asked to be)
+        self.compact_error: str | None = None
         self.layout = layout if layout is not None else TRAY_LAYOUT
         self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
         self.rec.set_sinks(rr.FileSink(str(path)))
@@ -579,15 +586,19 @@ class RerunRecording:
                              columns=rr.Scalars.columns(scalars=cur))
         self.samples["nodes/coil_current_a"] = self.samples.get("nodes/coil_current_a", 0) + len(rows)
 
-    def close(self, keep_viewer: bool = False) -> None:
+    def close(self, keep_viewer: bool = False, compact: bool = True) -> None:
         """Flush and close the file and the live stream (and the viewer this recording started for
-        ``serve``; a spawned native window stays open for the operator with ``keep_viewer``)."""
+        ``serve``; a spawned native window stays open for the operator with ``keep_viewer``); with
+        ``compact``, the file's chunks merged afterwards (:func:`compact_recording`; its error, if any, in
+        :attr:`compact_error`)."""
         with contextlib.suppress(Exception):
             self.flush_file()
         with contextlib.suppress(Exception):
             self.rec.flush()
         with contextlib.suppress(Exception):
             self.rec.disconnect()
+        if compact and self.path.exists():
+            self.compact_error = compact_recording(self.path)
         if self.live is not None:
             with contextlib.suppress(Exception):
                 self.live.flush(timeout_sec=LIVE_FLUSH_S)     # (a viewer that went away must not hold us)
@@ -596,6 +607,37 @@ class RerunRecording:
         if self.viewer is not None and not keep_viewer:
             self.viewer.stop()
             self.viewer = None
+
+
+def compact_recording(path: Path, timeout_s: float = 120.0) -> str | None:
+    """Merge the chunks of a finished .rrd in place with Rerun's own optimizer (``rerun rrd optimize``,
+    which keeps its blueprint and every row); returns None, or why the file was left as it was.
+
+    The recorder writes the file in chunks of ``FILE_CHUNK_S`` per entity (what a killed recorder can lose)
+    and the 3D scene as it arrives: about 960 chunks for a 45 s run, which the web viewer without a GPU drew
+    at 0.9 frames/s, the compacted file (about 100 chunks, and a fifth smaller) at 16 (tests/perf_liveview.py's
+    notes in docs/performance.md). Written to ``NAME.compacting`` beside it, fsynced, then renamed over it:
+    a failure (a full disk, a killed process) leaves the written file whole and no partial one."""
+    tmp = path.with_name(path.name + ".compacting")
+    try:
+        size, free = path.stat().st_size, shutil.disk_usage(path.parent).free
+        if free < 2 * size:      # (the copy must not take the space the run's other records need)
+            return f"{free} bytes free, fewer than twice the recording's {size}: left as written"
+        done = subprocess.run([_rerun_cli(), "rrd", "optimize", "-o", str(tmp), str(path)], env=analytics_off_env(),
+                              stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                              timeout=timeout_s, check=False)
+        if done.returncode != 0 or not tmp.exists() or tmp.stat().st_size == 0:
+            tail = done.stderr.decode(errors="replace").strip().splitlines()[-1:] or [""]
+            return f"rerun rrd optimize exited {done.returncode}: {tail[0][:300]}"
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+        return None
+    except (OSError, subprocess.SubprocessError) as exc:
+        return f"{type(exc).__name__}: {exc}"
+    finally:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
 
 
 def _rerun_cli() -> str:
@@ -753,6 +795,7 @@ def write_trace_recording(path: Path, cfg: BenchConfig, batches: Mapping[str, Fl
     ``telemetry.record_rate_hz``, or every period with ``full_rate``: ``maglev-bench export --format rrd``);
     returns the sample count per entity."""
     rec = RerunRecording(path, cfg, recording_id=recording_id, full_rate=full_rate)
+    rec.file_chunk_s = math.inf      # (the whole trace at once: one chunk per entity, nothing to compact)
     try:
         for topic, m in batches.items():
             rec.batch(topic, m)
@@ -761,7 +804,7 @@ def write_trace_recording(path: Path, cfg: BenchConfig, batches: Mapping[str, Fl
         rec.events("controller", [{"t_s": t, "kind": "switch", "text": e} for t, e in events
                                   if e.startswith(("L#", "R#"))] or [{"t_s": 0.0, "kind": "info", "text": "start"}])
     finally:
-        rec.close()
+        rec.close(compact=False)
     return dict(rec.samples)
 
 
@@ -819,6 +862,7 @@ class Recorder:
         self._finish.set()
         self._finished.wait(10.0)
         return True, encode_json({"ok": True, "samples": self.recording.samples,
+                                  "compact_error": self.recording.compact_error,
                                   "record_rate_hz": self.recording.record_rate_hz, "missing_eos": missing,
                                   "bad_payloads": self.bad_payloads, "path": str(self.recording.path)})
 

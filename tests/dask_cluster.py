@@ -14,6 +14,20 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def _scheduler_address(sched_file: Path, scheduler: subprocess.Popen[bytes], timeout_s: float) -> str:
+    """The address in the scheduler's file once the file is whole: the scheduler creates the file before it
+    writes it, so an empty or half-written file is waited past, not parsed (CI once read it empty)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        assert scheduler.poll() is None, f"dask scheduler exited {scheduler.returncode}"
+        try:
+            return str(json.loads(sched_file.read_text())["address"])
+        except (FileNotFoundError, json.JSONDecodeError, KeyError):
+            if time.monotonic() > deadline:
+                raise
+        time.sleep(0.1)
+
+
 @contextmanager
 def dask_cluster(workdir: Path, workers: int) -> Iterator[str]:
     """The scheduler's address (``tcp://127.0.0.1:PORT``) while the context lasts, with ``workers`` workers
@@ -25,11 +39,7 @@ def dask_cluster(workdir: Path, workers: int) -> Iterator[str]:
         procs.append(subprocess.Popen([str(dask), "scheduler", "--host", "127.0.0.1", "--port", "0",
                                        "--no-dashboard", "--scheduler-file", str(sched_file)],
                                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT))
-        deadline = time.monotonic() + 60
-        while not sched_file.exists() and time.monotonic() < deadline:
-            assert procs[0].poll() is None, f"dask scheduler exited {procs[0].returncode}"
-            time.sleep(0.1)
-        address = json.loads(sched_file.read_text())["address"]
+        address = _scheduler_address(sched_file, procs[0], timeout_s=60.0)
         assert address.startswith("tcp://127.0.0.1:"), address
         for _ in range(workers):
             procs.append(subprocess.Popen([str(dask), "worker", "--scheduler-file", str(sched_file), "--nthreads",

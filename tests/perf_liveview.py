@@ -175,7 +175,8 @@ def latest_bench_time(rrd: Path) -> float | None:
     return best
 
 
-def run_once(procedure: str, setup: str, extra: list[str], linger_key: bool = True) -> dict[str, Any]:
+def run_once(procedure: str, setup: str, extra: list[str], linger_key: bool = True,
+             size: tuple[int, int] = (1600, 1000)) -> dict[str, Any]:
     grpc, web = free_port(), free_port()
     viewer = "none" if setup == "none" else "serve"
     out = Path(tempfile.mkdtemp(prefix=f"perf-liveview-{setup}-")) / "run"
@@ -193,6 +194,8 @@ def run_once(procedure: str, setup: str, extra: list[str], linger_key: bool = Tr
     t_end_holder = [float("inf")]
     viewer_cpu = [float("nan")]
     browser_cpu = [float("nan")]
+    browser_split: dict[str, float] = {}
+    fps = [float("nan")]
 
     def read_output() -> None:
         assert proc.stdout is not None
@@ -273,14 +276,24 @@ def run_once(procedure: str, setup: str, extra: list[str], linger_key: bool = Tr
         if not viewer_up():
             return
         try:
-            with Browser.start(timeout_s=60, width=1600, height=1000, webgl=True) as browser:
-                b = browser.open(url, width=1600, height=1000, timeout_s=60)
+            with Browser.start(timeout_s=60, width=size[0], height=size[1], webgl=True) as browser:
+                b = browser.open(url, width=size[0], height=size[1], timeout_s=60)
                 b.wait_for("!!window._handle", 180)
                 group = browser.proc.pid
 
+                b.evaluate("window.__frames = 0; (function tick() { window.__frames++; "
+                           "requestAnimationFrame(tick); })(); 0")
+                frames: list[tuple[float, float]] = []
+
                 def read() -> float | None:
                     if not done.is_set():
-                        browser_cpu[0] = _group_cpu_s(group)      # (until the run's end)
+                        split = _group_cpu_s(group)      # (until the run's end)
+                        browser_cpu[0] = sum(split.values())
+                        browser_split.clear()
+                        browser_split.update(split)
+                        frames.append((time.monotonic(), float(b.evaluate("window.__frames"))))
+                        if len(frames) > 1:
+                            fps[0] = (frames[-1][1] - frames[0][1]) / (frames[-1][0] - frames[0][0])
                     return viewer_time_s(bytes(b.evaluate("Array.from(window._handle.viewer_state())")))
 
                 poll_until_caught_up(read, 0.5)
@@ -319,7 +332,9 @@ def run_once(procedure: str, setup: str, extra: list[str], linger_key: bool = Tr
     periods = status[-1][1] * 1000 if status else float("nan")
     return {"setup": setup, "wall_s": t_end - t_start, "recorder_us": rec_cpu,
             "viewer_us": viewer_cpu[0] / periods * 1e6 if periods else float("nan"),
-            "browser_us": browser_cpu[0] / periods * 1e6 if periods else float("nan"), "speed": _fit_speed(status),
+            "browser_us": browser_cpu[0] / periods * 1e6 if periods else float("nan"), "fps": fps[0],
+            "browser_split_us": {k: v / periods * 1e6 for k, v in browser_split.items()} if periods else {},
+            "speed": _fit_speed(status),
             "bench_end_s": status[-1][1] if status else float("nan"), "latency": lat, "catch_up_s": catch_up,
             "outcome": next((ln for ln in text.splitlines() if ln.startswith(f"{procedure}:")), text[-300:]),
             "errors": errors, "load": os.getloadavg()[0], "seen": [(w - t_start, vt) for w, vt in seen],
@@ -344,16 +359,20 @@ def _viewer_cpu_s(grpc_port: int) -> float | None:
     return None
 
 
-def _group_cpu_s(pgid: int) -> float:
-    """CPU seconds used so far by the processes of a process group (the browser and its helpers)."""
+def _group_cpu_s(pgid: int) -> dict[str, float]:
+    """CPU seconds used so far by the processes of a process group (the browser and its helpers), by
+    Chromium process type (``--type=renderer``: the page, where the viewer's wasm runs; ``gpu-process``:
+    WebGL, here SwiftShader drawing on the CPU what a GPU would; ``browser``: the main process)."""
     tick = os.sysconf("SC_CLK_TCK")
-    total = 0.0
+    total: dict[str, float] = {}
     for d in Path("/proc").iterdir():
         if d.name.isdigit():
             with contextlib.suppress(OSError, IndexError, ValueError):
                 fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
                 if int(fields[2]) == pgid:
-                    total += (int(fields[11]) + int(fields[12])) / tick
+                    argv = (d / "cmdline").read_bytes().replace(b"\0", b" ").split()   # (retitled)
+                    kind = next((a[7:].decode() for a in argv if a.startswith(b"--type=")), "browser")
+                    total[kind] = total.get(kind, 0.0) + (int(fields[11]) + int(fields[12])) / tick
     return total
 
 
@@ -372,25 +391,31 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--before", action="store_true",
                     help="the code before the served viewer lingered (no telemetry.viewer_linger_s key)")
     ap.add_argument("--verbose", action="store_true", help="also every viewer reading (wall s, viewer bench s)")
+    ap.add_argument("--browser-size", default="1600x1000", metavar="WxH", help="the browser's window [px]")
     ap.add_argument("--set", dest="extra", action="append", default=[], metavar="KEY=VALUE")
     args = ap.parse_args(argv)
     setups = args.setups.split(",")
+    w, _, h = args.browser_size.partition("x")
+    size = (int(w), int(h))
     print(f"{'set-up':<8} {'speed':>6} {'wall':>7} {'lat p50':>8} {'p90':>7} {'max':>7} {'after end':>9} "
-          f"{'rec us':>7} {'view us':>7} {'browser us':>10} {'load':>5}  outcome")
+          f"{'rec us':>7} {'view us':>7} {'browser us':>10} {'fps':>5} {'load':>5}  outcome")
     for _ in range(args.repeats):
         for setup in setups:
-            r = run_once(args.procedure, setup, args.extra, linger_key=not args.before)
+            r = run_once(args.procedure, setup, args.extra, linger_key=not args.before, size=size)
             lat = r["latency"]
             after = "-" if r["catch_up_s"] is None else f"{r['catch_up_s']:.1f} s"
             lat_txt = (f"{_q(lat, 0.5):6.2f} s {_q(lat, 0.9):5.2f} s {max(lat):5.2f} s" if lat else
                        f"{'-':>8} {'-':>7} {'-':>7}")
             print(f"{setup:<8} {r['speed']:5.2f}x {r['wall_s']:6.1f}s {lat_txt} {after:>9} {r['recorder_us']:7.0f} "
-                  f"{r['viewer_us']:7.0f} {r['browser_us']:10.0f} {r['load']:5.1f}  "
+                  f"{r['viewer_us']:7.0f} {r['browser_us']:10.0f} {r['fps']:5.1f} {r['load']:5.1f}  "
                   f"{r['outcome']}", flush=True)
             if args.verbose:
                 print("  viewer (wall s since start, bench s):", " ".join(f"{w:.1f}:{v:.2f}" for w, v in r["seen"]))
                 print("  bench  (wall s since start, bench s):",
                       " ".join(f"{w:.1f}:{v:.2f}" for w, v in r["status"][::10]))
+            if r["browser_split_us"]:
+                print("  browser us per period by process:",
+                      ", ".join(f"{k} {v:.0f}" for k, v in sorted(r["browser_split_us"].items())))
             for e in r["errors"]:
                 print(f"  {e}")
     return 0

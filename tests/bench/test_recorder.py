@@ -17,6 +17,7 @@ from bench.recorder import (
     _quaternions,
     _rerun_cli,
     analytics_off_env,
+    compact_recording,
     read_recording_counts,
 )
 from bench.telemetry import free_port
@@ -135,3 +136,75 @@ def test_rerun_runs_with_analytics_disabled() -> None:
     assert shown.returncode == 0, shown.stderr
     assert '"analytics_enabled": false' in shown.stdout.replace("\n", "").replace("  ", " ") or \
         json.loads(shown.stdout[shown.stdout.index("{"):])["analytics_enabled"] is False
+
+
+def _chunks(path: Path) -> tuple[dict[str, list[tuple[int, str, str]]], int, int]:
+    """An .rrd's scalars per temporal entity (in time order), its recording chunks and its blueprint chunks."""
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(str(path))
+    import pyarrow as pa
+
+    rows: dict[str, list[tuple[int, str, str]]] = {}
+    n_chunks = 0
+    for ch in reader.stream():
+        n_chunks += 1
+        batch = ch.to_record_batch()
+        if ch.is_static or "bench_time" not in batch.schema.names:
+            continue
+        t = batch.column("bench_time").cast(pa.int64()).to_pylist()       # [ns]
+        for name in batch.schema.names:
+            if name not in ("bench_time", "rerun.controls.RowId"):
+                values = map(repr, batch.column(name).to_pylist())
+                rows.setdefault(ch.entity_path, []).extend(zip(t, [name] * len(t), values, strict=True))
+    blueprint = sum(1 for _ in reader.stream(store=reader.blueprints()[0]))
+    return {k: sorted(v) for k, v in rows.items()}, n_chunks, blueprint
+
+
+def test_a_finished_recording_is_compacted_in_place_with_every_row_and_its_blueprint(tmp_path: Path) -> None:
+    """The recorder's file (chunks of FILE_CHUNK_S per entity, the scene per batch) merged by Rerun's own
+    optimizer: far fewer chunks, the same rows with the same values, the blueprint kept, no file left beside."""
+    cfg = load_config()
+    path = tmp_path / "t.rrd"
+    rec = RerunRecording(path, cfg, recording_id="test")
+    n = 12000                                     # 12 s at 1 kHz, in the processes' 50-row batches
+    t = np.arange(n) * 1e-3
+    rng = np.random.default_rng(2)
+    data = {topic: np.column_stack([t, rng.normal(size=(n, len(cols) - 1))]) for topic, cols in BATCH_TOPICS.items()}
+    for i in range(0, n, 50):
+        for topic, m in data.items():
+            rec.batch(topic, m[i:i + 50])
+    rec.close(compact=False)
+    written = tmp_path / "written.rrd"
+    written.write_bytes(path.read_bytes())
+    assert compact_recording(path) is None
+    before, after = _chunks(written), _chunks(path)
+    assert before[0] == after[0]                  # every row of every entity, values and times
+    assert read_recording_counts(written, static=True) == read_recording_counts(path, static=True)
+    assert after[1] * 5 <= before[1], (before[1], after[1])
+    assert after[2] == before[2] > 0              # the blueprint
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["t.rrd", "written.rrd"]
+
+
+def test_a_recording_that_cannot_be_compacted_is_left_as_written(tmp_path: Path,
+                                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    """A file the optimizer refuses, or too little free space for the copy: the file is byte for byte
+    what was written, the reason is returned, and no partial copy stays."""
+    bad = tmp_path / "bad.rrd"
+    bad.write_bytes(b"not a recording" * 100)
+    why = compact_recording(bad)
+    assert why is not None and "rerun rrd optimize exited" in why
+    assert bad.read_bytes() == b"not a recording" * 100
+    cfg = load_config()
+    good = tmp_path / "good.rrd"
+    rec = RerunRecording(good, cfg, recording_id="test")
+    rec.batch("plant/pose", np.column_stack([np.arange(100) * 1e-3, np.zeros((100, 7))]))
+    rec.close(compact=False)
+    written = good.read_bytes()
+    import shutil
+
+    monkeypatch.setattr(shutil, "disk_usage", lambda _p: shutil._ntuple_diskusage(10**9, 10**9 - 100, 100))
+    why = compact_recording(good)
+    assert why is not None and "fewer than twice" in why
+    assert good.read_bytes() == written
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.rrd", "good.rrd"]

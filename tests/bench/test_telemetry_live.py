@@ -158,6 +158,8 @@ def test_the_recording_holds_every_entity_at_its_rate(live: tuple[RunResult, Doc
     summary = json.loads((result.out_dir / "recording.json").read_text())
     assert summary["ok"] and summary["missing_eos"] == [] and summary["bad_payloads"] == 0
     assert summary["samples"]["plant/gap_mm"] == implied and summary["record_rate_hz"] == rate
+    assert summary["compact_error"] is None          # (compacted after the run: bench.recorder.compact_recording)
+    assert not (result.out_dir / "telemetry.rrd.compacting").exists()
 
 
 def test_a_mil_run_records_the_same_entities_from_its_trace(tmp_path: Path) -> None:
