@@ -1,6 +1,7 @@
 """Benchmark: how far the live Rerun viewer falls behind the bench, and how much it slows the run.
 
     python tests/perf_liveview.py [--procedure eccentric-load] [--setups none,serve,browser] [--repeats 1] [--before]
+                                  [--browser-size 1600x1000] [--set KEY=VALUE ...] [--verbose]
 
 Each set-up runs ``maglev-bench run PROCEDURE`` (level ``sil`` over the hub, lockstep) in a subprocess:
 
@@ -22,7 +23,11 @@ operator sees is. Printed: speed per set-up, latency p50 / p90 / max over the ru
 viewer needed after the run's end to show its last sample (negative: it had it before the run's end line),
 and the CPU per control period of the recorder process (``DIR/recorder_cpu.json``, from its first period)
 and of the viewer process (from /proc, sampled every 0.2 s while it runs) and of the browser's processes
-(its process group, until the run's end), in us: robust to the machine's load, unlike the speed.
+(its process group, until the run's end; also split by Chromium process type: ``gpu-process`` is the
+software rasterizer's share, ``renderer`` the page's, where the viewer's wasm runs), in us: robust to the
+machine's load, unlike the speed; and the page's frame rate during the run (requestAnimationFrame
+callbacks per second; the viewer ingests a bounded share of its stream per frame, so the frame rate sets
+the lag). ``--browser-size WxH`` sets the window (fewer pixels, less rasterizing).
 
 Error sources: the status poll's own round trip (a few ms), the 0.5 s viewer poll (a latency reading is
 exact at its instant), the viewer's time cursor granularity (its latest ingested sample: the live stream's
