@@ -609,7 +609,16 @@ class RerunRecording:
             self.viewer = None
 
 
-def compact_recording(path: Path, timeout_s: float = 120.0) -> str | None:
+COMPACT_MAX_BYTES = 32 * 2**20
+"""Larger recordings (a run of more than about five minutes at 100 Hz) are left as written: the optimizer
+holds the whole file in memory (60 MB of RSS for the 4.6 MB of a 45 s run, 0.11 s), and the recorder's
+finish waits for it (``COMPACT_TIMEOUT_S``, within the bench's ``bench.recording.RECORDER_FINISH_S``);
+``rerun rrd optimize IN -o OUT`` compacts one by hand."""
+COMPACT_TIMEOUT_S = 8.0
+
+
+def compact_recording(path: Path, timeout_s: float = COMPACT_TIMEOUT_S,
+                      max_bytes: int = COMPACT_MAX_BYTES) -> str | None:
     """Merge the chunks of a finished .rrd in place with Rerun's own optimizer (``rerun rrd optimize``,
     which keeps its blueprint and every row); returns None, or why the file was left as it was.
 
@@ -621,6 +630,8 @@ def compact_recording(path: Path, timeout_s: float = 120.0) -> str | None:
     tmp = path.with_name(path.name + ".compacting")
     try:
         size, free = path.stat().st_size, shutil.disk_usage(path.parent).free
+        if size > max_bytes:
+            return f"{size} bytes, more than the {max_bytes} compacted after a run: left as written"
         if free < 2 * size:      # (the copy must not take the space the run's other records need)
             return f"{free} bytes free, fewer than twice the recording's {size}: left as written"
         done = subprocess.run([_rerun_cli(), "rrd", "optimize", "-o", str(tmp), str(path)], env=analytics_off_env(),

@@ -204,6 +204,8 @@ def test_a_recording_that_cannot_be_compacted_is_left_as_written(tmp_path: Path,
     import shutil
 
     monkeypatch.setattr(shutil, "disk_usage", lambda _p: shutil._ntuple_diskusage(10**9, 10**9 - 100, 100))
+    assert "more than the 100 compacted" in str(compact_recording(good, max_bytes=100))
+    assert good.read_bytes() == written
     why = compact_recording(good)
     assert why is not None and "fewer than twice" in why
     assert good.read_bytes() == written
