@@ -28,7 +28,7 @@ import sys
 import threading
 import time
 import uuid
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Collection, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -191,13 +191,15 @@ EYE_POSITION_M = (0.25, -2.3, 1.25)
 EYE_TARGET_M = (0.25, 0.0, -0.12)
 
 
-def blueprint(window_s: float | None = None) -> rrb.Blueprint:
+def blueprint(window_s: float | None = None, absent: Collection[str] = ()) -> rrb.Blueprint:
     """What operators look at: the tray over the track in 3D (left); gaps, currents, forces, heave, roll
     and pitch with estimates, the virtual inputs, the loop's timing and the state (right); the event log
     across the bottom. Each plot has one unit on its y axis; the 20-magnet plots hide their legends (a legend of 20
     or 40 names covers half the plot), the others keep theirs in the corner their data leave free.
     ``window_s`` (the live viewer's): the plots show the last ``window_s`` of bench time before the cursor,
-    so a long session does not redraw its whole history every frame; the recording's shows the whole run."""
+    so a long session does not redraw its whole history every frame; the recording's shows the whole run.
+    ``absent``: entity paths the recording will not hold (at ``mil`` the loop's timing: there is no loop);
+    a plot of only those is left out rather than drawn empty."""
     hidden = rrb.PlotLegend(visible=False)
     window = None if window_s is None else rrb.VisibleTimeRange(
         TIMELINE, start=rrb.TimeRangeBoundary.cursor_relative(seconds=-window_s),
@@ -210,10 +212,15 @@ def blueprint(window_s: float | None = None) -> rrb.Blueprint:
         legend = hidden if corner is None else rrb.PlotLegend(getattr(rrb.Corner2D, corner))
         return series(title, *paths, legend=legend)
 
-    views = [view(*v) for v in PLOT_VIEWS]
+    views = {i: view(*v) for i, v in enumerate(PLOT_VIEWS) if not set(v[1]) <= set(absent)}
+
+    def cell(*which: int) -> rrb.TimeSeriesView | rrb.Vertical | None:
+        kept = [views[i] for i in which if i in views]
+        return None if not kept else kept[0] if len(kept) == 1 else rrb.Vertical(*kept)
+
     # (grid cells: the two virtual-input plots share one, the two timing plots another)
-    plots = rrb.Grid(*views[:5], rrb.Vertical(views[5], views[6]), rrb.Vertical(views[7], views[8]), views[9],
-                     grid_columns=3)
+    cells = [cell(0), cell(1), cell(2), cell(3), cell(4), cell(5, 6), cell(7, 8), cell(9)]
+    plots = rrb.Grid(*(c for c in cells if c is not None), grid_columns=3)
     scene = rrb.Spatial3DView(
         name=f"Tray over the track (vertical x{VERTICAL_EXAGGERATION:g})", origin="world",
         eye_controls=rrb.EyeControls3D(position=EYE_POSITION_M, look_target=EYE_TARGET_M, eye_up=(0.0, 0.0, 1.0)),
@@ -275,7 +282,7 @@ EMS_PLOT_VIEWS: Sequence[tuple[str, tuple[str, ...], str | None]] = (
 )
 
 
-def ems_blueprint(window_s: float | None = None) -> rrb.Blueprint:
+def ems_blueprint(window_s: float | None = None, absent: Collection[str] = ()) -> rrb.Blueprint:
     """The EMS rig's view: gap, current, voltage, velocity, force, flux, the load and the rail, and the
     loop's timing, one unit per plot (``window_s`` as in :func:`blueprint`)."""
     window = None if window_s is None else rrb.VisibleTimeRange(
@@ -283,7 +290,7 @@ def ems_blueprint(window_s: float | None = None) -> rrb.Blueprint:
         end=rrb.TimeRangeBoundary.cursor_relative())
     views = [rrb.TimeSeriesView(name=title, contents=list(paths), time_ranges=window,
                                 plot_legend=rrb.PlotLegend(getattr(rrb.Corner2D, corner or "RightTop")))
-             for title, paths, corner in EMS_PLOT_VIEWS]
+             for title, paths, corner in EMS_PLOT_VIEWS if not set(paths) <= set(absent)]
     return rrb.Blueprint(rrb.Grid(*views, grid_columns=3), collapse_panels=True)
 
 
@@ -291,14 +298,15 @@ def ems_blueprint(window_s: float | None = None) -> rrb.Blueprint:
 class RecorderLayout:
     """What the recorder makes of one rig's telemetry: its batch topics (topic -> columns, for decoding),
     their entity paths (topic -> [(path, first column, last column (exclusive), scale)]), the series names
-    (with units) of each path, the blueprint (``window_s`` -> blueprint), whether it draws the tray's 3D scene,
+    (with units) of each path, the blueprint (``(window_s, absent)`` -> blueprint: ``absent`` the entity paths
+    the recording will not hold, whose plots it leaves out), whether it draws the tray's 3D scene,
     and the topic whose rows count the periods recorded (the recorder's CPU report). A rig names its layout
     with ``bench.rigs.Rig.telemetry`` (a hook ``() -> RecorderLayout``)."""
 
     topics: Mapping[str, tuple[str, ...]]
     entities: Mapping[str, Sequence[tuple[str, int, int, float]]]
     series: Mapping[str, tuple[tuple[str, ...], float]]
-    blueprint: Callable[[float | None], rrb.Blueprint]
+    blueprint: Callable[[float | None, Collection[str]], rrb.Blueprint]
     scene: bool
     period_topic: str
     views: Sequence[tuple[str, tuple[str, ...], str | None]] = ()
@@ -373,7 +381,8 @@ class RerunRecording:
 
     def __init__(self, path: Path, cfg: BenchConfig, *, recording_id: str, viewer: str = "none",
                  viewer_url: str = "", viewer_port: int = 9876, web_viewer_port: int = 9090,
-                 layout: RecorderLayout | None = None, full_rate: bool = False) -> None:
+                 layout: RecorderLayout | None = None, full_rate: bool = False,
+                 absent: Collection[str] = ()) -> None:
         self.path = path
         rate = cfg.telemetry.record_rate_hz
         #: scalar samples per second in the file (None: every period)
@@ -417,10 +426,10 @@ class RerunRecording:
         self._pose_pending: list[FloatMatrix] = []
         self._current_pending: list[FloatMatrix] = []
         self._static(self.rec, cfg)
-        self.rec.send_blueprint(self.layout.blueprint(None))
+        self.rec.send_blueprint(self.layout.blueprint(None, absent))
         if self.live is not None:
             self._static(self.live, cfg)
-            self.live.send_blueprint(self.layout.blueprint(LIVE_WINDOW_S))
+            self.live.send_blueprint(self.layout.blueprint(LIVE_WINDOW_S, absent))
 
     def _decimated(self, topic: str, m: FloatMatrix, every_s: float) -> FloatMatrix:
         """The rows of a batch the file keeps at ``record_rate_hz``: the first of each interval (as the live
@@ -805,7 +814,8 @@ def write_trace_recording(path: Path, cfg: BenchConfig, batches: Mapping[str, Fl
     """``mil``: the run's trace as the same recording (no processes, so no live plane; the scalars at
     ``telemetry.record_rate_hz``, or every period with ``full_rate``: ``maglev-bench export --format rrd``);
     returns the sample count per entity."""
-    rec = RerunRecording(path, cfg, recording_id=recording_id, full_rate=full_rate)
+    absent = {p for topic, ents in TRAY_LAYOUT.entities.items() if topic not in batches for p, *_ in ents}
+    rec = RerunRecording(path, cfg, recording_id=recording_id, full_rate=full_rate, absent=absent)
     rec.file_chunk_s = math.inf      # (the whole trace at once: one chunk per entity, nothing to compact)
     try:
         for topic, m in batches.items():

@@ -210,3 +210,54 @@ def test_a_recording_that_cannot_be_compacted_is_left_as_written(tmp_path: Path,
     assert why is not None and "fewer than twice" in why
     assert good.read_bytes() == written
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.rrd", "good.rrd"]
+
+
+def _blueprint_texts(path: Path) -> set[str]:
+    """Every string in an .rrd's blueprint store (the views' names among them)."""
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(str(path))
+    out: set[str] = set()
+
+    def walk(v: object) -> None:
+        if isinstance(v, str):
+            out.add(v)
+        elif isinstance(v, list | tuple):
+            for x in v:
+                walk(x)
+        elif isinstance(v, dict):
+            for x in v.values():
+                walk(x)
+
+    import pyarrow as pa
+
+    for ch in reader.stream(store=reader.blueprints()[0]):
+        for column in ch.to_record_batch().columns:
+            if not pa.types.is_temporal(column.type):
+                walk(column.to_pylist())
+    return out
+
+
+def test_a_plot_of_signals_the_recording_never_gets_is_left_out(tmp_path: Path) -> None:
+    """At mil there is no loop: the recording's blueprint has no timing plots (they would be drawn empty),
+    while a recording that gets the loop's timing keeps them; the other plots stay in both."""
+    from bench.recorder import PLOT_VIEWS, write_trace_recording
+
+    cfg = load_config()
+    n = 200
+    t = np.arange(n) * 1e-3
+    batches = {topic: np.column_stack([t, np.zeros((n, len(cols) - 1))]) for topic, cols in BATCH_TOPICS.items()}
+    timing = {title for title, paths, _ in PLOT_VIEWS if all(p.startswith("controller/timing/") for p in paths)}
+    assert len(timing) == 2
+    others = {title for title, *_ in PLOT_VIEWS} - timing
+    with_loop = _blueprint_texts(_written(tmp_path / "loop.rrd", cfg, batches, write_trace_recording))
+    without = _blueprint_texts(_written(tmp_path / "mil.rrd", cfg,
+                                        {k: v for k, v in batches.items() if k != "controller/timing"},
+                                        write_trace_recording))
+    assert timing <= with_loop and others <= with_loop
+    assert not timing & without and others <= without
+
+
+def _written(path: Path, cfg: object, batches: dict[str, np.ndarray], write: object) -> Path:
+    write(path, cfg, batches, [], recording_id="test")       # type: ignore[operator]
+    return path
