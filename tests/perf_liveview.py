@@ -388,6 +388,14 @@ def _q(xs: list[float], q: float) -> float:
     return xs[min(len(xs) - 1, int(q * (len(xs) - 1) + 0.5))]
 
 
+def _window_size(text: str) -> tuple[int, int]:
+    """``WxH`` in pixels, each 100..8000."""
+    w, sep, h = text.partition("x")
+    if sep and w.isdigit() and h.isdigit() and 100 <= int(w) <= 8000 and 100 <= int(h) <= 8000:
+        return int(w), int(h)
+    raise argparse.ArgumentTypeError(f"{text!r}: expected WIDTHxHEIGHT in pixels, each 100..8000, e.g. 1600x1000")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--procedure", default="eccentric-load")
@@ -396,12 +404,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--before", action="store_true",
                     help="the code before the served viewer lingered (no telemetry.viewer_linger_s key)")
     ap.add_argument("--verbose", action="store_true", help="also every viewer reading (wall s, viewer bench s)")
-    ap.add_argument("--browser-size", default="1600x1000", metavar="WxH", help="the browser's window [px]")
+    ap.add_argument("--browser-size", default=(1600, 1000), type=_window_size, metavar="WxH",
+                    help="the browser's window [px] (default 1600x1000)")
     ap.add_argument("--set", dest="extra", action="append", default=[], metavar="KEY=VALUE")
     args = ap.parse_args(argv)
     setups = args.setups.split(",")
-    w, _, h = args.browser_size.partition("x")
-    size = (int(w), int(h))
+    size: tuple[int, int] = args.browser_size
     print(f"{'set-up':<8} {'speed':>6} {'wall':>7} {'lat p50':>8} {'p90':>7} {'max':>7} {'after end':>9} "
           f"{'rec us':>7} {'view us':>7} {'browser us':>10} {'fps':>5} {'load':>5}  outcome")
     for _ in range(args.repeats):
