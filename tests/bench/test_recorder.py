@@ -202,8 +202,9 @@ def test_a_recording_that_cannot_be_compacted_is_left_as_written(tmp_path: Path,
     rec.close(compact=False)
     written = good.read_bytes()
     import shutil
+    from types import SimpleNamespace
 
-    monkeypatch.setattr(shutil, "disk_usage", lambda _p: shutil._ntuple_diskusage(10**9, 10**9 - 100, 100))
+    monkeypatch.setattr(shutil, "disk_usage", lambda _p: SimpleNamespace(total=10**9, used=10**9 - 100, free=100))
     assert "more than the 100 compacted" in str(compact_recording(good, max_bytes=100))
     assert good.read_bytes() == written
     why = compact_recording(good)
@@ -250,14 +251,9 @@ def test_a_plot_of_signals_the_recording_never_gets_is_left_out(tmp_path: Path) 
     timing = {title for title, paths, _ in PLOT_VIEWS if all(p.startswith("controller/timing/") for p in paths)}
     assert len(timing) == 2
     others = {title for title, *_ in PLOT_VIEWS} - timing
-    with_loop = _blueprint_texts(_written(tmp_path / "loop.rrd", cfg, batches, write_trace_recording))
-    without = _blueprint_texts(_written(tmp_path / "mil.rrd", cfg,
-                                        {k: v for k, v in batches.items() if k != "controller/timing"},
-                                        write_trace_recording))
+    write_trace_recording(tmp_path / "loop.rrd", cfg, batches, [], recording_id="test")
+    write_trace_recording(tmp_path / "mil.rrd", cfg, {k: v for k, v in batches.items() if k != "controller/timing"},
+                          [], recording_id="test")
+    with_loop, without = _blueprint_texts(tmp_path / "loop.rrd"), _blueprint_texts(tmp_path / "mil.rrd")
     assert timing <= with_loop and others <= with_loop
     assert not timing & without and others <= without
-
-
-def _written(path: Path, cfg: object, batches: dict[str, np.ndarray], write: object) -> Path:
-    write(path, cfg, batches, [], recording_id="test")       # type: ignore[operator]
-    return path
