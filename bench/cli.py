@@ -29,6 +29,10 @@ EXIT_PASS, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
 UP_PORT = 7457          # `maglev-bench up` listens here unless telemetry.listen_port says otherwise
 
 
+
+PERF_LEVELS = ("mil", "sil-virtual", "sil-hub", "sil-hub-process")
+"""``perf --level`` (bench.perf.LEVELS by name; named here so that ``--help`` imports nothing of the bench)."""
+
 def positive_number(text: str) -> float:
     """An argparse type: a finite number > 0 (its message names the value and what was expected)."""
     try:
@@ -189,7 +193,7 @@ def _parser() -> argparse.ArgumentParser:
     perf.add_argument("--profile", action="store_true", help="also print where the time goes (cProfile)")
     perf.add_argument("--transports", action="store_true",
                       help="also the bare transports' periods/s (python -m bench.perf_transport --quick)")
-    perf.add_argument("--level", action="append", choices=["mil", "sil-virtual", "sil-hub"],
+    perf.add_argument("--level", action="append", choices=PERF_LEVELS,
                       help="only these levels (repeatable; default all)")
     perf.add_argument("--realtime", action="store_true",
                       help="also (or, without --level, only) the real-time hover over the hub at 1 and 2 kHz, "
@@ -629,7 +633,7 @@ def _main(argv: Sequence[str] | None = None) -> int:
             print(f"maglev-bench perf: {exc}", file=sys.stderr)
             return EXIT_USAGE
         return perf_main(repeats=args.repeats, only=args.procedure, profile=args.profile, transports=args.transports,
-                         levels=args.level or (() if args.realtime else ("mil", "sil-virtual", "sil-hub")),
+                         levels=args.level or (() if args.realtime else tuple(PERF_LEVELS)),
                          realtime=args.realtime, hold_s=args.hold_s, extra=args.extra, json_path=args.json)
     return EXIT_USAGE
 

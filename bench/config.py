@@ -32,7 +32,7 @@ ControllerKind = Literal["pd", "proposed", "pose", "pose-qp", "local-integrators
 Level = Literal["mil", "sil", "hil"]
 Interface = Literal["remote", "virtual", "socketcan", "udp_multicast"]
 Clock = Literal["lockstep", "realtime"]
-HubServer = Literal["fast", "can-remote"]
+HubServer = Literal["auto", "hosted", "fast", "can-remote"]
 TelemetryMode = Literal["peer"]
 Viewer = Literal["none", "spawn", "serve", "connect"]
 Rig = Literal["tray", "ems"]
@@ -217,8 +217,10 @@ class BusSection:
     log: BusLog = field(default="blf", metadata={"doc": (
         "the run's CAN log, every frame of the bus: blf (DIR/can.blf, compressed) | candump (DIR/can.log, text) "
         "| none; maglev-bench replay reads either")})
-    hub_server: HubServer = field(default="fast", metadata={
-        "doc": "embedded hub: fast (one-thread server of python-can-remote's protocol) | can-remote (its own)"})
+    hub_server: HubServer = field(default="auto", metadata={
+        "doc": "embedded hub: auto (hosted at sil, fast at hil) | hosted (in the plant emulator's process, sil "
+               "only: each exchange wakes two processes, not four) | fast (a process of its own, one-thread server "
+               "of python-can-remote's protocol) | can-remote (python-can-remote's own server)"})
     hub_token_file: str = field(default="", metadata={
         "doc": "remote: file holding the hub's client token (mode 0600); the bench writes it for its embedded hub, "
                "set it for a hub of your own in bus.channel"})
@@ -261,7 +263,9 @@ class RealtimeSection:
     priority: int = field(default=50, metadata=_rng(1, 98, doc="SCHED_FIFO priority of the loops (hub: one less)"))
     controller_cpu: int = field(default=0, metadata=_rng(-1, 1023, doc="CPU for the controller (-1: any)"))
     plant_cpu: int = field(default=1, metadata=_rng(-1, 1023, doc="CPU for the plant emulator (-1: any)"))
-    hub_cpu: int = field(default=-1, metadata=_rng(-1, 1023, doc="CPU for the embedded hub (-1: any)"))
+    hub_cpu: int = field(default=-1, metadata=_rng(-1, 1023, doc=(
+        "CPU for an embedded hub in a process of its own, bus.hub_server = fast | can-remote (-1: any; a hosted "
+        "hub runs on the emulator's)")))
     lockstep: bool = field(default=False, metadata={"doc": "apply the same policy in lockstep runs too"})
     hub_fifo: bool = field(default=True, metadata={"doc": "with sched_fifo: the hub under SCHED_FIFO too"})
     spin_s: float = field(default=0.2e-3, metadata=_rng(0.0, 1e-3, doc=(
@@ -872,6 +876,10 @@ def _cross_field_problems(cfg: BenchConfig, sources: Mapping[str, str]) -> list[
     if tc.viewer == "connect" and not tc.viewer_url:
         out.append(f"telemetry.viewer_url = '': telemetry.viewer = 'connect' needs the viewer's URL; expected e.g. "
                    f"rerun+http://127.0.0.1:9876/proxy ({sources.get('telemetry.viewer', 'default')})")
+    if cfg.bus.hub_server == "hosted" and cfg.level != "sil":
+        out.append(f"bus.hub_server = 'hosted' with level = {cfg.level!r}: refused: the plant emulator hosts that hub "
+                   f"and only level 'sil' runs one; expected bus.hub_server = 'auto' or 'fast' "
+                   f"({sources.get('bus.hub_server', 'default')})")
     return out + _dut_problems(cfg, sources)
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import gc
 import json
+import socket
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Protocol
@@ -18,7 +19,18 @@ from bench.startup import add_wait_go, wait_for_go
 from bench.stop_signal import StopFlag, StopSignal, stop_on
 from bench.telemetry import ProcessTelemetry, RowKind, Telemetry, TelemetryError, endpoint
 from drivers.codec import TrayCodec
+from drivers.hosted_hub import HostedHubBus
+from drivers.hub_token import TokenFileError, read_token_file
 from drivers.transport import open_bus
+
+
+def open_hosted_hub(fd: int, token_file: str, prog: str) -> HostedHubBus:
+    """The hub this process hosts (``--hub-fd``), serving from now on whenever the process waits for a frame."""
+    try:
+        token = read_token_file(token_file)
+    except TokenFileError as exc:
+        raise SystemExit(f"{prog}: --hub-token-file {token_file}: {exc}") from None
+    return HostedHubBus(socket.socket(fileno=fd), token)
 
 
 class Servable(Protocol):
@@ -38,13 +50,21 @@ def node_main(argv: Sequence[str] | None, *, prog: str, record: str, telemetry_k
     ap.add_argument("--config", required=True, type=Path, help="run configuration (JSON written by the bench)")
     ap.add_argument("--out", type=Path, help=f"run directory for {record}")
     add_wait_go(ap)
+    ap.add_argument("--hub-fd", type=int, help="host the run's CAN hub on this inherited listening socket "
+                                              "(drivers.hosted_hub; the orchestrator's bus.hub_server = hosted)")
+    ap.add_argument("--hub-token-file", help="with --hub-fd: the file holding the hub's client token")
     args = ap.parse_args(argv)
+    if (args.hub_fd is None) != (args.hub_token_file is None):
+        ap.error("--hub-fd and --hub-token-file go together")
     codec = TrayCodec()          # (the DBC parse, before the go as well)
+    hosted = open_hosted_hub(args.hub_fd, args.hub_token_file, prog) if args.hub_fd is not None else None
     # No collector pauses in the loop: what the imports built is frozen out of the collector's view now
     # (while the orchestrator brings the rest of the bench up), what start-up builds below, before the loop.
     gc.collect()
     gc.freeze()
-    if not wait_for_go(args):
+    if not wait_for_go(args, hosted.serve if hosted is not None else None):
+        if hosted is not None:
+            hosted.shutdown()
         return 1                 # the orchestrator gave up before the bench was up
     cfg = load_config(base=json.loads(args.config.read_text()))
     telemetry = None
@@ -55,7 +75,7 @@ def node_main(argv: Sequence[str] | None, *, prog: str, record: str, telemetry_k
         except TelemetryError as exc:
             raise SystemExit(f"{prog}: {exc}") from None
         telemetry = ProcessTelemetry(session, telemetry_kind)
-    bus = open_bus(bus_config(cfg))
+    bus = hosted if hosted is not None else open_bus(bus_config(cfg))
     try:
         stop = StopSignal()
         stop_on(stop)          # SIGTERM, the orchestrator's stop (or the parent-death signal): finish cleanly

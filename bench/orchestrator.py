@@ -49,7 +49,7 @@ from bench.errors import DiskFullError as DiskFullError
 from bench.framelog import BLF_NAME, CANDUMP_NAME, finish_bus_log
 from bench.hosts.controller_process import ControllerLoop
 from bench.hosts.plant_process import EmulatorHost
-from bench.params import bus_config
+from bench.params import bus_config, hub_server
 from bench.processes import START_TIMEOUT_S as START_TIMEOUT_S
 from bench.processes import WATCH_PERIOD_S as WATCH_PERIOD_S
 from bench.processes import Death as Death
@@ -92,7 +92,8 @@ from drivers.frames import (
     LoadCommand,
     NodeId,
 )
-from drivers.hub import python_argv
+from drivers.hosted_hub import HostedHub
+from drivers.hub import HubError, python_argv
 from drivers.nodes import counter_age
 from drivers.transport import BusConfig, open_bus
 
@@ -176,18 +177,25 @@ class CanBench:
         # Rerun) overlap each other and the hub's start; each waits for its go to read the configuration
         # (the recorder's once config.json is written, the nodes' once the recorder listens). The nodes
         # before the recorder: their imports are the longer ones.
+        embedded_hub = bus_cfg.interface == "remote" and not channel
+        server = hub_server(self.cfg)
+        # (hosted: the plant emulator's process is the hub, started with its listening socket: the hub's
+        # address is known now, its clients' connections wait in the socket's backlog until it serves)
+        hosted = HostedHub("plant-emulator") if embedded_hub and server == "hosted" else None
         if bus_cfg.interface != "virtual":
             py = python_argv("-m")
             if self.cfg.level == "sil":
                 self.procs.children.append(self.procs.spawn(
                     "plant-emulator", [*py, "bench.hosts.plant_process", "--config", str(config_path), "--out",
-                                       str(self.out_dir)], self.out_dir / "plant.log"))
+                                       str(self.out_dir)], self.out_dir / "plant.log", hosted_hub=hosted))
             self.host.spawn()
         if self.cfg.telemetry.enabled and self.cfg.telemetry.record:
             self.recording.spawn(config_path)
         token_file = bus_cfg.hub_token_file
-        if bus_cfg.interface == "remote" and not channel:
-            hub = self.procs.start_hub(self.out_dir / "hub.log", self.cfg.bus.hub_server)
+        if hosted is not None:
+            channel, token_file = hosted.url, hosted.token_file
+        elif embedded_hub:
+            hub = self.procs.start_hub(self.out_dir / "hub.log", server)
             channel, token_file = hub.url, hub.token_file   # (the token itself is in no config)
             policy = apply_policy(self.cfg, "hub", pid=hub.pid)
             if policy is not None:
@@ -201,6 +209,11 @@ class CanBench:
         if self.procs.recorder is not None:
             assert self.telemetry is not None
             self.recording.wait_up(self.telemetry)
+        if hosted is not None:       # (its imports done: the supervisor's connection is answered at once)
+            try:
+                hosted.wait_up(START_TIMEOUT_S, self.procs.check)
+            except HubError as exc:
+                raise BenchStartError(str(exc)) from None
         # The supervisor takes every frame but the per-period ones (the controller logs those, merged into
         # can.log at the end): the hub then copies nothing per period to this process.
         self.node.open(self._bus_config())

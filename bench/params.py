@@ -124,6 +124,15 @@ def bus_config(cfg: BenchConfig, **overrides: Any) -> BusConfig:
                         "bitrate": b.bitrate, "data_bitrate": b.data_bitrate, "timing": b.timing, **overrides})
 
 
+def hub_server(cfg: BenchConfig) -> str:
+    """The embedded hub's server ``bus.hub_server`` names (``auto``: ``hosted`` at sil, where the plant
+    emulator runs, ``fast`` otherwise)."""
+    server = cfg.bus.hub_server
+    if server == "auto":
+        return "hosted" if cfg.level == "sil" else "fast"
+    return server
+
+
 #: The landing ramp's drop detection at the least [m/s]: two measured gaps opening faster than this are a
 #: fall, not a landing. Measured at MIL (default noise): a controlled landing opens a gap at 5.5 mm/s bare,
 #: 14 mm/s at most with 30 kg at (0.3, 0.3) m; a driver side tripping 1.15 s into the 1.5 s ramp (0.48 mm

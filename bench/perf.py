@@ -49,8 +49,11 @@ COMPONENTS = {
 LEVELS = {
     "mil": ["level=mil"],
     "sil-virtual": ["level=sil", "bus.interface=virtual", "bus.clock=lockstep"],
-    "sil-hub": ["level=sil", "bus.interface=remote", "bus.clock=lockstep"],
+    "sil-hub": ["level=sil", "bus.interface=remote", "bus.clock=lockstep"],   # (the default: the hub hosted)
+    "sil-hub-process": ["level=sil", "bus.interface=remote", "bus.clock=lockstep", "bus.hub_server=fast"],
 }
+"""The levels measured, as their configuration overrides: ``sil-hub`` is the bench's default (the plant emulator
+hosts the hub, ``bus.hub_server = auto``), ``sil-hub-process`` the hub in a process of its own."""
 
 
 @dataclass

@@ -459,6 +459,51 @@ def bench_remote(sizes: Sizes, threads: bool = False, server: str = "fast") -> d
         return run_processes(hub.bus_config(), sizes)
 
 
+def _hosted_bus(fd: int, token_file: str) -> can.BusABC:
+    """B's end of ``remote-hosted``: the hub on the listening socket A handed over, served while B waits for
+    a frame (as the plant emulator hosts it, drivers.hosted_hub); B answers its first line only once A's
+    client is on the bus."""
+    import socket
+
+    from drivers.hosted_hub import HostedHubBus
+    from drivers.hub_token import read_token_file
+
+    bus = HostedHubBus(socket.socket(fileno=fd), read_token_file(token_file))
+    deadline = time.monotonic() + CTRL_TIMEOUT
+    while bus.connections < 1 and time.monotonic() < deadline:
+        bus.serve(0.01)
+    return bus
+
+
+def bench_hosted(sizes: Sizes) -> dict[str, Any]:
+    """A in this process, a client of the hub that B (a child process) hosts: the bench's default at sil."""
+    from drivers.hosted_hub import HostedHub
+
+    with HostedHub("responder") as hub:
+        cmd = [*_child_cmd("responder", hub.bus_config(), []), *hub.node_args()]
+        proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True, cwd=REPO, env=_env(), pass_fds=hub.pass_fds)
+        hub.attach(proc, Path(os.devnull))  # type: ignore[arg-type]
+        bus = open_bus(hub.bus_config())
+        try:
+            return initiator(bus, PipeControl(proc), sizes)
+        except (RuntimeError, TimeoutError) as exc:
+            raise RuntimeError(f"{exc}; responder stderr: {_tail(proc)}") from exc
+        finally:
+            bus.shutdown()
+            if proc.stdin is not None:
+                with contextlib.suppress(OSError):
+                    proc.stdin.close()
+            try:
+                proc.wait(5.0)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+            for stream in (proc.stdout, proc.stderr):
+                if stream is not None:
+                    stream.close()
+
+
 def bench_udp(sizes: Sizes) -> dict[str, Any]:
     with netns() as ns:
         return run_in_netns(ns, BusConfig("udp_multicast", "239.74.163.2:43113"), sizes)
@@ -497,17 +542,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--only",
         nargs="*",
-        help="runs to do: virtual remote remote-can-remote remote-1proc udp_multicast socketcan",
+        help="runs to do: virtual remote remote-can-remote remote-1proc remote-hosted udp_multicast socketcan",
     )
     p.add_argument("--role", choices=["initiator", "responder"], help=argparse.SUPPRESS)
     p.add_argument("--config", help=argparse.SUPPRESS)
+    p.add_argument("--hub-fd", type=int, help=argparse.SUPPRESS)          # responder: host the hub on it
+    p.add_argument("--hub-token-file", help=argparse.SUPPRESS)
     p.add_argument("--sizes", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     sizes = QUICK if args.quick else Sizes()
 
     if args.role == "responder":
         cfg = BusConfig(**json.loads(args.config))
-        bus = open_bus(cfg)
+        bus = _hosted_bus(args.hub_fd, args.hub_token_file) if args.hub_fd is not None else open_bus(cfg)
         try:
             responder(bus, StdioControl())
         finally:
@@ -526,6 +573,7 @@ def main(argv: list[str] | None = None) -> int:
         ("remote-can-remote", "remote, python-can-remote's server",
          lambda: bench_remote(sizes, server="can-remote")),
         ("remote-1proc", "remote, 2 hub clients in 1 process", lambda: bench_remote(sizes, threads=True)),
+        ("remote-hosted", "remote, the hub hosted by B", lambda: bench_hosted(sizes)),
         ("udp_multicast", "udp_multicast in a netns", lambda: bench_udp(sizes)),
         ("socketcan", "socketcan vcan0 in a netns", lambda: bench_socketcan(sizes)),
     ]

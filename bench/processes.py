@@ -24,6 +24,7 @@ import can
 
 from bench.errors import BenchError, BenchProcessError
 from bench.records import register_process
+from drivers.hosted_hub import HostedHub
 from drivers.hub import CanHub, ChildSpawner
 
 START_TIMEOUT_S = 60.0             # a cold start compiles the numba kernels; a loaded machine is slow
@@ -39,14 +40,16 @@ class Death:
     t_s: float            # bench time when noticed
     wall_s: float         # time.monotonic() when noticed
     expected: bool = False  # provoked on purpose (a crash test)
-    after_hub: bool = False   # died after the CAN hub did (its connection was reset): a consequence
+    after_hub: bool = False   # a consequence: died after the CAN hub did (its connection was reset), or the
+    #                           hosted hub itself, which dies of its host's death
 
 
 class Child:
     """A process this orchestrator started (ended only by its own PID)."""
 
     def __init__(self, name: str, argv: list[str], log_path: Path, env: dict[str, str] | None = None,
-                 *, wait_go: bool = False, spawner: ChildSpawner | None = None) -> None:
+                 *, wait_go: bool = False, spawner: ChildSpawner | None = None,
+                 pass_fds: tuple[int, ...] = ()) -> None:
         self.name = name
         self.log_path = log_path
         self._log: IO[bytes] = log_path.open("wb")
@@ -58,7 +61,8 @@ class Child:
         try:
             self.proc = self._spawner.popen([*argv, "--wait-go"] if wait_go else argv, stdout=self._log,
                                             stderr=subprocess.STDOUT,
-                                            stdin=subprocess.PIPE if wait_go else subprocess.DEVNULL, env=env)
+                                            stdin=subprocess.PIPE if wait_go else subprocess.DEVNULL, env=env,
+                                            pass_fds=pass_fds)
         except BaseException:
             self._log.close()
             if self._own_spawner:
@@ -113,6 +117,10 @@ class Child:
         return self.proc.returncode
 
 
+def _exit_detail(child: Child, code: int) -> str:
+    return f"{child.name} process (pid {child.proc.pid}) exited with code {code}"
+
+
 class ProcessSet:
     """Every process and thread one bench run started, and the watch that notices their deaths.
 
@@ -126,7 +134,7 @@ class ProcessSet:
         self._event = event
         self.children: list[Child] = []          # the nodes' processes (plant-emulator, controller)
         self.recorder: Child | None = None       # (None again once it died or was reaped)
-        self.hub: CanHub | None = None
+        self.hub: CanHub | HostedHub | None = None
         self.threads: list[threading.Thread] = []           # the loops of bus.interface = "virtual"
         self.thread_errors: list[BaseException] = []
         self.stop_threads = threading.Event()
@@ -140,12 +148,20 @@ class ProcessSet:
         self._watch_stop = threading.Event()
 
     # --- starting ------------------------------------------------------------------------------------
-    def spawn(self, name: str, argv: list[str], log_path: Path, env: dict[str, str] | None = None) -> Child:
+    def spawn(self, name: str, argv: list[str], log_path: Path, env: dict[str, str] | None = None,
+              *, hosted_hub: HostedHub | None = None) -> Child:
         """A process of the run, started so that it dies with this one, registered in DIR/orchestrator.json
-        (it waits for its go; a node's is added to :attr:`children` by the caller)."""
+        (it waits for its go; a node's is added to :attr:`children` by the caller). ``hosted_hub``: it hosts
+        that hub (its socket handed over, :attr:`hub` from now on)."""
         if self._spawner is None:
             self._spawner = ChildSpawner("bench-spawner")
-        child = Child(name, argv, log_path, env, wait_go=True, spawner=self._spawner)
+        if hosted_hub is not None:
+            self.hub = hosted_hub          # (closed by close_hub even if the start fails)
+            argv = [*argv, *hosted_hub.node_args()]
+        child = Child(name, argv, log_path, env, wait_go=True, spawner=self._spawner,
+                      pass_fds=hosted_hub.pass_fds if hosted_hub is not None else ())
+        if hosted_hub is not None:
+            hosted_hub.attach(child.proc, log_path)
         register_process(self.out_dir, name, child.proc.pid)
         return child
 
@@ -193,9 +209,9 @@ class ProcessSet:
         for child in list(self.children):
             code = child.proc.poll()
             if code is not None:
-                dead.append((child.name, f"{child.name} process (pid {child.proc.pid}) exited with code {code}"))
+                dead.append((child.name, _exit_detail(child, code)))
         if self.hub is not None and not self.hub.alive():
-            dead.append(("hub", "the CAN hub process died"))
+            dead.append(("hub", self.hub.death_detail))
         rec = self.recorder
         if rec is not None and rec.proc.poll() is not None:
             dead.append(("recorder", f"recorder process (pid {rec.proc.pid}) exited with code {rec.proc.poll()}"))
@@ -206,26 +222,41 @@ class ProcessSet:
 
     def note_death(self, name: str, detail: str) -> None:
         """Records the first death of ``name`` (and the hub's before it, if the hub is what killed it)."""
+        hub = self.hub
+        host = hub.host_name if isinstance(hub, HostedHub) else None   # (the process a hosted hub lives in)
+        if isinstance(hub, HostedHub) and name != host and host not in self.deaths and not hub.alive():
+            # A hosted hub dies of its host's death: that one is the cause, noted first (with the hub's).
+            child = next((c for c in self.children if c.name == host), None)
+            code = child.proc.poll() if child is not None else None
+            if child is not None and code is not None:
+                self.note_death(child.name, _exit_detail(child, code))
         with self._deaths_lock:
             if name in self.deaths:
                 return
-            after_hub = name != "hub" and "hub" in self.deaths
-            if after_hub:
+            after_hub = name != "hub" and name != host and "hub" in self.deaths
+            if name == "hub" and host is not None:
+                after_hub = True          # (a hosted hub dies of its host's death: that is the cause)
+            elif name == host:
+                pass                      # (its own death is the cause; the hub's is noted after it, below)
+            elif after_hub:
                 detail += f" after the {self.deaths['hub'].detail.removeprefix('the ')}"
             elif name != "hub" and self.hub is not None and not self.hub.alive():
                 # (the hub's own death is polled after the processes': theirs may be noticed first)
-                self.deaths["hub"] = Death("hub", "the CAN hub process died", self._clock(), time.monotonic(),
+                hub_detail = self.hub.death_detail
+                self.deaths["hub"] = Death("hub", hub_detail, self._clock(), time.monotonic(),
                                            expected="hub" in self.expect_death)
-                self._event("process death: the CAN hub process died" + (" (provoked)" if "hub" in
-                                                                            self.expect_death else ""), kind="fault")
+                self._event(f"process death: {hub_detail}" + (" (provoked)" if "hub" in self.expect_death else ""),
+                            kind="fault")
                 after_hub = True
-                detail += " after the CAN hub process died"
-            death = Death(name, detail, self._clock(), time.monotonic(), expected=name in self.expect_death,
-                          after_hub=after_hub)
+                detail += f" after {hub_detail}"
+            expected = name in self.expect_death or (name == "hub" and host in self.expect_death)
+            death = Death(name, detail, self._clock(), time.monotonic(), expected=expected, after_hub=after_hub)
             self.deaths[name] = death
         if name == "recorder":
             self.recorder = None
         self._event(f"process death: {detail}" + (" (provoked)" if death.expected else ""), kind="fault")
+        if name == host and hub is not None:
+            self.note_death("hub", hub.death_detail)
 
     def first_death(self) -> Death | None:
         """The first unexpected death of a process the procedure needs (the recorder is not one). After a
@@ -240,7 +271,7 @@ class ProcessSet:
     def hub_lost(self) -> Death | None:
         """The CAN hub's death, if it died (nothing can then reach the nodes)."""
         if "hub" not in self.deaths and self.hub is not None and not self.hub.alive():
-            self.note_death("hub", "the CAN hub process died")
+            self.note_death("hub", self.hub.death_detail)
         return self.deaths.get("hub")
 
     def check(self) -> None:
@@ -279,6 +310,9 @@ class ProcessSet:
         if name == "hub":
             if self.hub is None:
                 raise BenchError("this bench has no hub process")
+            if isinstance(self.hub, HostedHub):
+                raise BenchError(f"this bench's CAN hub is hosted by the {self.hub.host_name} process "
+                                 f"(bus.hub_server = hosted): kill that one, or run with bus.hub_server = fast")
             pid = self.hub.pid
         else:
             procs = [c for c in [*self.children, self.recorder] if c is not None and c.name == name]

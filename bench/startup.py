@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import argparse
 import sys
+import threading
+from collections.abc import Callable
 
 
 def add_wait_go(ap: argparse.ArgumentParser) -> None:
@@ -18,6 +20,24 @@ def add_wait_go(ap: argparse.ArgumentParser) -> None:
                          "early, so its imports overlap the bench's start-up; end of input: exit, nothing done)")
 
 
-def wait_for_go(args: argparse.Namespace) -> bool:
-    """With ``--wait-go``: block until the go; False at end of input (then exit without doing anything)."""
-    return not args.wait_go or bool(sys.stdin.readline())
+def wait_for_go(args: argparse.Namespace, serve: Callable[[float], None] | None = None) -> bool:
+    """With ``--wait-go``: block until the go; False at end of input (then exit without doing anything).
+    ``serve(timeout_s)``: what the process must go on doing meanwhile (a hosted CAN hub's loop, whose clients
+    connect before the go), called until the line comes."""
+    if not args.wait_go:
+        return True
+    if serve is None:
+        return bool(sys.stdin.readline())
+    line: list[str] = []
+    came = threading.Event()
+
+    def read() -> None:
+        try:
+            line.append(sys.stdin.readline())
+        finally:
+            came.set()
+
+    threading.Thread(target=read, name="wait-go", daemon=True).start()
+    while not came.is_set():
+        serve(0.02)
+    return bool(line and line[0])

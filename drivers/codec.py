@@ -147,10 +147,52 @@ def _fmt(x: float) -> str:
     return f"{x:.12g}"
 
 
+def _compile_pack(layout: _Layout) -> Callable[[Sequence[Any]], bytes]:
+    """``pack(values)`` for one message as one generated function: per signal the range check and
+    ``raw = round((value - offset) / scale)`` (``round(value)`` for an identity signal) exactly as cantools
+    computes them, the raw values masked, shifted to their start bits and or-ed into one little-endian
+    integer. The constants are the fields' own objects (bound by name, never printed), so each step is the
+    same float operation the per-field loop did; tests/drivers/test_codec.py holds it byte-identical to
+    cantools for random values."""
+    ns: dict[str, Any] = {"_raise": layout._raise_range, "_fields": layout.fields, "_round": round}
+    names, checks, terms = [], [], []
+    for k, f in enumerate(layout.fields):
+        ns[f"lo{k}"], ns[f"hi{k}"], ns[f"s{k}"], ns[f"o{k}"] = f.lo, f.hi, f.scale, f.offset
+        names.append(f"v{k}")
+        checks.append(f"    if not lo{k} <= v{k} <= hi{k}:\n        _raise(_fields[{k}], v{k})\n")
+        raw = f"_round(v{k})" if f.integer else f"_round((v{k} - o{k}) / s{k})"
+        terms.append(f"(({raw} & {f.mask}) << {f.start})")
+    src = (f"def pack(values):\n    ({', '.join(names)},) = values\n{''.join(checks)}"
+           f"    return ({' | '.join(terms)}).to_bytes({layout.length}, 'little')\n")
+    exec(compile(src, f"<codec pack {layout.name}>", "exec"), ns)
+    fn: Callable[[Sequence[Any]], bytes] = ns["pack"]
+    return fn
+
+
+def _compile_unpack(layout: _Layout) -> Callable[[bytes | bytearray], list[Any]]:
+    """``unpack(data)`` for one message as one generated function: each signal's raw value shifted and
+    masked out of the frame's little-endian integer, sign-extended if signed, then ``raw * scale + offset``
+    as cantools decodes it (the raw int for an identity signal)."""
+    ns: dict[str, Any] = {}
+    signs, items = [], []
+    for k, f in enumerate(layout.fields):
+        ns[f"s{k}"], ns[f"o{k}"] = f.scale, f.offset
+        raw = f"((n >> {f.start}) & {f.mask})"
+        if f.signed:
+            signs.append(f"    r{k} = {raw}\n    if r{k} >> {f.length - 1}:\n        r{k} -= {1 << f.length}\n")
+            raw = f"r{k}"
+        items.append(raw if f.integer else f"{raw} * s{k} + o{k}")
+    src = (f"def unpack(data):\n    n = int.from_bytes(data, 'little')\n{''.join(signs)}"
+           f"    return [{', '.join(items)}]\n")
+    exec(compile(src, f"<codec unpack {layout.name}>", "exec"), ns)
+    fn: Callable[[bytes | bytearray], list[Any]] = ns["unpack"]
+    return fn
+
+
 class _Layout:
     """One DBC message, its signals in the order the codec's frame mapping uses."""
 
-    __slots__ = ("fields", "frame_id", "is_fd", "label", "length", "message", "name", "names")
+    __slots__ = ("fields", "frame_id", "is_fd", "label", "length", "message", "name", "names", "pack", "unpack")
 
     def __init__(self, message: DbcMessage, names: Sequence[str]) -> None:
         if message.is_extended_frame:
@@ -186,6 +228,10 @@ class _Layout:
                 minimum=minimum, maximum=maximum, unit=s.unit or "",
             ))
         self.fields: tuple[_Field, ...] = tuple(fields)
+        self.pack: Callable[[Sequence[Any]], bytes] = _compile_pack(self)
+        """The frame's bytes for its signals' physical values (FrameValueError for one out of range)."""
+        self.unpack: Callable[[bytes | bytearray], list[Any]] = _compile_unpack(self)
+        """The signals' physical values of the frame's bytes (ints for the identity signals)."""
 
     # -- checks shared by both paths
 
@@ -201,26 +247,7 @@ class _Layout:
             raise FrameValueError(f"{self.label}: signal {f.name} = {v!r} is not a finite number; {allowed}")
         raise FrameValueError(f"{self.label}: signal {f.name} = {v!r}{unit} is outside its {allowed}")
 
-    # -- fast path
-
-    def pack(self, values: Sequence[Any]) -> bytes:
-        n = 0
-        for f, v in zip(self.fields, values, strict=True):
-            if not f.lo <= v <= f.hi:
-                self._raise_range(f, v)
-            raw = round(v) if f.integer else round((v - f.offset) / f.scale)
-            n |= (raw & f.mask) << f.start
-        return n.to_bytes(self.length, "little")
-
-    def unpack(self, data: bytes | bytearray) -> list[Any]:
-        n = int.from_bytes(data, "little")
-        out: list[Any] = []
-        for f in self.fields:
-            raw = (n >> f.start) & f.mask
-            if f.signed and raw >> (f.length - 1):
-                raw -= 1 << f.length
-            out.append(raw if f.integer else raw * f.scale + f.offset)
-        return out
+    # -- fast path: ``pack``/``unpack``, compiled per message in __init__ (_compile_pack, _compile_unpack)
 
     # -- cantools path
 

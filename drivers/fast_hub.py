@@ -140,19 +140,26 @@ def refusal(path: str, headers: dict[str, str], token: str) -> str | None:
 
 
 class FastHub:
-    def __init__(self, host: str, port: int, channel: str, token: str) -> None:
+    log = staticmethod(log)
+    """Where the hub's lines go (a timestamped line on stdout: the hub process's log)."""
+
+    def __init__(self, host: str, port: int, channel: str, token: str, listener: socket.socket | None = None) -> None:
+        """Listen on ``host:port``, or serve the listening socket ``listener`` given (then host and port are
+        only named in the log)."""
         self.channel = channel
         self.token = token
         self.sel = selectors.DefaultSelector()
-        self.listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        self.listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        self.listener.bind((host, port))
-        self.listener.listen(16)
+        if listener is None:
+            listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            listener.bind((host, port))
+            listener.listen(16)
+        self.listener = listener
         self.listener.setblocking(False)
         self.sel.register(self.listener, selectors.EVENT_READ, None)
         self.clients: list[Client] = []
         self._dirty: set[Client] = set()
-        log(f"fast hub listening on {host}:{port}, channel {channel!r}")
+        self.log(f"fast hub listening on {host}:{port}, channel {channel!r}")
 
     # --- connections ---------------------------------------------------------------------------------
     def _accept(self) -> None:
@@ -171,7 +178,7 @@ class FastHub:
             with contextlib.suppress(OSError):
                 client.sock.close()
             if client.upgraded:
-                log(f"closing connection to {client.address}: {why}")
+                self.log(f"closing connection to {client.address}: {why}")
 
     def _write(self, client: Client, data: bytes) -> None:
         """Queue ``data`` for ``client``; the queues go out after each round of events (``_flush_all``), so
@@ -226,7 +233,8 @@ class FastHub:
                 uid = peer_uid(client.sock.getpeername())
             except OSError:
                 uid = None
-            log(f"refused connection from {client.address}" + (f" (uid {uid})" if uid is not None else "") + f": {why}")
+            self.log(f"refused connection from {client.address}" + (f" (uid {uid})" if uid is not None else "")
+                     + f": {why}")
             self._write(client, f"HTTP/1.1 403 Forbidden\r\nServer: {SERVER_HEADER}\r\nContent-Length: 0\r\n"
                                 f"Connection: close\r\n\r\n".encode())
             client.closing = True
@@ -248,7 +256,7 @@ class FastHub:
                              f"Upgrade: WebSocket\r\nConnection: Upgrade\r\nSec-WebSocket-Accept: {accept}\r\n"
                              f"Sec-WebSocket-Protocol: can.binary+json.v1\r\n\r\n").encode())
         client.upgraded = True
-        log(f"got connection from {client.address}")
+        self.log(f"got connection from {client.address}")
 
     # --- WebSocket -------------------------------------------------------------------------------------
     def _event(self, client: Client, event_type: str, payload: Any) -> None:
@@ -270,7 +278,7 @@ class FastHub:
                 client.filters = [(int(f["can_id"]), int(f["can_mask"]),
                                    None if f.get("extended") is None else bool(f["extended"])) for f in filters]
             client.bus = True
-            log(f"config received from {client.address}: {config!r}")
+            self.log(f"config received from {client.address}: {config!r}")
             self._event(client, "bus_response", {"channel_info": f"Virtual bus channel {self.channel} (fast hub)"})
         else:
             self._event(client, "error", f"the fast hub does not serve {kind!r} events")
@@ -332,7 +340,7 @@ class FastHub:
                     if events & selectors.EVENT_READ and client in self.clients:
                         self._read(client)
                 except Exception:   # one connection's bad input never stops the hub: that one is dropped
-                    log(f"error on {client.address}:\n{traceback.format_exc()}")
+                    self.log(f"error on {client.address}:\n{traceback.format_exc()}")
                     self._drop(client, "error")
             self._flush_all()
 

@@ -181,6 +181,50 @@ def remove_stale_token_dirs(tmp: str | None = None) -> list[Path]:
     return removed
 
 
+def write_token_dir(token: str) -> Path:
+    """A private token directory (mode 0700, :data:`TOKEN_DIR_PREFIX` and this process's PID, so that a later
+    start can tell it stale once this process is gone) holding ``token`` in ``token`` (mode 0600). Stale
+    directories of dead processes are removed first."""
+    remove_stale_token_dirs()
+    token_dir = Path(tempfile.mkdtemp(prefix=f"{TOKEN_DIR_PREFIX}{os.getpid()}-"))
+    fd = os.open(token_dir / "token", os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(token + "\n")
+    return token_dir
+
+
+def refusals_in(log_text: str) -> list[str]:
+    """The hub's refused connections in its log's text (``refused connection from ADDRESS (uid N): reason``)."""
+    return [line[line.index("refused connection"):] for line in log_text.splitlines() if "refused connection" in line]
+
+
+def file_tail(path: str | os.PathLike[str] | None, n_bytes: int = 2000) -> str:
+    """The last ``n_bytes`` of a log file, decoded ('' when there is none)."""
+    if path is None:
+        return ""
+    try:
+        with open(path, "rb") as f:
+            f.seek(0, os.SEEK_END)
+            f.seek(max(0, f.tell() - n_bytes))
+            return f.read().decode("utf-8", "replace")
+    except OSError:
+        return ""
+
+
+def hub_answers(port: int, token: str, host: str = HOST, timeout_s: float = 1.0) -> bool:
+    """True when a hub's HTTP server answers on the port (not just anything listening), and lets in its
+    token (a ``HEAD /<token>`` answered 200 by a ``python-can`` server)."""
+    conn = http.client.HTTPConnection(host, port, timeout=timeout_s)
+    try:
+        conn.request("HEAD", f"/{token}")
+        resp = conn.getresponse()
+        return resp.status == 200 and "python-can" in (resp.getheader("Server") or "")
+    except (OSError, http.client.HTTPException):
+        return False
+    finally:
+        conn.close()
+
+
 class CanHub:
     """python-can-remote's server as a child process on a free 127.0.0.1 port.
 
@@ -268,19 +312,15 @@ class CanHub:
     def refusals(self) -> list[str]:
         """The connections the hub refused so far (``refused connection from ADDRESS (uid N): reason``), from
         its log."""
-        return [line[line.index("refused connection"):] for line in self.log_tail(1 << 20).splitlines()
-                if "refused connection" in line]
+        return refusals_in(self.log_tail(1 << 20))
 
     def log_tail(self, n_bytes: int = 2000) -> str:
-        if self._log_path is None:
-            return ""
-        try:
-            with open(self._log_path, "rb") as f:
-                f.seek(0, os.SEEK_END)
-                f.seek(max(0, f.tell() - n_bytes))
-                return f.read().decode("utf-8", "replace")
-        except OSError:
-            return ""
+        return file_tail(self._log_path, n_bytes)
+
+    @property
+    def death_detail(self) -> str:
+        """How the bench names this hub's death."""
+        return "the CAN hub process died"
 
     # ------------------------------------------------------------------ lifecycle
     def start(self, attempts: int = 3) -> CanHub:
@@ -308,12 +348,7 @@ class CanHub:
         raise last
 
     def _write_token(self) -> None:
-        remove_stale_token_dirs()
-        # (mode 0700; named by this process, so that a later start can tell it stale once this one is gone)
-        self._token_dir = Path(tempfile.mkdtemp(prefix=f"{TOKEN_DIR_PREFIX}{os.getpid()}-"))
-        fd = os.open(self._token_dir / "token", os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-        with os.fdopen(fd, "w") as f:
-            f.write(self._token + "\n")
+        self._token_dir = write_token_dir(self._token)
 
     def _remove_token(self) -> None:
         if self._token_dir is not None:
@@ -353,17 +388,7 @@ class CanHub:
 
     @staticmethod
     def _answers(port: int, token: str) -> bool:
-        """True when the hub's HTTP server answers on the port (not just anything listening), and lets in
-        its token."""
-        conn = http.client.HTTPConnection(HOST, port, timeout=1.0)
-        try:
-            conn.request("HEAD", f"/{token}")
-            resp = conn.getresponse()
-            return resp.status == 200 and "python-can" in (resp.getheader("Server") or "")
-        except (OSError, http.client.HTTPException):
-            return False
-        finally:
-            conn.close()
+        return hub_answers(port, token)
 
     def stop(self) -> None:
         """Terminate the server (SIGTERM, then SIGKILL after ``stop_timeout``) and reap it. Idempotent."""

@@ -442,7 +442,7 @@ class CanBenchPlug(BenchPlug):
             self.bench.begin_teardown()
             hub = self.bench.hub_lost()
             if hub is not None:
-                return self._hub_lost(hub.t_s)
+                return self._hub_lost(hub.t_s, hosted_detail=hub.detail if hub.after_hub else None)
             if not self.bench.controller_alive():
                 if self._watchdog_landed:
                     outcome = "the controller is gone; the tray landed on the watchdogs already"
@@ -460,13 +460,20 @@ class CanBenchPlug(BenchPlug):
         finally:
             self._lock.release()
 
-    def _hub_lost(self, t_hub_s: float) -> str:
+    def _hub_lost(self, t_hub_s: float, hosted_detail: str | None = None) -> str:
         """The CAN hub died: nothing reaches the nodes any more, so nothing can be landed. The safe state is
         the coil drivers' own: without commands their watchdogs ramp the coils to zero (10 ms, then 400
         A/s), so a levitated tray drops onto its pads. Says which state the tray was left in, from the
-        controller's last row."""
+        controller's last row. ``hosted_detail``: the hub died with the plant emulator that hosted it
+        (``bus.hub_server = hosted``): the emulated rig itself is gone."""
         state = self.state
-        if state in LEVITATED:
+        if hosted_detail is not None and state not in LEVITATED:
+            outcome = (f"nothing to land: the tray is on its pads (state {state.name}); {hosted_detail} at bench "
+                       f"time {t_hub_s:.3f} s")
+        elif hosted_detail is not None:
+            outcome = (f"{DE_ENERGISED}: {hosted_detail} at bench time {t_hub_s:.3f} s with the tray {state.name}; "
+                       f"the emulated sensors, coil drivers and tray ended with that process: nothing is left to land")
+        elif state in LEVITATED:
             outcome = (f"{DE_ENERGISED}: the CAN hub died at bench time {t_hub_s:.3f} s with the tray {state.name}; "
                        f"no command reaches the coil drivers, whose watchdogs ramp the coils to zero: the tray "
                        f"drops onto its pads from t = {t_hub_s:.3f} s (at lockstep the emulator's time stops "

@@ -153,6 +153,10 @@ CASES = [
          ("rerun+http://127.0.0.1:99999/proxy", "expected a Rerun gRPC URL")),
     Case("viewer-connect-no-url", (*RUN, "--set", "telemetry.viewer=connect"),
          ("telemetry.viewer_url = ''", "needs the viewer's URL")),
+    Case("hosted-hub-at-hil", (*RUN, "--set", "level=hil", "--set", "bus.hub_server=hosted"),
+         ("bus.hub_server = 'hosted' with level = 'hil': refused", "expected bus.hub_server = 'auto' or 'fast'")),
+    Case("hub-server-unknown", (*RUN, "--set", "bus.hub_server=plant"),
+         ("bus.hub_server = 'plant'", "'auto'", "'hosted'")),
     Case("up-listen-host", ("up", "--out", "{ws}/out", "--set", "telemetry.listen_host=300.1.1.1"),
          ("telemetry.listen_host = '300.1.1.1'", "expected an IP address")),
     # --- the run directory ---

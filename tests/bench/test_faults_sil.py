@@ -18,6 +18,7 @@ import pytest
 from bench.config import load_config
 from bench.orchestrator import WATCH_PERIOD_S, BenchProcessError, CanBench
 from bench.recorder import FILE_CHUNK_S, read_recording_counts
+from bench.records import process_alive
 from bench.runner import run_procedure
 from bench.trace_file import run_rows
 
@@ -33,7 +34,9 @@ def _rrd_counts(path: Path) -> dict[str, int]:
 @pytest.mark.xdist_group("realtime")   # (wall-clock verdicts: tests/conftest.py REALTIME)
 @pytest.mark.parametrize("victim", ["controller", "plant-emulator", "recorder", "hub"])
 def test_a_killed_process_is_noticed_and_the_record_stays_readable(tmp_path: Path, victim: str) -> None:
-    cfg = load_config(overrides=["level=sil", "levitation.hold_s=1.0"])
+    # (the hub victim: the hub in a process of its own; the hosted hub dies with the plant emulator, below)
+    cfg = load_config(overrides=["level=sil", "levitation.hold_s=1.0",
+                                 *(["bus.hub_server=fast"] if victim == "hub" else [])])
     with CanBench(cfg, tmp_path) as bench:
         bench.levitate()
         # (the recorder holds FILE_CHUNK_S of bench time before a chunk goes to the file: killed later)
@@ -129,8 +132,8 @@ def test_a_hub_death_mid_run_ends_in_a_defined_safe_state_said_once(tmp_path: Pa
     does not try (no TransportError): it says which safe state the bench is in (the coil drivers' watchdogs
     de-energise the coils, the tray drops from its last state) once, the teardown measurement is set (and
     fails: a levitated tray was de-energised), and the record's cause is the hub, not the deaths it caused."""
-    res = run_procedure("levitation", tmp_path / "run", overrides=["levitation.hold_s=20"], progress=False,
-                        figures=False, on_plug=_kill_when_levitating("hub", []))
+    res = run_procedure("levitation", tmp_path / "run", overrides=["levitation.hold_s=20", "bus.hub_server=fast"],
+                        progress=False, figures=False, on_plug=_kill_when_levitating("hub", []))
     assert res.outcome in ("ERROR", "FAIL")
     record = json.loads((res.out_dir / "record.json").read_text())
     safe_end = {ph["name"]: ph for ph in record["phases"]}["safe_end"]
@@ -144,6 +147,49 @@ def test_a_hub_death_mid_run_ends_in_a_defined_safe_state_said_once(tmp_path: Pa
     causes = " ".join(d["description"] for d in record["outcome_details"])
     assert "after the CAN hub process died" in causes, causes
     assert (res.out_dir / "recording.json").exists()
+
+
+def test_the_hosted_hub_dies_with_its_plant_emulator_and_the_record_names_the_plant(tmp_path: Path) -> None:
+    """bus.hub_server = hosted (the default at sil): the plant emulator SIGKILLed while the tray levitates takes
+    the hub with it. The record's cause is the plant emulator's death (the hub's and the controller's are its
+    consequences), the tear-down says once that the emulated rig is gone and does not try to land it, and no
+    process is left."""
+    def crash_when_levitating(plug: object) -> None:       # (from outside, as a crash would: not provoked)
+        import threading
+
+        bench = plug.bench  # type: ignore[attr-defined]
+
+        def later() -> None:
+            events = bench.out_dir / "controller_events.jsonl"
+            deadline = time.monotonic() + 120
+            while not (events.exists() and "state LEVITATING" in events.read_text()):
+                if time.monotonic() > deadline:
+                    return
+                time.sleep(0.02)
+            time.sleep(0.5)
+            os.kill(next(c.proc.pid for c in bench.procs.children if c.name == "plant-emulator"), signal.SIGKILL)
+        threading.Thread(target=later, daemon=True).start()
+
+    res = run_procedure("levitation", tmp_path / "run", overrides=["levitation.hold_s=20"], progress=False,
+                        figures=False, on_plug=crash_when_levitating)
+    assert res.outcome in ("ERROR", "FAIL")
+    record = json.loads((res.out_dir / "record.json").read_text())
+    causes = " ".join(d["description"] for d in record["outcome_details"])
+    assert "plant-emulator process" in causes and "exited with code -9" in causes, causes
+    safe_end = {ph["name"]: ph for ph in record["phases"]}["safe_end"]
+    value = safe_end["measurements"]["teardown"]["measured_value"]
+    assert value.startswith("coils de-energised: the CAN hub died with the plant-emulator process that hosts it "
+                            "at bench time"), value
+    assert "with the tray LEVITATING" in value and "nothing is left to land" in value, value
+    events = [e["event"] for e in json.loads((res.out_dir / "events.json").read_text())]
+    assert len([e for e in events if e.startswith("tear-down:")]) == 1, events
+    deaths = [e for e in events if e.startswith("process death:")]
+    assert deaths[0].startswith("process death: plant-emulator process"), deaths
+    assert any("the CAN hub died with the plant-emulator process" in e for e in deaths), deaths
+    owner = json.loads((res.out_dir / "orchestrator.json").read_text())
+    assert "hub" not in owner["processes"]          # (no process of its own)
+    alive = [name for name, p in owner["processes"].items() if process_alive(p["pid"], p["start_ticks"])]
+    assert not alive, f"outlived their run: {alive}"
 
 
 def test_a_recorder_death_still_leaves_recording_json_with_what_the_file_holds(tmp_path: Path) -> None:

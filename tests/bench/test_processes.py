@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from bench.errors import BenchProcessError, BenchRefused
+from bench.errors import BenchError, BenchProcessError, BenchRefused
 from bench.processes import Child, ProcessSet
 from bench.recording import Recording
 from bench.supervisor_node import SupervisorNode
@@ -23,9 +23,17 @@ from drivers.transport import BusConfig, open_bus
 
 class _DeadHub:
     pid = 0
+    death_detail = "the CAN hub process died"
 
     def alive(self) -> bool:
         return False
+
+
+class _DeadProc:
+    pid = 4242
+
+    def poll(self) -> int:
+        return -9
 
 
 def _procs(tmp_path: Path) -> tuple[ProcessSet, list[tuple[str, str]]]:
@@ -48,6 +56,47 @@ def test_a_death_after_the_hub_died_names_the_hub_as_the_cause(tmp_path: Path) -
                                               "after the CAN hub process died"]
     procs.note_death("controller", "again")          # only the first death of each is kept
     assert "again" not in procs.deaths["controller"].detail
+
+
+@pytest.mark.parametrize("noticed_first", ["controller", "hub", "plant-emulator"])
+def test_a_hosted_hub_dies_of_its_host_s_death_which_is_the_cause(tmp_path: Path, noticed_first: str) -> None:
+    """bus.hub_server = hosted: whichever death the watch notices first (the controller's connection reset,
+    the hub's port, the emulator's exit), the plant emulator's death is the cause, the hub's and the
+    controller's its consequences, and the emulator's death is the first event."""
+    from types import SimpleNamespace
+
+    from drivers.hosted_hub import HostedHub
+
+    procs, events = _procs(tmp_path)
+    with HostedHub("plant-emulator") as hub:
+        dead = _DeadProc()
+        hub.attach(dead, tmp_path / "plant.log")  # type: ignore[arg-type]
+        procs.hub = hub
+        procs.children.append(SimpleNamespace(name="plant-emulator", proc=dead))  # type: ignore[arg-type]
+        detail = {"controller": "controller process (pid 7) exited with code 1", "hub": hub.death_detail,
+                  "plant-emulator": "plant-emulator process (pid 4242) exited with code -9"}
+        procs.note_death(noticed_first, detail[noticed_first])
+        for name in ("controller", "hub", "plant-emulator"):
+            procs.note_death(name, detail[name])
+    plant, hub_death, ctrl = (procs.deaths[n] for n in ("plant-emulator", "hub", "controller"))
+    assert not plant.after_hub and hub_death.after_hub and ctrl.after_hub
+    assert plant.detail == "plant-emulator process (pid 4242) exited with code -9"
+    assert hub_death.detail == "the CAN hub died with the plant-emulator process that hosts it"
+    assert ctrl.detail.endswith("after the CAN hub died with the plant-emulator process that hosts it")
+    first = procs.first_death()
+    assert first is not None and first.name == "plant-emulator"
+    assert events[0][0] == "process death: plant-emulator process (pid 4242) exited with code -9", events
+    assert len(events) == 3
+
+
+def test_a_hosted_hub_is_not_killed_on_its_own(tmp_path: Path) -> None:
+    from drivers.hosted_hub import HostedHub
+
+    procs, _ = _procs(tmp_path)
+    with HostedHub("plant-emulator") as hub:
+        procs.hub = hub
+        with pytest.raises(BenchError, match=r"hosted by the plant-emulator process.*bus\.hub_server = fast"):
+            procs.kill("hub")
 
 
 def test_a_dead_recorder_loses_only_the_recording(tmp_path: Path) -> None:

@@ -75,7 +75,8 @@ def _processes_of(out: Path, orchestrator: int) -> dict[int, str]:
 
 MOMENTS = {
     # moment: (when to kill, the phase the provisional record names)
-    "start-up": (lambda out: "hub" in (read_owner(out).get("processes") or {}), "start-up"),
+    "start-up": (lambda out: {"plant-emulator", "controller", "recorder"} <= set(read_owner(out).get("processes")
+                                                                                  or {}), "start-up"),
     "mid-run": (lambda out: "state LEVITATING" in _text(out / "controller_events.jsonl"), "lift_and_hover"),
     "tear-down": (lambda out: _provisional(out).get("running") == "safe_end", "safe_end"),
 }
@@ -96,7 +97,8 @@ def test_a_killed_orchestrator_leaves_no_process_and_a_record_that_says_so(tmp_p
         proc.wait(10)
         owner = read_owner(out)
         registered = owner.get("processes") or {}
-        assert owner["pid"] == proc.pid and {"plant-emulator", "controller", "recorder", "hub"} <= set(registered)
+        # (the hub: hosted by the plant emulator, bus.hub_server = auto at sil; no process of its own)
+        assert owner["pid"] == proc.pid and {"plant-emulator", "controller", "recorder"} <= set(registered)
         # More SIGTERMs on top of the parent-death one, as a user's `kill` (or a second stop) sends them: a
         # handler signalled inside its own stop once hung the plant emulator for ever (bench.stop_signal)
         for _ in range(3):

@@ -414,7 +414,9 @@ def test_the_bench_endpoint_and_the_hub_are_its_only_listeners(up_bench: UpBench
     bench_port = int(up_bench.endpoint.rsplit(":", 1)[1])
     assert bench_port in owners and "bench.cli up" in owners[bench_port], owners
     others = {p: c for p, c in owners.items() if p != bench_port}
-    assert len(others) == 1 and "drivers.fast_hub" in next(iter(others.values())), owners
+    # the CAN hub: hosted by the plant emulator (bus.hub_server = auto at sil), on the socket the bench handed it
+    assert len(others) == 1 and "bench.hosts.plant_process" in (hub := next(iter(others.values()))), owners
+    assert "--hub-fd" in hub, owners
     assert all(host == "127.0.0.1" for host, *_ in ports), ports
 
 
@@ -497,7 +499,7 @@ def test_events_name_who_sent_each_command_and_the_hub_refused_a_rogue(
 
     assert cmd("operator", "mark", "label=probe-by-operator") == 0
     assert cmd("watcher", "mark", "label=probe-by-watcher") == 1
-    hub = [(host, port) for host, port, pid, _ in listening(up_bench.pids()) if "fast_hub" in cmdline(pid)]
+    hub = [(host, port) for host, port, pid, _ in listening(up_bench.pids()) if "--hub-fd" in cmdline(pid)]
     assert hub
     with pytest.raises(AssertionError):              # the stock client's handshake check: not 101
         RemoteBus(f"ws://{hub[0][0]}:{hub[0][1]}/")   # a rogue CAN client without the token

@@ -128,7 +128,9 @@ def test_frames_from_one_client_arrive_in_order(pair: tuple[can.BusABC, can.BusA
         a.send(fd_frame(0x200 + i % 3, seed=i) if i % 2 else classic_frame(0x300, seed=i))
     got: list[int] = []
     for _ in range(n):
-        msg = b.recv(5.0)
+        # (20 s: python-can-remote's server, a thread per client, once kept the last frame over 5 s while
+        # the suite loaded both cores; a frame it dropped would still fail here)
+        msg = b.recv(20.0)
         assert msg is not None, f"only {len(got)} of {n} frames arrived"
         got.append(msg.data[0])
     assert got == [i % 256 for i in range(n)]

@@ -249,6 +249,14 @@ def test_transport_bench_runs_on_virtual(capsys: pytest.CaptureFixture[str]) -> 
     assert "frames/s one way" in out and "periods/s" in out and "FAILED" not in out
 
 
+def test_transport_bench_runs_with_the_hub_hosted_by_the_responder(capsys: pytest.CaptureFixture[str]) -> None:
+    from bench import perf_transport as transport_bench
+
+    assert transport_bench.main(["--quick", "--only", "remote-hosted"]) == 0
+    out = capsys.readouterr().out
+    assert "the hub hosted by B" in out and "lockstep" in out and "FAILED" not in out, out
+
+
 # --- any python-can interface, by configuration -------------------------------------------------------
 
 
