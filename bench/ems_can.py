@@ -43,10 +43,12 @@ import numpy as np
 from bench.config import BenchConfig, config_to_dict, load_config
 from bench.ems_bench import EmsTrace, ems_controller_params, ems_emulator_params
 from bench.errors import BenchError, BenchProcessError, BenchStartError
-from bench.params import bus_config
-from bench.processes import Child, ProcessSet
+from bench.framelog import BLF_NAME, CANDUMP_NAME, finish_bus_log
+from bench.params import bus_config, hub_server
+from bench.processes import ProcessSet
 from bench.recording import Recording
-from bench.records import RowWriter, atomic_write_json, read_rows
+from bench.records import RowWriter, atomic_write_json, describe_write_error, read_rows
+from bench.startup import add_wait_go, open_hosted_hub, wait_for_go
 from bench.stop_signal import StopFlag, StopSignal, stop_on
 from bench.telemetry import (
     ProcessTelemetry,
@@ -70,7 +72,8 @@ from drivers.ems_codec import (
     VoltageCommand,
 )
 from drivers.frames import SYNC_MODULO, NodeState, Sync
-from drivers.hub import CanHub, python_argv
+from drivers.hosted_hub import HostedHub
+from drivers.hub import CanHub, HubError, python_argv
 from drivers.transport import BusConfig, open_bus
 from plantsim.ems import EmsScenario
 from plantsim.ems_emulator import EmsEmulator, EmsTruth
@@ -297,8 +300,6 @@ class EmsCanSession:
         self.codec = EmsCodec()
         self.period_s = 1.0 / cfg.control.rate_hz
         self._shared_hub = hub            # (a hub of the caller's, shared by its sessions; not stopped here)
-        self._hub: CanHub | None = None
-        self._children: list[Child] = []
         self._stop_threads = threading.Event()
         self._local_buses: list[can.BusABC] = []
         self._bus: can.BusABC | None = None
@@ -312,7 +313,8 @@ class EmsCanSession:
         self.controller_rows: np.ndarray = np.zeros(0, dtype=EMS_CONTROLLER_ROW)   # (after run)
         self.telemetry: Telemetry | None = None      # the session's plane (telemetry.enabled)
         self.write_errors: list[str] = []
-        self.procs = ProcessSet(out_dir, lambda: self._done * self.period_s, lambda *_, **__: None)
+        self.events: list[tuple[float, str]] = []    # the session's own (process deaths), bench time [s]
+        self.procs = ProcessSet(out_dir, lambda: self._done * self.period_s, self._event)
         self.recording = Recording(out_dir, self.procs, self.write_errors, processes=PUBLISHERS,
                                    rows=(("ems_plant.bin", EMS_PLANT_ROW), ("ems_controller.bin", EMS_CONTROLLER_ROW)))
 
@@ -335,12 +337,16 @@ class EmsCanSession:
         if tc.enabled and tc.record:
             self.recording.spawn(config_path)    # (it imports Rerun while the rest comes up)
         channel, token_file = self.cfg.bus.channel, self.cfg.bus.hub_token_file
+        hosted: HostedHub | None = None
         if self.cfg.bus.interface == "remote" and not channel:
             hub = self._shared_hub
-            if hub is None:
-                hub = self._hub = CanHub(log_path=self.out_dir / "hub.log")
-                self._hub.__enter__()
-            channel, token_file = hub.url, hub.token_file
+            if hub is None and hub_server(self.cfg) == "hosted":
+                hosted = HostedHub("ems-plant")     # (the emulator hosts it, as the tray's does)
+                channel, token_file = hosted.url, hosted.token_file
+            else:
+                if hub is None:
+                    hub = self.procs.start_hub(self.out_dir / "hub.log", hub_server(self.cfg))
+                channel, token_file = hub.url, hub.token_file
         elif self.cfg.bus.interface == "virtual":
             channel = channel or f"maglev-ems-{uuid.uuid4().hex[:12]}"
         self.cfg = replace(self.cfg, bus=replace(self.cfg.bus, channel=channel, hub_token_file=token_file))
@@ -350,20 +356,29 @@ class EmsCanSession:
         atomic_write_json(spec, {"config": config_to_dict(self.cfg), "design": self.design,
                                  "scenario": asdict(self.scenario)})
         atomic_write_json(config_path, config_to_dict(self.cfg))    # (what the recorder reads)
-        self._bus = open_bus(self._bus_config())
-        self._logger = can.Logger(str(self.out_dir / "can.log"))
-        self._reader = threading.Thread(target=self._read, name="ems-supervisor", daemon=True)
-        self._reader.start()
-        if self.cfg.bus.interface == "virtual":
-            self._start_threads()
-        else:
+        if self.cfg.bus.interface != "virtual":
             py = python_argv("-m", "bench.ems_can")
             for role in ("plant", "controller"):
-                self._children.append(Child(f"ems-{role}", [*py, role, "--spec", str(spec), "--out",
-                                                            str(self.out_dir)], self.out_dir / f"ems_{role}.log"))
+                self.procs.children.append(self.procs.spawn(
+                    f"ems-{role}", [*py, role, "--spec", str(spec), "--out", str(self.out_dir)],
+                    self.out_dir / f"ems_{role}.log", hosted_hub=hosted if role == "plant" else None))
+        if hosted is not None:
+            try:
+                hosted.wait_up(START_TIMEOUT_S, self.check_alive)
+            except HubError as exc:
+                raise BenchStartError(str(exc)) from None
+        self._bus = open_bus(self._bus_config())
+        self._logger = can.Logger(str(self.out_dir / CANDUMP_NAME))
+        self._reader = threading.Thread(target=self._read, name="ems-supervisor", daemon=True)
+        self._reader.start()
         if self.procs.recorder is not None:
             assert self.telemetry is not None
             self.recording.wait_up(self.telemetry)   # (before the first period: every row is recorded)
+        if self.cfg.bus.interface == "virtual":
+            self._start_threads()
+        else:
+            self.procs.go()
+        self.procs.start_watch(lambda: None)
         deadline = time.monotonic() + START_TIMEOUT_S
         while not {EmsNode.CONTROLLER, EmsNode.SENSOR, EmsNode.DRIVER} <= self._seen:
             self.check_alive()
@@ -407,13 +422,20 @@ class EmsCanSession:
         self.procs.start_thread("ems-controller", lambda: loop.run(self._stop_threads))
 
     def check_alive(self) -> None:
-        for child in self._children:
-            child.check()      # (not the recorder: its death loses only the recording, recording.json says so)
+        """BenchProcessError for the first death of a node's process or the hub (the watch's, every 20 ms;
+        not the recorder's: its death loses only the recording, recording.json says so) or a failed thread."""
+        self.procs.check()
         if self.procs.thread_errors:
             exc = self.procs.thread_errors[0]
             raise BenchProcessError(f"an EMS bench thread failed: {type(exc).__name__}: {exc}") from exc
-        if self._hub is not None and not self._hub.alive():
-            raise BenchProcessError("the CAN hub process died")
+
+    def _event(self, label: str, t: float | None = None, kind: str = "info") -> None:
+        """A session event (the process set's deaths): kept, and on the plane when telemetry is on."""
+        t_s = round(self._done * self.period_s if t is None else t, 6)
+        self.events.append((t_s, label))
+        if self.telemetry is not None:
+            with contextlib.suppress(Exception):
+                self.telemetry.put_json("bench/events", telemetry_event(t_s, "bench", kind, label))
 
     def _read(self) -> None:
         assert self._bus is not None and self._logger is not None
@@ -461,7 +483,8 @@ class EmsCanSession:
 
     def _shutdown_nodes(self) -> None:
         """STOP to the controller (output off), then the plant; their rows are complete once they exit."""
-        if self._bus is not None and (self._children or self.procs.threads):
+        self.procs.stop_watch()     # (from here on the processes end on purpose)
+        if self._bus is not None and (self.procs.children or self.procs.threads):
             with contextlib.suppress(Exception):
                 self._bus.send(self.codec.encode(EmsBenchRequest(EmsBenchCommand.STOP)))
             time.sleep(0.05)
@@ -469,9 +492,7 @@ class EmsCanSession:
         for th in self.procs.threads:
             th.join(3.0)
         self.procs.threads.clear()
-        for child in reversed(self._children):
-            self.procs.exit_codes[child.name] = child.stop()
-        self._children.clear()
+        self.procs.stop()          # (the controller first, then the plant: reverse order of start)
 
     def _finish_telemetry(self) -> None:
         """After the nodes stopped: the recorder takes their ends of stream and closes the .rrd
@@ -502,9 +523,12 @@ class EmsCanSession:
         if self._logger is not None:
             self._logger.stop()
             self._logger = None
-        if self._hub is not None:
-            self._hub.__exit__(None, None, None)
-            self._hub = None
+            target = self.out_dir / (BLF_NAME if self.cfg.bus.log == "blf" else CANDUMP_NAME)
+            try:
+                finish_bus_log(self.out_dir, self.cfg.bus.log)     # (bus.log: blf, candump or none)
+            except OSError as exc:    # the frames stay in can.log
+                self.write_errors.append(describe_write_error(target, exc) + "; the frames stay in can.log")
+        self.procs.close_hub()
 
 
 def process_telemetry(cfg: BenchConfig, kind: str) -> ProcessTelemetry | None:
@@ -530,7 +554,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("role", choices=["plant", "controller"])
     ap.add_argument("--spec", required=True, type=Path, help="session.json written by the session")
     ap.add_argument("--out", type=Path, help="run directory for the rows")
+    add_wait_go(ap)
+    ap.add_argument("--hub-fd", type=int, help="plant: host the session's CAN hub on this inherited listening "
+                                              "socket (drivers.hosted_hub)")
+    ap.add_argument("--hub-token-file", help="with --hub-fd: the file holding the hub's client token")
     args = ap.parse_args(argv)
+    if (args.hub_fd is None) != (args.hub_token_file is None):
+        ap.error("--hub-fd and --hub-token-file go together")
+    prog = f"python -m bench.ems_can {args.role}"
+    hosted = open_hosted_hub(args.hub_fd, args.hub_token_file, prog) if args.hub_fd is not None else None
+    if not wait_for_go(args, hosted.serve if hosted is not None else None):
+        if hosted is not None:
+            hosted.shutdown()
+        return 1
     spec: dict[str, Any] = json.loads(args.spec.read_text())
     cfg = load_config(base=spec["config"])
     stop = StopSignal()
@@ -538,8 +574,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         telemetry = process_telemetry(cfg, args.role)
     except TelemetryError as exc:
-        raise SystemExit(f"python -m bench.ems_can {args.role}: {exc}") from None
-    bus = open_bus(bus_config(cfg))
+        raise SystemExit(f"{prog}: {exc}") from None
+    bus = hosted if hosted is not None else open_bus(bus_config(cfg))
     try:
         if args.role == "plant":
             EmsPlantHost(cfg, EmsScenario(**spec["scenario"]), bus, EmsCodec(), args.out, telemetry).run(stop)

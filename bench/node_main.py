@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import gc
 import json
-import socket
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Protocol
@@ -15,22 +14,11 @@ import can
 from bench.config import BenchConfig, load_config
 from bench.params import bus_config
 from bench.rt import apply_policy
-from bench.startup import add_wait_go, wait_for_go
+from bench.startup import add_wait_go, open_hosted_hub, wait_for_go
 from bench.stop_signal import StopFlag, StopSignal, stop_on
 from bench.telemetry import ProcessTelemetry, RowKind, Telemetry, TelemetryError, endpoint
 from drivers.codec import TrayCodec
-from drivers.hosted_hub import HostedHubBus
-from drivers.hub_token import TokenFileError, read_token_file
 from drivers.transport import open_bus
-
-
-def open_hosted_hub(fd: int, token_file: str, prog: str) -> HostedHubBus:
-    """The hub this process hosts (``--hub-fd``), serving from now on whenever the process waits for a frame."""
-    try:
-        token = read_token_file(token_file)
-    except TokenFileError as exc:
-        raise SystemExit(f"{prog}: --hub-token-file {token_file}: {exc}") from None
-    return HostedHubBus(socket.socket(fileno=fd), token)
 
 
 class Servable(Protocol):

@@ -9,9 +9,13 @@ input instead (the orchestrator gave up or died) ends the process before it has 
 from __future__ import annotations
 
 import argparse
+import socket
 import sys
 import threading
 from collections.abc import Callable
+
+from drivers.hosted_hub import HostedHubBus
+from drivers.hub_token import TokenFileError, read_token_file
 
 
 def add_wait_go(ap: argparse.ArgumentParser) -> None:
@@ -41,3 +45,14 @@ def wait_for_go(args: argparse.Namespace, serve: Callable[[float], None] | None 
     while not came.is_set():
         serve(0.02)
     return bool(line and line[0])
+
+
+def open_hosted_hub(fd: int, token_file: str, prog: str) -> HostedHubBus:
+    """The CAN hub this process hosts (``--hub-fd``: the listening socket its starter made and handed over;
+    ``drivers.hosted_hub``), serving from now on whenever the process waits for a frame (pass its ``serve``
+    to :func:`wait_for_go`). SystemExit naming the file when the token cannot be read."""
+    try:
+        token = read_token_file(token_file)
+    except TokenFileError as exc:
+        raise SystemExit(f"{prog}: --hub-token-file {token_file}: {exc}") from None
+    return HostedHubBus(socket.socket(fileno=fd), token)

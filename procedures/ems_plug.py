@@ -20,6 +20,7 @@ import numpy as np
 from bench.config import BenchConfig
 from bench.ems_bench import EmsTrace, simulate_mil
 from bench.ems_can import EMS_CONTROLLER_ROW, EmsCanSession
+from bench.params import hub_server
 from controller.ems import DesignKind
 from drivers.hub import CanHub
 from plantsim.ems import EmsScenario
@@ -109,12 +110,15 @@ class MilEmsPlug(EmsBenchPlug):
 
 
 class SilEmsPlug(EmsBenchPlug):
-    """Each run is a lockstep CAN session in ``DIR/sessions/<n>-<design>-<tag>/``; one hub for all."""
+    """Each run is a lockstep CAN session in ``DIR/sessions/<n>-<design>-<tag>/``. The hub: hosted by each
+    session's emulator (``bus.hub_server = auto | hosted``: it costs no process), else one hub process for
+    all (``fast``, ``can-remote``)."""
 
     def __init__(self) -> None:
         self._hub: CanHub | None = None
-        if self.config.bus.interface == "remote" and not self.config.bus.channel:
-            self._hub = CanHub(log_path=self.out_dir / "hub.log").start()
+        if (self.config.bus.interface == "remote" and not self.config.bus.channel
+                and hub_server(self.config) != "hosted"):
+            self._hub = CanHub(log_path=self.out_dir / "hub.log", server=hub_server(self.config)).start()
         self._controller_rows: list[np.ndarray] = []     # every session's EMS_CONTROLLER_ROW rows
         super().__init__()
 

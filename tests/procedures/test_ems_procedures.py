@@ -35,7 +35,7 @@ def test_mil_equals_sil_over_the_hub_processes(tmp_path: Path) -> None:
     assert sil.length == mil.length == 250
     for name, arr in mil.arrays().items():
         np.testing.assert_array_equal(sil.arrays()[name], arr, err_msg=name)
-    assert (tmp_path / "s" / "can.log").stat().st_size > 0
+    assert (tmp_path / "s" / "can.blf").stat().st_size > 0      # (bus.log = blf, the default)
 
 
 def test_initial_gap_mil_and_sil_virtual_identical(tmp_path: Path) -> None:

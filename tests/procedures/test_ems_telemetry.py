@@ -97,5 +97,5 @@ def test_telemetry_off_records_nothing_and_changes_nothing(tmp_path: Path) -> No
     for name, arr in mil.arrays().items():
         np.testing.assert_array_equal(sil.arrays()[name], arr, err_msg=name)
     names = {p.name for p in (tmp_path / "s").iterdir()}
-    assert {"ems_plant.bin", "ems_controller.bin", "can.log"} <= names
+    assert {"ems_plant.bin", "ems_controller.bin", "can.blf"} <= names
     assert not names & {"telemetry.rrd", "recording.json", "telemetry.json", "recorder.log"}

@@ -1,0 +1,89 @@
+"""bench.ems_can: the EMS rig's CAN session on the bench's shared machinery: its processes in the process set
+(registered, watched every 20 ms, each death named), the hub hosted by its emulator at sil (or a hub process
+of its own, bus.hub_server = fast), the CAN log as bus.log says."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import threading
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from bench.config import load_config
+from bench.ems_bench import initial_gap_scenario, simulate_mil
+from bench.ems_can import EmsCanSession, simulate_sil
+from bench.errors import BenchProcessError
+from bench.records import process_alive
+
+
+def _cfg(*extra: str):  # type: ignore[no-untyped-def]
+    return load_config(overrides=["rig=ems", "level=sil", "bus.interface=remote", "telemetry.enabled=false",
+                                  *extra])
+
+
+def _left(out: Path) -> list[str]:
+    owner = json.loads((out / "orchestrator.json").read_text())
+    return [n for n, p in owner["processes"].items() if process_alive(p["pid"], p["start_ticks"])]
+
+
+@pytest.mark.parametrize("server", ["auto", "fast"])
+def test_a_session_runs_over_either_hub_and_logs_every_frame(tmp_path: Path, server: str) -> None:
+    cfg = _cfg(f"bus.hub_server={server}")
+    sc = initial_gap_scenario(cfg, 4e-3, 0.1)
+    out = tmp_path / "s"
+    sil = simulate_sil(cfg, "fl", sc, out)
+    mil = simulate_mil(cfg, "fl", sc)
+    for name, arr in mil.arrays().items():         # (lockstep: bit for bit the model-in-the-loop run)
+        np.testing.assert_array_equal(sil.arrays()[name], arr, err_msg=name)
+    owner = json.loads((out / "orchestrator.json").read_text())
+    assert {"ems-plant", "ems-controller"} <= set(owner["processes"])
+    # hosted (auto at sil): the emulator is the hub, no process or log of its own; fast: a hub process
+    assert ("hub" in owner["processes"]) == (server == "fast") and (out / "hub.log").exists() == (server == "fast")
+    frames = list(can.LogReader(str(out / "can.blf")))   # (bus.log = blf, the default)
+    ids = {m.arbitration_id for m in frames}
+    periods = round(sc.duration_s * cfg.control.rate_hz)
+    assert len(frames) >= 3 * periods and len(ids) >= 4, (len(frames), sorted(map(hex, ids)))
+    assert not (out / "can.log").exists()
+    assert _left(out) == []
+
+
+def test_bus_log_candump_keeps_the_text_log(tmp_path: Path) -> None:
+    cfg = _cfg("bus.log=candump")
+    simulate_sil(cfg, "fl", initial_gap_scenario(cfg, 4e-3, 0.05), tmp_path / "s")
+    assert (tmp_path / "s" / "can.log").stat().st_size > 0 and not (tmp_path / "s" / "can.blf").exists()
+
+
+@pytest.mark.parametrize("victim", ["ems-plant", "ems-controller"])
+def test_a_killed_node_is_noticed_named_and_leaves_nothing_running(tmp_path: Path, victim: str) -> None:
+    """SIGKILL from outside (as a crash) mid-run: the watch notices it within its period, run() raises
+    BenchProcessError naming the process (a dead emulator is the cause even though the hub it hosted died
+    with it), the session's events say so, and no process is left."""
+    cfg = _cfg()
+    sc = initial_gap_scenario(cfg, 4e-3, 60.0)        # (far longer than the test waits)
+    out = tmp_path / "s"
+    with EmsCanSession(cfg, "fl", sc, out) as session:
+        pid = next(c.proc.pid for c in session.procs.children if c.name == victim)
+
+        def later() -> None:
+            deadline = time.monotonic() + 60
+            while session._done < 200 and time.monotonic() < deadline:
+                time.sleep(0.005)
+            os.kill(pid, signal.SIGKILL)
+
+        threading.Thread(target=later, daemon=True).start()
+        t0 = time.monotonic()
+        with pytest.raises(BenchProcessError, match=f"{victim} process \\(pid {pid}\\) exited with code -9"):
+            session.run()
+        assert time.monotonic() - t0 < 30
+        assert victim in session.procs.deaths and not session.procs.deaths[victim].after_hub
+        labels = [label for _, label in session.events]
+        assert labels[0].startswith(f"process death: {victim} process (pid {pid}) exited with code -9"), labels
+        if victim == "ems-plant":
+            assert any("the CAN hub died with the ems-plant process that hosts it" in e for e in labels), labels
+    assert _left(out) == []
