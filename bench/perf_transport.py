@@ -350,7 +350,7 @@ def _env() -> dict[str, str]:
 
 
 @contextlib.contextmanager
-def _child(cmd: list[str], stdin: bool = True) -> Iterator[subprocess.Popen[str]]:
+def _child(cmd: list[str], stdin: bool = True, pass_fds: tuple[int, ...] = ()) -> Iterator[subprocess.Popen[str]]:
     """A child process that is always waited for, and killed (by its PID) if it outlives its use."""
     proc = subprocess.Popen(
         cmd,
@@ -360,6 +360,7 @@ def _child(cmd: list[str], stdin: bool = True) -> Iterator[subprocess.Popen[str]
         text=True,
         cwd=REPO,
         env=_env(),
+        pass_fds=pass_fds,
     )
     try:
         yield proc
@@ -382,12 +383,17 @@ def run_processes(cfg: BusConfig, sizes: Sizes) -> dict[str, Any]:
     bus = open_bus(cfg)
     try:
         with _child(_child_cmd("responder", cfg, [])) as proc:
-            try:
-                return initiator(bus, PipeControl(proc), sizes)
-            except (RuntimeError, TimeoutError) as exc:
-                raise RuntimeError(f"{exc}; responder stderr: {_tail(proc)}") from exc
+            return _initiate(bus, proc, sizes)
     finally:
         bus.shutdown()
+
+
+def _initiate(bus: can.BusABC, proc: subprocess.Popen[str], sizes: Sizes) -> dict[str, Any]:
+    """A's phases against the responder ``proc`` (its stderr's tail in the error when one fails)."""
+    try:
+        return initiator(bus, PipeControl(proc), sizes)
+    except (RuntimeError, TimeoutError) as exc:
+        raise RuntimeError(f"{exc}; responder stderr: {_tail(proc)}") from exc
 
 
 def _tail(proc: subprocess.Popen[str]) -> str:
@@ -481,27 +487,13 @@ def bench_hosted(sizes: Sizes) -> dict[str, Any]:
 
     with HostedHub("responder") as hub:
         cmd = [*_child_cmd("responder", hub.bus_config(), []), *hub.node_args()]
-        proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                text=True, cwd=REPO, env=_env(), pass_fds=hub.pass_fds)
-        hub.attach(proc, Path(os.devnull))  # type: ignore[arg-type]
-        bus = open_bus(hub.bus_config())
-        try:
-            return initiator(bus, PipeControl(proc), sizes)
-        except (RuntimeError, TimeoutError) as exc:
-            raise RuntimeError(f"{exc}; responder stderr: {_tail(proc)}") from exc
-        finally:
-            bus.shutdown()
-            if proc.stdin is not None:
-                with contextlib.suppress(OSError):
-                    proc.stdin.close()
+        with _child(cmd, pass_fds=hub.pass_fds) as proc:
+            hub.attach(proc, Path(os.devnull))  # type: ignore[arg-type]
+            bus = open_bus(hub.bus_config())
             try:
-                proc.wait(5.0)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-            for stream in (proc.stdout, proc.stderr):
-                if stream is not None:
-                    stream.close()
+                return _initiate(bus, proc, sizes)
+            finally:
+                bus.shutdown()
 
 
 def bench_udp(sizes: Sizes) -> dict[str, Any]:

@@ -326,23 +326,28 @@ class FastHub:
                 client.closing = True
                 return
 
+    def serve_once(self, timeout: float | None = None) -> None:
+        """One round: wait for any connection to be ready (at most ``timeout`` [s]; None: until one is),
+        serve each that is, then send every connection what the round queued for it."""
+        for key, events in self.sel.select(timeout):
+            client = key.data
+            if client is None:
+                with contextlib.suppress(BlockingIOError, InterruptedError, ConnectionAbortedError):
+                    self._accept()
+                continue
+            try:
+                if events & selectors.EVENT_WRITE and client in self.clients:
+                    self._flush(client)
+                if events & selectors.EVENT_READ and client in self.clients:
+                    self._read(client)
+            except Exception:   # one connection's bad input never stops the hub: that one is dropped
+                self.log(f"error on {client.address}:\n{traceback.format_exc()}")
+                self._drop(client, "error")
+        self._flush_all()
+
     def serve_forever(self) -> None:
         while True:
-            for key, events in self.sel.select():
-                client = key.data
-                if client is None:
-                    with contextlib.suppress(BlockingIOError, InterruptedError, ConnectionAbortedError):
-                        self._accept()
-                    continue
-                try:
-                    if events & selectors.EVENT_WRITE and client in self.clients:
-                        self._flush(client)
-                    if events & selectors.EVENT_READ and client in self.clients:
-                        self._read(client)
-                except Exception:   # one connection's bad input never stops the hub: that one is dropped
-                    self.log(f"error on {client.address}:\n{traceback.format_exc()}")
-                    self._drop(client, "error")
-            self._flush_all()
+            self.serve_once()
 
 
 def main(argv: list[str] | None = None) -> int:

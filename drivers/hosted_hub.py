@@ -23,7 +23,6 @@ from __future__ import annotations
 import collections
 import contextlib
 import secrets
-import selectors
 import shutil
 import socket
 import struct
@@ -38,8 +37,7 @@ from typing import Any
 import can
 
 from drivers.fast_hub import BINARY, BINARY_MESSAGE_TYPE, FastHub, _frame
-from drivers.hub import HOST, HubError, file_tail, hub_answers, refusals_in, write_token_dir
-from drivers.transport import BusConfig
+from drivers.hub import HOST, HubEndpoint, HubError, hub_answers, write_token_dir
 
 # python-can-remote's binary message: type, then timestamp (double), id (uint32), dlc (uint8), flags (uint8)
 _BINARY = struct.Struct(">Bd I B B".replace(" ", ""))
@@ -105,23 +103,6 @@ class _Hub(FastHub):
                     self._write(other, frame)
         self._flush_all()
 
-    def poll(self, timeout: float) -> None:
-        """One round of the hub's loop: wait at most ``timeout`` [s] for any socket, serve what is ready."""
-        for key, events in self.sel.select(timeout):
-            client = key.data
-            if client is None:
-                with contextlib.suppress(BlockingIOError, InterruptedError, ConnectionAbortedError):
-                    self._accept()
-                continue
-            try:
-                if events & selectors.EVENT_WRITE and client in self.clients:
-                    self._flush(client)
-                if events & selectors.EVENT_READ and client in self.clients:
-                    self._read(client)
-            except Exception:   # one connection's bad input never stops the hub: that one is dropped
-                self._drop(client, "error")
-        self._flush_all()
-
     def close(self) -> None:
         for client in list(self.clients):
             self._drop(client, "hub closed")
@@ -153,7 +134,7 @@ class HostedHubBus(can.BusABC):
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
             left = None if deadline is None else max(0.0, deadline - time.monotonic())
-            self._hub.poll(left if left is not None else 1.0)
+            self._hub.serve_once(left if left is not None else 1.0)
             if inbox:
                 return inbox.popleft(), False
             if deadline is not None and time.monotonic() >= deadline:
@@ -168,7 +149,7 @@ class HostedHubBus(can.BusABC):
 
     def serve(self, timeout: float) -> None:
         """Serve the other clients for up to ``timeout`` [s] without taking frames (they stay queued)."""
-        self._hub.poll(timeout)
+        self._hub.serve_once(timeout)
 
     def shutdown(self) -> None:
         if self._is_shutdown:
@@ -177,7 +158,7 @@ class HostedHubBus(can.BusABC):
         super().shutdown()
 
 
-class HostedHub:
+class HostedHub(HubEndpoint):
     """The starting side of a hub a node's process hosts: the listening socket (made here, handed open to
     the node with :meth:`node_args` and :attr:`pass_fds`), the token file, and, once :meth:`attach` ed,
     the hosting process (whose life is the hub's). What :class:`bench.processes.ProcessSet` asks of a hub
@@ -187,22 +168,16 @@ class HostedHub:
     def __init__(self, host_name: str = "plant-emulator") -> None:
         self.host_name = host_name
         self._listener: socket.socket | None = listen()
-        self.port: int = self._listener.getsockname()[1]
+        self._port: int = self._listener.getsockname()[1]
         self._token = secrets.token_urlsafe(32)
         self._token_dir: Path | None = write_token_dir(self._token)
         self._proc: subprocess.Popen[bytes] | None = None
         self._log_path: Path | None = None
 
     @property
-    def url(self) -> str:
-        """The hub's address (without its token: what configurations and logs show)."""
-        return f"ws://{HOST}:{self.port}/"
-
-    @property
-    def token_file(self) -> str:
-        if self._token_dir is None:
-            raise HubError("the hosted hub is closed")
-        return str(self._token_dir / "token")
+    def port(self) -> int:
+        """The hub's TCP port on 127.0.0.1."""
+        return self._port
 
     @property
     def pass_fds(self) -> tuple[int, ...]:
@@ -223,17 +198,11 @@ class HostedHub:
             self._listener.close()
             self._listener = None
 
-    def bus_config(self, **overrides: Any) -> BusConfig:
-        return BusConfig(interface="remote", channel=self.url, token_file=self.token_file, **overrides)
-
     @property
     def pid(self) -> int:
         if self._proc is None:
             raise HubError("the hosted hub has no hosting process yet")
         return self._proc.pid
-
-    def alive(self) -> bool:
-        return self._proc is not None and self._proc.poll() is None
 
     @property
     def death_detail(self) -> str:
@@ -252,13 +221,6 @@ class HostedHub:
                 raise HubError(f"the {self.host_name} process hosting the CAN hub did not answer on {HOST}:"
                                f"{self.port} within {timeout_s:.0f} s; its log ends: {self.log_tail(600)}")
             time.sleep(0.02)
-
-    def refusals(self) -> list[str]:
-        """The connections the hub refused (from the hosting process's log)."""
-        return refusals_in(self.log_tail(1 << 20))
-
-    def log_tail(self, n_bytes: int = 2000) -> str:
-        return file_tail(self._log_path, n_bytes)
 
     def close(self) -> None:
         """The socket (if never handed over) and the token directory; the host's process is its starter's to

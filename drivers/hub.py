@@ -54,7 +54,7 @@ from typing import Any
 
 from drivers.transport import BusConfig, BusError
 
-__all__ = ["CanHub", "ChildSpawner", "HubError", "free_port"]
+__all__ = ["CanHub", "ChildSpawner", "HubEndpoint", "HubError", "free_port"]
 
 HOST = "127.0.0.1"
 #: The hub's server programs (``bus.hub_server``): both speak python-can-remote's protocol to its clients.
@@ -225,7 +225,49 @@ def hub_answers(port: int, token: str, host: str = HOST, timeout_s: float = 1.0)
         conn.close()
 
 
-class CanHub:
+class HubEndpoint:
+    """What a hub's starter and its clients read of it, whichever process serves it (:class:`CanHub`, a
+    process of its own; ``drivers.hosted_hub.HostedHub``, a node's process): its address, its token file,
+    the process it lives in, its log."""
+
+    _token_dir: Path | None
+    _log_path: Path | None
+    _proc: subprocess.Popen[bytes] | None
+
+    @property
+    def port(self) -> int:
+        raise NotImplementedError
+
+    @property
+    def url(self) -> str:
+        """The hub's address (without its token: this is what configurations and logs show)."""
+        return f"ws://{HOST}:{self.port}/"
+
+    @property
+    def token_file(self) -> str:
+        """The file holding this hub's token (mode 0600, in a 0700 directory; gone once the hub is stopped)."""
+        if self._token_dir is None:
+            raise HubError("the hub is not started (or already stopped): it has no token file")
+        return str(self._token_dir / "token")
+
+    def alive(self) -> bool:
+        """The process serving the hub runs."""
+        return self._proc is not None and self._proc.poll() is None
+
+    def bus_config(self, **overrides: Any) -> BusConfig:
+        """A BusConfig for a client of this hub (``interface="remote"``, ``channel=self.url``, its token file)."""
+        return BusConfig(interface="remote", channel=self.url, token_file=self.token_file, **overrides)
+
+    def refusals(self) -> list[str]:
+        """The connections the hub refused so far (``refused connection from ADDRESS (uid N): reason``), from
+        its log."""
+        return refusals_in(self.log_tail(1 << 20))
+
+    def log_tail(self, n_bytes: int = 2000) -> str:
+        return file_tail(self._log_path, n_bytes)
+
+
+class CanHub(HubEndpoint):
     """python-can-remote's server as a child process on a free 127.0.0.1 port.
 
     ``start()`` (or ``with``) launches it and waits until it answers HTTP on its port, at most
@@ -268,18 +310,6 @@ class CanHub:
         return self._port
 
     @property
-    def url(self) -> str:
-        """The hub's address (without its token: this is what configurations and logs show)."""
-        return f"ws://{HOST}:{self.port}/"
-
-    @property
-    def token_file(self) -> str:
-        """The file holding this hub's token (mode 0600, in a 0700 directory; gone after ``stop()``)."""
-        if self._token_dir is None:
-            raise HubError("the hub is not started")
-        return str(self._token_dir / "token")
-
-    @property
     def client_url(self) -> str:
         """``url`` with the token: what a plain ``can_remote.RemoteBus`` client needs (keep it secret)."""
         return f"{self.url}{self._token}"
@@ -295,27 +325,12 @@ class CanHub:
     def log_path(self) -> Path | None:
         return self._log_path
 
-    def alive(self) -> bool:
-        return self._proc is not None and self._proc.poll() is None
-
-    def bus_config(self, **overrides: Any) -> BusConfig:
-        """A BusConfig for a client of this hub (``interface="remote"``, ``channel=self.url``, its token file)."""
-        return BusConfig(interface="remote", channel=self.url, token_file=self.token_file, **overrides)
-
     def command(self, port: int) -> list[str]:
         return [
             *python_argv("-m", HUB_SERVERS[self.server]),
             "--interface", "virtual", "--channel", self.channel,
             "-H", HOST, "-p", str(port), "--token-file", self.token_file,
         ]  # fmt: skip
-
-    def refusals(self) -> list[str]:
-        """The connections the hub refused so far (``refused connection from ADDRESS (uid N): reason``), from
-        its log."""
-        return refusals_in(self.log_tail(1 << 20))
-
-    def log_tail(self, n_bytes: int = 2000) -> str:
-        return file_tail(self._log_path, n_bytes)
 
     @property
     def death_detail(self) -> str:

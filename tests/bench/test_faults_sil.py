@@ -106,8 +106,9 @@ def test_fault_controller_crash_lands_on_the_watchdogs(tmp_path: Path) -> None:
     print({k: values[k] for k in ("landing_speed_mm_s", "peak_current_a", "time_to_safe_s", "detection_s")})
 
 
-def _kill_when_levitating(victim: str, out: list[Path]) -> Callable[[object], None]:
-    """on_plug: SIGKILL ``victim`` (by the bench's kill, by PID) half a second into the hover."""
+def _kill_when_levitating(victim: str, out: list[Path], *, crash: bool = False) -> Callable[[object], None]:
+    """on_plug: SIGKILL ``victim`` (by the bench's kill, by PID) half a second into the hover; ``crash``:
+    from outside instead (os.kill of its PID, as a crash would: not provoked)."""
     def on_plug(plug: object) -> None:
         import threading
 
@@ -122,7 +123,10 @@ def _kill_when_levitating(victim: str, out: list[Path]) -> Callable[[object], No
                     return
                 time.sleep(0.02)
             time.sleep(0.5)
-            bench.kill(victim)
+            if crash:
+                os.kill(next(c.proc.pid for c in bench.procs.children if c.name == victim), signal.SIGKILL)
+            else:
+                bench.kill(victim)
         threading.Thread(target=later, daemon=True).start()
     return on_plug
 
@@ -154,24 +158,8 @@ def test_the_hosted_hub_dies_with_its_plant_emulator_and_the_record_names_the_pl
     the hub with it. The record's cause is the plant emulator's death (the hub's and the controller's are its
     consequences), the tear-down says once that the emulated rig is gone and does not try to land it, and no
     process is left."""
-    def crash_when_levitating(plug: object) -> None:       # (from outside, as a crash would: not provoked)
-        import threading
-
-        bench = plug.bench  # type: ignore[attr-defined]
-
-        def later() -> None:
-            events = bench.out_dir / "controller_events.jsonl"
-            deadline = time.monotonic() + 120
-            while not (events.exists() and "state LEVITATING" in events.read_text()):
-                if time.monotonic() > deadline:
-                    return
-                time.sleep(0.02)
-            time.sleep(0.5)
-            os.kill(next(c.proc.pid for c in bench.procs.children if c.name == "plant-emulator"), signal.SIGKILL)
-        threading.Thread(target=later, daemon=True).start()
-
     res = run_procedure("levitation", tmp_path / "run", overrides=["levitation.hold_s=20"], progress=False,
-                        figures=False, on_plug=crash_when_levitating)
+                        figures=False, on_plug=_kill_when_levitating("plant-emulator", [], crash=True))
     assert res.outcome in ("ERROR", "FAIL")
     record = json.loads((res.out_dir / "record.json").read_text())
     causes = " ".join(d["description"] for d in record["outcome_details"])
