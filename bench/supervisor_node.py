@@ -63,6 +63,10 @@ class SupervisorNode:
         self.write_errors = write_errors
         self.bus: can.BusABC | None = None
         self.logger: can.Listener | None = None
+        # can.log is written from the reader thread, the senders' threads (requests, the command plane's worker)
+        # and the plant-without-controller loop: a text file object is not thread-safe (two threads writing
+        # at once once put raw memory into the file, in the middle of a line), so every write holds this lock
+        self._log_lock = threading.Lock()
         self._reader: threading.Thread | None = None
         self._reader_stop = threading.Event()
         self._status: queue.Queue[ControllerStatus] = queue.Queue()
@@ -100,12 +104,13 @@ class SupervisorNode:
 
     def close_log(self) -> bool:
         """Close ``DIR/can.log``; True if it was open (the per-period frames are then to be merged in)."""
-        if self.logger is None:
-            return False
-        with contextlib.suppress(OSError):
-            self.logger.stop()
-        self.logger = None
-        return True
+        with self._log_lock:
+            if self.logger is None:
+                return False
+            with contextlib.suppress(OSError):
+                self.logger.stop()
+            self.logger = None
+            return True
 
     # --- receiving -----------------------------------------------------------------------------------
     def _read(self) -> None:
@@ -149,11 +154,12 @@ class SupervisorNode:
 
     def log_frame(self, msg: can.Message) -> None:
         """Into can.log; a full disk stops the supervisor's log (said once), never the supervisor."""
-        logger = self.logger
-        if logger is None or self._canlog_failed:
-            return
         try:
-            logger.on_message_received(msg)
+            with self._log_lock:
+                logger = self.logger
+                if logger is None or self._canlog_failed:
+                    return
+                logger.on_message_received(msg)
         except OSError as exc:
             self._canlog_failed = True
             self.write_errors.append(describe_write_error(self.out_dir / "can.log", exc)

@@ -4,8 +4,8 @@ The plant emulator is the one process every period's frames pass through (it sam
 coil command). Hosting the hub there, as a bus-interface card sits in a HIL simulator, takes the hub's own
 process out of each period's chain: a frame from the controller goes straight to the emulator's process,
 which reads it, answers, and writes its answer straight to the controller's connection (two process
-wake-ups per exchange instead of four). The other clients (the supervisor, the recorder's bus taps, a
-DUT) are served by the same loop, whenever the hosting node waits for a frame.
+wake-ups per exchange instead of four). The other clients (the supervisor, the controller's requests and
+status, an external DUT) are served by the same loop, whenever the hosting node waits for a frame.
 
 The hub is :class:`drivers.fast_hub.FastHub` (its protocol, its token check, its filters, its fan-out);
 this module adds the hosting node as one more endpoint: what the node sends goes to every connection
@@ -40,7 +40,7 @@ from drivers.fast_hub import BINARY, BINARY_MESSAGE_TYPE, FastHub, _frame
 from drivers.hub import HOST, HubEndpoint, HubError, hub_answers, write_token_dir
 
 # python-can-remote's binary message: type, then timestamp (double), id (uint32), dlc (uint8), flags (uint8)
-_BINARY = struct.Struct(">Bd I B B".replace(" ", ""))
+_BINARY = struct.Struct(">BdIBB")
 IS_EXTENDED_ID, IS_REMOTE_FRAME, IS_ERROR_FRAME, IS_FD, IS_BRS, IS_ESI = 0x1, 0x2, 0x4, 0x8, 0x10, 0x20
 
 
