@@ -48,7 +48,7 @@ from bench.params import bus_config, hub_server
 from bench.processes import ProcessSet
 from bench.recording import Recording
 from bench.records import RowWriter, atomic_write_json, describe_write_error, read_rows
-from bench.startup import add_wait_go, open_hosted_hub, wait_for_go
+from bench.startup import add_hosted_hub, add_wait_go, go_or_quit, hosted_hub_of
 from bench.stop_signal import StopFlag, StopSignal, stop_on
 from bench.telemetry import (
     ProcessTelemetry,
@@ -555,17 +555,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--spec", required=True, type=Path, help="session.json written by the session")
     ap.add_argument("--out", type=Path, help="run directory for the rows")
     add_wait_go(ap)
-    ap.add_argument("--hub-fd", type=int, help="plant: host the session's CAN hub on this inherited listening "
-                                              "socket (drivers.hosted_hub)")
-    ap.add_argument("--hub-token-file", help="with --hub-fd: the file holding the hub's client token")
+    add_hosted_hub(ap)
     args = ap.parse_args(argv)
-    if (args.hub_fd is None) != (args.hub_token_file is None):
-        ap.error("--hub-fd and --hub-token-file go together")
     prog = f"python -m bench.ems_can {args.role}"
-    hosted = open_hosted_hub(args.hub_fd, args.hub_token_file, prog) if args.hub_fd is not None else None
-    if not wait_for_go(args, hosted.serve if hosted is not None else None):
-        if hosted is not None:
-            hosted.shutdown()
+    hosted = hosted_hub_of(ap, args, prog)
+    if not go_or_quit(args, hosted):
         return 1
     spec: dict[str, Any] = json.loads(args.spec.read_text())
     cfg = load_config(base=spec["config"])

@@ -14,7 +14,7 @@ import can
 from bench.config import BenchConfig, load_config
 from bench.params import bus_config
 from bench.rt import apply_policy
-from bench.startup import add_wait_go, open_hosted_hub, wait_for_go
+from bench.startup import add_hosted_hub, add_wait_go, go_or_quit, hosted_hub_of
 from bench.stop_signal import StopFlag, StopSignal, stop_on
 from bench.telemetry import ProcessTelemetry, RowKind, Telemetry, TelemetryError, endpoint
 from drivers.codec import TrayCodec
@@ -38,21 +38,15 @@ def node_main(argv: Sequence[str] | None, *, prog: str, record: str, telemetry_k
     ap.add_argument("--config", required=True, type=Path, help="run configuration (JSON written by the bench)")
     ap.add_argument("--out", type=Path, help=f"run directory for {record}")
     add_wait_go(ap)
-    ap.add_argument("--hub-fd", type=int, help="host the run's CAN hub on this inherited listening socket "
-                                              "(drivers.hosted_hub; the orchestrator's bus.hub_server = hosted)")
-    ap.add_argument("--hub-token-file", help="with --hub-fd: the file holding the hub's client token")
+    add_hosted_hub(ap)
     args = ap.parse_args(argv)
-    if (args.hub_fd is None) != (args.hub_token_file is None):
-        ap.error("--hub-fd and --hub-token-file go together")
     codec = TrayCodec()          # (the DBC parse, before the go as well)
-    hosted = open_hosted_hub(args.hub_fd, args.hub_token_file, prog) if args.hub_fd is not None else None
+    hosted = hosted_hub_of(ap, args, prog)
     # No collector pauses in the loop: what the imports built is frozen out of the collector's view now
     # (while the orchestrator brings the rest of the bench up), what start-up builds below, before the loop.
     gc.collect()
     gc.freeze()
-    if not wait_for_go(args, hosted.serve if hosted is not None else None):
-        if hosted is not None:
-            hosted.shutdown()
+    if not go_or_quit(args, hosted):
         return 1                 # the orchestrator gave up before the bench was up
     cfg = load_config(base=json.loads(args.config.read_text()))
     telemetry = None

@@ -469,12 +469,9 @@ def _hosted_bus(fd: int, token_file: str) -> can.BusABC:
     """B's end of ``remote-hosted``: the hub on the listening socket A handed over, served while B waits for
     a frame (as the plant emulator hosts it, drivers.hosted_hub); B answers its first line only once A's
     client is on the bus."""
-    import socket
+    from bench.startup import open_hosted_hub
 
-    from drivers.hosted_hub import HostedHubBus
-    from drivers.hub_token import read_token_file
-
-    bus = HostedHubBus(socket.socket(fileno=fd), read_token_file(token_file))
+    bus = open_hosted_hub(fd, token_file, "python -m bench.perf_transport --role responder")
     deadline = time.monotonic() + CTRL_TIMEOUT
     while bus.connections < 1 and time.monotonic() < deadline:
         bus.serve(0.01)

@@ -56,3 +56,28 @@ def open_hosted_hub(fd: int, token_file: str, prog: str) -> HostedHubBus:
     except TokenFileError as exc:
         raise SystemExit(f"{prog}: --hub-token-file {token_file}: {exc}") from None
     return HostedHubBus(socket.socket(fileno=fd), token)
+
+
+def add_hosted_hub(ap: argparse.ArgumentParser) -> None:
+    """``--hub-fd FD --hub-token-file FILE``: the process hosts its run's CAN hub (``drivers.hosted_hub``)."""
+    ap.add_argument("--hub-fd", type=int, help="host the run's CAN hub on this inherited listening socket "
+                                              "(drivers.hosted_hub; bus.hub_server = hosted)")
+    ap.add_argument("--hub-token-file", help="with --hub-fd: the file holding the hub's client token")
+
+
+def hosted_hub_of(ap: argparse.ArgumentParser, args: argparse.Namespace, prog: str) -> HostedHubBus | None:
+    """The hub :func:`add_hosted_hub`'s arguments ask this process to host (None without them), serving from
+    now on; the two arguments go together (an argparse error otherwise)."""
+    if (args.hub_fd is None) != (args.hub_token_file is None):
+        ap.error("--hub-fd and --hub-token-file go together")
+    return open_hosted_hub(args.hub_fd, args.hub_token_file, prog) if args.hub_fd is not None else None
+
+
+def go_or_quit(args: argparse.Namespace, hosted: HostedHubBus | None) -> bool:
+    """:func:`wait_for_go`, serving the hosted hub meanwhile; False (the hub closed): exit, nothing done."""
+    if wait_for_go(args, hosted.serve if hosted is not None else None):
+        return True
+    if hosted is not None:
+        hosted.shutdown()
+    return False
+
