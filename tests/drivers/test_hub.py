@@ -82,6 +82,21 @@ def pair(hub: CanHub) -> Iterator[tuple[can.BusABC, can.BusABC]]:
     a = open_bus(hub.bus_config())
     b = open_bus(hub.bus_config())
     try:
+        # Both on the bus before a test sends: python-can-remote's server answers a client's bus request
+        # from that client's thread and can fan out another's first frames before the bus behind it is
+        # attached (under a loaded machine the first of 1000 frames was once lost that way). A probe each
+        # way, until each end hears the other; what a test then sends must all arrive.
+        for src, dst in ((a, b), (b, a)):
+            deadline = time.monotonic() + 10.0
+            while True:
+                src.send(classic_frame(0x7FF))
+                got = dst.recv(0.2)
+                if got is not None and got.arbitration_id == 0x7FF:
+                    break
+                assert time.monotonic() < deadline, "the pair never heard each other"
+        time.sleep(0.05)
+        drain(a)
+        drain(b)
         yield a, b
     finally:
         a.shutdown()
