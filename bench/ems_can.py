@@ -446,6 +446,7 @@ class EmsCanSession:
                 return
             if msg is None:
                 continue
+            msg.channel = None      # (the log's one channel: a virtual bus's name is no BLF channel number)
             self._logger.on_message_received(msg)
             if msg.arbitration_id < 0x700:
                 continue
