@@ -127,6 +127,14 @@ class RowWriter:
         self._fill += 1
         return r
 
+    def put(self, values: tuple[Any, ...]) -> None:
+        """The next row, every field in the dtype's order (one assignment: about 3x quicker than filling
+        :meth:`row` field by field, which matters once per control period)."""
+        if self._fill == self._buf.shape[0]:
+            self.flush()
+        self._buf[self._fill] = values
+        self._fill += 1
+
     def flush(self) -> None:
         if self._fill:
             block = self._buf[: self._fill]

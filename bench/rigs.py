@@ -46,6 +46,8 @@ class Rig:
     ``save_timeline(out, test)`` writes trace.npz and events.json, its ``write_figures(fig_dir, title)`` the
     figures (the tray's :class:`procedures.plug.BenchPlug` is the one plug without them: the runner writes
     its trace, telemetry and figures itself)."""
+    clocks: tuple[str, ...] = ("lockstep", "realtime")
+    """The ``bus.clock`` values its CAN levels run with (another is refused before anything is written)."""
     stability_phase: bool = False
     """Runs start with the tray's model-based stability check (``procedures.common.make_stability_phase``),
     after the lift refusal of ``bench.params.lift_refusal``."""
@@ -82,6 +84,7 @@ class Rig:
     def __post_init__(self) -> None:
         object.__setattr__(self, "source", MappingProxyType(dict(self.source)))
         object.__setattr__(self, "levels", tuple(self.levels))
+        object.__setattr__(self, "clocks", tuple(self.clocks))
 
     @property
     def label(self) -> str:
@@ -103,6 +106,13 @@ class Rig:
         names = [repr(v) for v in self.levels]
         listed = names[0] if len(names) == 1 else ", ".join(names[:-1]) + " and " + names[-1]
         return f"the {self.label} rig runs at level{'s' if len(names) > 1 else ''} {listed}, not {level!r}"
+
+    def clock_problem(self, level: str, clock: str) -> str | None:
+        """Why the rig cannot run at ``level`` with ``bus.clock = clock`` (None: it can; mil has no clock)."""
+        if level == "mil" or clock in self.clocks:
+            return None
+        return (f"bus.clock = {clock!r}: the {self.label} rig's CAN levels run with bus.clock = "
+                + " or ".join(repr(c) for c in self.clocks))
 
 
 class RigError(KeyError):
@@ -137,6 +147,7 @@ RIGS: Mapping[str, Rig] = MappingProxyType({r.name: r for r in (
         name="ems", title="EMS", levels=("mil", "sil"), dbc="drivers/ems.dbc",
         summary="Seo's single EMS magnet under a rail (the ems-* procedures select it themselves)",
         plug="procedures.ems_plug:make_ems_plug", trace_bytes_per_period=200, loop_timing=True,
+        clocks=("lockstep",),
         captions="bench.ems_figures:report_captions", compare_figures="bench.compare:ems_figures",
         telemetry="bench.recorder:ems_layout",
     ),

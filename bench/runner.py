@@ -103,6 +103,9 @@ def check_run(procedure: Procedure, cfg: BenchConfig) -> list[Any]:
     wrong_level = rig.level_problem(cfg.level)
     if wrong_level is not None:
         raise ProcedureError(wrong_level)
+    wrong_clock = rig.clock_problem(cfg.level, cfg.bus.clock)
+    if wrong_clock is not None:
+        raise ProcedureError(wrong_clock)
     if cfg.level == "hil":
         if cfg.bus.clock != "realtime":
             raise ProcedureError("level 'hil' drives real hardware, which runs in real time: set bus.clock=realtime")

@@ -158,6 +158,8 @@ class FastHub:
         self.listener.setblocking(False)
         self.sel.register(self.listener, selectors.EVENT_READ, None)
         self.clients: list[Client] = []
+        """In fan-out order: the connections that filter (a node, waiting for its own frames) before those
+        that take every frame (a monitor: the bench's log), so a monitor never delays a loop's frame."""
         self._dirty: set[Client] = set()
         self.log(f"fast hub listening on {host}:{port}, channel {channel!r}")
 
@@ -210,7 +212,7 @@ class FastHub:
 
     def _flush_all(self) -> None:
         dirty, self._dirty = self._dirty, set()
-        for client in dirty:
+        for client in (dirty if len(dirty) == 1 else [c for c in self.clients if c in dirty]):  # (fan-out order)
             self._flush(client)
 
     # --- HTTP ------------------------------------------------------------------------------------------
@@ -277,6 +279,8 @@ class FastHub:
             if filters:
                 client.filters = [(int(f["can_id"]), int(f["can_mask"]),
                                    None if f.get("extended") is None else bool(f["extended"])) for f in filters]
+                self.clients.remove(client)     # (a node: before the monitors in the fan-out, see clients)
+                self.clients.insert(sum(1 for c in self.clients if c.filters is not None), client)
             client.bus = True
             self.log(f"config received from {client.address}: {config!r}")
             self._event(client, "bus_response", {"channel_info": f"Virtual bus channel {self.channel} (fast hub)"})

@@ -308,22 +308,12 @@ class ControllerLoop:
             return
         out = self.node.last_output
         assert out is not None
-        r = self.rows.row()
-        r["n"] = self.n
-        r["t"] = self.now
-        r["state"] = int(out.state)
-        r["estimate"] = out.estimate[0::2]
-        r["z_ref"] = self.gap_nom_m - out.gap_ref_m
-        r["active"] = out.active
-        r["current_cmd"] = command_a
-        r["gap_meas"] = self.node.last_gaps
-        r["virtual"] = (out.virtual.force_n, out.virtual.pitch_force_n, out.virtual.roll_split)
-        r["missing"] = missing
-        r["latency_s"] = latency_s
-        r["period_s"] = period_s
-        r["cpu_s"] = cpu_s
+        v = out.virtual
+        self.rows.put((self.n, self.now, int(out.state), out.estimate[0::2], self.gap_nom_m - out.gap_ref_m,
+                       out.active, command_a, self.node.last_gaps, (v.force_n, v.pitch_force_n, v.roll_split),
+                       missing, latency_s, period_s, cpu_s))     # (CONTROLLER_ROW's fields in order)
         if self.telemetry is not None:
-            self._note_switching(tuple(bool(a) for a in out.active))
+            self._note_switching(tuple(out.active.tolist()))
 
     # --- the loop --------------------------------------------------------------------------------------
     def poll(self, timeout: float) -> None:

@@ -160,9 +160,7 @@ class EmulatorHost:
             frames.append(msg)
         send_all(self.bus, frames)   # one write
         if self.rows is not None:
-            gaps = self._sample_gaps
-            for k, g in enumerate(left.gaps_m + right.gaps_m):
-                gaps[k] = math.nan if g is None else g
+            self._sample_gaps[:] = [math.nan if g is None else g for g in left.gaps_m + right.gaps_m]
             self._sample_x = pos.x_m if pos.valid else math.nan
         if self.clock == "realtime":
             self._record(emu.truth())
@@ -218,17 +216,8 @@ class EmulatorHost:
     def _record(self, truth: Truth) -> None:
         if self.rows is None:
             return
-        r = self.rows.row()
-        r["n"] = self.n
-        r["t"] = truth.t
-        r["x_cg"] = truth.x_cg
-        r["pose"] = truth.pose
-        r["gap"] = truth.gap
-        r["current"] = truth.currents
-        r["setpoint"] = truth.setpoints
-        r["force"] = truth.forces
-        r["gap_sample"] = self._sample_gaps
-        r["x_sample"] = self._sample_x
+        self.rows.put((self.n, truth.t, truth.x_cg, truth.pose, truth.gap, truth.currents, truth.setpoints,
+                       truth.forces, self._sample_gaps, self._sample_x))     # (PLANT_ROW's fields in order)
 
     def heartbeats(self, now_wall: float) -> None:
         if now_wall - self._last_beat < HEARTBEAT_WALL_S or not self.emulator.hears():

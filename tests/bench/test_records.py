@@ -56,6 +56,24 @@ def test_rows_round_trip_and_a_torn_row_is_ignored(tmp_path: Path) -> None:
     assert read_last_row(tmp_path / "missing.bin", PLANT_ROW) is None
 
 
+def test_a_row_put_whole_is_the_row_filled_field_by_field(tmp_path: Path) -> None:
+    rng = np.random.default_rng(3)
+    rows = np.zeros(7, dtype=CONTROLLER_ROW)
+    for name in CONTROLLER_ROW.names:
+        rows[name] = rng.normal(size=rows[name].shape) * 50 if rows[name].dtype.kind == "f" else \
+            rng.integers(0, 2 if rows[name].dtype.kind == "b" else 100, size=rows[name].shape)
+    by_field, whole = RowWriter(tmp_path / "a.bin", CONTROLLER_ROW, batch=3), \
+        RowWriter(tmp_path / "b.bin", CONTROLLER_ROW, batch=3)
+    for row in rows:
+        r = by_field.row()
+        for name in CONTROLLER_ROW.names:
+            r[name] = row[name]
+        whole.put(tuple(row[name] for name in CONTROLLER_ROW.names))
+    by_field.close()
+    whole.close()
+    assert (tmp_path / "a.bin").read_bytes() == (tmp_path / "b.bin").read_bytes() == rows.tobytes()
+
+
 def test_merge_matches_periods_and_falls_back_to_the_controller_view() -> None:
     plant = np.zeros(5, dtype=PLANT_ROW)
     ctrl = np.zeros(4, dtype=CONTROLLER_ROW)

@@ -159,6 +159,38 @@ def test_a_client_s_filters_hold_for_the_host_s_frames(hub: HostedHub, host: Hos
         filtered.shutdown()
 
 
+def test_nodes_are_written_before_monitors_whatever_the_order_they_joined(hub: HostedHub, host: Host) -> None:
+    """A connection that filters (a node waiting for its frames) is written before one that takes every frame
+    (the bench's log), so the log never delays a loop's frame: the order of the sends per batch."""
+    monitor = client(hub)                              # joins first, takes every frame
+    node = client(hub, accept_ids=(0x101,))
+    try:
+        connected(host, 2)
+
+        def sends_in_order(bus: HostedHubBus) -> list[bool]:
+            hub_ = bus._hub
+            order: list[bool] = []
+            flush = hub_._flush
+
+            def noted(c: object) -> None:
+                order.append(c.filters is not None)    # type: ignore[attr-defined]
+                flush(c)                               # type: ignore[arg-type]
+            hub_._flush = noted                        # type: ignore[method-assign]
+            try:
+                for k in range(5):
+                    bus.send_batch([frame(0x100, seed=k), frame(0x101, seed=k)])
+            finally:
+                hub_._flush = flush                    # type: ignore[method-assign]
+            return order
+        order = host.call(sends_in_order)
+        assert order == [True, False] * 5, order
+        assert all(node.recv(5.0) is not None for _ in range(5))
+        assert all(monitor.recv(5.0) is not None for _ in range(10))
+    finally:
+        monitor.shutdown()
+        node.shutdown()
+
+
 def test_a_client_without_the_token_is_refused_and_logged(hub: HostedHub, host: Host, tmp_path: Path,
                                                           capfd: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(TransportError):

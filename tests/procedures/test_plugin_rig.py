@@ -48,6 +48,10 @@ def test_the_shipped_rigs_by_name() -> None:
     assert (tray.telemetry, ems.telemetry) == ("bench.recorder:tray_layout", "bench.recorder:ems_layout")
     assert ems.level_problem("hil") == "the EMS rig runs at levels 'mil' and 'sil', not 'hil'"
     assert tray.level_problem("hil") is None
+    assert ems.clock_problem("sil", "realtime") == ("bus.clock = 'realtime': the EMS rig's CAN levels run with "
+                                                    "bus.clock = 'lockstep'")
+    assert ems.clock_problem("mil", "realtime") is None and ems.clock_problem("sil", "lockstep") is None
+    assert tray.clock_problem("sil", "realtime") is None and tray.clock_problem("hil", "realtime") is None
     assert rigs.rig_names()[:2] == ["tray", "ems"]
     # the EMS estimate is what it was: 200 bytes of trace a period, the figures, the small files, the reserve
     est = estimate_run_bytes(level="sil", rig="ems", rate_hz=1000.0, duration_s=2.0, figures=True,
