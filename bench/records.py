@@ -25,10 +25,11 @@ import errno
 import json
 import math
 import os
+import shutil
 import socket
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any, BinaryIO
@@ -662,3 +663,36 @@ def register_process(run_dir: Path, name: str, pid: int) -> None:
     owner.setdefault("processes", {})[name] = {"pid": pid, "start_ticks": process_start_ticks(pid)}
     with contextlib.suppress(OSError):
         atomic_write_json(run_dir / OWNER_NAME, owner)
+
+
+def whole_or_nothing(target: Path, write: Callable[[Path], object]) -> None:
+    """A file or directory a library writes itself (Rerun's file sink, matplotlib): written under a
+    temporary name and renamed, or removed with an OSError when it failed or filled the disk (Rerun's
+    sink does not raise when the disk refuses its writes: a disk left with no room counts as that)."""
+    tmp = target.with_name(f".{target.name}.tmp-{os.getpid()}")
+    try:
+        try:
+            write(tmp)
+        except OSError:
+            raise
+        except Exception as exc:    # (Rerun raises RuntimeError for a refused write)
+            free = free_bytes(target.parent)
+            if free is not None and free < 4096:
+                raise OSError(errno.ENOSPC, f"{os.strerror(errno.ENOSPC)} ({type(exc).__name__}: {exc})") from None
+            raise
+        free = free_bytes(target.parent)
+        if free is not None and free < 4096:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        os.replace(tmp, target)
+    except BaseException:
+        if tmp.is_dir():
+            shutil.rmtree(tmp, ignore_errors=True)
+        else:
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+        raise
+
+
+def save_events(path: Path, events: Sequence[tuple[float, str]]) -> None:
+    """``events.json``: the run's timeline, ``[{"t_s", "event"}]`` (bench time [s] to the microsecond)."""
+    atomic_write_json(path, [{"t_s": round(t, 6), "event": e} for t, e in events], reserve=True)

@@ -29,7 +29,9 @@ import sys
 import threading
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import IO, TYPE_CHECKING, Protocol
+from typing import IO, TYPE_CHECKING
+
+from bench.rendering import Renderer
 
 if TYPE_CHECKING:
     from bench.config import BenchConfig
@@ -42,27 +44,6 @@ FIGURE_GROUPS: tuple[tuple[str, ...], ...] = (
 """The figures split in two groups of about equal drawing time (eccentric-load at mil, one core: pose 0.63 s,
 currents 0.50, virtual inputs 0.31 against gaps 0.55, lift and landing 0.43, forces 0.38; travel, when the
 tray travels, about 0.4)."""
-
-
-class Renderer(Protocol):
-    """Draws a run's figures and writes its ``mil`` recording into the paths it is given. ``concurrent``:
-    its jobs may be waited on from several threads at once (they run elsewhere)."""
-
-    concurrent: bool
-
-    def figures(self, trace: Trace, out_dir: Path, *, title: str, events: Sequence[tuple[float, str]],
-                controller_kind: str | None) -> list[Path]:
-        """The run's PNGs in ``out_dir`` (bench.figures.write_figures) and their paths."""
-        ...
-
-    def recording(self, path: Path, cfg: BenchConfig, trace: Trace, events: Sequence[tuple[float, str]],
-                  recording_id: str) -> dict[str, int]:
-        """The ``mil`` run's Rerun recording at ``path`` (bench.recorder.write_trace_recording)."""
-        ...
-
-    def close(self) -> None:
-        """Stop any helper process (waits for it)."""
-        ...
 
 
 def _draw(trace: Trace, out_dir: Path, title: str, events: Sequence[tuple[float, str]],

@@ -42,10 +42,9 @@ class Rig:
     """The levels it runs at (a run at another is refused before anything is written)."""
     plug: str = ""
     """``make_plug(cfg, *, capacity_s, out_dir, progress, on_create) -> type[procedures.rig_plug.RigPlug]``:
-    the concrete OpenHTF plug class of a run (``capacity_s``: bench time the run takes + 1 s [s]). The plug's
-    ``save_timeline(out, test)`` writes trace.npz and events.json, its ``write_figures(fig_dir, title)`` the
-    figures (the tray's :class:`procedures.plug.BenchPlug` is the one plug without them: the runner writes
-    its trace, telemetry and figures itself)."""
+    the concrete OpenHTF plug class of a run (``capacity_s``: bench time the run takes + 1 s [s]). What the
+    run leaves in its directory is the plug's (``save_timeline``, ``finish_records``, ``render_jobs``: see
+    :mod:`procedures.rig_plug`); the runner asks it of every rig's plug alike."""
     clocks: tuple[str, ...] = ("lockstep", "realtime")
     """The ``bus.clock`` values its CAN levels run with (another is refused before anything is written)."""
     stability_phase: bool = False

@@ -18,10 +18,8 @@ the space reserve if need be.
 from __future__ import annotations
 
 import contextlib
-import errno
 import json
 import os
-import shutil
 import signal
 import sys
 import threading
@@ -48,7 +46,6 @@ from bench.records import (
     claim_run_dir,
     describe_write_error,
     estimate_run_bytes,
-    free_bytes,
     make_reserve,
     release_reserve,
 )
@@ -58,7 +55,6 @@ from bench.rigs import Rig, RigError, get_rig
 from bench.rigs import hook as rig_hook
 from bench.stop_signal import note_from_handler
 from bench.trace import Trace
-from bench.trace_file import TRACE_FILE
 from procedures import Procedure, get_procedure
 from procedures.common import ProcedureError, make_loop_timing_phase, make_stability_phase
 from procedures.plug import DE_ENERGISED, BenchPlug, ConsoleOperator, OperatorPlug, make_plug
@@ -194,7 +190,7 @@ class Progress:
 
 def run_procedure(name: str, out_dir: Path | str, *, config_path: str | None = None, overrides: Sequence[str] = (),
                   progress: bool = True, figures: bool = True,
-                  on_plug: Callable[[BenchPlug], None] | None = None,
+                  on_plug: Callable[[RigPlug], None] | None = None,
                   operator: type[OperatorPlug] = ConsoleOperator,
                   display: Progress | None = None, render_workers: int = 0) -> RunResult:
     """Run a procedure end to end. Bad names and config raise (UnknownProcedureError, ConfigError,
@@ -214,7 +210,7 @@ def run_procedure(name: str, out_dir: Path | str, *, config_path: str | None = N
         keep_bytes=_keep_bytes(cfg))
     out = claim_run_dir(requested, {"procedure": name, "level": cfg.level})
     make_reserve(out)
-    plugs: list[BenchPlug] = []
+    plugs: list[RigPlug] = []
     keeper = RecordKeeper(out, name, cfg, plugs)
     keeper.write("start-up")
     if display is None and progress:
@@ -229,12 +225,12 @@ def run_procedure(name: str, out_dir: Path | str, *, config_path: str | None = N
 
 
 def _execute(name: str, procedure: Procedure, cfg: BenchConfig, phases: list[Any], total_s: float, out: Path,
-             plugs: list[BenchPlug], keeper: RecordKeeper, *, progress: bool, figures: bool,
-             on_plug: Callable[[BenchPlug], None] | None, operator: type[OperatorPlug],
+             plugs: list[RigPlug], keeper: RecordKeeper, *, progress: bool, figures: bool,
+             on_plug: Callable[[RigPlug], None] | None, operator: type[OperatorPlug],
              display: Progress | None, render_workers: int = 0) -> RunResult:
     write_errors: list[str] = []
 
-    def created(plug: BenchPlug) -> None:
+    def created(plug: RigPlug) -> None:
         plugs.append(plug)
         telemetry = out / "telemetry.json"
         if progress and telemetry.exists():
@@ -248,12 +244,10 @@ def _execute(name: str, procedure: Procedure, cfg: BenchConfig, phases: list[Any
             on_plug(plug)
 
     plug_cls = make_plug(cfg, capacity_s=total_s + 1.0, out_dir=out, progress=display, on_create=created)
-    mil_recording = cfg.level == "mil" and cfg.telemetry.enabled and cfg.telemetry.record
-    # The runner draws the run's figures and writes its mil recording (a rig whose plug has neither): at
-    # mil, helper processes started now import what that takes while the run goes on (bench.render_pool).
-    runner_draws = not hasattr(plug_cls, "write_figures") and (figures or mil_recording)
-
-    saved_rows: list[int] = []      # the trace length save_timeline wrote
+    # A plug that draws through the runner's renderer (the tray's figures, its mil recording): at mil, helper
+    # processes started now import what that takes while the run goes on (bench.render_pool).
+    pool = plug_cls.renders_in_pool and cfg.level == "mil" and (
+        figures or (cfg.telemetry.enabled and cfg.telemetry.record))
 
     def save(path: Path, what: Callable[[], object]) -> None:
         try:
@@ -275,15 +269,7 @@ def _execute(name: str, procedure: Procedure, cfg: BenchConfig, phases: list[Any
     @htf.plug(bench=RigPlug)
     def save_timeline(test: Any, bench: RigPlug) -> None:
         """Teardown: the run's events and signals go to the run directory even if a phase failed."""
-        rig_saver = getattr(bench, "save_timeline", None)
-        if rig_saver is not None:      # a rig with its own trace layout (EMS)
-            save(out / "trace.npz", lambda: rig_saver(out, test))      # (the EMS rig's layout: tag -> design)
-            return
-        assert isinstance(bench, BenchPlug), type(bench)    # (the tray's plugs)
-        saved_rows.append(bench.trace.length)
-        save(out / TRACE_FILE, lambda: _save_trace(out, cfg, bench.trace))
-        save(out / "events.json", lambda: _save_events(out / "events.json", bench.events))
-        test.attach("events.json", json.dumps(bench.events), "application/json")
+        bench.save_timeline(out, test, save)
 
     teardown = [safe_end, save_timeline] if _rig_of(cfg).safe_end else [save_timeline]
     group = htf.PhaseGroup(main=phases, teardown=teardown).with_plugs(bench=plug_cls, operator=operator)
@@ -300,7 +286,7 @@ def _execute(name: str, procedure: Procedure, cfg: BenchConfig, phases: list[Any
     record: TestRecord | None = None
     result: RunResult | None = None
     t_fig = time.perf_counter()
-    renderer = make_renderer(render_workers if runner_draws and cfg.level == "mil" else 0)
+    renderer = make_renderer(render_workers if pool else 0)
     try:
         # On Ctrl-C OpenHTF aborts the phases, runs the tear-down (the plug lands) and writes the record.
         with contextlib.suppress(KeyboardInterrupt):
@@ -311,50 +297,26 @@ def _execute(name: str, procedure: Procedure, cfg: BenchConfig, phases: list[Any
         keeper.stop()
         if record is not None:
             keeper.write("saving the record", record.phases, final=True)
-        rig_figures = getattr(plugs[0], "write_figures", None) if plugs else None
+        plug = plugs[0] if plugs else None
         t_fig = time.perf_counter()
-        if rig_figures is not None:        # a rig with its own figures (EMS)
-            if figures:
-                if display is not None:
-                    display.note("figures ...")
-                save(out / "figures", lambda: rig_figures(out / "figures", f"{name} ({cfg.level})"))
-            result = RunResult(outcome=outcome, out_dir=out, record=record, trace=None, events=plugs[0].events,
-                               wall_s=wall, write_errors=write_errors)
-            return result
-        trace = plugs[0].trace if plugs else None
-        events = plugs[0].events if plugs else []
-        if plugs and saved_rows:
-            # After the plug's tear-down (the processes stopped): whatever came after save_timeline too.
-            save(out / "events.json", lambda: _save_events(out / "events.json", events))
-            if cfg.level != "mil":
-                # The processes stopped: the journals' every row in trace.parquet, then the journals go
-                # (each only if the file read back reproduces it byte for byte; after a write error all stay).
-                save(out / TRACE_FILE, lambda: _finalize_journals(out, cfg, remove=not write_errors))
-            elif trace is not None and trace.length != saved_rows[-1]:
-                save(out / TRACE_FILE, lambda: _save_trace(out, cfg, trace))
-        jobs: list[Callable[[], None]] = []
-        if mil_recording and trace is not None and trace.length >= 2:
-            # No processes at mil, so no live plane: the same recording, written from the trace.
-            jobs.append(lambda: save(out / "telemetry.rrd", lambda: _whole_or_nothing(
-                out / "telemetry.rrd", lambda path: renderer.recording(path, cfg, trace, events, out.name))))
-        t_fig = time.perf_counter()
-        if figures and trace is not None and trace.length >= 2:
-            if display is not None:
+        if plug is not None:
+            # After the plug's tear-down (the processes stopped): what came after save_timeline, then what is
+            # drawn (after a write error the journals all stay).
+            plug.finish_records(out, save, remove_journals=not write_errors)
+            jobs = plug.render_jobs(out, renderer, save, figures=figures, title=f"{name} ({cfg.level})")
+            if jobs and figures and display is not None:
                 display.note("figures ...")
-            jobs.append(lambda: save(out / "figures", lambda: _whole_or_nothing(
-                out / "figures", lambda path: renderer.figures(
-                    trace, path, title=f"{name} ({cfg.level}, {cfg.controller.kind})",
-                    events=[e for e in events if not e[1].startswith(("L#", "R#"))],
-                    controller_kind=cfg.controller.kind))))
-        run_jobs(renderer, jobs)
-        result = RunResult(outcome=outcome, out_dir=out, record=record, trace=trace, events=events, wall_s=wall,
-                           write_errors=write_errors)
+            t_fig = time.perf_counter()
+            run_jobs(renderer, jobs)
+        result = RunResult(outcome=outcome, out_dir=out, record=record,
+                           trace=plug.run_trace if plug is not None else None,
+                           events=plug.events if plug is not None else [], wall_s=wall, write_errors=write_errors)
         return result
     finally:
         renderer.close()
         restore_sigint()
         keeper.stop()
-        bench_errors = list(getattr(getattr(plugs[0], "bench", None), "write_errors", []) if plugs else [])
+        bench_errors = list(plugs[0].write_errors) if plugs else []
         write_errors[:0] = bench_errors
         written = record is not None and _final_record(out, name, record, write_errors)
         if written and result is not None:
@@ -382,34 +344,6 @@ def _controller_under_test(cfg: BenchConfig) -> dict[str, Any]:
     from controller.laws import describe
 
     return describe(cfg.controller.kind)
-
-
-def _whole_or_nothing(target: Path, write: Callable[[Path], object]) -> None:
-    """A file or directory a library writes itself (Rerun's file sink, matplotlib): written under a
-    temporary name and renamed, or removed with an OSError when it failed or filled the disk (Rerun's
-    sink does not raise when the disk refuses its writes: a disk left with no room counts as that)."""
-    tmp = target.with_name(f".{target.name}.tmp-{os.getpid()}")
-    try:
-        try:
-            write(tmp)
-        except OSError:
-            raise
-        except Exception as exc:    # (Rerun raises RuntimeError for a refused write)
-            free = free_bytes(target.parent)
-            if free is not None and free < 4096:
-                raise OSError(errno.ENOSPC, f"{os.strerror(errno.ENOSPC)} ({type(exc).__name__}: {exc})") from None
-            raise
-        free = free_bytes(target.parent)
-        if free is not None and free < 4096:
-            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-        os.replace(tmp, target)
-    except BaseException:
-        if tmp.is_dir():
-            shutil.rmtree(tmp, ignore_errors=True)
-        else:
-            with contextlib.suppress(OSError):
-                tmp.unlink()
-        raise
 
 
 def _final_record(out: Path, name: str, record: TestRecord, write_errors: list[str]) -> bool:
@@ -571,10 +505,6 @@ def _one_ctrl_c(name: str) -> Callable[[], None]:
     return restore
 
 
-def _save_events(path: Path, events: Sequence[tuple[float, str]]) -> None:
-    atomic_write_json(path, [{"t_s": round(t, 6), "event": e} for t, e in events], reserve=True)
-
-
 class LandedOrNothingToLand:
     """The tear-down's limit: it did not have to de-energise a levitated tray (a landing it could not
     complete is a drop, and fails the run even if every phase before it passed)."""
@@ -584,33 +514,6 @@ class LandedOrNothingToLand:
 
     def __str__(self) -> str:
         return "the tear-down did not have to de-energise a levitated tray"
-
-
-def _trace_meta(cfg: BenchConfig) -> dict[str, str]:
-    return {"level": cfg.level, "rate_hz": repr(cfg.control.rate_hz), "rig": cfg.rig}
-
-
-def _save_trace(out: Path, cfg: BenchConfig, trace: Trace) -> None:
-    """``DIR/trace.parquet`` (bench.trace_file) at mil: the trace in memory. At the CAN levels nothing yet:
-    the journals are the run's record until the processes stopped, then :func:`_finalize_journals` writes
-    the file from them (one copy on the disk at a time beside them, as the space estimate counts). No space
-    reserve: it is kept for the small final records; a trace that does not fit is named in the
-    record, and the journals it comes from remain."""
-    from bench.trace_file import Records, write_trace_file
-
-    if cfg.level == "mil":
-        write_trace_file(out / TRACE_FILE, Records(trace, meta=_trace_meta(cfg)))
-
-
-def _finalize_journals(out: Path, cfg: BenchConfig, *, remove: bool) -> None:
-    """trace.parquet from the journals, which go once it reproduces them (bench.trace_file.finalize_records).
-    Whatever fails, the journals stay and the record names it (an OSError to the caller's ``save``)."""
-    from bench.trace_file import finalize_records
-
-    try:
-        finalize_records(out, meta=_trace_meta(cfg), remove=remove)
-    except (ValueError, TypeError, AssertionError) as exc:      # (pyarrow's ArrowInvalid is a ValueError)
-        raise OSError(errno.EIO, f"{type(exc).__name__}: {exc}; the journals stay") from exc
 
 
 def measurement_rows(record: TestRecord) -> list[tuple[str, str, str, str, str]]:

@@ -21,6 +21,7 @@ from bench.config import BenchConfig
 from bench.ems_bench import EmsTrace, simulate_mil
 from bench.ems_can import EMS_CONTROLLER_ROW, EmsCanSession
 from bench.params import hub_server
+from bench.rendering import Saver
 from controller.ems import DesignKind
 from drivers.hub import CanHub
 from plantsim.ems import EmsScenario
@@ -77,7 +78,10 @@ class EmsBenchPlug(RigPlug, abc.ABC):
         return tr
 
     # --- what the runner writes -------------------------------------------------------------------------
-    def save_timeline(self, out: Path, test: Any) -> None:
+    def save_timeline(self, out: Path, test: Any, save: Saver) -> None:
+        save(out / "trace.npz", lambda: self._write_timeline(out, test))
+
+    def _write_timeline(self, out: Path, test: Any) -> None:
         arrays: dict[str, Any] = {}
         for label, (_, _, tr) in self.runs.items():
             for name, arr in tr.arrays().items():
@@ -120,12 +124,21 @@ class SilEmsPlug(EmsBenchPlug):
                 and hub_server(self.config) != "hosted"):
             self._hub = CanHub(log_path=self.out_dir / "hub.log", server=hub_server(self.config)).start()
         self._controller_rows: list[np.ndarray] = []     # every session's EMS_CONTROLLER_ROW rows
+        self._write_errors: list[str] = []               # every session's, named by its directory
         super().__init__()
+
+    @property
+    def write_errors(self) -> list[str]:
+        return list(self._write_errors)
 
     def _simulate(self, cfg: BenchConfig, design: DesignKind, scenario: EmsScenario, label: str) -> EmsTrace:
         d = self.out_dir / "sessions" / f"{len(self.runs):02d}-{label.replace('/', '-')}"
-        with EmsCanSession(cfg, design, scenario, d, hub=self._hub) as session:
-            trace = session.run()
+        session = EmsCanSession(cfg, design, scenario, d, hub=self._hub)
+        try:
+            with session:
+                trace = session.run()
+        finally:
+            self._write_errors += [f"sessions/{d.name}: {e}" for e in session.write_errors]
         self._controller_rows.append(session.controller_rows)
         return trace
 

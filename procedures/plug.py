@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import abc
 import contextlib
+import errno
+import json
 import threading
 from collections.abc import Callable
 from pathlib import Path
@@ -26,8 +28,11 @@ from bench.command_plane import BenchClient
 from bench.config import BenchConfig
 from bench.mil import MilBench, Move
 from bench.orchestrator import MIN_LOCKSTEP_SPEED, REQUEST_TIMEOUT_S, BenchError, CanBench
+from bench.records import save_events, whole_or_nothing
+from bench.rendering import Renderer, Saver
 from bench.telemetry import TelemetryError
 from bench.trace import Trace
+from bench.trace_file import TRACE_FILE, Records, finalize_records, write_trace_file
 from controller.statemachine import LEVITATED, State, SupervisorParams
 from procedures.analysis import loop_statistics, switch_events
 from procedures.rig_plug import ProgressFn, RigPlug
@@ -69,6 +74,58 @@ class BenchPlug(RigPlug):
     @abc.abstractmethod
     def trace(self) -> Trace:
         """The run so far (filled rows)."""
+
+    # --- what the run leaves in its directory (procedures.rig_plug.RigPlug) ------------------------------
+    renders_in_pool = True
+    _saved_rows: int | None = None      # the trace's length when save_timeline wrote it
+
+    @property
+    def run_trace(self) -> Trace | None:
+        return self.trace
+
+    def save_timeline(self, out: Path, test: Any, save: Saver) -> None:
+        """``trace.parquet`` (at mil: the trace in memory; at the CAN levels the journals are the record until
+        the processes stopped, see :meth:`finish_records`) and ``events.json``."""
+        self._saved_rows = self.trace.length
+        if self.config.level == "mil":
+            save(out / TRACE_FILE, lambda: write_trace_file(out / TRACE_FILE,
+                                                            Records(self.trace, meta=_trace_meta(self.config))))
+        save(out / "events.json", lambda: save_events(out / "events.json", self.events))
+        test.attach("events.json", json.dumps(self.events), "application/json")
+
+    def finish_records(self, out: Path, save: Saver, *, remove_journals: bool) -> None:
+        """The events once more (whatever came after the tear-down's save), then at the CAN levels the
+        journals' every row in ``trace.parquet`` and the journals gone (each only if the file read back
+        reproduces it byte for byte; with ``remove_journals`` false all stay); at mil the trace again if it
+        grew since."""
+        if self._saved_rows is None:      # (the tear-down never ran: nothing of the run to finish)
+            return
+        save(out / "events.json", lambda: save_events(out / "events.json", self.events))
+        if self.config.level != "mil":
+            save(out / TRACE_FILE, lambda: _finalize_journals(out, self.config, remove=remove_journals))
+        elif self.trace.length != self._saved_rows:
+            save(out / TRACE_FILE, lambda: write_trace_file(out / TRACE_FILE,
+                                                            Records(self.trace, meta=_trace_meta(self.config))))
+
+    def render_jobs(self, out: Path, renderer: Renderer, save: Saver, *, figures: bool,
+                    title: str) -> list[Callable[[], None]]:
+        """The figures (``title``, the controller kind added) and, at mil, the Rerun recording written from
+        the trace (no processes, so no live plane: the same recording), through the runner's renderer."""
+        cfg, trace, events = self.config, self.trace, self.events
+        if trace.length < 2:
+            return []
+        jobs: list[Callable[[], None]] = []
+        if cfg.level == "mil" and cfg.telemetry.enabled and cfg.telemetry.record:
+            rrd = out / "telemetry.rrd"
+            jobs.append(lambda: save(rrd, lambda: whole_or_nothing(
+                rrd, lambda path: renderer.recording(path, cfg, trace, events, out.name))))
+        if figures:
+            kind = cfg.controller.kind
+            marks = [e for e in events if not e[1].startswith(("L#", "R#"))]    # (not every switching)
+            jobs.append(lambda: save(out / "figures", lambda: whole_or_nothing(
+                out / "figures", lambda path: renderer.figures(trace, path, title=f"{title.removesuffix(')')}, "
+                                                              f"{kind})", events=marks, controller_kind=kind))))
+        return jobs
 
     @abc.abstractmethod
     def run_until(self, t: float) -> None: ...
@@ -298,6 +355,10 @@ class CanBenchPlug(BenchPlug):
         """A bench operation without the plane (telemetry off), under the bench's lock."""
         with self._lock:
             op()
+
+    @property
+    def write_errors(self) -> list[str]:
+        return list(self.bench.write_errors)
 
     @property
     def now(self) -> float:
@@ -574,3 +635,16 @@ def make_tray_plug(cfg: BenchConfig, *, capacity_s: float, out_dir: Path, progre
     if cfg.level in ("sil", "hil"):
         return type("CanBenchPlug", (CanBenchPlug,), {**common, "out_dir": out_dir})
     raise ValueError(f"level {cfg.level!r}: expected 'mil', 'sil' or 'hil'")
+
+
+def _trace_meta(cfg: BenchConfig) -> dict[str, str]:
+    return {"level": cfg.level, "rate_hz": repr(cfg.control.rate_hz), "rig": cfg.rig}
+
+
+def _finalize_journals(out: Path, cfg: BenchConfig, *, remove: bool) -> None:
+    """trace.parquet from the journals, which go once it reproduces them (bench.trace_file.finalize_records).
+    Whatever fails, the journals stay and the record names it (an OSError to the caller's ``save``)."""
+    try:
+        finalize_records(out, meta=_trace_meta(cfg), remove=remove)
+    except (ValueError, TypeError, AssertionError) as exc:      # (pyarrow's ArrowInvalid is a ValueError)
+        raise OSError(errno.EIO, f"{type(exc).__name__}: {exc}; the journals stay") from exc

@@ -13,6 +13,7 @@ import numpy as np
 
 from bench.config import BenchConfig
 from bench.records import atomic_write, atomic_write_json
+from bench.rendering import Saver
 from procedures.rig_plug import ProgressFn, RigPlug
 
 MASS_KG, SPRING_N_M, DAMPING_N_S_M = 1.0, 100.0, 0.5
@@ -57,7 +58,10 @@ class ToyPlug(RigPlug):
             self.progress(t, "running")
 
     # --- what the runner writes -------------------------------------------------------------------------
-    def save_timeline(self, out: Path, test: Any) -> None:
+    def save_timeline(self, out: Path, test: Any, save: Saver) -> None:
+        save(out / "trace.npz", lambda: self._write(out, test))
+
+    def _write(self, out: Path, test: Any) -> None:
         atomic_write_json(out / "events.json", [{"t_s": t, "event": e} for t, e in self._events], reserve=True)
         atomic_write(out / "trace.npz", lambda f: np.savez_compressed(f, t=np.array(self.t), x=np.array(self.x)))
         test.attach("events.json", json.dumps(self._events), "application/json")
