@@ -1,5 +1,5 @@
-"""The EMS rig over CAN (level ``sil``, lockstep): the emulator host, the controller loop, and the session
-that starts them, runs one scenario and collects the trace.
+"""The EMS rig over CAN (level ``sil``, lockstep or real time as ``bus.clock`` says): the emulator host, the
+controller loop, and the session that starts them, runs one scenario and collects the trace.
 
 * :class:`EmsPlantHost` hosts the sensor and driver nodes around :class:`~plantsim.ems_emulator.EmsEmulator`
   and speaks only ``drivers/ems.dbc``: a SYNC makes it sample and send EMS_SAMPLE; the voltage command
@@ -48,6 +48,7 @@ from bench.params import bus_config, hub_server
 from bench.processes import ProcessSet
 from bench.recording import Recording
 from bench.records import RowWriter, atomic_write_json, describe_write_error, read_rows
+from bench.rt import apply_policy
 from bench.startup import add_hosted_hub, add_wait_go, go_or_quit, hosted_hub_of
 from bench.stop_signal import StopFlag, StopSignal, stop_on
 from bench.telemetry import (
@@ -74,13 +75,18 @@ from drivers.ems_codec import (
 from drivers.frames import SYNC_MODULO, NodeState, Sync
 from drivers.hosted_hub import HostedHub
 from drivers.hub import CanHub, HubError, python_argv
+from drivers.nodes import counter_age
 from drivers.transport import BusConfig, open_bus
+from plantsim.clock import PlantClock
 from plantsim.ems import EmsScenario
 from plantsim.ems_emulator import EmsEmulator, EmsTruth
 
 STATUS_WALL_S = 0.1
 START_TIMEOUT_S = 60.0             # a cold start compiles numba kernels; a loaded machine is slow
 MIN_SPEED = 0.02          # x real time below which a run is declared stuck
+REALTIME_SAMPLE_WINDOW = 0.8      # real time: the part of a period the controller waits for its sample
+REALTIME_TICK_PERIODS = 1.0       # real time, no frame: the emulator's physics catches up once a period
+OVERRUN_EVENTS = 20               # emulator overruns named one by one in its log (all are counted)
 
 EMS_PLANT_ROW = np.dtype([("n", "<i8"), ("t", "<f8"), ("gap", "<f8"), ("vel", "<f8"), ("flux", "<f8"),
                           ("current", "<f8"), ("force", "<f8"), ("voltage", "<f8"), ("mass", "<f8"),
@@ -102,12 +108,18 @@ class EmsPlantHost:
         self.bus = bus
         self.codec = codec
         self.emulator = EmsEmulator(ems_emulator_params(cfg, scenario))
+        self.out_dir = out_dir
         self.telemetry = telemetry        # (publishes every flushed block of rows; closed when the host stops)
         self.rows = RowWriter(out_dir / "ems_plant.bin", EMS_PLANT_ROW, tap=telemetry.rows if telemetry else None
                               ) if out_dir is not None else None
         self._awaiting = False
         self._last_status = -1e9
         self.frame_errors = 0
+        self.clock = cfg.bus.clock
+        self.period_s = 1.0 / cfg.control.rate_hz
+        # (real time: the physics follows this clock, plantsim/clock.py; the SYNC index unwrapped)
+        self.plant_clock = PlantClock(self.period_s, cfg.rt.overrun_periods * self.period_s, cfg.rt.emulator_overrun)
+        self._sync_n = -1
 
     def handle(self, msg: can.Message) -> None:
         try:
@@ -116,7 +128,9 @@ class EmsPlantHost:
             self.frame_errors += 1
             return
         emu = self.emulator
-        if isinstance(value, Sync):
+        if self.clock == "realtime":
+            self._handle_realtime(value)
+        elif isinstance(value, Sync):
             if self._awaiting:            # the previous period's command never came: run without it
                 self._record(emu.advance_period())
                 self._awaiting = False
@@ -131,11 +145,36 @@ class EmsPlantHost:
                 self._record(emu.advance_period())
                 self._awaiting = False
 
-    def _record(self, truth: EmsTruth) -> None:
+    def _handle_realtime(self, value: object) -> None:
+        """Real time: a SYNC brings the physics up to now, samples and answers (then the row: the truth at
+        the sample); a command acts from its arrival. The plant clock starts at the first SYNC."""
+        emu = self.emulator
+        if isinstance(value, Sync):
+            if not self.plant_clock.started:
+                self.plant_clock.start(time.monotonic(), emu.t)
+            self._advance_realtime()
+            truth = emu.truth()
+            self.bus.send(self.codec.encode(emu.on_sync_realtime(value.counter)))
+            self._sync_n += 1 if self._sync_n < 0 else counter_age(value.counter, self._sync_n % SYNC_MODULO)
+            self._record(truth, self._sync_n)
+        elif isinstance(value, VoltageCommand):
+            if self.plant_clock.started:
+                self._advance_realtime()
+            emu.apply_now(value)
+
+    def _advance_realtime(self) -> None:
+        t, overrun = self.plant_clock.plant_time(time.monotonic())
+        if overrun is not None and self.plant_clock.overruns <= OVERRUN_EVENTS:
+            print(f"ems plant emulator: overrun, not scheduled for {overrun.gap_s * 1e3:.1f} ms before plant "
+                  f"t={overrun.t_s:.3f} s" + (" (later ones are counted only)"
+                                               if self.plant_clock.overruns == OVERRUN_EVENTS else ""), flush=True)
+        self.emulator.advance_to(t)
+
+    def _record(self, truth: EmsTruth, n: int | None = None) -> None:
         if self.rows is None:
             return
         r = self.rows.row()
-        r["n"] = self.emulator.n - 1
+        r["n"] = self.emulator.n - 1 if n is None else n
         for name, value in (("t", truth.t), ("gap", truth.gap_m), ("vel", truth.vel_m_s), ("flux", truth.flux_wb),
                             ("current", truth.current_a), ("force", truth.force_n), ("voltage", truth.voltage_v),
                             ("mass", truth.mass_kg), ("rail", truth.rail_m)):
@@ -153,13 +192,20 @@ class EmsPlantHost:
     def run(self, stop: StopFlag) -> None:
         try:
             while not stop.is_set():
-                msg = self.bus.recv(timeout=0.02)
+                realtime_running = self.clock == "realtime" and self.plant_clock.started
+                msg = self.bus.recv(timeout=REALTIME_TICK_PERIODS * self.period_s if realtime_running else 0.02)
                 if msg is not None:
                     self.handle(msg)
-                elif self.rows is not None:
-                    self.rows.flush()
+                else:
+                    if realtime_running:      # (no frame: the physics goes on, as a real magnet's would)
+                        self._advance_realtime()
+                    if self.rows is not None:
+                        self.rows.flush()
                 self.status(time.monotonic())
         finally:
+            if self.clock == "realtime" and self.out_dir is not None:
+                with contextlib.suppress(OSError):
+                    atomic_write_json(self.out_dir / "plant_overruns.json", self.plant_clock.report(), indent=None)
             if self.rows is not None:
                 self.rows.close()
             if self.telemetry is not None:
@@ -167,7 +213,7 @@ class EmsPlantHost:
 
 
 class EmsControllerLoop:
-    """SYNC master and control loop (lockstep); ``run`` serves until STOP or the stop event."""
+    """SYNC master and control loop; ``run`` serves until STOP or the stop event."""
 
     def __init__(self, cfg: BenchConfig, design: DesignKind, bus: can.BusABC, codec: EmsCodec,
                  out_dir: Path | None, telemetry: ProcessTelemetry | None = None) -> None:
@@ -197,11 +243,17 @@ class EmsControllerLoop:
             return value
         return None
 
-    def period(self) -> None:
+    def period(self, sync_wall: float | None = None) -> None:
+        """One period: SYNC (at ``sync_wall``, the period's deadline in real time; now in lockstep), the
+        period's sample (lockstep: waited for up to ``bus.step_timeout_s``; real time: until
+        ``REALTIME_SAMPLE_WINDOW`` of the period, then the period runs without it), the command."""
         counter = self.n % SYNC_MODULO
-        sync_wall = time.monotonic()
         self.bus.send(self.codec.encode(Sync(counter=counter, period_us=round(self.period_s * 1e6))))
-        deadline = sync_wall + self.cfg.bus.step_timeout_s
+        if sync_wall is None:
+            sync_wall = time.monotonic()
+            deadline = sync_wall + self.cfg.bus.step_timeout_s
+        else:
+            deadline = sync_wall + REALTIME_SAMPLE_WINDOW * self.period_s
         sample: EmsSample | None = None
         while sample is None:
             remaining = deadline - time.monotonic()
@@ -243,21 +295,38 @@ class EmsControllerLoop:
                                                   int(time.monotonic() * 10), self.n)))
 
     def run(self, stop: StopFlag) -> None:
+        """Serve until STOP or ``stop``: lockstep, a period as soon as the last one is done while the
+        RUN_UNTIL target is ahead; real time, SYNC on absolute deadlines from the first RUN_UNTIL (a
+        period overrun by a whole one is skipped and counted, not caught up in a burst)."""
+        realtime = self.cfg.bus.clock == "realtime"
+        next_wall: float | None = None
         try:
             while not stop.is_set() and not self._stop_requested:
                 now = time.monotonic()
                 if now - self._last_status >= STATUS_WALL_S:
                     self._last_status = now
                     self.send_status()
-                if self.n < self.target_n:
+                timeout = 0.05
+                if self.n < self.target_n and realtime:
+                    next_wall = now if next_wall is None else next_wall
+                    if now >= next_wall:
+                        self.period(next_wall)
+                        next_wall += self.period_s
+                        if time.monotonic() > next_wall:      # overran a whole period: skip, do not burst
+                            self.deadline_misses += 1
+                            next_wall = time.monotonic() + self.period_s
+                        if self.n == self.target_n:
+                            if self.rows is not None:
+                                self.rows.flush()
+                            self.send_status()
+                    timeout = max(0.0, next_wall - time.monotonic())
+                elif self.n < self.target_n:
                     self.period()
                     if self.n == self.target_n:
                         if self.rows is not None:
                             self.rows.flush()
                         self.send_status()
                     timeout = 0.0
-                else:
-                    timeout = 0.05
                 msg = self.bus.recv(timeout=timeout)
                 while msg is not None:
                     with contextlib.suppress(FrameError):
@@ -287,12 +356,10 @@ def merge_ems_rows(plant: np.ndarray, ctrl: np.ndarray) -> EmsTrace:
 
 
 class EmsCanSession:
-    """One scenario with one design on the CAN bench (lockstep). Use as a context manager, then ``run()``."""
+    """One scenario with one design on the CAN bench. Use as a context manager, then ``run()``."""
 
     def __init__(self, cfg: BenchConfig, design: DesignKind, scenario: EmsScenario, out_dir: Path,
                  hub: CanHub | None = None) -> None:
-        if cfg.bus.clock != "lockstep":
-            raise BenchError("the EMS rig's CAN bench runs lockstep only (bus.clock=lockstep)")
         if cfg.bus.interface not in ("remote", "virtual"):
             raise BenchError(f"the EMS rig's CAN bench runs over 'remote' (hub) or 'virtual', not "
                              f"{cfg.bus.interface!r}")
@@ -572,6 +639,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         raise SystemExit(f"{prog}: {exc}") from None
     bus = hosted if hosted is not None else open_bus(bus_config(cfg))
     try:
+        policy = apply_policy(cfg, "controller" if args.role == "controller" else "plant")
+        if policy is not None:
+            print(f"{prog}: real-time scheduling: {policy.note}", flush=True)
         if args.role == "plant":
             EmsPlantHost(cfg, EmsScenario(**spec["scenario"]), bus, EmsCodec(), args.out, telemetry).run(stop)
         else:

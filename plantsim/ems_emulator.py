@@ -7,6 +7,11 @@ the due command and integrates one period with RK4 substeps. Before the first co
 holds the voltage that keeps the initial flux (the magnet was hovering there when the run began). A driver
 whose commands stop coming for ``watchdog_periods`` periods switches its output off (0 V: the flux decays
 through the coil resistance and the magnet drops onto its lower stop).
+
+Real time (``bus.clock = "realtime"``), as the tray's emulator: the physics follows the plant clock
+(:meth:`EmsEmulator.advance_to`, the driver's voltage held between commands), a command acts from the moment
+it arrives (:meth:`EmsEmulator.apply_now`), and the watchdog counts the SYNC periods in which none came
+(:meth:`EmsEmulator.on_sync_realtime`).
 """
 
 from __future__ import annotations
@@ -69,6 +74,7 @@ class EmsEmulator:
         # the voltage that holds the initial flux at the initial gap
         self.voltage_out = params.plant.resistance_ohm * self.plant.current(self.state, sc.rail(0.0))
         self.missing_commands = 0
+        self._commands_since_sync = 0       # (real time: commands since the last SYNC)
         self._silent_periods = 0
         self.fault_bits = 0
 
@@ -129,9 +135,7 @@ class EmsEmulator:
         cur0 = self.plant.current(self.state, rail0)
         truth = EmsTruth(t0, self.state.depth_m - rail0, self.state.vel_m_s, self.state.flux_wb, cur0,
                          self.plant.force(self.state), v, mass0, rail0)
-        self.fault_bits = (self.fault_bits & DriverFault.WATCHDOG) | (
-            DriverFault.SATURATED if v != self.voltage_out else 0) | (
-            DriverFault.REVERSE_BLOCKED if cur0 <= 0.0 and v < 0.0 else 0)
+        self._note_driver(v, cur0)
         h = p.period_s / p.substeps
         state = self.state
         for k in range(p.substeps):
@@ -142,3 +146,55 @@ class EmsEmulator:
         self.n += 1
         self.t = self.n * p.period_s
         return truth
+
+    def _note_driver(self, v: float, current_a: float) -> None:
+        """The driver's status bits for the voltage ``v`` it applies now [V] at ``current_a`` [A]."""
+        self.fault_bits = (self.fault_bits & DriverFault.WATCHDOG) | (
+            DriverFault.SATURATED if v != self.voltage_out else 0) | (
+            DriverFault.REVERSE_BLOCKED if current_a <= 0.0 and v < 0.0 else 0)
+
+    # --- real time --------------------------------------------------------------------------------------
+    def truth(self) -> EmsTruth:
+        """What only the emulator knows now (bench time :attr:`t`), with the voltage applied from now."""
+        p, sc = self.params, self.params.scenario
+        rail = sc.rail(self.t)
+        cur = self.plant.current(self.state, rail)
+        return EmsTruth(self.t, self.state.depth_m - rail, self.state.vel_m_s, self.state.flux_wb, cur,
+                        self.plant.force(self.state), applied_voltage(p.plant, self.voltage_out),
+                        sc.mass(p.plant, self.t), rail)
+
+    def on_sync_realtime(self, counter: int) -> EmsSample:
+        """Real time: the sample at the SYNC's arrival (:meth:`on_sync`; the physics brought up to now first
+        by the caller), and the watchdog: a period since the previous SYNC without a command is a missing
+        one (no command is owed before the first SYNC)."""
+        if self._sync_counter is not None and not self._commands_since_sync:
+            self.missing_commands += 1
+            self._silent_periods += 1
+            if self._silent_periods >= self.params.watchdog_periods:
+                self.voltage_out = 0.0
+                self.fault_bits |= DriverFault.WATCHDOG
+        self._commands_since_sync = 0
+        self.n += 1
+        return self.on_sync(counter)
+
+    def apply_now(self, cmd: VoltageCommand) -> None:
+        """Real time: the driver applies a command when it arrives (the physics brought up to now first)."""
+        self._commands_since_sync += 1
+        self._silent_periods = 0
+        self.fault_bits &= ~DriverFault.WATCHDOG
+        self.voltage_out = cmd.voltage_v if cmd.enable else 0.0
+
+    def advance_to(self, t_end: float) -> None:
+        """Real time: integrate from :attr:`t` to ``t_end`` [s] with the driver's voltage held, in steps of
+        at most ``period_s / substeps`` (the last one shorter); nothing when ``t_end`` is not ahead."""
+        p = self.params
+        sc, h_max = p.scenario, p.period_s / p.substeps
+        v = applied_voltage(p.plant, self.voltage_out)
+        self._note_driver(v, self.plant.current(self.state, sc.rail(self.t)))
+        state, t = self.state, self.t
+        while t_end - t > 1e-12:
+            h = min(h_max, t_end - t)
+            state = self.plant.step(state, v, h, mass_kg=sc.mass(p.plant, t), rail0_m=sc.rail(t),
+                                    rail1_m=sc.rail(t + h))
+            t += h
+        self.state, self.t = state, max(self.t, t)

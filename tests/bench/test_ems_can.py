@@ -87,3 +87,34 @@ def test_a_killed_node_is_noticed_named_and_leaves_nothing_running(tmp_path: Pat
         if victim == "ems-plant":
             assert any("the CAN hub died with the ems-plant process that hosts it" in e for e in labels), labels
     assert _left(out) == []
+
+
+@pytest.mark.xdist_group("realtime")
+def test_a_realtime_session_levitates_as_the_model_says_on_the_wall_clock(tmp_path: Path) -> None:
+    """bus.clock = realtime: SYNC on the wall clock, the emulator's physics on its plant clock, each command
+    acting from its arrival. Against the model-in-the-loop run of the same release (4 mm below z0): the same
+    settled gap (the loop's equilibrium does not depend on timing: within 1 um, the sensor's quantum), the
+    transient within 5 % of the release (a command acts 0.3-0.9 ms after its SYNC instead of one period,
+    and samples are taken at the SYNCs' arrival: measured 72 um), the periods paced at the rate, and
+    few samples late (a loaded machine: at most 2 %)."""
+    cfg = _cfg("bus.clock=realtime")
+    sc = initial_gap_scenario(cfg, 4e-3, 0.5)
+    out = tmp_path / "s"
+    t0 = time.monotonic()
+    sil = simulate_sil(cfg, "fl", sc, out)
+    wall = time.monotonic() - t0
+    mil = simulate_mil(cfg, "fl", sc)
+    a, b = sil.arrays(), mil.arrays()
+    periods = round(sc.duration_s * cfg.control.rate_hz)
+    assert a["t"].shape[0] >= periods - 2
+    assert abs(a["gap"][-1] - b["gap"][-1]) < 1e-6
+    assert np.max(np.abs(np.interp(b["t"], a["t"], a["gap"]) - b["gap"])) < 0.05 * 4e-3
+    assert float(np.sum(a["missing"])) <= 0.02 * periods
+    spacing = np.diff(a["t"])           # (the plant's truth at each SYNC's arrival: the wall clock's pace)
+    assert abs(float(np.median(spacing)) - 1.0 / cfg.control.rate_hz) < 0.1 / cfg.control.rate_hz
+    assert wall >= sc.duration_s
+    overruns = json.loads((out / "plant_overruns.json").read_text())
+    assert overruns["policy"] == cfg.rt.emulator_overrun and overruns["overruns"] >= 0
+    if os.geteuid() == 0:            # (SCHED_FIFO needs root or CAP_SYS_NICE; the log says which it got)
+        assert "real-time scheduling" in (out / "ems_controller.log").read_text()
+    assert _left(out) == []

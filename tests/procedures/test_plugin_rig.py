@@ -6,6 +6,7 @@ without a line of bench code of its own, and refused at a level it does not have
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -48,10 +49,11 @@ def test_the_shipped_rigs_by_name() -> None:
     assert (tray.telemetry, ems.telemetry) == ("bench.recorder:tray_layout", "bench.recorder:ems_layout")
     assert ems.level_problem("hil") == "the EMS rig runs at levels 'mil' and 'sil', not 'hil'"
     assert tray.level_problem("hil") is None
-    assert ems.clock_problem("sil", "realtime") == ("bus.clock = 'realtime': the EMS rig's CAN levels run with "
-                                                    "bus.clock = 'lockstep'")
-    assert ems.clock_problem("mil", "realtime") is None and ems.clock_problem("sil", "lockstep") is None
-    assert tray.clock_problem("sil", "realtime") is None and tray.clock_problem("hil", "realtime") is None
+    assert ems.clock_problem("sil", "realtime") is None and tray.clock_problem("hil", "realtime") is None
+    stepped = dataclasses.replace(ems, clocks=("lockstep",))     # (a rig whose CAN levels run lockstep only)
+    assert stepped.clock_problem("sil", "realtime") == ("bus.clock = 'realtime': the EMS rig's CAN levels run "
+                                                        "with bus.clock = 'lockstep'")
+    assert stepped.clock_problem("mil", "realtime") is None and stepped.clock_problem("sil", "lockstep") is None
     assert rigs.rig_names()[:2] == ["tray", "ems"]
     # the EMS estimate is what it was: 200 bytes of trace a period, the figures, the small files, the reserve
     est = estimate_run_bytes(level="sil", rig="ems", rate_hz=1000.0, duration_s=2.0, figures=True,
