@@ -1,10 +1,17 @@
-"""``DIR/trace.parquet``: the run's one full-rate copy of every signal, columnar and compressed, lossless.
+"""``DIR/trace.parquet``: a run's one full-rate copy of every signal, columnar and compressed, lossless.
 
-One row per control period, one column per signal (per magnet for the 20-magnet signals: ``gap_L1_m`` ..
-``gap_R10_m``, magnets 1-10 of the left side then of the right side, as ``bench/trace.py`` indexes them
-0-19). The names say the signal and its unit (:data:`COLUMNS`, as ``maglev-bench export`` names them);
-each field's metadata holds ``unit``, ``meaning`` and the :class:`~bench.trace.Trace` field it belongs to,
-the schema's metadata the format, level and rate. Floats are float64, written bit for bit (NaN included).
+One mechanism for every rig: each rig declares its signals (:class:`Signal`: name, unit, meaning, encoding,
+by the field of its trace they hold) and builds its columns with :func:`signal_columns`; :func:`make_table`
+and :func:`write_table` write them (zstd, the encodings below), :func:`read_table` checks the format and the
+rig, :func:`field_values` reads a field back (a ``same_as`` column's nulls filled in). The names say the
+signal and its unit (as ``maglev-bench export`` names them); each field's metadata holds ``unit``,
+``meaning`` and the trace field it belongs to, the schema's metadata the format, the rig, the level and
+the rate. Floats are float64, written bit for bit (NaN included). The tray's layout is below; the EMS
+rig's (its cases, its sessions' journals) is :mod:`bench.ems_records`.
+
+The tray: one row per control period, one column per signal (per magnet for the 20-magnet signals:
+``gap_L1_m`` .. ``gap_R10_m``, magnets 1-10 of the left side then of the right side, as ``bench/trace.py``
+indexes them 0-19; :data:`COLUMNS`).
 
 At the CAN levels the file also holds what the processes' per-period rows (``plant.bin``,
 ``controller.bin``, :data:`bench.records.PLANT_ROW` / :data:`~bench.records.CONTROLLER_ROW`) have beyond
@@ -24,7 +31,7 @@ triples them), DELTA_BINARY_PACKED for the period index.
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -118,6 +125,11 @@ def _column_names(sig: Signal, width: int) -> list[str]:
     return [f"{sig.name}_{sig.unit}"]
 
 
+def column_name(sig: Signal) -> str:
+    """The column of a one-column signal (``t_s``, ``period_n``)."""
+    return _column_names(sig, 1)[0]
+
+
 def trace_columns(trace: Mapping[str, npt.NDArray[Any]]) -> Iterator[tuple[str, Signal, str, npt.NDArray[Any]]]:
     """(column name, signal, field, values) of every Trace signal, magnets expanded."""
     for key, sig in COLUMNS.items():
@@ -128,6 +140,64 @@ def trace_columns(trace: Mapping[str, npt.NDArray[Any]]) -> Iterator[tuple[str, 
                 yield name, sig, key, values[:, k]
         else:
             yield names[0], sig, key, values
+
+
+@dataclass(frozen=True)
+class Column:
+    """One column of a trace file: its name, its values (an array, or a pyarrow Array with nulls for a
+    ``same_as`` signal), its field metadata, whether BYTE_STREAM_SPLIT is used for it."""
+
+    name: str
+    values: Any
+    meta: dict[str, str]
+    split: bool
+
+
+def signal_columns(arrays: Any, signals: Mapping[str, Signal], *, prefix: str = "",
+                   refs: Mapping[str, list[Column]] | None = None) -> list[Column]:
+    """The columns of ``signals`` (field -> :class:`Signal`) from ``arrays`` (field -> values: a mapping or a
+    structured array of rows; 1-D, or 2-D with one column per magnet or part). Each field's metadata: unit,
+    meaning, ``field`` (``prefix.key``, or the key without a prefix), ``index`` for a column of a 2-D
+    signal; a signal with ``same_as`` names its reference among ``refs`` (field -> its columns, built
+    before) and is stored as null where it is bit-equal to it (shifted by ``lag_rows``)."""
+    out: list[Column] = []
+    for key, sig in signals.items():
+        values = arrays[key]
+        names = _column_names(sig, values.shape[1] if values.ndim == 2 else 1)
+        ref_cols = (refs or {}).get(sig.same_as, []) if sig.same_as else []
+        if sig.same_as and not ref_cols:
+            raise ValueError(f"signal {key!r}: its reference {sig.same_as!r} has no columns (expected it first)")
+        for k, name in enumerate(names):
+            v = values[:, k] if values.ndim == 2 else values
+            index = k if values.ndim == 2 else None
+            meta = {"unit": sig.unit, "meaning": sig.meaning + (f", magnet {MAGNETS[k]}" if index is not None
+                                                                 and not sig.parts else ""),
+                    "field": f"{prefix}.{key}" if prefix else key}
+            if index is not None:
+                meta["index"] = str(index)
+            arr: Any = np.ascontiguousarray(v)
+            if sig.same_as:
+                ref = ref_cols[k] if len(ref_cols) == len(names) else ref_cols[0]
+                meta |= {"same_as": ref.name, "lag_rows": str(sig.lag_rows)}
+                arr = _same_as(v, ref.values, sig.lag_rows)
+            out.append(Column(name, arr, meta, sig.split and v.dtype == np.float64))
+    return out
+
+
+def make_table(columns: Sequence[Column], meta: Mapping[str, str]) -> tuple[Any, set[str]]:
+    """(the pyarrow Table of ``columns`` with ``meta`` as the schema's metadata, the names of the columns
+    written with BYTE_STREAM_SPLIT)."""
+    import pyarrow as pa
+
+    arrays = [c.values if isinstance(c.values, pa.Array) else pa.array(c.values) for c in columns]
+    schema = pa.schema([pa.field(c.name, a.type, metadata=c.meta) for c, a in zip(columns, arrays, strict=True)],
+                       metadata=dict(meta))
+    return pa.Table.from_arrays(arrays, schema=schema), {c.name for c in columns if c.split}
+
+
+def trace_meta(cfg: Any) -> dict[str, str]:
+    """The schema metadata a run's configuration gives the file: level, control rate, rig."""
+    return {"level": cfg.level, "rate_hz": repr(cfg.control.rate_hz), "rig": cfg.rig}
 
 
 # --- writing ---------------------------------------------------------------------------------------------
@@ -185,73 +255,41 @@ def _same_as(values: npt.NDArray[Any], ref: npt.NDArray[Any], lag: int) -> Any:
 
 
 def build_table(rec: Records) -> Any:
-    """The pyarrow Table of :class:`Records` (see the module docstring)."""
-    import pyarrow as pa
-
+    """The pyarrow Table of :class:`Records` (see the module docstring) and its BYTE_STREAM_SPLIT columns."""
     tr = rec.trace.view()
     arrays = {f.name: getattr(tr, f.name) for f in fields(tr) if f.name != "length"}
-    cols: list[tuple[str, Any, dict[str, str], bool]] = []   # (name, values, field metadata, split)
-    by_field: dict[str, list[str]] = {}
-    values_of: dict[str, npt.NDArray[Any]] = {}
-
-    def meta(sig: Signal, source: str, k: int | None) -> dict[str, str]:
-        m = {"unit": sig.unit, "meaning": sig.meaning + (f", magnet {MAGNETS[k]}" if k is not None and
-                                                         not sig.parts else ""), "field": source}
-        if k is not None:
-            m["index"] = str(k)
-        return m
-
-    for name, sig, key, values in trace_columns(arrays):
-        names_of = by_field.setdefault(key, [])
-        k = len(names_of) if arrays[key].ndim == 2 else None
-        names_of.append(name)
-        values_of[name] = values
-        cols.append((name, np.ascontiguousarray(values), meta(sig, key, k), sig.split and values.dtype == np.float64))
-
-    def extras(rows: npt.NDArray[np.void], specs: Mapping[str, Signal], prefix: str) -> None:
-        for key, sig in specs.items():
-            values = rows[key]
-            width = values.shape[1] if values.ndim == 2 else 1
-            names = _column_names(sig, width)
-            ref_names = by_field.get(sig.same_as, []) if sig.same_as else []
-            for k, name in enumerate(names):
-                v = values[:, k] if values.ndim == 2 else values
-                m = meta(sig, f"{prefix}.{key}", k if values.ndim == 2 else None)
-                if sig.same_as:
-                    ref_name = ref_names[k] if len(ref_names) == len(names) else ref_names[0]
-                    m |= {"same_as": ref_name, "lag_rows": str(sig.lag_rows)}
-                    arr = _same_as(v, values_of[ref_name], sig.lag_rows)
-                else:
-                    arr = np.ascontiguousarray(v)
-                cols.append((name, arr, m, sig.split and v.dtype == np.float64))
-
+    cols = signal_columns(arrays, COLUMNS)
+    by_field: dict[str, list[Column]] = {}
+    for c in cols:
+        by_field.setdefault(c.meta["field"], []).append(c)
     if rec.ctrl is not None:
         assert rec.ctrl_present is not None
         src = rec.plant if rec.plant is not None else rec.ctrl
-        cols.append((_column_names(PERIOD, 1)[0], np.ascontiguousarray(src["n"]),
-                     {"unit": PERIOD.unit, "meaning": PERIOD.meaning, "field": "rows.n"}, False))
-        cols.append((_column_names(CONTROLLER_ROW_FLAG, 1)[0], rec.ctrl_present,
-                     {"unit": "1", "meaning": CONTROLLER_ROW_FLAG.meaning, "field": "controller.present"}, False))
+        cols.append(Column(column_name(PERIOD), np.ascontiguousarray(src["n"]),
+                           {"unit": PERIOD.unit, "meaning": PERIOD.meaning, "field": "rows.n"}, False))
+        cols.append(Column(column_name(CONTROLLER_ROW_FLAG), rec.ctrl_present,
+                           {"unit": "1", "meaning": CONTROLLER_ROW_FLAG.meaning, "field": "controller.present"},
+                           False))
         if rec.plant is not None:
-            extras(rec.plant, PLANT_EXTRAS, "plant")
-        extras(rec.ctrl, CONTROLLER_EXTRAS, "controller")
+            cols += signal_columns(rec.plant, PLANT_EXTRAS, prefix="plant", refs=by_field)
+        cols += signal_columns(rec.ctrl, CONTROLLER_EXTRAS, prefix="controller", refs=by_field)
     schema_meta = {"format": FORMAT, "rows": str(tr.length),
                    "journals": ",".join(JOURNALS[int(rec.plant is None):]) if rec.ctrl is not None else "",
                    **rec.meta}
-    pa_fields = [pa.field(name, pa.array(v).type if not isinstance(v, pa.Array) else v.type, metadata=m)
-                 for name, v, m, _ in cols]
-    table = pa.Table.from_arrays([v if isinstance(v, pa.Array) else pa.array(v) for _, v, _, _ in cols],
-                                 schema=pa.schema(pa_fields, metadata=schema_meta))
-    return table, {name for name, _, _, split in cols if split}
+    return make_table(cols, schema_meta)
 
 
-def write_table(path: Path, table: Any, split: set[str]) -> int:
+def write_table(path: Path, table: Any, split: set[str], *, dictionary: Sequence[str] = ()) -> int:
     """Write the table atomically (bench.records.atomic_write; no space reserve: it is kept for the small
-    final records). Returns the bytes written."""
+    final records): zstd, BYTE_STREAM_SPLIT on ``split``, dictionary encoding on ``dictionary`` only (a
+    column of few values, as the EMS rig's case), DELTA_BINARY_PACKED on the period index. Returns the
+    bytes written."""
     import pyarrow.parquet as pq
 
-    period = _column_names(PERIOD, 1)[0]
+    period = column_name(PERIOD)
     kw = _encodings(table.column_names, split)
+    if dictionary:
+        kw["use_dictionary"] = list(dictionary)
     if period in table.column_names:
         kw["column_encoding"] = {period: "DELTA_BINARY_PACKED"}
     return atomic_write(path, lambda f: pq.write_table(table, f, **kw), reserve=False)
@@ -265,7 +303,9 @@ def write_trace_file(path: Path, rec: Records) -> int:
 
 # --- reading ---------------------------------------------------------------------------------------------
 
-def read_table(path: Path) -> Any:
+def read_table(path: Path, *, rig: str | None = None) -> Any:
+    """The file's table (TraceFileError when it is unreadable, not a maglev-bench trace, or, with ``rig``,
+    another rig's; a file without a rig in its metadata is the tray's, as recovered runs wrote it)."""
     import pyarrow.parquet as pq
 
     try:
@@ -276,7 +316,15 @@ def read_table(path: Path) -> Any:
     if meta.get(b"format", b"").decode() != FORMAT:
         raise TraceFileError(f"{path}: not a maglev-bench trace (format {meta.get(b'format')!r}; expected "
                              f"{FORMAT!r})")
+    got = meta.get(b"rig", b"tray").decode()
+    if rig is not None and got != rig:
+        raise TraceFileError(f"{path}: the {got} rig's trace (expected the {rig} rig's)")
     return table
+
+
+def schema_meta(table: Any) -> dict[str, str]:
+    """The schema's metadata, decoded."""
+    return {k.decode(): v.decode() for k, v in (table.schema.metadata or {}).items()}
 
 
 def _resolved(table: Any, name: str) -> npt.NDArray[Any]:
@@ -296,7 +344,7 @@ def _resolved(table: Any, name: str) -> npt.NDArray[Any]:
     return out
 
 
-def _field_values(table: Any, field_name: str) -> npt.NDArray[Any] | None:
+def field_values(table: Any, field_name: str) -> npt.NDArray[Any] | None:
     names = [f.name for f in table.schema if (f.metadata or {}).get(b"field", b"").decode() == field_name]
     if not names:
         return None
@@ -312,7 +360,7 @@ def trace_from_table(table: Any) -> Trace:
     for f in fields(Trace):
         if f.name == "length":
             continue
-        v = _field_values(table, f.name)
+        v = field_values(table, f.name)
         if v is None:
             raise TraceFileError(f"the trace lacks {f.name}: expected every signal of bench/trace.py")
         arrays[f.name] = v
@@ -324,21 +372,21 @@ def trace_from_table(table: Any) -> Trace:
 def rows_from_table(table: Any) -> tuple[npt.NDArray[np.void], npt.NDArray[np.void]]:
     """The journals (plant rows, controller rows) the file holds, as bench.records wrote them (empty arrays
     when it holds none: a mil run, or the plant's at hil)."""
-    n = _field_values(table, "rows.n")
+    n = field_values(table, "rows.n")
     if n is None:
         return np.zeros(0, dtype=PLANT_ROW), np.zeros(0, dtype=CONTROLLER_ROW)
     tr = trace_from_table(table)
-    present = _field_values(table, "controller.present")
+    present = field_values(table, "controller.present")
     assert present is not None
     present = present.astype(bool)
     plant = np.zeros(0, dtype=PLANT_ROW)
-    if _field_values(table, "plant.x_sample") is not None:
+    if field_values(table, "plant.x_sample") is not None:
         plant = np.zeros(tr.length, dtype=PLANT_ROW)
         plant["n"], plant["t"], plant["x_cg"] = n, tr.t, tr.x_cg
         plant["pose"] = np.column_stack([tr.z, tr.roll, tr.pitch])
         plant["gap"], plant["current"], plant["force"] = tr.gap, tr.current, tr.force
         for key in PLANT_EXTRAS:
-            plant[key] = _field_values(table, f"plant.{key}")
+            plant[key] = field_values(table, f"plant.{key}")
     ctrl = np.zeros(tr.length, dtype=CONTROLLER_ROW)
     ctrl["n"], ctrl["state"] = n, tr.state
     ctrl["estimate"] = np.column_stack([tr.z_hat, tr.roll_hat, tr.pitch_hat])
@@ -346,7 +394,7 @@ def rows_from_table(table: Any) -> tuple[npt.NDArray[np.void], npt.NDArray[np.vo
         tr.gap_meas
     ctrl["virtual"] = np.column_stack([tr.virt_f, tr.virt_fq, tr.virt_alpha])
     for key in CONTROLLER_EXTRAS:
-        ctrl[key] = _field_values(table, f"controller.{key}")
+        ctrl[key] = field_values(table, f"controller.{key}")
     return plant, ctrl[present]
 
 
@@ -364,12 +412,37 @@ def has_trace(run_dir: Path) -> bool:
     return any((run_dir / n).is_file() for n in (TRACE_FILE, LEGACY_TRACE_FILE))
 
 
-def load_trace(run_dir: Path) -> Trace:
-    """The run's trace (:class:`bench.trace.Trace`, filled rows only) from ``DIR/trace.parquet`` (or an
-    older run's ``trace.npz``); TraceFileError when there is none or it is unreadable."""
+def trace_rig(run_dir: Path) -> str:
+    """The rig whose trace the run directory holds: trace.parquet's own (its schema's ``rig``; the tray's
+    when it names none), or for an older run's trace.npz the rig of its record (record.json's
+    configuration; the tray's when there is none). TraceFileError when there is no trace."""
+    import json
+
+    import pyarrow.parquet as pq
+
     path = trace_path(run_dir)
     if path.name == TRACE_FILE:
-        return trace_from_table(read_table(path))
+        try:
+            meta = pq.read_schema(path).metadata or {}
+        except (OSError, ValueError) as exc:
+            raise TraceFileError(f"{path}: not a readable trace ({exc})") from None
+        return meta.get(b"rig", b"tray").decode()
+    try:
+        record = json.loads((run_dir / "record.json").read_text())
+        rig = record["metadata"]["bench_config"]["rig"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return "tray"
+    return rig if isinstance(rig, str) else "tray"
+
+
+def load_trace(run_dir: Path) -> Trace:
+    """The run's trace (:class:`bench.trace.Trace`, filled rows only) from ``DIR/trace.parquet`` (or an
+    older run's ``trace.npz``); TraceFileError when there is none, it is unreadable or another rig's."""
+    path = trace_path(run_dir)
+    if path.name == TRACE_FILE:
+        return trace_from_table(read_table(path, rig="tray"))
+    if (rig := trace_rig(run_dir)) != "tray":
+        raise TraceFileError(f"{path}: the {rig} rig's trace (expected the tray rig's)")
     try:
         with np.load(path) as z:
             arrays = {k: z[k] for k in z.files if k != "length"}
@@ -391,7 +464,7 @@ def run_rows(run_dir: Path, which: str) -> npt.NDArray[np.void]:
     path = run_dir / f"{which}.bin"
     if path.exists() or not (run_dir / TRACE_FILE).is_file():
         return read_rows(path, dtype)
-    plant, ctrl = rows_from_table(read_table(run_dir / TRACE_FILE))
+    plant, ctrl = rows_from_table(read_table(run_dir / TRACE_FILE, rig="tray"))
     return plant if which == "plant" else ctrl
 
 

@@ -32,7 +32,7 @@ from bench.records import save_events, whole_or_nothing
 from bench.rendering import Renderer, Saver
 from bench.telemetry import TelemetryError
 from bench.trace import Trace
-from bench.trace_file import TRACE_FILE, Records, finalize_records, write_trace_file
+from bench.trace_file import TRACE_FILE, Records, finalize_records, trace_meta, write_trace_file
 from controller.statemachine import LEVITATED, State, SupervisorParams
 from procedures.analysis import loop_statistics, switch_events
 from procedures.rig_plug import ProgressFn, RigPlug
@@ -89,7 +89,7 @@ class BenchPlug(RigPlug):
         self._saved_rows = self.trace.length
         if self.config.level == "mil":
             save(out / TRACE_FILE, lambda: write_trace_file(out / TRACE_FILE,
-                                                            Records(self.trace, meta=_trace_meta(self.config))))
+                                                            Records(self.trace, meta=trace_meta(self.config))))
         save(out / "events.json", lambda: save_events(out / "events.json", self.events))
         test.attach("events.json", json.dumps(self.events), "application/json")
 
@@ -105,7 +105,7 @@ class BenchPlug(RigPlug):
             save(out / TRACE_FILE, lambda: _finalize_journals(out, self.config, remove=remove_journals))
         elif self.trace.length != self._saved_rows:
             save(out / TRACE_FILE, lambda: write_trace_file(out / TRACE_FILE,
-                                                            Records(self.trace, meta=_trace_meta(self.config))))
+                                                            Records(self.trace, meta=trace_meta(self.config))))
 
     def render_jobs(self, out: Path, renderer: Renderer, save: Saver, *, figures: bool,
                     title: str) -> list[Callable[[], None]]:
@@ -637,14 +637,10 @@ def make_tray_plug(cfg: BenchConfig, *, capacity_s: float, out_dir: Path, progre
     raise ValueError(f"level {cfg.level!r}: expected 'mil', 'sil' or 'hil'")
 
 
-def _trace_meta(cfg: BenchConfig) -> dict[str, str]:
-    return {"level": cfg.level, "rate_hz": repr(cfg.control.rate_hz), "rig": cfg.rig}
-
-
 def _finalize_journals(out: Path, cfg: BenchConfig, *, remove: bool) -> None:
     """trace.parquet from the journals, which go once it reproduces them (bench.trace_file.finalize_records).
     Whatever fails, the journals stay and the record names it (an OSError to the caller's ``save``)."""
     try:
-        finalize_records(out, meta=_trace_meta(cfg), remove=remove)
+        finalize_records(out, meta=trace_meta(cfg), remove=remove)
     except (ValueError, TypeError, AssertionError) as exc:      # (pyarrow's ArrowInvalid is a ValueError)
         raise OSError(errno.EIO, f"{type(exc).__name__}: {exc}; the journals stay") from exc

@@ -194,3 +194,47 @@ def test_a_hil_run_without_plant_rows(tmp_path: Path) -> None:
     assert run_rows(d, "plant").shape[0] == 0
     assert not any(f.name.startswith("applied_setpoint") for f in pq.read_schema(d / TRACE_FILE))
     np.testing.assert_array_equal(load_trace(d).z, ctrl["estimate"][:, 0])
+
+
+def test_one_mechanism_for_any_rigs_signals(tmp_path: Path) -> None:
+    """The generic part, with signals a rig declares: every float's bits back (NaN, -0.0, infinities), a
+    signal stored as differences from a lagged reference, a dictionary-encoded column, the schema's rig
+    checked on reading, and the tray's reader refusing another rig's file by name."""
+    from bench.trace_file import Column, Signal, field_values, make_table, signal_columns, trace_rig, write_table
+
+    rng = np.random.default_rng(9)
+    n = 500
+    x = rng.normal(size=n) * 1e-3
+    x[::13] = np.nan
+    x[5], x[6], x[7] = -0.0, np.inf, -np.inf
+    cmd = np.round(rng.normal(size=(n, 2)), 2)
+    applied = np.empty_like(cmd)
+    applied[0], applied[1:] = 0.0, cmd[:-1]
+    applied[200:203] = 7.0                                        # (where it differs: stored)
+    signals = {"x": Signal("position", "m", "a position"), "cmd": Signal("command", "a", "a command", split=False,
+                                                                       parts=("left", "right"))}
+    cols = signal_columns({"x": x, "cmd": cmd}, signals)
+    refs = {"cmd": [c for c in cols if c.meta["field"] == "cmd"]}
+    cols += signal_columns({"applied": applied}, {"applied": Signal("applied", "a", "applied", same_as="cmd",
+                                                                     lag_rows=1, parts=("left", "right"))},
+                           prefix="rows", refs=refs)
+    kind = np.repeat(np.arange(5, dtype=np.int16), n // 5)
+    cols.append(Column("kind_code", kind, {"unit": "code", "meaning": "a kind", "field": "kind"}, False))
+    table, split = make_table(cols, {"format": "maglev-bench trace 1", "rig": "toy", "level": "mil"})
+    assert split == {"position_m", "applied_left_a", "applied_right_a"}      # (the command: split=False)
+    d = tmp_path / "toy"
+    d.mkdir()
+    write_table(d / TRACE_FILE, table, split, dictionary=["kind_code"])
+    back = read_table(d / TRACE_FILE, rig="toy")
+    assert field_values(back, "x").tobytes() == x.tobytes()
+    assert field_values(back, "cmd").tobytes() == cmd.tobytes()
+    assert np.ascontiguousarray(field_values(back, "rows.applied")).tobytes() == applied.tobytes()
+    assert back.column("applied_left_a").null_count == n - 1 - 3        # (row 0 and the three that differ)
+    assert field_values(back, "kind").tobytes() == kind.tobytes()
+    encodings = pq.ParquetFile(d / TRACE_FILE).metadata.row_group(0).column(table.column_names.index("kind_code"))
+    assert "RLE_DICTIONARY" in encodings.encodings
+    assert trace_rig(d) == "toy"
+    with pytest.raises(TraceFileError, match="the toy rig's trace"):
+        read_table(d / TRACE_FILE, rig="tray")
+    with pytest.raises(TraceFileError, match="the toy rig's trace"):
+        load_trace(d)
