@@ -1,4 +1,5 @@
-"""The EMS rig's bench: configuration -> cores, its trace, and the model-in-the-loop run of one scenario.
+"""The EMS rig's bench: configuration -> cores, the model-in-the-loop run of one scenario (its trace,
+:class:`~bench.ems_records.EmsTrace`, lives with the rig's records).
 
 Per control period n (t_n = n dt), exactly as the CAN bench's lockstep: the emulated sensor node samples
 gap and current at t_n (quantised as on the wire), the controller node computes the voltage command, the
@@ -9,12 +10,10 @@ n records the truth at t_n with the controller's outputs for sample n.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields, replace
-
-import numpy as np
-import numpy.typing as npt
+from dataclasses import replace
 
 from bench.config import BenchConfig, ConfigError
+from bench.ems_records import EmsTrace  # (re-exported: its home before bench.ems_records)
 from controller.ems import (
     INTEGRAL_DESIGNS,
     ChainGains,
@@ -29,9 +28,7 @@ from controller.ems import (
 from controller.ems_node import EmsControllerNode
 from drivers.frames import SYNC_MODULO
 from plantsim.ems import EmsParams, EmsScenario
-from plantsim.ems_emulator import EmsEmulator, EmsEmulatorParams, EmsTruth
-
-FloatArray = npt.NDArray[np.float64]
+from plantsim.ems_emulator import EmsEmulator, EmsEmulatorParams
 
 
 # --- configuration -> cores ------------------------------------------------------------------------------
@@ -86,50 +83,7 @@ def ems_emulator_params(cfg: BenchConfig, scenario: EmsScenario) -> EmsEmulatorP
                              current_noise_a=e.current_noise_ma * 1e-3, seed=cfg.sensors.seed)
 
 
-# --- the trace -------------------------------------------------------------------------------------------
-@dataclass
-class EmsTrace:
-    """Per-period signals of one EMS run (SI). Truth at t_n: gap, vel, flux, current, force, mass, rail,
-    and the voltage the driver applied over [t_n, t_n+1]; the controller's view of sample n: gap_meas,
-    current_meas, voltage_cmd, u (chain input), y3, vel_hat, integral; missing = sample frame missing."""
-
-    t: FloatArray
-    gap: FloatArray
-    vel: FloatArray
-    flux: FloatArray
-    current: FloatArray
-    force: FloatArray
-    voltage: FloatArray
-    mass: FloatArray
-    rail: FloatArray
-    gap_meas: FloatArray
-    current_meas: FloatArray
-    voltage_cmd: FloatArray
-    u: FloatArray
-    y3: FloatArray
-    vel_hat: FloatArray
-    integral: FloatArray
-    missing: FloatArray
-    length: int = 0
-
-    @classmethod
-    def allocate(cls, n: int) -> EmsTrace:
-        return cls(**{f.name: np.full(n, np.nan) for f in fields(cls) if f.name != "length"}, length=0)
-
-    def view(self) -> EmsTrace:
-        n = self.length
-        return EmsTrace(**{f.name: getattr(self, f.name)[:n] for f in fields(self) if f.name != "length"},
-                        length=n)
-
-    def arrays(self) -> dict[str, FloatArray]:
-        return {f.name: getattr(self, f.name)[: self.length] for f in fields(self) if f.name != "length"}
-
-    def record_truth(self, n: int, truth: EmsTruth) -> None:
-        self.t[n], self.gap[n], self.vel[n], self.flux[n] = truth.t, truth.gap_m, truth.vel_m_s, truth.flux_wb
-        self.current[n], self.force[n], self.voltage[n] = truth.current_a, truth.force_n, truth.voltage_v
-        self.mass[n], self.rail[n] = truth.mass_kg, truth.rail_m
-
-
+# --- the trace (bench.ems_records.EmsTrace) ------------------------------------------------------------
 def record_controller(tr: EmsTrace, n: int, node: EmsControllerNode, voltage_cmd: float) -> None:
     out, s = node.last_output, node.last_sample
     assert out is not None

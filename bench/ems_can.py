@@ -10,7 +10,9 @@ controller loop, and the session that starts them, runs one scenario and collect
 * :class:`EmsCanSession` (context manager) runs both as separate processes over the embedded hub
   (``bus.interface = "remote"``, one hub per session unless a hub URL is passed in) or as threads over
   the in-process ``virtual`` bus, logs every frame to ``DIR/can.log`` and merges the per-period rows the two
-  wrote (``DIR/ems_plant.bin``, ``DIR/ems_controller.bin``) into an :class:`~bench.ems_bench.EmsTrace`.
+  wrote (``DIR/ems_plant.bin``, ``DIR/ems_controller.bin``: :data:`bench.ems_records.EMS_PLANT_ROW`,
+  ``EMS_CONTROLLER_ROW``) into an :class:`~bench.ems_records.EmsTrace`. The rows stay until the run's end,
+  when the run's ``trace.parquet`` takes them (:func:`bench.ems_records.finalize_ems_records`).
 
 With ``telemetry.enabled`` the session is the hub of its own Zenoh plane (``bench.telemetry``), as the tray's
 orchestrator is: both nodes publish their rows as the EMS batch topics (``plant/magnet``,
@@ -41,7 +43,8 @@ import can
 import numpy as np
 
 from bench.config import BenchConfig, config_to_dict, load_config
-from bench.ems_bench import EmsTrace, ems_controller_params, ems_emulator_params
+from bench.ems_bench import ems_controller_params, ems_emulator_params
+from bench.ems_records import EMS_CONTROLLER_ROW, EMS_PLANT_ROW, JOURNALS, EmsTrace, merge_ems_rows
 from bench.errors import BenchError, BenchProcessError, BenchStartError
 from bench.framelog import BLF_NAME, CANDUMP_NAME, finish_bus_log
 from bench.params import bus_config, hub_server
@@ -88,14 +91,6 @@ REALTIME_SAMPLE_WINDOW = 0.8      # real time: the part of a period the controll
 REALTIME_TICK_PERIODS = 1.0       # real time, no frame: the emulator's physics catches up once a period
 OVERRUN_EVENTS = 20               # emulator overruns named one by one in its log (all are counted)
 
-EMS_PLANT_ROW = np.dtype([("n", "<i8"), ("t", "<f8"), ("gap", "<f8"), ("vel", "<f8"), ("flux", "<f8"),
-                          ("current", "<f8"), ("force", "<f8"), ("voltage", "<f8"), ("mass", "<f8"),
-                          ("rail", "<f8")])
-EMS_CONTROLLER_ROW = np.dtype([("n", "<i8"), ("t", "<f8"), ("gap_meas", "<f8"), ("current_meas", "<f8"),
-                               ("voltage_cmd", "<f8"), ("u", "<f8"), ("y3", "<f8"), ("vel_hat", "<f8"),
-                               ("integral", "<f8"), ("missing", "<f8"), ("latency_s", "<f8"), ("period_s", "<f8")])
-"""``latency_s``: wall time from the period's SYNC to its command [s]; ``period_s``: wall time from the previous
-period's SYNC to this one's [s] (NaN for the first period)."""
 PUBLISHERS = {"plant": "ems-plant", "controller": "ems-controller"}   # telemetry node -> its process
 
 
@@ -110,7 +105,7 @@ class EmsPlantHost:
         self.emulator = EmsEmulator(ems_emulator_params(cfg, scenario))
         self.out_dir = out_dir
         self.telemetry = telemetry        # (publishes every flushed block of rows; closed when the host stops)
-        self.rows = RowWriter(out_dir / "ems_plant.bin", EMS_PLANT_ROW, tap=telemetry.rows if telemetry else None
+        self.rows = RowWriter(out_dir / JOURNALS[0], EMS_PLANT_ROW, tap=telemetry.rows if telemetry else None
                               ) if out_dir is not None else None
         self._awaiting = False
         self._last_status = -1e9
@@ -223,7 +218,7 @@ class EmsControllerLoop:
         self.period_s = 1.0 / cfg.control.rate_hz
         self.node = EmsControllerNode(EmsController(ems_controller_params(cfg, design)))
         self.telemetry = telemetry        # (publishes every flushed block of rows; closed when the loop stops)
-        self.rows = RowWriter(out_dir / "ems_controller.bin", EMS_CONTROLLER_ROW,
+        self.rows = RowWriter(out_dir / JOURNALS[1], EMS_CONTROLLER_ROW,
                               tap=telemetry.rows if telemetry else None) if out_dir is not None else None
         self._last_sync_wall = float("nan")
         self.n = 0
@@ -341,29 +336,16 @@ class EmsControllerLoop:
                 self.telemetry.close()      # (its end of stream, after the last rows)
 
 
-def merge_ems_rows(plant: np.ndarray, ctrl: np.ndarray) -> EmsTrace:
-    """The periods both sides recorded, matched on the period index n."""
-    _, ip, ic = np.intersect1d(plant["n"], ctrl["n"], return_indices=True)
-    p, c = plant[ip], ctrl[ic]
-    tr = EmsTrace.allocate(max(2, p.shape[0]))
-    n = p.shape[0]
-    for name in ("t", "gap", "vel", "flux", "current", "force", "voltage", "mass", "rail"):
-        getattr(tr, name)[:n] = p[name]
-    for name in ("gap_meas", "current_meas", "voltage_cmd", "u", "y3", "vel_hat", "integral", "missing"):
-        getattr(tr, name)[:n] = c[name]
-    tr.length = n
-    return tr
-
-
 class EmsCanSession:
     """One scenario with one design on the CAN bench. Use as a context manager, then ``run()``."""
 
     def __init__(self, cfg: BenchConfig, design: DesignKind, scenario: EmsScenario, out_dir: Path,
-                 hub: CanHub | None = None) -> None:
+                 hub: CanHub | None = None, label: str = "") -> None:
         if cfg.bus.interface not in ("remote", "virtual"):
             raise BenchError(f"the EMS rig's CAN bench runs over 'remote' (hub) or 'virtual', not "
                              f"{cfg.bus.interface!r}")
         self.cfg, self.design, self.scenario, self.out_dir = cfg, design, scenario, out_dir
+        self.label = label or f"{design}/{out_dir.name}"     # (the run's case: design/tag, in session.json)
         self.codec = EmsCodec()
         self.period_s = 1.0 / cfg.control.rate_hz
         self._shared_hub = hub            # (a hub of the caller's, shared by its sessions; not stopped here)
@@ -383,7 +365,7 @@ class EmsCanSession:
         self.events: list[tuple[float, str]] = []    # the session's own (process deaths), bench time [s]
         self.procs = ProcessSet(out_dir, lambda: self._done * self.period_s, self._event)
         self.recording = Recording(out_dir, self.procs, self.write_errors, processes=PUBLISHERS,
-                                   rows=(("ems_plant.bin", EMS_PLANT_ROW), ("ems_controller.bin", EMS_CONTROLLER_ROW)))
+                                   rows=((JOURNALS[0], EMS_PLANT_ROW), (JOURNALS[1], EMS_CONTROLLER_ROW)))
 
     def __enter__(self) -> EmsCanSession:
         try:
@@ -420,7 +402,7 @@ class EmsCanSession:
         if tc.enabled:
             self._start_telemetry()
         spec = self.out_dir / "session.json"
-        atomic_write_json(spec, {"config": config_to_dict(self.cfg), "design": self.design,
+        atomic_write_json(spec, {"config": config_to_dict(self.cfg), "design": self.design, "label": self.label,
                                  "scenario": asdict(self.scenario)})
         atomic_write_json(config_path, config_to_dict(self.cfg))    # (what the recorder reads)
         if self.cfg.bus.interface != "virtual":
@@ -543,11 +525,11 @@ class EmsCanSession:
                 done = max(done, self._periods.get(timeout=0.05))
         self._shutdown_nodes()
         self._finish_telemetry()
-        plant = read_rows(self.out_dir / "ems_plant.bin", EMS_PLANT_ROW)
-        ctrl = read_rows(self.out_dir / "ems_controller.bin", EMS_CONTROLLER_ROW)
+        plant = read_rows(self.out_dir / JOURNALS[0], EMS_PLANT_ROW)
+        ctrl = read_rows(self.out_dir / JOURNALS[1], EMS_CONTROLLER_ROW)
         self.controller_rows = np.array(ctrl)
         self.latency_s = np.array(ctrl["latency_s"])
-        return merge_ems_rows(plant, ctrl)
+        return merge_ems_rows(plant, ctrl)[0]
 
     def _shutdown_nodes(self) -> None:
         """STOP to the controller (output off), then the plant; their rows are complete once they exit."""

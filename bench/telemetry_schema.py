@@ -184,13 +184,13 @@ def controller_batches(rows: npt.NDArray[np.void]) -> dict[str, FloatMatrix]:
 
 
 def ems_plant_batches(rows: npt.NDArray[np.void]) -> dict[str, FloatMatrix]:
-    """The EMS emulator's rows (``bench.ems_can.EMS_PLANT_ROW``) as its topic's matrix."""
+    """The EMS emulator's rows (``bench.ems_records.EMS_PLANT_ROW``) as its topic's matrix."""
     return {"plant/magnet": _stack(*(rows[n] for n in ("t", "gap", "vel", "flux", "current", "force", "voltage",
                                                        "mass", "rail")))}
 
 
 def ems_controller_batches(rows: npt.NDArray[np.void]) -> dict[str, FloatMatrix]:
-    """The EMS controller loop's rows (``bench.ems_can.EMS_CONTROLLER_ROW``) as its topics' matrices."""
+    """The EMS controller loop's rows (``bench.ems_records.EMS_CONTROLLER_ROW``) as its topics' matrices."""
     t = rows["t"]
     return {
         "controller/magnet": _stack(t, *(rows[n] for n in ("gap_meas", "current_meas", "voltage_cmd", "u", "y3",

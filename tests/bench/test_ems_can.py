@@ -18,6 +18,7 @@ import pytest
 from bench.config import load_config
 from bench.ems_bench import initial_gap_scenario, simulate_mil
 from bench.ems_can import EmsCanSession, simulate_sil
+from bench.ems_records import session_case, session_journals
 from bench.errors import BenchProcessError
 from bench.records import process_alive
 
@@ -51,6 +52,12 @@ def test_a_session_runs_over_either_hub_and_logs_every_frame(tmp_path: Path, ser
     assert len(frames) >= 3 * periods and len(ids) >= 4, (len(frames), sorted(map(hex, ids)))
     assert not (out / "can.log").exists()
     assert _left(out) == []
+    # its journals stay for the run's end (the plug folds them into trace.parquet, bench.ems_records): the
+    # case they hold is the trace, and session.json names it
+    case = session_case(tmp_path, out)
+    assert (case.label, case.design, case.tag, case.session) == ("fl/s", "fl", "s", "s")
+    for name, arr in sil.arrays().items():
+        assert case.trace.arrays()[name].tobytes() == arr.tobytes(), name
 
 
 def test_bus_log_candump_keeps_the_text_log(tmp_path: Path) -> None:
@@ -87,6 +94,12 @@ def test_a_killed_node_is_noticed_named_and_leaves_nothing_running(tmp_path: Pat
         if victim == "ems-plant":
             assert any("the CAN hub died with the ems-plant process that hosts it" in e for e in labels), labels
     assert _left(out) == []
+    # what the crash leaves: both journals readable up to it (flushed every 50 periods), the periods both
+    # recorded a case of their own
+    plant, ctrl = session_journals(out)
+    case = session_case(tmp_path, out, complete=False)
+    assert min(plant.shape[0], ctrl.shape[0]) >= 150 and case.trace.length >= 150, (plant.shape, ctrl.shape)
+    np.testing.assert_array_equal(case.trace.gap, plant["gap"][: case.trace.length])
 
 
 @pytest.mark.xdist_group("realtime")
