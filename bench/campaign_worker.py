@@ -34,6 +34,8 @@ from procedures import get_procedure
 # junit.xml, events.json and the process logs stay).
 HEAVY_ARTEFACTS = ("trace.parquet", "trace.npz", "telemetry.rrd", "plant.bin", "controller.bin", "frames.bin",
                    "can.blf", "can.log")
+# ... and of each EMS session (DIR/sessions/NN-design-tag/; its journals are in trace.parquet once it is written)
+SESSION_HEAVY_ARTEFACTS = ("ems_plant.bin", "ems_controller.bin", "telemetry.rrd", "can.blf", "can.log")
 # Campaign-only overrides for a lean run: they change what is written, never what is measured.
 LEAN_OVERRIDES = ("telemetry.record=false",)
 WARM_PLUGIN = "maglev-bench-warm"
@@ -228,9 +230,13 @@ def _finish_artefacts(result: Any, task: RunTask, kept: bool, full: bool, cfg: B
     if full:
         return
     if not kept:
-        for name in HEAVY_ARTEFACTS:
+        from bench.ems_records import session_dirs
+
+        heavy = [out / name for name in HEAVY_ARTEFACTS]
+        heavy += [d / name for d in session_dirs(out) for name in SESSION_HEAVY_ARTEFACTS]
+        for path in heavy:
             with contextlib.suppress(FileNotFoundError):
-                (out / name).unlink()
+                path.unlink()
         return
     trace = result.trace
     if trace is None or trace.length < 2:

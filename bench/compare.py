@@ -189,7 +189,7 @@ def _load_tray(run: RunInfo) -> Any:
         return None
     try:
         trace: Trace = load_trace(run.path)
-    except TraceFileError:      # a trace of another layout (the EMS rig's trace.npz): no overlay for it
+    except TraceFileError:      # another rig's trace (the EMS rig's): no overlay for it
         return None
     return trace
 
@@ -262,12 +262,25 @@ def pose_overlay(runs: Sequence[RunInfo]) -> Figure | None:
     return fig
 
 
+def _load_ems(path: Path) -> dict[str, dict[str, Any]]:
+    """An EMS run's traces by scenario and design (none when it has no EMS trace: another rig's, or none)."""
+    from bench.ems_figures import load_ems_run
+    from bench.trace_file import TraceFileError, has_trace
+
+    if not has_trace(path):
+        return {}
+    try:
+        return dict(load_ems_run(path)[0])
+    except TraceFileError:
+        return {}
+
+
 def ems_figures(runs: Sequence[RunInfo], out: Path) -> list[Path]:
     """The EMS runs' gaps overlaid, one ``out/<scenario>.png`` per scenario any run has."""
-    from bench.ems_figures import DESIGN_STYLES, load_ems_run
+    from bench.ems_figures import DESIGN_STYLES
     from bench.figures import DPI, decimate, freeze_layout, new_time_figure, robust_limits
 
-    loaded = [load_ems_run(r.path)[0] if (r.path / "trace.npz").is_file() else {} for r in runs]
+    loaded = [_load_ems(r.path) for r in runs]
     tags = list(dict.fromkeys(tag for by_tag in loaded for tag in by_tag))
     paths = []
     for tag in tags:

@@ -278,17 +278,16 @@ def write_ems_figures(fig_dir: Path, cfg: BenchConfig, runs: Mapping[str, Mappin
 
 def load_ems_run(run_dir: Path) -> tuple[dict[str, dict[str, EmsTrace]], dict[tuple[str, str], tuple[list[float],
                                                                                                     list[bool]]]]:
-    """An EMS run directory's traces (``trace.npz``: tag -> design -> trace) and sweeps (``roa.json``)."""
+    """An EMS run directory's traces (tag -> design -> trace: its finished cases, from ``trace.parquet`` or an
+    older run's ``trace.npz``, bench.ems_records.load_ems_cases) and sweeps (``roa.json``)."""
     import json
-    from dataclasses import fields
 
-    names = [f.name for f in fields(EmsTrace) if f.name != "length"]
+    from bench.ems_records import load_ems_cases
+
     runs: dict[str, dict[str, EmsTrace]] = {}
-    with np.load(Path(run_dir) / "trace.npz") as z:
-        keys = {tuple(k.split("__")) for k in z.files}
-        for label in sorted({(k[0], k[1]) for k in keys if len(k) == 3}):
-            arrays = {n: z[f"{label[0]}__{label[1]}__{n}"] for n in names}
-            runs.setdefault(label[1], {})[label[0].replace("_", "-")] = EmsTrace(**arrays, length=len(arrays["t"]))
+    for case in load_ems_cases(Path(run_dir)):
+        if case.complete:
+            runs.setdefault(case.tag, {})[case.design] = case.trace
     sweeps: dict[tuple[str, str], tuple[list[float], list[bool]]] = {}
     roa = Path(run_dir) / "roa.json"
     if roa.is_file():

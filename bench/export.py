@@ -1,7 +1,11 @@
 """``maglev-bench export DIR --format csv|parquet|rrd``: a run's trace (``DIR/trace.parquet``) as a table,
 or as a full-rate Rerun recording.
 
-One row per control period; one column per signal, per magnet for the 20-magnet signals. Column names say
+The columns are the rig's (its ``trace_columns`` hook, bench.rigs; the rig is the one trace.parquet names,
+or an older run's record's): the tray's below; the EMS rig's are ``case_code`` and its signals, the cases'
+rows one after the other (:func:`bench.ems_records.export_columns`; the code's meaning lists the cases).
+
+The tray: one row per control period; one column per signal, per magnet for the 20-magnet signals. Column names say
 the signal and its unit (SI; the project's suffixes: ``_s``, ``_m``, ``_rad``, ``_a``, ``_n``; ``_1`` for a
 dimensionless value; flags 0/1, the state as its code): ``t_s``, ``heave_m``, ``gap_L1_m`` .. ``gap_R10_m``
 (magnets 1-10 of the left side, then of the right side, as ``bench/trace.py`` indexes them 0-19), the names
@@ -9,8 +13,8 @@ trace.parquet uses (:mod:`bench.trace_file`). Parquet keeps each column's unit a
 metadata (``unit``, ``meaning``); CSV has one header row, floats written with 17 significant digits (they
 read back bit for bit), NaN as ``nan``. The export holds the trace's signals only, as plain columns (the
 run's own trace.parquet also holds the processes' rows, some stored as differences): ``DIR/trace.csv``,
-``DIR/trace-export.parquet``. ``rrd``: every period of every signal as ``DIR/telemetry-full.rrd`` (the
-run's telemetry.rrd keeps the scalars at ``telemetry.record_rate_hz``), with the run's events.
+``DIR/trace-export.parquet``. ``rrd`` (the tray's): every period of every signal as ``DIR/telemetry-full.rrd``
+(the run's telemetry.rrd keeps the scalars at ``telemetry.record_rate_hz``), with the run's events.
 """
 
 from __future__ import annotations
@@ -28,11 +32,14 @@ import numpy as np
 import numpy.typing as npt
 
 from bench.trace_file import COLUMNS as SIGNALS
-from bench.trace_file import MAGNETS, TraceFileError, load_trace
+from bench.trace_file import MAGNETS, TraceFileError, load_trace, trace_rig
 
 FORMATS = ("csv", "parquet", "rrd")
 DEFAULT_NAMES = {"csv": "trace.csv", "parquet": "trace-export.parquet", "rrd": "telemetry-full.rrd"}
-__all__ = ["COLUMNS", "FORMATS", "MAGNETS", "ExportError", "columns", "export", "read_back"]
+__all__ = ["COLUMNS", "FORMATS", "MAGNETS", "ExportError", "columns", "export", "read_back", "run_columns",
+           "tray_columns"]
+ExportColumn = tuple[str, str, str, npt.NDArray[Any]]
+"""(column name with its unit, unit, meaning, values)."""
 
 # Trace field -> (column name before the unit, unit suffix, meaning)
 COLUMNS: dict[str, tuple[str, str, str]] = {k: (s.name, s.unit, s.meaning) for k, s in SIGNALS.items()}
@@ -64,6 +71,26 @@ def _trace_arrays(run_dir: Path) -> dict[str, npt.NDArray[Any]]:
     return {k: v for k, v in vars(tr).items() if isinstance(v, np.ndarray)}
 
 
+def tray_columns(run_dir: Path) -> list[ExportColumn]:
+    """The tray's trace as the export's columns (its ``trace_columns`` hook, bench.rigs)."""
+    return list(columns(_trace_arrays(run_dir)))
+
+
+def run_columns(run_dir: Path) -> list[ExportColumn]:
+    """The run's trace as its rig exports it (ExportError: no trace, an unreadable one, a rig that has no
+    export or that this bench does not know)."""
+    from bench.rigs import RigError, get_rig, hook
+
+    try:
+        rig = get_rig(trace_rig(run_dir))
+        if rig.trace_columns is None:
+            raise ExportError(f"{run_dir}: the {rig.label} rig declares no export of its trace (Rig.trace_columns)")
+        cols: list[ExportColumn] = hook(rig.trace_columns)(run_dir)
+    except (TraceFileError, RigError) as exc:
+        raise ExportError(str(exc)) from None
+    return cols
+
+
 def _cell(v: Any) -> str:
     if isinstance(v, np.bool_ | bool):
         return "1" if v else "0"
@@ -78,8 +105,16 @@ def export(run_dir: Path, fmt: str, output: Path | None = None) -> Path:
     written then: the table goes to a temporary name first and is renamed when complete)."""
     if fmt not in FORMATS:
         raise ExportError(f"format {fmt!r}: expected one of {', '.join(FORMATS)}")
-    arrays = _trace_arrays(run_dir)
-    cols = list(columns(arrays))
+    if fmt == "rrd":
+        try:
+            rig = trace_rig(run_dir)
+        except TraceFileError as exc:
+            raise ExportError(str(exc)) from None
+        if rig != "tray":
+            raise ExportError(f"{run_dir}: --format rrd writes the tray rig's recording, this is a run of the {rig} "
+                              f"rig (csv or parquet export its trace)")
+    arrays = _trace_arrays(run_dir) if fmt == "rrd" else {}
+    cols = list(columns(arrays)) if fmt == "rrd" else run_columns(run_dir)
     out = output if output is not None else run_dir / DEFAULT_NAMES[fmt]
     if out.exists():
         raise ExportError(f"{out} exists: expected a new file (nothing written; -o names another)")

@@ -61,7 +61,10 @@ class Rig:
     """``(*, level, rate_hz, duration_s, figures, telemetry_record) -> bench.records.SpaceEstimate``: what a
     run writes; None: ``bench.records.plain_run_bytes`` with :attr:`trace_bytes_per_period`."""
     trace_bytes_per_period: int = 200
-    """trace.npz bytes per control period for the plain estimate (no :attr:`run_bytes`)."""
+    """The trace's bytes per control period for the plain estimate (no :attr:`run_bytes`)."""
+    trace_columns: str | None = None
+    """``(run_dir: Path) -> list[(name, unit, meaning, values)]``: the run's trace as ``maglev-bench export``'s
+    columns (names with units), from its trace.parquet or an older run's trace.npz (None: no export)."""
     controller_key: str | None = None
     """The configuration key naming the controller under test, shown in the report's subtitle (None: none)."""
     captions: str | None = None
@@ -141,13 +144,14 @@ RIGS: Mapping[str, Rig] = MappingProxyType({r.name: r for r in (
         plug="procedures.plug:make_tray_plug", stability_phase=True, safe_end=True, loop_timing=True,
         keep_bytes="bench.orchestrator:low_water_bytes", run_bytes="bench.records:tray_run_bytes",
         controller_key="controller.kind", compare_figures="bench.compare:tray_figures", external_dut=True,
+        trace_columns="bench.export:tray_columns",
     ),
     Rig(
         name="ems", title="EMS", levels=("mil", "sil"), dbc="drivers/ems.dbc",
         summary="Seo's single EMS magnet under a rail (the ems-* procedures select it themselves)",
         plug="procedures.ems_plug:make_ems_plug", trace_bytes_per_period=200, loop_timing=True,
         captions="bench.ems_figures:report_captions", compare_figures="bench.compare:ems_figures",
-        telemetry="bench.recorder:ems_layout",
+        telemetry="bench.recorder:ems_layout", trace_columns="bench.ems_records:export_columns",
     ),
 )})
 """The shipped rigs by name."""

@@ -298,3 +298,22 @@ def test_external_scheduler_runs_the_campaign_and_records_an_error_run(tmp_path:
         assert [(r["outcome"], r["agrees"]) for r in rows] == [("PASS", True), ("ERROR", True)]
         assert "no network interface 'vcan-campaign-none'" in rows[1]["reason"]
         assert {r["worker"] for r in rows} == {rows[0]["worker"]} and rows[0]["worker"].startswith("tcp://127.0.0.1:")
+
+
+def test_a_lean_run_that_is_not_kept_loses_its_heavy_files_and_its_sessions(tmp_path: Path) -> None:
+    """Lean mode: what a report of the run would be drawn from goes, the tray's files and each EMS session's
+    (its journals, recording and CAN log); the record, the events and the logs stay."""
+    from types import SimpleNamespace
+
+    from bench.campaign_worker import _finish_artefacts
+
+    run = tmp_path / "run"
+    session = run / "sessions" / "00-fl-p6mm"
+    session.mkdir(parents=True)
+    for name in ("session.json", "ems_plant.bin", "ems_controller.bin", "telemetry.rrd", "can.blf", "ems_plant.log"):
+        (session / name).write_text("x")
+    for name in ("trace.parquet", "record.json", "events.json", "roa.json"):
+        (run / name).write_text("x")
+    _finish_artefacts(SimpleNamespace(out_dir=run), None, False, False, None)
+    assert sorted(p.name for p in run.iterdir()) == ["events.json", "record.json", "roa.json", "sessions"]
+    assert sorted(p.name for p in session.iterdir()) == ["ems_plant.log", "session.json"]

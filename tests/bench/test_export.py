@@ -104,3 +104,63 @@ def test_export_rrd_writes_every_period(tmp_path: Path) -> None:
     counts = read_recording_counts(d / "telemetry-full.rrd")
     n = arrays["t"].shape[0]
     assert counts["plant/gap_mm"] == counts["controller/command_a"] == counts["controller/state"] == n
+
+
+def _ems_run_dir(tmp_path: Path, legacy: bool) -> tuple[Path, list]:
+    """An EMS run directory: three cases (one of a single period) of random values, NaN where a sample was
+    missing; ``legacy``: an older run's trace.npz, its rig in its record."""
+    from bench.ems_records import TRACE_FIELDS, EmsCase, EmsTrace, write_ems_trace
+
+    rng = np.random.default_rng(5)
+    cases = []
+    for design, tag, n in (("fl", "p6mm", 120), ("pid", "mass_42v", 1), ("fl-i", "bump", 75)):
+        tr = EmsTrace.allocate(n)
+        for name in TRACE_FIELDS:
+            getattr(tr, name)[:] = rng.normal(size=n) * 10.0 ** rng.integers(-7, 3)
+        tr.gap_meas[::4] = np.nan
+        tr.length = n
+        cases.append(EmsCase(f"{design}/{tag}", design, tag, tr))
+    d = tmp_path / ("ems-legacy" if legacy else "ems")
+    d.mkdir()
+    if legacy:
+        np.savez_compressed(d / "trace.npz", **{f"{c.design}__{c.tag}__{k}": getattr(c.trace, k)
+                                                for c in cases for k in TRACE_FIELDS})
+        (d / "record.json").write_text('{"metadata": {"bench_config": {"rig": "ems"}}}')
+    else:
+        write_ems_trace(d / "trace.parquet", cases, {"level": "mil", "rate_hz": "1000.0", "rig": "ems"})
+    return d, cases
+
+
+@pytest.mark.parametrize("legacy", [False, True])
+@pytest.mark.parametrize("fmt", ["csv", "parquet"])
+def test_an_ems_runs_export_gives_its_cases_columns_with_units(tmp_path: Path, fmt: str, legacy: bool) -> None:
+    """The EMS rig's columns (its trace_columns hook): case_code, then every signal named with its unit, the
+    cases' rows one after the other, bit for bit; in Parquet each field's unit and meaning."""
+    from bench.ems_records import SIGNALS
+
+    d, cases = _ems_run_dir(tmp_path, legacy)
+    assert cli_main(["export", str(d), "--format", fmt]) == 0
+    exported = d / ("trace.csv" if fmt == "csv" else "trace-export.parquet")
+    table = read_back(exported)
+    assert list(table) == ["case_code", *(f"{s.name}_{s.unit}" for s in SIGNALS.values())]
+    assert list(table)[:6] == ["case_code", "t_s", "gap_m", "velocity_m_s", "flux_wb", "current_a"]
+    assert "voltage_command_v" in table and "sample_missing_1" in table
+    np.testing.assert_array_equal(np.asarray(table["case_code"], dtype=float), [0] * 120 + [1] + [2] * 75)
+    for key, sig in SIGNALS.items():
+        want = np.concatenate([getattr(c.trace, key) for c in cases])
+        got = np.asarray(table[f"{sig.name}_{sig.unit}"], dtype=np.float64)
+        assert got.tobytes() == want.tobytes(), key
+    if fmt == "parquet":
+        import pyarrow.parquet as pq
+
+        schema = pq.read_schema(exported)
+        assert schema.field("voltage_command_v").metadata[b"unit"] == b"v"
+        assert b"2 fl-i/bump" in schema.field("case_code").metadata[b"meaning"]
+        assert all(f.metadata[b"unit"] and f.metadata[b"meaning"] for f in schema)
+
+
+def test_an_ems_run_has_no_rrd_export(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    d, _ = _ems_run_dir(tmp_path, legacy=False)
+    assert cli_main(["export", str(d), "--format", "rrd"]) == 2
+    assert "a run of the ems rig (csv or parquet export its trace)" in capsys.readouterr().err
+    assert sorted(p.name for p in d.iterdir()) == ["trace.parquet"]
