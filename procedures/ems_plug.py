@@ -1,5 +1,5 @@
 """The EMS rig as an OpenHTF plug: run one (design, scenario) at the configured level, keep every run for
-the record (``trace.npz``, figures).
+the record (``trace.parquet``: every case, bench.ems_records; figures).
 
 ``mil`` steps the cores in-process; ``sil`` runs each scenario as a lockstep CAN session (emulator and
 controller as processes over one embedded hub kept for the whole procedure, or threads over ``virtual``).
@@ -10,6 +10,7 @@ at ``mil`` (:meth:`EmsBenchPlug.simulate_mil`).
 from __future__ import annotations
 
 import abc
+import errno
 import json
 from collections.abc import Callable
 from pathlib import Path
@@ -18,8 +19,9 @@ from typing import Any
 import numpy as np
 
 from bench.config import BenchConfig
-from bench.ems_bench import EmsTrace, simulate_mil
-from bench.ems_can import EMS_CONTROLLER_ROW, EmsCanSession
+from bench.ems_bench import simulate_mil
+from bench.ems_can import EmsCanSession
+from bench.ems_records import EMS_CONTROLLER_ROW, EmsCase, EmsTrace
 from bench.params import hub_server
 from bench.rendering import Saver
 from controller.ems import DesignKind
@@ -38,6 +40,7 @@ class EmsBenchPlug(RigPlug, abc.ABC):
     def __init__(self) -> None:
         super().__init__()
         self.runs: dict[str, tuple[str, str, EmsTrace]] = {}     # label -> (design, scenario tag, trace)
+        self._cases: list[EmsCase] = []       # every kept run in the order it ran (a label run again too)
         self.sweeps: dict[tuple[str, str], tuple[list[float], list[bool]]] = {}
         self._events: list[tuple[float, str]] = []
         self._bench_s = 0.0
@@ -61,6 +64,7 @@ class EmsBenchPlug(RigPlug, abc.ABC):
         label = f"{design}/{tag}"
         tr = self._simulate(cfg or self.config, design, scenario, label)
         self.runs[label] = (design, tag, tr)
+        self._cases.append(EmsCase(label, design, tag, tr))
         self._bench_s += scenario.duration_s
         self._events.append((round(self._bench_s, 6), f"ran {label}"))
         if self.progress is not None:
@@ -78,21 +82,34 @@ class EmsBenchPlug(RigPlug, abc.ABC):
         return tr
 
     # --- what the runner writes -------------------------------------------------------------------------
-    def save_timeline(self, out: Path, test: Any, save: Saver) -> None:
-        save(out / "trace.npz", lambda: self._write_timeline(out, test))
+    def cases(self) -> list[EmsCase]:
+        """The run's cases for its trace.parquet, in the order they ran (at mil the kept runs' traces)."""
+        return [EmsCase(c.label, c.design, c.tag, c.trace.view()) for c in self._cases]
 
-    def _write_timeline(self, out: Path, test: Any) -> None:
-        arrays: dict[str, Any] = {}
-        for label, (_, _, tr) in self.runs.items():
-            for name, arr in tr.arrays().items():
-                arrays[f"{label.replace('/', '__')}__{name}"] = arr
-        from bench.records import atomic_write, atomic_write_json
+    def save_timeline(self, out: Path, test: Any, save: Saver) -> None:
+        """``events.json``, ``roa.json`` and at mil ``trace.parquet`` of every case (bench.ems_records); at sil
+        the sessions' journals are the record until :meth:`finish_records` folds them in."""
+        from bench.records import atomic_write_json
+        from bench.trace_file import TRACE_FILE
 
         sweeps = {f"{d}/{s}": {"offsets_mm": o, "captured": c} for (d, s), (o, c) in self.sweeps.items()}
-        atomic_write_json(out / "events.json", [{"t_s": t, "event": e} for t, e in self._events], reserve=True)
-        atomic_write_json(out / "roa.json", sweeps, reserve=True)
-        atomic_write(out / "trace.npz", lambda f: np.savez_compressed(f, **arrays))
+        save(out / "events.json", lambda: atomic_write_json(
+            out / "events.json", [{"t_s": t, "event": e} for t, e in self._events], reserve=True))
+        save(out / "roa.json", lambda: atomic_write_json(out / "roa.json", sweeps, reserve=True))
         test.attach("events.json", json.dumps(self._events), "application/json")
+        if self.config.level == "mil":
+            save(out / TRACE_FILE, lambda: self._write_trace(out, remove=False))
+
+    def _write_trace(self, out: Path, *, remove: bool) -> None:
+        """``trace.parquet`` of :meth:`cases` (at sil each session journal it reproduces removed, with
+        ``remove``); any failure an OSError for the runner's ``save`` (the journals stay)."""
+        from bench.ems_records import finalize_ems_records
+        from bench.trace_file import trace_meta
+
+        try:
+            finalize_ems_records(out, self.cases(), meta=trace_meta(self.config), remove=remove)
+        except (ValueError, TypeError, AssertionError) as exc:      # (pyarrow's ArrowInvalid is a ValueError)
+            raise OSError(errno.EIO, f"{type(exc).__name__}: {exc}; the journals stay") from exc
 
     def write_figures(self, fig_dir: Path, title: str) -> list[Path]:
         from bench.ems_figures import write_ems_figures
@@ -125,6 +142,7 @@ class SilEmsPlug(EmsBenchPlug):
             self._hub = CanHub(log_path=self.out_dir / "hub.log", server=hub_server(self.config)).start()
         self._controller_rows: list[np.ndarray] = []     # every session's EMS_CONTROLLER_ROW rows
         self._write_errors: list[str] = []               # every session's, named by its directory
+        self._sessions: list[tuple[str, str, str, Path, bool]] = []   # (label, design, tag, directory, finished)
         super().__init__()
 
     @property
@@ -132,15 +150,33 @@ class SilEmsPlug(EmsBenchPlug):
         return list(self._write_errors)
 
     def _simulate(self, cfg: BenchConfig, design: DesignKind, scenario: EmsScenario, label: str) -> EmsTrace:
-        d = self.out_dir / "sessions" / f"{len(self.runs):02d}-{label.replace('/', '-')}"
-        session = EmsCanSession(cfg, design, scenario, d, hub=self._hub)
+        d = self.out_dir / "sessions" / f"{len(self._sessions):02d}-{label.replace('/', '-')}"
+        self._sessions.append((label, design, label.partition("/")[2], d, False))
+        session = EmsCanSession(cfg, design, scenario, d, hub=self._hub, label=label)
         try:
             with session:
                 trace = session.run()
         finally:
             self._write_errors += [f"sessions/{d.name}: {e}" for e in session.write_errors]
+        self._sessions[-1] = (*self._sessions[-1][:4], True)
         self._controller_rows.append(session.controller_rows)
         return trace
+
+    def cases(self) -> list[EmsCase]:
+        """Every session's case from its journals, in the order they ran; one that did not finish (its
+        phase failed) too, marked so, as far as it got."""
+        from bench.ems_records import session_case
+
+        return [session_case(self.out_dir, d, label=label, design=design, tag=tag, complete=done)
+                for label, design, tag, d, done in self._sessions if d.is_dir()]
+
+    def finish_records(self, out: Path, save: Saver, *, remove_journals: bool) -> None:
+        """The sessions have stopped: their journals into ``trace.parquet``, each removed once the file read
+        back reproduces it byte for byte (``remove_journals``: no write failed so far, a session's neither)."""
+        from bench.trace_file import TRACE_FILE
+
+        remove = remove_journals and not self._write_errors
+        save(out / TRACE_FILE, lambda: self._write_trace(out, remove=remove))
 
     def loop_stats(self) -> dict[str, float]:
         """The controller loop's period and latency over every session of the run (each session's first

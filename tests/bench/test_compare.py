@@ -113,3 +113,21 @@ def test_compare_html_loads_in_a_real_browser(runs: dict[str, RunResult], tmp_pa
                               "() => 0)))")
         assert sizes and all(w > 0 for w in sizes)
         page.screenshot(shots / "compare.png")
+
+
+def test_ems_runs_are_overlaid_from_their_trace_parquet(tmp_path: Path) -> None:
+    """The EMS rig's overlays (bench.compare.ems_figures) read each run's trace.parquet: one figure per
+    scenario, a line per run and design, each line the run's gap."""
+    from bench.ems_figures import load_ems_run
+
+    dirs = [run_procedure("ems-initial-gap", tmp_path / d, overrides=["level=mil", "ems.run_s=0.3",
+                                                                       f"ems.design={d}"],
+                          progress=False, figures=False).out_dir for d in ("fl", "linear")]
+    assert all((d / "trace.parquet").is_file() and not (d / "trace.npz").exists() for d in dirs)
+    c = compare(dirs, tmp_path / "cmp")
+    pngs = {p.name for p in c.files if p.suffix == ".png"}
+    assert pngs == {"p0p2mm.png", "p6mm.png", "m6mm.png", "p6mm_42v.png", "m6mm_42v.png"}
+    by_tag = load_ems_run(dirs[1])[0]
+    assert set(by_tag["p6mm"]) == {"linear"} and by_tag["p6mm"]["linear"].length == 300
+    img = mpimg.imread(tmp_path / "cmp" / "p6mm.png")
+    assert img.shape[0] > 300 and float(np.ptp(img[..., :3])) > 0.5

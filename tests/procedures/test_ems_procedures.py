@@ -13,10 +13,17 @@ from bench.cli import main
 from bench.config import load_config
 from bench.ems_bench import initial_gap_scenario, simulate_mil
 from bench.ems_can import simulate_sil
+from bench.ems_records import load_ems_cases, session_rows
 from bench.runner import RunResult, run_procedure
 from procedures.common import ProcedureError
 
 SHORT = ["ems.run_s=0.5"]
+
+
+def _ran(result: RunResult) -> list[str]:
+    """The cases a run ran, in order, as its events say (``ran design/tag``)."""
+    return [e["event"][4:] for e in json.loads((result.out_dir / "events.json").read_text())
+            if e["event"].startswith("ran ")]
 
 
 def _values(result: RunResult, *, skip: tuple[str, ...] = ()) -> dict[str, Any]:
@@ -51,9 +58,21 @@ def test_initial_gap_mil_and_sil_virtual_identical(tmp_path: Path) -> None:
     v = _values(mil)
     assert v["fl_p6mm_42v_captured"] is False and v["fl_p6mm_captured"] is True
     for out in (mil.out_dir, sil.out_dir):
-        assert {"record.json", "junit.xml", "trace.npz", "events.json"} <= {p.name for p in out.iterdir()}
+        assert {"record.json", "junit.xml", "trace.parquet", "events.json"} <= {p.name for p in out.iterdir()}
+        assert not (out / "trace.npz").exists()
         assert (out / "figures" / "p6mm.png").stat().st_size > 0
-    assert "fl__p6mm__gap" in np.load(mil.out_dir / "trace.npz")
+    # the records: every case in trace.parquet, MIL = SIL bit for bit there too; at sil the sessions'
+    # journals in it (each session's rows as its processes wrote them) and gone from the sessions
+    mil_cases, sil_cases = load_ems_cases(mil.out_dir), load_ems_cases(sil.out_dir)
+    assert [c.label for c in mil_cases] == [c.label for c in sil_cases] == list(_ran(mil))
+    assert "fl/p6mm" in [c.label for c in mil_cases]
+    for m, c in zip(mil_cases, sil_cases, strict=True):
+        assert c.complete and c.session.startswith("sessions/") and m.session == ""
+        assert m.trace.length == c.trace.length == 500
+        for name, arr in m.trace.arrays().items():
+            assert c.trace.arrays()[name].tobytes() == arr.tobytes(), (c.label, name)
+        assert session_rows(sil.out_dir / c.session, "controller")["latency_s"].shape == (500,)
+    assert not list(sil.out_dir.rglob("*.bin"))
 
 
 def test_mass_step_and_rail_bump(tmp_path: Path) -> None:

@@ -13,7 +13,8 @@ import numpy as np
 
 from bench.config import load_config
 from bench.ems_bench import initial_gap_scenario, simulate_mil
-from bench.ems_can import EMS_CONTROLLER_ROW, EMS_PLANT_ROW, simulate_sil
+from bench.ems_can import simulate_sil
+from bench.ems_records import EMS_CONTROLLER_ROW, EMS_PLANT_ROW, session_rows
 from bench.recorder import (
     EMS_ENTITIES,
     EMS_LAYOUT,
@@ -23,7 +24,6 @@ from bench.recorder import (
     layout_of,
     read_recording_counts,
 )
-from bench.records import read_rows
 from bench.runner import run_procedure
 from bench.telemetry_schema import EMS_BATCH_TOPICS, ems_controller_batches, ems_plant_batches
 
@@ -50,10 +50,10 @@ def test_each_rig_names_its_layout_and_the_ems_plots_say_their_units() -> None:
 
 
 def _rows_per_entity(session: Path, rate_hz: float | None = None) -> dict[str, int]:
-    """What the rows files say each EMS entity must hold: one sample per row of its topic's process, or at
-    ``rate_hz`` (telemetry.record_rate_hz) one per 1/rate interval of the rows' bench time."""
-    t = {"plant": read_rows(session / "ems_plant.bin", EMS_PLANT_ROW)["t"],
-         "controller": read_rows(session / "ems_controller.bin", EMS_CONTROLLER_ROW)["t"]}
+    """What the rows say each EMS entity must hold (the journals, in the run's trace.parquet once it ran):
+    one sample per row of its topic's process, or at ``rate_hz`` (telemetry.record_rate_hz) one per 1/rate
+    interval of the rows' bench time."""
+    t = {"plant": session_rows(session, "plant")["t"], "controller": session_rows(session, "controller")["t"]}
     n = {k: v.shape[0] if rate_hz is None else int(np.unique(np.floor(v * rate_hz + 1e-6)).size)
          for k, v in t.items()}
     return {path: int(n[topic.split("/")[0]]) for topic, ents in EMS_ENTITIES.items() for path, *_ in ents}
