@@ -10,13 +10,20 @@ kill) as ``trace.parquet`` (every field of them: the journals are then removed, 
 into ``can.log``, and ``record.json`` with outcome ``KILLED``, the phases the provisional record holds, and
 what is known of the end (the last period, bench time and state each process recorded). At ``mil`` the signals lived in
 the orchestrator's memory: the record says that nothing of them remains.
+
+An EMS run at sil (``DIR/sessions/NN-design-tag/``, each session with its processes in its own
+``orchestrator.json``, checked too) gets its sessions' journals as ``trace.parquet``, one case per session,
+the last as far as it got (:func:`bench.ems_records.recover_ems_records`: every journal it reproduces is
+removed; a torn one stays).
 """
 
 from __future__ import annotations
 
+import errno
 import json
 import time
 import xml.etree.ElementTree as ET
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -61,15 +68,20 @@ def _load_record(run_dir: Path) -> dict[str, Any] | None:
 
 
 def survivors(run_dir: Path) -> list[str]:
-    """The run's processes still running (orchestrator first), as ``name (pid N)``."""
+    """The run's processes still running (orchestrator first; an EMS session's as ``session/name``), as
+    ``name (pid N)``."""
+    from bench.ems_records import session_dirs
+
     owner = read_owner(run_dir)
     alive = []
     if isinstance(owner.get("pid"), int) and process_alive(owner["pid"], owner.get("start_ticks")):
         alive.append(f"orchestrator (pid {owner['pid']})")
-    for name, proc in sorted((owner.get("processes") or {}).items()):
-        if isinstance(proc, dict) and isinstance(proc.get("pid"), int) and \
-                process_alive(proc["pid"], proc.get("start_ticks")):
-            alive.append(f"{name} (pid {proc['pid']})")
+    owners = [("", owner), *((f"{d.name}/", read_owner(d)) for d in session_dirs(run_dir))]
+    for where, own in owners:
+        for name, proc in sorted((own.get("processes") or {}).items()):
+            if isinstance(proc, dict) and isinstance(proc.get("pid"), int) and \
+                    process_alive(proc["pid"], proc.get("start_ticks")):
+                alive.append(f"{where}{name} (pid {proc['pid']})")
     return alive
 
 
@@ -99,6 +111,10 @@ def recover(run_dir: Path) -> Recovered:
     running = provisional.get("running", "?")
     pid = owner.get("pid", provisional.get("orchestrator_pid", "?"))
     result = Recovered(run_dir, "KILLED", "")
+    from bench.ems_records import session_dirs
+
+    if session_dirs(run_dir):
+        return _recover_ems(run_dir, record, result, running, pid)
 
     from bench.trace_file import TRACE_FILE, finalize_records, run_rows
 
@@ -121,12 +137,7 @@ def recover(run_dir: Path) -> Recovered:
                           f"record: {provisional.get('written_unix_s', '?')}); " + "; ".join(known)
                           + "; record rebuilt by `maglev-bench recover` from what the run left")
 
-    def save(name: str, write: Any) -> None:
-        try:
-            write()
-            result.written.append(name)
-        except OSError as exc:
-            result.write_errors.append(describe_write_error(run_dir / name, exc))
+    save = _saver(run_dir, result)
 
     if ctrl.shape[0]:
         level = str((record.get("metadata") or {}).get("level", owner.get("level", "?")))
@@ -141,6 +152,65 @@ def recover(run_dir: Path) -> Recovered:
         bus = ((record.get("metadata") or {}).get("bench_config") or {}).get("bus") or {}
         fmt = bus.get("log", "blf") if isinstance(bus, dict) and bus.get("log") in BUS_LOG_FORMATS else "blf"
         save(BLF_NAME if fmt == "blf" else CANDUMP_NAME, lambda: finish_bus_log(run_dir, fmt))
+    return _final(run_dir, record, result, save)
+
+
+def _recover_ems(run_dir: Path, record: dict[str, Any], result: Recovered, running: Any, pid: Any) -> Recovered:
+    """An EMS run's sessions: their journals as trace.parquet (one case each), the events, the record."""
+    from bench.ems_records import JOURNALS, recover_ems_records, session_dirs, session_journals
+    from bench.trace_file import TRACE_FILE
+
+    known, bench_s = [], 0.0
+    for d in session_dirs(run_dir):
+        plant, ctrl = session_journals(d)
+        for name, rows in zip(JOURNALS, (plant, ctrl), strict=True):
+            result.rows[f"{d.name}/{name}"] = int(rows.shape[0])
+        if ctrl.shape[0]:
+            bench_s += float(ctrl["t"][-1])
+            known = [f"the last session, {d.name}: the controller's last row period {int(ctrl[-1]['n'])} at "
+                     f"t = {float(ctrl[-1]['t']):.3f} s" + (f", the plant's period {int(plant[-1]['n'])}, gap "
+                                                            f"{float(plant[-1]['gap']) * 1e3:.3f} mm"
+                                                            if plant.shape[0] else "")]
+    if not known:
+        known = ["no per-period rows: no session had written any"]
+    result.description = (f"the orchestrator (pid {pid}) was killed while {running!r} ran (its last provisional "
+                          f"record: {(record.get('provisional') or {}).get('written_unix_s', '?')}); "
+                          + "; ".join(known) + "; record rebuilt by `maglev-bench recover` from what the run left")
+
+    save = _saver(run_dir, result)
+
+    def fold() -> None:
+        meta = {"level": str((record.get("metadata") or {}).get("level", "sil")), "rig": "ems", "recovered": "yes"}
+        try:
+            recover_ems_records(run_dir, meta=meta)
+        except (ValueError, TypeError) as exc:       # (an unreadable file: the journals stay)
+            raise OSError(errno.EIO, f"{type(exc).__name__}: {exc}; the journals stay") from exc
+
+    if any(result.rows.values()):
+        save(TRACE_FILE, fold)
+    events = [(round(bench_s, 6), f"orchestrator killed while {running!r} ran (recovered)")]
+    save("events.json", lambda: atomic_write_json(run_dir / "events.json",
+                                                  [{"t_s": t, "event": e} for t, e in events], reserve=True))
+    return _final(run_dir, record, result, save)
+
+
+def _saver(run_dir: Path, result: Recovered) -> Callable[[str, Callable[[], object]], None]:
+    """``save(name, write)``: run ``write``; the file written goes to ``result.written``, an OSError to its
+    ``write_errors``."""
+
+    def save(name: str, write: Callable[[], object]) -> None:
+        try:
+            write()
+            result.written.append(name)
+        except OSError as exc:
+            result.write_errors.append(describe_write_error(run_dir / name, exc))
+
+    return save
+
+
+def _final(run_dir: Path, record: dict[str, Any], result: Recovered,
+           save: Callable[[str, Callable[[], object]], None]) -> Recovered:
+    """record.json (outcome KILLED) and junit.xml; the space reserve released."""
     now_ms = int(time.time() * 1000)
     final = {**record, "outcome": "KILLED", "end_time_millis": now_ms,
              "outcome_details": [{"code": "KILLED", "description": result.description}],

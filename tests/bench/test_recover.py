@@ -20,6 +20,7 @@ import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from bench.records import CONTROLLER_ROW, PLANT_ROW, process_alive, read_owner, read_rows
@@ -174,3 +175,68 @@ def test_a_killed_run_at_mil_is_recovered_as_killed_and_a_live_one_is_not_touche
     final = json.loads((out / "record.json").read_text())
     assert final["outcome"] == "KILLED"
     assert "at mil the signals were in the orchestrator's memory" in final["outcome_details"][0]["description"]
+
+
+def test_a_killed_ems_run_is_recovered_from_its_sessions_journals(tmp_path: Path) -> None:
+    """An EMS run at sil killed in its second session: the first session's journals and the second's, as far
+    as it got, become trace.parquet's cases (the first complete, the second not); each journal the file
+    reproduces goes; no process of any session is left."""
+    from bench.ems_records import load_ems_cases, session_dirs, session_journals
+
+    out = tmp_path / "ems"
+    proc = subprocess.Popen([sys.executable, "-m", "bench.cli", "run", "ems-initial-gap", "--out", str(out),
+                             "--quiet", "--no-figures", "--set", "level=sil", "--set", "ems.run_s=20",
+                             "--set", "telemetry.enabled=false"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    registered: list[dict] = []
+    second = out / "sessions"
+
+    def in_second_session() -> bool:
+        dirs = session_dirs(out)
+        return len(dirs) >= 2 and _size(dirs[1] / "ems_controller.bin") >= 4 * 50 * 96   # (200 periods)
+
+    try:
+        # (ems.run_s=20: the first session runs 20 s of bench time; the kill comes in the second, long before
+        # it ends; the first must have finished, as the sessions run one after the other)
+        _wait("in its second session", in_second_session, proc, timeout_s=240.0)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+        registered = [p for d in session_dirs(out) for p in (read_owner(d).get("processes") or {}).values()]
+        assert registered
+        deadline = time.monotonic() + SURVIVOR_WAIT_S
+        while any(process_alive(p["pid"], p["start_ticks"]) for p in registered):
+            assert time.monotonic() < deadline, "a session's process outlived the orchestrator"
+            time.sleep(0.05)
+        journals = {d.name: session_journals(d) for d in session_dirs(out)}
+        rec = _recover(out)
+        assert rec.returncode == 1 and "Traceback" not in rec.stderr, rec.stderr
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        for p in registered:      # (only if the test failed: what this run started, by PID)
+            if process_alive(p["pid"], p["start_ticks"]):
+                os.kill(p["pid"], signal.SIGKILL)
+    final = json.loads((out / "record.json").read_text())
+    assert final["outcome"] == "KILLED"
+    description = final["outcome_details"][0]["description"]
+    assert "the last session, 01-fl-p6mm: the controller's last row period" in description, description
+    assert final["recovered"]["rows"]["00-fl-p0p2mm/ems_controller.bin"] == 20_000
+    cases = load_ems_cases(out)
+    assert [c.label for c in cases][:2] == ["fl/p0p2mm", "fl/p6mm"] and len(cases) == len(journals)
+    assert cases[0].complete and cases[0].trace.length == 20_000
+    assert not cases[1].complete and 200 <= cases[1].trace.length < 20_000
+    for case in cases:
+        plant, ctrl = journals[Path(case.session).name]
+        n = case.trace.length
+        np.testing.assert_array_equal(case.trace.gap, plant["gap"][:n])
+        np.testing.assert_array_equal(case.trace.voltage_cmd, ctrl["voltage_cmd"][:n])
+    assert not (second / "00-fl-p0p2mm" / "ems_plant.bin").exists()
+    assert not (second / "00-fl-p0p2mm" / "ems_controller.bin").exists()
+
+
+def _size(path: Path) -> int:
+    try:
+        return path.stat().st_size
+    except OSError:
+        return 0
