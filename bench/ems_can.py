@@ -77,7 +77,7 @@ from drivers.ems_codec import (
 )
 from drivers.frames import SYNC_MODULO, NodeState, Sync
 from drivers.hosted_hub import HostedHub
-from drivers.hub import CanHub, HubError, python_argv
+from drivers.hub import CanHub, python_argv
 from drivers.nodes import counter_age
 from drivers.transport import BusConfig, open_bus
 from plantsim.clock import PlantClock
@@ -412,10 +412,7 @@ class EmsCanSession:
                     f"ems-{role}", [*py, role, "--spec", str(spec), "--out", str(self.out_dir)],
                     self.out_dir / f"ems_{role}.log", hosted_hub=hosted if role == "plant" else None))
         if hosted is not None:
-            try:
-                hosted.wait_up(START_TIMEOUT_S, self.check_alive)
-            except HubError as exc:
-                raise BenchStartError(str(exc)) from None
+            self.procs.wait_hosted_hub(START_TIMEOUT_S, self.check_alive)
         self._bus = open_bus(self._bus_config())
         self._logger = can.Logger(str(self.out_dir / CANDUMP_NAME))
         self._reader = threading.Thread(target=self._read, name="ems-supervisor", daemon=True)

@@ -93,7 +93,7 @@ from drivers.frames import (
     NodeId,
 )
 from drivers.hosted_hub import HostedHub
-from drivers.hub import HubError, python_argv
+from drivers.hub import python_argv
 from drivers.nodes import counter_age
 from drivers.transport import BusConfig, open_bus
 
@@ -210,10 +210,7 @@ class CanBench:
             assert self.telemetry is not None
             self.recording.wait_up(self.telemetry)
         if hosted is not None:       # (its imports done: the supervisor's connection is answered at once)
-            try:
-                hosted.wait_up(START_TIMEOUT_S, self.procs.check)
-            except HubError as exc:
-                raise BenchStartError(str(exc)) from None
+            self.procs.wait_hosted_hub(START_TIMEOUT_S, self.procs.check)
         # The supervisor takes every frame but the per-period ones (the controller logs those, merged into
         # can.log at the end): the hub then copies nothing per period to this process.
         self.node.open(self._bus_config())

@@ -22,10 +22,10 @@ from typing import IO
 
 import can
 
-from bench.errors import BenchError, BenchProcessError
+from bench.errors import BenchError, BenchProcessError, BenchStartError
 from bench.records import register_process
 from drivers.hosted_hub import HostedHub
-from drivers.hub import CanHub, ChildSpawner
+from drivers.hub import CanHub, ChildSpawner, HubError
 
 START_TIMEOUT_S = 60.0             # a cold start compiles the numba kernels; a loaded machine is slow
 WATCH_PERIOD_S = 0.02              # the supervisor polls every process it started this often
@@ -164,6 +164,16 @@ class ProcessSet:
             hosted_hub.attach(child.proc, log_path)
         register_process(self.out_dir, name, child.proc.pid)
         return child
+
+    def wait_hosted_hub(self, timeout_s: float, check: Callable[[], None]) -> None:
+        """Until the hub a node of the set hosts (:meth:`spawn` with ``hosted_hub``) answers; ``check`` raises
+        for a death meanwhile. BenchStartError naming the host's log when it exits or never serves."""
+        if not isinstance(self.hub, HostedHub):
+            return
+        try:
+            self.hub.wait_up(timeout_s, check)
+        except HubError as exc:
+            raise BenchStartError(str(exc)) from None
 
     def start_hub(self, log_path: Path, server: str) -> CanHub:
         """The embedded CAN hub, registered in DIR/orchestrator.json."""

@@ -125,3 +125,28 @@ def test_list_shows_the_ems_procedures(capsys: pytest.CaptureFixture[str]) -> No
     text = capsys.readouterr().out
     for name in ("ems-initial-gap", "ems-mass-step", "ems-rail-bump", "ems-compare"):
         assert name in text
+
+
+def test_a_session_s_write_error_reaches_the_run_s_record(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """What a session could not write (its CAN log on a full disk) is named in the run's record, with the
+    session it came from, and the run is not a PASS (it was dropped before: the session kept it to itself)."""
+    import procedures.ems_plug as ems_plug
+    from bench.ems_can import EmsCanSession
+
+    lost = "can.blf not written: No space left on device (errno 28, 0.0 MB free on /x)"
+
+    class Lossy(EmsCanSession):
+        def run(self):  # type: ignore[no-untyped-def]
+            trace = super().run()
+            self.write_errors.append(lost)
+            return trace
+
+    monkeypatch.setattr(ems_plug, "EmsCanSession", Lossy)
+    res = run_procedure("ems-rail-bump", tmp_path / "r", overrides=[*SHORT, "level=sil", "bus.interface=virtual"],
+                        progress=False)
+    record = json.loads((tmp_path / "r" / "record.json").read_text())
+    details = " ".join(d["description"] for d in record["outcome_details"] if d["code"] == "RECORD_INCOMPLETE")
+    assert res.outcome == record["outcome"] == "ERROR"
+    assert f"sessions/00-fl-bump: {lost}" in details, details
+    assert sorted(p.name for p in (tmp_path / "r" / "sessions" / "00-fl-bump").glob("*.bin")), \
+        "a write failed: the journals stay beside trace.parquet"
