@@ -29,8 +29,8 @@ from bench.ems_records import (
     session_rows,
     write_ems_trace,
 )
-from bench.records import RowWriter
 from bench.trace_file import TRACE_FILE, TraceFileError, load_trace, trace_rig
+from tests.journals import write_journal
 
 META = {"level": "sil", "rate_hz": "1000.0", "rig": "ems"}
 
@@ -62,12 +62,7 @@ def _session(run: Path, k: int, design: str, tag: str, plant: np.ndarray, ctrl: 
     d = run / "sessions" / f"{k:02d}-{design}-{tag}"
     d.mkdir(parents=True)
     for name, rows in (("ems_plant.bin", plant), ("ems_controller.bin", ctrl)):
-        w = RowWriter(d / name, rows.dtype, batch=64)
-        for r in rows:
-            row = w.row()
-            for field in rows.dtype.names:
-                row[field] = r[field]
-        w.close()
+        write_journal(d / name, rows)
     (d / "session.json").write_text(json.dumps({"design": design, "label": f"{design}/{tag}",
                                                 "scenario": {"duration_s": len(plant) * 1e-3},
                                                 "config": {"control": {"rate_hz": 1000.0}}}))

@@ -11,7 +11,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from bench.framelog import FrameLog, finish_bus_log
-from bench.records import CONTROLLER_ROW, PLANT_ROW, RowWriter, merge_trace, read_rows
+from bench.records import CONTROLLER_ROW, PLANT_ROW, merge_trace, read_rows
 from bench.trace_file import (
     TRACE_FILE,
     TraceFileError,
@@ -23,6 +23,7 @@ from bench.trace_file import (
     run_rows,
     write_trace_file,
 )
+from tests.journals import write_journal
 
 
 def _journals(n: int, *, ctrl_stops: int | None = None, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -57,12 +58,7 @@ def _journals(n: int, *, ctrl_stops: int | None = None, seed: int = 0) -> tuple[
 def _write(d: Path, plant: np.ndarray, ctrl: np.ndarray) -> None:
     d.mkdir()
     for name, rows in (("plant.bin", plant), ("controller.bin", ctrl)):
-        w = RowWriter(d / name, rows.dtype, batch=64)
-        for r in rows:
-            row = w.row()
-            for field in rows.dtype.names:
-                row[field] = r[field]
-        w.close()
+        write_journal(d / name, rows)
 
 
 @pytest.mark.parametrize("ctrl_stops", [None, 600])
