@@ -265,7 +265,7 @@ def make_renderer(workers: int) -> Renderer:
         return InProcessRenderer()
 
 
-def run_jobs(renderer: Renderer, jobs: Sequence[Callable[[], None]]) -> None:
+def run_jobs(renderer: Renderer, jobs: Sequence[Callable[[], object]]) -> None:
     """Run ``jobs`` (each hands its work to ``renderer``): at the same time, from threads of this process,
     when the renderer's work runs elsewhere, else one after the other; returns when all are done."""
     if len(jobs) <= 1 or not renderer.concurrent:
@@ -274,7 +274,7 @@ def run_jobs(renderer: Renderer, jobs: Sequence[Callable[[], None]]) -> None:
         return
     errors: list[BaseException] = []
 
-    def guarded(job: Callable[[], None]) -> None:
+    def guarded(job: Callable[[], object]) -> None:
         try:
             job()
         except BaseException as exc:    # (re-raised below, in this thread)

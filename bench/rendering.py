@@ -17,9 +17,9 @@ if TYPE_CHECKING:
     from bench.config import BenchConfig
     from bench.trace import Trace
 
-Saver = Callable[[Path, Callable[[], object]], None]
+Saver = Callable[[Path, Callable[[], object]], bool]
 """``save(path, write)``: runs ``write()``; an OSError it raises is kept for the record as ``path`` not
-written (with the room left on its disk), and the run's other records are still written."""
+written (with the room left on its disk), and the run's other records are still written. True: written."""
 
 
 class Renderer(Protocol):

@@ -249,11 +249,13 @@ def _execute(name: str, procedure: Procedure, cfg: BenchConfig, phases: list[Any
     pool = plug_cls.renders_in_pool and cfg.level == "mil" and (
         figures or (cfg.telemetry.enabled and cfg.telemetry.record))
 
-    def save(path: Path, what: Callable[[], object]) -> None:
+    def save(path: Path, what: Callable[[], object]) -> bool:
         try:
             what()
         except OSError as exc:
             write_errors.append(describe_write_error(path, exc))
+            return False
+        return True
 
     @htf.measures(htf.Measurement("teardown").with_validator(LandedOrNothingToLand()).doc(
         "what the tear-down found and did: nothing to land, landed under control, or why the coils were "

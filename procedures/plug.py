@@ -100,21 +100,22 @@ class BenchPlug(RigPlug):
         grew since."""
         if self._saved_rows is None:      # (the tear-down never ran: nothing of the run to finish)
             return
-        save(out / "events.json", lambda: save_events(out / "events.json", self.events))
+        events_saved = save(out / "events.json", lambda: save_events(out / "events.json", self.events))
         if self.config.level != "mil":
-            save(out / TRACE_FILE, lambda: _finalize_journals(out, self.config, remove=remove_journals))
+            save(out / TRACE_FILE, lambda: _finalize_journals(out, self.config,
+                                                              remove=remove_journals and events_saved))
         elif self.trace.length != self._saved_rows:
             save(out / TRACE_FILE, lambda: write_trace_file(out / TRACE_FILE,
                                                             Records(self.trace, meta=trace_meta(self.config))))
 
     def render_jobs(self, out: Path, renderer: Renderer, save: Saver, *, figures: bool,
-                    title: str) -> list[Callable[[], None]]:
+                    title: str) -> list[Callable[[], object]]:
         """The figures (``title``, the controller kind added) and, at mil, the Rerun recording written from
         the trace (no processes, so no live plane: the same recording), through the runner's renderer."""
         cfg, trace, events = self.config, self.trace, self.events
         if trace.length < 2:
             return []
-        jobs: list[Callable[[], None]] = []
+        jobs: list[Callable[[], object]] = []
         if cfg.level == "mil" and cfg.telemetry.enabled and cfg.telemetry.record:
             rrd = out / "telemetry.rrd"
             jobs.append(lambda: save(rrd, lambda: whole_or_nothing(

@@ -60,7 +60,7 @@ class RigPlug(base_plugs.BasePlug, abc.ABC):
         the trace reproduces may go). Default: nothing."""
 
     def render_jobs(self, out: Path, renderer: Renderer, save: Saver, *, figures: bool,
-                    title: str) -> list[Callable[[], None]]:
+                    title: str) -> list[Callable[[], object]]:
         """What is drawn once the run's records are saved, as jobs the runner runs (at once, when its
         renderer works elsewhere); ``figures``: the operator wants the PNGs (``--no-figures`` not given).
         Default: :meth:`write_figures` into ``out/figures``, in this process."""
