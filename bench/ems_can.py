@@ -243,12 +243,12 @@ class EmsControllerLoop:
         period's sample (lockstep: waited for up to ``bus.step_timeout_s``; real time: until
         ``REALTIME_SAMPLE_WINDOW`` of the period, then the period runs without it), the command."""
         counter = self.n % SYNC_MODULO
-        self.bus.send(self.codec.encode(Sync(counter=counter, period_us=round(self.period_s * 1e6))))
         if sync_wall is None:
             sync_wall = time.monotonic()
             deadline = sync_wall + self.cfg.bus.step_timeout_s
         else:
             deadline = sync_wall + REALTIME_SAMPLE_WINDOW * self.period_s
+        self.bus.send(self.codec.encode(Sync(counter=counter, period_us=round(self.period_s * 1e6))))
         sample: EmsSample | None = None
         while sample is None:
             remaining = deadline - time.monotonic()
