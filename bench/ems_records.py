@@ -45,7 +45,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 
-from bench.records import read_rows
+from bench.records import FIGURES_BYTES, RESERVE_BYTES, SMALL_FILES_BYTES, SpaceEstimate, read_rows
 from bench.trace_file import (
     FORMAT,
     LEGACY_TRACE_FILE,
@@ -456,3 +456,37 @@ __all__ = ["CASE", "CONTROLLER_EXTRAS", "EMS_CONTROLLER_ROW", "EMS_PLANT_ROW", "
            "SIGNALS", "EmsCase", "EmsTrace", "build_ems_table", "cases_from_table", "export_columns",
            "finalize_ems_records", "load_ems_cases", "merge_ems_rows", "recover_ems_records", "session_case",
            "session_dirs", "session_rows", "write_ems_trace"]
+
+
+# --- what an EMS run writes (bench.rigs.Rig.run_bytes) -----------------------------------------------------
+#: Measured bytes per control period (ems-initial-gap, 5 cases of 1 s at 1 kHz, 2026-12-25): trace.parquet 44
+#: at mil and 53 at sil (with the journals' fields), telemetry.rrd about 200 per session period, can.blf 25;
+#: each taken about 15 % up (the rates, noise and designs move them).
+EMS_PARQUET_BYTES_PER_PERIOD = {"mil": 50, "sil": 60}
+EMS_RRD_BYTES_PER_PERIOD = 230
+EMS_RRD_STATIC_BYTES = 300_000
+EMS_BLF_BYTES_PER_PERIOD = 30
+
+
+def ems_run_bytes(*, level: str, rate_hz: float, duration_s: float, figures: bool, telemetry_record: bool,
+                  can_log: str = "blf") -> SpaceEstimate:
+    """An EMS run's expected size per artefact at its peak [bytes]: periods = duration x rate + 1; at sil the
+    end of the run, when the sessions' journals (their dtypes) still exist beside trace.parquet, the
+    sessions' recordings and CAN logs; the figures and the small files as the plain estimate counts them."""
+    import math
+
+    periods = math.ceil(duration_s * rate_hz) + 1
+    a: dict[str, int] = {"small files + reserve": SMALL_FILES_BYTES + RESERVE_BYTES}
+    if figures:
+        a["figures"] = FIGURES_BYTES
+    a["trace.parquet"] = periods * EMS_PARQUET_BYTES_PER_PERIOD.get(level, EMS_PARQUET_BYTES_PER_PERIOD["sil"]) \
+        + 10_000
+    if level != "mil":
+        a["sessions' journals"] = periods * (EMS_PLANT_ROW.itemsize + EMS_CONTROLLER_ROW.itemsize)
+        if telemetry_record:
+            a["sessions' telemetry.rrd"] = periods * EMS_RRD_BYTES_PER_PERIOD + EMS_RRD_STATIC_BYTES
+        if can_log == "blf":
+            a["sessions' can.blf"] = periods * EMS_BLF_BYTES_PER_PERIOD
+        elif can_log == "candump":
+            a["sessions' can.log"] = periods * 3 * 60        # (SYNC, sample, command: a candump line each)
+    return SpaceEstimate(a, periods)

@@ -210,12 +210,23 @@ def measure_realtime_once(rate_hz: float, telemetry: bool, hold_s: float, extra:
         cpu_us=(_median_us(h["cpu_s"][:, 0]), _median_us(h["cpu_s"][:, 1]), _median_us(h["cpu_s"][:, 2])),
         held=held, process_cpu=process_cpu, steal_s=steal, loss=loss,
         overruns=int(overruns.get("overruns", 0)), paused_s=float(overruns.get("paused_s", 0.0)),
-        outcome=(result.outcome + (f" (fault: {fault})" if fault not in (None, "none") else ""))
+        outcome=(result.outcome + (f" (fault: {fault})" if fault not in (None, "none") else
+                                   f" ({', '.join(failed_measurements(result.record))})" if result.outcome == "FAIL"
+                                   else ""))
         if result.outcome != "ERROR" or result.record is None else
         "ERROR (" + " ".join("; ".join(d.description for d in result.record.outcome_details).split())[-160:] + ")")
 
 
 LOSS_LOOKBACK_S = 0.2
+
+
+def failed_measurements(record: Any) -> list[str]:
+    """The names of the measurements an OpenHTF record failed, in phase order (what a FAIL with the tray
+    held failed on: a loop-timing limit, say)."""
+    if record is None:
+        return []
+    return [m.name for ph in record.phases for m in ph.measurements.values()
+            if getattr(getattr(m, "outcome", None), "name", None) == "FAIL"]
 
 
 def loss_context(t_loss: float, plant_rows: np.ndarray, ctrl_rows: np.ndarray, period_s: float,

@@ -149,7 +149,7 @@ RIGS: Mapping[str, Rig] = MappingProxyType({r.name: r for r in (
     Rig(
         name="ems", title="EMS", levels=("mil", "sil"), dbc="drivers/ems.dbc",
         summary="Seo's single EMS magnet under a rail (the ems-* procedures select it themselves)",
-        plug="procedures.ems_plug:make_ems_plug", trace_bytes_per_period=200, loop_timing=True,
+        plug="procedures.ems_plug:make_ems_plug", run_bytes="bench.ems_records:ems_run_bytes", loop_timing=True,
         captions="bench.ems_figures:report_captions", compare_figures="bench.compare:ems_figures",
         telemetry="bench.recorder:ems_layout", trace_columns="bench.ems_records:export_columns",
     ),

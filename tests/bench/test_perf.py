@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
-from bench.perf import loss_context
+from bench.perf import failed_measurements, loss_context
 from bench.records import CONTROLLER_ROW, PLANT_ROW
 from bench.rt import steal_seconds
 
@@ -46,3 +47,26 @@ def test_steal_seconds_is_a_monotonic_counter_or_nan() -> None:
     a = steal_seconds()
     b = steal_seconds()
     assert math.isnan(a) or 0.0 <= a <= b
+
+
+def test_failed_measurements_names_what_a_held_run_failed_on() -> None:
+    """A real OpenHTF record: the failed measurements by name, in phase order; none for a pass."""
+    import openhtf as htf
+    from openhtf.core.test_record import TestRecord
+
+    @htf.measures(htf.Measurement("latency_under_one_period").equals(True), htf.Measurement("periods"))
+    def timing(test: Any) -> None:
+        test.measurements.latency_under_one_period = False
+        test.measurements.periods = 10
+
+    @htf.measures(htf.Measurement("hover_gap_mm").in_range(maximum=5.0))
+    def hover(test: Any) -> None:
+        test.measurements.hover_gap_mm = 9.0
+
+    records: list[TestRecord] = []
+    test = htf.Test(timing, hover)
+    test.add_output_callbacks(records.append)
+    test.execute(test_start=lambda: "dut")
+    assert records[0].outcome.name == "FAIL"
+    assert failed_measurements(records[0]) == ["latency_under_one_period", "hover_gap_mm"]
+    assert failed_measurements(None) == []

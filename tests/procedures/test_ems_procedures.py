@@ -13,8 +13,10 @@ from bench.cli import main
 from bench.config import load_config
 from bench.ems_bench import initial_gap_scenario, simulate_mil
 from bench.ems_can import simulate_sil
-from bench.ems_records import load_ems_cases, session_rows
+from bench.ems_records import EMS_CONTROLLER_ROW, EMS_PLANT_ROW, load_ems_cases, session_rows
+from bench.records import FIGURES_BYTES, RESERVE_BYTES, estimate_run_bytes
 from bench.runner import RunResult, run_procedure
+from procedures import get_procedure
 from procedures.common import ProcedureError
 
 SHORT = ["ems.run_s=0.5"]
@@ -73,6 +75,15 @@ def test_initial_gap_mil_and_sil_virtual_identical(tmp_path: Path) -> None:
             assert c.trace.arrays()[name].tobytes() == arr.tobytes(), (c.label, name)
         assert session_rows(sil.out_dir / c.session, "controller")["latency_s"].shape == (500,)
     assert not list(sil.out_dir.rglob("*.bin"))
+    # the space the run was checked against covers its peak: what it left, plus the journals it removed
+    cfg = load_config(overrides=[*SHORT, "rig=ems", "level=sil", "bus.interface=virtual"])
+    est = estimate_run_bytes(level="sil", rig="ems", rate_hz=cfg.control.rate_hz,
+                             duration_s=get_procedure("ems-initial-gap").duration_s(cfg), figures=True,
+                             telemetry_record=cfg.telemetry.enabled and cfg.telemetry.record)
+    left = sum(p.stat().st_size for p in sil.out_dir.rglob("*") if p.is_file())
+    journals = sum(c.trace.length for c in sil_cases) * (EMS_PLANT_ROW.itemsize + EMS_CONTROLLER_ROW.itemsize)
+    assert left + journals <= est.total <= 2 * (left + journals) + RESERVE_BYTES + FIGURES_BYTES, (
+        left, journals, est.describe())
 
 
 def test_mass_step_and_rail_bump(tmp_path: Path) -> None:
