@@ -55,11 +55,17 @@ def test_the_shipped_rigs_by_name() -> None:
                                                         "with bus.clock = 'lockstep'")
     assert stepped.clock_problem("mil", "realtime") is None and stepped.clock_problem("sil", "lockstep") is None
     assert rigs.rig_names()[:2] == ["tray", "ems"]
-    # the EMS estimate is what it was: 200 bytes of trace a period, the figures, the small files, the reserve
+    # the EMS rig's estimate (bench.ems_records.ems_run_bytes): at sil its trace.parquet and, until they are
+    # folded in, the sessions' journals, with their recordings and CAN logs; at mil the trace alone
     est = estimate_run_bytes(level="sil", rig="ems", rate_hz=1000.0, duration_s=2.0, figures=True,
                              telemetry_record=True)
-    assert est.periods == 2001 and est.artefacts["trace.npz"] == 2001 * 200
-    assert set(est.artefacts) == {"small files + reserve", "figures", "trace.npz"}
+    assert est.periods == 2001 and est.artefacts["sessions' journals"] == 2001 * (80 + 96)
+    assert set(est.artefacts) == {"small files + reserve", "figures", "trace.parquet", "sessions' journals",
+                                  "sessions' telemetry.rrd", "sessions' can.blf"}
+    mil = estimate_run_bytes(level="mil", rig="ems", rate_hz=1000.0, duration_s=2.0, figures=False,
+                             telemetry_record=True)
+    assert set(mil.artefacts) == {"small files + reserve", "trace.parquet"}
+    assert mil.artefacts["trace.parquet"] < est.artefacts["trace.parquet"]
     assert "can.blf" in estimate_run_bytes(level="sil", rig="tray", rate_hz=1000.0, duration_s=2.0,
                                            figures=False, telemetry_record=False).artefacts
 
