@@ -168,12 +168,9 @@ class EmsPlantHost:
     def _record(self, truth: EmsTruth, n: int | None = None) -> None:
         if self.rows is None:
             return
-        r = self.rows.row()
-        r["n"] = self.emulator.n - 1 if n is None else n
-        for name, value in (("t", truth.t), ("gap", truth.gap_m), ("vel", truth.vel_m_s), ("flux", truth.flux_wb),
-                            ("current", truth.current_a), ("force", truth.force_n), ("voltage", truth.voltage_v),
-                            ("mass", truth.mass_kg), ("rail", truth.rail_m)):
-            r[name] = value
+        self.rows.put((self.emulator.n - 1 if n is None else n, truth.t, truth.gap_m, truth.vel_m_s, truth.flux_wb,
+                       truth.current_a, truth.force_n, truth.voltage_v, truth.mass_kg, truth.rail_m))
+        # (EMS_PLANT_ROW's fields in order)
 
     def status(self, now_wall: float) -> None:
         if now_wall - self._last_status < STATUS_WALL_S:
@@ -276,14 +273,10 @@ class EmsControllerLoop:
             return
         out, s = self.node.last_output, self.node.last_sample
         assert out is not None
-        r = self.rows.row()
-        r["n"], r["t"] = self.n, self.n * self.period_s
-        r["gap_meas"] = s.gap_m if s is not None else np.nan
-        r["current_meas"] = s.current_a if s is not None else np.nan
-        r["missing"] = 0.0 if s is not None else 1.0
-        r["voltage_cmd"], r["u"], r["y3"] = cmd.voltage_v, out.u, out.y3_m_s2
-        r["vel_hat"], r["integral"], r["latency_s"] = out.y2_m_s, out.integral_m_s, latency_s
-        r["period_s"] = period_s
+        self.rows.put((self.n, self.n * self.period_s, s.gap_m if s is not None else np.nan,
+                       s.current_a if s is not None else np.nan, cmd.voltage_v, out.u, out.y3_m_s2, out.y2_m_s,
+                       out.integral_m_s, 0.0 if s is not None else 1.0, latency_s, period_s))
+        # (EMS_CONTROLLER_ROW's fields in order)
 
     def send_status(self) -> None:
         self.bus.send(self.codec.encode(EmsStatus(EmsNode.CONTROLLER, NodeState.OPERATIONAL, 0,
